@@ -1,0 +1,34 @@
+# Two entry points for a new user (see README): `make demo` and `make test`.
+# Both create .venv and install everything on a fresh clone; later runs reuse it.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test test-all bench reproduce clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/ddbench eval matrix tasks/quick.toml --out runs/quick
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow" tests
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest tests
+
+bench: $(STAMP)
+	$(BIN)/ddbench bench all
+
+reproduce: $(STAMP)
+	$(BIN)/ddbench reproduce paper --out results
+
+clean:
+	rm -rf runs .pytest_cache

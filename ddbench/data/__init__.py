@@ -1,0 +1,1 @@
+"""Flight logs, residual computation, sequence datasets and importers."""

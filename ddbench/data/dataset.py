@@ -1,0 +1,196 @@
+"""SequenceDataset: windows of (zeta, u_prev, H) cut from flight logs for training residual models.
+
+For a flight with rows 0..T-1 and horizon h, the window at step t holds
+
+* ``cond[t]   = (p_t, v_t, a_t, u_{t-1})`` — 12 numbers, u_{-1} = 0 (paper §II-B),
+* ``target[t] = (H_t, …, H_{t+h-1})`` — (h, 3) residual forces in N (paper eq. 3),
+* ``hist_cond / hist_H`` — the ``context`` steps before t (oldest first, zero-padded, with a mask),
+  for sequence models (GPT) that read a history.
+
+Train / validation are split **by flight**, never by window, and the :class:`Normaliser` is fitted on
+the training flights only and saved with the dataset.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ddbench.data.flightlog import FlightLog, load_logs
+from ddbench.errors import DataError
+from ddbench.io import atomic_path, write_json
+from ddbench.types import COND_DIM, H_DIM
+
+_ARRAYS = ("cond", "target", "hist_cond", "hist_H", "hist_mask", "flight", "step")
+
+
+@dataclass
+class Normaliser:
+    """Per-dimension affine normalisation x_n = (x - mean) / std, fitted on training data.
+
+    Mean/std (not min-max) so that out-of-range residuals — a heavier payload than in training —
+    map to |x_n| > 1 instead of being clipped away (REFERENCE.md §9, item 9). Constant dimensions get
+    std = 1 (no division by zero).
+    """
+
+    cond_mean: np.ndarray
+    cond_std: np.ndarray
+    H_mean: np.ndarray
+    H_std: np.ndarray
+
+    @classmethod
+    def fit(cls, cond: np.ndarray, H: np.ndarray) -> "Normaliser":
+        H = H.reshape(-1, H_DIM)
+
+        def std(x):
+            s = x.std(axis=0)
+            return np.where(s < 1e-8, 1.0, s)
+
+        return cls(cond.mean(0), std(cond), H.mean(0), std(H))
+
+    def cond(self, c: np.ndarray) -> np.ndarray:
+        return (c - self.cond_mean) / self.cond_std
+
+    def H(self, h: np.ndarray) -> np.ndarray:
+        return (h - self.H_mean) / self.H_std
+
+    def H_inv(self, hn: np.ndarray) -> np.ndarray:
+        return hn * self.H_std + self.H_mean
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {k: np.asarray(getattr(self, k)).tolist() for k in ("cond_mean", "cond_std", "H_mean", "H_std")}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Normaliser":
+        return cls(*(np.asarray(d[k], dtype=float) for k in ("cond_mean", "cond_std", "H_mean", "H_std")))
+
+
+@dataclass
+class SequenceSplit:
+    cond: np.ndarray        # (N, 12)
+    target: np.ndarray      # (N, horizon, 3)
+    hist_cond: np.ndarray   # (N, C, 12)
+    hist_H: np.ndarray      # (N, C, 3)
+    hist_mask: np.ndarray   # (N, C) bool
+    flight: np.ndarray      # (N,) index into SequenceDataset.flights
+    step: np.ndarray        # (N,) row index within the flight
+
+    def __len__(self) -> int:
+        return len(self.cond)
+
+    def subset(self, idx: np.ndarray) -> "SequenceSplit":
+        return SequenceSplit(*(getattr(self, k)[idx] for k in _ARRAYS))
+
+    def context(self, idx: np.ndarray | slice | None = None):
+        """The model :class:`~ddbench.types.Context` for rows ``idx`` (all rows by default)."""
+        from ddbench.types import Context
+
+        idx = slice(None) if idx is None else idx
+        return Context(self.cond[idx], self.hist_cond[idx], self.hist_H[idx], self.hist_mask[idx])
+
+
+@dataclass
+class SequenceDataset:
+    train: SequenceSplit
+    val: SequenceSplit
+    horizon: int
+    context: int
+    norm: Normaliser
+    flights: list[dict[str, Any]] = field(default_factory=list)
+
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def from_logs(cls, logs: Sequence[FlightLog] | str | Path, horizon: int = 16, context: int = 20,
+                  val_fraction: float = 0.2, seed: int = 0, val_flights: Sequence[int] | None = None
+                  ) -> "SequenceDataset":
+        if isinstance(logs, (str, Path)):
+            logs = load_logs(logs)
+        logs = list(logs)
+        if not logs:
+            raise DataError("dataset: no flight logs given")
+        if horizon < 1 or context < 0:
+            raise DataError(f"dataset: horizon must be >= 1 and context >= 0 (got {horizon}, {context})")
+        per_flight = [windows(log, horizon, context, i) for i, log in enumerate(logs)]
+        if all(w is None for w in per_flight):
+            raise DataError(f"dataset: every flight is shorter than the horizon ({horizon} steps)")
+        n = len(logs)
+        if val_flights is None:
+            n_val = int(round(val_fraction * n)) if n > 1 else 0
+            n_val = min(max(n_val, 1 if (n > 1 and val_fraction > 0) else 0), n - 1)
+            val_flights = np.random.default_rng(seed).permutation(n)[:n_val]
+        val_set = set(int(i) for i in val_flights)
+        tr = [w for i, w in enumerate(per_flight) if w is not None and i not in val_set]
+        va = [w for i, w in enumerate(per_flight) if w is not None and i in val_set]
+        if not tr:
+            raise DataError("dataset: no training windows left after the validation split")
+        train = _concat(tr, horizon, context)
+        val = _concat(va, horizon, context)
+        norm = Normaliser.fit(train.cond, train.target)
+        flights = [{**{k: v for k, v in log.meta.items() if isinstance(v, (str, int, float, bool))},
+                    "rows": len(log), "split": "val" if i in val_set else "train"}
+                   for i, log in enumerate(logs)]
+        return cls(train, val, horizon, context, norm, flights)
+
+    # ------------------------------------------------------------------------------------------
+    def save(self, directory: str | Path) -> Path:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        arrays = {f"{s}_{k}": getattr(getattr(self, s), k) for s in ("train", "val") for k in _ARRAYS}
+        with atomic_path(directory / "windows.npz", suffix=".npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, **arrays)
+        write_json(directory / "dataset.json", {"horizon": self.horizon, "context": self.context,
+                                                "norm": self.norm.to_dict(), "flights": self.flights})
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "SequenceDataset":
+        directory = Path(directory)
+        try:
+            meta = json.loads((directory / "dataset.json").read_text())
+            z = np.load(directory / "windows.npz")
+            splits = {s: SequenceSplit(*(z[f"{s}_{k}"] for k in _ARRAYS)) for s in ("train", "val")}
+        except (OSError, KeyError, ValueError) as err:
+            raise DataError(f"{directory}: not a saved SequenceDataset ({err})") from None
+        return cls(splits["train"], splits["val"], int(meta["horizon"]), int(meta["context"]),
+                   Normaliser.from_dict(meta["norm"]), meta.get("flights", []))
+
+
+def windows(log: FlightLog, horizon: int, context: int, flight_index: int) -> SequenceSplit | None:
+    """Cut every full window out of one flight (None if the flight is shorter than the horizon)."""
+    p, v, a, u_prev, H = (log.vec(k) for k in ("p", "v", "a", "u_prev", "H"))
+    cond_all = np.concatenate([p, v, a, u_prev], axis=1)
+    if not (np.all(np.isfinite(cond_all)) and np.all(np.isfinite(H))):
+        bad = int(np.sum(~np.isfinite(cond_all).all(1) | ~np.isfinite(H).all(1)))
+        raise DataError(f"flight {log.meta.get('name', flight_index)}: {bad} rows with NaN/inf in p, v, a, u_prev or H")
+    T = len(log)
+    n = T - horizon + 1
+    if n <= 0:
+        return None
+    starts = np.arange(n)
+    target = np.stack([H[s:s + horizon] for s in starts]) if n else np.zeros((0, horizon, 3))
+    C = context
+    hist_cond = np.zeros((n, C, COND_DIM))
+    hist_H = np.zeros((n, C, H_DIM))
+    mask = np.zeros((n, C), dtype=bool)
+    for j in range(C):  # slot j holds step t - C + j
+        src = starts - C + j
+        ok = src >= 0
+        hist_cond[ok, j] = cond_all[src[ok]]
+        hist_H[ok, j] = H[src[ok]]
+        mask[ok, j] = True
+    return SequenceSplit(cond_all[:n].astype(np.float32), target.astype(np.float32),
+                         hist_cond.astype(np.float32), hist_H.astype(np.float32), mask,
+                         np.full(n, flight_index, dtype=np.int32), starts.astype(np.int32))
+
+
+def _concat(parts: list[SequenceSplit], horizon: int, context: int) -> SequenceSplit:
+    if not parts:
+        return SequenceSplit(np.zeros((0, COND_DIM), np.float32), np.zeros((0, horizon, H_DIM), np.float32),
+                             np.zeros((0, context, COND_DIM), np.float32), np.zeros((0, context, H_DIM), np.float32),
+                             np.zeros((0, context), bool), np.zeros(0, np.int32), np.zeros(0, np.int32))
+    return SequenceSplit(*(np.concatenate([getattr(p, k) for p in parts]) for k in _ARRAYS))

@@ -1,0 +1,164 @@
+"""The residual-model contract (sklearn-like), shared by DDPM, GP, SN-DNN, GPT and plugins.
+
+A model learns p(H | zeta, u_prev) — the residual force H (N, world frame, paper eq. 3) over a
+horizon — from a :class:`~ddbench.data.dataset.SequenceDataset`, in raw SI units at its interface
+(each model normalises internally with ``data.norm`` and saves that normaliser in its checkpoint).
+
+Checkpoint = a directory holding ``model.json`` (model name, class, horizon, preset/config,
+normaliser, provenance) and whatever weight files the model writes. :func:`load_checkpoint` reads
+``model.json``, looks the name up in the model registry and calls that class's ``load``.
+"""
+
+from __future__ import annotations
+
+import json
+from abc import ABC, abstractmethod
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ddbench.errors import DataError, UserError
+from ddbench.io import write_json
+from ddbench.types import COND_DIM, H_DIM, Context
+
+PRESETS = ("paper", "cpu", "tiny")
+
+
+@dataclass
+class FitReport:
+    model: str
+    preset: str
+    steps: int = 0
+    train_loss: float = float("nan")
+    val_rmse: float = float("nan")      # N, first step of the horizon, on the validation split
+    wall_s: float = 0.0
+    curve: list[dict[str, float]] = field(default_factory=list)   # [{"step", "train_loss", "val_rmse"?}]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class ResidualModel(ABC):
+    """Base class of every residual model. Subclasses set ``name`` and implement the abstract methods.
+
+    * ``predict(ctx)`` -> (B, horizon, 3): a point estimate (stochastic models: one sample drawn with
+      the model's own generator, seeded by :meth:`seed`; GP/DNN: the mean).
+    * ``sample(ctx, n, rng)`` -> (B, n, horizon, 3): n draws (deterministic models repeat the mean).
+    """
+
+    name: ClassVar[str] = "base"
+    #: whether predictions are draws from a distribution (DDPM, GP) rather than a mean
+    stochastic: ClassVar[bool] = False
+
+    def __init__(self, horizon: int = 16, preset: str = "tiny", **config: Any):
+        if preset not in PRESETS:
+            raise UserError(f"unknown preset '{preset}' for model {self.name}; expected one of {', '.join(PRESETS)}")
+        self.horizon = int(horizon)
+        self.preset = preset
+        self.config = dict(config)
+        self.norm = None  # ddbench.data.dataset.Normaliser, set by fit()
+        self._rng = np.random.default_rng(0)
+
+    # ---- contract ---------------------------------------------------------------------------
+    @abstractmethod
+    def fit(self, data, progress=None) -> FitReport:
+        """Train on ``data.train`` (validate on ``data.val``). ``progress(step, total, info)`` if given."""
+
+    @abstractmethod
+    def predict(self, ctx: Context) -> np.ndarray:
+        """(B, horizon, 3) residual forces in N."""
+
+    def sample(self, ctx: Context, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
+        """(B, n, horizon, 3). Default: repeat ``predict`` (deterministic models)."""
+        mean = self.predict(ctx)
+        return np.repeat(mean[:, None], n, axis=1)
+
+    def seed(self, seed: int) -> None:
+        """Reseed the model's own random generator (used by ``predict`` of stochastic models)."""
+        self._rng = np.random.default_rng(seed)
+
+    @abstractmethod
+    def _save_weights(self, directory: Path) -> None: ...
+
+    @abstractmethod
+    def _load_weights(self, directory: Path) -> None: ...
+
+    # ---- shared helpers ---------------------------------------------------------------------
+    def check_context(self, ctx: Context) -> None:
+        if not isinstance(ctx, Context):
+            raise UserError(f"{self.name}: expected a Context, got {type(ctx).__name__}")
+        if ctx.cond.ndim != 2 or ctx.cond.shape[1] != COND_DIM:
+            raise UserError(f"{self.name}: condition must have shape (B, {COND_DIM}) "
+                            f"(p, v, a, u_prev); got {tuple(ctx.cond.shape)}")
+        if self.norm is None:
+            raise UserError(f"{self.name}: model is not fitted; call fit() or load a checkpoint")
+
+    def check_data(self, data) -> None:
+        tr = data.train
+        if len(tr) == 0:
+            raise DataError(f"{self.name}: training split is empty")
+        if tr.cond.shape[1] != COND_DIM or tr.target.shape[-1] != H_DIM:
+            raise DataError(f"{self.name}: dataset features must be cond (N, {COND_DIM}) and target "
+                            f"(N, h, {H_DIM}); got {tr.cond.shape} and {tr.target.shape}")
+        if tr.target.shape[1] < self.horizon:
+            raise DataError(f"{self.name}: dataset horizon {tr.target.shape[1]} < model horizon {self.horizon}")
+        for k in ("cond", "target"):
+            if not np.all(np.isfinite(getattr(tr, k))):
+                raise DataError(f"{self.name}: NaN or inf in training {k}")
+
+    def save(self, path: str | Path, provenance: dict[str, Any] | None = None) -> Path:
+        from ddbench.data.dataset import Normaliser  # noqa: F401  (type only)
+
+        directory = Path(path)
+        directory.mkdir(parents=True, exist_ok=True)
+        self._save_weights(directory)
+        write_json(directory / "model.json", {
+            "model": self.name, "class": f"{type(self).__module__}:{type(self).__qualname__}",
+            "horizon": self.horizon, "preset": self.preset, "config": self.config,
+            "norm": self.norm.to_dict() if self.norm is not None else None,
+            "provenance": provenance or {},
+        })
+        return directory
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ResidualModel":
+        from ddbench.data.dataset import Normaliser
+
+        directory = Path(path)
+        meta = read_model_json(directory)
+        if meta["model"] != cls.name:
+            raise DataError(f"{directory}: checkpoint is of model '{meta['model']}', not '{cls.name}'")
+        obj = cls(horizon=meta["horizon"], preset=meta["preset"], **meta.get("config", {}))
+        obj.norm = Normaliser.from_dict(meta["norm"]) if meta.get("norm") else None
+        try:
+            obj._load_weights(directory)
+        except DataError:
+            raise
+        except Exception as err:
+            raise DataError(f"{directory}: cannot read {cls.name} weights ({type(err).__name__}: {err})") from None
+        return obj
+
+
+def read_model_json(directory: Path) -> dict[str, Any]:
+    f = Path(directory) / "model.json"
+    if not f.is_file():
+        raise DataError(f"{directory}: not a checkpoint directory (no model.json)")
+    try:
+        meta = json.loads(f.read_text())
+        for k in ("model", "horizon", "preset"):
+            meta[k]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise DataError(f"{f}: malformed checkpoint metadata ({err})") from None
+    return meta
+
+
+def load_checkpoint(path: str | Path) -> ResidualModel:
+    """Load any registered model's checkpoint directory."""
+    from ddbench import registry
+
+    meta = read_model_json(Path(path))
+    cls = registry.models.get(meta["model"])
+    return cls.load(path)

@@ -1,0 +1,67 @@
+"""Provenance recorded next to every result: config, seed, package versions, git revision, machine."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+_PACKAGES = ("ddbench", "torch", "numpy", "scipy", "scikit-learn", "mujoco", "pandas", "pyarrow",
+             "pydantic", "filterpy", "diptest", "pyulog", "ray")
+
+
+def package_versions() -> dict[str, str]:
+    out = {}
+    for name in _PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    out["python"] = platform.python_version()
+    return out
+
+
+def git_revision(cwd: str | os.PathLike | None = None) -> str:
+    """The git revision of the ddbench source tree (``+dirty`` when it has uncommitted changes)."""
+    cwd = cwd or Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True,
+                             timeout=5).stdout.strip()
+        if not rev:
+            return "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=cwd,
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return rev + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def machine() -> dict[str, Any]:
+    return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "hostname": platform.node()}
+
+
+def config_hash(obj: Any) -> str:
+    """Stable short hash of a JSON-able config (sorted keys)."""
+    blob = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def provenance(config: Any = None, seed: int | None = None, **extra: Any) -> dict[str, Any]:
+    if hasattr(config, "model_dump"):
+        config = config.model_dump(mode="json")
+    return {
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "config": config,
+        "seed": seed,
+        "versions": package_versions(),
+        "git_revision": git_revision(),
+        "machine": machine(),
+        **extra,
+    }
