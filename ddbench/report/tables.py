@@ -1,0 +1,644 @@
+"""Paper-shaped result tables: mean ± 95 % bootstrap CI per cell, best in bold, paired Wilcoxon p.
+
+Input is a task-matrix run directory (``records.parquet``, optional ``prediction.parquet``,
+``task.json``). The table shape follows ``task.json["table"]``:
+
+* ``"I"``   (paper Table I): rows = methods, left half prediction RMSE of Ĥ (N) per trajectory from
+  ``prediction.parquet``, right half 3-D tracking RMSE (m) per trajectory from ``records.parquet``.
+* ``"II"``  (paper Table II): rows = methods, columns (payload, speed) pairs for the windless
+  flights, then one column per external wind (hover).
+* ``"generic"``: rows = methods, columns = every combination of the axes that vary.
+
+Cell statistics (see :mod:`ddbench.report.stats`): mean over trials, percentile-bootstrap CI of the
+mean, crash / failure counts, and the two-sided paired Wilcoxon signed-rank p-value of the row
+against the reference method (DM-AC) in the same column, paired by trial.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import re
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ddbench.errors import DataError, UserError
+from ddbench.io import write_text
+from ddbench.report.stats import bootstrap_mean_ci, paired_wilcoxon
+
+AXES = ("trajectory", "payload", "speed", "wind", "scenario", "n_reuse")
+RECORD_COLUMNS = ("method", "trajectory", "payload", "speed", "wind", "trial", "rmse_m",
+                  "crashed", "status")
+PREDICTION_COLUMNS = ("method", "trajectory", "flight", "pred_rmse_n")
+METHOD_ORDER = ("PID", "L1", "GP-AC", "DNN-AC", "GPT-AC", "DM-AC")
+FORMATS = {"md": ".md", "latex": ".tex", "csv": ".csv"}
+TABLE_KINDS = ("I", "II", "generic")
+NO_WIND = {"", "none", "calm", "no", "off", "zero", "nan", "0", "0.0"}
+METRIC_NAMES = {"rmse_m": ("tracking RMSE", "m"), "rmse_x": ("tracking RMSE x", "m"),
+                "rmse_y": ("tracking RMSE y", "m"), "rmse_z": ("tracking RMSE z", "m"),
+                "max_error_m": ("max position error", "m"), "pred_rmse_n": ("prediction RMSE", "N"),
+                "energy_score": ("energy score", "N"), "crps_x": ("CRPS x", "N"),
+                "crps_y": ("CRPS y", "N"), "crps_z": ("CRPS z", "N"),
+                "coverage90": ("90% interval coverage", ""), "mmd": ("MMD", ""),
+                "model_ms": ("model time per call", "ms"), "ete": ("ETE", ""),
+                "effort": ("control effort", "N")}
+CRASH_NOTE = ("Crashed trials are included with the error over the part flown before the crash and "
+              "counted as 'k/n crashed'; failed trials (status failed) are excluded and counted as "
+              "'k failed'.")
+CSV_COLUMNS = ("table", "group", "column", "method", "metric", "unit", "mean", "ci_low", "ci_high",
+               "n", "crashed", "failed", "total", "p_wilcoxon", "n_pairs", "best")
+
+
+# ---- data model ---------------------------------------------------------------------------------
+@dataclass
+class Column:
+    """One table column: ``key`` is unique in the table, ``group`` is the spanning header above."""
+
+    key: str
+    label: str
+    group: str = ""
+    metric: str = "rmse_m"
+    unit: str = "m"
+    better: str | float = "lower"   # "lower", "higher", or a target value (closest is best)
+
+
+@dataclass
+class Cell:
+    """Statistics of one (row, column): ``mean`` ± CI over ``n`` finite trials of ``total`` rows."""
+
+    mean: float
+    ci_low: float
+    ci_high: float
+    n: int
+    total: int = 0
+    crashed: int = 0
+    failed: int = 0
+    p_wilcoxon: float = float("nan")
+    n_pairs: int = 0
+    best: bool = False
+
+
+@dataclass
+class TableData:
+    name: str
+    title: str
+    rows: list[str]
+    columns: list[Column]
+    cells: dict[tuple[str, str], Cell]      # (row, column.key) -> Cell
+    reference: str | None = "DM-AC"
+    row_header: str = "Method"
+    footnotes: list[str] = field(default_factory=list)
+
+    def cell(self, row: str, column: str) -> Cell | None:
+        """Cell by row name and column key or label (first match)."""
+        if (row, column) in self.cells:
+            return self.cells[(row, column)]
+        for c in self.columns:
+            if c.label == column and (row, c.key) in self.cells:
+                return self.cells[(row, c.key)]
+        return None
+
+
+# ---- helpers ------------------------------------------------------------------------------------
+def require_columns(df: pd.DataFrame, required: Sequence[str], source: str) -> None:
+    """Raise DataError naming ``source`` and the missing columns."""
+    missing = [c for c in required if c not in df.columns]
+    if missing:
+        raise DataError(f"{source}: missing column{'s' if len(missing) > 1 else ''} "
+                        f"{', '.join(missing)} (has: {', '.join(map(str, df.columns[:20]))})")
+
+
+def _fmt_num(v) -> str:
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):g}"
+    return str(v)
+
+
+def trajectory_label(name) -> str:
+    """``complex_a`` -> ``A`` (paper Table I headers); other names unchanged."""
+    m = re.fullmatch(r"complex[_\- ]?([a-z0-9])", str(name), flags=re.IGNORECASE)
+    return m.group(1).upper() if m else str(name)
+
+
+def axis_label(axis: str, value) -> str:
+    if isinstance(value, (float, np.floating)) and not np.isfinite(value):
+        return {"speed": "v = default", "payload": "payload default"}.get(axis, f"{axis} —")
+    if axis == "trajectory":
+        return trajectory_label(value)
+    if axis == "payload":
+        return f"payload {_fmt_num(value)} kg"
+    if axis == "speed":
+        return f"v = {_fmt_num(value)} m/s"
+    if axis == "wind":
+        return f"wind {value}"
+    if axis == "n_reuse":
+        return f"reuse {_fmt_num(value)}"
+    return str(value)
+
+
+def _sort_value(v):
+    """Numbers ascending, then strings, NaN last."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return (1, 0.0, str(v))
+    return (0, f, "") if np.isfinite(f) else (2, 0.0, "")
+
+
+def order_methods(methods, reference: str | None) -> list[str]:
+    """Paper order (L1, GP-AC, DNN-AC, GPT-AC, DM-AC); unknown names alphabetically; reference last."""
+    rank = {m: i for i, m in enumerate(METHOD_ORDER)}
+    return sorted({str(m) for m in methods},
+                  key=lambda m: (m == reference, rank.get(m, len(METHOD_ORDER) - 1.5), m))
+
+
+def varying_axes(df: pd.DataFrame, axes: Sequence[str] = AXES) -> list[str]:
+    """Axes with more than one distinct value, dropping any that is a function of the others."""
+    axes = [a for a in axes if a in df.columns and df[a].astype(str).nunique() > 1]
+    for a in reversed(list(axes)):
+        rest = [b for b in axes if b != a]
+        if rest and df[rest].astype(str).drop_duplicates().shape[0] == \
+                df[axes].astype(str).drop_duplicates().shape[0]:
+            axes.remove(a)
+    return axes
+
+
+def _is_windy(w) -> bool:
+    return str(w).strip().lower() not in NO_WIND
+
+
+def _cell_seed(seed: int, row: str, key: str) -> np.random.SeedSequence:
+    return np.random.SeedSequence([int(seed), zlib.crc32(f"{row}|{key}".encode())])
+
+
+# ---- table construction -------------------------------------------------------------------------
+def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, name: str,
+                title: str, rows: str = "method", pair_on: Sequence[str] = ("trial",),
+                reference: str | None = "DM-AC", n_boot: int = 2000, seed: int = 0,
+                footnotes: Sequence[str] = ()) -> TableData:
+    """Summarise ``df`` into cells. ``colkey`` gives each row of ``df`` its :class:`Column` key.
+
+    Rows with ``status == "failed"`` are counted but excluded from the statistics; crashed trials
+    (``crashed`` true or ``status == "crashed"``) are included and counted.
+    """
+    df = df.assign(_col=colkey.to_numpy())
+    row_names = order_methods(df[rows].astype(str).unique(), reference)
+    df = df.assign(_row=df[rows].astype(str))
+    failed_mask = (df["status"].astype(str) == "failed") if "status" in df else pd.Series(False, index=df.index)
+    crashed_mask = pd.Series(False, index=df.index)
+    if "crashed" in df:
+        crashed_mask |= df["crashed"].fillna(False).astype(bool)
+    if "status" in df:
+        crashed_mask |= df["status"].astype(str) == "crashed"
+    df = df.assign(_failed=failed_mask.to_numpy(), _crashed=crashed_mask.to_numpy())
+    pair_on = [p for i, p in enumerate(pair_on) if p in df.columns and
+               (i == 0 or (df.groupby("_col")[p].nunique() > 1).any())]
+    ref_present = reference is not None and reference in row_names
+
+    cells: dict[tuple[str, str], Cell] = {}
+    paired: dict[tuple[str, str], pd.Series] = {}
+    groups = {k: g for k, g in df.groupby(["_row", "_col"], sort=False)}
+    for col in columns:
+        for r in row_names:
+            sub = groups.get((r, col.key))
+            if sub is None:
+                continue
+            ok = sub[~sub["_failed"]]
+            vals = pd.to_numeric(ok[col.metric], errors="coerce")
+            ci = bootstrap_mean_ci(vals.to_numpy(dtype=float), n_boot=n_boot,
+                                   seed=_cell_seed(seed, r, col.key))
+            cells[(r, col.key)] = Cell(ci.mean, ci.ci_low, ci.ci_high, ci.n, total=len(sub),
+                                       crashed=int(sub["_crashed"].sum()),
+                                       failed=int(sub["_failed"].sum()))
+            if pair_on:
+                paired[(r, col.key)] = ok.assign(_v=vals).groupby(pair_on)["_v"].mean()
+    for col in columns:
+        if ref_present and (reference, col.key) in paired:
+            ref = paired[(reference, col.key)]
+            for r in row_names:
+                if r != reference and (r, col.key) in paired:
+                    t = paired_wilcoxon(paired[(r, col.key)], ref)
+                    cells[(r, col.key)].p_wilcoxon, cells[(r, col.key)].n_pairs = t.p, t.n_pairs
+        _mark_best(cells, col, row_names)
+
+    better = columns[0].better if columns else "lower"
+    notes = _stat_footnotes(reference if ref_present else None, pair_on, n_boot, seed, better) \
+        + list(footnotes)
+    if reference is not None and not ref_present:
+        notes.append(f"Reference method {reference} is not in the data: no Wilcoxon tests.")
+    used_rows = [r for r in row_names if any((r, c.key) in cells for c in columns)]
+    return TableData(name=name, title=title, rows=used_rows, columns=columns, cells=cells,
+                     reference=reference if ref_present else None, footnotes=notes)
+
+
+def _score(mean: float, better) -> float:
+    if better == "lower":
+        return mean
+    if better == "higher":
+        return -mean
+    return abs(mean - float(better))
+
+
+def _mark_best(cells, col: Column, row_names) -> None:
+    present = [(r, cells[(r, col.key)]) for r in row_names if (r, col.key) in cells]
+    scores = [(_score(c.mean, col.better), c) for _, c in present if c.n > 0 and np.isfinite(c.mean)]
+    if not scores:
+        return
+    best = min(s for s, _ in scores)
+    for s, c in scores:
+        c.best = bool(np.isclose(s, best, rtol=1e-9, atol=1e-12))
+
+
+def _columns_from_axes(df: pd.DataFrame, cols: Sequence[str], metric: str,
+                       better: str | float = "lower") -> tuple[pd.Series, list[Column]]:
+    name, unit = METRIC_NAMES.get(metric, (metric, ""))
+    cols = [c for c in cols if c in df.columns]
+    if not cols:
+        return pd.Series(["all"] * len(df), index=df.index), [Column("all", name, "", metric, unit, better)]
+    combos = df[cols].drop_duplicates()
+    combos = combos.iloc[sorted(range(len(combos)),
+                                key=lambda i: [_sort_value(v) for v in combos.iloc[i]])]
+    columns, lookup = [], {}
+    for _, combo in combos.iterrows():
+        vals = [combo[c] for c in cols]
+        key = "|".join(map(str, vals))
+        labels = [axis_label(a, v) for a, v in zip(cols, vals)]
+        group, label = ("", labels[0]) if len(labels) == 1 else (labels[0], ", ".join(labels[1:]))
+        columns.append(Column(key, label, group, metric, unit, better))
+        lookup[tuple(map(str, vals))] = key
+    keys = df[cols].astype(str).apply(lambda r: lookup[tuple(r)], axis=1)
+    return keys, columns
+
+
+def _stat_footnotes(reference: str | None, pair_on: Sequence[str], n_boot: int, seed: int,
+                    better: str | float = "lower") -> list[str]:
+    best = {"lower": "lowest", "higher": "highest"}.get(better, f"closest to {better}")  # type: ignore[arg-type]
+    notes = [
+        (f"Cell: mean ± half-width of the 95% percentile-bootstrap CI of the mean ({n_boot} resamples, "
+         f"seed {seed}); exact bounds in the CSV. n=1: a single trial, no CI; — : no data."),
+        f"Bold: {best} mean in the column.",
+    ]
+    if reference is not None:
+        notes.append(f"p: two-sided paired Wilcoxon signed-rank test against {reference} in the same "
+                     f"column, paired by {', '.join(pair_on)}; p=1 when all paired differences are "
+                     f"zero; no p for {reference} itself or without pairs.")
+    return notes
+
+
+def tracking_table(records: pd.DataFrame, rows: str = "method", cols: Sequence[str] = ("trajectory",),
+                   metric: str = "rmse_m", reference: str | None = "DM-AC", n_boot: int = 2000,
+                   seed: int = 0, *, name: str = "tracking", title: str | None = None,
+                   source: str = "records") -> TableData:
+    """Tracking table: one row per ``rows`` value, one column per combination of ``cols``.
+
+    ``metric`` is a records column (default 3-D RMS position error, m). Trials are paired for the
+    Wilcoxon test by ``trial`` plus every other varying axis.
+    """
+    require_columns(records, [rows, metric, "trial", *cols], source)
+    keys, columns = _columns_from_axes(records, cols, metric)
+    pair_on = ["trial", *[a for a in varying_axes(records) if a != rows]]
+    mname, unit = METRIC_NAMES.get(metric, (metric, ""))
+    notes = [CRASH_NOTE]
+    return build_table(records, keys, columns, name=name, rows=rows, pair_on=pair_on,
+                       title=title or (f"{mname[0].upper() + mname[1:]} ({unit})" if unit else mname),
+                       reference=reference, n_boot=n_boot, seed=seed, footnotes=notes)
+
+
+def prediction_table(pred: pd.DataFrame, rows: str = "method", cols: Sequence[str] = ("trajectory",),
+                     metric: str = "pred_rmse_n", reference: str | None = "DM-AC",
+                     n_boot: int = 2000, seed: int = 0, *, name: str = "prediction",
+                     title: str | None = None, source: str = "prediction") -> TableData:
+    """Prediction table from PID-flown held-out flights (one sample per flight).
+
+    ``metric`` is a prediction column: ``pred_rmse_n`` (N, lower is better), ``energy_score``,
+    ``crps_*``, ``mmd`` (lower) or ``coverage90`` (best closest to 0.9). Flights are paired by
+    ``flight`` plus every other varying axis.
+    """
+    if rows not in pred.columns and rows == "method" and "model" in pred.columns:
+        rows = "model"
+    require_columns(pred, [rows, metric, "flight", *cols], source)
+    better: str | float = 0.9 if metric == "coverage90" else "lower"
+    keys, columns = _columns_from_axes(pred, cols, metric, better)
+    axes = varying_axes(pred, ("trajectory", "payload", "speed"))
+    pair_on = ["flight", *axes]
+    mname, unit = METRIC_NAMES.get(metric, (metric, ""))
+    notes = ["Prediction error of Ĥ against H (paper eq. 3) on held-out flights flown by PID."]
+    return build_table(pred, keys, columns, name=name, rows=rows, pair_on=pair_on,
+                       title=title or (f"{mname[0].upper() + mname[1:]} ({unit})" if unit else mname),
+                       reference=reference, n_boot=n_boot, seed=seed, footnotes=notes)
+
+
+def adaptation_table(records: pd.DataFrame, metric: str = "rmse_m", reference: str | None = "DM-AC",
+                     n_boot: int = 2000, seed: int = 0, *, source: str = "records") -> TableData:
+    """Paper Table II: (payload, speed) columns for windless flights, one column per wind (hover)."""
+    require_columns(records, [*RECORD_COLUMNS, metric], source)
+    mname, unit = METRIC_NAMES.get(metric, (metric, ""))
+    windy = records["wind"].map(_is_windy)
+    calm = records.loc[~windy, ["payload", "speed"]].drop_duplicates()
+    calm = calm.iloc[sorted(range(len(calm)), key=lambda i: [_sort_value(v) for v in calm.iloc[i]])]
+    columns, lookup = [], {}
+    for _, r in calm.iterrows():
+        key = f"payload={r['payload']}|speed={r['speed']}"
+        lookup[(str(r["payload"]), str(r["speed"]))] = key
+        columns.append(Column(key, f"v = {_fmt_num(r['speed'])} m/s",
+                              f"Payload = {_fmt_num(r['payload'])} kg", metric, unit))
+    for w in sorted(records.loc[windy, "wind"].astype(str).unique()):
+        key = f"wind={w}"
+        columns.append(Column(key, str(w), "External wind", metric, unit))
+    keys = pd.Series([f"wind={w}" if is_w else lookup[(str(p), str(s))]
+                      for w, is_w, p, s in zip(records["wind"].astype(str), windy,
+                                               records["payload"], records["speed"])],
+                     index=records.index)
+    pair_on = ["trial", *[a for a in varying_axes(records) if a != "method"]]
+    notes = [CRASH_NOTE, "External wind: hover under the named wind."]
+    return build_table(records, keys, columns, name="table-II",
+                       title=f"Table II: adaptation to payload, speed and wind, {mname} ({unit})",
+                       reference=reference, pair_on=pair_on, n_boot=n_boot, seed=seed,
+                       footnotes=notes)
+
+
+def hstack(tables: Sequence[TableData], groups: Sequence[str], *, name: str, title: str) -> TableData:
+    """Put tables side by side; each table's columns go under its ``groups`` header."""
+    columns, cells, notes = [], {}, []
+    for i, (t, g) in enumerate(zip(tables, groups)):
+        for c in t.columns:
+            key = f"{i}:{c.key}"
+            columns.append(replace(c, key=key, group=f"{g}: {c.group}" if c.group else g))
+            for r in t.rows:
+                if (r, c.key) in t.cells:
+                    cells[(r, key)] = t.cells[(r, c.key)]
+        shared = [n for n in t.footnotes if all(n in o.footnotes for o in tables)]
+        notes += [n for n in shared if n not in notes]
+        notes += [f"{g}: {n}" for n in t.footnotes if n not in shared]
+    refs = [t.reference for t in tables if t.reference]
+    rows = order_methods({r for t in tables for r in t.rows}, refs[0] if refs else None)
+    return TableData(name=name, title=title, rows=rows, columns=columns, cells=cells,
+                     reference=refs[0] if refs else None, footnotes=notes)
+
+
+# ---- rendering ----------------------------------------------------------------------------------
+def _decimals(table: TableData, col: Column) -> int:
+    """Decimals for a column: max(3, 1 − ⌊log10 min|x̄|⌋, ⌈−log10 min half-width⌉), at most 6, i.e.
+    two significant digits for the smallest mean and one for the narrowest CI."""
+    cells = [c for r in table.rows if (c := table.cells.get((r, col.key))) and c.n > 0]
+    means = [abs(c.mean) for c in cells if np.isfinite(c.mean) and c.mean != 0]
+    halves = [(c.ci_high - c.ci_low) / 2 for c in cells if np.isfinite(c.ci_low)]
+    halves = [h for h in halves if h > 0]
+    d = 3
+    if means:
+        d = max(d, 1 - math.floor(math.log10(min(means))))
+    if halves:
+        d = max(d, math.ceil(-math.log10(min(halves))))
+    return int(min(6, d))
+
+
+def _p_text(p: float, latex: bool) -> str:
+    if p < 0.001:
+        return "$p<0.001$" if latex else "p<0.001"
+    return f"$p={p:.3f}$" if latex else f"p={p:.3f}"
+
+
+def _cell_parts(cell: Cell | None, d: int, latex: bool) -> tuple[str, list[str]]:
+    pm = " $\\pm$ " if latex else " ± "
+    if cell is None or cell.n == 0:
+        main = "--" if latex else "—"
+    elif not np.isfinite(cell.ci_low):
+        main = f"{cell.mean:.{d}f}"
+    else:
+        main = f"{cell.mean:.{d}f}{pm}{(cell.ci_high - cell.ci_low) / 2:.{d}f}"
+    extras = []
+    if cell is not None:
+        if cell.n == 1:
+            extras.append("n=1")
+        if np.isfinite(cell.p_wilcoxon):
+            extras.append(_p_text(cell.p_wilcoxon, latex))
+        if cell.crashed:
+            extras.append(f"{cell.crashed}/{cell.total} crashed")
+        if cell.failed:
+            extras.append(f"{cell.failed} failed")
+    return main, extras
+
+
+def _md_escape(s: str) -> str:
+    return str(s).replace("|", "\\|")
+
+
+_LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
+                  "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\^{}",
+                  "±": r"$\pm$", "Ĥ": r"$\hat{H}$", "—": "--", "–": "--"}
+
+
+def latex_escape(s: str) -> str:
+    return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in str(s))
+
+
+def _header_label(c: Column, with_group: bool) -> str:
+    return f"{c.group}: {c.label}" if with_group and c.group else c.label
+
+
+def render_markdown(table: TableData) -> str:
+    cols = table.columns
+    header = [table.row_header] + [_md_escape(_header_label(c, True)) for c in cols]
+    lines = [f"**{_md_escape(table.title)}**", "",
+             "| " + " | ".join(header) + " |",
+             "|" + "---|" + "---:|" * len(cols)]
+    dec = {c.key: _decimals(table, c) for c in cols}
+    for r in table.rows:
+        out = [_md_escape(r)]
+        for c in cols:
+            cell = table.cells.get((r, c.key))
+            main, extras = _cell_parts(cell, dec[c.key], latex=False)
+            txt = f"**{main}**" if cell is not None and cell.best else main
+            out.append(txt + (f" ({'; '.join(extras)})" if extras else ""))
+        lines.append("| " + " | ".join(out) + " |")
+    lines.append("")
+    lines += [f"- {n}" for n in table.footnotes]
+    return "\n".join(lines) + "\n"
+
+
+def _group_runs(cols: Sequence[Column]) -> list[tuple[str, int, int]]:
+    """Consecutive runs of equal ``group``: (group, first index, last index), 0-based."""
+    runs: list[tuple[str, int, int]] = []
+    for i, c in enumerate(cols):
+        if runs and runs[-1][0] == c.group:
+            runs[-1] = (c.group, runs[-1][1], i)
+        else:
+            runs.append((c.group, i, i))
+    return runs
+
+
+def render_latex(table: TableData) -> str:
+    cols = table.columns
+    n = len(cols)
+    lines = [r"\begin{table}[t]", r"\centering",
+             rf"\caption{{{latex_escape(table.title)}}}",
+             rf"\label{{tab:{re.sub(r'[^A-Za-z0-9:-]', '-', table.name)}}}",
+             r"\begin{tabular}{l" + "c" * n + "}", r"\toprule"]
+    if any(c.group for c in cols):
+        runs = _group_runs(cols)
+        head = [""] + [rf"\multicolumn{{{b - a + 1}}}{{c}}{{{latex_escape(g)}}}" for g, a, b in runs]
+        lines.append(" & ".join(head) + r" \\")
+        lines.append("".join(rf"\cmidrule(lr){{{a + 2}-{b + 2}}}" for g, a, b in runs if g))
+    lines.append(" & ".join([latex_escape(table.row_header)] + [latex_escape(c.label) for c in cols])
+                 + r" \\")
+    lines.append(r"\midrule")
+    dec = {c.key: _decimals(table, c) for c in cols}
+    for r in table.rows:
+        out = [latex_escape(r)]
+        for c in cols:
+            cell = table.cells.get((r, c.key))
+            main, extras = _cell_parts(cell, dec[c.key], latex=True)
+            txt = rf"\textbf{{{main}}}" if cell is not None and cell.best else main
+            if extras:
+                txt += rf" {{\scriptsize ({'; '.join(extras)})}}"
+            out.append(txt)
+        lines.append(" & ".join(out) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    if table.footnotes:
+        lines.append(r"\par\smallskip")
+        lines.append(r"{\footnotesize " + r" \\ ".join(latex_escape(f) for f in table.footnotes)
+                     + r"\par}")
+    lines.append(r"\end{table}")
+    return "\n".join(lines) + "\n"
+
+
+def table_frame(table: TableData) -> pd.DataFrame:
+    """Long form: one row per (method, column) with the cell statistics (the CSV content)."""
+    recs = []
+    for c in table.columns:
+        for r in table.rows:
+            cell = table.cells.get((r, c.key))
+            if cell is None:
+                continue
+            recs.append({"table": table.name, "group": c.group, "column": c.label, "method": r,
+                         "metric": c.metric, "unit": c.unit, "mean": cell.mean,
+                         "ci_low": cell.ci_low, "ci_high": cell.ci_high, "n": cell.n,
+                         "crashed": cell.crashed, "failed": cell.failed, "total": cell.total,
+                         "p_wilcoxon": cell.p_wilcoxon, "n_pairs": cell.n_pairs,
+                         "best": cell.best})
+    return pd.DataFrame(recs, columns=list(CSV_COLUMNS))
+
+
+def render_csv(table: TableData) -> str:
+    buf = io.StringIO()
+    table_frame(table).to_csv(buf, index=False, float_format="%.17g", lineterminator="\n")
+    return buf.getvalue()
+
+
+def render(table: TableData, fmt: str) -> str:
+    """Render as ``md`` (GitHub Markdown), ``latex`` (booktabs) or ``csv`` (long form)."""
+    if fmt == "md":
+        return render_markdown(table)
+    if fmt == "latex":
+        return render_latex(table)
+    if fmt == "csv":
+        return render_csv(table)
+    raise UserError(f"report format {fmt!r}: expected one of {', '.join(FORMATS)}")
+
+
+# ---- run directory ------------------------------------------------------------------------------
+def read_task(run_dir: Path) -> dict:
+    path = run_dir / "task.json"
+    if not path.is_file():
+        return {}
+    try:
+        obj = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise DataError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(obj, dict):
+        raise DataError(f"{path}: expected a JSON object")
+    kind = obj.get("table", "generic")
+    if kind not in TABLE_KINDS:
+        raise DataError(f"{path}: table = {kind!r}, expected one of {', '.join(TABLE_KINDS)}")
+    return obj
+
+
+def _read_parquet(path: Path, required: Sequence[str]) -> pd.DataFrame:
+    try:
+        df = pd.read_parquet(path)
+    except Exception as err:  # noqa: BLE001 -- pyarrow raises several types for corrupt files
+        raise DataError(f"{path}: not a readable Parquet file ({type(err).__name__})") from None
+    require_columns(df, required, str(path))
+    if df.empty:
+        raise DataError(f"{path}: no rows")
+    return df
+
+
+def load_run(run_dir: str | Path) -> tuple[pd.DataFrame, pd.DataFrame | None, dict]:
+    """(records, prediction or None, task) of a run directory, validated."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise UserError(f"{run_dir}: run directory not found")
+    rec_path = run_dir / "records.parquet"
+    if not rec_path.is_file():
+        raise DataError(f"{run_dir}: no records.parquet (expected the output of a task-matrix run)")
+    records = _read_parquet(rec_path, RECORD_COLUMNS)
+    pred_path = run_dir / "prediction.parquet"
+    pred = _read_parquet(pred_path, PREDICTION_COLUMNS) if pred_path.is_file() else None
+    return records, pred, read_task(run_dir)
+
+
+def build_tables(run_dir: str | Path, n_boot: int = 2000, seed: int = 0) -> list[TableData]:
+    """The tables a run directory calls for (shape from ``task.json["table"]``)."""
+    run_dir = Path(run_dir)
+    records, pred, task = load_run(run_dir)
+    kind = task.get("table", "generic")
+    ref = task.get("reference_method", "DM-AC")
+    rec_src, pred_src = str(run_dir / "records.parquet"), str(run_dir / "prediction.parquet")
+    name = task.get("name", run_dir.name)
+    if kind == "II":
+        t = adaptation_table(records, reference=ref, n_boot=n_boot, seed=seed, source=rec_src)
+        t.title = f"Table II ({name}): tracking RMSE (m) under payload, speed and wind"
+        return [t]
+    axes = [a for a in varying_axes(records) if a != "method"]
+    if kind == "I":
+        cols = ["trajectory", *[a for a in axes if a != "trajectory"]]
+        track = tracking_table(records, cols=cols, reference=ref, n_boot=n_boot, seed=seed,
+                               source=rec_src)
+        title = f"Table I ({name}): prediction and tracking comparison"
+        if pred is None:
+            track.name, track.title = "table-I", title + " (tracking only: no prediction.parquet)"
+            return [track]
+        pcols = ["trajectory", *[a for a in varying_axes(pred, ("payload", "speed"))]]
+        p = prediction_table(pred, cols=pcols, reference=ref, n_boot=n_boot, seed=seed,
+                             source=pred_src)
+        return [hstack([p, track], ["Model prediction error (N)", "Trajectory tracking error (m)"],
+                       name="table-I", title=title)]
+    axes = axes or ["trajectory"]           # nothing varies: still name the one trajectory flown
+    out = [tracking_table(records, cols=axes, reference=ref, n_boot=n_boot, seed=seed,
+                          source=rec_src, name="tracking",
+                          title=f"{name}: tracking RMSE (m)")]
+    if "ete" in records and np.isfinite(pd.to_numeric(records["ete"], errors="coerce")).any():
+        ete = tracking_table(records, cols=axes, metric="ete", reference=ref, n_boot=n_boot,
+                             seed=seed, source=rec_src, name="ete",
+                             title=f"{name}: ETE (model time / time between model queries)")
+        ete.footnotes = [n for n in ete.footnotes if n != CRASH_NOTE] + [
+            ("ETE < 1: the model keeps up with its query rate (real time). Methods without a model "
+             "have no ETE (—).")]
+        out.append(ete)
+    if pred is not None:
+        pcols = varying_axes(pred, ("trajectory", "payload", "speed")) or ["trajectory"]
+        out.append(prediction_table(pred, cols=pcols, reference=ref, n_boot=n_boot, seed=seed,
+                                    source=pred_src, name="prediction",
+                                    title=f"{name}: prediction RMSE of Ĥ (N)"))
+    return out
+
+
+def make_tables(run_dir: str | Path, fmt: str = "md", n_boot: int = 2000, seed: int = 0) -> dict[str, str]:
+    """Render every table of ``run_dir`` in ``fmt`` (md | latex | csv) and write each atomically to
+    ``run_dir/tables/<name>.<md|tex|csv>``. Returns ``{name: text}``."""
+    if fmt not in FORMATS:
+        raise UserError(f"report format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    run_dir = Path(run_dir)
+    out = {}
+    for t in build_tables(run_dir, n_boot=n_boot, seed=seed):
+        text = render(t, fmt)
+        write_text(run_dir / "tables" / f"{t.name}{FORMATS[fmt]}", text)
+        out[t.name] = text
+    return out

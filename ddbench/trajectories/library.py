@@ -1,0 +1,152 @@
+"""Built-in trajectories by name, waypoint files, plugins from ``ddbench.registry.trajectories``.
+
+Names: 18 primitives ``{shape}-{plane}``, ``complex-a`` .. ``complex-d`` (waypoints in
+``trajectories/data/*.toml``), ``double-infinity`` and ``hover``. A path to a ``.toml`` waypoint file
+in the same format also works as a name.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field, field_validator, model_validator
+
+from ddbench import registry
+from ddbench.config import StrictModel, load_config
+from ddbench.errors import UserError
+from ddbench.trajectories import primitives
+from ddbench.trajectories.scaling import DEFAULT_SPEED, check_duration, check_speed  # noqa: F401
+from ddbench.trajectories.trajectory import HoverTrajectory, PolynomialTrajectory, Trajectory
+from ddbench.types import RefSample
+
+#: Default hover duration, s.
+DEFAULT_HOVER_S = 30.0
+#: Lowest allowed waypoint height, m (start: ``MIN_START_Z``).
+MIN_Z = 0.3
+MIN_START_Z = 0.5
+
+_COMPLEX = ("complex-a", "complex-b", "complex-c", "complex-d")
+
+
+class WaypointFile(StrictModel):
+    """A waypoint TOML file: ``name``, optional ``description``, ``waypoints`` [[x, y, z], ...] (m),
+    optional ``yaw`` (rad, one per waypoint)."""
+
+    name: str
+    description: str = ""
+    waypoints: list[tuple[float, float, float]] = Field(min_length=2)
+    yaw: list[float] | None = None
+
+    @field_validator("waypoints")
+    @classmethod
+    def _heights(cls, wp):
+        a = np.asarray(wp, dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise ValueError("waypoints must be finite numbers (m)")
+        if a[0, 2] < MIN_START_Z:
+            raise ValueError(f"the first waypoint must have z >= {MIN_START_Z} m, got z = {a[0, 2]}")
+        low = np.flatnonzero(a[:, 2] < MIN_Z)
+        if low.size:
+            raise ValueError(f"waypoint {low[0]} has z = {a[low[0], 2]} m, expected z >= {MIN_Z} m")
+        d = np.linalg.norm(np.diff(a, axis=0), axis=1)
+        same = np.flatnonzero(d < 1e-6)
+        if same.size:
+            raise ValueError(f"waypoints {same[0]} and {same[0] + 1} coincide; consecutive waypoints "
+                             "must differ")
+        return wp
+
+    @model_validator(mode="after")
+    def _yaw_len(self):
+        if self.yaw is not None and len(self.yaw) != len(self.waypoints):
+            raise ValueError(f"yaw has {len(self.yaw)} entries, expected one per waypoint "
+                             f"({len(self.waypoints)})")
+        return self
+
+
+def primitive_names() -> list[str]:
+    """The 18 primitives ``{shape}-{plane}`` (training set)."""
+    return [f"{s}-{p}" for s in primitives.SHAPES for p in primitives.PLANES]
+
+
+def complex_names() -> list[str]:
+    """The four complex test trajectories."""
+    return list(_COMPLEX)
+
+
+def names() -> list[str]:
+    """All built-in names."""
+    return primitive_names() + complex_names() + ["double-infinity", "hover"]
+
+
+def load_waypoint_file(path: str | Path) -> WaypointFile:
+    """Read and validate a waypoint TOML file (ConfigError naming file and key on bad input)."""
+    return load_config(WaypointFile, path)
+
+
+def _data_path(name: str) -> Path:
+    return Path(str(resources.files("ddbench.trajectories") / "data" / f"{name}.toml"))
+
+
+def from_file(path: str | Path, speed: float | None = None) -> Trajectory:
+    """Min-snap trajectory through the waypoints of a TOML file, at mean ``speed`` m/s (default 0.4)."""
+    wf = load_waypoint_file(path)
+    return PolynomialTrajectory.from_waypoints(wf.name, np.asarray(wf.waypoints), speed=speed, yaw=wf.yaw)
+
+
+@lru_cache(maxsize=256)
+def _builtin(name: str, speed: float | None, duration: float | None) -> Trajectory:
+    if name == "hover":
+        return HoverTrajectory("hover", duration=DEFAULT_HOVER_S if duration is None else duration)
+    if name in _COMPLEX:
+        return from_file(_data_path(name), speed)
+    if name == "double-infinity":
+        wp = primitives.double_infinity_waypoints()
+    else:
+        shape, plane = name.rsplit("-", 1)
+        wp = primitives.primitive_waypoints(shape, plane)
+    return PolynomialTrajectory.from_waypoints(name, wp, speed=speed)
+
+
+def get_trajectory(name: str, speed: float | None = None, duration: float | None = None) -> Trajectory:
+    """Trajectory ``name`` at mean ``speed`` (m/s, default 0.4; path length / duration).
+
+    ``duration`` (s) applies only to ``hover`` (default 30 s) and is ignored by the speed-scaled
+    trajectories; ``hover`` ignores ``speed``. Both are validated (> 0) whenever given, so one task
+    matrix may pass both to every trajectory. Unknown names raise UserError listing the known ones.
+    Returned built-ins are shared (cached) and must not be modified.
+    """
+    if speed is not None:
+        speed = check_speed(speed)
+    if duration is not None:
+        duration = check_duration(duration)
+    if name in names():
+        if name == "hover":
+            return _builtin(name, None, duration)
+        return _builtin(name, speed, None)
+    if name in registry.trajectories:
+        traj = registry.trajectories.get(name)(speed=speed, duration=duration)
+        if not isinstance(traj, Trajectory):
+            raise UserError(f"trajectory plugin '{name}' returned {type(traj).__name__}, expected a "
+                            "ddbench.trajectories.Trajectory")
+        return traj
+    if str(name).endswith(".toml") and Path(name).is_file():
+        return from_file(name, speed)
+    known = names() + [n for n in registry.trajectories.names() if n not in names()]
+    raise UserError(f"unknown trajectory '{name}'; known trajectories: {', '.join(known)} "
+                    "(or a path to a waypoint .toml file)")
+
+
+def sample(traj: Trajectory, rate_hz: float = 30.0) -> tuple[np.ndarray, RefSample]:
+    """Times t_k = k / rate_hz for k = 0 .. floor(duration * rate_hz) (s) and the batched RefSample."""
+    try:
+        rate = float(rate_hz)
+    except (TypeError, ValueError):
+        raise UserError(f"rate_hz: expected a number in Hz, got {rate_hz!r}") from None
+    if not np.isfinite(rate) or rate <= 0:
+        raise UserError(f"rate_hz: expected a rate > 0 Hz, got {rate_hz!r}")
+    n = int(np.floor(traj.duration * rate + 1e-9)) + 1
+    t = np.arange(n) / rate
+    return t, traj.at(t)

@@ -1,0 +1,80 @@
+"""Segment-time allocation and uniform time scaling to a requested mean speed.
+
+Allocation (mav_trajectory_generation, ``estimateSegmentTimes``, "magic Fabian constant" 6.5):
+
+    T_i = (2 d_i / v_max) (1 + 6.5 (v_max / a_max) exp(-2 d_i / v_max)),   d_i = |w_{i+1} - w_i| (m).
+
+Uniform scaling t -> k t keeps the path (and min-snap optimality) and scales v by 1/k, a by 1/k^2,
+jerk by 1/k^3, snap by 1/k^4. We choose k so that the mean speed L / duration equals the request,
+L being the arc length of the polynomial path (which does not depend on k).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ddbench.errors import UserError
+
+#: Allocation parameters (mav_trajectory_generation's README example uses v_max = a_max = 2).
+V_MAX = 2.0   # m/s
+A_MAX = 2.0   # m/s^2
+FABIAN = 6.5
+#: Default mean speed, m/s (paper: training demonstrations at 0.4 m/s).
+DEFAULT_SPEED = 0.4
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(48)
+_GL_TAU = 0.5 * (_GL_X + 1.0)
+_GL_WT = 0.5 * _GL_W
+
+
+def segment_times(waypoints: np.ndarray, v_max: float = V_MAX, a_max: float = A_MAX) -> np.ndarray:
+    """Segment durations T (W-1,) in s for ``waypoints`` (W, 3) in m (equation above)."""
+    wp = np.asarray(waypoints, dtype=float)
+    d = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+    if np.any(d <= 1e-9):
+        i = int(np.argmax(d <= 1e-9))
+        raise UserError(f"waypoints {i} and {i + 1} coincide ({wp[i].tolist()}); "
+                        "consecutive waypoints must differ")
+    return (2.0 * d / v_max) * (1.0 + FABIAN * (v_max / a_max) * np.exp(-2.0 * d / v_max))
+
+
+def path_length(coeffs: np.ndarray) -> float:
+    """Arc length L = sum_i int_0^1 |dp_i/dtau| dtau (m) of tau-domain ``coeffs`` (S, 10, 3).
+
+    Independent of the segment times; 48-point Gauss-Legendre per segment.
+    """
+    K = coeffs.shape[1]
+    k = np.arange(1, K)
+    # dp/dtau = sum_{k>=1} k c_k tau^(k-1)
+    basis = k[None, :] * _GL_TAU[:, None] ** (k - 1)[None, :]        # (G, K-1)
+    dp = np.einsum("gk,skd->sgd", basis, coeffs[:, 1:, :3])
+    return float(np.sum(np.linalg.norm(dp, axis=-1) @ _GL_WT))
+
+
+def check_speed(speed: float) -> float:
+    """Validate a requested mean speed (m/s): finite and > 0."""
+    try:
+        s = float(speed)
+    except (TypeError, ValueError):
+        raise UserError(f"speed: expected a number in m/s, got {speed!r}") from None
+    if not np.isfinite(s) or s <= 0:
+        raise UserError(f"speed: expected a mean speed > 0 m/s, got {speed!r}")
+    return s
+
+
+def check_duration(duration: float) -> float:
+    """Validate a requested duration (s): finite and > 0."""
+    try:
+        d = float(duration)
+    except (TypeError, ValueError):
+        raise UserError(f"duration: expected a number in s, got {duration!r}") from None
+    if not np.isfinite(d) or d <= 0:
+        raise UserError(f"duration: expected a duration > 0 s, got {duration!r}")
+    return d
+
+
+def scale_times(times: np.ndarray, length: float, speed: float) -> np.ndarray:
+    """Segment times multiplied by k = (L / speed) / sum(T), so that L / sum(k T) = speed (m/s)."""
+    times = np.asarray(times, dtype=float)
+    k = (length / check_speed(speed)) / times.sum()
+    return times * k
