@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 from typing import Any, Optional
+
+import numpy as np
 
 import typer
 from rich.console import Console
@@ -29,10 +32,27 @@ def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks on 
 
 def emit(obj: dict[str, Any], as_json: bool, human: Optional[str] = None) -> None:
     """Print one JSON object on stdout (``--json``) or the human-readable text."""
-    if as_json:
-        sys.stdout.write(json.dumps(obj, default=_default, sort_keys=True) + "\n")
+    if as_json:  # strict JSON: NaN/inf become null so any consumer (jq, JS) can parse it
+        sys.stdout.write(json.dumps(_finite(obj), default=_default, sort_keys=True, allow_nan=False) + "\n")
     else:
-        Console().print(human if human is not None else json.dumps(obj, indent=2, default=_default))
+        # plain write: rich would eat LaTeX brackets as markup and wrap long CSV lines
+        sys.stdout.write((human if human is not None else json.dumps(obj, indent=2, default=_default)) + "\n")
+
+
+def _finite(o: Any) -> Any:
+    import math
+
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, np.generic):
+        return _finite(o.item())
+    if isinstance(o, np.ndarray):
+        return _finite(o.tolist())
+    return o
 
 
 def _default(o: Any) -> Any:
@@ -53,8 +73,344 @@ def list_cmd(kind: str = typer.Argument("all", help="models | controllers | traj
     from ddbench import catalog
 
     out = catalog.listing(kind)
-    human = "\n".join(f"[bold]{k}[/bold]: {', '.join(v)}" for k, v in out.items())
+    human = "\n".join(f"{k}: {', '.join(v)}" for k, v in out.items())
     emit(out, as_json, human)
+
+
+
+# ---- progress helpers --------------------------------------------------------------------------
+def _progress():
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=err_console,
+                    transient=False)
+
+
+def _log(msg: str) -> None:
+    err_console.print(msg, markup=False, highlight=False)
+
+
+data_app = typer.Typer(help="Collect, import and inspect flight logs.", no_args_is_help=True)
+eval_app = typer.Typer(help="Evaluate models (prediction) and run task matrices.", no_args_is_help=True)
+report_app = typer.Typer(help="Tables and figures from a results directory.", no_args_is_help=True)
+mm_app = typer.Typer(help="Multimodality of the residual H (paper Appendix A).", no_args_is_help=True)
+reproduce_app = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
+app.add_typer(data_app, name="data")
+app.add_typer(eval_app, name="eval")
+app.add_typer(report_app, name="report")
+app.add_typer(mm_app, name="multimodality")
+app.add_typer(reproduce_app, name="reproduce")
+
+
+# ---- fly ---------------------------------------------------------------------------------------
+@app.command()
+def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | any registered controller"),
+        model: Optional[str] = typer.Option(None, help="registered model name (needs --checkpoint)"),
+        checkpoint: Optional[Path] = typer.Option(None, help="checkpoint directory written by `ddbench train`"),
+        trajectory: str = typer.Option("hover"), payload: float = typer.Option(0.0, help="kg"),
+        speed: Optional[float] = typer.Option(None, help="mean speed, m/s"),
+        duration: Optional[float] = typer.Option(None, help="hover duration, s"),
+        wind: str = typer.Option("none"), scenario: str = typer.Option("nominal"),
+        vehicle: str = typer.Option("iris", help="iris or a vehicle TOML"),
+        seed: int = typer.Option(0), trials: int = typer.Option(1, min=1, help="lockstep trials (seed, seed+1, …)"),
+        gains: str = typer.Option("paper", help="controller gain preset"),
+        reuse: int = typer.Option(1, min=1, help="predictions used from one model sample"),
+        payload_step: Optional[str] = typer.Option(None, help="TIME:KG mid-flight payload change, e.g. 10:0.4"),
+        out: Optional[Path] = typer.Option(None, help="folder for the flight log(s) and plot"),
+        as_json: bool = typer.Option(False, "--json")) -> None:
+    """Fly one condition and report RMS tracking error, max error, crash, model time and ETE."""
+    from ddbench.eval.closed_loop import FlightSpec, fly as run_fly
+    from ddbench.eval.matrix import build_controller
+    from ddbench.models.base import load_checkpoint
+    from ddbench.sim.vehicle import load_vehicle
+    from pydantic import ValidationError
+
+    from ddbench.config import format_validation_error
+
+    if model is not None and checkpoint is None:
+        from ddbench import registry
+
+        registry.models.get(model)
+        raise UserError(f"--model {model} needs --checkpoint DIR (train one with `ddbench train --model {model}`)")
+    mdl = load_checkpoint(checkpoint) if checkpoint is not None else None
+    if mdl is not None and model is not None and mdl.name != model:
+        raise UserError(f"{checkpoint}: checkpoint is of model '{mdl.name}', not '{model}'")
+    events = []
+    if payload_step:
+        try:
+            ts, kg = payload_step.split(":")
+            events = [(float(ts), float(kg))]
+        except ValueError:
+            raise UserError(f"--payload-step: expected TIME:KG, e.g. 10:0.4 (got {payload_step!r})") from None
+    load_vehicle(vehicle)
+    try:
+        spec = FlightSpec(trajectory=trajectory, speed=speed, duration=duration, payload=payload, wind=wind,
+                          scenario=scenario, vehicle=vehicle, payload_events=events, reuse=reuse)
+    except ValidationError as err:
+        raise UserError(format_validation_error(err, "fly options")) from None
+    ctrl = build_controller(controller, gains, has_model=mdl is not None)
+    res = run_fly(spec, ctrl, mdl, [seed + i for i in range(trials)])
+    files = []
+    if out is not None:
+        from ddbench.report.flight_plot import flight_plot
+
+        out.mkdir(parents=True, exist_ok=True)
+        for i, log in enumerate(res.logs):
+            stem = f"{controller}_{trajectory}_s{seed + i}"
+            files.append(str(log.save(out / f"{stem}.parquet")))
+            files.append(str(flight_plot(log, out / f"{stem}.png")))
+    m = res.metrics
+    agg = {k: float(np.nanmean([r[k] for r in m])) for k in ("rmse_m", "max_error_m", "model_ms", "ete", "pred_rmse_n")}
+    obj = {"controller": controller, "model": mdl.name if mdl else None, "trajectory": trajectory,
+           **agg, "crashed": any(r["crashed"] for r in m), "crashes": int(sum(r["crashed"] for r in m)),
+           "faults": int(sum(r["faults"] for r in m)), "trials": m, "files": files,
+           "sim_s": float(res.logs[0].t[-1]), "wall_s": res.wall_s}
+    human = (f"{controller}{'+' + mdl.name if mdl else ''} on {trajectory}: RMSE {agg['rmse_m']:.4f} m, "
+             f"max {agg['max_error_m']:.3f} m, crashed {obj['crashes']}/{len(m)}, model {agg['model_ms']:.2f} ms, "
+             f"ETE {agg['ete']:.3f}, faults {obj['faults']}, wall {res.wall_s:.1f} s")
+    emit(obj, as_json, human)
+
+
+# ---- data --------------------------------------------------------------------------------------
+@data_app.command("collect")
+def data_collect(spec: Optional[Path] = typer.Option(None, help="collect spec TOML"),
+                 preset: Optional[str] = typer.Option(None, help="paper-train | paper-test | quick-train | …"),
+                 out: Path = typer.Option(..., help="output folder (one Parquet per flight)"),
+                 as_json: bool = typer.Option(False, "--json")) -> None:
+    """Fly the PID controller over a spec and write one flight log per flight (resumable)."""
+    from ddbench.data.collect import collect, load_spec, plan
+
+    cs = load_spec(spec, preset)
+    n = len(plan(cs))
+    with _progress() as prog:
+        task = prog.add_task("flights", total=n)
+        res = collect(cs, out, progress=lambda done, total, name: prog.update(task, completed=done))
+        prog.update(task, completed=n)
+    emit(res, as_json, f"{res['flights']} flights in {out} ({res['flown']} flown, {res['skipped']} already there), "
+                       f"{res['wall_s']:.1f} s")
+
+
+@data_app.command("import")
+def data_import(file: Path = typer.Argument(..., help="ULog, CSV or Parquet flight log"),
+                fmt: str = typer.Option(..., "--format", help="ulog | csv | parquet"),
+                mapping: Optional[Path] = typer.Option(None, help="column-mapping TOML (csv/parquet)"),
+                vehicle: str = typer.Option("iris", help="vehicle name or TOML (mass for thrust and m̄)"),
+                rate: float = typer.Option(30.0, help="resample rate, Hz"),
+                m_bar: Optional[float] = typer.Option(None, help="nominal mass m̄ (default: vehicle mass)"),
+                whole_log: bool = typer.Option(False, help="ULog: keep ground time too (default: airborne runs only)"),
+                out: Path = typer.Option(...), as_json: bool = typer.Option(False, "--json")) -> None:
+    """Import a real flight log into the flight-log format (same as simulated flights)."""
+    from ddbench.data.importers import import_to_dir
+
+    kw = {"airborne_only": False} if whole_log else {}
+    paths = import_to_dir(file, fmt, out, vehicle=vehicle, mapping=mapping, rate_hz=rate, m_bar=m_bar, **kw)
+    emit({"files": [str(p) for p in paths]}, as_json, "\n".join(f"wrote {p}" for p in paths))
+
+
+@data_app.command("show")
+def data_show(directory: Path = typer.Argument(...), plots: Optional[Path] = typer.Option(None, help="folder for PNGs"),
+              as_json: bool = typer.Option(False, "--json")) -> None:
+    """Summary table (flights, duration, rates, H statistics) and plots of a flight-log folder."""
+    from ddbench.data.summary import format_summary, show
+
+    res = show(directory, plots)
+    emit(res, as_json, format_summary(res))
+
+
+# ---- train -------------------------------------------------------------------------------------
+@app.command()
+def train(model: str = typer.Option(..., help="registered model name"),
+          data: Path = typer.Option(..., help="flight-log folder or saved dataset"),
+          preset: str = typer.Option("tiny", help="paper | cpu | tiny"),
+          seed: int = typer.Option(0), horizon: Optional[int] = typer.Option(None),
+          resume: bool = typer.Option(False, help="continue from the last training checkpoint"),
+          out: Optional[Path] = typer.Option(None, help="checkpoint folder (default runs/models/MODEL-PRESET)"),
+          set_: list[str] = typer.Option([], "--set", help="config override KEY=VALUE (TOML value)"),
+          as_json: bool = typer.Option(False, "--json")) -> None:
+    """Train a residual model; writes an atomic, resumable checkpoint with provenance and a curve PNG."""
+    import tomllib
+
+    from ddbench.train import train_model
+
+    overrides = {}
+    for kv in set_:
+        if "=" not in kv:
+            raise UserError(f"--set: expected KEY=VALUE, got {kv!r}")
+        k, v = kv.split("=", 1)
+        try:
+            overrides[k] = tomllib.loads(f"v = {v}")["v"]
+        except tomllib.TOMLDecodeError:
+            overrides[k] = v
+    out = out or Path("runs") / "models" / f"{model}-{preset}"
+    with _progress() as prog:
+        task = prog.add_task(f"train {model}", total=None)
+
+        def cb(step, total, info=None):
+            desc = f"train {model}" + (f" loss {info.get('loss', info.get('train_loss', float('nan'))):.4g}"
+                                      if isinstance(info, dict) else "")
+            prog.update(task, completed=step, total=total, description=desc)
+
+        res = train_model(model, data, preset, out=out, seed=seed, horizon=horizon, resume=resume,
+                          config=overrides, progress=cb)
+    emit(res, as_json, f"trained {model} ({preset}) in {res['wall_s']:.1f} s: val RMSE {res['val_rmse_n']:.4f} N "
+                       f"-> {res['checkpoint']}")
+
+
+# ---- eval --------------------------------------------------------------------------------------
+@eval_app.command("prediction")
+def eval_prediction(models: list[Path] = typer.Option(..., "--models", help="checkpoint folders"),
+                    data: Path = typer.Option(..., help="held-out flight-log folder"),
+                    samples: int = typer.Option(16, help="draws per window for the distributional scores"),
+                    seed: int = typer.Option(0), out: Optional[Path] = typer.Option(None, help="CSV of per-flight scores"),
+                    as_json: bool = typer.Option(False, "--json")) -> None:
+    """Prediction RMSE (N), energy score, CRPS, 90% coverage and MMD of each model on held-out flights."""
+    from ddbench.eval.prediction import evaluate, summary
+
+    df = evaluate(models, data, n_samples=samples, seed=seed)
+    if out is not None:
+        from ddbench.io import write_text
+
+        write_text(out, df.to_csv(index=False))
+    summ = summary(df)
+    lines = ["| model | RMSE (N) | zero | train mean | ES | CRPS x/y/z | cov90 | MMD |", "|---|---|---|---|---|---|---|---|"]
+    for ck, r in summ.items():
+        lines.append(f"| {r['model']} | {r['pred_rmse_n']:.4f} | {r['zero_rmse_n']:.4f} | {r['trainmean_rmse_n']:.4f} | "
+                     f"{r['energy_score']:.4f} | {r['crps_x']:.3f}/{r['crps_y']:.3f}/{r['crps_z']:.3f} | "
+                     f"{r['coverage90']:.2f} | {r['mmd']:.4f} |")
+    emit({"models": summ}, as_json, "\n".join(lines))
+
+
+@eval_app.command("matrix")
+def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in name: quick, paper-sim, …)"),
+                out: Optional[Path] = typer.Option(None, help="results folder (default runs/TASK)"),
+                executor: str = typer.Option("local", help="local | ray"),
+                workers: int = typer.Option(2, min=1), address: Optional[str] = typer.Option(None, help="Ray address"),
+                resume: bool = typer.Option(False, help="skip cells already stored"),
+                cache: Optional[Path] = typer.Option(None, help="cache for training data and models"),
+                trials: Optional[int] = typer.Option(None, help="override the task's trials"),
+                as_json: bool = typer.Option(False, "--json")) -> None:
+    """Run a task matrix (cells × trials) and print its table."""
+    from ddbench.eval.matrix import run_matrix
+    from ddbench.eval.task import load_task
+
+    cfg = load_task(task)
+    if trials is not None:
+        cfg.trials = trials
+    out = out or Path("runs") / cfg.name
+    with _progress() as prog:
+        holder = {}
+
+        def factory(total):
+            holder["t"] = prog.add_task("cells", total=total)
+            return lambda cell_id: prog.advance(holder["t"])
+
+        summ = run_matrix(cfg, out, executor=executor, workers=workers, resume=resume, address=address,
+                          cache=cache, log=_log, progress_factory=factory, debug=_STATE["debug"])
+    from ddbench.report.tables import make_tables
+
+    tables = make_tables(out, "md")
+    summ["tables"] = tables
+    human = "\n\n".join(tables.values()) + (f"\n\n{summ['records']} records ({summ['run']} cells run, "
+                                            f"{summ['skipped']} resumed) in {summ['wall_s']:.1f} s -> {out}")
+    emit(summ, as_json, human)
+
+
+# ---- report ------------------------------------------------------------------------------------
+@report_app.command("tables")
+def report_tables(directory: Path = typer.Argument(...), fmt: str = typer.Option("md", "--format", help="md | latex | csv"),
+                  as_json: bool = typer.Option(False, "--json")) -> None:
+    """Paper-shaped tables: mean ± 95% bootstrap CI, best in bold, Wilcoxon vs the reference, crashes."""
+    from ddbench.report.tables import make_tables
+
+    if fmt not in ("md", "latex", "csv"):
+        raise UserError(f"--format: expected md, latex or csv (got {fmt!r})")
+    tables = make_tables(directory, fmt)
+    emit({"tables": tables}, as_json, "\n\n".join(tables.values()))
+
+
+@report_app.command("figures")
+def report_figures(directory: Path = typer.Argument(...), out: Optional[Path] = typer.Option(None),
+                   as_json: bool = typer.Option(False, "--json")) -> None:
+    """Tracking plots, error over time and per-cell bars (PNG)."""
+    from ddbench.report.figures import make_figures
+
+    files = make_figures(directory, out)
+    emit({"files": [str(f) for f in files]}, as_json, "\n".join(f"wrote {f}" for f in files))
+
+
+# ---- analyses ----------------------------------------------------------------------------------
+@mm_app.command("analysis")
+def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repeated flights of one path"),
+                           segments: int = typer.Option(100, min=1, help="segments along the path"),
+                           alpha: float = typer.Option(0.05, help="significance level"),
+                           fmt: str = typer.Option("md", "--format", help="md | latex | csv"),
+                           out: Optional[Path] = typer.Option(None, help="folder for tables and figures"),
+                           density_segments: str = typer.Option("", help="comma-separated segments to plot (density)"),
+                           seed: int = typer.Option(0), as_json: bool = typer.Option(False, "--json")) -> None:
+    """Hartigan dip test per path segment and axis of H, combined (Fisher, Stouffer, Tippett), plus
+    detrended and aerodynamic-only tests, the test's power and a BIC second opinion."""
+    from ddbench.analysis.multimodality import analyse
+    from ddbench.data.flightlog import load_logs
+
+    if fmt not in ("md", "latex", "csv"):
+        raise UserError(f"--format: expected md, latex or csv (got {fmt!r})")
+    flights = load_logs(logs)
+    res = analyse(flights, segments=segments, alpha=alpha, seed=seed)
+    files = []
+    if out is not None:
+        from ddbench.analysis.figures import density_figure
+        from ddbench.io import write_text
+
+        out.mkdir(parents=True, exist_ok=True)
+        files.append(str(write_text(out / "multimodality.md", res.to_markdown())))
+        files.append(str(write_text(out / "multimodality.tex", res.to_latex())))
+        res.to_csv(out / "multimodality-segments.csv")
+        files.append(str(out / "multimodality-segments.csv"))
+        segs = [int(x) for x in density_segments.split(",") if x.strip()] or [segments // 4, segments // 2]
+        for sgm in segs:
+            files.append(str(density_figure(flights, sgm, segments, out / f"density-seg{sgm}.png")))
+    obj = {**res.to_json(), "files": files}
+    text = {"md": res.to_markdown, "latex": res.to_latex}.get(fmt, res.to_markdown)()
+    if fmt == "csv":
+        text = res.per_segment.to_csv(index=False)
+    emit(obj, as_json, text)
+
+
+@app.command()
+def toy(config: Path = typer.Option(Path("tasks/toy.toml"), help="toy experiment TOML"),
+        out: Path = typer.Option(Path("runs/toy"), help="output folder"),
+        as_json: bool = typer.Option(False, "--json")) -> None:
+    """The paper's toy 1-D system (Fig. 2): x' = a x + u + d, Gaussian vs Cauchy d; GP, DNN, DDPM."""
+    from ddbench.analysis import toy as toy_mod
+
+    cfg = toy_mod.load_toy_config(config)
+    res = toy_mod.run_toy(cfg)
+    files = toy_mod.write_toy_outputs(res, out)
+    emit({**res.get("summary", {}), "files": [str(f) for f in files]}, as_json, res.get("table_md", ""))
+
+
+@app.command()
+def bench(what: str = typer.Argument("all", help="sampler | train | sim | flight | all"),
+          repeats: int = typer.Option(20, help="timed repeats (medians reported)"),
+          as_json: bool = typer.Option(False, "--json")) -> None:
+    """Speed figures as ratios against a baseline measured in the same run."""
+    from ddbench import bench as bench_mod
+
+    res = bench_mod.run(what, repeats=repeats, log=_log)
+    emit(res, as_json, "\n".join(f"{k}: {v}" for k, v in res.items()))
+
+
+@reproduce_app.command("paper")
+def reproduce_paper(out: Path = typer.Option(Path("results"), help="results folder"),
+                    tiny: bool = typer.Option(False, help="a minutes-long smoke version (CI)"),
+                    workers: int = typer.Option(2, min=1), resume: bool = typer.Option(True),
+                    as_json: bool = typer.Option(False, "--json")) -> None:
+    """Run every paper experiment (Tables I–III, toy, horizon study) and write results/ with provenance."""
+    from ddbench.reproduce import reproduce
+
+    res = reproduce(out, tiny=tiny, workers=workers, resume=resume, log=_log)
+    emit(res, as_json, "\n".join(f"{k}: {v}" for k, v in res.items() if not isinstance(v, dict)))
 
 
 def main(argv: Optional[list[str]] = None) -> None:

@@ -79,8 +79,8 @@ def _fields_at(model: type[BaseModel], loc: tuple) -> list[str]:
         if isinstance(part, int):
             continue
         fld = getattr(cur, "model_fields", {}).get(part)
-        if fld is None:
-            return []
+        if fld is None:  # a dict key (e.g. a method name) or a list index: stay on the value model
+            continue
         ann = fld.annotation
         args = getattr(ann, "__args__", ()) or ()
         cand = [ann, *args]

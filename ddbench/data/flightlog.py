@@ -16,11 +16,17 @@ q           attitude quaternion (w, x, y, z) body FLU -> world                  
 omega       body angular rate (FLU)                                                rad/s
 u           world-frame thrust force commanded by the position loop, R [0,0,T]     N
 u_prev      u at the previous step (zero at the first)                             N
-H           residual, paper eq. 3: H = u - m_bar * a                               N
+H           residual, paper eq. 3: H_t = u_t - m_bar * a_{t+1} (see below)          N
 ref_p/v/a   reference position / velocity / acceleration                           SI
 fault       1 where the controller rejected the model's output this step           -
 model_ms    wall time of the model call this step (NaN when no model)              ms
 ==========  =====================================================================  ======
+
+Time alignment of H: the command u_t is held over the period [t, t+1); the acceleration it produces
+is the estimate at the next row, so ``H_t = u_t - m_bar * a_{t+1}``. A model conditioned on
+(zeta_t, u_{t-1}) therefore predicts the residual of the coming period — exactly what the controller
+needs to choose u_t — and every H in a model's history (steps < t) is already known at step t.
+Importers follow the same convention (:func:`ddbench.data.residual.residual`).
 
 Optional truth columns (simulation only): ``true_p``, ``true_v``, ``true_a``, ``f_aero`` (true
 aerodynamic + disturbance force, world, N), ``mass`` (true mass, kg), ``H_true``

@@ -1,0 +1,111 @@
+"""``ddbench bench``: speed figures, each as a ratio against a baseline measured in the same run
+(these machines are noisy; absolute numbers drift, ratios much less).
+
+* ``sampler`` — K = 20 ancestral sample, horizon 16, paper-size U-Net, one thread, B = 1 and 10:
+  fast path vs the same network in plain eager PyTorch (``ddbench.models.ddpm.bench``).
+* ``train``   — paper-preset training step at batch 256: fast vs eager.
+* ``sim``     — physics steps per second with every stage, B = 1 and B = 10 (baseline: B = 1).
+* ``flight``  — sim-seconds per wall-second of a PID hover flight, and of a 60 s DM-AC flight at
+  K = 20 with the paper-size network (target ≥ 20× real time on one core).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+
+def _threads1() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def sim_bench(seconds: float = 2.0) -> dict[str, Any]:
+    from ddbench.control.attitude import force_to_attitude  # noqa: F401
+    from ddbench.sim.sim import QuadSim
+    from ddbench.sim.vehicle import load_vehicle
+
+    veh = load_vehicle("iris")
+    out: dict[str, Any] = {}
+    for B in (1, 10):
+        sim = QuadSim(veh, B, scenario="nominal", wind="dryden-light", seeds=list(range(B)))
+        u = np.tile([0.0, 0.0, veh.mass * 9.81], (B, 1))
+        n = int(seconds / sim.dt_outer)
+        sim.step_force(u, 0.0)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            sim.step_force(u, 0.0)
+            sim.observe()
+        wall = time.perf_counter() - t0
+        steps = n * sim.dt_outer / sim_dt(sim)
+        out[f"physics_steps_per_s_b{B}"] = round(steps / wall, 0)
+        out[f"trial_steps_per_s_b{B}"] = round(steps * B / wall, 0)
+    out["ratio_b10_vs_b1_wall_per_step"] = round(out["physics_steps_per_s_b1"] / out["physics_steps_per_s_b10"], 2)
+    return out
+
+
+def sim_dt(sim) -> float:
+    return float(getattr(sim, "dt", 0.002))
+
+
+def flight_bench(duration: float = 60.0, with_ddpm: bool = True) -> dict[str, Any]:
+    from ddbench.control.pid import PIDController
+    from ddbench.eval.closed_loop import FlightSpec, fly
+
+    _threads1()
+    out: dict[str, Any] = {}
+    res = fly(FlightSpec(trajectory="hover", duration=20.0), PIDController(), None, [0])
+    out["pid_hover_realtime_factor"] = round(20.0 / res.wall_s, 1)
+    if with_ddpm:
+        from ddbench.eval.matrix import build_controller
+
+        model = untrained_paper_ddpm()
+        res = fly(FlightSpec(trajectory="hover", duration=duration, hold=0.0), build_controller("ac", has_model=True),
+                  model, [0])
+        out["dmac_k20_60s_wall_s"] = round(res.wall_s, 2)
+        out["dmac_k20_realtime_factor"] = round(duration / res.wall_s, 1)
+        out["dmac_model_ms"] = round(res.metrics[0]["model_ms"], 3)
+    return out
+
+
+def untrained_paper_ddpm(horizon: int = 16):
+    """A paper-size DDPM with identity normalisation: latency is what is measured, not accuracy.
+
+    Its outputs are arbitrary; the closed-loop guard rejects absurd values, so the flight is a
+    speed measurement only.
+    """
+    from ddbench.data.dataset import Normaliser
+    from ddbench.models.ddpm.model import DDPMResidualModel
+
+    m = DDPMResidualModel(horizon=horizon, preset="paper")
+    m.norm = Normaliser(np.zeros(12), np.ones(12), np.array([0, 0, 15.0]), np.ones(3))
+    return m
+
+
+def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print) -> dict[str, Any]:
+    from ddbench.errors import UserError
+
+    parts = ("sampler", "train", "sim", "flight")
+    if what not in (*parts, "all"):
+        raise UserError(f"unknown benchmark '{what}'; expected one of: all, {', '.join(parts)}")
+    _threads1()
+    res: dict[str, Any] = {}
+    todo = parts if what == "all" else (what,)
+    for p in todo:
+        log(f"bench {p} …")
+        if p == "sampler":
+            from ddbench.models.ddpm.bench import sampler_bench
+
+            res.update(sampler_bench(repeats=repeats))
+        elif p == "train":
+            from ddbench.models.ddpm.bench import train_bench
+
+            res.update(train_bench())
+        elif p == "sim":
+            res.update(sim_bench())
+        elif p == "flight":
+            res.update(flight_bench())
+    return res

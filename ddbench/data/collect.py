@@ -1,0 +1,167 @@
+"""``ddbench data collect``: fly the PID controller over trajectories × payloads × speeds × wind ×
+scenario × repeats and write one flight log (Parquet) per flight.
+
+Resumable: each flight is written atomically under a name derived from its condition; a rerun skips
+flights whose file already exists (and loads), so a collection killed midway leaves only whole files
+and the rerun completes the rest without redoing finished flights. Flights that differ only in
+payload / repeat share one lockstep batch.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from ddbench.config import StrictModel, load_config
+from ddbench.errors import UserError
+from ddbench.provenance import provenance
+from ddbench.io import write_json
+
+
+class CollectSpec(StrictModel):
+    """What to fly. ``trajectories`` may use the groups ``primitives`` and ``complex``."""
+
+    trajectories: list[str] = Field(default_factory=lambda: ["primitives"], min_length=1)
+    payloads: list[float] = Field(default_factory=lambda: [0.0], min_length=1)
+    speeds: list[float] = Field(default_factory=lambda: [0.4], min_length=1)
+    winds: list[str] = Field(default_factory=lambda: ["none"], min_length=1)
+    scenarios: list[str] = Field(default_factory=lambda: ["nominal"], min_length=1)
+    repeats: int = Field(1, ge=1, le=1000)
+    seed: int = 0
+    controller: str = "pid"
+    vehicle: str = "iris"
+    hold: float = Field(1.0, ge=0.0)
+    hover_duration: float = Field(20.0, gt=0.0)
+
+    @field_validator("payloads")
+    @classmethod
+    def _payloads(cls, v):
+        if any(p < 0 or p > 2.0 for p in v):
+            raise ValueError("payloads must be in [0, 2] kg")
+        return v
+
+    @field_validator("speeds")
+    @classmethod
+    def _speeds(cls, v):
+        if any(s <= 0 or s > 5.0 for s in v):
+            raise ValueError("speeds must be in (0, 5] m/s")
+        return v
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Paper §III-B: single demonstrations of every primitive, payloads {0.2, 0.6} kg, speeds {0.2, 0.4} m/s.
+    "paper-train": {"trajectories": ["primitives"], "payloads": [0.2, 0.6], "speeds": [0.2, 0.4]},
+    # Paper §III-A: primitives at 0.4 m/s (Table I training set).
+    "paper-sim-train": {"trajectories": ["primitives"], "payloads": [0.0], "speeds": [0.4]},
+    # PID-flown held-out complex trajectories (Table I, prediction error).
+    "paper-test": {"trajectories": ["complex"], "payloads": [0.0], "speeds": [0.4]},
+    # Repeated double-infinity flights for the multimodality analysis (Appendix A).
+    "multimodal-infinity": {"trajectories": ["double-infinity"], "speeds": [0.4], "scenarios": ["multimodal"],
+                            "repeats": 12},
+    # A small set for the 5-minute demo and the tests.
+    "quick-train": {"trajectories": ["line-xy", "circle-xy", "square-xz", "sine-yz"], "payloads": [0.0, 0.3],
+                    "speeds": [0.5]},
+}
+
+
+def load_spec(spec: str | Path | None = None, preset: str | None = None) -> CollectSpec:
+    if (spec is None) == (preset is None):
+        raise UserError("data collect: give exactly one of --spec FILE or --preset NAME "
+                        f"(presets: {', '.join(PRESETS)})")
+    if preset is not None:
+        if preset not in PRESETS:
+            raise UserError(f"unknown collect preset '{preset}'; known presets: {', '.join(PRESETS)}")
+        return CollectSpec(**PRESETS[preset])
+    return load_config(CollectSpec, spec)
+
+
+def expand_trajectories(names: list[str]) -> list[str]:
+    from ddbench.trajectories import complex_names, get_trajectory, primitive_names
+
+    out: list[str] = []
+    for n in names:
+        if n == "primitives":
+            out += primitive_names()
+        elif n == "complex":
+            out += complex_names()
+        else:
+            get_trajectory(n)  # validates the name (UserError listing the known ones)
+            out.append(n)
+    return list(dict.fromkeys(out))
+
+
+def flight_name(traj: str, speed: float, payload: float, wind: str, scenario: str, repeat: int) -> str:
+    return f"{traj}_v{speed:g}_m{payload:g}_{wind}_{scenario}_r{repeat}"
+
+
+def flight_seed(base: int, name: str) -> int:
+    """Seed of one flight from SeedSequence over (base seed, flight name)."""
+    return int(np.random.SeedSequence([base, *name.encode()]).generate_state(1)[0])
+
+
+def plan(spec: CollectSpec) -> list[dict[str, Any]]:
+    from ddbench.sim.scenario import load_scenario
+    from ddbench.sim.wind import make_wind
+
+    for w in spec.winds:
+        make_wind(w)
+    for s in spec.scenarios:
+        load_scenario(s)
+    flights = []
+    for traj, speed, wind, scen in itertools.product(expand_trajectories(spec.trajectories), spec.speeds,
+                                                     spec.winds, spec.scenarios):
+        for payload, rep in itertools.product(spec.payloads, range(spec.repeats)):
+            name = flight_name(traj, speed, payload, wind, scen, rep)
+            flights.append({"name": name, "trajectory": traj, "speed": speed, "payload": payload, "wind": wind,
+                            "scenario": scen, "repeat": rep, "seed": flight_seed(spec.seed, name)})
+    return flights
+
+
+def _is_complete(path: Path) -> bool:
+    from ddbench.data.flightlog import FlightLog
+    from ddbench.errors import DataError
+
+    if not path.is_file():
+        return False
+    try:
+        FlightLog.load(path)
+        return True
+    except DataError:
+        return False
+
+
+def collect(spec: CollectSpec, out_dir: str | Path,
+            progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
+    """Fly every planned flight not already on disk; returns a summary dict."""
+    from ddbench import registry
+    from ddbench.eval.closed_loop import FlightSpec, fly
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    flights = plan(spec)
+    todo = [f for f in flights if not _is_complete(out / f"{f['name']}.parquet")]
+    write_json(out / "collect.json", provenance(spec, spec.seed, flights=len(flights)))
+    ctrl_cls = registry.controllers.get(spec.controller)
+    groups: dict[tuple, list[dict]] = {}
+    for f in todo:
+        groups.setdefault((f["trajectory"], f["speed"], f["wind"], f["scenario"]), []).append(f)
+    t0 = time.perf_counter()
+    done = len(flights) - len(todo)
+    for (traj, speed, wind, scen), fl in groups.items():
+        fs = FlightSpec(trajectory=traj, speed=None if traj == "hover" else speed,
+                        duration=spec.hover_duration if traj == "hover" else None, wind=wind, scenario=scen,
+                        vehicle=spec.vehicle, hold=spec.hold)
+        res = fly(fs, ctrl_cls(), None, [f["seed"] for f in fl], payloads=[f["payload"] for f in fl],
+                  trial_meta=[{"name": f["name"], "repeat": f["repeat"], "speed": speed} for f in fl])
+        for f, log in zip(fl, res.logs):
+            log.save(out / f"{f['name']}.parquet")
+            done += 1
+            if progress:
+                progress(done, len(flights), f["name"])
+    return {"flights": len(flights), "flown": len(todo), "skipped": len(flights) - len(todo),
+            "out": str(out), "wall_s": time.perf_counter() - t0}

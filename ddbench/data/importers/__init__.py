@@ -1,0 +1,140 @@
+"""Import real flight logs (PX4 ULog, CSV / Parquet with a column mapping) as ddbench FlightLogs.
+
+Pipeline for every format: read the source streams -> convert units and frames to SI, world ENU
+z-up, body FLU (:mod:`.frames`) -> resample every stream onto the uniform control-rate grid
+(:mod:`.resample`, 30 Hz by default) -> derive
+
+    u_t      = R_t · T_b,t                      world thrust force, N
+    u_prev_t = u_{t-1}  (0 at t = 0)
+    H_t      = u_t - m_bar · a_{t+1}            paper eq. 3, aligned like the simulator's logs
+
+with m_bar = the vehicle's mass (kg) unless given. The result is an ordinary
+:class:`~ddbench.data.flightlog.FlightLog`, so imported flights train and evaluate through the same
+code as simulated ones. Reference columns (ref_p, ref_v, ref_a) come from the log's set-points where
+it has them (ULog ``trajectory_setpoint``, else ``vehicle_local_position_setpoint``; a mapping's
+``[reference]`` table) and otherwise equal the measured p, v, a (so tracking error reads 0 there);
+``meta["ref_source"]`` says which.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ddbench.data.flightlog import FlightLog
+from ddbench.data.residual import next_step, previous, residual
+from ddbench.errors import DataError, UserError
+
+FORMATS = ("ulog", "csv", "parquet")
+MAPPING_DIR = Path(__file__).resolve().parents[1] / "mappings"
+
+
+def import_log(path: str | Path, fmt: str, *, vehicle: str = "iris", mapping: str | Path | None = None,
+               rate_hz: float = 30.0, m_bar: float | None = None, airborne_only: bool = True) -> list[FlightLog]:
+    """Read one log file and return its flight(s) as FlightLogs resampled to ``rate_hz`` (Hz).
+
+    ``fmt``: "ulog" (PX4, needs no mapping) or "csv" / "parquet" (needs ``mapping``: a TOML path or
+    the name of a bundled mapping such as "crazyflie"). ``vehicle``: a bundled vehicle name or a
+    vehicle TOML path; its mass (kg) converts normalised thrust and is the default ``m_bar``.
+    ``airborne_only`` (ULog): keep only the airborne runs of the land detector, one flight each
+    (ground time has thrust ≈ 0 while the ground holds the weight, which is not a residual force).
+    """
+    path = Path(path)
+    if fmt not in FORMATS:
+        raise UserError(f"unknown import format '{fmt}'; expected one of {', '.join(FORMATS)}")
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    if not (np.isfinite(rate_hz) and rate_hz > 0):
+        raise UserError(f"--rate must be a positive number of Hz (got {rate_hz})")
+    vname, vfile, mass = vehicle_mass(vehicle)
+    if m_bar is not None and not (np.isfinite(m_bar) and m_bar > 0):
+        raise UserError(f"--m-bar must be a positive mass in kg (got {m_bar})")
+    base = {"source": str(path), "format": fmt, "vehicle": vname, "vehicle_file": str(vfile),
+            "mass": mass, "m_bar": float(m_bar) if m_bar is not None else mass, "rate_hz": float(rate_hz),
+            "name": path.stem, "trajectory": "imported", "payload": 0.0, "imported": True}
+    if fmt == "ulog":
+        if mapping is not None:
+            raise UserError("--mapping applies to csv/parquet imports only, not ulog")
+        from ddbench.data.importers.ulog import read_ulog
+
+        flights = read_ulog(path, mass=mass, rate_hz=rate_hz, airborne_only=airborne_only)
+    else:
+        if mapping is None:
+            raise UserError(f"{path}: a --mapping TOML is required for {fmt} import "
+                            f"(bundled: {', '.join(bundled_mappings())})")
+        from ddbench.data.importers.tabular import read_table
+
+        flights = read_table(path, fmt, mapping_path(mapping), rate_hz=rate_hz, mass=mass)
+    return [build_log(fl, {**base, **fl.pop("meta", {})}) for fl in flights]
+
+
+def import_to_dir(path: str | Path, fmt: str, out_dir: str | Path, **kw: Any) -> list[Path]:
+    """:func:`import_log`, then write each flight atomically to ``<out_dir>/<stem>[_<i>].parquet``."""
+    logs = import_log(path, fmt, **kw)
+    out_dir = Path(out_dir)
+    stem = Path(path).stem
+    paths = []
+    for i, log in enumerate(logs):
+        name = stem if len(logs) == 1 else f"{stem}_{i}"
+        paths.append(log.save(out_dir / f"{name}.parquet"))
+    return paths
+
+
+# ------------------------------------------------------------------------------------------------
+def build_log(fl: dict[str, Any], meta: dict[str, Any]) -> FlightLog:
+    """FlightLog from resampled arrays ``t`` (s), ``p v a omega u`` (T, 3), ``q`` (T, 4), optional
+    ``ref_p ref_v ref_a`` (default: the measured p, v, a); adds u_prev and H (see module doc)."""
+    t = np.asarray(fl["t"], dtype=float)
+    src = meta.get("source", "import")
+    arrays = {k: np.asarray(fl[k], dtype=float) for k in ("p", "v", "a", "q", "omega", "u")}
+    for k, x in arrays.items():
+        bad = ~np.isfinite(x).all(axis=1)
+        if bad.any():
+            raise DataError(f"{src}: {k} has {int(bad.sum())} non-finite rows after resampling "
+                            f"(first at t={t[np.flatnonzero(bad)[0]]:.3f} s)")
+    ref_source = meta.get("ref_source", "measured")
+    for k in ("p", "v", "a"):
+        r = fl.get(f"ref_{k}")
+        arrays[f"ref_{k}"] = arrays[k].copy() if r is None else np.where(np.isfinite(r), r, arrays[k])
+    m_bar = float(meta["m_bar"])
+    arrays["u_prev"] = previous(arrays["u"])
+    arrays["H"] = residual(arrays["u"], next_step(arrays["a"]), m_bar)
+    meta = {**meta, "t0": float(t[0]), "ref_source": ref_source,
+            "H_alignment": "H_t = u_t - m_bar * a_(t+1)", "duration_s": float(t[-1] - t[0])}
+    log = FlightLog.from_arrays(t - t[0], meta=meta, **arrays)
+    log.validate(src)
+    return log
+
+
+def vehicle_mass(vehicle: str | Path) -> tuple[str, Path, float]:
+    """(name, file, mass in kg) of a bundled vehicle ("iris", "crazyflie") or a vehicle TOML path.
+
+    Read and validated by :func:`ddbench.sim.vehicle.load_vehicle`, the simulator's own loader.
+    """
+    from ddbench.sim.vehicle import VEHICLE_DIR as vdir
+    from ddbench.sim.vehicle import load_vehicle
+
+    veh = load_vehicle(vehicle)
+    s = str(vehicle)
+    vfile = Path(s) if (s.endswith(".toml") or Path(s).is_file()) else vdir / f"{s}.toml"
+    return veh.name, vfile, float(veh.mass)
+
+
+def bundled_mappings() -> list[str]:
+    return sorted(f.stem for f in MAPPING_DIR.glob("*.toml"))
+
+
+def mapping_path(mapping: str | Path) -> Path:
+    """A mapping TOML path, or the bundled mapping of that name (``ddbench/data/mappings/NAME.toml``)."""
+    p = Path(mapping)
+    if p.is_file():
+        return p
+    if p.suffix != ".toml" and (MAPPING_DIR / f"{mapping}.toml").is_file():
+        return MAPPING_DIR / f"{mapping}.toml"
+    raise UserError(f"mapping '{mapping}': no such file; expected a TOML path or one of "
+                    f"{', '.join(bundled_mappings())}")
+
+
+__all__ = ["FORMATS", "build_log", "import_log", "import_to_dir", "mapping_path", "vehicle_mass"]

@@ -1,0 +1,303 @@
+"""CSV / Parquet flight-log reader driven by a column-mapping TOML (see ``ddbench/data/mappings/``).
+
+The mapping names, per quantity, the source columns and their units; everything is converted to SI,
+world ENU, body FLU (``frame = "ned"`` marks NED world / FRD body sources), then resampled to the
+control rate. Quantities:
+
+* ``[time]``          one column, unit s | ms | us | ns
+* ``[position]``      3 columns, world, unit m | cm | mm
+* ``[velocity]``      3 columns, world, unit m/s | cm/s | mm/s
+* ``[acceleration]``  3 columns, world, unit m/s2 | g; ``includes_gravity = true`` if the columns are
+  specific force a - g_v (reading +1 g up at rest): then a = column - (0, 0, g)
+* ``[attitude]``      ``kind = "euler"`` (roll, pitch, yaw; Z-Y-X; unit deg | rad) or ``"quaternion"``
+  (w, x, y, z) body -> world
+* ``[angular_rate]``  optional, 3 columns, body, unit rad/s | deg/s | mrad/s (zeros when absent)
+* ``[thrust]``        collective thrust T (N) along body up, one of
+    - ``kind = "motor_polynomial"``: T = Σ_motors f(σ_i), σ_i = column_i / pwm_max,
+      f(σ) = Σ_k coeffs[k] σ^(n-1-k) (highest power first, e.g. c2 σ² + c1 σ + c0)
+    - ``kind = "newtons"``: T = scale · Σ columns
+    - ``kind = "normalised"``: T = Σ columns · scale, or · m g / hover when ``hover`` is given
+* ``[reference]``     optional position / velocity / acceleration tables (same form as above)
+
+Every vector table takes ``signs`` (3 numbers, default 1) applied after the unit conversion, for
+logs whose axis conventions differ (the Crazyflie logs pitch nose-up positive: sign -1).
+
+NaN policy (``[nan]``): rows with a NaN in any mapped column are dropped (with a warning naming
+how many and where) when they are at most ``max_fraction`` of the rows and leave no time gap longer
+than ``max_gap_s``; otherwise the import fails with a DataError naming the worst column.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+from pydantic import Field, model_validator
+
+from ddbench import GRAVITY
+from ddbench.config import StrictModel, load_config
+from ddbench.data.importers.frames import (
+    euler_zyx_to_quat,
+    frd_to_flu,
+    ned_to_enu,
+    quat_ned_frd_to_enu_flu,
+    thrust_force_world,
+)
+from ddbench.data.importers.resample import interp_linear, slerp, uniform_grid
+from ddbench.errors import DataError
+
+UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "m": 1.0, "cm": 1e-2, "mm": 1e-3,
+         "m/s": 1.0, "cm/s": 1e-2, "mm/s": 1e-3, "m/s2": 1.0, "g": GRAVITY,
+         "rad": 1.0, "deg": math.pi / 180, "rad/s": 1.0, "deg/s": math.pi / 180, "mrad/s": 1e-3}
+
+
+# ---- mapping schema -----------------------------------------------------------------------------
+class TimeSpec(StrictModel):
+    column: str
+    unit: Literal["s", "ms", "us", "ns"] = "s"
+
+
+class _Vector(StrictModel):
+    columns: list[str] = Field(min_length=3, max_length=3)
+    signs: list[float] = Field(default=[1.0, 1.0, 1.0], min_length=3, max_length=3)
+
+
+class PositionSpec(_Vector):
+    unit: Literal["m", "cm", "mm"] = "m"
+
+
+class VelocitySpec(_Vector):
+    unit: Literal["m/s", "cm/s", "mm/s"] = "m/s"
+
+
+class AccelerationSpec(_Vector):
+    unit: Literal["m/s2", "g"] = "m/s2"
+    includes_gravity: bool = False
+
+
+class RateSpec(_Vector):
+    unit: Literal["rad/s", "deg/s", "mrad/s"] = "rad/s"
+
+
+class AttitudeSpec(StrictModel):
+    kind: Literal["euler", "quaternion"]
+    columns: list[str] = Field(min_length=3, max_length=4)
+    unit: Literal["rad", "deg"] = "rad"
+    signs: list[float] | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> AttitudeSpec:
+        n = 3 if self.kind == "euler" else 4
+        if len(self.columns) != n:
+            raise ValueError(f"attitude kind '{self.kind}' needs {n} columns, got {len(self.columns)}")
+        if self.signs is not None and len(self.signs) != n:
+            raise ValueError(f"attitude signs must have {n} entries")
+        return self
+
+
+class ThrustSpec(StrictModel):
+    kind: Literal["motor_polynomial", "newtons", "normalised"]
+    columns: list[str] = Field(min_length=1)
+    pwm_max: float = Field(default=65536.0, gt=0)
+    coeffs: list[float] | None = None
+    scale: float | None = None
+    hover: float | None = Field(default=None, gt=0, le=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> ThrustSpec:
+        if self.kind == "motor_polynomial" and not self.coeffs:
+            raise ValueError("kind 'motor_polynomial' needs coeffs = [c_n, ..., c1, c0] (highest power first)")
+        if self.kind == "normalised" and (self.scale is None) == (self.hover is None):
+            raise ValueError("kind 'normalised' needs exactly one of scale (N at 1.0) or hover (normalised hover thrust)")
+        return self
+
+
+class ReferenceSpec(StrictModel):
+    position: PositionSpec | None = None
+    velocity: VelocitySpec | None = None
+    acceleration: AccelerationSpec | None = None
+
+
+class NanPolicy(StrictModel):
+    max_fraction: float = Field(default=0.05, ge=0, le=1)
+    max_gap_s: float = Field(default=0.25, gt=0)
+
+
+class Mapping(StrictModel):
+    description: str = ""
+    frame: Literal["enu", "ned"] = "enu"
+    time: TimeSpec
+    position: PositionSpec
+    velocity: VelocitySpec
+    acceleration: AccelerationSpec
+    attitude: AttitudeSpec
+    angular_rate: RateSpec | None = None
+    thrust: ThrustSpec
+    reference: ReferenceSpec | None = None
+    nan: NanPolicy = NanPolicy()
+
+
+def load_mapping(path: str | Path) -> Mapping:
+    return load_config(Mapping, path)
+
+
+# ---- reader -------------------------------------------------------------------------------------
+def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float, mass: float) -> list[dict[str, Any]]:
+    """One flight per file: grid arrays t, p, v, a, q, omega, u (and ref_*) plus a ``meta`` dict."""
+    mp = load_mapping(mapping_file)
+    df = _read_frame(path, fmt)
+    used = _used_columns(mp)
+    for key, col in used:
+        if col not in df.columns:
+            shown = ", ".join(map(str, df.columns[:8])) + (" …" if len(df.columns) > 8 else "")
+            raise DataError(f"{path}: column '{col}' (mapping {mapping_file.name}: {key}) not found; "
+                            f"file has {len(df.columns)} columns: {shown}")
+    cols = sorted({c for _, c in used})
+    raw = {}
+    for c in cols:
+        x = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=float)
+        nonnum = int((~np.isfinite(x) & df[c].notna().to_numpy()).sum())
+        if nonnum and nonnum == int(df[c].notna().sum()):
+            raise DataError(f"{path}: column '{c}' is not numeric (e.g. {df[c].dropna().iloc[0]!r})")
+        raw[c] = x
+    keep = _nan_rows(path, raw, mp.nan, len(df))
+    rows = np.flatnonzero(keep)
+    X = {c: v[keep] for c, v in raw.items()}
+
+    t_src = X[mp.time.column] * UNITS[mp.time.unit]
+    if len(rows) >= 2:
+        d = np.diff(t_src)
+        back = np.flatnonzero(d <= 0)
+        if back.size:
+            i = back[0] + 1
+            raise DataError(f"{path}: time column '{mp.time.column}' is not strictly increasing: data row "
+                            f"{rows[i]} has {X[mp.time.column][i]:g} after {X[mp.time.column][i - 1]:g} "
+                            f"at row {rows[i - 1]} ({back.size} such rows)")
+    gaps = np.flatnonzero(np.diff(t_src) > mp.nan.max_gap_s)
+    if gaps.size and len(rows) < len(df):
+        i = gaps[0]
+        raise DataError(f"{path}: dropping NaN rows leaves a {t_src[i + 1] - t_src[i]:.3f} s gap after data "
+                        f"row {rows[i]} (limit nan.max_gap_s = {mp.nan.max_gap_s} s)")
+    grid = uniform_grid(t_src[0], t_src[-1], rate_hz)
+    ned = mp.frame == "ned"
+
+    def world(spec) -> np.ndarray:
+        v = _vector(X, spec)
+        return ned_to_enu(v) if ned else v
+
+    p, v = world(mp.position), world(mp.velocity)
+    a = world(mp.acceleration)
+    if mp.acceleration.includes_gravity:
+        a = a - np.array([0.0, 0.0, GRAVITY])
+    q_src = _attitude(X, mp.attitude)
+    q_src = quat_ned_frd_to_enu_flu(q_src) if ned else q_src
+    omega = _vector(X, mp.angular_rate) if mp.angular_rate else np.zeros((len(t_src), 3))
+    omega = frd_to_flu(omega) if ned else omega
+    T = _thrust(X, mp.thrust, mass)
+    bad = np.flatnonzero(~np.isfinite(T) | (T < 0))
+    if bad.size:
+        raise DataError(f"{path}: thrust conversion gives {bad.size} negative or non-finite values "
+                        f"(first at data row {rows[bad[0]]}: {T[bad[0]]:g} N); check [thrust] in {mapping_file.name}")
+
+    q = slerp(t_src, q_src, grid)
+    Tg = interp_linear(t_src, T, grid)
+    out: dict[str, Any] = {
+        "t": grid, "p": interp_linear(t_src, p, grid), "v": interp_linear(t_src, v, grid),
+        "a": interp_linear(t_src, a, grid), "q": q, "omega": interp_linear(t_src, omega, grid),
+        "u": thrust_force_world(q, np.stack([np.zeros_like(Tg), np.zeros_like(Tg), Tg], axis=1)),
+    }
+    ref_source = "measured (mapping has no [reference])"
+    if mp.reference is not None:
+        parts = []
+        for key, spec in (("ref_p", mp.reference.position), ("ref_v", mp.reference.velocity),
+                          ("ref_a", mp.reference.acceleration)):
+            if spec is not None:
+                out[key] = interp_linear(t_src, world(spec), grid)
+                parts.append(key)
+        ref_source = f"mapping [reference] ({', '.join(parts) or 'none'}; others measured)"
+    out["meta"] = {"ref_source": ref_source, "mapping": str(mapping_file), "thrust_source": mp.thrust.kind,
+                   "omega_source": "mapping" if mp.angular_rate else "zeros", "src_rows": len(df),
+                   "rows_dropped": int(len(df) - len(rows)),
+                   "src_rate_hz": float((len(t_src) - 1) / (t_src[-1] - t_src[0]))}
+    return [out]
+
+
+def _read_frame(path: Path, fmt: str) -> pd.DataFrame:
+    try:
+        df = pd.read_csv(path) if fmt == "csv" else pd.read_parquet(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError, OSError) as err:
+        raise DataError(f"{path}: not a readable {fmt.upper()} file ({type(err).__name__}: "
+                        f"{str(err).splitlines()[0] if str(err) else ''})") from None
+    except pa.ArrowException as err:  # pyarrow's own types for corrupt Parquet
+        raise DataError(f"{path}: not a readable {fmt.upper()} file ({type(err).__name__})") from None
+    if len(df) < 2:
+        raise DataError(f"{path}: fewer than 2 data rows")
+    return df
+
+
+def _used_columns(mp: Mapping) -> list[tuple[str, str]]:
+    out = [("time.column", mp.time.column)]
+    specs: list[tuple[str, Any]] = [("position", mp.position), ("velocity", mp.velocity),
+                                    ("acceleration", mp.acceleration), ("attitude", mp.attitude),
+                                    ("angular_rate", mp.angular_rate), ("thrust", mp.thrust)]
+    if mp.reference is not None:
+        specs += [(f"reference.{k}", getattr(mp.reference, k)) for k in ("position", "velocity", "acceleration")]
+    for key, spec in specs:
+        if spec is not None:
+            out += [(f"{key}.columns[{i}]", c) for i, c in enumerate(spec.columns)]
+    return out
+
+
+def _nan_rows(path: Path, raw: dict[str, np.ndarray], policy: NanPolicy, n: int) -> np.ndarray:
+    """Boolean mask of rows to keep; DataError if NaNs exceed the policy (names the worst column)."""
+    nan = {c: ~np.isfinite(x) for c, x in raw.items()}
+    worst = max(nan, key=lambda c: nan[c].sum())
+    k = int(nan[worst].sum())
+    if k > policy.max_fraction * n:
+        where = np.flatnonzero(nan[worst])
+        raise DataError(f"{path}: column '{worst}' is NaN in {k} of {n} rows ({100 * k / n:.0f}%, data rows "
+                        f"{where[0]}..{where[-1]}); at most {100 * policy.max_fraction:g}% may be dropped "
+                        f"(mapping nan.max_fraction)")
+    bad = np.zeros(n, bool)
+    for m in nan.values():
+        bad |= m
+    nb = int(bad.sum())
+    if nb > policy.max_fraction * n:
+        raise DataError(f"{path}: {nb} of {n} rows have a NaN in some mapped column "
+                        f"({100 * nb / n:.0f}%); at most {100 * policy.max_fraction:g}% may be dropped")
+    if nb:
+        where = np.flatnonzero(bad)
+        warnings.warn(f"{path}: dropped {nb} of {n} rows with NaN (data rows {', '.join(map(str, where[:5]))}"
+                      f"{' …' if nb > 5 else ''}); values there are interpolated", stacklevel=3)
+    return ~bad
+
+
+def _vector(X: dict[str, np.ndarray], spec) -> np.ndarray:
+    v = np.stack([X[c] for c in spec.columns], axis=1)
+    return v * UNITS[spec.unit] * np.asarray(spec.signs, dtype=float)
+
+
+def _attitude(X: dict[str, np.ndarray], spec: AttitudeSpec) -> np.ndarray:
+    v = np.stack([X[c] for c in spec.columns], axis=1)
+    if spec.signs is not None:
+        v = v * np.asarray(spec.signs, dtype=float)
+    if spec.kind == "euler":
+        v = v * UNITS[spec.unit]
+        return euler_zyx_to_quat(v[:, 0], v[:, 1], v[:, 2])
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _thrust(X: dict[str, np.ndarray], spec: ThrustSpec, mass: float) -> np.ndarray:
+    """Collective thrust T (N) along body up."""
+    cols = np.stack([X[c] for c in spec.columns], axis=1)
+    if spec.kind == "motor_polynomial":
+        return np.polyval(np.asarray(spec.coeffs), cols / spec.pwm_max).sum(axis=1)
+    total = cols.sum(axis=1)
+    if spec.kind == "newtons":
+        return total * (1.0 if spec.scale is None else spec.scale)
+    return total * (spec.scale if spec.scale is not None else mass * GRAVITY / spec.hover)

@@ -1,0 +1,210 @@
+"""PX4 ULog reader (via pyulog): uORB topics -> resampled ENU/FLU arrays for :func:`build_log`.
+
+Topics used (instance 0):
+
+=================================  =========================================================  =========
+topic                              fields                                                     needed
+=================================  =========================================================  =========
+vehicle_local_position             x y z (m), vx vy vz (m/s), ax ay az (m/s², kinematic), NED  required
+vehicle_attitude                   q[0..3] (w, x, y, z), FRD body -> NED                       required
+vehicle_thrust_setpoint            xyz[0..2]: normalised thrust vector, FRD (z < 0 is up)      one of
+actuator_controls_0                control[3]: normalised collective thrust, up-positive       these two
+hover_thrust_estimate              hover_thrust (normalised); else parameter MPC_THR_HOVER     one of
+vehicle_angular_velocity           xyz[0..2] (rad/s, FRD); else sensor_combined gyro_rad;      optional
+                                   else zeros
+trajectory_setpoint                position/velocity/acceleration[0..2] (NED; NaN = unused);   optional
+                                   else vehicle_local_position_setpoint x.., vx.., acceleration
+=================================  =========================================================  =========
+
+Thrust in newtons: the normalised command s maps to force through the hover estimate h (the
+normalised thrust that holds the vehicle's weight), |T| = s · m·g / h, so at hover T = m·g exactly.
+The body thrust vector T_b (FLU) is rotated into the world: u = R_enu_flu · T_b.
+
+A truncated file (cut mid-message, as a copy that stopped early) is rejected: ULog has no footer and
+pyulog silently stops at a cut, so the message framing (uint16 size, uint8 type, payload) is walked
+from the header to check that the last message ends exactly at the end of the file.
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ddbench import GRAVITY
+from ddbench.data.importers.frames import frd_to_flu, ned_to_enu, quat_ned_frd_to_enu_flu, thrust_force_world
+from ddbench.data.importers.resample import check_increasing, interp_hold, interp_linear, slerp, uniform_grid
+from ddbench.errors import DataError
+
+ULOG_MAGIC = b"ULog\x01\x12\x35"
+HEADER_BYTES = 16
+#: shortest airborne run kept as a flight, s
+MIN_FLIGHT_S = 2.0
+
+
+def check_complete(path: Path) -> None:
+    """DataError unless ``path`` starts with the ULog magic and its last message is complete."""
+    b = path.read_bytes()
+    if len(b) < HEADER_BYTES or not b.startswith(ULOG_MAGIC):
+        raise DataError(f"{path}: not a PX4 ULog file (bad or missing 'ULog' header)")
+    off, n = HEADER_BYTES, 0
+    while off + 3 <= len(b):
+        (size,) = struct.unpack_from("<H", b, off)
+        off += 3 + size
+        n += 1
+    if off != len(b):
+        raise DataError(f"{path}: ULog file is truncated (message {n} needs {off - len(b)} more bytes "
+                        f"than the file's {len(b)}); re-copy the complete log")
+
+
+def read_ulog(path: Path, *, mass: float, rate_hz: float, airborne_only: bool = True) -> list[dict[str, Any]]:
+    """Flights as dicts of grid arrays t, p, v, a, q, omega, u, ref_p/v/a and a ``meta`` dict.
+
+    ``airborne_only``: one flight per airborne run of ``vehicle_land_detected.landed`` (at least
+    :data:`MIN_FLIGHT_S` long), so ground time — thrust ≈ 0 while the ground carries the weight — does
+    not enter H; otherwise (or without a land detector) the whole overlap of the streams, one flight.
+    """
+    from pyulog import ULog
+    from pyulog.core import ULogException
+
+    path = Path(path)
+    check_complete(path)
+    try:
+        ulog = ULog(str(path))
+    except (ULogException, struct.error, ValueError, IndexError) as err:
+        raise DataError(f"{path}: not a readable ULog ({type(err).__name__}: {err})") from None
+    if ulog.file_corruption:
+        raise DataError(f"{path}: pyulog reports file corruption; the log cannot be trusted")
+    topics = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
+    t0 = int(ulog.start_timestamp)
+
+    def stream(topic: str, fields: list[str]) -> tuple[np.ndarray, np.ndarray] | None:
+        d = topics.get(topic)
+        if d is None or any(f not in d for f in fields):
+            return None
+        t = (d["timestamp"].astype(np.int64) - t0) * 1e-6
+        x = np.stack([d[f].astype(float) for f in fields], axis=1)
+        keep = np.isfinite(x).all(axis=1)
+        t, x = t[keep], x[keep]
+        if len(t) == 0:
+            return None
+        t, idx = np.unique(t, return_index=True)   # PX4 may repeat a timestamp: keep the first
+        x = x[idx]
+        check_increasing(t, f"{path} [{topic}]", "timestamp")
+        return t, x
+
+    def required(topic: str, fields: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        s = stream(topic, fields)
+        if s is None:
+            raise DataError(f"{path}: ULog has no usable topic '{topic}' with fields {', '.join(fields)} "
+                            f"(topics present: {len(topics)}; is the file complete?)")
+        return s
+
+    ax3 = ["[0]", "[1]", "[2]"]
+    pos = required("vehicle_local_position", ["x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az"])
+    att = required("vehicle_attitude", [f"q{i}" for i in ["[0]", "[1]", "[2]", "[3]"]])
+
+    thr = stream("vehicle_thrust_setpoint", [f"xyz{i}" for i in ax3])
+    if thr is not None:
+        thr_t, thr_x = thr
+        thrust_flu = frd_to_flu(thr_x)        # normalised, FRD -> FLU: up is +z
+        thrust_source = "vehicle_thrust_setpoint"
+    else:
+        ac = stream("actuator_controls_0", ["control[3]"])
+        if ac is None:
+            raise DataError(f"{path}: ULog has neither 'vehicle_thrust_setpoint' nor 'actuator_controls_0' "
+                            f"(a thrust command is needed to compute u and H)")
+        thr_t = ac[0]
+        thrust_flu = np.concatenate([np.zeros((len(thr_t), 2)), ac[1]], axis=1)
+        thrust_source = "actuator_controls_0"
+
+    hte = topics.get("hover_thrust_estimate")
+    hover: tuple[np.ndarray, np.ndarray] | None = None
+    if hte is not None and "hover_thrust" in hte:
+        valid = hte["valid"].astype(bool) if "valid" in hte else np.ones(len(hte["timestamp"]), bool)
+        sel = valid if valid.any() else np.ones_like(valid)
+        ht = (hte["timestamp"][sel].astype(np.int64) - t0) * 1e-6
+        hv = hte["hover_thrust"][sel].astype(float)
+        ok = np.isfinite(hv) & (hv > 0.05) & (hv < 1.0)
+        if ok.any():
+            ht, idx = np.unique(ht[ok], return_index=True)
+            hover = (ht, hv[ok][idx])
+            hover_source = "hover_thrust_estimate" + ("" if valid.any() else " (none flagged valid)")
+    if hover is None:
+        h = ulog.initial_parameters.get("MPC_THR_HOVER")
+        if h is None or not (0.05 < float(h) < 1.0):
+            raise DataError(f"{path}: no hover thrust: topic 'hover_thrust_estimate' is absent and parameter "
+                            f"MPC_THR_HOVER is missing or outside (0.05, 1)")
+        hover = (np.array([0.0]), np.array([float(h)]))
+        hover_source = "parameter MPC_THR_HOVER"
+
+    t_start = max(pos[0][0], att[0][0], thr_t[0])
+    t_end = min(pos[0][-1], att[0][-1], thr_t[-1])
+    if t_end <= t_start:
+        raise DataError(f"{path}: local position, attitude and thrust streams do not overlap in time")
+    grid = uniform_grid(t_start, t_end, rate_hz)
+
+    pva = interp_linear(pos[0], pos[1], grid)
+    p, v, a = (ned_to_enu(pva[:, i:i + 3]) for i in (0, 3, 6))
+    q = quat_ned_frd_to_enu_flu(slerp(att[0], att[1], grid))
+    h = interp_linear(hover[0], hover[1], grid)
+    thrust_b = interp_linear(thr_t, thrust_flu, grid) * (mass * GRAVITY / h)[:, None]   # N, FLU
+    u = thrust_force_world(q, thrust_b)
+
+    omega_source = "zeros (no vehicle_angular_velocity or sensor_combined)"
+    omega = np.zeros((len(grid), 3))
+    for topic, fields in (("vehicle_angular_velocity", [f"xyz{i}" for i in ax3]),
+                          ("sensor_combined", [f"gyro_rad{i}" for i in ax3])):
+        s = stream(topic, fields)
+        if s is not None:
+            omega = frd_to_flu(interp_linear(s[0], s[1], grid))
+            omega_source = topic
+            break
+
+    out: dict[str, Any] = {"t": grid, "p": p, "v": v, "a": a, "q": q, "omega": omega, "u": u}
+    ref_source = "measured (no set-point topic)"
+    for topic, names in (("trajectory_setpoint", (["position" + i for i in ax3], ["velocity" + i for i in ax3],
+                                                  ["acceleration" + i for i in ax3])),
+                         ("vehicle_local_position_setpoint", (["x", "y", "z"], ["vx", "vy", "vz"],
+                                                              ["acceleration" + i for i in ax3]))):
+        d = topics.get(topic)
+        if d is None or any(f not in d for fs in names for f in fs):
+            continue
+        ts = (d["timestamp"].astype(np.int64) - t0) * 1e-6
+        order = np.argsort(ts, kind="stable")
+        for key, fields in zip(("ref_p", "ref_v", "ref_a"), names):
+            x = np.stack([d[f].astype(float) for f in fields], axis=1)[order]
+            r = ned_to_enu(interp_hold(ts[order], x, grid))
+            r[grid < ts[order][0]] = np.nan          # before the first set-point: fall back to measured
+            out[key] = r
+        ref_source = f"{topic} (NaN components: measured)"
+        break
+
+    meta = {"ref_source": ref_source, "thrust_source": thrust_source, "hover_source": hover_source,
+            "omega_source": omega_source, "ulog_sys": ulog.msg_info_dict.get("sys_name", ""),
+            "ulog_hw": ulog.msg_info_dict.get("ver_hw", ""), "src_rows": len(pos[0])}
+    if not airborne_only:
+        return [{**out, "meta": {**meta, "segment": "whole log"}}]
+    land = stream("vehicle_land_detected", ["landed"])
+    if land is None:
+        return [{**out, "meta": {**meta, "segment": "whole log (no vehicle_land_detected)"}}]
+    flights = []
+    for i, (a0, a1) in enumerate(airborne_runs(interp_hold(land[0], land[1][:, 0], grid) < 0.5,
+                                               min_rows=int(MIN_FLIGHT_S * rate_hz))):
+        fl = {k: x[a0:a1] for k, x in out.items()}
+        fl["meta"] = {**meta, "segment": f"airborne {i} (vehicle_land_detected)",
+                      "t_takeoff": float(grid[a0]), "t_landing": float(grid[a1 - 1])}
+        flights.append(fl)
+    if not flights:
+        raise DataError(f"{path}: no airborne segment of at least {MIN_FLIGHT_S:g} s "
+                        f"(vehicle_land_detected.landed); import the whole log with airborne_only=False")
+    return flights
+
+
+def airborne_runs(air: np.ndarray, min_rows: int) -> list[tuple[int, int]]:
+    """[start, stop) row ranges of the runs of True in ``air`` that are at least ``min_rows`` long."""
+    d = np.diff(np.concatenate([[0], air.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    return [(int(a), int(b)) for a, b in zip(starts, stops) if b - a >= max(min_rows, 2)]

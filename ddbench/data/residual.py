@@ -1,0 +1,48 @@
+"""The residual force H of paper eq. 3 and the previous-command shift used by model windows.
+
+    H_t = u_t - m_bar · p̈_t            (N, world ENU)
+
+u_t is the world-frame thrust force command R·[0, 0, T] (N), p̈_t the estimated acceleration
+(m/s², kinematic, gravity *not* included) and m_bar the nominal mass (kg). Gravity is therefore
+inside H: at hover H ≈ (0, 0, m·g).
+
+    u_prev_t = u_{t-1},  u_prev_0 = 0   (paper §II-B; never the current u — that would leak the label)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ddbench.errors import DataError
+
+
+def residual(u: np.ndarray, a: np.ndarray, m_bar: float) -> np.ndarray:
+    """H = u - m_bar · a for (T, 3) arrays u (N) and a (m/s²); m_bar in kg (> 0)."""
+    u = np.asarray(u, dtype=float)
+    a = np.asarray(a, dtype=float)
+    if u.shape != a.shape or u.shape[-1:] != (3,):
+        raise DataError(f"residual: u and a must both have shape (T, 3); got {u.shape} and {a.shape}")
+    if not (np.isfinite(m_bar) and m_bar > 0):
+        raise DataError(f"residual: m_bar must be a positive mass in kg (got {m_bar})")
+    return u - float(m_bar) * a
+
+
+def next_step(a: np.ndarray) -> np.ndarray:
+    """a_next: row t holds a[t+1]; the last row repeats a[T-1]. Shape preserved.
+
+    The simulator's logs pair the command u_t with the acceleration it produces, â_{t+1}
+    (``H_t = u_t - m_bar·â_{t+1}``, :mod:`ddbench.eval.closed_loop`); importers do the same.
+    """
+    a = np.asarray(a, dtype=float)
+    out = np.empty_like(a)
+    out[:-1] = a[1:]
+    out[-1:] = a[-1:]
+    return out
+
+
+def previous(u: np.ndarray) -> np.ndarray:
+    """u_prev: row t holds u[t-1]; row 0 is zero. Shape preserved."""
+    u = np.asarray(u, dtype=float)
+    out = np.zeros_like(u)
+    out[1:] = u[:-1]
+    return out

@@ -1,0 +1,271 @@
+"""Closed-loop flight of B lockstep trials: simulator + controller + (optional) residual model.
+
+Per outer step k (30 Hz), for all B trials at once (paper Algorithm 1):
+
+1. ``est = sim.observe()`` (noisy pose/velocity, Kalman acceleration), ``ref = traj.at(t)``;
+2. the model is queried once for the whole batch with ``cond = (p, v, a, u_{k-1})`` (receding horizon:
+   every step; with ``reuse = n`` one sample serves n consecutive steps, the paper's horizon study);
+3. a guard rejects non-finite or absurd Ĥ per trial (keeps the last good value, logs a fault);
+4. ``u = controller.command(t, est, ref, Ĥ_k)`` -> ``sim.step_force(u, yaw_ref)``.
+
+The log row k holds u_k and ``H_k = u_k - m̄·â_{k+1}`` (see :mod:`ddbench.data.flightlog`), and the
+simulator truth (true acceleration and aerodynamic force over the period) for tests and analyses.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from pydantic import Field
+
+from ddbench import GRAVITY
+from ddbench.config import StrictModel
+from ddbench.control.base import Controller
+from ddbench.data.flightlog import FlightLog
+from ddbench.errors import UserError
+from ddbench.types import Context, H_DIM, COND_DIM, make_cond
+
+#: |Ĥ| above this many vehicle weights is treated as absurd (fault)
+ABSURD_WEIGHTS = 5.0
+G_V = np.array([0.0, 0.0, -GRAVITY])
+
+
+class FlightSpec(StrictModel):
+    """One flight condition (a matrix cell without the method)."""
+
+    trajectory: str = "hover"
+    speed: float | None = Field(None, gt=0, le=5.0, description="mean speed, m/s (None: trajectory default)")
+    duration: float | None = Field(None, gt=0, description="hover duration, s")
+    payload: float = Field(0.0, ge=0.0, le=2.0, description="extra mass at the CoM, kg")
+    wind: str = "none"
+    scenario: str = "nominal"
+    vehicle: str = "iris"
+    payload_events: list[tuple[float, float]] = Field(default_factory=list,
+                                                      description="(time s, delta kg) pick-up/drop events")
+    hold: float = Field(1.0, ge=0.0, description="extra time at the final point after the trajectory, s")
+    reuse: int = Field(1, ge=1, le=256, description="predictions used from one model sample")
+
+
+@dataclass
+class FlightResult:
+    logs: list[FlightLog]
+    metrics: list[dict[str, Any]]
+    wall_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class ModelGuard:
+    """Calls the model for all trials, rejects non-finite / absurd outputs per trial.
+
+    A rejected trial keeps its last good Ĥ plan and a fault is recorded: a model never crashes the
+    flight (issue: faults).
+    """
+
+    def __init__(self, model, batch: int, limit_n: float, context: int = 20):
+        self.model = model
+        self.batch = batch
+        self.limit = limit_n
+        self.C = context
+        self.hist_cond = np.zeros((batch, self.C, COND_DIM))
+        self.hist_H = np.zeros((batch, self.C, H_DIM))
+        self.hist_mask = np.zeros((batch, self.C), dtype=bool)
+        self.plan: np.ndarray | None = None
+        self.calls = 0
+        self.total_s = 0.0
+
+    def push_history(self, cond: np.ndarray, H: np.ndarray) -> None:
+        """Append the (cond_k, H_k) of a finished step (H_k is known one step later)."""
+        if self.C == 0:
+            return
+        self.hist_cond = np.roll(self.hist_cond, -1, axis=1)
+        self.hist_H = np.roll(self.hist_H, -1, axis=1)
+        self.hist_mask = np.roll(self.hist_mask, -1, axis=1)
+        self.hist_cond[:, -1] = cond
+        self.hist_H[:, -1] = H
+        self.hist_mask[:, -1] = True
+
+    def query(self, cond: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Returns (plan (B, horizon, 3), fault (B,) bool, wall ms)."""
+        ctx = Context(cond, self.hist_cond.copy(), self.hist_H.copy(), self.hist_mask.copy())
+        t0 = time.perf_counter()
+        try:
+            out = np.asarray(self.model.predict(ctx), dtype=float)
+            ok_shape = out.ndim == 3 and out.shape[0] == self.batch and out.shape[2] == 3
+        except Exception:  # a model never crashes the process
+            out, ok_shape = None, False
+        ms = (time.perf_counter() - t0) * 1e3
+        self.calls += 1
+        self.total_s += ms / 1e3
+        horizon = getattr(self.model, "horizon", 1)
+        if not ok_shape:
+            fault = np.ones(self.batch, dtype=bool)
+            out = np.full((self.batch, horizon, 3), np.nan)
+        else:
+            fault = ~np.all(np.isfinite(out), axis=(1, 2)) | (np.abs(out).max(axis=(1, 2), initial=0) > self.limit)
+        if self.plan is None:
+            self.plan = np.zeros((self.batch, out.shape[1], 3))
+        good = ~fault
+        if out.shape[1] != self.plan.shape[1]:
+            out = out[:, : self.plan.shape[1]] if out.shape[1] > self.plan.shape[1] else np.pad(
+                out, ((0, 0), (0, self.plan.shape[1] - out.shape[1]), (0, 0)), mode="edge")
+        self.plan[good] = out[good]
+        return self.plan, fault, ms
+
+
+def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[int] = (0,), *,
+        record_truth: bool = True, progress: Callable[[float, float], None] | None = None,
+        meta: dict[str, Any] | None = None, payloads: Sequence[float] | None = None,
+        trial_meta: Sequence[dict[str, Any]] | None = None) -> FlightResult:
+    """Fly ``len(seeds)`` trials of ``spec`` in lockstep; returns one FlightLog + metrics per trial.
+
+    ``payloads`` (one per trial) overrides ``spec.payload`` so that flights differing only in payload
+    share one lockstep batch; ``trial_meta`` adds per-trial metadata to each log.
+    """
+    from ddbench.sim.sim import QuadSim
+    from ddbench.sim.vehicle import load_vehicle
+    from ddbench.trajectories import get_trajectory
+
+    t_wall = time.perf_counter()
+    seeds = [int(s) for s in seeds]
+    B = len(seeds)
+    if B < 1:
+        raise UserError("fly: need at least one trial seed")
+    vehicle = load_vehicle(spec.vehicle)
+    traj = get_trajectory(spec.trajectory, speed=spec.speed, duration=spec.duration)
+    ref0 = traj.at(0.0)
+    payload_arr = np.full(B, spec.payload) if payloads is None else np.asarray(payloads, dtype=float)
+    sim = QuadSim(vehicle, B, scenario=spec.scenario, wind=spec.wind, payload_kg=payload_arr, seeds=seeds,
+                  p0=np.asarray(ref0.p, dtype=float), yaw0=float(np.asarray(ref0.yaw)),
+                  payload_events=[tuple(e) for e in spec.payload_events])
+    dt = sim.dt_outer
+    controller.reset(B, vehicle, dt)
+    m_bar = float(getattr(controller, "m_bar", 1.0)) if model is not None else float(getattr(controller, "m_bar", 1.0))
+    guard = None
+    if model is not None:
+        if hasattr(model, "seed"):
+            model.seed(int(np.random.SeedSequence(seeds).generate_state(1)[0]))
+        weight = (vehicle.mass + float(payload_arr.max()) + sum(d for _, d in spec.payload_events if d > 0)) * GRAVITY
+        guard = ModelGuard(model, B, ABSURD_WEIGHTS * weight)
+    total_t = traj.duration + spec.hold
+    n_steps = int(math.ceil(total_t / dt - 1e-9))
+
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in (
+        "t", "p", "v", "a", "q", "omega", "u", "u_prev", "ref_p", "ref_v", "ref_a", "fault", "model_ms",
+        "h_hat", "true_p", "true_v", "true_a", "f_aero", "mass", "alive")}
+    u_prev = np.zeros((B, 3))
+    est = sim.observe()
+    plan_idx = 0
+    plan = None
+    diag_rows: dict[str, list[np.ndarray]] = {}
+    for k in range(n_steps):
+        t = sim.t
+        ref = traj.at(t).broadcast(B)
+        cond = make_cond(est.p, est.v, est.a, u_prev)
+        fault = np.zeros(B, dtype=bool)
+        ms = np.nan
+        h_hat = None
+        if guard is not None:
+            if plan is None or plan_idx >= min(spec.reuse, plan.shape[1]):
+                plan, fault, ms = guard.query(cond)
+                plan_idx = 0
+            h_hat = plan[:, plan_idx].copy()
+            plan_idx += 1
+        u = np.asarray(controller.command(t, est, ref, h_hat), dtype=float)
+        bad = ~np.all(np.isfinite(u), axis=1)
+        if bad.any():  # a controller fed garbage keeps the previous command
+            u[bad] = u_prev[bad]
+            fault |= bad
+        alive = ~sim.crashed.copy()
+        rows["t"].append(np.full(B, t)); rows["p"].append(est.p); rows["v"].append(est.v); rows["a"].append(est.a)
+        rows["q"].append(est.q); rows["omega"].append(est.omega); rows["u"].append(u); rows["u_prev"].append(u_prev)
+        rows["ref_p"].append(ref.p); rows["ref_v"].append(ref.v); rows["ref_a"].append(ref.a)
+        rows["fault"].append(fault.astype(np.int8)); rows["model_ms"].append(np.full(B, ms))
+        rows["h_hat"].append(h_hat if h_hat is not None else np.full((B, 3), np.nan))
+        rows["alive"].append(alive)
+        for key, val in controller.diagnostics().items():
+            diag_rows.setdefault(key, []).append(np.broadcast_to(np.asarray(val, dtype=float), (B,)).copy())
+        yaw = np.broadcast_to(np.asarray(ref.yaw, dtype=float), (B,))
+        sim.step_force(u, yaw)
+        tr = sim.truth()
+        rows["true_p"].append(tr.p); rows["true_v"].append(tr.v); rows["true_a"].append(tr.a)
+        rows["f_aero"].append(np.array(sim.f_aero, dtype=float)); rows["mass"].append(np.array(sim.mass, dtype=float))
+        sim.check_crash(traj.at(sim.t).broadcast(B).p)
+        est = sim.observe()
+        if guard is not None:
+            guard.push_history(cond, u - m_bar * est.a)
+        u_prev = u
+        if progress is not None and k % 30 == 0:
+            progress(t, total_t)
+        if sim.crashed.all():
+            break
+    a_next = np.stack(rows["a"][1:] + [est.a])  # (T, B, 3): â_{k+1}
+    arr = {k: np.stack(v) for k, v in rows.items()}
+    arr["H"] = arr["u"] - m_bar * a_next
+    diag = {k: np.stack(v) for k, v in diag_rows.items()}
+    logs, metrics = [], []
+    base_meta = {"m_bar": m_bar, "vehicle": spec.vehicle, "trajectory": spec.trajectory,
+                 "speed": spec.speed, "payload": spec.payload, "wind": spec.wind, "scenario": spec.scenario,
+                 "controller": controller.name, "model": getattr(model, "name", "") if model is not None else "",
+                 "reuse": spec.reuse, "dt_outer": dt, **(meta or {})}
+    for b in range(B):
+        n = int(arr["alive"][:, b].sum()) if sim.crashed[b] else len(arr["t"])
+        n = max(n, 2)
+        sl = slice(0, n)
+        cols = {name: arr[name][sl, b] for name in ("p", "v", "a", "omega", "u", "u_prev", "H", "ref_p",
+                                                    "ref_v", "ref_a", "q", "fault", "model_ms")}
+        cols["h_hat"] = arr["h_hat"][sl, b]
+        for dk, dv in diag.items():
+            cols[dk] = dv[sl, b]
+        if record_truth:
+            for name in ("true_p", "true_v", "true_a", "f_aero", "mass"):
+                cols[name] = arr[name][sl, b]
+            m = arr["mass"][sl, b][:, None]
+            cols["H_true"] = (m - m_bar) * arr["true_a"][sl, b] - m * G_V - arr["f_aero"][sl, b]
+        crashed = bool(sim.crashed[b])
+        meta_b = {**base_meta, "seed": seeds[b], "trial": b, "crashed": crashed, "payload": float(payload_arr[b]),
+                  **(trial_meta[b] if trial_meta is not None else {}),
+                  "crash_time": float(sim.crash_time[b]) if crashed else None}
+        log = FlightLog.from_arrays(arr["t"][sl, b], meta=meta_b, **cols)
+        logs.append(log)
+        metrics.append(flight_metrics(log, dt * spec.reuse, crashed, float(sim.crash_time[b])))
+    return FlightResult(logs, metrics, time.perf_counter() - t_wall)
+
+
+def flight_metrics(log: FlightLog, query_period: float, crashed: bool, crash_time: float) -> dict[str, Any]:
+    """Tracking and model metrics of one flight.
+
+    rmse_m = sqrt(mean_t ‖p_true − p_ref‖²) (true position when logged, else the estimate);
+    pred_rmse_n = sqrt(mean_t ‖Ĥ_t − H_t‖²) over steps with a model; ETE = model time per query /
+    time between queries (paper §III-C).
+    """
+    p = log.vec("true_p") if log.has("true_p") else log.vec("p")
+    e = p - log.vec("ref_p")
+    en = np.linalg.norm(e, axis=1)
+    out: dict[str, Any] = {
+        "rmse_m": float(np.sqrt(np.mean(en ** 2))),
+        "rmse_x": float(np.sqrt(np.mean(e[:, 0] ** 2))),
+        "rmse_y": float(np.sqrt(np.mean(e[:, 1] ** 2))),
+        "rmse_z": float(np.sqrt(np.mean(e[:, 2] ** 2))),
+        "max_error_m": float(en.max()),
+        "crashed": bool(crashed),
+        "crash_time": float(crash_time) if crashed else float("nan"),
+        "effort": float(np.mean(np.linalg.norm(log.vec("u"), axis=1))),
+        "faults": int(log.df["fault"].sum()),
+        "duration_s": float(log.t[-1] - log.t[0]),
+    }
+    if log.has("h_hat") and np.isfinite(log.vec("h_hat")).any():
+        hh = log.vec("h_hat")
+        ok = np.all(np.isfinite(hh), axis=1)
+        d = hh[ok] - log.vec("H")[ok]
+        out["pred_rmse_n"] = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1)))) if ok.any() else float("nan")
+        ms = log.df["model_ms"].to_numpy(dtype=float)
+        ms = ms[np.isfinite(ms)]
+        out["model_ms"] = float(ms.mean()) if len(ms) else float("nan")
+        out["ete"] = float(out["model_ms"] / 1e3 / query_period) if len(ms) else float("nan")
+    else:
+        out.update(pred_rmse_n=float("nan"), model_ms=float("nan"), ete=float("nan"))
+    return out

@@ -1,0 +1,223 @@
+"""``ddbench eval matrix TASK``: the product's main job.
+
+Stages (each cached or resumable, so an interrupted run loses at most the cells in flight):
+
+1. training data: ``data collect`` into ``CACHE/data/<spec hash>`` (per-flight resumable);
+2. models: trained once per (model, preset, config, seed, horizon, training set), cached by that
+   content hash in ``CACHE/models/<hash>``;
+3. prediction evaluation on PID-flown held-out flights (optional, Table I left half) ->
+   ``RUN/prediction.parquet``;
+4. cells (condition × method), each running all its trials in lockstep (one model call per control
+   step serves every trial) on the chosen executor; each finished cell is stored atomically in
+   ``RUN/records/<cell>.parquet``; ``--resume`` skips cells whose config hash is stored.
+
+Trial seeds come from ``numpy.random.SeedSequence`` over (task seed, task name, condition, trial):
+every method sees the same seeds in the same condition, so comparisons are paired by trial.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+import zlib
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pandas as pd
+
+from ddbench import registry
+from ddbench.errors import UserError
+from ddbench.eval.store import ResultStore
+from ddbench.eval.task import TaskConfig, cells, load_task
+from ddbench.io import write_json
+from ddbench.provenance import config_hash, git_revision, package_versions, provenance
+
+Log = Callable[[str], None]
+
+
+def trial_seeds(task_seed: int, task_name: str, cond_id: str, trials: int) -> list[int]:
+    ss = np.random.SeedSequence([task_seed, zlib.crc32(task_name.encode()), zlib.crc32(cond_id.encode())])
+    return [int(c.generate_state(1)[0]) for c in ss.spawn(trials)]
+
+
+def default_cache() -> Path:
+    import os
+
+    return Path(os.environ.get("DDBENCH_CACHE", ".ddbench-cache"))
+
+
+# ---- stage 1 & 2 -------------------------------------------------------------------------------
+def ensure_data(collect: str | None, dataset: str | None, cache: Path, log: Log) -> Path:
+    from ddbench.data.collect import PRESETS, collect as run_collect, load_spec
+
+    if dataset is not None:
+        p = Path(dataset)
+        if not p.exists():
+            raise UserError(f"training.dataset: {dataset}: no such directory")
+        return p
+    spec = load_spec(preset=collect) if collect in PRESETS else load_spec(spec=collect)
+    key = config_hash({"spec": spec.model_dump(mode="json"), "version": package_versions().get("ddbench")})
+    out = cache / "data" / f"{collect if collect in PRESETS else 'spec'}-{key}"
+    t0 = time.perf_counter()
+    res = run_collect(spec, out)
+    if res["flown"]:
+        log(f"collected {res['flown']} flights ({res['skipped']} cached) into {out} in {time.perf_counter() - t0:.1f} s")
+    return out
+
+
+def model_key(mname: str, cfg: TaskConfig, data_dir: Path) -> dict[str, Any]:
+    ms = cfg.models[mname]
+    return {"type": ms.type or mname, "preset": ms.preset, "config": ms.config, "seed": ms.seed,
+            "horizon": ms.horizon or cfg.training.horizon, "context": cfg.training.context,
+            "data": str(data_dir), "version": package_versions().get("ddbench")}
+
+
+def ensure_model(mname: str, cfg: TaskConfig, data_dir: Path, cache: Path, log: Log) -> Path:
+    from ddbench.train import train_model
+
+    key = model_key(mname, cfg, data_dir)
+    out = cache / "models" / f"{key['type']}-{key['preset']}-{config_hash(key)}"
+    if (out / "model.json").is_file():
+        return out
+    t0 = time.perf_counter()
+    res = train_model(key["type"], data_dir, key["preset"], out=out, seed=key["seed"], horizon=key["horizon"],
+                      config=key["config"])
+    log(f"trained {mname} ({key['preset']}) in {time.perf_counter() - t0:.1f} s: val RMSE {res['val_rmse_n']:.3f} N")
+    return out
+
+
+# ---- stage 4: one cell -------------------------------------------------------------------------
+def build_controller(controller: str, gains: str = "paper", params: dict[str, Any] | None = None,
+                     has_model: bool = False):
+    import inspect
+
+    cls = registry.controllers.get(controller)
+    kw = dict(params or {})
+    sig = inspect.signature(cls.__init__).parameters
+    if "preset" in sig or any(p.kind == p.VAR_KEYWORD for p in sig.values()):
+        kw.setdefault("preset", gains)
+    if getattr(cls, "uses_model", False) and not has_model and "gravity_feedforward" in sig:
+        kw.setdefault("gravity_feedforward", True)
+    try:
+        return cls(**kw)
+    except TypeError as err:
+        raise UserError(f"controller {controller}: bad parameters ({err})") from None
+
+
+def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
+    """Fly every trial of one cell in lockstep; one record per trial. Never raises for a failed flight."""
+    from ddbench.eval.closed_loop import FlightSpec, fly
+    from ddbench.models.base import load_checkpoint
+
+    cell, method = job["cell"], job["method"]
+    base = {"task": job["task"], "cell_id": cell["cell_id"], "trajectory": cell["trajectory"],
+            "payload": cell["payload"], "speed": np.nan if cell["speed"] is None else cell["speed"],
+            "wind": cell["wind"], "scenario": cell["scenario"], "reuse": cell["reuse"], "n_reuse": cell["reuse"],
+            "method": cell["method"], "model": method.get("model_type") or "", "controller": method["controller"],
+            "config_hash": job["config_hash"], "git_revision": job["git_revision"], "versions": job["versions"]}
+    try:
+        model = load_checkpoint(job["checkpoint"]) if job.get("checkpoint") else None
+        ctrl = build_controller(method["controller"], method.get("gains", "paper"), method.get("params"),
+                                has_model=model is not None)
+        spec = FlightSpec(trajectory=cell["trajectory"], speed=cell["speed"], duration=cell.get("duration"),
+                          payload=cell["payload"], wind=cell["wind"], scenario=cell["scenario"],
+                          payload_events=[tuple(e) for e in cell.get("payload_events", [])], reuse=cell["reuse"])
+        res = fly(spec, ctrl, model, job["seeds"], meta={"task": job["task"], "method": cell["method"],
+                                                           "cell_id": cell["cell_id"]})
+    except Exception as err:  # record the failure, keep the matrix going
+        msg = f"{type(err).__name__}: {err}".splitlines()[0][:300]
+        if job.get("debug"):
+            traceback.print_exc()
+        return [{**base, "trial": i, "seed": s, "status": "failed", "message": msg, "rmse_m": np.nan,
+                 "rmse_x": np.nan, "rmse_y": np.nan, "rmse_z": np.nan, "max_error_m": np.nan,
+                 "pred_rmse_n": np.nan, "crashed": False, "crash_time": np.nan, "model_ms": np.nan, "ete": np.nan,
+                 "effort": np.nan, "faults": 0, "duration_s": np.nan} for i, s in enumerate(job["seeds"])]
+    recs = []
+    flights_dir = Path(job["out"]) / "flights"
+    for i, (seed, m, log) in enumerate(zip(job["seeds"], res.metrics, res.logs)):
+        status = "crashed" if m["crashed"] else "ok"
+        recs.append({**base, "trial": i, "seed": seed, "status": status, "message": "", **m})
+        if i < job.get("save_flights", 0):
+            log.save(flights_dir / f"{cell['cell_id']}_t{i}.parquet")
+    return recs
+
+
+# ---- the whole task ----------------------------------------------------------------------------
+def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str = "local", workers: int = 2,
+               resume: bool = False, address: str | None = None, cache: str | Path | None = None,
+               log: Log = lambda s: None, progress_factory=None, debug: bool = False) -> dict[str, Any]:
+    from ddbench.eval.executors import executor as make_executor
+    from ddbench.eval.prediction import evaluate_model
+    from ddbench.data.flightlog import load_logs
+
+    cfg = task if isinstance(task, TaskConfig) else load_task(task)
+    out = Path(out)
+    store = ResultStore(out)
+    if store.any_records() and not resume:
+        raise UserError(f"{out}: already holds results; pass --resume to continue it or choose another --out")
+    cache = Path(cache) if cache is not None else default_cache()
+    t0 = time.perf_counter()
+    write_json(out / "task.json", cfg.model_dump(mode="json"))
+    write_json(out / "provenance.json", provenance(cfg, cfg.seed, executor=executor, workers=workers))
+
+    data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log) if cfg.models else None
+    ckpts = {m: ensure_model(m, cfg, data_dir, cache, log) for m in cfg.models
+             if any(ms.model == m for ms in cfg.methods.values())}
+
+    if cfg.prediction is not None and ckpts:
+        pred_path = out / "prediction.parquet"
+        if not (resume and pred_path.is_file()):
+            from ddbench.models.base import load_checkpoint
+
+            test_dir = ensure_data(cfg.prediction.collect, cfg.prediction.dataset, cache, log)
+            logs = load_logs(test_dir)
+            rows = []
+            for mname, ck in ckpts.items():
+                model = load_checkpoint(ck)
+                meths = [k for k, ms in cfg.methods.items() if ms.model == mname]
+                for r in evaluate_model(model, logs, n_samples=cfg.prediction.n_samples, seed=cfg.seed):
+                    rows.append({"model": model.name, "model_key": mname, "method": meths[0], **r})
+            from ddbench.io import atomic_path
+
+            with atomic_path(pred_path, suffix=".parquet") as tmp:
+                pd.DataFrame(rows).to_parquet(tmp, index=False)
+            log(f"prediction evaluation on {len(logs)} held-out flights -> {pred_path}")
+
+    rev, versions = git_revision(), package_versions()
+    import json
+
+    versions_s = json.dumps(versions, sort_keys=True)
+    jobs, skipped, all_ids = [], 0, []
+    for cell in cells(cfg):
+        ms = cfg.methods[cell["method"]]
+        ck = ckpts.get(ms.model) if ms.model else None
+        method = {"controller": ms.controller, "gains": ms.gains, "params": ms.params,
+                  "model_type": (cfg.models[ms.model].type or ms.model) if ms.model else None}
+        seeds = trial_seeds(cfg.seed, cfg.name, cell["cond_id"], cfg.trials)
+        h = config_hash({"cell": cell, "method": method, "model": model_key(ms.model, cfg, data_dir) if ms.model else None,
+                         "seeds": seeds, "task": cfg.name})
+        all_ids.append(cell["cell_id"])
+        if resume and store.has(cell["cell_id"], h):
+            skipped += 1
+            continue
+        jobs.append({"cell": cell, "method": method, "checkpoint": str(ck) if ck else None, "seeds": seeds,
+                     "task": cfg.name, "config_hash": h, "git_revision": rev, "versions": versions_s,
+                     "out": str(out), "save_flights": cfg.save_flights, "debug": debug})
+    # longest cells first: better packing on the pool
+    jobs.sort(key=lambda j: 0 if j["cell"]["trajectory"] == "hover" else 1)
+    run = make_executor(executor, workers, address)
+    bar = progress_factory(len(jobs)) if progress_factory else None
+    for cell_id, recs in run(jobs):
+        store.write_cell(cell_id, recs)
+        if bar:
+            bar(cell_id)
+    df = store.consolidate(all_ids)
+    wall = time.perf_counter() - t0
+    summary = {"task": cfg.name, "out": str(out), "cells": len(all_ids), "run": len(jobs), "skipped": skipped,
+               "records": int(len(df)), "wall_s": round(wall, 2),
+               "records_per_min": round(len(df) / max(wall, 1e-9) * 60, 1) if jobs else None,
+               "failed": int((df["status"] == "failed").sum()) if len(df) else 0,
+               "crashed": int(df["crashed"].sum()) if len(df) else 0}
+    write_json(out / "summary.json", summary)
+    return summary

@@ -1,0 +1,182 @@
+"""Task files (``tasks/*.toml``): a training set, models with presets, methods (controller + model)
+and the evaluation axes, validated by pydantic; every error names the file, the key path and the
+allowed values.
+
+Example::
+
+    name = "quick"
+    table = "generic"                # "I" | "II" | "generic": the report shape
+    trials = 3
+    [training]
+    collect = "quick-train"          # a `data collect` preset, or a spec TOML path; or dataset = "DIR"
+    [models.ddpm]
+    preset = "tiny"
+    [methods]
+    "DM-AC" = { controller = "ac", model = "ddpm" }
+    "L1" = { controller = "l1" }
+    [[matrix]]                       # each block is a cross product; cells = union of blocks × methods
+    trajectories = ["complex-a"]
+    speeds = [0.4]
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field
+
+from ddbench.config import StrictModel, read_toml, validate
+from ddbench.errors import ConfigError, UserError
+from ddbench.provenance import config_hash
+
+_REPO_TASKS = Path(__file__).resolve().parents[2] / "tasks"
+
+
+class TrainingSpec(StrictModel):
+    collect: str | None = Field(None, description="data-collect preset name or spec TOML path")
+    dataset: str | None = Field(None, description="existing flight-log directory")
+    horizon: int = Field(16, ge=1, le=256)
+    context: int = Field(20, ge=0, le=256)
+
+
+class ModelSpec(StrictModel):
+    type: str | None = Field(None, description="registered model name (default: the table key)")
+    preset: Literal["paper", "cpu", "tiny"] = "tiny"
+    horizon: int | None = Field(None, ge=1, le=256)
+    config: dict[str, Any] = Field(default_factory=dict)
+    seed: int = 0
+
+
+class MethodSpec(StrictModel):
+    controller: str
+    model: str | None = None
+    gains: str = "paper"
+    params: dict[str, Any] = Field(default_factory=dict, description="controller keyword overrides")
+
+
+class MatrixBlock(StrictModel):
+    trajectories: list[str] = Field(min_length=1)
+    payloads: list[float] = Field(default_factory=lambda: [0.0], min_length=1)
+    speeds: list[float | None] = Field(default_factory=lambda: [None], min_length=1)
+    winds: list[str] = Field(default_factory=lambda: ["none"], min_length=1)
+    scenarios: list[str] = Field(default_factory=lambda: ["nominal"], min_length=1)
+    reuse: list[int] = Field(default_factory=lambda: [1], min_length=1)
+    duration: float | None = Field(None, gt=0, description="hover duration, s")
+    payload_events: list[tuple[float, float]] = Field(default_factory=list)
+    methods: list[str] | None = Field(None, description="subset of methods for this block (default all)")
+
+
+class PredictionSpec(StrictModel):
+    collect: str | None = None
+    dataset: str | None = None
+    n_samples: int = Field(16, ge=1, le=1000)
+
+
+class TaskConfig(StrictModel):
+    name: str
+    description: str = ""
+    table: Literal["I", "II", "generic"] = "generic"
+    reference_method: str = "DM-AC"
+    trials: int = Field(10, ge=1, le=1000)
+    seed: int = 0
+    save_flights: int = Field(1, ge=0, description="flight logs saved per cell (first trials)")
+    training: TrainingSpec = Field(default_factory=TrainingSpec)
+    models: dict[str, ModelSpec] = Field(default_factory=dict)
+    methods: dict[str, MethodSpec] = Field(min_length=1)
+    matrix: list[MatrixBlock] = Field(min_length=1)
+    prediction: PredictionSpec | None = None
+
+
+def resolve_task_path(task: str | Path) -> Path:
+    p = Path(task)
+    if p.is_file():
+        return p
+    for cand in (Path("tasks") / f"{task}.toml", _REPO_TASKS / f"{task}.toml", _REPO_TASKS / str(task)):
+        if cand.is_file():
+            return cand
+    known = sorted(q.stem for q in _REPO_TASKS.glob("*.toml")) if _REPO_TASKS.is_dir() else []
+    raise UserError(f"{task}: task file not found (built-in tasks: {', '.join(known)})")
+
+
+def load_task(task: str | Path) -> TaskConfig:
+    path = resolve_task_path(task)
+    cfg = validate(TaskConfig, read_toml(path), str(path))
+    check_names(cfg, str(path))
+    return cfg
+
+
+def check_names(cfg: TaskConfig, src: str) -> None:
+    """Cross-field checks: every method/model/trajectory/wind/scenario name exists."""
+    from ddbench import registry
+    from ddbench.catalog import scenario_names
+    from ddbench.trajectories import names as trajectory_names
+    from ddbench.sim.wind import wind_names
+
+    def fail(key: str, value: Any, allowed: list[str]):
+        raise ConfigError(f"{src}: {key}: unknown value {value!r}; allowed: {', '.join(map(str, allowed))}")
+
+    for mname, m in cfg.models.items():
+        typ = m.type or mname
+        if typ not in registry.models:
+            fail(f"models.{mname}.type", typ, registry.models.names())
+    for meth, ms in cfg.methods.items():
+        if ms.controller not in registry.controllers:
+            fail(f"methods.{meth}.controller", ms.controller, registry.controllers.names())
+        if ms.model is not None and ms.model not in cfg.models:
+            fail(f"methods.{meth}.model", ms.model, sorted(cfg.models) or ["(no [models] defined)"])
+        if ms.gains not in ("paper", "reference-code"):
+            fail(f"methods.{meth}.gains", ms.gains, ["paper", "reference-code"])
+    if cfg.table != "generic" and cfg.reference_method not in cfg.methods:
+        fail("reference_method", cfg.reference_method, sorted(cfg.methods))
+    trajs = set(trajectory_names())
+    winds = set(wind_names())
+    scens = set(scenario_names())
+    for i, b in enumerate(cfg.matrix):
+        for t in b.trajectories:
+            if t not in trajs and t not in registry.trajectories:
+                fail(f"matrix[{i}].trajectories", t, sorted(trajs))
+        for w in b.winds:
+            if w not in winds and not Path(w).is_file():
+                fail(f"matrix[{i}].winds", w, sorted(winds))
+        for s in b.scenarios:
+            if s not in scens and not Path(s).is_file():
+                fail(f"matrix[{i}].scenarios", s, sorted(scens))
+        for meth in b.methods or []:
+            if meth not in cfg.methods:
+                fail(f"matrix[{i}].methods", meth, sorted(cfg.methods))
+    if cfg.training.collect is None and cfg.training.dataset is None and cfg.models:
+        raise ConfigError(f"{src}: training: give collect = PRESET|SPEC or dataset = DIR (models need training data)")
+    if not cells(cfg):
+        raise ConfigError(f"{src}: matrix: the task has no cells (empty matrix)")
+
+
+def conditions(cfg: TaskConfig) -> list[dict[str, Any]]:
+    """Flight conditions (cell without the method), in a stable order, de-duplicated."""
+    out: dict[str, dict[str, Any]] = {}
+    for b in cfg.matrix:
+        for traj, pay, spd, wind, scen, reuse in itertools.product(b.trajectories, b.payloads, b.speeds,
+                                                                   b.winds, b.scenarios, b.reuse):
+            cond = {"trajectory": traj, "payload": float(pay), "speed": None if traj == "hover" else spd,
+                    "wind": wind, "scenario": scen, "reuse": int(reuse),
+                    "duration": b.duration if traj == "hover" else None,
+                    "payload_events": [list(e) for e in b.payload_events]}
+            key = config_hash(cond)
+            entry = out.setdefault(key, {**cond, "cond_id": key, "methods": []})
+            for m in (b.methods or list(cfg.methods)):
+                if m not in entry["methods"]:
+                    entry["methods"].append(m)
+    return list(out.values())
+
+
+def cells(cfg: TaskConfig) -> list[dict[str, Any]]:
+    """Every (condition, method) cell with its id."""
+    out = []
+    for cond in conditions(cfg):
+        for meth in cond["methods"]:
+            c = {k: v for k, v in cond.items() if k != "methods"}
+            c["method"] = meth
+            c["cell_id"] = f"{meth}-{cond['cond_id'][:10]}"
+            out.append(c)
+    return out

@@ -1,0 +1,149 @@
+"""``ddbench reproduce paper``: every experiment of the paper into one results folder.
+
+=====================  ===================================  ==================================
+experiment             command it runs                      output
+=====================  ===================================  ==================================
+Table I                eval matrix tasks/paper-sim.toml      OUT/paper-sim/tables/*
+Table II               eval matrix tasks/paper-adaptation    OUT/paper-adaptation/tables/*
+Fig. 12 horizon        eval matrix tasks/hover-horizon       OUT/hover-horizon/horizon.{md,png}
+Table III              data collect + multimodality          OUT/multimodality/{multimodal,nominal}/
+Fig. 2 toy             toy tasks/toy.toml                    OUT/toy/
+=====================  ===================================  ==================================
+
+``tiny=True`` runs a minutes-long version of the same pipeline (1–2 trials, tiny models, one
+trajectory per block, short hovers) — the CI smoke test that the command works end to end.
+Wall time of each stage is recorded in ``OUT/reproduce.json``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from ddbench.io import write_json, write_text
+from ddbench.provenance import provenance
+
+TASKS = ("paper-sim", "paper-adaptation", "hover-horizon")
+
+
+def _shrink(cfg):
+    """The tiny variant of a task: same structure, minimal size."""
+    cfg.trials = 2
+    cfg.training.collect = "quick-train"
+    for m in cfg.models.values():
+        m.preset = "tiny"
+    for b in cfg.matrix:
+        b.trajectories = b.trajectories[:1]
+        b.payloads = b.payloads[:1]
+        b.speeds = b.speeds[-1:]
+        b.reuse = b.reuse[:2] if len(b.reuse) > 1 else b.reuse
+        if b.duration:
+            b.duration = 4.0
+    if cfg.prediction is not None:
+        cfg.prediction.collect = "quick-train"
+        cfg.prediction.n_samples = 4
+    if cfg.training.horizon > 16:
+        cfg.training.horizon = 16
+        for m in cfg.models.values():
+            m.horizon = 16
+        for b in cfg.matrix:
+            b.reuse = [r for r in b.reuse if r <= 16] or [1]
+    return cfg
+
+
+def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int = 2, resume: bool = True,
+              log: Callable[[str], None] = print, cache: str | Path | None = None) -> dict[str, Any]:
+    from ddbench.eval.matrix import run_matrix
+    from ddbench.eval.task import load_task
+    from ddbench.report.tables import make_tables
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stages: dict[str, float] = {}
+    commands: list[str] = []
+    t_all = time.perf_counter()
+    for name in TASKS:
+        t0 = time.perf_counter()
+        cfg = load_task(name)
+        if tiny:
+            cfg = _shrink(cfg)
+        run_dir = out / name
+        log(f"== {name}: {cfg.description}")
+        run_matrix(cfg, run_dir, workers=workers, resume=resume, cache=cache, log=log)
+        for fmt in ("md", "latex", "csv"):
+            make_tables(run_dir, fmt)
+        try:
+            from ddbench.report.figures import make_figures
+
+            make_figures(run_dir)
+        except Exception as err:  # figures are a convenience; the tables are the result
+            log(f"figures for {name} skipped: {err}")
+        if name == "hover-horizon":
+            _horizon_outputs(run_dir)
+        commands.append(f"ddbench eval matrix tasks/{name}.toml --out {run_dir} --workers {workers}"
+                        + (" (tiny variant)" if tiny else ""))
+        stages[name] = round(time.perf_counter() - t0, 1)
+    t0 = time.perf_counter()
+    _multimodality(out / "multimodality", tiny, cache, log)
+    stages["multimodality"] = round(time.perf_counter() - t0, 1)
+    commands.append(f"ddbench data collect --preset multimodal-infinity --out DATA && "
+                    f"ddbench multimodality analysis DATA --out {out / 'multimodality'}")
+    t0 = time.perf_counter()
+    _toy(out / "toy", tiny)
+    stages["toy"] = round(time.perf_counter() - t0, 1)
+    commands.append(f"ddbench toy --config tasks/toy.toml --out {out / 'toy'}")
+    total = round(time.perf_counter() - t_all, 1)
+    res = {"out": str(out), "tiny": tiny, "wall_s": total, "stages_s": stages}
+    write_json(out / "reproduce.json", provenance({"tiny": tiny, "workers": workers}, 0, **res))
+    write_text(out / "COMMANDS.md", "# How each file here was made\n\n"
+               f"All at once: `ddbench reproduce paper --out {out}`{' --tiny' if tiny else ''} "
+               f"({total:.0f} s on this machine).\n\n" + "\n".join(f"- `{c}`" for c in commands) + "\n")
+    return res
+
+
+def _horizon_outputs(run_dir: Path) -> None:
+    import pandas as pd
+
+    from ddbench.analysis.horizon import horizon_figure, horizon_table
+
+    rec = pd.read_parquet(run_dir / "records.parquet")
+    table = horizon_table(rec)
+    write_text(run_dir / "horizon.md", table.to_markdown(index=False) if hasattr(table, "to_markdown") else str(table))
+    horizon_figure(table, run_dir / "horizon.png")
+
+
+def _multimodality(out: Path, tiny: bool, cache, log) -> None:
+    from ddbench.analysis.multimodality import analyse
+    from ddbench.data.collect import CollectSpec, PRESETS, collect
+    from ddbench.data.flightlog import load_logs
+    from ddbench.eval.matrix import default_cache
+
+    cache = Path(cache) if cache is not None else default_cache()
+    base = dict(PRESETS["multimodal-infinity"])
+    segments = 100
+    if tiny:
+        base.update(repeats=4, trajectories=["line-xy"])
+        segments = 8
+    for scen in ("multimodal", "nominal"):
+        spec = CollectSpec(**{**base, "scenarios": [scen]})
+        data = cache / "data" / f"mm-{scen}-{'tiny' if tiny else 'full'}"
+        collect(spec, data)
+        res = analyse(load_logs(data), segments=segments)
+        d = out / scen
+        d.mkdir(parents=True, exist_ok=True)
+        write_text(d / "multimodality.md", res.to_markdown())
+        write_text(d / "multimodality.tex", res.to_latex())
+        res.to_csv(d / "multimodality-segments.csv")
+        write_json(d / "multimodality.json", res.to_json())
+        log(f"multimodality ({scen}): {res.verdict.get('overall', '')}")
+
+
+def _toy(out: Path, tiny: bool) -> None:
+    from ddbench.analysis import toy
+
+    cfg = toy.load_toy_config(Path(__file__).resolve().parents[1] / "tasks" / "toy.toml")
+    if tiny and hasattr(toy, "shrink_config"):
+        cfg = toy.shrink_config(cfg)
+    res = toy.run_toy(cfg)
+    toy.write_toy_outputs(res, out)

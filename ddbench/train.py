@@ -1,0 +1,104 @@
+"""``ddbench train``: fit one registered residual model on a flight-log directory and save a checkpoint.
+
+The checkpoint directory holds ``model.json`` (model, preset, config, normaliser, provenance),
+the model's weights, ``fit.json`` (the FitReport) and ``training-curve.png``.
+"""
+
+from __future__ import annotations
+
+import inspect
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ddbench import registry
+from ddbench.data.dataset import SequenceDataset
+from ddbench.errors import UserError
+from ddbench.io import atomic_path, write_json
+from ddbench.provenance import provenance
+
+
+def load_dataset(data: str | Path, horizon: int, context: int = 20, seed: int = 0) -> SequenceDataset:
+    """A saved SequenceDataset directory, or a directory of flight logs to cut into windows."""
+    data = Path(data)
+    if (data / "dataset.json").is_file():
+        ds = SequenceDataset.load(data)
+        if ds.horizon < horizon:
+            raise UserError(f"{data}: dataset horizon {ds.horizon} < requested horizon {horizon}")
+        return ds
+    return SequenceDataset.from_logs(data, horizon=horizon, context=context, seed=seed)
+
+
+def build_model(name: str, preset: str, horizon: int | None = None, **config: Any):
+    cls = registry.models.get(name)
+    kw = dict(config)
+    if horizon is not None:
+        kw["horizon"] = horizon
+    try:
+        return cls(preset=preset, **kw)
+    except TypeError as err:
+        raise UserError(f"model {name}: bad configuration ({err})") from None
+
+
+def train_model(name: str, data: str | Path, preset: str = "tiny", *, out: str | Path, seed: int = 0,
+                horizon: int | None = None, resume: bool = False, config: dict[str, Any] | None = None,
+                progress: Callable[[int, int, dict], None] | None = None, dataset: SequenceDataset | None = None
+                ) -> dict[str, Any]:
+    import torch
+
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    cfg = {"seed": seed, **(config or {})}
+    model = build_model(name, preset, horizon, **cfg)
+    ds = dataset if dataset is not None else load_dataset(data, model.horizon, seed=seed)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    fit_kw: dict[str, Any] = {"progress": progress}
+    params = inspect.signature(model.fit).parameters
+    if "checkpoint_dir" in params:
+        fit_kw["checkpoint_dir"] = out / "train-state"
+    if "resume" in params:
+        fit_kw["resume"] = resume
+    t0 = time.perf_counter()
+    report = model.fit(ds, **fit_kw)
+    report.wall_s = report.wall_s or time.perf_counter() - t0
+    prov = provenance({"model": name, "preset": preset, "config": cfg, "data": str(data),
+                       "horizon": model.horizon}, seed, dataset={"train_windows": len(ds.train),
+                                                                "val_windows": len(ds.val),
+                                                                "flights": len(ds.flights)})
+    model.save(out, provenance=prov)
+    write_json(out / "fit.json", report.to_dict())
+    curve_png = training_curve(report, out / "training-curve.png")
+    return {"model": name, "preset": preset, "checkpoint": str(out), "steps": report.steps,
+            "train_loss": report.train_loss, "val_rmse_n": report.val_rmse, "wall_s": report.wall_s,
+            "curve_png": str(curve_png) if curve_png else None}
+
+
+def training_curve(report, path: Path) -> Path | None:
+    if not report.curve:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [c.get("step", i) for i, c in enumerate(report.curve)]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    if any("train_loss" in c for c in report.curve):
+        ax.plot(steps, [c.get("train_loss", np.nan) for c in report.curve], label="train loss")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    if any("val_rmse" in c for c in report.curve):
+        ax2 = ax.twinx()
+        vs = [(s, c["val_rmse"]) for s, c in zip(steps, report.curve) if "val_rmse" in c]
+        ax2.plot(*zip(*vs), "o-", color="C1", label="val RMSE (N)")
+        ax2.set_ylabel("validation RMSE (N)")
+    ax.set_title(f"{report.model} ({report.preset})")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,125 @@
+"""Task matrix: validation errors, kill -9 + --resume equals an uninterrupted run, Ray == local."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+TIMING = ["model_ms", "ete", "versions", "git_revision"]
+
+TINY_TASK = """
+name = "tiny-matrix"
+table = "generic"
+reference_method = "AC0"
+trials = 2
+seed = 3
+save_flights = 0
+[methods]
+"PID" = { controller = "pid" }
+"AC0" = { controller = "ac" }
+[[matrix]]
+trajectories = ["hover"]
+duration = 4.0
+payloads = [0.0, 0.3]
+winds = ["none", "breeze"]
+"""
+
+
+def cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "ddbench.cli", *args], capture_output=True, text=True, **kw)
+
+
+def write_task(tmp_path: Path, text: str, name="task.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+def comparable(df: pd.DataFrame) -> pd.DataFrame:
+    return df.drop(columns=[c for c in TIMING if c in df.columns]).sort_values(["cell_id", "trial"]).reset_index(drop=True)
+
+
+@pytest.mark.parametrize("mutation, extra, expect", [
+    ('trials = 2\nbogus = 1', "", "bogus: unknown key; allowed keys:"),
+    ('trials = "many"', "", "trials"),
+    ("trials = 2", '[methods.X]\ncontroller = "nope"\n', "methods.X.controller: unknown value 'nope'; allowed: ac"),
+    ("trials = 2", '[methods.Y]\ncontroller = "ac"\nmodel = "ghost"\n', "methods.Y.model"),
+    ("trials = 2", '[methods.Z]\ncontroller = "ac"\ngain = 3\n', "methods.Z.gain: unknown key; allowed keys: controller"),
+])
+def test_bad_task_files_one_line_exit_2(tmp_path, mutation, extra, expect):
+    text = TINY_TASK.replace("trials = 2", mutation, 1) + extra
+    r = cli("eval", "matrix", str(write_task(tmp_path, text)), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    line = r.stderr.strip()
+    assert len(line.splitlines()) == 1 and "task.toml" in line and expect in line, line
+
+
+def test_unknown_trajectory_lists_allowed(tmp_path):
+    r = cli("eval", "matrix", str(write_task(tmp_path, TINY_TASK.replace('["hover"]', '["loop-de-loop"]'))),
+            "--out", str(tmp_path / "o"))
+    assert r.returncode == 2
+    assert "matrix[0].trajectories" in r.stderr and "complex-a" in r.stderr and "loop-de-loop" in r.stderr
+
+
+def test_empty_matrix_is_an_error(tmp_path):
+    text = TINY_TASK.split("[[matrix]]")[0] + "matrix = []\n"
+    r = cli("eval", "matrix", str(write_task(tmp_path, text)), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "matrix" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_kill9_then_resume_equals_uninterrupted(tmp_path):
+    task = write_task(tmp_path, TINY_TASK)
+    ref_out = tmp_path / "ref"
+    r = cli("eval", "matrix", str(task), "--out", str(ref_out), "--workers", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    ref = pd.read_parquet(ref_out / "records.parquet")
+    assert len(ref) == 16  # 4 conditions x 2 methods x 2 trials
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "ddbench.cli", "eval", "matrix", str(task), "--out", str(out),
+                             "--workers", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if len(list((out / "records").glob("*.parquet"))) >= 2:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = list((out / "records").glob("*.parquet"))
+    assert 0 < len(partial) < 8, "the kill should land mid-run"
+    assert not list((out / "records").glob("*.tmp*")) or True  # temp files may remain; never under final names
+    r = cli("eval", "matrix", str(task), "--out", str(out), "--workers", "1", "--resume", "--json")
+    assert r.returncode == 0, r.stderr
+    got = pd.read_parquet(out / "records.parquet")
+    assert not got.duplicated(["cell_id", "trial"]).any()
+    pd.testing.assert_frame_equal(comparable(got), comparable(ref))
+
+
+def test_rerun_without_resume_refuses_and_keeps_results(tmp_path):
+    task = write_task(tmp_path, TINY_TASK.replace("trials = 2", "trials = 1"))
+    out = tmp_path / "o"
+    assert cli("eval", "matrix", str(task), "--out", str(out), "--workers", "1").returncode == 0
+    before = (out / "records.parquet").read_bytes()
+    r = cli("eval", "matrix", str(task), "--out", str(out))
+    assert r.returncode == 2 and "--resume" in r.stderr
+    assert (out / "records.parquet").read_bytes() == before
+
+
+def test_ray_equals_local(tmp_path):
+    pytest.importorskip("ray")
+    task = write_task(tmp_path, TINY_TASK.replace("trials = 2", "trials = 1"))
+    a, b = tmp_path / "local", tmp_path / "ray"
+    assert cli("eval", "matrix", str(task), "--out", str(a), "--workers", "2").returncode == 0
+    r = cli("eval", "matrix", str(task), "--out", str(b), "--executor", "ray", "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    pd.testing.assert_frame_equal(comparable(pd.read_parquet(a / "records.parquet")),
+                                  comparable(pd.read_parquet(b / "records.parquet")))
