@@ -1,0 +1,97 @@
+"""Small stages: wind sampling, the per-trial thrust scale, command delay and force impulses."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ddbench.sim.rng import NoiseBuffer
+from ddbench.sim.scenario import ImpulseSpec
+from ddbench.sim.stage import Stage, StepState
+from ddbench.sim.wind import WindModel
+
+
+class WindStage(Stage):
+    """st.wind = w(t, p): the air velocity at the CoM (m/s, world)."""
+
+    name = "wind"
+
+    def __init__(self, wind: WindModel):
+        self.model = wind
+
+    def __call__(self, st: StepState) -> None:
+        st.wind = self.model.velocity(st.t, st.p)
+
+
+class ThrustScaleStage(Stage):
+    """Thrust scale s_b(t) = s0_b * max(1 - sag * t, floor): motor health x air density x battery."""
+
+    name = "thrust_scale"
+
+    def __init__(self, scale0: np.ndarray, sag_per_s: float = 0.0, floor: float = 0.7):
+        self.s0 = np.asarray(scale0, float)[:, None]
+        self.sag, self.floor = float(sag_per_s), float(floor)
+
+    def reset(self, st, rngs):
+        st.thrust_scale = self.s0.copy()
+
+    def __call__(self, st: StepState) -> None:
+        if self.sag > 0:
+            st.thrust_scale = self.s0 * max(1.0 - self.sag * st.t, self.floor)
+
+
+class CommandDelayStage(Stage):
+    """Ring buffer: the inner loop receives the outer command issued ``steps`` physics steps ago."""
+
+    name = "command_delay"
+
+    def __init__(self, steps: int, thrust0: np.ndarray, q0: np.ndarray):
+        self.n = int(steps) + 1
+        self.T = np.repeat(np.asarray(thrust0, float)[None], self.n, axis=0)
+        self.Q = np.repeat(np.asarray(q0, float)[None], self.n, axis=0)
+        self.cur_T, self.cur_Q = self.T[0].copy(), self.Q[0].copy()
+        self.i = 0
+
+    def hold(self, thrust: np.ndarray, q: np.ndarray) -> None:
+        self.cur_T, self.cur_Q = np.array(thrust, float), np.array(q, float)
+
+    def __call__(self, st: StepState) -> None:
+        if self.n == 1:
+            st.cmd_thrust, st.cmd_q = self.cur_T, self.cur_Q
+            return
+        self.T[self.i], self.Q[self.i] = self.cur_T, self.cur_Q
+        self.i = (self.i + 1) % self.n
+        st.cmd_thrust, st.cmd_q = self.T[self.i], self.Q[self.i]   # oldest entry: steps ago
+
+
+class ImpulseStage(Stage):
+    """Poisson force impulses: each step a trial starts one with probability rate*dt; it holds
+    f = clip(scale * X, +-max_force) (world N, X per axis Student-t(dof) or Cauchy) for ``duration``."""
+
+    name = "impulses"
+
+    def __init__(self, spec: ImpulseSpec, dt: float, rngs):
+        self.spec = spec
+        self.on = spec.rate > 0
+        self.p = spec.rate * dt
+        self.hold_steps = max(1, round(spec.duration / dt))
+        if self.on:
+            heavy = (lambda g, n: g.standard_t(spec.dof, n)) if spec.distribution == "student-t" \
+                else (lambda g, n: g.standard_cauchy(n))
+            self.buf = NoiseBuffer(rngs, 4, lambda g, shape: np.column_stack([g.random(shape[0]),
+                                                                              heavy(g, (shape[0], 3))]))
+
+    def reset(self, st, rngs):
+        self.left = np.zeros(st.batch, dtype=int)
+        self.f = np.zeros((st.batch, 3))
+
+    def __call__(self, st: StepState) -> None:
+        if not self.on:
+            return
+        d = self.buf.next()
+        start = (d[:, 0] < self.p) & (self.left == 0)
+        if start.any():
+            self.f[start] = np.clip(self.spec.scale * d[start, 1:], -self.spec.max_force, self.spec.max_force)
+            self.left[start] = self.hold_steps
+        active = self.left > 0
+        st.force_ext = np.where(active[:, None], self.f, 0.0)
+        self.left = np.maximum(self.left - 1, 0)

@@ -1,0 +1,104 @@
+"""Uncertainty scenarios: sensor noise, per-flight multimodal draws and heavy-tailed disturbances.
+
+A :class:`Scenario` is read from ``ddbench/scenarios/<name>.toml`` or a path. Every source of
+uncertainty is off unless the file turns it on; ``nominal`` has sensor noise only, ``ideal`` none.
+Per-flight draws (one per trial, from the trial's own generator):
+  * motor health: thrust scale eta drawn from the discrete modes ``efficiency`` with ``weights``
+    (all motors of a flight share it) -> repeated flights of one path show distinct modes in H;
+  * air density: thrust scale (1 + sigma_rho * N(0,1)), clipped to [0.8, 1.2].
+Per-step effects: battery sag (thrust scale max(1 - rate t, floor)), control delay (physics steps),
+regime-switching gusts (``gust_regimes``, a Markov wind), Student-t / Cauchy force impulses.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field, NonNegativeFloat, NonNegativeInt, PositiveFloat, model_validator
+
+from ddbench.config import StrictModel, read_toml, validate
+from ddbench.errors import ConfigError
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+class NoiseSpec(StrictModel):
+    """Observation noise standard deviations (white, per outer tick)."""
+
+    position: NonNegativeFloat = 0.0   # m
+    velocity: NonNegativeFloat = 0.0   # m/s
+    attitude: NonNegativeFloat = 0.0   # rad (small rotation about a random axis, per component)
+    gyro: NonNegativeFloat = 0.0       # rad/s
+
+
+class KalmanSpec(StrictModel):
+    """Constant-acceleration Kalman filter per axis; ``accel_var`` is the discrete white-noise
+    variance of the acceleration state per outer step ((m/s^2)^2, filterpy Q_discrete_white_noise)."""
+
+    accel_var: PositiveFloat = 0.05
+
+
+class MotorHealthSpec(StrictModel):
+    efficiency: list[PositiveFloat] = Field(default_factory=lambda: [1.0], min_length=1)
+    weights: list[NonNegativeFloat] = Field(default_factory=lambda: [1.0], min_length=1)
+
+    @model_validator(mode="after")
+    def _same_len(self):
+        if len(self.efficiency) != len(self.weights):
+            raise ValueError("motor_health: 'efficiency' and 'weights' must have the same length")
+        if sum(self.weights) <= 0:
+            raise ValueError("motor_health: 'weights' must not all be zero")
+        return self
+
+
+class GustRegimesSpec(StrictModel):
+    regimes: list[Any] = Field(min_length=1)   # wind specs (names or tables)
+    mean_dwell: PositiveFloat = 3.0             # s
+
+
+class ImpulseSpec(StrictModel):
+    """Poisson force impulses: arrival ``rate`` (1/s); each holds a force f = scale * X per axis for
+    ``duration`` s, X ~ Student-t(dof) or Cauchy, |f_j| clipped to ``max_force`` N."""
+
+    rate: NonNegativeFloat = 0.0
+    scale: NonNegativeFloat = 1.0
+    distribution: Literal["student-t", "cauchy"] = "student-t"
+    dof: PositiveFloat = 2.0
+    duration: PositiveFloat = 0.05
+    max_force: PositiveFloat = 10.0
+
+
+class Scenario(StrictModel):
+    name: str = "custom"
+    description: str = ""
+    noise: NoiseSpec = Field(default_factory=NoiseSpec)
+    kalman: KalmanSpec = Field(default_factory=KalmanSpec)
+    motor_health: MotorHealthSpec = Field(default_factory=MotorHealthSpec)
+    air_density_sigma: NonNegativeFloat = 0.0
+    control_delay_steps: NonNegativeInt = 0          # physics steps (dt each) between command and inner loop
+    battery_sag_per_s: NonNegativeFloat = 0.0        # fraction of thrust lost per second
+    battery_floor: float = Field(default=0.7, gt=0, le=1)
+    wind: Any = None                                 # wind spec used when the sim is given none
+    gust_regimes: GustRegimesSpec | None = None
+    impulses: ImpulseSpec = Field(default_factory=ImpulseSpec)
+
+
+def scenario_names() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def load_scenario(name_or_path: str | Path | Scenario = "nominal") -> Scenario:
+    """A built-in scenario by name, or a scenario TOML by path (errors name the file and field)."""
+    if isinstance(name_or_path, Scenario):
+        return name_or_path
+    s = str(name_or_path)
+    path = Path(s)
+    if not (s.endswith(".toml") or path.is_file()):
+        path = SCENARIO_DIR / f"{s}.toml"
+        if not path.is_file():
+            raise ConfigError(f"unknown scenario '{s}'; known scenarios: {', '.join(scenario_names())} "
+                              "(or give a path to a .toml file)")
+    data = read_toml(path)
+    data.setdefault("name", path.stem)
+    return validate(Scenario, data, str(path))

@@ -1,0 +1,74 @@
+"""Sensing at the outer rate: noisy pose / velocity / rate, and acceleration from a Kalman filter.
+
+Measurements z = (p + n_p, v + n_v) per axis; the acceleration is the third state of a
+constant-acceleration Kalman filter per axis (x = [p, v, a], F = [[1, dt, dt^2/2], [0, 1, dt],
+[0, 0, 1]], H = [[1, 0, 0], [0, 1, 0]], Q = filterpy's Q_discrete_white_noise(3, dt, var)), never
+by differencing noise. The covariance and gain do not depend on the data, so one filterpy
+KalmanFilter propagates P and gives K (until the Riccati recursion converges; the steady gain
+is then reused), and the B x 3 channel states are updated with it in numpy.
+Attitude: q_meas = q (x) [1, delta/2] normalised, delta ~ N(0, sigma_att^2 I); rate: omega + N(0, sigma_g^2).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter
+
+from ddbench.sim.rng import NoiseBuffer
+from ddbench.sim.scenario import KalmanSpec, NoiseSpec
+from ddbench.types import State
+
+_VAR_FLOOR = 1e-12
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product (..., 4) (w, x, y, z)."""
+    aw, av = a[..., :1], a[..., 1:]
+    bw, bv = b[..., :1], b[..., 1:]
+    w = aw * bw - np.sum(av * bv, axis=-1, keepdims=True)
+    v = aw * bv + bw * av + np.cross(av, bv)
+    return np.concatenate([w, v], axis=-1)
+
+
+class Sensors:
+    def __init__(self, noise: NoiseSpec, kalman: KalmanSpec, dt: float, rngs):
+        self.noise = noise
+        self.batch = len(rngs)
+        self.sig = np.array([noise.position] * 3 + [noise.velocity] * 3 + [noise.attitude] * 3 + [noise.gyro] * 3)
+        self.buf = NoiseBuffer(rngs, 12, chunk=64)
+        kf = KalmanFilter(dim_x=3, dim_z=2)
+        kf.F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+        kf.H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        kf.Q = Q_discrete_white_noise(dim=3, dt=dt, var=kalman.accel_var)
+        kf.R = np.diag([max(noise.position**2, _VAR_FLOOR), max(noise.velocity**2, _VAR_FLOOR)])
+        kf.P = np.diag([kf.R[0, 0], kf.R[1, 1], 10.0])
+        self.kf = kf
+        self._K = None          # steady-state gain once P has converged
+        self.x = None  # (B, 3 axes, 3 states)
+
+    def measure(self, truth: State) -> State:
+        """One outer tick: draw measurement noise, run the Kalman filter, return the estimate."""
+        n = self.buf.next() * self.sig
+        p = truth.p + n[:, 0:3]
+        v = truth.v + n[:, 3:6]
+        z = np.stack([p, v], axis=-1)                       # (B, 3, 2)
+        kf = self.kf
+        if self.x is None:
+            self.x = np.concatenate([z, np.zeros(z.shape[:-1] + (1,))], axis=-1)
+        else:
+            if self._K is None:
+                K_old = kf.K.copy()
+                kf.predict()
+                kf.update(np.zeros(2))                      # P and K only; states updated below
+                if np.allclose(kf.K, K_old, rtol=1e-12, atol=1e-15):
+                    self._K = kf.K.copy()                   # Riccati recursion converged
+            K = kf.K if self._K is None else self._K
+            self.x = self.x @ kf.F.T
+            self.x = self.x + (z - self.x @ kf.H.T) @ K.T
+        q = truth.q
+        if self.noise.attitude > 0:
+            dq = np.concatenate([np.ones((self.batch, 1)), 0.5 * n[:, 6:9]], axis=1)
+            q = quat_mul(q, dq)
+            q /= np.linalg.norm(q, axis=1, keepdims=True)
+        return State(p=p, v=v, a=self.x[:, :, 2].copy(), q=q.copy(), omega=truth.omega + n[:, 9:12])

@@ -1,0 +1,284 @@
+"""Batched MuJoCo quadrotor simulator: B trials in lockstep, physics at dt (2 ms), outer loop at
+``outer_hz`` (30 Hz) on a time accumulator.
+
+Each physics step runs the named stages (default order)
+
+    wind -> thrust_scale -> command_delay -> inner_loop -> motors -> aero -> impulses
+
+on a shared :class:`~ddbench.sim.stage.StepState`, applies the world wrench
+(force_thrust + force_aero + force_ext, torque) at the CoM through ``xfrc_applied`` and advances
+every live trial one RK4 step in a persistent ``mujoco.batch.Batch``. A crashed trial is frozen.
+
+Momentum bookkeeping: over one outer period of n physics steps,
+    a_true = (v_end - v_start)/(n dt) = g_v + mean_k(F_thrust,k + F_other,k)/m
+exactly (RK4 integrates a held wrench on the CoM exactly), so
+``mass * truth().a == mass * g_v + f_thrust + f_aero`` to rounding.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import mujoco
+import mujoco.batch
+import numpy as np
+
+from ddbench import GRAVITY
+from ddbench.control.attitude import force_to_attitude
+from ddbench.errors import UserError
+from ddbench.sim import crash
+from ddbench.sim.aero import AeroStage
+from ddbench.sim.disturbance import CommandDelayStage, ImpulseStage, ThrustScaleStage, WindStage
+from ddbench.sim.inner_loop import InnerLoopStage
+from ddbench.sim.mjcf import build_model
+from ddbench.sim.motors import MotorStage
+from ddbench.sim.payload import PayloadSchedule
+from ddbench.sim.scenario import Scenario, load_scenario
+from ddbench.sim.sensors import Sensors
+from ddbench.sim.stage import Stage, StepState
+from ddbench.sim.vehicle import Vehicle
+from ddbench.sim.wind import MarkovWind, SumWind, WindModel, make_wind
+from ddbench.types import State
+
+G_V = np.array([0.0, 0.0, -GRAVITY])
+_BUILTIN = {"wind", "thrust_scale", "command_delay", "inner_loop", "motors", "aero", "impulses"}
+
+
+class QuadSim:
+    def __init__(self, vehicle: Vehicle, batch: int = 1, *, scenario: Scenario | str = "nominal",
+                 wind: WindModel | str | dict | None = None, payload_kg: float | np.ndarray = 0.0,
+                 seeds: Sequence[int] | None = None, p0=(0.0, 0.0, 0.8), yaw0: float = 0.0,
+                 dt: float = 0.002, outer_hz: float = 30.0,
+                 payload_events: Sequence[tuple[float, float]] = ()):
+        if not isinstance(vehicle, Vehicle):
+            raise UserError(f"QuadSim: vehicle must be a Vehicle (load_vehicle), got {type(vehicle).__name__}")
+        if int(batch) < 1:
+            raise UserError(f"QuadSim: batch must be >= 1, got {batch}")
+        if not (0 < dt <= 0.01):
+            raise UserError(f"QuadSim: dt must be in (0, 0.01] s, got {dt}")
+        if not (0 < outer_hz <= 1.0 / dt):
+            raise UserError(f"QuadSim: outer_hz must be in (0, 1/dt], got {outer_hz}")
+        B = self.batch = int(batch)
+        self.vehicle = vehicle
+        self.dt = float(dt)
+        self.outer_hz = float(outer_hz)
+        self.dt_outer = 1.0 / self.outer_hz
+        self.scenario = load_scenario(scenario)
+        seeds = list(range(B)) if seeds is None else [int(s) for s in seeds]
+        if len(seeds) != B:
+            raise UserError(f"QuadSim: got {len(seeds)} seeds for batch {B}")
+        self.seeds = seeds
+        streams = [np.random.SeedSequence(s).spawn(4) for s in seeds]
+        rng = lambda k: [np.random.default_rng(ss[k]) for ss in streams]
+        rng_flight, rng_wind, rng_sens, rng_imp = rng(0), rng(1), rng(2), rng(3)
+
+        # ---- per-flight draws ------------------------------------------------------------
+        sc = self.scenario
+        mh = sc.motor_health
+        w = np.asarray(mh.weights) / np.sum(mh.weights)
+        self.motor_efficiency = np.array([mh.efficiency[g.choice(len(w), p=w)] for g in rng_flight])
+        self.density_scale = np.array([np.clip(1 + sc.air_density_sigma * g.standard_normal(), 0.8, 1.2)
+                                       for g in rng_flight])
+        scale0 = self.motor_efficiency * self.density_scale
+
+        # ---- wind --------------------------------------------------------------------------
+        wm = make_wind(wind if wind is not None else sc.wind)
+        if sc.gust_regimes is not None:
+            gr = sc.gust_regimes
+            wm = SumWind([wm, MarkovWind([make_wind(r, f"scenario {sc.name}: gust_regimes.regimes.{i}")
+                                          for i, r in enumerate(gr.regimes)], gr.mean_dwell)])
+        self.wind = wm
+        self.wind.reset(rng_wind, self.dt)
+
+        # ---- MuJoCo --------------------------------------------------------------------------
+        self.payload = PayloadSchedule(vehicle.mass, payload_kg, B, payload_events)
+        self.model = build_model(vehicle, self.dt)
+        self._mj = mujoco.batch.Batch(self.model, B, nthread=1, persistent=True)
+        self._qpos = self._mj.bind("qpos")
+        self._qvel = self._mj.bind("qvel")
+        self._xfrc = self._mj.bind("xfrc_applied")
+        self._body_mass = self._mj.expand("body_mass")
+        self._body_inertia = self._mj.expand("body_inertia")
+        self._set_mass()
+        p0 = np.broadcast_to(np.asarray(p0, dtype=float), (B, 3))
+        yaw0 = np.broadcast_to(np.asarray(yaw0, dtype=float), (B,))
+        self._qpos[:, :3] = p0
+        self._qpos[:, 3] = np.cos(yaw0 / 2)
+        self._qpos[:, 4:6] = 0.0
+        self._qpos[:, 6] = np.sin(yaw0 / 2)
+        self._qvel[:] = 0.0
+        self._mj.forward()
+        self._xmat = self._mj.bind("xmat")
+
+        # ---- step state and stages -------------------------------------------------------------
+        st = self.state = StepState(B, vehicle.n_rotors, self.dt)
+        self._sync_state()
+        hover_T = self.mass * GRAVITY
+        st.rotor_omega[:] = np.sqrt(hover_T / (vehicle.n_rotors * vehicle.k_f * scale0))[:, None]
+        st.omega_cmd[:] = st.rotor_omega
+        q_level = st.q.copy()
+        self.delay = CommandDelayStage(sc.control_delay_steps, hover_T / scale0, q_level)
+        self.stages: list[Stage] = [
+            WindStage(self.wind),
+            ThrustScaleStage(scale0, sc.battery_sag_per_s, sc.battery_floor),
+            self.delay,
+            InnerLoopStage(vehicle, self.dt),
+            MotorStage(vehicle, self.dt),
+            AeroStage(vehicle),
+            ImpulseStage(sc.impulses, self.dt, rng_imp),
+        ]
+        for s in self.stages:
+            s.reset(st, rng_flight)
+        self.sensors = Sensors(sc.noise, sc.kalman, self.dt_outer, rng_sens)
+
+        # ---- bookkeeping -------------------------------------------------------------------------
+        self.t = 0.0
+        self._n_phys = 0
+        self._k_outer = 0
+        self.crashed = np.zeros(B, dtype=bool)
+        self._all_live = True
+        self.crash_time = np.full(B, np.nan)
+        self.crash_reason = np.array([""] * B, dtype=object)
+        self.f_thrust = np.zeros((B, 3))
+        self.f_aero = np.zeros((B, 3))
+        self._a_true = np.zeros((B, 3))
+        #: True if the mass changed inside the last outer period (the momentum identity then mixes masses)
+        self.mass_changed = False
+        self._est = self.sensors.measure(self._truth_state(np.zeros((B, 3))))
+
+    # ---- public API ---------------------------------------------------------------------------------
+    @property
+    def mass(self) -> np.ndarray:
+        """(B,) current true mass incl. payload, kg."""
+        return self.payload.mass
+
+    def stage(self, name: str) -> Stage:
+        for s in self.stages:
+            if s.name == name:
+                return s
+        raise UserError(f"no stage '{name}'; stages: {', '.join(s.name for s in self.stages)}")
+
+    def replace_stage(self, name: str, stage: Stage | None) -> None:
+        """Replace the stage called ``name`` (None removes it). The new stage is reset now."""
+        i = self.stages.index(self.stage(name))
+        if stage is None:
+            del self.stages[i]
+        else:
+            stage.reset(self.state, None)
+            self.stages[i] = stage
+
+    def insert_stage(self, before: str, stage: Stage) -> None:
+        stage.reset(self.state, None)
+        self.stages.insert(self.stages.index(self.stage(before)), stage)
+
+    def step(self, thrust: np.ndarray, q_des: np.ndarray) -> None:
+        """Hold (thrust (B,) N, q_des (B, 4)) and integrate physics + inner loop up to the next outer tick."""
+        B = self.batch
+        thrust = np.broadcast_to(np.asarray(thrust, dtype=float), (B,))
+        q_des = np.broadcast_to(np.asarray(q_des, dtype=float), (B, 4))
+        if not (np.all(np.isfinite(thrust)) and np.all(np.isfinite(q_des))):
+            raise UserError("QuadSim.step: thrust or q_des contains NaN or inf")
+        nq = np.linalg.norm(q_des, axis=1, keepdims=True)
+        if np.any(nq < 1e-9):
+            raise UserError("QuadSim.step: q_des must be non-zero quaternions (w, x, y, z)")
+        self.delay.hold(thrust, q_des / nq)
+        self._k_outer += 1
+        t_end = self._k_outer * self.dt_outer
+        st = self.state
+        v0 = self._qvel[:, :3].copy()
+        sum_t = np.zeros((B, 3))
+        sum_a = np.zeros((B, 3))
+        n = 0
+        self.mass_changed = False
+        stages = self.stages
+        xf, xm = self._xfrc[:, 1, :3], self._xfrc[:, 1, 3:]
+        pos_stage = mujoco.mjtStage.mjSTAGE_POS
+        events = self.payload.has_pending
+        impulses = self.scenario.impulses.rate > 0 or any(x.name not in _BUILTIN for x in stages)
+        while self._n_phys * self.dt < t_end - 1e-9 * self.dt:
+            st.t = self._n_phys * self.dt
+            if events and self.payload.due(st.t):
+                self._set_mass()
+                self.mass_changed = True
+                events = self.payload.has_pending
+            for s in stages:
+                s(st)
+            f_other = st.force_aero + st.force_ext if impulses else st.force_aero
+            xf[:] = st.force_thrust + f_other
+            xm[:] = st.torque
+            if self._all_live:
+                self._mj.step(nstep=1, stage=pos_stage)
+                sum_t += st.force_thrust
+                sum_a += f_other
+            else:
+                live = ~self.crashed
+                ids = np.flatnonzero(live)
+                if ids.size:
+                    self._mj.step(ids, nstep=1, stage=pos_stage)
+                sum_t[live] += st.force_thrust[live]
+                sum_a[live] += f_other[live]
+            self._n_phys += 1
+            n += 1
+        self.t = self._n_phys * self.dt
+        self.f_thrust = sum_t / n
+        self.f_aero = sum_a / n
+        self._a_true = (self._qvel[:, :3] - v0) / (n * self.dt)
+        self._check_physical()
+        self._est = self.sensors.measure(self._truth_state(self._a_true))
+
+    def step_force(self, u: np.ndarray, yaw: np.ndarray | float = 0.0) -> None:
+        """force_to_attitude(u, yaw, limits from the vehicle) then step(). u (B, 3) world N."""
+        T, q = force_to_attitude(np.asarray(u, dtype=float).reshape(self.batch, 3), yaw, self.vehicle.max_thrust)
+        self.step(T, q)
+
+    def observe(self) -> State:
+        """Sensor estimate at this outer tick: noisy p, v, q, omega and the Kalman acceleration."""
+        e = self._est
+        return State(e.p.copy(), e.v.copy(), e.a.copy(), e.q.copy(), e.omega.copy())
+
+    def truth(self) -> State:
+        """True p, v, q, omega; a = mean true acceleration over the last outer period."""
+        return self._truth_state(self._a_true)
+
+    def check_crash(self, ref_p: np.ndarray) -> np.ndarray:
+        """Mark live trials farther than 1.5 m from ref_p (B, 3) as crashed now; returns ``crashed``."""
+        ref_p = np.broadcast_to(np.asarray(ref_p, dtype=float), (self.batch, 3))
+        self._mark(crash.too_far(self.state.p, ref_p), "distance")
+        return self.crashed
+
+    @property
+    def rotor_omega(self) -> np.ndarray:
+        return self.state.rotor_omega.copy()
+
+    # ---- internals -------------------------------------------------------------------------------
+    def _truth_state(self, a: np.ndarray) -> State:
+        st = self.state
+        return State(st.p.copy(), st.v.copy(), a.copy(), st.q.copy(), st.omega.copy())
+
+    def _sync_state(self) -> None:
+        """Point the step state at MuJoCo's live arrays (updated in place by every Batch.step)."""
+        st = self.state
+        st.p = self._qpos[:, 0:3]
+        st.q = self._qpos[:, 3:7]
+        st.v = self._qvel[:, 0:3]
+        st.omega = self._qvel[:, 3:6]
+        st.R = self._xmat[:, 1].reshape(self.batch, 3, 3)
+
+    def _set_mass(self) -> None:
+        self._body_mass[:, 1] = self.payload.mass
+        self._body_inertia[:, 1] = np.asarray(self.vehicle.inertia)[None, :] + self.payload.added_inertia()
+        self._mj.set_const()
+
+    def _mark(self, hit: np.ndarray, reason: str) -> None:
+        new = hit & ~self.crashed
+        if new.any():
+            self.crashed |= new
+            self._all_live = False
+            self.crash_time[new] = self.t
+            self.crash_reason[new] = reason
+
+    def _check_physical(self) -> None:
+        st = self.state
+        self._mark(crash.tilted(st.R), "tilt")
+        self._mark(crash.ground_impact(st.p, st.v), "ground")
+        self._mark(~np.all(np.isfinite(st.p), axis=1), "diverged")

@@ -1,0 +1,179 @@
+"""Vehicle parameters (typed, validated) and the quantities derived from them.
+
+A vehicle is read from a TOML file (``ddbench/sim/vehicles/<name>.toml`` or a path). Everything the
+simulator and controllers need — hover thrust ``m g``, maximum thrust ``n k_f w_max^2``, the
+allocation matrix, the hover rotor speed — is derived here from the file, never hard-coded.
+
+Allocation (body FLU): for rotor thrusts T_i (N) at positions r_i with spin direction d_i
+(+1 ccw seen from above, -1 cw),
+
+    [T, M_x, M_y, M_z]^T = A [T_1..T_n]^T,   A = [[1 ...], [y_i ...], [-x_i ...], [-d_i k_m/k_f ...]]
+
+(M_x = sum y_i T_i, M_y = -sum x_i T_i, reaction yaw torque -d_i (k_m/k_f) T_i).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, PositiveFloat, model_validator
+
+from ddbench import GRAVITY
+from ddbench.config import StrictModel, read_toml, validate
+from ddbench.errors import ConfigError
+
+VEHICLE_DIR = Path(__file__).parent / "vehicles"
+
+Vec3 = tuple[float, float, float]
+
+
+class Rotor(StrictModel):
+    position: Vec3                       # m, body FLU, relative to the CoM
+    direction: Literal["ccw", "cw"]      # seen from above
+
+    @property
+    def sign(self) -> float:
+        return 1.0 if self.direction == "ccw" else -1.0
+
+
+class InnerLoopGains(StrictModel):
+    """PX4-style attitude P (1/s) and body-rate PID on normalised torque (per axis roll, pitch, yaw)."""
+
+    att_p: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (6.5, 6.5, 2.8)
+    rate_max_deg: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (220.0, 220.0, 200.0)
+    rate_p: Vec3 = (0.15, 0.15, 0.2)
+    rate_i: Vec3 = (0.2, 0.2, 0.1)
+    rate_d: Vec3 = (0.003, 0.003, 0.0)
+    rate_i_limit: Vec3 = (0.3, 0.3, 0.3)
+
+
+class Vehicle(StrictModel):
+    name: str
+    mass: PositiveFloat                                   # kg
+    inertia: tuple[PositiveFloat, PositiveFloat, PositiveFloat]  # kg m^2 (principal, about the CoM)
+    k_f: PositiveFloat                                    # N/(rad/s)^2
+    km_over_kf: float = Field(ge=0)                       # m
+    omega_max: PositiveFloat                              # rad/s
+    tau_up: PositiveFloat                                 # s
+    tau_down: PositiveFloat                               # s
+    rotor_drag: float = Field(ge=0)                       # N/(rad/s * m/s)
+    rolling_moment: float = Field(ge=0)                   # N m/(rad/s * m/s)
+    thrust_loss_speed: PositiveFloat                      # m/s
+    rotor_radius: PositiveFloat                           # m
+    body_drag: tuple[float, float, float] = Field(default=(0.0, 0.0, 0.0))  # N/(m/s)^2, body axes
+    ground_effect: bool = True
+    rotors: list[Rotor] = Field(min_length=3)
+    inner_loop: InnerLoopGains = Field(default_factory=InnerLoopGains)
+    #: added payload (kg), included in ``mass``; informational
+    payload_kg: float = Field(default=0.0, ge=0)
+
+    @model_validator(mode="after")
+    def _physical(self) -> Vehicle:
+        if any(c < 0 for c in self.body_drag):
+            raise ValueError("body_drag coefficients must be >= 0")
+        ixx, iyy, izz = self.inertia
+        if ixx + iyy < izz or ixx + izz < iyy or iyy + izz < ixx:
+            raise ValueError(f"inertia {self.inertia} violates the triangle inequality")
+        tw = self.max_thrust / (self.mass * GRAVITY)
+        if tw <= 1.0:
+            raise ValueError(f"thrust-to-weight {tw:.3f} must be > 1 (max thrust {self.max_thrust:.2f} N)")
+        return self
+
+    # ---- derived quantities (never hard-code these elsewhere) -------------------------------
+    @property
+    def n_rotors(self) -> int:
+        return len(self.rotors)
+
+    @property
+    def rotor_positions(self) -> np.ndarray:
+        """(n, 3) rotor hub positions in body FLU, m."""
+        return np.array([r.position for r in self.rotors], dtype=float)
+
+    @property
+    def rotor_dirs(self) -> np.ndarray:
+        """(n,) +1 for ccw, -1 for cw (seen from above)."""
+        return np.array([r.sign for r in self.rotors])
+
+    @property
+    def k_m(self) -> float:
+        """Yaw moment coefficient, N m/(rad/s)^2."""
+        return self.k_f * self.km_over_kf
+
+    @property
+    def rotor_max_thrust(self) -> float:
+        """k_f w_max^2, N."""
+        return self.k_f * self.omega_max**2
+
+    @property
+    def max_thrust(self) -> float:
+        """Total maximum thrust n k_f w_max^2, N."""
+        return self.n_rotors * self.rotor_max_thrust
+
+    @property
+    def hover_thrust(self) -> float:
+        """m g, N."""
+        return self.mass * GRAVITY
+
+    @property
+    def thrust_to_weight(self) -> float:
+        return self.max_thrust / self.hover_thrust
+
+    @property
+    def hover_omega(self) -> float:
+        """sqrt(m g / (n k_f)), rad/s."""
+        return float(np.sqrt(self.hover_thrust / (self.n_rotors * self.k_f)))
+
+    @property
+    def inertia_matrix(self) -> np.ndarray:
+        return np.diag(self.inertia)
+
+    @property
+    def allocation(self) -> np.ndarray:
+        """(4, n) map from rotor thrusts (N) to [T (N), M_x, M_y, M_z (N m)] in body FLU."""
+        r = self.rotor_positions
+        return np.stack([np.ones(self.n_rotors), r[:, 1], -r[:, 0], -self.rotor_dirs * self.km_over_kf])
+
+    @property
+    def allocation_pinv(self) -> np.ndarray:
+        """(n, 4) (pseudo-)inverse of :attr:`allocation`: the mixer."""
+        return np.linalg.pinv(self.allocation)
+
+    @property
+    def max_moments(self) -> np.ndarray:
+        """(3,) per-axis moment (N m) reached by a differential +-T_max/2 about mid thrust:
+        M_max,j = 1/2 sum_i |A[j, i]| T_max,i. Scales the normalised rate-loop output."""
+        return 0.5 * np.abs(self.allocation[1:]).sum(axis=1) * self.rotor_max_thrust
+
+    def with_payload(self, kg: float, offset: Vec3 = (0.0, 0.0, 0.0)) -> Vehicle:
+        """A copy carrying ``kg`` more mass: a point mass at ``offset`` (m, body) from the CoM.
+
+        Mass m' = m + kg; inertia I' = I + kg (|r|^2 1 - r r^T) (diagonal kept; the CoM shift of an
+        offset payload is neglected, the body origin stays the CoM).
+        """
+        if kg < 0 and -kg >= self.mass:
+            raise ConfigError(f"payload {kg} kg would make the mass of '{self.name}' non-positive")
+        r = np.asarray(offset, dtype=float)
+        dI = kg * (r @ r * np.ones(3) - r * r)
+        return self.model_copy(update={
+            "mass": self.mass + kg,
+            "inertia": tuple(float(x) for x in np.asarray(self.inertia) + dI),
+            "payload_kg": self.payload_kg + kg,
+        })
+
+
+def vehicle_names() -> list[str]:
+    return sorted(p.stem for p in VEHICLE_DIR.glob("*.toml"))
+
+
+def load_vehicle(name_or_path: str | Path = "iris") -> Vehicle:
+    """Load a built-in vehicle by name, or a vehicle TOML by path. Errors name the file and field."""
+    s = str(name_or_path)
+    path = Path(s)
+    if not (s.endswith(".toml") or path.is_file()):
+        path = VEHICLE_DIR / f"{s}.toml"
+        if not path.is_file():
+            raise ConfigError(f"unknown vehicle '{s}'; known vehicles: {', '.join(vehicle_names())} "
+                              "(or give a path to a .toml file)")
+    return validate(Vehicle, read_toml(path), str(path))
