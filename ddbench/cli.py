@@ -161,7 +161,12 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
             files.append(str(log.save(out / f"{stem}.parquet")))
             files.append(str(flight_plot(log, out / f"{stem}.png")))
     m = res.metrics
-    agg = {k: float(np.nanmean([r[k] for r in m])) for k in ("rmse_m", "max_error_m", "model_ms", "ete", "pred_rmse_n")}
+    def _mean(vals):
+        vals = np.asarray(vals, dtype=float)
+        vals = vals[np.isfinite(vals)]
+        return float(vals.mean()) if len(vals) else float("nan")
+
+    agg = {k: _mean([r[k] for r in m]) for k in ("rmse_m", "max_error_m", "model_ms", "ete", "pred_rmse_n")}
     obj = {"controller": controller, "model": mdl.name if mdl else None, "trajectory": trajectory,
            **agg, "crashed": any(r["crashed"] for r in m), "crashes": int(sum(r["crashed"] for r in m)),
            "faults": int(sum(r["faults"] for r in m)), "trials": m, "files": files,
@@ -415,7 +420,7 @@ def reproduce_paper(out: Path = typer.Option(Path("results"), help="results fold
 
 def main(argv: Optional[list[str]] = None) -> None:
     """Console-script entry: map UserError to one line + exit 2 (traceback with --debug)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+    argv = _expand_multi(list(sys.argv[1:] if argv is None else argv))
     debug = "--debug" in argv
     try:
         app(args=argv, standalone_mode=False)
@@ -429,15 +434,38 @@ def main(argv: Optional[list[str]] = None) -> None:
         sys.exit(130)
     except typer.Exit as e:
         sys.exit(e.exit_code)
-    except Exception as err:  # click usage errors
-        import click
-
-        if isinstance(err, click.exceptions.ClickException):
-            err.show()
+    except Exception as err:  # click (vendored by typer) usage errors: one line, exit 2
+        if debug:
+            raise
+        if hasattr(err, "format_message") and hasattr(err, "exit_code"):
+            ctx = getattr(err, "ctx", None)
+            where = f"{ctx.command_path}: " if ctx is not None else ""
+            err_console.print(f"error: {where}{err.format_message()}", markup=False, highlight=False, soft_wrap=True)
             sys.exit(2)
-        if isinstance(err, click.exceptions.Exit):
-            sys.exit(err.exit_code)
         raise
+
+
+#: options that take several values after one flag (``--models A B C``)
+MULTI_OPTIONS = ("--models",)
+
+
+def _expand_multi(argv: list[str]) -> list[str]:
+    """Rewrite ``--models A B`` as ``--models A --models B`` (typer wants one value per flag)."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        tok = argv[i]
+        out.append(tok)
+        i += 1
+        if tok in MULTI_OPTIONS:
+            first = True
+            while i < len(argv) and not argv[i].startswith("-"):
+                if not first:
+                    out.append(tok)
+                out.append(argv[i])
+                first = False
+                i += 1
+    return out
 
 
 if __name__ == "__main__":

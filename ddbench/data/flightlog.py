@@ -14,7 +14,8 @@ p, v        estimated position, velocity (world ENU)                            
 a           estimated acceleration (Kalman filter), world                          m/s^2
 q           attitude quaternion (w, x, y, z) body FLU -> world                     -
 omega       body angular rate (FLU)                                                rad/s
-u           world-frame thrust force commanded by the position loop, R [0,0,T]     N
+u           thrust force u = R [0,0,T]: commanded thrust T along the measured attitude  N
+u_cmd       desired world force from the position controller (before attitude/limits) N
 u_prev      u at the previous step (zero at the first)                             N
 H           residual, paper eq. 3: H_t = u_t - m_bar * a_{t+1} (see below)          N
 ref_p/v/a   reference position / velocity / acceleration                           SI

@@ -6,10 +6,20 @@ Per outer step k (30 Hz), for all B trials at once (paper Algorithm 1):
 2. the model is queried once for the whole batch with ``cond = (p, v, a, u_{k-1})`` (receding horizon:
    every step; with ``reuse = n`` one sample serves n consecutive steps, the paper's horizon study);
 3. a guard rejects non-finite or absurd Ĥ per trial (keeps the last good value, logs a fault);
-4. ``u = controller.command(t, est, ref, Ĥ_k)`` -> ``sim.step_force(u, yaw_ref)``.
+4. ``F = controller.command(t, est, ref, Ĥ_k)`` (desired world force) -> collective thrust T and
+   attitude (Mellinger & Kumar, :func:`ddbench.control.attitude.force_to_attitude`) -> ``sim.step``.
+
+The thrust force that enters the residual is the paper's ``u = R f_u = R [0, 0, T]`` with R the
+vehicle's (measured) attitude when the command is issued — not the desired force F, whose direction
+the attitude loop reaches only after ~0.15 s. Logging F instead would put the attitude-loop lag
+(F − R [0,0,T], about 1 N RMS on a 0.5 m/s circle) into H; a model fed u_{k-1} then learns
+H_k ≈ H_{k-1} and, used in the loop, feeds that lag back positively (a 1 Hz limit cycle of ±10 N
+was measured with the GP). Real logs give the same u: importers compute R_meas [0, 0, T_setpoint].
+The desired force is kept as ``u_cmd``.
 
 The log row k holds u_k and ``H_k = u_k - m̄·â_{k+1}`` (see :mod:`ddbench.data.flightlog`), and the
-simulator truth (true acceleration and aerodynamic force over the period) for tests and analyses.
+simulator truth (true acceleration, aerodynamic and applied thrust force over the period) for tests
+and analyses.
 """
 
 from __future__ import annotations
@@ -125,6 +135,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     ``payloads`` (one per trial) overrides ``spec.payload`` so that flights differing only in payload
     share one lockstep batch; ``trial_meta`` adds per-trial metadata to each log.
     """
+    from ddbench.control.attitude import force_to_attitude
     from ddbench.sim.sim import QuadSim
     from ddbench.sim.vehicle import load_vehicle
     from ddbench.trajectories import get_trajectory
@@ -154,9 +165,10 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     n_steps = int(math.ceil(total_t / dt - 1e-9))
 
     rows: dict[str, list[np.ndarray]] = {k: [] for k in (
-        "t", "p", "v", "a", "q", "omega", "u", "u_prev", "ref_p", "ref_v", "ref_a", "fault", "model_ms",
-        "h_hat", "true_p", "true_v", "true_a", "f_aero", "mass", "alive")}
+        "t", "p", "v", "a", "q", "omega", "u", "u_cmd", "u_prev", "ref_p", "ref_v", "ref_a", "fault", "model_ms",
+        "h_hat", "true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "alive")}
     u_prev = np.zeros((B, 3))
+    F_prev = np.tile([0.0, 0.0, vehicle.mass * GRAVITY], (B, 1))
     est = sim.observe()
     plan_idx = 0
     plan = None
@@ -174,30 +186,35 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
                 plan_idx = 0
             h_hat = plan[:, plan_idx].copy()
             plan_idx += 1
-        u = np.asarray(controller.command(t, est, ref, h_hat), dtype=float)
-        bad = ~np.all(np.isfinite(u), axis=1)
+        F = np.asarray(controller.command(t, est, ref, h_hat), dtype=float)
+        bad = ~np.all(np.isfinite(F), axis=1)
         if bad.any():  # a controller fed garbage keeps the previous command
-            u[bad] = u_prev[bad]
+            F[bad] = F_prev[bad]
             fault |= bad
+        yaw = np.broadcast_to(np.asarray(ref.yaw, dtype=float), (B,))
+        thrust, q_des = force_to_attitude(F, yaw, vehicle.max_thrust)
+        u = est.rotation()[:, :, 2] * thrust[:, None]      # u = R [0, 0, T], R measured
         alive = ~sim.crashed.copy()
         rows["t"].append(np.full(B, t)); rows["p"].append(est.p); rows["v"].append(est.v); rows["a"].append(est.a)
         rows["q"].append(est.q); rows["omega"].append(est.omega); rows["u"].append(u); rows["u_prev"].append(u_prev)
+        rows["u_cmd"].append(F)
         rows["ref_p"].append(ref.p); rows["ref_v"].append(ref.v); rows["ref_a"].append(ref.a)
         rows["fault"].append(fault.astype(np.int8)); rows["model_ms"].append(np.full(B, ms))
         rows["h_hat"].append(h_hat if h_hat is not None else np.full((B, 3), np.nan))
         rows["alive"].append(alive)
         for key, val in controller.diagnostics().items():
             diag_rows.setdefault(key, []).append(np.broadcast_to(np.asarray(val, dtype=float), (B,)).copy())
-        yaw = np.broadcast_to(np.asarray(ref.yaw, dtype=float), (B,))
-        sim.step_force(u, yaw)
+        sim.step(thrust, q_des)
         tr = sim.truth()
         rows["true_p"].append(tr.p); rows["true_v"].append(tr.v); rows["true_a"].append(tr.a)
-        rows["f_aero"].append(np.array(sim.f_aero, dtype=float)); rows["mass"].append(np.array(sim.mass, dtype=float))
+        rows["f_aero"].append(np.array(sim.f_aero, dtype=float)); rows["f_thrust"].append(np.array(sim.f_thrust, dtype=float))
+        rows["mass"].append(np.array(sim.mass, dtype=float))
         sim.check_crash(traj.at(sim.t).broadcast(B).p)
         est = sim.observe()
         if guard is not None:
             guard.push_history(cond, u - m_bar * est.a)
         u_prev = u
+        F_prev = F
         if progress is not None and k % 30 == 0:
             progress(t, total_t)
         if sim.crashed.all():
@@ -215,13 +232,13 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         n = int(arr["alive"][:, b].sum()) if sim.crashed[b] else len(arr["t"])
         n = max(n, 2)
         sl = slice(0, n)
-        cols = {name: arr[name][sl, b] for name in ("p", "v", "a", "omega", "u", "u_prev", "H", "ref_p",
+        cols = {name: arr[name][sl, b] for name in ("p", "v", "a", "omega", "u", "u_cmd", "u_prev", "H", "ref_p",
                                                     "ref_v", "ref_a", "q", "fault", "model_ms")}
         cols["h_hat"] = arr["h_hat"][sl, b]
         for dk, dv in diag.items():
             cols[dk] = dv[sl, b]
         if record_truth:
-            for name in ("true_p", "true_v", "true_a", "f_aero", "mass"):
+            for name in ("true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass"):
                 cols[name] = arr[name][sl, b]
             m = arr["mass"][sl, b][:, None]
             cols["H_true"] = (m - m_bar) * arr["true_a"][sl, b] - m * G_V - arr["f_aero"][sl, b]

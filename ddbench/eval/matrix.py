@@ -97,7 +97,9 @@ def build_controller(controller: str, gains: str = "paper", params: dict[str, An
     sig = inspect.signature(cls.__init__).parameters
     if "preset" in sig or any(p.kind == p.VAR_KEYWORD for p in sig.values()):
         kw.setdefault("preset", gains)
-    if getattr(cls, "uses_model", False) and not has_model and "gravity_feedforward" in sig:
+    if getattr(cls, "uses_model", False) and not has_model:
+        # Ĥ = 0 leaves no gravity term in the paper's law (H holds −m g_v): with no model, add the
+        # nominal m_v g so that "AC without a model" is a meaningful baseline, not a free fall.
         kw.setdefault("gravity_feedforward", True)
     try:
         return cls(**kw)

@@ -30,6 +30,10 @@ class NoiseSpec(StrictModel):
     velocity: NonNegativeFloat = 0.0   # m/s
     attitude: NonNegativeFloat = 0.0   # rad (small rotation about a random axis, per component)
     gyro: NonNegativeFloat = 0.0       # rad/s
+    #: accelerometer: world-frame acceleration (gravity removed, the IMU's specific force rotated by
+    #: the attitude estimate and averaged over the outer period) is a third Kalman measurement.
+    imu: bool = True
+    accel: NonNegativeFloat = 0.0      # m/s^2, noise of that averaged acceleration measurement
 
 
 class KalmanSpec(StrictModel):

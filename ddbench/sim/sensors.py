@@ -1,9 +1,13 @@
 """Sensing at the outer rate: noisy pose / velocity / rate, and acceleration from a Kalman filter.
 
-Measurements z = (p + n_p, v + n_v) per axis; the acceleration is the third state of a
-constant-acceleration Kalman filter per axis (x = [p, v, a], F = [[1, dt, dt^2/2], [0, 1, dt],
-[0, 0, 1]], H = [[1, 0, 0], [0, 1, 0]], Q = filterpy's Q_discrete_white_noise(3, dt, var)), never
-by differencing noise. The covariance and gain do not depend on the data, so one filterpy
+Measurements z = (p + n_p, v + n_v, a_imu + n_a) per axis, where a_imu is the accelerometer's
+acceleration (gravity removed, world frame) averaged over the outer period — what a PX4 IMU
+delivers at 30 Hz; with ``noise.imu = false`` only (p, v) are measured. The acceleration is the
+third state of a constant-acceleration Kalman filter per axis (x = [p, v, a], F = [[1, dt, dt^2/2],
+[0, 1, dt], [0, 0, 1]], H = I (or its first two rows), Q = filterpy's
+Q_discrete_white_noise(3, dt, var)), never by differencing noise. Without the accelerometer the
+estimate lags fast manoeuvres by several periods (about 1 m/s^2 RMS on a 0.5 m/s circle), which
+would put that lag into every residual label H = u - m_bar a. The covariance and gain do not depend on the data, so one filterpy
 KalmanFilter propagates P and gives K (until the Riccati recursion converges; the steady gain
 is then reused), and the B x 3 channel states are updated with it in numpy.
 Attitude: q_meas = q (x) [1, delta/2] normalised, delta ~ N(0, sigma_att^2 I); rate: omega + N(0, sigma_g^2).
@@ -35,13 +39,16 @@ class Sensors:
     def __init__(self, noise: NoiseSpec, kalman: KalmanSpec, dt: float, rngs):
         self.noise = noise
         self.batch = len(rngs)
-        self.sig = np.array([noise.position] * 3 + [noise.velocity] * 3 + [noise.attitude] * 3 + [noise.gyro] * 3)
-        self.buf = NoiseBuffer(rngs, 12, chunk=64)
-        kf = KalmanFilter(dim_x=3, dim_z=2)
+        self.sig = np.array([noise.position] * 3 + [noise.velocity] * 3 + [noise.attitude] * 3 + [noise.gyro] * 3
+                            + [noise.accel] * 3)
+        self.buf = NoiseBuffer(rngs, 15, chunk=64)
+        self.nz = 3 if noise.imu else 2
+        kf = KalmanFilter(dim_x=3, dim_z=self.nz)
         kf.F = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
-        kf.H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        kf.H = np.eye(3)[: self.nz]
         kf.Q = Q_discrete_white_noise(dim=3, dt=dt, var=kalman.accel_var)
-        kf.R = np.diag([max(noise.position**2, _VAR_FLOOR), max(noise.velocity**2, _VAR_FLOOR)])
+        kf.R = np.diag([max(noise.position**2, _VAR_FLOOR), max(noise.velocity**2, _VAR_FLOOR),
+                        max(noise.accel**2, _VAR_FLOOR)][: self.nz])
         kf.P = np.diag([kf.R[0, 0], kf.R[1, 1], 10.0])
         self.kf = kf
         self._K = None          # steady-state gain once P has converged
@@ -52,15 +59,16 @@ class Sensors:
         n = self.buf.next() * self.sig
         p = truth.p + n[:, 0:3]
         v = truth.v + n[:, 3:6]
-        z = np.stack([p, v], axis=-1)                       # (B, 3, 2)
+        zs = [p, v, truth.a + n[:, 12:15]][: self.nz]
+        z = np.stack(zs, axis=-1)                           # (B, 3, nz)
         kf = self.kf
         if self.x is None:
-            self.x = np.concatenate([z, np.zeros(z.shape[:-1] + (1,))], axis=-1)
+            self.x = z.copy() if self.nz == 3 else np.concatenate([z, np.zeros(z.shape[:-1] + (1,))], axis=-1)
         else:
             if self._K is None:
                 K_old = kf.K.copy()
                 kf.predict()
-                kf.update(np.zeros(2))                      # P and K only; states updated below
+                kf.update(np.zeros(self.nz))                      # P and K only; states updated below
                 if np.allclose(kf.K, K_old, rtol=1e-12, atol=1e-15):
                     self._K = kf.K.copy()                   # Riccati recursion converged
             K = kf.K if self._K is None else self._K

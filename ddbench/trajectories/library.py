@@ -17,6 +17,7 @@ from pydantic import Field, field_validator, model_validator
 from ddbench import registry
 from ddbench.config import StrictModel, load_config
 from ddbench.errors import UserError
+from ddbench.trajectories.scaling import END_STRETCH
 from ddbench.trajectories import primitives
 from ddbench.trajectories.scaling import DEFAULT_SPEED, check_duration, check_speed  # noqa: F401
 from ddbench.trajectories.trajectory import HoverTrajectory, PolynomialTrajectory, Trajectory
@@ -96,6 +97,10 @@ def from_file(path: str | Path, speed: float | None = None) -> Trajectory:
     return PolynomialTrajectory.from_waypoints(wf.name, np.asarray(wf.waypoints), speed=speed, yaw=wf.yaw)
 
 
+#: primitives defined by densely sampled curves rather than corner waypoints
+SAMPLED_SHAPES = ("circle", "sine", "spiral")
+
+
 @lru_cache(maxsize=256)
 def _builtin(name: str, speed: float | None, duration: float | None) -> Trajectory:
     if name == "hover":
@@ -103,11 +108,13 @@ def _builtin(name: str, speed: float | None, duration: float | None) -> Trajecto
     if name in _COMPLEX:
         return from_file(_data_path(name), speed)
     if name == "double-infinity":
-        wp = primitives.double_infinity_waypoints()
+        wp, sampled = primitives.double_infinity_waypoints(), True
     else:
         shape, plane = name.rsplit("-", 1)
-        wp = primitives.primitive_waypoints(shape, plane)
-    return PolynomialTrajectory.from_waypoints(name, wp, speed=speed)
+        wp, sampled = primitives.primitive_waypoints(shape, plane), shape in SAMPLED_SHAPES
+    # sampled curves get the start/stop allowance (scaling.END_STRETCH; see its module docstring)
+    return PolynomialTrajectory.from_waypoints(name, wp, speed=speed,
+                                               end_stretch=END_STRETCH if sampled else 1.0)
 
 
 def get_trajectory(name: str, speed: float | None = None, duration: float | None = None) -> Trajectory:

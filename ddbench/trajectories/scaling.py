@@ -4,6 +4,14 @@ Allocation (mav_trajectory_generation, ``estimateSegmentTimes``, "magic Fabian c
 
     T_i = (2 d_i / v_max) (1 + 6.5 (v_max / a_max) exp(-2 d_i / v_max)),   d_i = |w_{i+1} - w_i| (m).
 
+Departure (start/stop allowance): with every derivative zero at both ends, the first and last
+segments must accelerate from rest to cruise; with the formula's times alone, densely sampled
+curves (circle, sine, spiral, double infinity) ring at their ends (peak |a| 2.1–2.8 m/s^2 at
+0.4 m/s for a circle that needs 0.2 m/s^2 at cruise). For those sampled curves we stretch the first
+and last segment times by ``END_STRETCH = 2`` before solving, which cuts the peaks about 3×
+(circle 2.12 -> 0.69 m/s^2) and keeps waypoints, continuity and the requested mean speed. Waypoint
+paths (line, square, kite, complex A–D) keep the plain formula (``end_stretch = 1``).
+
 Uniform scaling t -> k t keeps the path (and min-snap optimality) and scales v by 1/k, a by 1/k^2,
 jerk by 1/k^3, snap by 1/k^4. We choose k so that the mean speed L / duration equals the request,
 L being the arc length of the polynomial path (which does not depend on k).
@@ -19,6 +27,8 @@ from ddbench.errors import UserError
 V_MAX = 2.0   # m/s
 A_MAX = 2.0   # m/s^2
 FABIAN = 6.5
+#: factor on the first and last segment times (see the module docstring)
+END_STRETCH = 2.0
 #: Default mean speed, m/s (paper: training demonstrations at 0.4 m/s).
 DEFAULT_SPEED = 0.4
 
@@ -27,7 +37,8 @@ _GL_TAU = 0.5 * (_GL_X + 1.0)
 _GL_WT = 0.5 * _GL_W
 
 
-def segment_times(waypoints: np.ndarray, v_max: float = V_MAX, a_max: float = A_MAX) -> np.ndarray:
+def segment_times(waypoints: np.ndarray, v_max: float = V_MAX, a_max: float = A_MAX,
+                  end_stretch: float = 1.0) -> np.ndarray:
     """Segment durations T (W-1,) in s for ``waypoints`` (W, 3) in m (equation above)."""
     wp = np.asarray(waypoints, dtype=float)
     d = np.linalg.norm(np.diff(wp, axis=0), axis=1)
@@ -35,7 +46,11 @@ def segment_times(waypoints: np.ndarray, v_max: float = V_MAX, a_max: float = A_
         i = int(np.argmax(d <= 1e-9))
         raise UserError(f"waypoints {i} and {i + 1} coincide ({wp[i].tolist()}); "
                         "consecutive waypoints must differ")
-    return (2.0 * d / v_max) * (1.0 + FABIAN * (v_max / a_max) * np.exp(-2.0 * d / v_max))
+    T = (2.0 * d / v_max) * (1.0 + FABIAN * (v_max / a_max) * np.exp(-2.0 * d / v_max))
+    if len(T) > 2 and end_stretch != 1.0:
+        T[0] *= end_stretch
+        T[-1] *= end_stretch
+    return T
 
 
 def path_length(coeffs: np.ndarray) -> float:

@@ -79,8 +79,8 @@ class PolynomialTrajectory(Trajectory):
     @classmethod
     def from_waypoints(cls, name: str, waypoints: np.ndarray, speed: float | None = None,
                        duration: float | None = None, yaw: np.ndarray | None = None,
-                       v_max: float = scaling.V_MAX, a_max: float = scaling.A_MAX
-                       ) -> PolynomialTrajectory:
+                       v_max: float = scaling.V_MAX, a_max: float = scaling.A_MAX,
+                       end_stretch: float = 1.0) -> PolynomialTrajectory:
         """Allocate times (``scaling.segment_times``), solve min-snap, scale to ``speed`` (mean, m/s)
         or to a total ``duration`` (s); default speed 0.4 m/s."""
         if speed is not None and duration is not None:
@@ -89,7 +89,7 @@ class PolynomialTrajectory(Trajectory):
         if wp.ndim != 2 or wp.shape[0] < 2 or wp.shape[1] != 3 or not np.all(np.isfinite(wp)):
             raise UserError(f"trajectory '{name}': waypoints must be finite (W >= 2, 3) in m, "
                             f"got shape {wp.shape}")
-        T = scaling.segment_times(wp, v_max, a_max)
+        T = scaling.segment_times(wp, v_max, a_max, end_stretch)
         yaw_wp = np.zeros(len(wp)) if yaw is None else np.asarray(yaw, dtype=float).reshape(-1)
         if yaw_wp.shape != (len(wp),) or not np.all(np.isfinite(yaw_wp)):
             raise UserError(f"trajectory '{name}': yaw must be {len(wp)} finite angles (rad), one per "

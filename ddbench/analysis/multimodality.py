@@ -1,0 +1,398 @@
+"""Is the residual H multimodal? Hartigan's dip test per path segment, done honestly (paper App. A).
+
+Procedure (paper Appendix A, Table III), for repeated flights of one path:
+
+1. Path phase ``s`` in [0, 1] per sample: cumulative arc length of the reference ``ref_p`` divided by
+   the path length (time normalised by the longest flight's duration for a stationary reference,
+   e.g. hover). The reference is the same in every flight, so equal ``s`` means the same place.
+2. ``segments`` equal bins of ``s``; the samples of all flights in a bin are pooled.
+3. Per segment and axis of H (N): Hartigan's dip test (``diptest.diptest``) -> ``p_raw``.
+4. Per axis, the segment p-values are combined with Fisher (X^2 = -2 sum ln p_i, 2S d.o.f.),
+   Stouffer (Z = sum Phi^-1(1 - p_i) / sqrt(S)) and Tippett (min p_i, 1 - (1 - p_min)^S), via
+   ``scipy.stats.combine_pvalues``.
+
+Honest additions (what the paper's test alone cannot tell apart):
+
+* **Trend removal.** A smooth change of H *along the path inside one segment* (e.g. a swing from
+  +A to -A through a turn) makes the pooled histogram U-shaped and the dip test reject although
+  nothing is multimodal at any one place. We fit a polynomial in phase (degree ``detrend_degree``,
+  default cubic) to the pooled samples of the segment and test the residuals -> ``p_detrended``.
+  A function of phase alone cannot remove differences *between flights at the same place*, so true
+  flight-to-flight regimes survive it. ``trend_caveat`` marks segments where the raw test rejects
+  and the detrended one does not.
+* **Aerodynamic part alone** (``p_aero``), where it is known (simulation truth ``f_aero``, else
+  ``H_true``), detrended the same way when ``detrend`` is on.
+* **Power.** ``power_sep_sigma``: the smallest separation (in sigma of each component) of an equal
+  two-Gaussian mixture the dip test detects 80 % of the time at this segment's n (see ``power.py``).
+  A non-rejection only rules out modes further apart than this.
+* **Second opinion.** 1- vs 2-component Gaussian mixture by BIC (``sklearn.mixture``) on the tested
+  values; ``delta_bic = BIC_1 - BIC_2`` (> 0 favours two components), ``bic_k`` the preferred count,
+  ``bic_sep_sigma`` = |mu_1 - mu_2| / sqrt(mean component variance) of the 2-component fit.
+
+Caveats stated in the verdict: samples within a flight are autocorrelated and segments are not
+independent, so the combined p-values are optimistic; the tabulated dip p-values are calibrated
+against the uniform distribution and are conservative for peaked unimodal data.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy.stats import combine_pvalues
+from sklearn.mixture import GaussianMixture
+
+from ddbench.analysis.power import dip_pvalue, min_detectable_separation
+from ddbench.data.flightlog import AXES, FlightLog
+from ddbench.errors import UserError
+from ddbench.io import atomic_path, write_text
+
+METHODS = ("fisher", "stouffer", "tippett")
+METHOD_NAMES = {"fisher": "Fisher", "stouffer": "Stouffer", "tippett": "Tippett"}
+TESTS = ("raw", "detrended", "aero")
+#: p-values are clipped into [P_CLIP, 1 - P_CLIP] before combining: diptest's table resolves
+#: probabilities only down to 1 - 0.99999 = 1e-5 and returns exactly 0 beyond it, where Fisher and
+#: Stouffer are undefined (log 0, Phi^-1(0)); treating "p < 1e-5" as 1e-5 is conservative.
+P_CLIP = 1e-5
+
+
+# ------------------------------------------------------------------------------------------------
+# building blocks
+# ------------------------------------------------------------------------------------------------
+def combine(pvalues: Sequence[float]) -> dict[str, float]:
+    """Fisher / Stouffer / Tippett combination of independent p-values (scipy.stats.combine_pvalues)."""
+    p = np.clip(np.asarray(pvalues, dtype=float), P_CLIP, 1.0 - P_CLIP)
+    p = p[np.isfinite(p)]
+    if len(p) == 0:
+        return {m: float("nan") for m in METHODS}
+    return {m: float(combine_pvalues(p, method=m).pvalue) for m in METHODS}
+
+
+def detrend_poly(phase: np.ndarray, y: np.ndarray, degree: int = 3) -> np.ndarray:
+    """Residuals of y after a least-squares polynomial fit in phase (phase rescaled to [-1, 1])."""
+    phase = np.asarray(phase, dtype=float)
+    y = np.asarray(y, dtype=float)
+    lo, hi = phase.min(), phase.max()
+    if hi - lo <= 0 or degree < 1:
+        return y - y.mean()
+    z = 2.0 * (phase - lo) / (hi - lo) - 1.0
+    deg = min(degree, len(np.unique(z)) - 1)
+    coef = np.polynomial.polynomial.polyfit(z, y, deg)
+    return y - np.polynomial.polynomial.polyval(z, coef)
+
+
+def bic_components(y: np.ndarray, seed: int = 0) -> tuple[int, float, float]:
+    """(preferred k in {1, 2}, BIC_1 - BIC_2, separation of the 2-component fit in sigma units)."""
+    y = np.asarray(y, dtype=float).reshape(-1, 1)
+    if np.ptp(y) == 0:
+        return 1, float("-inf"), 0.0
+    reg = 1e-9 * float(np.var(y)) + 1e-12
+    # 1-D: start the two components at the quartiles (deterministic; avoids a k-means init per fit)
+    g1 = GaussianMixture(1, random_state=seed, reg_covar=reg, init_params="random_from_data",
+                         means_init=[[float(np.mean(y))]]).fit(y)
+    q1, q3 = np.quantile(y, [0.25, 0.75])
+    g2 = GaussianMixture(2, random_state=seed, reg_covar=reg, init_params="random_from_data",
+                         means_init=[[float(q1)], [float(q3)]], max_iter=200).fit(y)
+    d = float(g1.bic(y) - g2.bic(y))
+    mu = g2.means_.ravel()
+    var = g2.covariances_.ravel()
+    sep = float(abs(mu[0] - mu[1]) / math.sqrt(max(float(np.mean(var)), 1e-300)))
+    return (2 if d > 0 else 1), d, sep
+
+
+def path_phase(logs: list[FlightLog], tol_m: float | None = None) -> list[np.ndarray]:
+    """Path phase in [0, 1] for every sample of every flight; checks the flights share one path.
+
+    Phase = cumulative arc length of ``ref_p`` / path length L (L from the longest flight). For a
+    stationary reference (path length < 1 mm) phase = (t - t0) / longest duration. Raises UserError
+    when references disagree by more than ``tol_m`` (default max(0.05 m, 2 % of the path extent)).
+    """
+    arcs = []
+    for log in logs:
+        ref = log.vec("ref_p")
+        step = np.linalg.norm(np.diff(ref, axis=0), axis=1)
+        arcs.append(np.concatenate([[0.0], np.cumsum(step)]))
+    lengths = np.array([a[-1] for a in arcs])
+    k = int(np.argmax(lengths))
+    L = float(lengths[k])
+    if L < 1e-3:  # stationary reference: phase by time
+        durations = [log.t[-1] - log.t[0] for log in logs]
+        T = max(max(durations), 1e-9)
+        refs = np.array([log.vec("ref_p")[0] for log in logs])
+        spread = float(np.max(np.linalg.norm(refs - refs[k], axis=1)))
+        if spread > (tol_m if tol_m is not None else 0.05):
+            i = int(np.argmax(np.linalg.norm(refs - refs[k], axis=1)))
+            raise UserError(f"flight {i} holds ref_p {np.round(refs[i], 3).tolist()} but flight {k} holds "
+                            f"{np.round(refs[k], 3).tolist()}: analyse repeated flights of one path only")
+        return [(log.t - log.t[0]) / T for log in logs]
+    tmpl_ref = logs[k].vec("ref_p")
+    s_t, idx = np.unique(arcs[k], return_index=True)
+    extent = float(np.max(np.ptp(tmpl_ref, axis=0)))
+    tol = tol_m if tol_m is not None else max(0.05, 0.02 * extent)
+    for i, (log, arc) in enumerate(zip(logs, arcs)):
+        if i == k:
+            continue
+        ref = log.vec("ref_p")
+        s_i = np.clip(arc, 0.0, L)
+        tmpl_at = np.stack([np.interp(s_i, s_t, tmpl_ref[idx, j]) for j in range(3)], axis=1)
+        err = float(np.max(np.linalg.norm(ref - tmpl_at, axis=1)))
+        if err > tol:
+            raise UserError(f"flight {i}'s reference path differs from flight {k}'s by {err:.3f} m "
+                            f"(tolerance {tol:.3f} m): analyse repeated flights of one path only")
+    return [a / L for a in arcs]
+
+
+# ------------------------------------------------------------------------------------------------
+# result
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class MultimodalityResult:
+    """per_segment: one row per (segment, axis); summary: Table-III shape (test, method) x axis."""
+
+    per_segment: pd.DataFrame
+    summary: pd.DataFrame
+    verdict: dict
+    meta: dict = field(default_factory=dict)
+
+    def to_markdown(self) -> str:
+        axes = list(self.summary.columns)
+        lines = [(f"# Multimodality of H: Hartigan's dip test on {self.meta.get('segments')} path segments, "
+                 f"{self.meta.get('flights')} flights"), ""]
+        for test in self.summary.index.get_level_values(0).unique():
+            lines += [f"## Combined p-values: {test}", "",
+                      "| method | " + " | ".join(f"H_{a}" for a in axes) + " |",
+                      "|---|" + "---|" * len(axes)]
+            for m in METHODS:
+                row = self.summary.loc[(test, METHOD_NAMES[m])]
+                lines.append(f"| {METHOD_NAMES[m]} | " + " | ".join(_fmt_p(row[a]) for a in axes) + " |")
+            lines.append("")
+        lines += ["## Per axis", "", ("| axis | segments rejecting (raw) | (detrended) | trend caveats | "
+                  "BIC prefers 2 | median detectable separation (sigma) |"), "|---|---|---|---|---|---|"]
+        for a in axes:
+            v = self.verdict["axes"][a]
+            lines.append(f"| {a} | {v['n_reject_raw']} | {v['n_reject_detrended']} | {v['n_trend_caveat']} | "
+                         f"{v['frac_bic2']:.0%} | {_fmt_num(v['median_power_sep_sigma'])} |")
+        lines += ["", "## Verdict", ""]
+        lines += [f"- {self.verdict['axes'][a]['sentence']}" for a in axes]
+        lines += ["", self.verdict["overall"], ""]
+        return "\n".join(lines)
+
+    def to_latex(self) -> str:
+        axes = list(self.summary.columns)
+        out = ["\\begin{table}[t]", "\\centering",
+               ("\\caption{Combined p-values of Hartigan's dip statistic "
+               f"({self.meta.get('segments', 0)} segments, {self.meta.get('flights', 0)} flights).}}"),
+               "\\begin{tabular}{ll" + "c" * len(axes) + "}", "\\hline",
+               "Test & Method & " + " & ".join(f"$\\mathcal{{H}}_{a}$" for a in axes) + " \\\\ \\hline"]
+        for test in self.summary.index.get_level_values(0).unique():
+            for m in METHODS:
+                row = self.summary.loc[(test, METHOD_NAMES[m])]
+                name = {"fisher": "Fisher's $\\chi$-square"}.get(m, METHOD_NAMES[m] + "'s")
+                out.append(f"{test} & {name} & " + " & ".join(_fmt_p(row[a]) for a in axes) + " \\\\")
+            out.append("\\hline")
+        out += ["\\end{tabular}", "\\end{table}", ""]
+        return "\n".join(out)
+
+    def to_csv(self, path: str | Path) -> None:
+        """Per-segment table to ``path``; the combined table to ``<stem>_summary.csv`` beside it."""
+        path = Path(path)
+        with atomic_path(path, suffix=".csv") as tmp:
+            self.per_segment.to_csv(tmp, index=False)
+        write_text(path.with_name(path.stem + "_summary.csv"), self.summary.reset_index().to_csv(index=False))
+
+    def to_json(self) -> dict:
+        summ = {f"{t}/{m}": {a: _nan_none(v) for a, v in row.items()}
+                for (t, m), row in self.summary.iterrows()}
+        per = [{k: _nan_none(v) for k, v in r.items()} for r in self.per_segment.to_dict(orient="records")]
+        return {"meta": self.meta, "summary": summ, "verdict": self.verdict, "per_segment": per}
+
+
+def write_multimodality_outputs(result: MultimodalityResult, out_dir: str | Path,
+                                stem: str = "multimodality") -> dict[str, Path]:
+    """<stem>.md, .tex, .csv (+ _summary.csv), .json and <stem>_pvalues.png under ``out_dir``."""
+    from ddbench.analysis.figures import pvalue_figure
+    from ddbench.io import write_json
+
+    out = Path(out_dir)
+    paths = {"md": out / f"{stem}.md", "tex": out / f"{stem}.tex", "csv": out / f"{stem}.csv",
+             "json": out / f"{stem}.json", "png": out / f"{stem}_pvalues.png"}
+    write_text(paths["md"], result.to_markdown())
+    write_text(paths["tex"], result.to_latex())
+    result.to_csv(paths["csv"])
+    write_json(paths["json"], result.to_json())
+    pvalue_figure(result, paths["png"])
+    return paths
+
+
+def _fmt_p(p: float) -> str:
+    if p is None or not np.isfinite(p):
+        return "n/a"
+    return f"{p:.4f}" if p >= 1e-4 else f"{p:.1e}"
+
+
+def _fmt_num(x: float) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.2f}"
+
+
+def _nan_none(v: Any) -> Any:
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        return None if not math.isfinite(v) else v
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    return v
+
+
+# ------------------------------------------------------------------------------------------------
+# analysis
+# ------------------------------------------------------------------------------------------------
+def analyse(logs: list[FlightLog], segments: int = 100, axes=("x", "y", "z"), alpha: float = 0.05,
+            detrend: bool = True, power: bool = True, seed: int = 0, *, detrend_degree: int = 3,
+            min_samples: int = 20, min_flights: int = 2, bic_fraction: float = 0.2,
+            verdict_method: str = "fisher") -> MultimodalityResult:
+    """Dip-test multimodality analysis of H over repeated flights of one path (see module doc).
+
+    ``supported`` on an axis requires the combined (``verdict_method``) p-value of the detrended test
+    (raw when ``detrend`` is off) below ``alpha`` AND at least ``bic_fraction`` of the segments
+    preferring two Gaussian components by BIC.
+    """
+    logs = list(logs)
+    axes = tuple(axes)
+    _check_args(logs, segments, axes, alpha, min_flights, verdict_method)
+    phases = path_phase(logs)
+
+    aero_src = next((n for n in ("f_aero", "H_true") if all(log.has(n) for log in logs)), None)
+    H = np.concatenate([log.vec("H") for log in logs])
+    A = np.concatenate([log.vec(aero_src) for log in logs]) if aero_src else None
+    s = np.concatenate(phases)
+    flight = np.concatenate([np.full(len(log), i) for i, log in enumerate(logs)])
+    ok = np.isfinite(s) & np.all(np.isfinite(H), axis=1)
+    H, s, flight = H[ok], s[ok], flight[ok]
+    A = A[ok] if A is not None else None
+    seg = np.minimum((s * segments).astype(int), segments - 1)
+    counts = np.bincount(seg, minlength=segments)
+    if counts.min() < min_samples:
+        worst = int(np.argmin(counts))
+        raise UserError(f"need >= {min_samples} samples per segment; have {int(counts.min())} in segment {worst} "
+                        f"({len(logs)} flights, {segments} segments): use fewer --segments or more flights")
+
+    rows = []
+    for k in range(segments):
+        m = seg == k
+        n = int(m.sum())
+        sep80 = min_detectable_separation(n, alpha, seed=seed) if power else float("nan")
+        for a in axes:
+            j = AXES.index(a)
+            y = H[m, j]
+            dip, p_raw = dip_pvalue(y)
+            yd = detrend_poly(s[m], y, detrend_degree) if detrend else y
+            dip_d, p_d = dip_pvalue(yd) if detrend else (dip, p_raw)
+            if A is not None:
+                ya = A[m, j]
+                ya = detrend_poly(s[m], ya, detrend_degree) if detrend else ya
+                p_a = dip_pvalue(ya)[1]
+            else:
+                p_a = float("nan")
+            bic_k, dbic, bsep = bic_components(yd, seed)
+            rows.append({"segment": k, "axis": a, "n": n, "flights": len(np.unique(flight[m])),
+                             "phase_lo": k / segments, "phase_hi": (k + 1) / segments,
+                             "dip": dip, "p_raw": p_raw, "dip_detrended": dip_d, "p_detrended": p_d, "p_aero": p_a,
+                             "bic_k": bic_k, "delta_bic": dbic, "bic_sep_sigma": bsep, "power_sep_sigma": sep80,
+                             "trend_caveat": bool(detrend and p_raw < alpha and p_d >= alpha)})
+    per = pd.DataFrame(rows)
+
+    tests = ["raw"] + (["detrended"] if detrend else []) + (["aero"] if A is not None else [])
+    col = {"raw": "p_raw", "detrended": "p_detrended", "aero": "p_aero"}
+    summ_rows, index = [], []
+    for t in tests:
+        comb = {a: combine(per.loc[per.axis == a, col[t]]) for a in axes}
+        for mth in METHODS:
+            index.append((t, METHOD_NAMES[mth]))
+            summ_rows.append({a: comb[a][mth] for a in axes})
+    summary = pd.DataFrame(summ_rows, index=pd.MultiIndex.from_tuples(index, names=["test", "method"]))
+
+    verdict = _verdict(per, summary, axes, alpha, detrend, bic_fraction, verdict_method, aero_src)
+    meta = {"segments": segments, "flights": len(logs), "samples": len(H), "alpha": alpha, "detrend": detrend,
+                "detrend_degree": detrend_degree, "aero_source": aero_src, "seed": seed,
+                "trajectory": logs[0].meta.get("trajectory"), "verdict_method": verdict_method,
+                "bic_fraction": bic_fraction}
+    return MultimodalityResult(per, summary, verdict, meta)
+
+
+def _check_args(logs, segments, axes, alpha, min_flights, verdict_method) -> None:
+    if not isinstance(segments, (int, np.integer)) or segments < 1:
+        raise UserError(f"segments must be a positive integer; got {segments!r}")
+    bad = [a for a in axes if a not in AXES]
+    if bad or not axes:
+        raise UserError(f"axes must be a non-empty subset of x, y, z; got {list(axes)}")
+    if not 0 < alpha < 1:
+        raise UserError(f"alpha must be in (0, 1); got {alpha}")
+    if verdict_method not in METHODS:
+        raise UserError(f"verdict_method must be one of {', '.join(METHODS)}; got {verdict_method!r}")
+    if len(logs) < min_flights:
+        raise UserError(f"need >= {min_flights} repeated flights of the same path; got {len(logs)}")
+    for i, log in enumerate(logs):
+        for name in ("H", "ref_p"):
+            if not log.has(name):
+                raise UserError(f"flight {i} ({log.meta.get('name', 'unnamed')}): missing columns "
+                                f"{name}_x/{name}_y/{name}_z")
+    trajs = [log.meta.get("trajectory") for log in logs]
+    named = [(i, t) for i, t in enumerate(trajs) if t is not None]
+    if named and any(t != named[0][1] for _, t in named):
+        i, t = next((i, t) for i, t in named if t != named[0][1])
+        raise UserError(f"logs mix paths: meta trajectory {named[0][1]!r} (flight {named[0][0]}) vs {t!r} "
+                        f"(flight {i}); analyse repeated flights of one path only")
+
+
+def _verdict(per, summary, axes, alpha, detrend, bic_fraction, method, aero_src) -> dict:
+    test = "detrended" if detrend else "raw"
+    out: dict[str, Any] = {"axes": {}, "test": test, "method": METHOD_NAMES[method]}
+    supported_axes = []
+    for a in axes:
+        d = per[per.axis == a]
+        p = float(summary.loc[(test, METHOD_NAMES[method]), a])
+        frac = float((d.bic_k == 2).mean())
+        sup = bool(p < alpha and frac >= bic_fraction)
+        n_raw = int((d.p_raw < alpha).sum())
+        n_det = int((d.p_detrended < alpha).sum())
+        n_cav = int(d.trend_caveat.sum())
+        med_pow = float(np.nanmedian(d.power_sep_sigma)) if d.power_sep_sigma.notna().any() else float("nan")
+        seps = d.loc[d.bic_k == 2, "bic_sep_sigma"]
+        why = (f"combined {test} p ({METHOD_NAMES[method]}) = {_fmt_p(p)} {'<' if p < alpha else '>='} {alpha}, "
+               f"{frac:.0%} of {len(d)} segments prefer two Gaussian components by BIC "
+               f"({'>=' if frac >= bic_fraction else '<'} {bic_fraction:.0%} needed)")
+        extra = []
+        if n_cav:
+            extra.append(f"{n_cav} segment(s) reject only before detrending (a trend along the path, not modes)")
+        if np.isfinite(med_pow):
+            extra.append(f"at these sample sizes the dip test detects two equal modes only when they are "
+                         f"≥ {med_pow:.1f} sigma apart")
+        if len(seps):
+            extra.append(f"median separation of the 2-component fits {float(seps.median()):.1f} sigma")
+        sentence = (f"H_{a}: multimodality {'SUPPORTED' if sup else 'NOT supported'}: {why}"
+                    + ("; " + "; ".join(extra) if extra else "") + ".")
+        out["axes"][a] = {"supported": sup, "p_combined": p, "frac_bic2": frac, "n_reject_raw": n_raw,
+                              "n_reject_detrended": n_det, "n_trend_caveat": n_cav, "median_power_sep_sigma": med_pow,
+                              "sentence": sentence}
+        if sup:
+            supported_axes.append(a)
+    if supported_axes:
+        overall = (f"Multimodality is supported on axis {', '.join(supported_axes)}"
+                   + (f" and not on {', '.join(a for a in axes if a not in supported_axes)}"
+                      if len(supported_axes) < len(axes) else "") + ".")
+    else:
+        overall = "Multimodality is not supported on any axis tested."
+    overall += (" Caveat: samples within a flight are autocorrelated and neighbouring segments are not"
+                " independent, so the combined p-values are optimistic.")
+    if aero_src:
+        out["aero_source"] = aero_src
+    out["overall"] = overall
+    out["supported_axes"] = supported_axes
+    return out

@@ -1,0 +1,132 @@
+"""Latency and training-speed measurements of the DDPM model (ratios against eager in the same run).
+
+All timings: one thread (``torch.set_num_threads(1)``), medians over ``repeats`` calls, eager and
+fast calls interleaved so that load from other processes hits both alike. Milliseconds; keys ending
+in ``_cpu_ms`` are the calling thread's CPU time (what a call costs on an idle core).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from ddbench.models.ddpm.core import DiffusionCore
+
+
+def _median_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2,
+               clock: str = "wall") -> dict[str, float]:
+    """Median ms per call; ``clock="cpu"`` uses this thread's CPU time (robust to a loaded machine:
+    time the thread spends descheduled is not counted)."""
+    now = time.perf_counter if clock == "wall" else time.thread_time
+    for f in fns.values():
+        for _ in range(warmup):
+            f()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t0 = now()
+            f()
+            times[k].append(now() - t0)
+    return {k: float(np.median(v) * 1e3) for k, v in times.items()}
+
+
+def paper_core(horizon: int = 16, seed: int = 0, **kw) -> DiffusionCore:
+    """The paper-size network (dim 16, mults (1, 2, 4, 8), K = 20) with its initial weights."""
+    return DiffusionCore(12, 3, horizon, dim=16, dim_mults=(1, 2, 4, 8), seed=seed, **kw)
+
+
+def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 20)) -> dict:
+    """K = 20 ancestral sample of the paper-size net, fast vs eager at B = 1 and 10, plus few-step
+    DDIM / DPM-Solver++ latencies (fast path, B = 1) and the eager-vs-fast max |Δ| under the same noise."""
+    torch.set_num_threads(1)
+    core = paper_core(horizon)
+    t0 = time.perf_counter()
+    core.fast_sampler()
+    out: dict = {"n_params": core.n_params, "fast_build_s": time.perf_counter() - t0, "repeats": repeats,
+                 "threads": torch.get_num_threads(), "horizon": horizon}
+    g = torch.Generator().manual_seed(0)
+    max_diff = 0.0
+    for B in (1, 10):
+        c = torch.randn(B, 12, generator=g)
+        noise = core.draw(B, "ddpm", None, g)
+        def fast(c=c, noise=noise):
+            return core.sample_tensor(c, noise=noise, fast=True)
+
+        def eager(c=c, noise=noise):
+            return core.sample_tensor(c, noise=noise, fast=False)
+
+        max_diff = max(max_diff, float((fast() - eager()).abs().max()))
+        r = _median_ms({"fast": fast, "eager": eager}, repeats)
+        out[f"ddpm_k20_b{B}_ms"] = r["fast"]
+        out[f"eager_k20_b{B}_ms"] = r["eager"]
+        out[f"speedup_b{B}"] = r["eager"] / r["fast"]
+        r = _median_ms({"fast": fast, "eager": eager}, repeats, clock="cpu")
+        out[f"ddpm_k20_b{B}_cpu_ms"] = r["fast"]
+        out[f"eager_k20_b{B}_cpu_ms"] = r["eager"]
+    out["max_abs_diff"] = max_diff
+    c = torch.randn(1, 12, generator=g)
+    fns = {}
+    for sampler in ("ddim", "dpmpp"):
+        for s in few_steps:
+            noise = core.draw(1, sampler, s, g)
+            fns[f"{sampler}_s{s}_b1_ms"] = (lambda sm=sampler, st=s, nz=noise:
+                                           core.sample_tensor(c, noise=nz, sampler=sm, steps=st, fast=True))
+    out.update(_median_ms(fns, repeats))
+    return out
+
+
+def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1) -> dict:
+    """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256.
+
+    Only the eager training path exists (``train_eager_ms`` wall, ``train_eager_cpu_ms`` process CPU
+    time); no faster training path is implemented. ``threads`` torch threads (on a shared 2-core
+    machine 2 threads were > 10× slower than 1: OpenMP workers wait on descheduled siblings).
+    """
+    torch.set_num_threads(threads)
+    core = paper_core(horizon)
+    rng = np.random.default_rng(0)
+    c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
+    x = rng.normal(size=(batch * 4, horizon, 3)).astype(np.float32)
+    core.fit(c, x, steps=1, batch=batch, lr=2e-4)               # warm-up
+    t0, c0 = time.perf_counter(), time.process_time()
+    core.fit(c, x, steps=steps, batch=batch, lr=2e-4)
+    ms = (time.perf_counter() - t0) / steps * 1e3
+    cpu_ms = (time.process_time() - c0) / steps * 1e3
+    return {"train_eager_ms": ms, "train_eager_cpu_ms": cpu_ms, "batch": batch,
+            "train_threads": torch.get_num_threads(), "paper_50k_steps_h": ms * 50_000 / 3.6e6}
+
+
+def energy_score(samples: np.ndarray, y: np.ndarray) -> float:
+    """Mean energy score (N): ES = E‖X - y‖ - ½ E‖X - X'‖, samples (N, m, d), y (N, d) (lower = better)."""
+    d1 = np.linalg.norm(samples - y[:, None], axis=-1).mean(axis=1)
+    diff = samples[:, :, None] - samples[:, None, :]
+    m = samples.shape[1]
+    d2 = np.linalg.norm(diff, axis=-1).sum(axis=(1, 2)) / (m * (m - 1))
+    return float(np.mean(d1 - 0.5 * d2))
+
+
+def few_step_curve(model, data_split, steps=(1, 2, 4, 8, 20), samplers=("ddim", "dpmpp"), n_samples: int = 8,
+                   max_rows: int = 256, repeats: int = 10, seed: int = 0) -> list[dict]:
+    """Latency (ms, B = 1 call), RMSE (N, first horizon step, one sample) and energy score (N, whole
+    horizon, ``n_samples`` draws) of a fitted DDPMResidualModel on a SequenceSplit, for each sampler
+    and step count; plus the K-step ancestral DDPM as the reference row."""
+    torch.set_num_threads(1)
+    rows = np.random.default_rng(seed).permutation(len(data_split))[:max_rows]
+    cond = data_split.cond[rows]
+    target = data_split.target[rows, : model.horizon]
+    N = len(rows)
+    configs = [("ddpm", None)] + [(s, k) for s in samplers for k in steps]
+    out = []
+    for sampler, k in configs:
+        g = torch.Generator().manual_seed(seed)
+        H = model._sample_N(np.repeat(cond, n_samples, axis=0), g, sampler, k).reshape(N, n_samples, -1)
+        first = H.reshape(N, n_samples, model.horizon, 3)[:, 0, 0]
+        rmse = float(np.sqrt(np.mean(np.sum((first - target[:, 0]) ** 2, axis=-1))))
+        es = energy_score(H, target.reshape(N, -1))
+        lat = _median_ms({"x": lambda g=g, s=sampler, k=k: model._sample_N(cond[:1], g, s, k)}, repeats)["x"]
+        out.append({"sampler": sampler, "steps": k or model.core.K, "latency_ms": lat, "rmse_N": rmse,
+                    "energy_score_N": es})
+    return out

@@ -1,0 +1,258 @@
+"""DiffusionCore: a reusable conditional DDPM over (B, horizon, x_dim) sequences in normalised units.
+
+Training objective (paper eq. 7), k ~ U{0 … K-1}, ε ~ N(0, I), (c, x0) ~ data:
+
+    J(θ) = E ‖ε - ε_θ(c, x_k, k)‖²                       (``prediction="epsilon"``, default)
+    J(θ) = E ‖x0 - x̂0_θ(c, x_k, k)‖²                     (``prediction="x0"``)
+
+with x_k = sqrt(ᾱ_k)·x0 + sqrt(1-ᾱ_k)·ε (cosine schedule, :mod:`.schedule`). By default
+(``eps_skip=True``) the ε-network is skip-parameterised, ε̂ = sqrt(1-ᾱ_k)·x_k + sqrt(ᾱ_k)·F_θ: same
+objective, but F_θ's errors are not amplified ≈ 400× in x̂0 at the noisiest step (see
+:class:`.samplers.Predictor`); with the plain ε-network a few-hundred-step run samples garbage. Adam, global-norm
+gradient clipping at 1.0. Exponential moving average of the weights, used at inference:
+
+    θ_ema ← d·θ_ema + (1 - d)·θ,   d = min(decay, (1 + n) / (10 + n)),  n = EMA updates so far
+
+(the warm-up term keeps short runs from evaluating near-initial EMA weights). Also used by the
+toy 1-D experiment (``net="mlp"``).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ddbench.errors import DataError, UserError
+from ddbench.io import atomic_path
+from ddbench.models.ddpm import samplers as S
+from ddbench.models.ddpm.schedule import Schedule
+from ddbench.models.ddpm.unet import MLPDenoiser, TemporalUnet, check_horizon, n_params
+
+NETS = ("unet", "mlp")
+
+
+class DiffusionCore:
+    def __init__(self, cond_dim: int, x_dim: int, horizon: int, *, net: str = "unet", K: int = 20,
+                 prediction: str = "epsilon", clip: float | None = 8.0, dim: int = 16,
+                 dim_mults: tuple = (1, 2, 4, 8), film: bool = False, ema_decay: float = 0.995, seed: int = 0,
+                 variance: str = "beta_tilde", hidden: int = 128, eps_skip: bool = True, groups: int = 8,
+                 fast: bool = False):
+        if net not in NETS:
+            raise UserError(f"ddpm: net must be one of {', '.join(NETS)} (got '{net}')")
+        if not 0.0 <= ema_decay < 1.0:
+            raise UserError(f"ddpm: ema_decay must be in [0, 1) (got {ema_decay})")
+        if variance not in ("beta_tilde", "beta"):
+            raise UserError(f"ddpm: variance must be 'beta_tilde' or 'beta' (got '{variance}')")
+        self.cond_dim, self.x_dim, self.horizon = int(cond_dim), int(x_dim), int(horizon)
+        self.net_kind, self.K, self.prediction = net, int(K), prediction
+        self.dim, self.dim_mults, self.film = int(dim), tuple(int(m) for m in dim_mults), bool(film)
+        self.ema_decay, self.seed, self.variance = float(ema_decay), int(seed), variance
+        self.groups = int(groups)
+        self.sched = Schedule.cosine(self.K)
+        self.eps_skip = bool(eps_skip)
+        self.pred = S.Predictor(self.sched, prediction, clip, eps_skip)
+        self.clip = clip
+        if net == "unet":
+            check_horizon(self.horizon, self.dim_mults)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            if net == "unet":
+                self.net = TemporalUnet(self.x_dim, self.cond_dim, self.horizon, self.dim, self.dim_mults, self.film,
+                                        groups=int(groups))
+            else:
+                self.net = MLPDenoiser(self.x_dim, self.cond_dim, self.horizon, hidden, self.film)
+        self.ema = copy.deepcopy(self.net).eval().requires_grad_(False)
+        self.ema_updates = 0
+        self.steps_done = 0
+        self.fast = bool(fast)
+        self._fast_sampler = None
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def n_params(self) -> int:
+        return n_params(self.net)
+
+    def loss(self, c: torch.Tensor, x0: torch.Tensor, g: torch.Generator, net=None) -> torch.Tensor:
+        """Denoising loss (eq. 7) on one batch, noise and k drawn from ``g``."""
+        net = self.net if net is None else net
+        B = x0.shape[0]
+        k = torch.randint(0, self.K, (B,), generator=g)
+        eps = torch.randn(x0.shape, generator=g)
+        xk = self.sched.q_sample(x0, k, eps)
+        out = net(xk, k, c)
+        if self.prediction == "epsilon":
+            return torch.mean((self.pred.eps_of(xk, out, k) - eps) ** 2)
+        return torch.mean((out - x0) ** 2)
+
+    def _ema_update(self) -> None:
+        n = self.ema_updates
+        d = min(self.ema_decay, (1.0 + n) / (10.0 + n))
+        with torch.no_grad():
+            for pe, p in zip(self.ema.parameters(), self.net.parameters()):
+                pe.mul_(d).add_(p.detach(), alpha=1.0 - d)
+        self.ema_updates += 1
+        self._fast_sampler = None
+
+    def fit(self, cond: np.ndarray, x: np.ndarray, *, steps: int, batch: int, lr: float,
+            val: tuple[np.ndarray, np.ndarray] | None = None, progress=None, eval_every: int = 0,
+            val_metric: Callable[[DiffusionCore], dict] | None = None, checkpoint_every: int | None = None,
+            checkpoint_path: str | Path | None = None, resume: bool = False, grad_clip: float = 1.0
+            ) -> list[dict]:
+        """Train ``steps`` Adam steps on normalised (cond (N, cond_dim), x (N, horizon, x_dim)).
+
+        Returns the curve: one record per ``eval_every`` steps (and the last) with ``step``,
+        ``train_loss`` (mean since the previous record), ``val_loss`` if ``val`` is given, plus
+        whatever ``val_metric(self)`` returns. ``progress(step, steps, info)`` is called alongside.
+        With ``checkpoint_every`` and ``checkpoint_path`` the weights, EMA, optimiser and RNG state are
+        saved atomically; ``resume=True`` continues from that file if it exists.
+        """
+        cond_t, x_t = self._check_arrays(cond, x, "training")
+        if steps < 0 or batch < 1 or not lr > 0:
+            raise UserError(f"ddpm: need steps >= 0, batch >= 1, lr > 0 (got {steps}, {batch}, {lr})")
+        if val is not None:
+            val_t = self._check_arrays(*val, "validation")
+        opt = torch.optim.Adam(self.net.parameters(), lr=lr)
+        g = torch.Generator().manual_seed(self.seed + 1)
+        curve: list[dict] = []
+        start = 0
+        ck = Path(checkpoint_path) if checkpoint_path is not None else None
+        if resume and ck is not None and ck.is_file():
+            st = self._read_checkpoint(ck)
+            self.load_state_dict(st["core"])
+            opt.load_state_dict(st["opt"])
+            g.set_state(st["gen"])
+            start, curve = int(st["step"]), list(st["curve"])
+        eval_every = int(eval_every) or max(1, steps)
+        N = len(cond_t)
+        self.net.train()
+        acc, n_acc, t0 = 0.0, 0, time.perf_counter()
+        for step in range(start + 1, steps + 1):
+            idx = torch.randint(0, N, (batch,), generator=g)
+            loss = self.loss(cond_t[idx], x_t[idx], g)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.net.parameters(), grad_clip)
+            opt.step()
+            self._ema_update()
+            self.steps_done = step
+            acc += float(loss.detach())
+            n_acc += 1
+            if step % eval_every == 0 or step == steps:
+                rec: dict[str, Any] = {"step": step, "train_loss": acc / n_acc, "wall_s": time.perf_counter() - t0}
+                if val is not None:
+                    rec["val_loss"] = self.val_loss(*val_t)
+                if val_metric is not None:
+                    rec.update(val_metric(self))
+                curve.append(rec)
+                acc, n_acc = 0.0, 0
+                if progress is not None:
+                    progress(step, steps, rec)
+            if ck is not None and checkpoint_every and (step % checkpoint_every == 0 or step == steps):
+                self._write_checkpoint(ck, opt, g, step, curve)
+        self.net.eval()
+        return curve
+
+    @torch.no_grad()
+    def val_loss(self, c: torch.Tensor, x0: torch.Tensor, max_n: int = 4096) -> float:
+        """Denoising loss of the EMA net on (up to ``max_n`` rows of) a split, fixed noise (seed)."""
+        g = torch.Generator().manual_seed(self.seed + 2)
+        return float(self.loss(c[:max_n], x0[:max_n], g, net=self.ema))
+
+    # ------------------------------------------------------------------------------------------
+    def sample(self, cond: np.ndarray, *, generator: torch.Generator | None = None, sampler: str = "ddpm",
+               steps: int | None = None, fast: bool | None = None) -> np.ndarray:
+        """(B, horizon, x_dim) samples in normalised units, one per row of ``cond`` (B, cond_dim)."""
+        c = torch.as_tensor(np.asarray(cond, dtype=np.float32))
+        if c.ndim != 2 or c.shape[1] != self.cond_dim:
+            raise UserError(f"ddpm: condition must have shape (B, {self.cond_dim}); got {tuple(c.shape)}")
+        return self.sample_tensor(c, generator=generator, sampler=sampler, steps=steps, fast=fast).numpy()
+
+    def draw(self, B: int, sampler: str, steps: int | None, generator: torch.Generator | None) -> torch.Tensor:
+        return S.draw_noise(S.n_noise(sampler, self.K, steps), (B, self.horizon, self.x_dim), generator)
+
+    def sample_tensor(self, c: torch.Tensor, *, generator=None, sampler="ddpm", steps=None, fast=None,
+                      noise: torch.Tensor | None = None) -> torch.Tensor:
+        noise = self.draw(c.shape[0], sampler, steps, generator) if noise is None else noise
+        use_fast = self.fast if fast is None else fast
+        with torch.inference_mode():
+            if use_fast:
+                return self.fast_sampler()(c, noise, sampler, steps)
+            B = c.shape[0]
+            ks = [torch.full((B,), k, dtype=torch.long) for k in range(self.K)]
+            net = lambda x, k: self.ema(x, ks[k], c)
+            return S.sample(net, self.sched, self.pred, noise, sampler, steps, self.variance)
+
+    def fast_sampler(self):
+        if self._fast_sampler is None:
+            from ddbench.models.ddpm.fast import FastSampler
+
+            self._fast_sampler = FastSampler(self)
+        return self._fast_sampler
+
+    def __getstate__(self):        # picklable (e.g. for a process pool): the fast path is rebuilt lazily
+        d = dict(self.__dict__)
+        d["_fast_sampler"] = None
+        return d
+
+    # ------------------------------------------------------------------------------------------
+    def config(self) -> dict:
+        return {"cond_dim": self.cond_dim, "x_dim": self.x_dim, "horizon": self.horizon, "net": self.net_kind,
+                "K": self.K, "prediction": self.prediction, "dim": self.dim, "dim_mults": list(self.dim_mults),
+                "film": self.film, "eps_skip": self.eps_skip, "groups": self.groups}
+
+    def state_dict(self) -> dict:
+        return {"config": self.config(), "net": self.net.state_dict(), "ema": self.ema.state_dict(),
+                "ema_updates": self.ema_updates, "steps_done": self.steps_done}
+
+    def load_state_dict(self, d) -> None:
+        if not isinstance(d, dict) or not {"config", "net", "ema"} <= set(d):
+            raise DataError("ddpm: weights are not a DiffusionCore state dict (keys config, net, ema expected)")
+        if d["config"] != self.config():
+            diff = {k: (v, self.config().get(k)) for k, v in d["config"].items() if self.config().get(k) != v}
+            raise DataError(f"ddpm: weights were saved for another network configuration (saved vs expected: {diff})")
+        try:
+            self.net.load_state_dict(d["net"])
+            self.ema.load_state_dict(d["ema"])
+        except RuntimeError as err:
+            raise DataError(f"ddpm: weights do not fit the network ({str(err).splitlines()[0]})") from None
+        self.ema_updates = int(d.get("ema_updates", 0))
+        self.steps_done = int(d.get("steps_done", 0))
+        self._fast_sampler = None
+
+    # ------------------------------------------------------------------------------------------
+    def _check_arrays(self, cond, x, what):
+        cond = np.asarray(cond, dtype=np.float32)
+        x = np.asarray(x, dtype=np.float32)
+        if x.ndim == 3 and x.shape[1] > self.horizon:
+            x = x[:, : self.horizon]
+        if cond.ndim != 2 or cond.shape[1] != self.cond_dim or x.shape[1:] != (self.horizon, self.x_dim) \
+                or len(cond) != len(x):
+            raise DataError(f"ddpm: {what} data must be cond (N, {self.cond_dim}) and x (N, {self.horizon}, "
+                            f"{self.x_dim}); got {cond.shape} and {x.shape}")
+        if len(cond) == 0:
+            raise DataError(f"ddpm: {what} data is empty")
+        if not (np.isfinite(cond).all() and np.isfinite(x).all()):
+            raise DataError(f"ddpm: NaN or inf in {what} data")
+        return torch.from_numpy(cond), torch.from_numpy(np.ascontiguousarray(x))
+
+    def _write_checkpoint(self, path: Path, opt, g, step, curve) -> None:
+        with atomic_path(path) as tmp:
+            torch.save({"core": self.state_dict(), "opt": opt.state_dict(), "gen": g.get_state(),
+                        "step": step, "curve": curve}, tmp)
+
+    @staticmethod
+    def _read_checkpoint(path: Path) -> dict:
+        try:
+            st = torch.load(path, map_location="cpu", weights_only=True)
+            for k in ("core", "opt", "gen", "step", "curve"):
+                st[k]
+            return st
+        except Exception as err:  # noqa: BLE001 — torch.load raises many types on a bad file
+            raise DataError(f"{path}: cannot resume ddpm training ({type(err).__name__}: {err})") from None

@@ -1,0 +1,44 @@
+"""Training presets of the DDPM residual model (``DDPMResidualModel(preset=...)``; config keys override).
+
+* ``paper`` — DroneDiffusion §II "Implementation": Adam 2e-4, batch 256, 50 000 steps, K = 20,
+  temporal U-Net dim 16, mults (1, 2, 4, 8) (≈ 0.99 M parameters at 3 output channels).
+* ``cpu``   — meant to train in ≤ 15 min on 2 CPU cores: the paper's block design at dim 16 with one
+  level fewer, mults (1, 2, 4) (≈ 0.25 M parameters), batch 128, 6 000 steps, lr 1e-3 (a larger lr
+  compensates for fewer samples seen). An estimate from the measured step time
+  (measured 77 ms CPU / 114 ms wall per step, one thread, on a loaded 2-core Xeon: 8–11 min),
+  not a measured full run; accuracy relative to ``paper`` is not yet verified.
+* ``tiny``  — tests and the 5-minute demo (≈ 30 s on one idle core): dim 16, mults (1, 2), batch 64,
+  800 steps, lr 2e-3.
+
+GroupNorm(8) needs ≥ 2 channels per group (dim ≥ 16): with one channel per group it normalises away
+everything constant over the horizon, the condition term included (see :mod:`.unet`).
+"""
+
+from __future__ import annotations
+
+from ddbench.errors import UserError
+
+PRESETS: dict[str, dict] = {
+    "paper": {"dim": 16, "dim_mults": (1, 2, 4, 8), "steps": 50_000, "batch": 256, "lr": 2e-4, "eval_every": 2_500},
+    "cpu": {"dim": 16, "dim_mults": (1, 2, 4), "steps": 6_000, "batch": 128, "lr": 1e-3, "eval_every": 500},
+    "tiny": {"dim": 16, "dim_mults": (1, 2), "steps": 800, "batch": 64, "lr": 2e-3, "eval_every": 200},
+}
+
+#: defaults shared by every preset (overridable through the model config)
+COMMON: dict = {"K": 20, "prediction": "epsilon", "clip": 8.0, "film": False, "ema_decay": 0.995, "sampler": "ddpm",
+                    "sampler_steps": None, "variance": "beta_tilde", "net": "unet", "seed": 0, "fast": True, "eps_skip": True,
+                    "groups": 8,
+                    "val_rows": 512, "checkpoint_every": None}
+
+
+def resolve(preset: str, overrides: dict) -> dict:
+    """COMMON ∪ PRESETS[preset] ∪ overrides; unknown override keys raise UserError."""
+    if preset not in PRESETS:
+        raise UserError(f"ddpm: unknown preset '{preset}'; expected one of {', '.join(PRESETS)}")
+    cfg = {**COMMON, **PRESETS[preset]}
+    bad = sorted(set(overrides) - set(cfg))
+    if bad:
+        raise UserError(f"ddpm: unknown config key(s) {', '.join(bad)}; expected some of {', '.join(sorted(cfg))}")
+    cfg.update(overrides)
+    cfg["dim_mults"] = tuple(cfg["dim_mults"])
+    return cfg

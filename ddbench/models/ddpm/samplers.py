@@ -1,0 +1,167 @@
+"""Reverse-process samplers over a network output function ``f(x_k, k) -> ε̂ or x̂0``.
+
+All samplers take the pre-drawn Gaussian noise ``noise`` (see :func:`draw_noise`) so that two
+implementations of the same network (eager and fast) can be compared under identical noise, and a
+per-call ``torch.Generator`` makes every draw reproducible *and* different between calls.
+
+Prediction → (x̂0, ε̂) at index k (``to_x0_eps``):
+    ε-prediction:  x̂0 = (x_k - sqrt(1-ᾱ_k)·ε̂) / sqrt(ᾱ_k)
+    x0-prediction: x̂0 = f(x_k, k)
+    with ``clip`` = c: x̂0 ← clamp(x̂0, -c, c) (normalised units; wide, e.g. ±8σ, never [-1, 1]),
+    then ε̂ = (x_k - sqrt(ᾱ_k)·x̂0) / sqrt(1-ᾱ_k) so the two stay consistent.
+
+* ``ddpm``   — ancestral sampling, paper eq. (6), written with the posterior mean
+               μ̃_k = c0_k·x̂0 + ck_k·x_k (identical to eq. (6) without clipping) and
+               x_{k-1} = μ̃_k + σ_k·z, σ_k² = β̃_k (``variance="beta_tilde"``, default) or β_k
+               (``"beta"``, eq. (6) literally); no noise at the last step. Uses all K steps
+               (``steps`` < K runs DDIM-style strided ancestral steps with η = 1).
+* ``ddim``   — deterministic DDIM (η = 0), trailing spacing: x_{s} = sqrt(ᾱ_s)·x̂0 + sqrt(1-ᾱ_s)·ε̂.
+* ``dpmpp``  — DPM-Solver++(2M) (Lu et al. 2022) in data prediction with x̂0 clipping (thresholding)
+               on, first order at the first and last step, λ = log(sqrt(ᾱ)/sqrt(1-ᾱ)):
+               x_s = (σ_s/σ_t)·x_t - α_s·(e^{-h} - 1)·D,  h = λ_s - λ_t,
+               D = (1 + 1/(2r))·x̂0_t - 1/(2r)·x̂0_prev, r = h_prev / h.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+
+from ddbench.errors import UserError
+from ddbench.models.ddpm.schedule import Schedule, trailing_timesteps
+
+SAMPLERS = ("ddpm", "ddim", "dpmpp")
+NetFn = Callable[[torch.Tensor, int], torch.Tensor]
+
+
+def n_noise(sampler: str, K: int, steps: int | None = None) -> int:
+    """How many (B, T, C) noise tensors a sampler draws: x_K plus one per stochastic step."""
+    check_sampler(sampler)
+    if sampler == "ddpm":
+        return len(trailing_timesteps(K, steps or K))
+    return 1
+
+
+def check_sampler(sampler: str) -> None:
+    if sampler not in SAMPLERS:
+        raise UserError(f"ddpm: unknown sampler '{sampler}'; expected one of {', '.join(SAMPLERS)}")
+
+
+def draw_noise(n: int, shape: tuple, generator: torch.Generator | None) -> torch.Tensor:
+    """(n, *shape) standard normal noise from ``generator`` (float32)."""
+    return torch.randn((n, *shape), generator=generator, dtype=torch.float32)
+
+
+class Predictor:
+    """Turns the raw network output at index k into (x̂0, ε̂) with optional x̂0 clipping.
+
+    ``eps_skip`` (ε-prediction only): the ε-network is skip-parameterised as
+    ε̂ = sqrt(1-ᾱ_k)·x_k + sqrt(ᾱ_k)·F_θ, hence x̂0 = sqrt(ᾱ_k)·x_k - sqrt(1-ᾱ_k)·F_θ. The training
+    objective stays eq. (7) on ε̂; but an error in F_θ reaches x̂0 multiplied by ≤ 1 instead of by
+    1/sqrt(ᾱ_k) ≈ 400 at the last step of the K = 20 cosine schedule.
+    """
+
+    def __init__(self, sched: Schedule, prediction: str = "epsilon", clip: float | None = 8.0,
+                 eps_skip: bool = True):
+        if prediction not in ("epsilon", "x0"):
+            raise UserError(f"ddpm: prediction must be 'epsilon' or 'x0' (got '{prediction}')")
+        if clip is not None and not clip > 0:
+            raise UserError(f"ddpm: clip must be a positive number of standard deviations or None (got {clip})")
+        self.eps = prediction == "epsilon"
+        self.skip = bool(eps_skip) and self.eps
+        self.clip = None if clip is None else float(clip)
+        ab = sched.alpha_bar.double()
+        self.sa = [math.sqrt(float(a)) for a in ab]
+        self.s1a = [math.sqrt(1.0 - float(a)) for a in ab]
+        self.sa_t = ab.sqrt().float()
+        self.s1a_t = (1.0 - ab).sqrt().float()
+
+    def eps_of(self, x: torch.Tensor, out: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """ε̂ for a batch of indices k (B,), used by the training loss (ε-prediction only)."""
+        if not self.skip:
+            return out
+        shape = (-1,) + (1,) * (x.dim() - 1)
+        return self.s1a_t[k].view(shape) * x + self.sa_t[k].view(shape) * out
+
+    def __call__(self, x: torch.Tensor, out: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        sa, s1a = self.sa[k], self.s1a[k]
+        if self.skip:
+            x0 = sa * x - s1a * out
+            if self.clip is None:
+                return x0, s1a * x + sa * out
+        elif self.eps:
+            x0 = (x - s1a * out) / sa
+            if self.clip is None:
+                return x0, out
+        else:
+            x0 = out
+        if self.clip is not None:
+            x0 = x0.clamp(-self.clip, self.clip)
+        return x0, (x - sa * x0) / s1a
+
+
+def sample(net: NetFn, sched: Schedule, pred: Predictor, noise: torch.Tensor, sampler: str = "ddpm",
+           steps: int | None = None, variance: str = "beta_tilde") -> torch.Tensor:
+    """Run ``sampler`` from x_K = noise[0]; returns x̂0 of shape noise.shape[1:]."""
+    check_sampler(sampler)
+    K = sched.K
+    ts = trailing_timesteps(K, steps or K)
+    if noise.shape[0] < n_noise(sampler, K, steps):
+        raise UserError(f"ddpm: sampler '{sampler}' needs {n_noise(sampler, K, steps)} noise tensors, got {noise.shape[0]}")
+    if sampler == "ddpm":
+        return _ancestral(net, sched, pred, noise, ts, variance)
+    if sampler == "ddim":
+        return _ddim(net, sched, pred, noise[0], ts)
+    return _dpmpp_2m(net, sched, pred, noise[0], ts)
+
+
+def _ancestral(net, sched, pred, noise, ts, variance):
+    if variance not in ("beta_tilde", "beta"):
+        raise UserError(f"ddpm: variance must be 'beta_tilde' or 'beta' (got '{variance}')")
+    ab = [float(a) for a in sched.alpha_bar.double()]
+    x = noise[0]
+    for i, t in enumerate(ts):
+        s = ts[i + 1] if i + 1 < len(ts) else -1
+        ab_t, ab_s = ab[t], (ab[s] if s >= 0 else 1.0)
+        beta = 1.0 - ab_t / ab_s                              # effective β of the (strided) step
+        x0, _ = pred(x, net(x, t), t)
+        c0 = math.sqrt(ab_s) * beta / (1.0 - ab_t)
+        ck = math.sqrt(1.0 - beta) * (1.0 - ab_s) / (1.0 - ab_t)
+        x = c0 * x0 + ck * x
+        if s >= 0:
+            var = (1.0 - ab_s) / (1.0 - ab_t) * beta if variance == "beta_tilde" else beta
+            x = x + math.sqrt(var) * noise[i + 1]
+    return x
+
+
+def _ddim(net, sched, pred, x, ts):
+    ab = [float(a) for a in sched.alpha_bar.double()]
+    for i, t in enumerate(ts):
+        s = ts[i + 1] if i + 1 < len(ts) else -1
+        x0, eps = pred(x, net(x, t), t)
+        ab_s = ab[s] if s >= 0 else 1.0
+        x = math.sqrt(ab_s) * x0 + math.sqrt(1.0 - ab_s) * eps if s >= 0 else x0
+    return x
+
+
+def _dpmpp_2m(net, sched, pred, x, ts):
+    ab = [float(a) for a in sched.alpha_bar.double()]
+    lam = lambda a: 0.5 * math.log(a / (1.0 - a))
+    x0_prev, h_prev = None, None
+    for i, t in enumerate(ts):
+        s = ts[i + 1] if i + 1 < len(ts) else -1
+        x0, _ = pred(x, net(x, t), t)
+        if s < 0:                                   # final step to σ = 0: x = x̂0 (first order)
+            return x0
+        a_s, sig_s, sig_t = math.sqrt(ab[s]), math.sqrt(1.0 - ab[s]), math.sqrt(1.0 - ab[t])
+        h = lam(ab[s]) - lam(ab[t])
+        if x0_prev is None:
+            D = x0
+        else:
+            r = h_prev / h
+            D = (1.0 + 0.5 / r) * x0 - (0.5 / r) * x0_prev
+        x = (sig_s / sig_t) * x - a_s * math.expm1(-h) * D
+        x0_prev, h_prev = x0, h
+    return x

@@ -1,0 +1,227 @@
+"""Denoiser networks: the temporal U-Net (Janner et al. 2022, as in DroneDiffusion §II) and a small MLP.
+
+Both map (x_k, k, c) -> network output of the same shape as x (ε̂ or x̂0, see ``prediction``):
+
+* x: (B, T, C) noisy residual sequence in normalised units, T the horizon, C = 3 channels;
+* k: (B,) integer diffusion index in 0 … K-1;
+* c: (B, cond_dim) normalised condition (ζ, u_prev).
+
+Embeddings (paper: "separate 2-layer MLPs with 64 hidden units and Mish", 16-dim output):
+
+    e_t = W2·Mish(W1·PE(k) + b1) + b2,   PE = sinusoidal position embedding (16)
+    e_c = V2·Mish(V1·c + a1) + a2
+    e   = e_t + e_c                      (paper, default)  |  e = [e_t, e_c]   (``film=True``)
+
+Residual block (two temporal convolutions, kernel 5, each followed by GroupNorm(8) and Mish):
+(GroupNorm normalises over time *and* the channels of a group: with one channel per group it erases
+anything constant over the horizon — including the condition term — so small nets need fewer groups.)
+
+    h = Mish(GN(Conv(x)));  h = h + P·Mish(e)            (additive, default)
+                            h = (1 + γ)·h + β, [γ, β] = P·Mish(e)   (FiLM, per channel)
+    y = Mish(GN(Conv(h))) + R·x          (R a 1×1 conv when the channel count changes)
+
+U-Net: channels dim·(1, 2, 4, 8); on the way down two residual blocks per level and a stride-2
+convolution after every level but the last, two blocks in the middle, the mirror image with skip
+concatenation on the way up (transposed convolutions), then Conv-GN-Mish and a 1×1 conv to C.
+The horizon must therefore be divisible by 2^(len(dim_mults) - 1).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ddbench.errors import UserError
+
+EMB_DIM = 16
+EMB_HIDDEN = 64
+
+
+def check_horizon(horizon: int, dim_mults: tuple) -> None:
+    """Raise UserError unless the U-Net's down/up path fits ``horizon`` exactly."""
+    n_down = len(dim_mults) - 1
+    if horizon < 1 or horizon % (2 ** n_down):
+        raise UserError(f"ddpm: horizon {horizon} must be a positive multiple of 2^{n_down} = {2 ** n_down} "
+                        f"for a U-Net with dim_mults {tuple(dim_mults)} ({n_down} down-samplings)")
+
+
+class SinusoidalPosEmb(nn.Module):
+    """PE(k)_i = sin(k·ω_i) for i < d/2, cos(k·ω_{i-d/2}) otherwise, ω_i = 10000^(-i/(d/2-1))."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        half = dim // 2
+        self.register_buffer("freqs", torch.exp(torch.arange(half) * (-math.log(10000.0) / (half - 1))),
+                             persistent=False)
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        a = k.float()[:, None] * self.freqs[None]
+        return torch.cat([a.sin(), a.cos()], dim=-1)
+
+
+def mlp2(d_in: int, d_out: int = EMB_DIM, hidden: int = EMB_HIDDEN) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, hidden), nn.Mish(), nn.Linear(hidden, d_out))
+
+
+class Embedding(nn.Module):
+    """e(k, c): time MLP over the sinusoidal embedding plus the condition MLP (summed or stacked)."""
+
+    def __init__(self, cond_dim: int, film: bool):
+        super().__init__()
+        self.film = film
+        self.time = nn.Sequential(SinusoidalPosEmb(EMB_DIM), mlp2(EMB_DIM))
+        self.cond = mlp2(cond_dim)
+        self.dim = 2 * EMB_DIM if film else EMB_DIM
+
+    def combine(self, e_t: torch.Tensor, e_c: torch.Tensor) -> torch.Tensor:
+        return torch.cat([e_t, e_c], dim=-1) if self.film else e_t + e_c
+
+    def forward(self, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return self.combine(self.time(k), self.cond(c))
+
+
+def _groups(channels: int, n_groups: int = 8) -> int:
+    if n_groups < 1:
+        raise UserError(f"ddpm: groups must be >= 1 (got {n_groups})")
+    g = min(n_groups, channels)
+    if channels % g:
+        raise UserError(f"ddpm: channel count {channels} is not divisible by GroupNorm groups {g}; "
+                        f"choose dim as a multiple of groups")
+    return g
+
+
+class ConvBlock(nn.Module):
+    """Mish(GroupNorm(Conv1d(x))), kernel 5, 'same' padding. x: (B, C_in, T) -> (B, C_out, T)."""
+
+    def __init__(self, c_in: int, c_out: int, kernel: int = 5, groups: int = 8):
+        super().__init__()
+        self.conv = nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2)
+        self.norm = nn.GroupNorm(_groups(c_out, groups), c_out)
+
+    def forward(self, x):
+        return F.mish(self.norm(self.conv(x)))
+
+
+class ResBlock(nn.Module):
+    """Residual temporal block conditioned on the embedding e (additive or FiLM, see module doc)."""
+
+    def __init__(self, c_in: int, c_out: int, emb_dim: int, film: bool, kernel: int = 5, groups: int = 8):
+        super().__init__()
+        self.film = film
+        self.c_out = c_out
+        self.block1 = ConvBlock(c_in, c_out, kernel, groups)
+        self.block2 = ConvBlock(c_out, c_out, kernel, groups)
+        self.emb = nn.Sequential(nn.Mish(), nn.Linear(emb_dim, 2 * c_out if film else c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def emb_term(self, e: torch.Tensor) -> torch.Tensor:
+        """The block's projection of e: (B, C_out, 1) additive or (B, 2·C_out, 1) FiLM."""
+        return self.emb(e)[:, :, None]
+
+    def forward_term(self, x: torch.Tensor, term: torch.Tensor) -> torch.Tensor:
+        h = self.block1(x)
+        if self.film:
+            h = h * (1.0 + term[:, : self.c_out]) + term[:, self.c_out:]
+        else:
+            h = h + term
+        return self.block2(h) + self.skip(x)
+
+    def forward(self, x, e):
+        return self.forward_term(x, self.emb_term(e))
+
+
+class TemporalUnet(nn.Module):
+    """Conditional temporal U-Net denoiser; outputs the x channels only."""
+
+    def __init__(self, x_dim: int, cond_dim: int, horizon: int, dim: int = 16, dim_mults: tuple = (1, 2, 4, 8),
+                 film: bool = False, kernel: int = 5, groups: int = 8):
+        super().__init__()
+        check_horizon(horizon, dim_mults)
+        k = {"kernel": kernel, "groups": groups}
+        self.embedding = Embedding(cond_dim, film)
+        E = self.embedding.dim
+        dims = [x_dim] + [dim * m for m in dim_mults]
+        in_out = list(itertools.pairwise(dims))
+        self.downs = nn.ModuleList()
+        for i, (a, b) in enumerate(in_out):
+            last = i == len(in_out) - 1
+            self.downs.append(nn.ModuleList([ResBlock(a, b, E, film, **k), ResBlock(b, b, E, film, **k),
+                                             nn.Conv1d(b, b, 3, 2, 1) if not last else nn.Identity()]))
+        mid = dims[-1]
+        self.mid = nn.ModuleList([ResBlock(mid, mid, E, film, **k), ResBlock(mid, mid, E, film, **k)])
+        self.ups = nn.ModuleList()
+        for a, b in reversed(in_out[1:]):
+            self.ups.append(nn.ModuleList([ResBlock(2 * b, a, E, film, **k), ResBlock(a, a, E, film, **k),
+                                           nn.ConvTranspose1d(a, a, 4, 2, 1)]))
+        self.final = nn.Sequential(ConvBlock(dim, dim, **k), nn.Conv1d(dim, x_dim, 1))
+
+    def res_blocks(self) -> list[ResBlock]:
+        """Every residual block in evaluation order (down, mid, up)."""
+        out = []
+        for lvl in self.downs:
+            out += [lvl[0], lvl[1]]
+        out += list(self.mid)
+        for lvl in self.ups:
+            out += [lvl[0], lvl[1]]
+        return out
+
+    def emb_terms(self, e: torch.Tensor) -> list[torch.Tensor]:
+        return [blk.emb_term(e) for blk in self.res_blocks()]
+
+    def forward_terms(self, x: torch.Tensor, terms: list[torch.Tensor]) -> torch.Tensor:
+        """x: (B, T, C); terms from :meth:`emb_terms`. Returns (B, T, C)."""
+        h = x.transpose(1, 2)
+        skips = []
+        i = 0
+        for b1, b2, down in self.downs:
+            h = b2.forward_term(b1.forward_term(h, terms[i]), terms[i + 1])
+            i += 2
+            skips.append(h)
+            h = down(h)
+        for blk in self.mid:
+            h = blk.forward_term(h, terms[i])
+            i += 1
+        for b1, b2, up in self.ups:
+            h = torch.cat([h, skips.pop()], dim=1)
+            h = b2.forward_term(b1.forward_term(h, terms[i]), terms[i + 1])
+            i += 2
+            h = up(h)
+        return self.final(h).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return self.forward_terms(x, self.emb_terms(self.embedding(k, c)))
+
+
+class MLPDenoiser(nn.Module):
+    """Small MLP denoiser for horizon-1 / toy problems: y = MLP([flatten(x), e]) reshaped to x's shape.
+
+    Three hidden layers of width ``hidden`` with Mish; no down-sampling, so any horizon works.
+    """
+
+    def __init__(self, x_dim: int, cond_dim: int, horizon: int, hidden: int = 128, film: bool = False):
+        super().__init__()
+        if horizon < 1:
+            raise UserError(f"ddpm: horizon must be >= 1 (got {horizon})")
+        self.embedding = Embedding(cond_dim, film)
+        n = horizon * x_dim
+        self.net = nn.Sequential(nn.Linear(n + self.embedding.dim, hidden), nn.Mish(),
+                                 nn.Linear(hidden, hidden), nn.Mish(), nn.Linear(hidden, hidden), nn.Mish(),
+                                 nn.Linear(hidden, n))
+
+    def emb_terms(self, e: torch.Tensor) -> list[torch.Tensor]:
+        return [e]
+
+    def forward_terms(self, x: torch.Tensor, terms: list[torch.Tensor]) -> torch.Tensor:
+        B = x.shape[0]
+        return self.net(torch.cat([x.reshape(B, -1), terms[0]], dim=-1)).view_as(x)
+
+    def forward(self, x, k, c):
+        return self.forward_terms(x, self.emb_terms(self.embedding(k, c)))
+
+
+def n_params(net: nn.Module) -> int:
+    return sum(p.numel() for p in net.parameters())
