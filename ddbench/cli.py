@@ -294,6 +294,7 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
                 resume: bool = typer.Option(False, help="skip cells already stored"),
                 cache: Optional[Path] = typer.Option(None, help="cache for training data and models"),
                 trials: Optional[int] = typer.Option(None, help="override the task's trials"),
+                lockstep: bool = typer.Option(True, help="fly the trials of a cell in lockstep (one model call per step)"),
                 as_json: bool = typer.Option(False, "--json")) -> None:
     """Run a task matrix (cells × trials) and print its table."""
     from ddbench.eval.matrix import run_matrix
@@ -311,7 +312,7 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
             return lambda cell_id: prog.advance(holder["t"])
 
         summ = run_matrix(cfg, out, executor=executor, workers=workers, resume=resume, address=address,
-                          cache=cache, log=_log, progress_factory=factory, debug=_STATE["debug"])
+                          cache=cache, log=_log, progress_factory=factory, debug=_STATE["debug"], lockstep=lockstep)
     from ddbench.report.tables import make_tables
 
     tables = make_tables(out, "md")

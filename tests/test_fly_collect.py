@@ -98,7 +98,7 @@ payloads = [0.0]
 speeds = [0.4]
 winds = ["none", "constant-5", "breeze"]
 scenarios = ["nominal", "ideal"]
-hover_duration = 3.0
+hover_duration = 15.0
 """
 
 

@@ -125,8 +125,13 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
         spec = FlightSpec(trajectory=cell["trajectory"], speed=cell["speed"], duration=cell.get("duration"),
                           payload=cell["payload"], wind=cell["wind"], scenario=cell["scenario"],
                           payload_events=[tuple(e) for e in cell.get("payload_events", [])], reuse=cell["reuse"])
-        res = fly(spec, ctrl, model, job["seeds"], meta={"task": job["task"], "method": cell["method"],
-                                                           "cell_id": cell["cell_id"]})
+        meta = {"task": job["task"], "method": cell["method"], "cell_id": cell["cell_id"]}
+        if job.get("lockstep", True):
+            res = fly(spec, ctrl, model, job["seeds"], meta=meta)
+        else:  # one flight at a time (the baseline of the lockstep speed-up)
+            parts = [fly(spec, ctrl, model, [s], meta=meta) for s in job["seeds"]]
+            res = type(parts[0])([lg for p in parts for lg in p.logs], [m for p in parts for m in p.metrics],
+                                 sum(p.wall_s for p in parts))
     except Exception as err:  # record the failure, keep the matrix going
         msg = f"{type(err).__name__}: {err}".splitlines()[0][:300]
         if job.get("debug"):
@@ -148,7 +153,8 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
 # ---- the whole task ----------------------------------------------------------------------------
 def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str = "local", workers: int = 2,
                resume: bool = False, address: str | None = None, cache: str | Path | None = None,
-               log: Log = lambda s: None, progress_factory=None, debug: bool = False) -> dict[str, Any]:
+               log: Log = lambda s: None, progress_factory=None, debug: bool = False,
+               lockstep: bool = True) -> dict[str, Any]:
     from ddbench.eval.executors import executor as make_executor
     from ddbench.eval.prediction import evaluate_model
     from ddbench.data.flightlog import load_logs
@@ -198,14 +204,14 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
                   "model_type": (cfg.models[ms.model].type or ms.model) if ms.model else None}
         seeds = trial_seeds(cfg.seed, cfg.name, cell["cond_id"], cfg.trials)
         h = config_hash({"cell": cell, "method": method, "model": model_key(ms.model, cfg, data_dir) if ms.model else None,
-                         "seeds": seeds, "task": cfg.name})
+                         "seeds": seeds, "task": cfg.name, **({} if lockstep else {"lockstep": False})})
         all_ids.append(cell["cell_id"])
         if resume and store.has(cell["cell_id"], h):
             skipped += 1
             continue
         jobs.append({"cell": cell, "method": method, "checkpoint": str(ck) if ck else None, "seeds": seeds,
                      "task": cfg.name, "config_hash": h, "git_revision": rev, "versions": versions_s,
-                     "out": str(out), "save_flights": cfg.save_flights, "debug": debug})
+                     "out": str(out), "save_flights": cfg.save_flights, "debug": debug, "lockstep": lockstep})
     # longest cells first: better packing on the pool
     jobs.sort(key=lambda j: 0 if j["cell"]["trajectory"] == "hover" else 1)
     run = make_executor(executor, workers, address)
@@ -217,6 +223,7 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
     df = store.consolidate(all_ids)
     wall = time.perf_counter() - t0
     summary = {"task": cfg.name, "out": str(out), "cells": len(all_ids), "run": len(jobs), "skipped": skipped,
+               "lockstep": lockstep, "workers": workers, "executor": executor,
                "records": int(len(df)), "wall_s": round(wall, 2),
                "records_per_min": round(len(df) / max(wall, 1e-9) * 60, 1) if jobs else None,
                "failed": int((df["status"] == "failed").sum()) if len(df) else 0,
