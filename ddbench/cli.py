@@ -232,6 +232,7 @@ def train(model: str = typer.Option(..., help="registered model name"),
           resume: bool = typer.Option(False, help="continue from the last training checkpoint"),
           out: Optional[Path] = typer.Option(None, help="checkpoint folder (default runs/models/MODEL-PRESET)"),
           set_: list[str] = typer.Option([], "--set", help="config override KEY=VALUE (TOML value)"),
+          threads: int = typer.Option(1, min=1, help="torch threads"),
           as_json: bool = typer.Option(False, "--json")) -> None:
     """Train a residual model; writes an atomic, resumable checkpoint with provenance and a curve PNG."""
     import tomllib
@@ -257,7 +258,7 @@ def train(model: str = typer.Option(..., help="registered model name"),
             prog.update(task, completed=step, total=total, description=desc)
 
         res = train_model(model, data, preset, out=out, seed=seed, horizon=horizon, resume=resume,
-                          config=overrides, progress=cb)
+                          config=overrides, progress=cb, threads=threads)
     emit(res, as_json, f"trained {model} ({preset}) in {res['wall_s']:.1f} s: val RMSE {res['val_rmse_n']:.4f} N "
                        f"-> {res['checkpoint']}")
 
@@ -295,6 +296,7 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
                 cache: Optional[Path] = typer.Option(None, help="cache for training data and models"),
                 trials: Optional[int] = typer.Option(None, help="override the task's trials"),
                 lockstep: bool = typer.Option(True, help="fly the trials of a cell in lockstep (one model call per step)"),
+                models_preset: Optional[str] = typer.Option(None, help="override every model's preset (paper | cpu | tiny)"),
                 as_json: bool = typer.Option(False, "--json")) -> None:
     """Run a task matrix (cells × trials) and print its table."""
     from ddbench.eval.matrix import run_matrix
@@ -303,6 +305,11 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
     cfg = load_task(task)
     if trials is not None:
         cfg.trials = trials
+    if models_preset is not None:
+        if models_preset not in ("paper", "cpu", "tiny"):
+            raise UserError(f"--models-preset: expected paper, cpu or tiny (got {models_preset!r})")
+        for m in cfg.models.values():
+            m.preset = models_preset
     out = out or Path("runs") / cfg.name
     with _progress() as prog:
         holder = {}
@@ -389,11 +396,15 @@ def toy(config: Path = typer.Option(Path("tasks/toy.toml"), help="toy experiment
         as_json: bool = typer.Option(False, "--json")) -> None:
     """The paper's toy 1-D system (Fig. 2): x' = a x + u + d, Gaussian vs Cauchy d; GP, DNN, DDPM."""
     from ddbench.analysis import toy as toy_mod
+    from ddbench.eval.task import _REPO_TASKS
 
+    if not config.is_file() and (_REPO_TASKS / config.name).is_file():
+        config = _REPO_TASKS / config.name
     cfg = toy_mod.load_toy_config(config)
-    res = toy_mod.run_toy(cfg)
+    res = toy_mod.run_toy(cfg, progress=_log)
     files = toy_mod.write_toy_outputs(res, out)
-    emit({**res.get("summary", {}), "files": [str(f) for f in files]}, as_json, res.get("table_md", ""))
+    emit({"table": res["table"].to_dict(orient="records"), "files": [str(f) for f in files.values()]}, as_json,
+         toy_mod.toy_markdown(res))
 
 
 @app.command()

@@ -143,7 +143,9 @@ def _toy(out: Path, tiny: bool) -> None:
     from ddbench.analysis import toy
 
     cfg = toy.load_toy_config(Path(__file__).resolve().parents[1] / "tasks" / "toy.toml")
-    if tiny and hasattr(toy, "shrink_config"):
-        cfg = toy.shrink_config(cfg)
+    if tiny:  # one seed, two initial conditions, short training
+        cfg = cfg.model_copy(update={"seeds": [0], "x0": [-1.0, 1.0]})
+        cfg.dnn.steps = 200
+        cfg.ddpm.steps = 300
     res = toy.run_toy(cfg)
     toy.write_toy_outputs(res, out)

@@ -44,10 +44,13 @@ def build_model(name: str, preset: str, horizon: int | None = None, **config: An
 
 def train_model(name: str, data: str | Path, preset: str = "tiny", *, out: str | Path, seed: int = 0,
                 horizon: int | None = None, resume: bool = False, config: dict[str, Any] | None = None,
-                progress: Callable[[int, int, dict], None] | None = None, dataset: SequenceDataset | None = None
-                ) -> dict[str, Any]:
+                progress: Callable[[int, int, dict], None] | None = None, dataset: SequenceDataset | None = None,
+                threads: int = 1) -> dict[str, Any]:
+    """Fit and save. ``threads``: torch intra-op threads (1 by default: on 2 shared cores more
+    threads were measured much slower, and matrix workers each train with one)."""
     import torch
 
+    torch.set_num_threads(max(1, int(threads)))
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
     cfg = {"seed": seed, **(config or {})}
