@@ -249,16 +249,23 @@ def train(model: str = typer.Option(..., help="registered model name"),
         except tomllib.TOMLDecodeError:
             overrides[k] = v
     out = out or Path("runs") / "models" / f"{model}-{preset}"
-    with _progress() as prog:
-        task = prog.add_task(f"train {model}", total=None)
+    bar: dict[str, Any] = {}
 
-        def cb(step, total, info=None):
-            desc = f"train {model}" + (f" loss {info.get('loss', info.get('train_loss', float('nan'))):.4g}"
-                                      if isinstance(info, dict) else "")
-            prog.update(task, completed=step, total=total, description=desc)
+    def cb(step, total, info=None):  # the bar starts with training, after the data were checked
+        if not bar:
+            bar["p"] = _progress()
+            bar["p"].start()
+            bar["t"] = bar["p"].add_task(f"train {model}", total=total)
+        loss = info.get("loss", info.get("train_loss")) if isinstance(info, dict) else None
+        desc = f"train {model}" + (f" loss {loss:.4g}" if isinstance(loss, (int, float)) else "")
+        bar["p"].update(bar["t"], completed=step, total=total, description=desc)
 
+    try:
         res = train_model(model, data, preset, out=out, seed=seed, horizon=horizon, resume=resume,
                           config=overrides, progress=cb, threads=threads)
+    finally:
+        if bar:
+            bar["p"].stop()
     emit(res, as_json, f"trained {model} ({preset}) in {res['wall_s']:.1f} s: val RMSE {res['val_rmse_n']:.4f} N "
                        f"-> {res['checkpoint']}")
 
@@ -360,6 +367,8 @@ def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repe
                            fmt: str = typer.Option("md", "--format", help="md | latex | csv"),
                            out: Optional[Path] = typer.Option(None, help="folder for tables and figures"),
                            density_segments: str = typer.Option("", help="comma-separated segments to plot (density)"),
+                           models: list[Path] = typer.Option([], "--models", help="checkpoints for the t-SNE figure"),
+                           tsne_segment: Optional[int] = typer.Option(None, help="segment of the t-SNE figure (default: middle)"),
                            seed: int = typer.Option(0), as_json: bool = typer.Option(False, "--json")) -> None:
     """Hartigan dip test per path segment and axis of H, combined (Fisher, Stouffer, Tippett), plus
     detrended and aerodynamic-only tests, the test's power and a BIC second opinion."""
@@ -383,6 +392,19 @@ def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repe
         segs = [int(x) for x in density_segments.split(",") if x.strip()] or [segments // 4, segments // 2]
         for sgm in segs:
             files.append(str(density_figure(flights, sgm, segments, out / f"density-seg{sgm}.png")))
+        if models:
+            from ddbench.analysis.figures import segment_model_samples, tsne_figure
+            from ddbench.models.base import load_checkpoint
+
+            loaded = {}
+            for ck in models:
+                mdl = load_checkpoint(ck)
+                loaded[mdl.name if mdl.name not in loaded else f"{mdl.name}:{ck.name}"] = mdl
+            sgm = segments // 2 if tsne_segment is None else tsne_segment
+            observed, samples = segment_model_samples(flights, loaded, sgm, segments, seed)
+            files.append(str(tsne_figure(observed, samples, out / f"tsne-seg{sgm}.png", seed=seed)))
+    elif models:
+        raise UserError("--models (t-SNE figure) needs --out DIR for the figure")
     obj = {**res.to_json(), "files": files}
     text = {"md": res.to_markdown, "latex": res.to_latex}.get(fmt, res.to_markdown)()
     if fmt == "csv":

@@ -153,3 +153,32 @@ def horizon_plot(table, path: str | Path) -> Path:
     ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="upper center")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def segment_model_samples(logs, models: dict, segment: int, segments: int, seed: int = 0
+                          ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Observed H in one path segment, and each model's first-step draw Ĥ at the same conditions.
+
+    The segment is chosen by path phase (as in the dip-test analysis); each model sees the
+    condition (ζ_t, u_{t−1}) and history of every observed sample and draws once (``sample``), so
+    the clouds compare p(H | condition) as learned against what was flown (paper Fig. 5).
+    """
+    from ddbench.analysis.multimodality import path_phase
+    from ddbench.data.dataset import windows
+
+    if not 0 <= segment < segments:
+        raise UserError(f"--tsne-segment must be in [0, {segments - 1}], got {segment}")
+    phases = path_phase(logs)
+    obs, out = [], {name: [] for name in models}
+    rng = np.random.default_rng(seed)
+    for fi, (log, ph) in enumerate(zip(logs, phases)):
+        seg = np.minimum((ph * segments).astype(int), segments - 1)
+        for name, m in models.items():
+            w = windows(log, m.horizon, 20, fi)
+            if w is None:
+                continue
+            rows = np.flatnonzero(seg[: len(w)] == segment)
+            if len(rows):
+                out[name].append(m.sample(w.context(rows), 1, rng)[:, 0, 0])
+        obs.append(log.vec("H")[seg == segment])
+    return np.concatenate(obs), {k: np.concatenate(v) for k, v in out.items() if v}
