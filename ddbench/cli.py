@@ -26,8 +26,15 @@ _STATE: dict[str, Any] = {"debug": False}
 
 
 @app.callback()
-def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks on errors.")) -> None:
+def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks on errors."),
+          threads: Optional[int] = typer.Option(None, "--threads", min=1,
+                                                help="torch/OpenMP threads (default: $OMP_NUM_THREADS or 1)")) -> None:
+    import os
+
     _STATE["debug"] = debug
+    # One thread unless asked: on 2 shared cores oversubscribed threads were measured 13× slower.
+    # Set before torch is imported so its intra-op pool is sized from it.
+    os.environ["OMP_NUM_THREADS"] = str(threads or os.environ.get("OMP_NUM_THREADS") or 1)
 
 
 def emit(obj: dict[str, Any], as_json: bool, human: Optional[str] = None) -> None:

@@ -96,7 +96,8 @@ def resolve_task_path(task: str | Path) -> Path:
     for cand in (Path("tasks") / f"{task}.toml", _REPO_TASKS / f"{task}.toml", _REPO_TASKS / str(task)):
         if cand.is_file():
             return cand
-    known = sorted(q.stem for q in _REPO_TASKS.glob("*.toml")) if _REPO_TASKS.is_dir() else []
+    known = sorted(q.stem for q in _REPO_TASKS.glob("*.toml") if "[[matrix]]" in q.read_text()) \
+        if _REPO_TASKS.is_dir() else []
     raise UserError(f"{task}: task file not found (built-in tasks: {', '.join(known)})")
 
 
