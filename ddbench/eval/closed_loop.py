@@ -154,7 +154,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
                   payload_events=[tuple(e) for e in spec.payload_events])
     dt = sim.dt_outer
     controller.reset(B, vehicle, dt)
-    m_bar = float(getattr(controller, "m_bar", 1.0)) if model is not None else float(getattr(controller, "m_bar", 1.0))
+    m_bar = float(getattr(controller, "m_bar", 1.0))  # nominal mass of the residual (paper: 1.0)
     guard = None
     if model is not None:
         if hasattr(model, "seed"):
