@@ -162,7 +162,13 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
     if out is not None:
         from ddbench.report.flight_plot import flight_plot
 
+        from ddbench.io import write_json
+        from ddbench.provenance import provenance
+
         out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "provenance.json", provenance(
+            {**spec.model_dump(mode="json"), "controller": controller, "gains": gains,
+             "checkpoint": str(checkpoint) if checkpoint else None}, seed, trials=trials))
         for i, log in enumerate(res.logs):
             stem = f"{controller}_{trajectory}_s{seed + i}"
             files.append(str(log.save(out / f"{stem}.parquet")))
