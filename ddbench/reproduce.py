@@ -105,11 +105,11 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
 def _horizon_outputs(run_dir: Path) -> None:
     import pandas as pd
 
-    from ddbench.analysis.horizon import horizon_figure, horizon_table
+    from ddbench.analysis.horizon import horizon_figure, horizon_markdown, horizon_table
 
     rec = pd.read_parquet(run_dir / "records.parquet")
     table = horizon_table(rec)
-    write_text(run_dir / "horizon.md", table.to_markdown(index=False) if hasattr(table, "to_markdown") else str(table))
+    write_text(run_dir / "horizon.md", horizon_markdown(table))
     horizon_figure(table, run_dir / "horizon.png")
 
 
