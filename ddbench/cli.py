@@ -63,8 +63,6 @@ def _finite(o: Any) -> Any:
 
 
 def _default(o: Any) -> Any:
-    import numpy as np
-
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
