@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import hashlib
 import json
 import os
@@ -27,8 +28,11 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+@functools.lru_cache(maxsize=8)
 def git_revision(cwd: str | os.PathLike | None = None) -> str:
-    """The git revision of the ddbench source tree (``+dirty`` when it has uncommitted changes)."""
+    """The git revision of the ddbench source tree (``+dirty`` when it has uncommitted changes).
+
+    Cached per process: a run records the revision it started from."""
     cwd = cwd or Path(__file__).resolve().parent
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True,

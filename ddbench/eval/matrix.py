@@ -4,7 +4,8 @@ Stages (each cached or resumable, so an interrupted run loses at most the cells 
 
 1. training data: ``data collect`` into ``CACHE/data/<spec hash>`` (per-flight resumable);
 2. models: trained once per (model, preset, config, seed, horizon, training set), cached by that
-   content hash in ``CACHE/models/<hash>``;
+   content hash in ``CACHE/models/<hash>``; data and model keys include the ddbench version and
+   git revision, so a code change never reuses a stale model (or a resumed run, its records);
 3. prediction evaluation on PID-flown held-out flights (optional, Table I left half) ->
    ``RUN/prediction.parquet``;
 4. cells (condition × method), each running all its trials in lockstep (one model call per control
@@ -57,7 +58,8 @@ def ensure_data(collect: str | None, dataset: str | None, cache: Path, log: Log)
             raise UserError(f"training.dataset: {dataset}: no such directory")
         return p
     spec = load_spec(preset=collect) if collect in PRESETS else load_spec(spec=collect)
-    key = config_hash({"spec": spec.model_dump(mode="json"), "version": package_versions().get("ddbench")})
+    key = config_hash({"spec": spec.model_dump(mode="json"), "version": package_versions().get("ddbench"),
+                       "code": git_revision()})
     out = cache / "data" / f"{collect if collect in PRESETS else 'spec'}-{key}"
     t0 = time.perf_counter()
     res = run_collect(spec, out)
@@ -70,7 +72,7 @@ def model_key(mname: str, cfg: TaskConfig, data_dir: Path) -> dict[str, Any]:
     ms = cfg.models[mname]
     return {"type": ms.type or mname, "preset": ms.preset, "config": ms.config, "seed": ms.seed,
             "horizon": ms.horizon or cfg.training.horizon, "context": cfg.training.context,
-            "data": str(data_dir), "version": package_versions().get("ddbench")}
+            "data": str(data_dir), "version": package_versions().get("ddbench"), "code": git_revision()}
 
 
 def ensure_model(mname: str, cfg: TaskConfig, data_dir: Path, cache: Path, log: Log) -> Path:
