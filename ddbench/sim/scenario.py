@@ -17,8 +17,7 @@ from typing import Any, Literal
 
 from pydantic import Field, NonNegativeFloat, NonNegativeInt, PositiveFloat, model_validator
 
-from ddbench.config import StrictModel, read_toml, validate
-from ddbench.errors import ConfigError
+from ddbench.config import StrictModel, named_toml_path, read_toml, validate
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -96,13 +95,7 @@ def load_scenario(name_or_path: str | Path | Scenario = "nominal") -> Scenario:
     """A built-in scenario by name, or a scenario TOML by path (errors name the file and field)."""
     if isinstance(name_or_path, Scenario):
         return name_or_path
-    s = str(name_or_path)
-    path = Path(s)
-    if not (s.endswith(".toml") or path.is_file()):
-        path = SCENARIO_DIR / f"{s}.toml"
-        if not path.is_file():
-            raise ConfigError(f"unknown scenario '{s}'; known scenarios: {', '.join(scenario_names())} "
-                              "(or give a path to a .toml file)")
+    path = named_toml_path(name_or_path, SCENARIO_DIR, "scenario", scenario_names())
     data = read_toml(path)
     data.setdefault("name", path.stem)
     return validate(Scenario, data, str(path))

@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import Field, PositiveFloat, model_validator
 
 from ddbench import GRAVITY
-from ddbench.config import StrictModel, read_toml, validate
+from ddbench.config import StrictModel, named_toml_path, read_toml, validate
 from ddbench.errors import ConfigError
 
 VEHICLE_DIR = Path(__file__).parent / "vehicles"
@@ -169,11 +169,5 @@ def vehicle_names() -> list[str]:
 
 def load_vehicle(name_or_path: str | Path = "iris") -> Vehicle:
     """Load a built-in vehicle by name, or a vehicle TOML by path. Errors name the file and field."""
-    s = str(name_or_path)
-    path = Path(s)
-    if not (s.endswith(".toml") or path.is_file()):
-        path = VEHICLE_DIR / f"{s}.toml"
-        if not path.is_file():
-            raise ConfigError(f"unknown vehicle '{s}'; known vehicles: {', '.join(vehicle_names())} "
-                              "(or give a path to a .toml file)")
+    path = named_toml_path(name_or_path, VEHICLE_DIR, "vehicle", vehicle_names())
     return validate(Vehicle, read_toml(path), str(path))
