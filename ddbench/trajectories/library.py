@@ -19,7 +19,7 @@ from ddbench.config import StrictModel, load_config
 from ddbench.errors import UserError
 from ddbench.trajectories.scaling import END_STRETCH
 from ddbench.trajectories import primitives
-from ddbench.trajectories.scaling import DEFAULT_SPEED, check_duration, check_speed  # noqa: F401
+from ddbench.trajectories.scaling import DEFAULT_SPEED, check_duration, check_positive, check_speed  # noqa: F401
 from ddbench.trajectories.trajectory import HoverTrajectory, PolynomialTrajectory, Trajectory
 from ddbench.types import RefSample
 
@@ -148,12 +148,7 @@ def get_trajectory(name: str, speed: float | None = None, duration: float | None
 
 def sample(traj: Trajectory, rate_hz: float = 30.0) -> tuple[np.ndarray, RefSample]:
     """Times t_k = k / rate_hz for k = 0 .. floor(duration * rate_hz) (s) and the batched RefSample."""
-    try:
-        rate = float(rate_hz)
-    except (TypeError, ValueError):
-        raise UserError(f"rate_hz: expected a number in Hz, got {rate_hz!r}") from None
-    if not np.isfinite(rate) or rate <= 0:
-        raise UserError(f"rate_hz: expected a rate > 0 Hz, got {rate_hz!r}")
+    rate = check_positive(rate_hz, "rate_hz", "rate", "Hz")
     n = int(np.floor(traj.duration * rate + 1e-9)) + 1
     t = np.arange(n) / rate
     return t, traj.at(t)

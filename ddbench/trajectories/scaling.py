@@ -66,26 +66,25 @@ def path_length(coeffs: np.ndarray) -> float:
     return float(np.sum(np.linalg.norm(dp, axis=-1) @ _GL_WT))
 
 
+def check_positive(value: float, name: str, what: str, unit: str) -> float:
+    """``value`` as a finite float > 0, else a UserError naming ``name`` (e.g. speed, m/s)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise UserError(f"{name}: expected a number in {unit}, got {value!r}") from None
+    if not np.isfinite(v) or v <= 0:
+        raise UserError(f"{name}: expected a {what} > 0 {unit}, got {value!r}")
+    return v
+
+
 def check_speed(speed: float) -> float:
     """Validate a requested mean speed (m/s): finite and > 0."""
-    try:
-        s = float(speed)
-    except (TypeError, ValueError):
-        raise UserError(f"speed: expected a number in m/s, got {speed!r}") from None
-    if not np.isfinite(s) or s <= 0:
-        raise UserError(f"speed: expected a mean speed > 0 m/s, got {speed!r}")
-    return s
+    return check_positive(speed, "speed", "mean speed", "m/s")
 
 
 def check_duration(duration: float) -> float:
     """Validate a requested duration (s): finite and > 0."""
-    try:
-        d = float(duration)
-    except (TypeError, ValueError):
-        raise UserError(f"duration: expected a number in s, got {duration!r}") from None
-    if not np.isfinite(d) or d <= 0:
-        raise UserError(f"duration: expected a duration > 0 s, got {duration!r}")
-    return d
+    return check_positive(duration, "duration", "duration", "s")
 
 
 def scale_times(times: np.ndarray, length: float, speed: float) -> np.ndarray:

@@ -33,19 +33,22 @@ def uniform_grid(t_start: float, t_end: float, rate_hz: float) -> np.ndarray:
     return t_start + np.arange(n) / rate_hz
 
 
-def check_increasing(t: np.ndarray, source: str, column: str) -> None:
-    """Raise DataError unless ``t`` is finite and strictly increasing (names the first bad row)."""
+def check_increasing(t: np.ndarray, source: str, column: str, rows: np.ndarray | None = None) -> None:
+    """Raise DataError unless ``t`` is finite and strictly increasing (names the first bad row).
+
+    ``rows`` maps positions in ``t`` to the data rows of the source file (when rows were dropped).
+    """
     t = np.asarray(t, dtype=float)
+    rows = np.arange(len(t)) if rows is None else np.asarray(rows)
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
         raise DataError(f"{source}: time column '{column}' has {bad.size} non-finite values "
-                        f"(first at data row {bad[0]})")
-    d = np.diff(t)
-    back = np.flatnonzero(d <= 0)
+                        f"(first at data row {rows[bad[0]]})")
+    back = np.flatnonzero(np.diff(t) <= 0)
     if back.size:
         i = back[0] + 1
         raise DataError(f"{source}: time column '{column}' is not strictly increasing: "
-                        f"data row {i} has t={t[i]:g} after t={t[i - 1]:g} at row {i - 1} "
+                        f"data row {rows[i]} has t={t[i]:g} after t={t[i - 1]:g} at row {rows[i - 1]} "
                         f"({back.size} such rows)")
 
 

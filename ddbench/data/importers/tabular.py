@@ -48,7 +48,7 @@ from ddbench.data.importers.frames import (
     quat_ned_frd_to_enu_flu,
     thrust_force_world,
 )
-from ddbench.data.importers.resample import interp_linear, slerp, uniform_grid
+from ddbench.data.importers.resample import check_increasing, interp_linear, slerp, uniform_grid
 from ddbench.errors import DataError
 
 UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "m": 1.0, "cm": 1e-2, "mm": 1e-3,
@@ -170,14 +170,7 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float, mass
     X = {c: v[keep] for c, v in raw.items()}
 
     t_src = X[mp.time.column] * UNITS[mp.time.unit]
-    if len(rows) >= 2:
-        d = np.diff(t_src)
-        back = np.flatnonzero(d <= 0)
-        if back.size:
-            i = back[0] + 1
-            raise DataError(f"{path}: time column '{mp.time.column}' is not strictly increasing: data row "
-                            f"{rows[i]} has {X[mp.time.column][i]:g} after {X[mp.time.column][i - 1]:g} "
-                            f"at row {rows[i - 1]} ({back.size} such rows)")
+    check_increasing(t_src, str(path), mp.time.column, rows)
     gaps = np.flatnonzero(np.diff(t_src) > mp.nan.max_gap_s)
     if gaps.size and len(rows) < len(df):
         i = gaps[0]
