@@ -14,15 +14,17 @@ from typing import Any, Iterator
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``.
 
-    ``suffix`` keeps the extension for writers that infer the format from it (matplotlib, pyarrow).
+    The temporary name is ``.<name>.<random>.tmp``: hidden, and never ending in the final extension,
+    so a ``glob("*.parquet")`` by a user or a reader never picks up a file still being written (or
+    one left behind by a killed run). Writers that infer the format from the extension must be told
+    it explicitly (``savefig(tmp, format="png")``).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + (suffix or path.suffix),
-                               dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:

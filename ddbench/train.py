@@ -101,7 +101,7 @@ def training_curve(report, path: Path) -> Path | None:
         ax2.set_ylabel("validation RMSE (N)")
     ax.set_title(f"{report.model} ({report.preset})")
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=100)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
     return path

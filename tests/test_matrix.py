@@ -96,7 +96,9 @@ def test_kill9_then_resume_equals_uninterrupted(tmp_path):
     proc.wait()
     partial = list((out / "records").glob("*.parquet"))
     assert 0 < len(partial) < 8, "the kill should land mid-run"
-    assert not list((out / "records").glob("*.tmp*")) or True  # temp files may remain; never under final names
+    for rec in partial:  # temp files may remain after SIGKILL, but only whole files carry final names
+        assert not rec.name.startswith(".")
+        pd.read_parquet(rec)
     r = cli("eval", "matrix", str(task), "--out", str(out), "--workers", "1", "--resume", "--json")
     assert r.returncode == 0, r.stderr
     got = pd.read_parquet(out / "records.parquet")

@@ -201,7 +201,7 @@ class MultimodalityResult:
     def to_csv(self, path: str | Path) -> None:
         """Per-segment table to ``path``; the combined table to ``<stem>_summary.csv`` beside it."""
         path = Path(path)
-        with atomic_path(path, suffix=".csv") as tmp:
+        with atomic_path(path) as tmp:
             self.per_segment.to_csv(tmp, index=False)
         write_text(path.with_name(path.stem + "_summary.csv"), self.summary.reset_index().to_csv(index=False))
 

@@ -140,7 +140,7 @@ class SequenceDataset:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         arrays = {f"{s}_{k}": getattr(getattr(self, s), k) for s in ("train", "val") for k in _ARRAYS}
-        with atomic_path(directory / "windows.npz", suffix=".npz") as tmp:
+        with atomic_path(directory / "windows.npz") as tmp:
             with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, **arrays)
         write_json(directory / "dataset.json", {"horizon": self.horizon, "context": self.context,

@@ -122,7 +122,7 @@ class FlightLog:
         meta[META_KEY] = json.dumps({"schema_version": SCHEMA_VERSION, **self.meta},
                                     default=_json_default).encode()
         table = table.replace_schema_metadata(meta)
-        with atomic_path(path, suffix=".parquet") as tmp:
+        with atomic_path(path) as tmp:
             pq.write_table(table, tmp)
         return path
 

@@ -113,8 +113,8 @@ def plot(logs: list[FlightLog], out_dir: Path) -> list[str]:
 def _save(fig, path: Path) -> str:
     import matplotlib.pyplot as plt
 
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=100, bbox_inches="tight")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
     plt.close(fig)
     return str(path)
 

@@ -190,7 +190,7 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
                     rows.append({"model": model.name, "model_key": mname, "method": meths[0], **r})
             from ddbench.io import atomic_path
 
-            with atomic_path(pred_path, suffix=".parquet") as tmp:
+            with atomic_path(pred_path) as tmp:
                 pd.DataFrame(rows).to_parquet(tmp, index=False)
             log(f"prediction evaluation on {len(logs)} held-out flights -> {pred_path}")
 

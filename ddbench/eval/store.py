@@ -38,7 +38,7 @@ class ResultStore:
 
     def write_cell(self, cell_id: str, records: list[dict[str, Any]]) -> Path:
         path = self._path(cell_id)
-        with atomic_path(path, suffix=".parquet") as tmp:
+        with atomic_path(path) as tmp:
             pd.DataFrame(records).to_parquet(tmp, index=False)
         return path
 
@@ -52,6 +52,6 @@ class ResultStore:
         df = self.load(cell_ids)
         if len(df):
             df = df.sort_values(["cell_id", "trial"]).reset_index(drop=True)
-        with atomic_path(self.dir / "records.parquet", suffix=".parquet") as tmp:
+        with atomic_path(self.dir / "records.parquet") as tmp:
             df.to_parquet(tmp, index=False)
         return df

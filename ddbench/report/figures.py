@@ -31,7 +31,7 @@ def _safe(name: str) -> str:
 def save_figure(fig: Figure, path: str | Path) -> Path:
     """Write ``fig`` as PNG atomically (temp file + rename)."""
     path = Path(path)
-    with atomic_path(path, suffix=".png") as tmp:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=DPI)
     return path
 

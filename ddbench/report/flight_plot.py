@@ -45,7 +45,7 @@ def flight_plot(log: FlightLog, path: str | Path) -> Path:
     fig.suptitle(f"{meta.get('controller', '')} {meta.get('model', '')} — {meta.get('trajectory', '')}, "
                  f"payload {meta.get('payload', 0)} kg, wind {meta.get('wind', '')}, seed {meta.get('seed', '')}")
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=90)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
     plt.close(fig)
     return path

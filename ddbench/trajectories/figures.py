@@ -50,8 +50,8 @@ def _plot2d(ax, traj, plane: str, title: str) -> None:
 
 
 def _save(fig, path: Path) -> None:
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=80, format="png")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=80)
         tmp.chmod(0o644)
 
 

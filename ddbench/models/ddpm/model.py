@@ -170,7 +170,7 @@ class DDPMResidualModel(ResidualModel):
         with atomic_path(Path(directory) / WEIGHTS) as tmp:
             torch.save(self.core.state_dict(), tmp)
         if self.lin is not None:
-            with atomic_path(Path(directory) / LINEAR, suffix=".npz") as tmp:
+            with atomic_path(Path(directory) / LINEAR) as tmp:
                 with open(tmp, "wb") as fh:
                     np.savez(fh, W=self.lin[0], b=self.lin[1], res_std=self.res_std)
 

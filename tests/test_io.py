@@ -1,0 +1,25 @@
+"""Atomic writes: a reader globbing for final names never sees a partial file."""
+
+from __future__ import annotations
+
+import pytest
+
+from ddbench.io import atomic_path, write_text
+
+
+def test_temp_name_is_hidden_and_never_matches_final_extension(tmp_path):
+    target = tmp_path / "flight.parquet"
+    with atomic_path(target) as tmp:
+        tmp.write_bytes(b"half")
+        assert tmp.parent == tmp_path and tmp.name.startswith(".")
+        assert list(tmp_path.glob("*.parquet")) == []  # not visible to readers while being written
+    assert target.read_bytes() == b"half" and sorted(tmp_path.iterdir()) == [target]
+
+
+def test_failed_write_keeps_previous_file_and_leaves_no_temp(tmp_path):
+    target = write_text(tmp_path / "table.csv", "old\n")
+    with pytest.raises(RuntimeError):
+        with atomic_path(target) as tmp:
+            tmp.write_text("new, half")
+            raise RuntimeError("writer died")
+    assert target.read_text() == "old\n" and sorted(tmp_path.iterdir()) == [target]
