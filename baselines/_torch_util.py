@@ -59,12 +59,19 @@ def train_loop(model: str, preset: str, *, params, step_fn: Callable[[np.ndarray
                clip: float | None = None, adamw: bool = False, seed: int = 0,
                after_step: Callable[[], None] | None = None,
                val_fn: Callable[[], float] | None = None, val_every: int = 0,
-               progress=None):
+               progress=None, module=None, checkpoint_path: str | Path | None = None,
+               checkpoint_every: int = 0, resume: bool = False):
     """Mini-batch training: Adam(W) with linear warm-up lr·min(1, (k+1)/warmup), optional global
     grad-norm clip; ``step_fn(idx)`` returns the loss tensor for training rows ``idx``;
-    ``after_step()`` runs after each optimiser step (SN-DNN's spectral projection).
+    ``after_step()`` runs after each optimiser step (SN-DNN's spectral projection); ``val_fn()``
+    (validation RMSE, N) every ``val_every`` steps and at the end.
 
-    Returns ``(FitReport-ready dict)`` with the curve, last train loss and wall time.
+    Resumable: with ``module`` (the nn.Module owning ``params``), ``checkpoint_path`` and
+    ``checkpoint_every``, the weights, optimiser, schedule, batch order, RNG states and curve are
+    saved atomically every ``checkpoint_every`` steps; ``resume=True`` continues from that file, and
+    the finished model is then the one an uninterrupted run gives (same seed, same data).
+
+    Returns a FitReport with the curve, last train loss (EMA 0.95) and wall time.
     """
     import torch
 
@@ -79,7 +86,18 @@ def train_loop(model: str, preset: str, *, params, step_fn: Callable[[np.ndarray
     t0 = time.perf_counter()
     perm, pos = rng.permutation(n_train), 0
     ema = float("nan")
-    for k in range(steps):
+    start = 0
+    ck = Path(checkpoint_path) if checkpoint_path is not None and module is not None else None
+    if resume and ck is not None and ck.is_file():
+        st = _read_train_state(ck, model, n_train)
+        module.load_state_dict(st["module"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        rng.bit_generator.state = st["rng"]
+        torch.set_rng_state(st["torch_rng"])
+        perm, pos, ema, curve, start = st["perm"].numpy(), int(st["pos"]), float(st["ema"]), \
+            list(st["curve"]), int(st["step"])
+    for k in range(start, steps):
         if pos + batch > n_train:
             perm, pos = rng.permutation(n_train), 0
         idx = perm[pos:pos + batch]
@@ -99,12 +117,48 @@ def train_loop(model: str, preset: str, *, params, step_fn: Callable[[np.ndarray
             raise DataError(f"{model}: training diverged (loss {lv}) at step {k}; lower lr or check the data")
         last = k == steps - 1
         if val_fn is not None and val_every and ((k + 1) % val_every == 0 or last):
-            curve.append({"step": k + 1, "train_loss": ema, "val_rmse": val_fn()})
+            curve.append({"step": k + 1, "train_loss": ema, "val_rmse": float(val_fn())})
         elif (k + 1) % max(1, steps // 50) == 0 or last:
             curve.append({"step": k + 1, "train_loss": ema})
+        if ck is not None and checkpoint_every and ((k + 1) % checkpoint_every == 0 or last):
+            _write_train_state(ck, {"module": module.state_dict(), "opt": opt.state_dict(),
+                                    "sched": sched.state_dict(), "rng": rng.bit_generator.state,
+                                    "torch_rng": torch.get_rng_state(), "perm": torch.from_numpy(perm), "pos": pos,
+                                    "ema": ema, "curve": curve, "step": k + 1, "n_train": n_train})
         if progress is not None:
             progress(k + 1, steps, {"loss": ema})
     return FitReport(model, preset, steps=steps, train_loss=ema, wall_s=time.perf_counter() - t0, curve=curve)
+
+
+def _write_train_state(path: Path, state: dict[str, Any]) -> None:
+    import torch
+
+    from ddbench.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def _read_train_state(path: Path, model: str, n_train: int) -> dict[str, Any]:
+    import torch
+
+    try:
+        st = torch.load(path, map_location="cpu", weights_only=True)
+        for key in ("module", "opt", "sched", "rng", "torch_rng", "perm", "pos", "ema", "curve", "step"):
+            st[key]
+    except Exception as err:  # noqa: BLE001 — torch.load raises many types on a bad file
+        raise DataError(f"{path}: cannot resume {model} training ({type(err).__name__}: {err})") from None
+    if st.get("n_train") != n_train:
+        raise DataError(f"{path}: cannot resume {model} training: saved for {st.get('n_train')} training "
+                        f"windows, this dataset has {n_train} (a different dataset or horizon)")
+    return st
+
+
+def val_subset(split, n: int = 512, seed: int = 0):
+    """At most ``n`` validation windows, a fixed random choice: cheap validation during training."""
+    if len(split) <= n:
+        return split
+    return split.subset(np.sort(np.random.default_rng(seed).choice(len(split), n, replace=False)))
 
 
 # ---- weight files -------------------------------------------------------------------------------

@@ -40,6 +40,7 @@ from baselines._torch_util import (
     resolve_config,
     save_torch,
     train_loop,
+    val_subset,
 )
 from ddbench.config import StrictModel
 from ddbench.models.base import FitReport, ResidualModel
@@ -66,7 +67,9 @@ class GPTConfig(StrictModel):
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    "cpu": {"steps": 5000, "warmup": 500, "lr": 3e-4},
+    # 3000 steps: 5000 took 18.6 min on one core with the training loss flat after ~2000 (0.055 at
+    # 2000, 0.051 at 5000); 3000 fits the issue's 15-minute budget for a cpu preset.
+    "cpu": {"steps": 3000, "warmup": 300, "lr": 3e-4},
     "tiny": {"context": 10, "width": 32, "layers": 2, "heads": 1, "dropout": 0.0, "lr": 2e-3,
              "warmup": 50, "batch": 32, "steps": 400},
 }
@@ -186,7 +189,9 @@ class GPTResidualModel(ResidualModel):
         n = self.norm
         return window_arrays(n.cond(cond), n.cond(hist_cond), n.H(hist_H), hist_mask, self.cfg.context)
 
-    def fit(self, data, progress=None) -> FitReport:
+    def fit(self, data, progress=None, checkpoint_dir=None, resume: bool = False) -> FitReport:
+        """AdamW with warm-up on the masked MSE of every H token (teacher forcing).
+        ``checkpoint_dir``/``resume``: see :func:`baselines._torch_util.train_loop`."""
         import torch
 
         self.check_data(data)
@@ -206,9 +211,20 @@ class GPTResidualModel(ResidualModel):
             return err.sum() / (w[i].sum() * H_DIM)
 
         c = self.cfg
+        val = val_subset(data.val, seed=c.seed)
+
+        def val_fn():
+            net.eval()
+            r = first_step_rmse(self.predict(val.context()), val.target)
+            net.train()
+            return r
+
         rep = train_loop(self.name, self.preset, params=list(net.parameters()), step_fn=step_fn,
                          n_train=len(tr), steps=c.steps, batch=c.batch, lr=c.lr, weight_decay=c.weight_decay,
-                         warmup=c.warmup, clip=c.clip, adamw=True, seed=c.seed, progress=progress)
+                         warmup=c.warmup, clip=c.clip, adamw=True, seed=c.seed, progress=progress,
+                         val_fn=val_fn if len(val) else None, val_every=max(1, c.steps // 10), module=net,
+                         checkpoint_path=Path(checkpoint_dir) / "gpt_train_state.pt" if checkpoint_dir else None,
+                         checkpoint_every=max(1, c.steps // 20), resume=resume)
         net.eval()
         if len(data.val):
             rep.val_rmse = first_step_rmse(predict_in_chunks(self.predict, data.val, 1024), data.val.target)

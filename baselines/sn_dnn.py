@@ -33,6 +33,7 @@ from baselines._torch_util import (
     resolve_config,
     save_torch,
     train_loop,
+    val_subset,
 )
 from ddbench.config import StrictModel
 from ddbench.models.base import FitReport, ResidualModel
@@ -122,7 +123,9 @@ class SNDNNResidualModel(ResidualModel):
                                   for m in self.net if isinstance(m, torch.nn.Linear)]))
 
     # ---- contract -------------------------------------------------------------------------
-    def fit(self, data, progress=None) -> FitReport:
+    def fit(self, data, progress=None, checkpoint_dir=None, resume: bool = False) -> FitReport:
+        """Adam on the MSE of normalised H over the horizon, spectral projection after each step.
+        ``checkpoint_dir``/``resume``: see :func:`baselines._torch_util.train_loop`."""
         import torch
 
         self.check_data(data)
@@ -144,9 +147,21 @@ class SNDNNResidualModel(ResidualModel):
         after = (lambda: project_spectral(net, c)) if self.cfg.spectral_norm else None
         if after is not None:
             after()
+        val = val_subset(data.val, seed=self.cfg.seed)
+
+        def val_fn():
+            net.eval()
+            self._prepare()
+            r = first_step_rmse(self.predict(val.context()), val.target)
+            net.train()
+            return r
+
         rep = train_loop(self.name, self.preset, params=list(net.parameters()), step_fn=step_fn,
                          n_train=len(tr), steps=steps, batch=self.cfg.batch, lr=self.cfg.lr,
-                         seed=self.cfg.seed, after_step=after, progress=progress)
+                         seed=self.cfg.seed, after_step=after, progress=progress,
+                         val_fn=val_fn if len(val) else None, val_every=max(1, steps // 10), module=net,
+                         checkpoint_path=Path(checkpoint_dir) / "sn_dnn_train_state.pt" if checkpoint_dir else None,
+                         checkpoint_every=max(1, steps // 20), resume=resume)
         self._prepare()
         if len(data.val):
             rep.val_rmse = first_step_rmse(predict_in_chunks(self.predict, data.val), data.val.target)

@@ -95,7 +95,9 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     commands.append(f"ddbench toy --config tasks/toy.toml --out {out / 'toy'}")
     total = round(time.perf_counter() - t_all, 1)
     res = {"out": str(out), "tiny": tiny, "wall_s": total, "stages_s": stages}
-    write_json(out / "reproduce.json", provenance({"tiny": tiny, "workers": workers}, 0, **res))
+    prov = provenance({"tiny": tiny, "workers": workers}, 0, **res)
+    write_json(out / "reproduce.json", prov)
+    write_json(out / "provenance.json", prov)
     write_text(out / "COMMANDS.md", "# How each file here was made\n\n"
                f"All at once: `ddbench reproduce paper --out {out}`{' --tiny' if tiny else ''} "
                f"({total:.0f} s on this machine).\n\n" + "\n".join(f"- `{c}`" for c in commands) + "\n")

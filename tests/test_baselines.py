@@ -152,3 +152,37 @@ def test_unknown_config_key_and_preset_are_one_line_errors(cls):
         cls(horizon=16, preset="tiny", bogus=1)
     with pytest.raises(UserError, match="preset"):
         cls(horizon=16, preset="huge")
+
+
+# ---- resumable training (SN-DNN, GPT) --------------------------------------------------------------
+class _Killed(Exception):
+    pass
+
+
+@pytest.mark.parametrize("cls,cfg", [(SNDNNResidualModel, {"steps": 40, "batch": 64}),
+                                     (GPTResidualModel, {"steps": 20, "warmup": 5, "dropout": 0.1})])
+def test_interrupted_training_resumes_to_the_uninterrupted_model(cls, cfg, smooth, tmp_path):
+    """Kill training mid-way (after a checkpoint), resume from ``train-state``: the finished model
+    predicts exactly what an uninterrupted run with the same seed predicts (dropout RNG included)."""
+    ctx = smooth.val.context(slice(0, 32))
+    torch.manual_seed(0)
+    ref = cls(preset="tiny", **cfg)
+    ref.fit(smooth)
+    want = ref.predict(ctx)
+
+    def die(k, n, info):
+        if k == cfg["steps"] // 2 + 1:  # checkpoints every steps // 20: one at steps // 2 at least
+            raise _Killed
+
+    torch.manual_seed(0)
+    m = cls(preset="tiny", **cfg)
+    with pytest.raises(_Killed):
+        m.fit(smooth, progress=die, checkpoint_dir=tmp_path)
+    assert list(tmp_path.glob("*_train_state.pt"))
+    torch.manual_seed(123)  # the saved RNG state, not the process's, must drive the rest
+    m2 = cls(preset="tiny", **cfg)
+    seen: list[int] = []
+    rep = m2.fit(smooth, checkpoint_dir=tmp_path, resume=True, progress=lambda k, n, info: seen.append(k))
+    assert cfg["steps"] // 2 <= seen[0] - 1 <= cfg["steps"] // 2 + 1, "resume must continue from the last checkpoint"
+    np.testing.assert_array_equal(m2.predict(ctx), want)
+    assert rep.curve[-1]["step"] == cfg["steps"] and any("val_rmse" in c for c in rep.curve)

@@ -75,18 +75,54 @@ def model_key(mname: str, cfg: TaskConfig, data_dir: Path) -> dict[str, Any]:
             "data": str(data_dir), "version": package_versions().get("ddbench"), "code": git_revision()}
 
 
-def ensure_model(mname: str, cfg: TaskConfig, data_dir: Path, cache: Path, log: Log) -> Path:
+def model_dir(mname: str, cfg: TaskConfig, data_dir: Path, cache: Path) -> Path:
+    key = model_key(mname, cfg, data_dir)
+    return cache / "models" / f"{key['type']}-{key['preset']}-{config_hash(key)}"
+
+
+def _train_cached(key: dict[str, Any], data_dir: str, out: str, threads: int = 1) -> dict[str, Any]:
+    """Train one model into its cache folder; ``resume=True`` continues an interrupted training
+    (the folder is keyed by the whole config, so its train-state belongs to this very model)."""
     from ddbench.train import train_model
 
-    key = model_key(mname, cfg, data_dir)
-    out = cache / "models" / f"{key['type']}-{key['preset']}-{config_hash(key)}"
-    if (out / "model.json").is_file():
-        return out
     t0 = time.perf_counter()
     res = train_model(key["type"], data_dir, key["preset"], out=out, seed=key["seed"], horizon=key["horizon"],
-                      config=key["config"])
-    log(f"trained {mname} ({key['preset']}) in {time.perf_counter() - t0:.1f} s: val RMSE {res['val_rmse_n']:.3f} N")
-    return out
+                      config=key["config"], resume=True, threads=threads)
+    return {**res, "wall_s": time.perf_counter() - t0}
+
+
+def ensure_models(names: list[str], cfg: TaskConfig, data_dir: Path, cache: Path, log: Log,
+                  workers: int = 1) -> dict[str, Path]:
+    """Checkpoint folder of every model in ``names``, training the missing ones — in parallel on
+    up to ``workers`` spawned processes (one torch thread each), the slowest presets first."""
+    outs = {m: model_dir(m, cfg, data_dir, cache) for m in names}
+    todo = [m for m in names if not (outs[m] / "model.json").is_file()]
+    if not todo:
+        return outs
+    keys = {m: model_key(m, cfg, data_dir) for m in todo}
+
+    def done(m: str, res: dict[str, Any]) -> None:
+        log(f"trained {m} ({keys[m]['preset']}) in {res['wall_s']:.1f} s: val RMSE {res['val_rmse_n']:.3f} N")
+
+    if workers <= 1 or len(todo) == 1:
+        import torch
+
+        threads = torch.get_num_threads()
+        for m in todo:
+            done(m, _train_cached(keys[m], str(data_dir), str(outs[m]), threads=threads))
+        return outs
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from ddbench.eval.executors import _init_worker
+
+    slow_first = sorted(todo, key=lambda m: {"gpt": 0, "ddpm": 1}.get(keys[m]["type"], 2))
+    with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=mp.get_context("spawn"),
+                             initializer=_init_worker) as pool:
+        futs = {pool.submit(_train_cached, keys[m], str(data_dir), str(outs[m])): m for m in slow_first}
+        for f in as_completed(futs):
+            done(futs[f], f.result())
+    return outs
 
 
 # ---- stage 4: one cell -------------------------------------------------------------------------
@@ -172,8 +208,8 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
     write_json(out / "provenance.json", provenance(cfg, cfg.seed, executor=executor, workers=workers))
 
     data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log) if cfg.models else None
-    ckpts = {m: ensure_model(m, cfg, data_dir, cache, log) for m in cfg.models
-             if any(ms.model == m for ms in cfg.methods.values())}
+    used = [m for m in cfg.models if any(ms.model == m for ms in cfg.methods.values())]
+    ckpts = ensure_models(used, cfg, data_dir, cache, log, workers=workers if executor == "local" else 1)
 
     if cfg.prediction is not None and ckpts:
         pred_path = out / "prediction.parquet"

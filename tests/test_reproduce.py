@@ -1,0 +1,42 @@
+"""`ddbench reproduce paper --tiny`: the whole reproduction pipeline runs end to end (CI smoke test).
+
+The full run (`make reproduce`, hours) writes the committed `results/`; this checks that the
+command exists and that every kind of file it publishes is produced and well-formed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pandas as pd
+
+
+def test_reproduce_tiny_writes_every_result_file(tmp_path):
+    out = tmp_path / "results"
+    env = {**os.environ, "DDBENCH_CACHE": str(tmp_path / "cache")}
+    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "reproduce", "paper", "--tiny", "--out", str(out),
+                        "--json"], capture_output=True, text=True, env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(r.stdout)
+    assert res["tiny"] is True and set(res["stages_s"]) == {"paper-sim", "paper-adaptation", "hover-horizon",
+                                                            "multimodality", "toy"}
+    prov = json.loads((out / "provenance.json").read_text())
+    assert {"git_revision", "versions", "seed", "config"} <= set(prov)
+    for task, table in (("paper-sim", "table-I"), ("paper-adaptation", "table-II")):
+        d = out / task
+        for ext in ("md", "tex", "csv"):
+            assert (d / "tables" / f"{table}.{ext}").stat().st_size > 0
+        rec = pd.read_parquet(d / "records.parquet")
+        assert len(rec) and (rec["status"] == "ok").all()
+        assert (rec["rmse_m"].notna() | rec["crashed"]).all()  # a crash has no RMSE, it counts in the crash rate
+        assert (d / "provenance.json").is_file() and list((d / "figures").glob("*.png"))
+    assert "DM-AC" in (out / "paper-sim" / "tables" / "table-I.md").read_text()
+    assert (out / "hover-horizon" / "horizon.md").is_file() and (out / "hover-horizon" / "horizon.png").is_file()
+    for scen in ("multimodal", "nominal"):
+        assert json.loads((out / "multimodality" / scen / "multimodality.json").read_text())
+    assert list((out / "toy").iterdir())
+    commands = (out / "COMMANDS.md").read_text()
+    assert "ddbench reproduce paper" in commands and "tasks/paper-sim.toml" in commands
