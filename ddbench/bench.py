@@ -71,6 +71,53 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True) -> dict[str, An
     return out
 
 
+def lockstep_bench(batches=(1, 2, 4, 8, 16, 32, 64), duration: float = 4.0) -> dict[str, Any]:
+    """DM-AC hover flights of B lockstep trials (one model call per control step for all B):
+    flights per minute, counted as 60 s flights (B·duration/60 per wall minute), and the gain over
+    B = 1 measured in the same run. Paper-size DDPM, K = 20, one thread."""
+    from ddbench.eval.closed_loop import FlightSpec, fly
+    from ddbench.eval.matrix import build_controller
+
+    _threads1()
+    model = untrained_paper_ddpm()
+    out: dict[str, Any] = {"lockstep_duration_s": duration}
+    base = None
+    for B in batches:
+        res = fly(FlightSpec(trajectory="hover", duration=duration, hold=0.0), build_controller("ac", has_model=True),
+                  model, list(range(B)))
+        per_min = B * duration / 60.0 / res.wall_s * 60.0
+        base = base or per_min
+        out[f"lockstep_b{B}_flights_per_min"] = round(per_min, 2)
+        out[f"lockstep_b{B}_gain"] = round(per_min / base, 2)
+    return out
+
+
+def few_step_bench(checkpoint: str | None, data: str | None, repeats: int = 10) -> dict[str, Any]:
+    """DDIM and DPM-Solver++ at 1–20 steps against the K-step ancestral sampler of a trained DDPM
+    checkpoint on 256 windows of held-out flight logs ``data`` (e.g. a ``paper-test`` collection):
+    latency at B = 1, RMSE and energy score (N)."""
+    from ddbench.errors import UserError
+    from ddbench.models.base import load_checkpoint
+    from ddbench.models.ddpm.bench import few_step_curve
+    from ddbench.data.dataset import SequenceDataset
+
+    if not checkpoint or not data:
+        raise UserError("bench few-step: needs --model CHECKPOINT (a trained ddpm) and --data DIR (flight logs)")
+    _threads1()
+    model = load_checkpoint(checkpoint)
+    if model.name != "ddpm":
+        raise UserError(f"{checkpoint}: bench few-step needs a ddpm checkpoint, got '{model.name}'")
+    split = SequenceDataset.from_logs(data, horizon=model.horizon, val_fraction=0.0).train  # all held out
+    rows = few_step_curve(model, split, repeats=repeats)
+    ref = rows[0]
+    out: dict[str, Any] = {"few_step": rows, "few_step_windows": min(256, len(split))}
+    for r in rows[1:]:
+        key = f"{r['sampler']}_s{r['steps']}"
+        out[f"{key}_speedup"] = round(ref["latency_ms"] / r["latency_ms"], 2)
+        out[f"{key}_rmse_ratio"] = round(r["rmse_N"] / ref["rmse_N"], 3)
+    return out
+
+
 def untrained_paper_ddpm(horizon: int = 16):
     """A paper-size DDPM with identity normalisation: latency is what is measured, not accuracy.
 
@@ -85,17 +132,24 @@ def untrained_paper_ddpm(horizon: int = 16):
     return m
 
 
-def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print) -> dict[str, Any]:
+def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print,
+        model: str | None = None, data: str | None = None) -> dict[str, Any]:
+    """``all`` runs the four that need no trained model; ``lockstep`` and ``few-step`` (needs
+    ``model`` and ``data``) run when named."""
     from ddbench.errors import UserError
 
     parts = ("sampler", "train", "sim", "flight")
-    if what not in (*parts, "all"):
-        raise UserError(f"unknown benchmark '{what}'; expected one of: all, {', '.join(parts)}")
+    extra = ("lockstep", "few-step")
+    if what not in (*parts, *extra, "all"):
+        raise UserError(f"unknown benchmark '{what}'; expected one of: all, {', '.join(parts + extra)}")
+    if what == "few-step" and not (model and data):
+        raise UserError("bench few-step: needs --model CHECKPOINT (a trained ddpm) and --data DIR (flight logs)")
     _threads1()
     res: dict[str, Any] = {}
     todo = parts if what == "all" else (what,)
     for p in todo:
-        log(f"bench {p} …")
+        if len(todo) > 1:
+            log(f"bench {p} …")
         if p == "sampler":
             from ddbench.models.ddpm.bench import sampler_bench
 
@@ -108,4 +162,8 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
             res.update(sim_bench())
         elif p == "flight":
             res.update(flight_bench())
+        elif p == "lockstep":
+            res.update(lockstep_bench())
+        elif p == "few-step":
+            res.update(few_step_bench(model, data, repeats=max(3, repeats // 2)))
     return res

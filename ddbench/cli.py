@@ -370,6 +370,22 @@ def report_figures(directory: Path = typer.Argument(...), out: Optional[Path] = 
     emit({"files": [str(f) for f in files]}, as_json, "\n".join(f"wrote {f}" for f in files))
 
 
+@report_app.command("compare")
+def report_compare(results: Path = typer.Argument(Path("results"), help="folder written by `reproduce paper`"),
+                   out: Optional[Path] = typer.Option(None, help="write the Markdown here as well"),
+                   as_json: bool = typer.Option(False, "--json")) -> None:
+    """Our Tables I–III and horizon study beside the paper's published figures, with the orderings."""
+    from ddbench.io import write_text
+    from ddbench.report.compare import compare_results
+
+    if not results.is_dir():
+        raise UserError(f"{results}: no such results folder (run `ddbench reproduce paper` first)")
+    md = compare_results(results)
+    if out is not None:
+        write_text(out, md)
+    emit({"markdown": md, "out": str(out) if out else None}, as_json, md)
+
+
 # ---- analyses ----------------------------------------------------------------------------------
 @mm_app.command("analysis")
 def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repeated flights of one path"),
@@ -441,13 +457,16 @@ def toy(config: Path = typer.Option(Path("tasks/toy.toml"), help="toy experiment
 
 
 @app.command()
-def bench(what: str = typer.Argument("all", help="sampler | train | sim | flight | all"),
+def bench(what: str = typer.Argument("all", help="sampler | train | sim | flight | all | lockstep | few-step"),
           repeats: int = typer.Option(20, help="timed repeats (medians reported)"),
+          model: Optional[Path] = typer.Option(None, "--model", help="few-step: a trained ddpm checkpoint"),
+          data: Optional[Path] = typer.Option(None, "--data", help="few-step: flight logs to evaluate on"),
           as_json: bool = typer.Option(False, "--json")) -> None:
     """Speed figures as ratios against a baseline measured in the same run."""
     from ddbench import bench as bench_mod
 
-    res = bench_mod.run(what, repeats=repeats, log=_log)
+    res = bench_mod.run(what, repeats=repeats, log=_log, model=str(model) if model else None,
+                        data=str(data) if data else None)
     emit(res, as_json, "\n".join(f"{k}: {v}" for k, v in res.items()))
 
 

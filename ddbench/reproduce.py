@@ -93,6 +93,10 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     _toy(out / "toy", tiny)
     stages["toy"] = round(time.perf_counter() - t0, 1)
     commands.append(f"ddbench toy --config tasks/toy.toml --out {out / 'toy'}")
+    from ddbench.report.compare import compare_results
+
+    write_text(out / "COMPARISON.md", compare_results(out))
+    commands.append(f"ddbench report compare {out} --out {out / 'COMPARISON.md'}")
     total = round(time.perf_counter() - t_all, 1)
     res = {"out": str(out), "tiny": tiny, "wall_s": total, "stages_s": stages}
     prov = provenance({"tiny": tiny, "workers": workers}, 0, **res)

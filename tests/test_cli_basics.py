@@ -22,3 +22,11 @@ def test_unknown_list_kind_is_one_line_exit_2():
     assert "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     assert "gizmos" in r.stderr
+
+
+def test_bench_bad_requests_are_one_line_exit_2(tmp_path):
+    for args, word in ((("bench", "warp-drive"), "warp-drive"), (("bench", "few-step"), "--model"),
+                       (("bench", "few-step", "--model", str(tmp_path), "--data", str(tmp_path)), str(tmp_path))):
+        r = run(*args)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and word in r.stderr, (args, r.stderr)

@@ -38,5 +38,11 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     for scen in ("multimodal", "nominal"):
         assert json.loads((out / "multimodality" / scen / "multimodality.json").read_text())
     assert list((out / "toy").iterdir())
+    comparison = (out / "COMPARISON.md").read_text()  # ours beside the paper's published figures
+    assert "Table I" in comparison and "Table II" in comparison and "Table III" in comparison
+    assert "0.022" in comparison  # the paper's DM-AC tracking error on A, from paper_reference.toml
+    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "compare", str(tmp_path / "nothing")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     commands = (out / "COMMANDS.md").read_text()
     assert "ddbench reproduce paper" in commands and "tasks/paper-sim.toml" in commands

@@ -120,7 +120,7 @@ def sample(net: NetFn, sched: Schedule, pred: Predictor, noise: torch.Tensor, sa
 def _ancestral(net, sched, pred, noise, ts, variance):
     if variance not in ("beta_tilde", "beta"):
         raise UserError(f"ddpm: variance must be 'beta_tilde' or 'beta' (got '{variance}')")
-    ab = [float(a) for a in sched.alpha_bar.double()]
+    ab = sched.alpha_bar_floats
     x = noise[0]
     for i, t in enumerate(ts):
         s = ts[i + 1] if i + 1 < len(ts) else -1
@@ -137,7 +137,7 @@ def _ancestral(net, sched, pred, noise, ts, variance):
 
 
 def _ddim(net, sched, pred, x, ts):
-    ab = [float(a) for a in sched.alpha_bar.double()]
+    ab = sched.alpha_bar_floats
     for i, t in enumerate(ts):
         s = ts[i + 1] if i + 1 < len(ts) else -1
         x0, eps = pred(x, net(x, t), t)
@@ -147,7 +147,7 @@ def _ddim(net, sched, pred, x, ts):
 
 
 def _dpmpp_2m(net, sched, pred, x, ts):
-    ab = [float(a) for a in sched.alpha_bar.double()]
+    ab = sched.alpha_bar_floats
     lam = lambda a: 0.5 * math.log(a / (1.0 - a))
     x0_prev, h_prev = None, None
     for i, t in enumerate(ts):

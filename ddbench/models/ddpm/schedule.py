@@ -15,6 +15,7 @@ All constants are computed in float64 and stored as float32 torch tensors (dimen
 from __future__ import annotations
 
 import math
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +50,12 @@ class Schedule:
     @property
     def K(self) -> int:
         return int(self.betas.shape[0])
+
+    @functools.cached_property
+    def alpha_bar_floats(self) -> list[float]:
+        """ᾱ_k as Python floats (float64): the samplers' per-step constants, computed once — no
+        tensor-to-float conversion inside a sampling loop (it would also stop graph export)."""
+        return [float(a) for a in self.alpha_bar.double()]
 
     @classmethod
     def cosine(cls, K: int = 20, max_beta: float = 0.999) -> Schedule:
