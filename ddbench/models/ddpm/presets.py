@@ -4,9 +4,9 @@
   temporal U-Net dim 16, mults (1, 2, 4, 8) (≈ 0.99 M parameters at 3 output channels).
 * ``cpu``   — meant to train in ≤ 15 min on 2 CPU cores: the paper's block design at dim 16 with one
   level fewer, mults (1, 2, 4) (≈ 0.25 M parameters), batch 128, 6 000 steps, lr 1e-3 (a larger lr
-  compensates for fewer samples seen). An estimate from the measured step time
-  (measured 77 ms CPU / 114 ms wall per step, one thread, on a loaded 2-core Xeon: 8–11 min),
-  not a measured full run; accuracy relative to ``paper`` is not yet verified.
+  compensates for fewer samples seen). Measured full runs, one thread, shared 2-core machine:
+  10.1 min on paper-train, 11.1 min on paper-sim-train beside a second training. Accuracy
+  relative to ``paper`` is not verified: the paper preset needs ≈ 3 h on one core here.
 * ``tiny``  — tests and the 5-minute demo (≈ 30 s on one idle core): dim 16, mults (1, 2), batch 64,
   800 steps, lr 2e-3.
 
