@@ -12,6 +12,7 @@ Fig. 2 toy             toy tasks/toy.toml                    OUT/toy/
 
 ``tiny=True`` runs a minutes-long version of the same pipeline (1–2 trials, tiny models, one
 trajectory per block, short hovers) — the CI smoke test that the command works end to end.
+All models of all tasks are trained first, in one pool of ``workers`` processes (longest first).
 Wall time of each stage is recorded in ``OUT/reproduce.json``.
 """
 
@@ -63,11 +64,13 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     stages: dict[str, float] = {}
     commands: list[str] = []
     t_all = time.perf_counter()
+    cfgs = {name: _shrink(load_task(name)) if tiny else load_task(name) for name in TASKS}
+    t0 = time.perf_counter()
+    _train_all(cfgs, workers, cache, log)
+    stages["training"] = round(time.perf_counter() - t0, 1)
     for name in TASKS:
         t0 = time.perf_counter()
-        cfg = load_task(name)
-        if tiny:
-            cfg = _shrink(cfg)
+        cfg = cfgs[name]
         run_dir = out / name
         log(f"== {name}: {cfg.description}")
         run_matrix(cfg, run_dir, workers=workers, resume=resume, cache=cache, log=log)
@@ -106,6 +109,23 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
                f"All at once: `ddbench reproduce paper --out {out}`{' --tiny' if tiny else ''} "
                f"({total:.0f} s on this machine).\n\n" + "\n".join(f"- `{c}`" for c in commands) + "\n")
     return res
+
+
+def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> None:
+    """Collect every task's training data, then train every model of every task in one pool (the
+    longest first): a task with a single model (the horizon study) then leaves no core idle."""
+    from ddbench.eval.matrix import TrainJob, default_cache, ensure_data, model_dir, model_key, train_missing
+
+    cache = Path(cache) if cache is not None else default_cache()
+    jobs = []
+    for name, cfg in cfgs.items():
+        used = [m for m in cfg.models if any(ms.model == m for ms in cfg.methods.values())]
+        if not used:
+            continue
+        data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log)
+        jobs += [TrainJob(f"{m} for {name}", model_key(m, cfg, data_dir), data_dir, model_dir(m, cfg, data_dir, cache))
+                 for m in used]
+    train_missing(jobs, log, workers)
 
 
 def _horizon_outputs(run_dir: Path) -> None:

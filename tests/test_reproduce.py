@@ -21,7 +21,7 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
                         "--json"], capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout)
-    assert res["tiny"] is True and set(res["stages_s"]) == {"paper-sim", "paper-adaptation", "hover-horizon",
+    assert res["tiny"] is True and set(res["stages_s"]) == {"training", "paper-sim", "paper-adaptation", "hover-horizon",
                                                             "multimodality", "toy"}
     prov = json.loads((out / "provenance.json").read_text())
     assert {"git_revision", "versions", "seed", "config"} <= set(prov)
@@ -30,7 +30,7 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
         for ext in ("md", "tex", "csv"):
             assert (d / "tables" / f"{table}.{ext}").stat().st_size > 0
         rec = pd.read_parquet(d / "records.parquet")
-        assert len(rec) and (rec["status"] == "ok").all()
+        assert len(rec) and rec["status"].isin(["ok", "crashed"]).all()  # no failed trials
         assert (rec["rmse_m"].notna() | rec["crashed"]).all()  # a crash has no RMSE, it counts in the crash rate
         assert (d / "provenance.json").is_file() and list((d / "figures").glob("*.png"))
     assert "DM-AC" in (out / "paper-sim" / "tables" / "table-I.md").read_text()

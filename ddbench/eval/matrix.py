@@ -21,6 +21,7 @@ from __future__ import annotations
 import time
 import traceback
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -93,36 +94,61 @@ def _train_cached(key: dict[str, Any], data_dir: str, out: str, threads: int = 1
 
 def ensure_models(names: list[str], cfg: TaskConfig, data_dir: Path, cache: Path, log: Log,
                   workers: int = 1) -> dict[str, Path]:
-    """Checkpoint folder of every model in ``names``, training the missing ones — in parallel on
-    up to ``workers`` spawned processes (one torch thread each), the slowest presets first."""
-    outs = {m: model_dir(m, cfg, data_dir, cache) for m in names}
-    todo = [m for m in names if not (outs[m] / "model.json").is_file()]
-    if not todo:
-        return outs
-    keys = {m: model_key(m, cfg, data_dir) for m in todo}
+    """Checkpoint folder of every model in ``names``, training the missing ones (see
+    :func:`train_missing`)."""
+    jobs = [TrainJob(m, model_key(m, cfg, data_dir), data_dir, model_dir(m, cfg, data_dir, cache)) for m in names]
+    train_missing(jobs, log, workers)
+    return {j.label: j.out for j in jobs}
 
-    def done(m: str, res: dict[str, Any]) -> None:
-        log(f"trained {m} ({keys[m]['preset']}) in {res['wall_s']:.1f} s: val RMSE {res['val_rmse_n']:.3f} N")
+
+@dataclass(frozen=True)
+class TrainJob:
+    label: str              # how the log names it
+    key: dict[str, Any]     # model_key(...)
+    data_dir: Path
+    out: Path               # model_dir(...)
+
+
+def _est_minutes(j: TrainJob) -> float:
+    """Rough cpu-preset training minutes on one core (measured: GPT 15, DDPM 11 at horizon 16 and
+    21 at horizon 64, GP and SN-DNN < 1) — only used to start the longest trainings first."""
+    h = int(j.key.get("horizon") or 16)
+    return {"gpt": 15.0, "ddpm": 11.0 * (h / 16) ** 0.5}.get(j.key["type"], 0.5)
+
+
+def train_missing(jobs: list[TrainJob], log: Log, workers: int = 1) -> None:
+    """Train every job whose checkpoint folder is missing — in parallel on up to ``workers``
+    spawned processes (one torch thread each), the slowest presets first; one job, or one worker,
+    trains in this process. Jobs with the same folder are trained once."""
+    todo, seen = [], set()
+    for j in jobs:
+        if j.out not in seen and not (j.out / "model.json").is_file():
+            todo.append(j)
+            seen.add(j.out)
+    if not todo:
+        return
+
+    def done(j: TrainJob, res: dict[str, Any]) -> None:
+        log(f"trained {j.label} ({j.key['preset']}) in {res['wall_s']:.1f} s: val RMSE {res['val_rmse_n']:.3f} N")
 
     if workers <= 1 or len(todo) == 1:
         import torch
 
         threads = torch.get_num_threads()
-        for m in todo:
-            done(m, _train_cached(keys[m], str(data_dir), str(outs[m]), threads=threads))
-        return outs
+        for j in todo:
+            done(j, _train_cached(j.key, str(j.data_dir), str(j.out), threads=threads))
+        return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from ddbench.eval.executors import _init_worker
 
-    slow_first = sorted(todo, key=lambda m: {"gpt": 0, "ddpm": 1}.get(keys[m]["type"], 2))
+    slow_first = sorted(todo, key=_est_minutes, reverse=True)
     with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=mp.get_context("spawn"),
                              initializer=_init_worker) as pool:
-        futs = {pool.submit(_train_cached, keys[m], str(data_dir), str(outs[m])): m for m in slow_first}
+        futs = {pool.submit(_train_cached, j.key, str(j.data_dir), str(j.out)): j for j in slow_first}
         for f in as_completed(futs):
             done(futs[f], f.result())
-    return outs
 
 
 # ---- stage 4: one cell -------------------------------------------------------------------------
