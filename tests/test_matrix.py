@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -125,3 +126,20 @@ def test_ray_equals_local(tmp_path):
     assert r.returncode == 0, r.stderr
     pd.testing.assert_frame_equal(comparable(pd.read_parquet(a / "records.parquet")),
                                   comparable(pd.read_parquet(b / "records.parquet")))
+
+
+def test_task_lockstep_false_flies_one_by_one_with_the_same_results(tmp_path):
+    """`lockstep = false` in a task (per-vehicle latency figures) changes how trials are batched,
+    not what they fly: records equal the lockstep run's, and the summary says which was used."""
+    text = TINY_TASK.replace("payloads = [0.0, 0.3]", "payloads = [0.3]").replace('winds = ["none", "breeze"]',
+                                                                                     'winds = ["breeze"]')
+    a, b = tmp_path / "batch", tmp_path / "single"
+    r = cli("eval", "matrix", str(write_task(tmp_path, text, "a.toml")), "--out", str(a), "--workers", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["lockstep"] is True
+    one = text.replace("save_flights = 0", "save_flights = 0\nlockstep = false")
+    r = cli("eval", "matrix", str(write_task(tmp_path, one, "b.toml")), "--out", str(b), "--workers", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["lockstep"] is False
+    got, want = (comparable(pd.read_parquet(d / "records.parquet")) for d in (b, a))
+    pd.testing.assert_frame_equal(got.drop(columns=["config_hash"]), want.drop(columns=["config_hash"]))

@@ -224,6 +224,7 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
     from ddbench.data.flightlog import load_logs
 
     cfg = task if isinstance(task, TaskConfig) else load_task(task)
+    lockstep = lockstep and cfg.lockstep
     out = Path(out)
     store = ResultStore(out)
     if store.any_records() and not resume:

@@ -82,6 +82,9 @@ class TaskConfig(StrictModel):
     trials: int = Field(10, ge=1, le=1000)
     seed: int = 0
     save_flights: int = Field(1, ge=0, description="flight logs saved per cell (first trials)")
+    lockstep: bool = Field(True, description="fly a cell's trials as one batch (one model call per control "
+                                             "step for all); false flies them one by one, so that model_ms "
+                                             "and ETE are one vehicle's latency, not a batch's")
     training: TrainingSpec = Field(default_factory=TrainingSpec)
     models: dict[str, ModelSpec] = Field(default_factory=dict)
     methods: dict[str, MethodSpec] = Field(min_length=1)
