@@ -130,7 +130,8 @@ def test_ray_equals_local(tmp_path):
 
 def test_task_lockstep_false_flies_one_by_one_with_the_same_results(tmp_path):
     """`lockstep = false` in a task (per-vehicle latency figures) changes how trials are batched,
-    not what they fly: records equal the lockstep run's, and the summary says which was used."""
+    not what model-free controllers fly: records equal the lockstep run's, and the summary says
+    which was used. (A DDPM draws its noise per batch, so its trials are other draws then.)"""
     text = TINY_TASK.replace("payloads = [0.0, 0.3]", "payloads = [0.3]").replace('winds = ["none", "breeze"]',
                                                                                      'winds = ["breeze"]')
     a, b = tmp_path / "batch", tmp_path / "single"
