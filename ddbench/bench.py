@@ -92,7 +92,7 @@ def lockstep_bench(batches=(1, 2, 4, 8, 16, 32, 64), duration: float = 4.0) -> d
     return out
 
 
-def few_step_bench(checkpoint: str | None, data: str | None, repeats: int = 10) -> dict[str, Any]:
+def few_step_bench(checkpoint: str, data: str, repeats: int = 10) -> dict[str, Any]:
     """DDIM and DPM-Solver++ at 1–20 steps against the K-step ancestral sampler of a trained DDPM
     checkpoint on 256 windows of held-out flight logs ``data`` (e.g. a ``paper-test`` collection):
     latency at B = 1, RMSE and energy score (N)."""
@@ -101,8 +101,6 @@ def few_step_bench(checkpoint: str | None, data: str | None, repeats: int = 10) 
     from ddbench.models.ddpm.bench import few_step_curve
     from ddbench.data.dataset import SequenceDataset
 
-    if not checkpoint or not data:
-        raise UserError("bench few-step: needs --model CHECKPOINT (a trained ddpm) and --data DIR (flight logs)")
     _threads1()
     model = load_checkpoint(checkpoint)
     if model.name != "ddpm":

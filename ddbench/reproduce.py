@@ -114,17 +114,16 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
 def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> None:
     """Collect every task's training data, then train every model of every task in one pool (the
     longest first): a task with a single model (the horizon study) then leaves no core idle."""
-    from ddbench.eval.matrix import TrainJob, default_cache, ensure_data, model_dir, model_key, train_missing
+    from dataclasses import replace
+
+    from ddbench.eval.matrix import default_cache, ensure_data, train_jobs, train_missing, used_models
 
     cache = Path(cache) if cache is not None else default_cache()
     jobs = []
     for name, cfg in cfgs.items():
-        used = [m for m in cfg.models if any(ms.model == m for ms in cfg.methods.values())]
-        if not used:
-            continue
-        data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log)
-        jobs += [TrainJob(f"{m} for {name}", model_key(m, cfg, data_dir), data_dir, model_dir(m, cfg, data_dir, cache))
-                 for m in used]
+        if used_models(cfg):
+            data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log)
+            jobs += [replace(j, label=f"{j.label} for {name}") for j in train_jobs(cfg, data_dir, cache)]
     train_missing(jobs, log, workers)
 
 

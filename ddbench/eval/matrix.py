@@ -92,13 +92,15 @@ def _train_cached(key: dict[str, Any], data_dir: str, out: str, threads: int = 1
     return {**res, "wall_s": time.perf_counter() - t0}
 
 
-def ensure_models(names: list[str], cfg: TaskConfig, data_dir: Path, cache: Path, log: Log,
-                  workers: int = 1) -> dict[str, Path]:
-    """Checkpoint folder of every model in ``names``, training the missing ones (see
-    :func:`train_missing`)."""
-    jobs = [TrainJob(m, model_key(m, cfg, data_dir), data_dir, model_dir(m, cfg, data_dir, cache)) for m in names]
-    train_missing(jobs, log, workers)
-    return {j.label: j.out for j in jobs}
+def used_models(cfg: TaskConfig) -> list[str]:
+    """The task's models that some method flies (a listed but unused model is not trained)."""
+    return [m for m in cfg.models if any(ms.model == m for ms in cfg.methods.values())]
+
+
+def train_jobs(cfg: TaskConfig, data_dir: Path, cache: Path) -> list[TrainJob]:
+    """One TrainJob per used model of ``cfg`` (label = the model's name in the task)."""
+    return [TrainJob(m, model_key(m, cfg, data_dir), data_dir, model_dir(m, cfg, data_dir, cache))
+            for m in used_models(cfg)]
 
 
 @dataclass(frozen=True)
@@ -235,8 +237,9 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
     write_json(out / "provenance.json", provenance(cfg, cfg.seed, executor=executor, workers=workers))
 
     data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log) if cfg.models else None
-    used = [m for m in cfg.models if any(ms.model == m for ms in cfg.methods.values())]
-    ckpts = ensure_models(used, cfg, data_dir, cache, log, workers=workers if executor == "local" else 1)
+    jobs_t = train_jobs(cfg, data_dir, cache) if data_dir is not None else []
+    train_missing(jobs_t, log, workers=workers if executor == "local" else 1)
+    ckpts = {j.label: j.out for j in jobs_t}
 
     if cfg.prediction is not None and ckpts:
         pred_path = out / "prediction.parquet"

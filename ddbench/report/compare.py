@@ -64,11 +64,16 @@ def _ours_frame(df: pd.DataFrame, group_prefix: str, column_of) -> dict[tuple[st
     return out
 
 
+def _methods(ref: dict[str, Any]) -> list[str]:
+    """The method rows of one reference table (every list-valued key but ``columns``)."""
+    return [m for m in ref if isinstance(ref[m], list) and m != "columns"]
+
+
 def _orderings(ref: dict[str, Any], ours: dict[tuple[str, str], pd.Series], reference_method: str = "DM-AC",
                worst: str | None = None) -> list[str]:
     """One line per column: the paper's best (and worst) method, ours, Kendall τ of the rankings."""
     lines = []
-    methods = [m for m in ref if isinstance(ref[m], list) and m != "columns"]
+    methods = _methods(ref)
     for j, col in enumerate(ref["columns"]):
         paper = {m: ref[m][j] for m in methods}
         mine = {m: float(ours[(m, col)]["mean"]) for m in methods if (m, col) in ours}
@@ -101,7 +106,7 @@ def _orderings(ref: dict[str, Any], ours: dict[tuple[str, str], pd.Series], refe
 
 
 def _side_by_side(ref: dict[str, Any], ours: dict[tuple[str, str], pd.Series], title: str, d: int) -> list[str]:
-    methods = [m for m in ref if isinstance(ref[m], list) and m != "columns"]
+    methods = _methods(ref)
     head = "| Method | " + " | ".join(f"{c}: ours [95% CI] | {c}: paper" for c in ref["columns"]) + " |"
     lines = [f"**{title}** ({ref['unit']})", "", head, "|---|" + "---:|---:|" * len(ref["columns"])]
     for m in methods:
