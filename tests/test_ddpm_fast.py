@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import pickle
+import shutil
 
 import numpy as np
 import pytest
@@ -10,6 +12,8 @@ import torch
 
 from ddbench.models.ddpm.bench import energy_score, paper_core
 from ddbench.models.ddpm.core import DiffusionCore
+from ddbench.models.ddpm.fast import FastSampler
+from ddbench.models.ddpm.native import native_disabled_reason
 
 torch.set_num_threads(1)
 
@@ -24,24 +28,49 @@ def _perturbed(core: DiffusionCore, seed: int = 0) -> DiffusionCore:
     return core
 
 
+def _compiler() -> bool:
+    return shutil.which(os.environ.get("CC", "cc")) is not None
+
+
+def _native_or_skip():
+    if not _compiler():
+        pytest.skip("no C compiler: the native path is not built (the TorchScript tests cover the fallback)")
+
+
+def _with_backend(core: DiffusionCore, backend: str) -> DiffusionCore:
+    core._fast_sampler = FastSampler(core, backend=backend)
+    return core
+
+
+@pytest.mark.parametrize("backend", ["native", "torchscript"])
 @pytest.mark.parametrize("sampler,steps", [("ddpm", None), ("ddim", 4), ("dpmpp", 4), ("ddpm", 5), ("dpmpp", 20)])
 @pytest.mark.parametrize("B", [1, 10])
-def test_fast_equals_eager_paper_net(sampler, steps, B):
-    core = _perturbed(paper_core())
+def test_fast_equals_eager_paper_net(sampler, steps, B, backend):
+    if backend == "native":
+        _native_or_skip()
+    core = _with_backend(_perturbed(paper_core()), backend)
     c = torch.randn(B, 12, generator=torch.Generator().manual_seed(B))
     noise = core.draw(B, sampler, steps, torch.Generator().manual_seed(1))
     eager = core.sample_tensor(c, noise=noise, sampler=sampler, steps=steps, fast=False)
     fast = core.sample_tensor(c, noise=noise, sampler=sampler, steps=steps, fast=True)
     assert fast.shape == (B, 16, 3)
-    assert isinstance(core.fast_sampler().body, torch.jit.ScriptModule)   # no silent fallback
+    assert core.fast_sampler().backend == backend       # no silent fallback
     assert float((fast - eager).abs().max()) <= 1e-4
 
 
+def test_default_backend_is_native_where_a_compiler_exists():
+    _native_or_skip()
+    assert paper_core().fast_sampler().backend == "native", native_disabled_reason()
+
+
+@pytest.mark.parametrize("backend", ["native", "torchscript"])
 @pytest.mark.parametrize("kw", [{"film": True}, {"prediction": "x0"}, {"eps_skip": False, "clip": None},
-                                {"dim": 16, "dim_mults": (1, 2)}, {"net": "mlp"}])
-def test_fast_equals_eager_variants(kw):
+                                {"dim": 16, "dim_mults": (1, 2)}, {"net": "mlp"}, {"dim": 24, "groups": 4}])
+def test_fast_equals_eager_variants(kw, backend):
+    if backend == "native":
+        _native_or_skip()
     horizon = 64 if kw.get("dim_mults") == (1, 2) else 16
-    core = _perturbed(DiffusionCore(12, 3, horizon, **kw))
+    core = _with_backend(_perturbed(DiffusionCore(12, 3, horizon, **kw)), backend)
     c = torch.randn(3, 12, generator=torch.Generator().manual_seed(0))
     noise = core.draw(3, "ddpm", None, torch.Generator().manual_seed(1))
     eager = core.sample_tensor(c, noise=noise, fast=False)
@@ -49,6 +78,55 @@ def test_fast_equals_eager_variants(kw):
     # without clipping, plain ε-prediction amplifies rounding by 1/sqrt(ᾱ) ≈ 400 at the last step
     tol = 1e-3 if kw.get("eps_skip") is False else 1e-4
     assert float((fast - eager).abs().max()) <= tol
+
+
+def test_native_large_lockstep_batch_equals_eager():
+    """B·T beyond one row chunk of the C matrix kernel (480 rows), horizon 64 as in the horizon study."""
+    _native_or_skip()
+    core = _with_backend(_perturbed(DiffusionCore(12, 3, 64, dim=16, dim_mults=(1, 2))), "native")
+    c = torch.randn(40, 12, generator=torch.Generator().manual_seed(3))
+    noise = core.draw(40, "ddpm", 4, torch.Generator().manual_seed(4))
+    eager = core.sample_tensor(c, noise=noise, sampler="ddpm", steps=4, fast=False)
+    fast = core.sample_tensor(c, noise=noise, sampler="ddpm", steps=4, fast=True)
+    assert float((fast - eager).abs().max()) <= 1e-4
+
+
+def test_native_build_falls_back_without_a_compiler(tmp_path, monkeypatch):
+    """A broken $CC: the library is not built, the reason is kept, and sampling still works (TorchScript)."""
+    import ddbench.models.ddpm.native.runner as R
+
+    monkeypatch.setattr(R, "_tried", False)
+    monkeypatch.setattr(R, "_lib", None)
+    monkeypatch.setattr(R, "_reason", None)
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setenv("DDBENCH_NATIVE_CACHE", str(tmp_path / "cache"))
+    assert R.load_library() is None
+    assert "no C compiler" in R.native_disabled_reason()
+    core = DiffusionCore(12, 3, 8, dim=16, dim_mults=(1, 2))
+    assert core.fast_sampler().backend == "torchscript"
+    c = torch.randn(2, 12)
+    noise = core.draw(2, "ddpm", None, torch.Generator().manual_seed(0))
+    assert float((core.sample_tensor(c, noise=noise, fast=True) - core.sample_tensor(c, noise=noise, fast=False))
+                 .abs().max()) <= 1e-4
+    monkeypatch.setattr(R, "_tried", False)             # the next user rebuilds normally
+
+
+def test_native_library_is_built_once_into_the_cache(tmp_path, monkeypatch):
+    _native_or_skip()
+    import ddbench.models.ddpm.native.runner as R
+
+    monkeypatch.setattr(R, "_tried", False)
+    monkeypatch.setattr(R, "_lib", None)
+    monkeypatch.setattr(R, "_reason", None)
+    monkeypatch.setenv("DDBENCH_NATIVE_CACHE", str(tmp_path))
+    assert R.load_library() is not None
+    built = sorted(p.name for p in tmp_path.iterdir())
+    assert len(built) == 1 and built[0].endswith(".so")          # no temporary file left behind
+    monkeypatch.setattr(R, "_tried", False)
+    mtime = (tmp_path / built[0]).stat().st_mtime_ns
+    assert R.load_library() is not None
+    assert (tmp_path / built[0]).stat().st_mtime_ns == mtime    # reused, not rebuilt
+    monkeypatch.setattr(R, "_tried", False)
 
 
 def test_fast_path_follows_weight_updates_and_pickles():

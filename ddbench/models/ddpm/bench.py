@@ -41,12 +41,15 @@ def paper_core(horizon: int = 16, seed: int = 0, **kw) -> DiffusionCore:
 def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 20)) -> dict:
     """K = 20 ancestral sample of the paper-size net, fast vs eager at B = 1 and 10, plus few-step
     DDIM / DPM-Solver++ latencies (fast path, B = 1) and the eager-vs-fast max |Δ| under the same noise."""
+    from ddbench.models.ddpm.fast import FastSampler
+
     torch.set_num_threads(1)
     core = paper_core(horizon)
     t0 = time.perf_counter()
     core.fast_sampler()
+    script = FastSampler(core, backend="torchscript")
     out: dict = {"n_params": core.n_params, "fast_build_s": time.perf_counter() - t0, "repeats": repeats,
-                 "threads": torch.get_num_threads(), "horizon": horizon}
+                 "threads": torch.get_num_threads(), "horizon": horizon, "backend": core.fast_sampler().backend}
     g = torch.Generator().manual_seed(0)
     max_diff = 0.0
     for B in (1, 10):
@@ -58,15 +61,21 @@ def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 2
         def eager(c=c, noise=noise):
             return core.sample_tensor(c, noise=noise, fast=False)
 
-        max_diff = max(max_diff, float((fast() - eager()).abs().max()))
-        r = _median_ms({"fast": fast, "eager": eager}, repeats)
+        def torchscript(c=c, noise=noise):
+            return script(c, noise, "ddpm", None)
+
+        max_diff = max(max_diff, float((fast() - eager()).abs().max()), float((torchscript() - eager()).abs().max()))
+        r = _median_ms({"fast": fast, "eager": eager, "torchscript": torchscript}, repeats)
         out[f"ddpm_k20_b{B}_ms"] = r["fast"]
         out[f"eager_k20_b{B}_ms"] = r["eager"]
+        out[f"torchscript_k20_b{B}_ms"] = r["torchscript"]
         out[f"speedup_b{B}"] = r["eager"] / r["fast"]
         r = _median_ms({"fast": fast, "eager": eager}, repeats, clock="cpu")
         out[f"ddpm_k20_b{B}_cpu_ms"] = r["fast"]
         out[f"eager_k20_b{B}_cpu_ms"] = r["eager"]
     out["max_abs_diff"] = max_diff
+    out["target_b1_ms"], out["target_b10_ms"] = 3.0, 12.0
+    out["meets_b1"], out["meets_b10"] = out["ddpm_k20_b1_ms"] <= 3.0, out["ddpm_k20_b10_ms"] <= 12.0
     c = torch.randn(1, 12, generator=g)
     fns = {}
     for sampler in ("ddim", "dpmpp"):

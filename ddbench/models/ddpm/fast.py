@@ -1,5 +1,13 @@
 """Fast inference path for :class:`~ddbench.models.ddpm.core.DiffusionCore` (same numbers as eager).
 
+Two back ends for the U-Net (``FastSampler.backend``):
+
+* ``native`` (default) — the C program of :mod:`ddbench.models.ddpm.native`: the whole K-step
+  ancestral sampler in one call (≈ 2–3 ms for K = 20 at B = 1 with the paper-size net, one thread,
+  against ≈ 45 ms eager and ≈ 21 ms TorchScript; measured by ``ddbench bench sampler``).
+  Built on first use with the system C compiler; without one the TorchScript body below is used.
+* ``torchscript`` — the body below, scripted.
+
 Per call, everything that does not depend on x_k is computed once instead of K times:
 
 * the time embedding e_t(k) for all K steps (at construction: it depends on the weights only);
@@ -194,35 +202,96 @@ def _script(body: nn.Module):
         return body
 
 
-class FastSampler:
-    """Callable (c, noise, sampler, steps) -> x̂0 for the EMA network of a DiffusionCore."""
+BACKENDS = ("native", "torchscript", "module")
 
-    def __init__(self, core, script: bool = True):
+
+def _backend_choice(backend: str | None) -> str:
+    """``backend`` or ``$DDBENCH_FAST_BACKEND`` or "native" (which falls back to TorchScript when the
+    C library cannot be built, e.g. without a C compiler)."""
+    import os
+
+    b = backend or os.environ.get("DDBENCH_FAST_BACKEND") or "native"
+    if b not in BACKENDS:
+        from ddbench.errors import UserError
+
+        raise UserError(f"ddpm: unknown fast backend '{b}' (DDBENCH_FAST_BACKEND); expected one of {', '.join(BACKENDS)}")
+    return b
+
+
+class FastSampler:
+    """Callable (c, noise, sampler, steps) -> x̂0 for the EMA network of a DiffusionCore.
+
+    ``backend`` (U-Net only): "native" — the C program of :mod:`.native` (the default; the whole
+    ancestral sampler is one C call, other samplers one C call per network evaluation);
+    "torchscript" — :class:`FastUnetBody` scripted; "module" — the same body run op by op.
+    ``self.backend`` says which one is in use.
+    """
+
+    def __init__(self, core, script: bool = True, backend: str | None = None):
         self.core = core
         net = core.ema
         self.net = net
+        self.native = None
+        self._plans: dict = {}
         with torch.inference_mode():
             self.e_t = net.embedding.time(torch.arange(core.K))          # (K, E_t)
         if isinstance(net, TemporalUnet):
-            body = FastUnetBody(net).eval()
-            self.body = _script(body) if script else body
+            choice = _backend_choice(backend if script else "module")
+            if choice == "native":
+                from ddbench.models.ddpm.native import NativeUnet, load_library
+
+                lib = load_library()
+                try:
+                    self.native = NativeUnet(net, lib) if lib is not None else None
+                except NotImplementedError:          # a configuration the C program does not cover
+                    self.native = None
+                if self.native is None:
+                    choice = "torchscript"
+            if self.native is None:
+                body = FastUnetBody(net).eval()
+                self.body = _script(body) if choice == "torchscript" else body
+                choice = "torchscript" if isinstance(self.body, torch.jit.ScriptModule) else "module"
+            self.backend = choice
         else:
             assert isinstance(net, MLPDenoiser)
             self.body = net.forward_terms
+            self.backend = "module"
 
-    def terms(self, c: torch.Tensor) -> torch.Tensor | list:
-        """Per-block embedding terms for all K steps: list over k of lists of (B, C_blk, 1)."""
-        net = self.net
-        emb = net.embedding
+    def _plan(self, steps: int | None) -> tuple:
+        """The ancestral sampler's per-step constants for ``steps`` (cached: fixed per model)."""
+        core = self.core
+        if steps not in self._plans:
+            ts = S.trailing_timesteps(core.K, steps or core.K)
+            self._plans[steps] = self.native.plan_tensors(S.ancestral_plan(core.sched, core.pred, ts, core.variance))
+        return self._plans[steps]
+
+    def _embeddings(self, c: torch.Tensor) -> torch.Tensor:
+        """(K, B, E): the combined embedding e(k, c) for every diffusion step k and row of c."""
+        emb = self.net.embedding
         K, B = self.e_t.shape[0], c.shape[0]
         e_c = emb.cond(c)
-        e = emb.combine(self.e_t[:, None].expand(K, B, -1), e_c[None].expand(K, B, -1)).reshape(K * B, -1)
-        per_block = [t.reshape(K, B, *t.shape[1:]) for t in net.emb_terms(e)]
+        return emb.combine(self.e_t[:, None].expand(K, B, -1), e_c[None].expand(K, B, -1))
+
+    def terms(self, c: torch.Tensor) -> list:
+        """Per-block embedding terms for all K steps: list over k of lists of (B, C_blk, 1)."""
+        K, B = self.e_t.shape[0], c.shape[0]
+        per_block = [t.reshape(K, B, *t.shape[1:]) for t in self.net.emb_terms(self._embeddings(c).reshape(K * B, -1))]
         return [[t[k] for t in per_block] for k in range(K)]
 
     def __call__(self, c: torch.Tensor, noise: torch.Tensor, sampler: str, steps: int | None) -> torch.Tensor:
+        core = self.core
         with torch.inference_mode():
-            terms = self.terms(c)
-            body = self.body
-            net_fn = lambda x, k: body(x, terms[k])
-            return S.sample(net_fn, self.core.sched, self.core.pred, noise, sampler, steps, self.core.variance)
+            if self.native is not None:
+                terms_all = self.native.terms(self._embeddings(c))            # (K, B, n_terms)
+                if sampler == "ddpm":
+                    plan = self._plan(steps)
+                    if noise.shape[0] < plan[0].shape[0]:
+                        S.sample(None, core.sched, core.pred, noise, sampler, steps, core.variance)  # raises
+                    return self.native.sample_ancestral(terms_all, noise, plan, core.pred.mode, core.pred.clip)
+                native = self.native
+                net_fn = lambda x, k: native.forward(x, terms_all[k])
+            else:
+                terms = self.terms(c)
+                body = self.body
+                net_fn = lambda x, k: body(x, terms[k])
+            return S.sample(net_fn, core.sched, core.pred, noise, sampler, steps, core.variance)

@@ -78,6 +78,11 @@ class Predictor:
         self.sa_t = ab.sqrt().float()
         self.s1a_t = (1.0 - ab).sqrt().float()
 
+    @property
+    def mode(self) -> int:
+        """0: skip-parameterised ε, 1: plain ε, 2: x0 prediction (the native sampler's ``pred_mode``)."""
+        return 0 if self.skip else (1 if self.eps else 2)
+
     def eps_of(self, x: torch.Tensor, out: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """ε̂ for a batch of indices k (B,), used by the training loss (ε-prediction only)."""
         if not self.skip:
@@ -117,22 +122,32 @@ def sample(net: NetFn, sched: Schedule, pred: Predictor, noise: torch.Tensor, sa
     return _dpmpp_2m(net, sched, pred, noise[0], ts)
 
 
-def _ancestral(net, sched, pred, noise, ts, variance):
+def ancestral_plan(sched: Schedule, pred: Predictor, ts: list[int], variance: str) -> list[tuple]:
+    """Per-step constants of the ancestral sampler: (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ) for each
+    index t of ``ts``, so that x_s = c0·x̂0 + ck·x_t + σ·z (σ = 0 at the last step). Shared by the
+    eager loop below and the native sampler, which must agree number for number."""
     if variance not in ("beta_tilde", "beta"):
         raise UserError(f"ddpm: variance must be 'beta_tilde' or 'beta' (got '{variance}')")
     ab = sched.alpha_bar_floats
-    x = noise[0]
+    plan = []
     for i, t in enumerate(ts):
         s = ts[i + 1] if i + 1 < len(ts) else -1
         ab_t, ab_s = ab[t], (ab[s] if s >= 0 else 1.0)
         beta = 1.0 - ab_t / ab_s                              # effective β of the (strided) step
-        x0, _ = pred(x, net(x, t), t)
         c0 = math.sqrt(ab_s) * beta / (1.0 - ab_t)
         ck = math.sqrt(1.0 - beta) * (1.0 - ab_s) / (1.0 - ab_t)
+        var = 0.0 if s < 0 else ((1.0 - ab_s) / (1.0 - ab_t) * beta if variance == "beta_tilde" else beta)
+        plan.append((t, pred.sa[t], pred.s1a[t], c0, ck, math.sqrt(var)))
+    return plan
+
+
+def _ancestral(net, sched, pred, noise, ts, variance):
+    x = noise[0]
+    for i, (t, _, _, c0, ck, sd) in enumerate(ancestral_plan(sched, pred, ts, variance)):
+        x0, _ = pred(x, net(x, t), t)
         x = c0 * x0 + ck * x
-        if s >= 0:
-            var = (1.0 - ab_s) / (1.0 - ab_t) * beta if variance == "beta_tilde" else beta
-            x = x + math.sqrt(var) * noise[i + 1]
+        if i + 1 < len(ts):
+            x = x + sd * noise[i + 1]
     return x
 
 

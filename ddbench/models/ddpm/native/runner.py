@@ -1,0 +1,370 @@
+"""Build, load and drive the C implementation of the temporal U-Net (``unet.c``).
+
+Why C: at the paper's widths (≈ 5 MFLOP per forward) a K = 20 sample is bound by per-operator
+overhead — PyTorch spends 3–20 µs in dispatch per operator and the U-Net has ≈ 250 of them per
+forward, TorchScript included. Here the network becomes a list of ≈ 80 fixed-size instructions
+(convolution, fused GroupNorm + Mish + embedding term or residual, copy) executed in one C call;
+the whole ancestral sampler runs in one call too. Nothing is approximated: the numbers equal the
+eager network's to float rounding (tested, max |Δ| ≤ 1e-4 under the same noise).
+
+Building: the source is compiled once per (source, compiler, CPU flags) into the user cache
+(``$DDBENCH_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/ddbench/native``, else ``~/.cache/ddbench/native``)
+with ``$CC`` (default ``cc``) and ``-O3 -march=native``; the file is written under a temporary name
+and renamed, so concurrent workers never load half a library. Without a working C compiler, or
+with ``DDBENCH_NATIVE=0``, :func:`load_library` returns None and callers use the TorchScript path.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+SOURCE = Path(__file__).with_name("unet.c")
+FLAGS = ["-O3", "-std=gnu11", "-fPIC", "-shared", "-ffp-contract=fast"]
+ABI_VERSION = 2
+INS = 16
+OP_CONV, OP_GN, OP_COPY = 1, 2, 3
+MAX_GN_CHANNELS = 1024                 # MAXC in unet.c
+
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_reason: str | None = None
+_tried = False
+
+
+def _cache_dir() -> Path:
+    if os.environ.get("DDBENCH_NATIVE_CACHE"):
+        return Path(os.environ["DDBENCH_NATIVE_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ddbench" / "native"
+
+
+def _cpu_key() -> str:
+    """The CPU feature set the library is built for (-march=native code must not move between CPUs)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.machine() + platform.processor()
+
+
+def _compile(cc: str, out: Path, march: bool) -> None:
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    cmd = [cc, *FLAGS, *(["-march=native"] if march else []), str(SOURCE), "-o", str(tmp), "-lm"]
+    try:
+        subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def load_library() -> ctypes.CDLL | None:
+    """The compiled library (built on first use), or None with :func:`native_disabled_reason` set."""
+    global _lib, _reason, _tried
+    with _lock:
+        if _tried:
+            return _lib
+        _tried = True
+        if os.environ.get("DDBENCH_NATIVE", "1") == "0":
+            _reason = "disabled by DDBENCH_NATIVE=0"
+            return None
+        cc = os.environ.get("CC", "cc")
+        try:
+            version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
+        except (OSError, subprocess.SubprocessError) as e:
+            _reason = f"no C compiler ({cc}): {e}"
+            return None
+        key = hashlib.sha256("\0".join([SOURCE.read_text(), version, _cpu_key(), " ".join(FLAGS)]).encode()).hexdigest()
+        for d in (_cache_dir(), Path(tempfile.gettempdir()) / "ddbench-native"):
+            path = d / f"ddunet-{key[:16]}.so"
+            try:
+                d.mkdir(parents=True, exist_ok=True)
+                if not path.exists():
+                    try:
+                        _compile(cc, path, march=True)
+                    except subprocess.CalledProcessError:
+                        _compile(cc, path, march=False)      # a compiler without -march=native
+                lib = ctypes.CDLL(str(path))
+                break
+            except (OSError, subprocess.SubprocessError) as e:
+                _reason = f"could not build {SOURCE.name} with {cc}: {e}"
+        else:
+            return None
+        if lib.dd_abi_version() != ABI_VERSION:
+            _reason = f"{path} has ABI {lib.dd_abi_version()}, expected {ABI_VERSION}"
+            return None
+        P, I = ctypes.c_void_p, ctypes.c_int
+        lib.dd_forward.argtypes = [P, I, P, P, P, I]
+        lib.dd_forward.restype = I
+        lib.dd_sample_ancestral.argtypes = [P, I, P, P, I, I, I, P, I, I, I, P, P, I, ctypes.c_float, P, P]
+        lib.dd_sample_ancestral.restype = I
+        _lib, _reason = lib, None
+        return lib
+
+
+def native_disabled_reason() -> str | None:
+    """Why :func:`load_library` returned None (None when it loaded or was not tried)."""
+    return _reason
+
+
+def panel_widths(N: int) -> list[int]:
+    """Column-panel widths of an N-column matrix, as gemm_rows in unet.c walks them."""
+    out, n0 = [], 0
+    while N - n0 >= 16:
+        w = 64 if N - n0 >= 64 else (32 if N - n0 >= 32 else 16)
+        out.append(w)
+        n0 += w
+    return out + ([N - n0] if N > n0 else [])
+
+
+def pack_panels(wmat: torch.Tensor) -> np.ndarray:
+    """(Kd, N) -> the panel-major float32 layout of unet.c: each panel (Kd, width) row-major, in order."""
+    a = wmat.numpy().astype(np.float32)
+    parts, n0 = [], 0
+    for w in panel_widths(a.shape[1]):
+        parts.append(np.ascontiguousarray(a[:, n0:n0 + w]).ravel())
+        n0 += w
+    return np.concatenate(parts)
+
+
+class _Program:
+    """Instructions and arena layout of one batch size."""
+
+    def __init__(self):
+        self.ins: list[list[int]] = []
+        self.size = 0
+
+    def alloc(self, n: int) -> int:
+        off = self.size
+        self.size += (n + 15) // 16 * 16           # keep every buffer 64-byte aligned
+        return off
+
+    def emit(self, *args: int) -> None:
+        row = list(args) + [0] * (INS - len(args))
+        assert len(row) == INS
+        self.ins.append(row)
+
+
+class NativeUnet:
+    """A :class:`~ddbench.models.ddpm.unet.TemporalUnet`'s weights and programs for the C library.
+
+    Activations are (B, T, C) time-major. ``term_layout`` gives each residual block's slice of the
+    per-(k, b) embedding-term vector; :meth:`terms` computes all of them with one stacked matmul.
+    """
+
+    def __init__(self, net, lib: ctypes.CDLL):
+        from ddbench.models.ddpm.unet import TemporalUnet
+
+        assert isinstance(net, TemporalUnet)
+        widest = max(m.num_channels for m in net.modules() if isinstance(m, nn.GroupNorm))
+        if widest > MAX_GN_CHANNELS:
+            raise NotImplementedError(f"native U-Net: GroupNorm over {widest} channels (at most {MAX_GN_CHANNELS})")
+        self.lib = lib
+        self.net = net
+        self._chunks: list[np.ndarray] = []
+        self._wsize = 0
+        blocks = net.res_blocks()
+        self.term_off = {}
+        off = 0
+        for i, blk in enumerate(blocks):
+            self.term_off[id(blk)] = off
+            off += blk.emb[1].out_features
+        self.term_rs = off
+        with torch.no_grad():
+            self.proj_w = torch.cat([blk.emb[1].weight.detach() for blk in blocks], 0).contiguous()   # (n_terms, E)
+            self.proj_b = torch.cat([blk.emb[1].bias.detach() for blk in blocks], 0).contiguous()
+        self._conv_w: dict[int, tuple[int, int]] = {}
+        self._norm_w: dict[int, tuple[int, int, int]] = {}
+        self.weights = None
+        self._programs: dict[tuple[int, int], tuple] = {}
+        self._prepare_weights()
+
+    # ---- weights ------------------------------------------------------------------------------
+    def _put(self, a) -> int:
+        a = np.ascontiguousarray(np.asarray(a, dtype=np.float32).ravel())
+        off = self._wsize
+        pad = (-a.size) % 16
+        self._chunks.append(np.concatenate([a, np.zeros(pad, np.float32)]) if pad else a)
+        self._wsize += a.size + pad
+        return off
+
+    def _add_conv(self, conv: nn.Module) -> None:
+        w = conv.weight.detach().double()
+        if isinstance(conv, nn.ConvTranspose1d):            # polyphase, see module doc of unet.c
+            C, O, k = w.shape
+            assert k == 4 and conv.stride[0] == 2 and conv.padding[0] == 1
+            wc = torch.zeros(3, C, 2, O, dtype=torch.float64)
+            wc[0, :, 0], wc[1, :, 0] = w[:, :, 3], w[:, :, 1]      # even outputs: x[m-1]·W3 + x[m]·W1
+            wc[1, :, 1], wc[2, :, 1] = w[:, :, 2], w[:, :, 0]      # odd outputs:  x[m]·W2 + x[m+1]·W0
+            wmat, bias = wc.reshape(3 * C, 2 * O), conv.bias.detach().repeat(2)
+        else:
+            O, C, k = w.shape
+            wmat, bias = w.permute(2, 1, 0).reshape(k * C, O), conv.bias.detach()
+        self._conv_w[id(conv)] = (wmat.float(), self._put(bias.numpy()))
+        self._taps: dict = getattr(self, "_taps", {})
+
+    def _conv_weights(self, conv: nn.Module, j_lo: int, j_hi: int) -> int:
+        """Weight-buffer offset of ``conv``'s matrix restricted to taps j_lo … j_hi (rows j·C + c)."""
+        key = (id(conv), j_lo, j_hi)
+        if key not in self._taps:
+            wmat = self._conv_w[id(conv)][0]
+            C = wmat.shape[0] // self._kernel(conv)
+            self._taps[key] = self._put(pack_panels(wmat[j_lo * C:(j_hi + 1) * C]))
+        return self._taps[key]
+
+    @staticmethod
+    def _kernel(conv: nn.Module) -> int:
+        return 3 if isinstance(conv, nn.ConvTranspose1d) else conv.kernel_size[0]
+
+    def _add_norm(self, norm: nn.GroupNorm) -> None:
+        self._norm_w[id(norm)] = (self._put(norm.weight.detach().numpy()), self._put(norm.bias.detach().numpy()),
+                                  self._put([norm.eps]))
+
+    def _prepare_weights(self) -> None:
+        for m in self.net.modules():
+            if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d)):
+                self._add_conv(m)
+            elif isinstance(m, nn.GroupNorm):
+                self._add_norm(m)
+        self._taps = {}
+
+    def _finish_weights(self) -> None:
+        """Concatenate the weight chunks (after a program added its tap-restricted matrices)."""
+        if self._chunks:
+            parts = ([self.weights.numpy()] if self.weights is not None else []) + self._chunks
+            self.weights = torch.from_numpy(np.concatenate(parts))
+            self._chunks = []
+
+    # ---- programs -----------------------------------------------------------------------------
+    def _conv(self, p: _Program, conv: nn.Module, x: tuple, B: int) -> tuple:
+        """x = (offset, row_stride, T, C) -> y = (offset, N, T_out, N)."""
+        x_off, x_rs, T, C = x
+        if isinstance(conv, nn.ConvTranspose1d):
+            k, s, pad, N, To = 3, 1, 1, 2 * conv.out_channels, T
+        else:
+            k, s, pad, N = conv.kernel_size[0], conv.stride[0], conv.padding[0], conv.out_channels
+            To = (T + 2 * pad - k) // s + 1
+        # Taps that only ever meet the zero padding are dropped (exact: they multiply zeros). At
+        # T = 2, kernel 5, padding 2 only taps 1–3 are used: 40 % less weight traffic at the deep
+        # levels, which bound the batch-1 latency (≈ 3 MB of weights streamed per forward).
+        used = [j for j in range(k) if any(0 <= t * s + j - pad < T for t in range(To))]
+        j_lo, j_hi = used[0], used[-1]
+        if (To - 1) * s + (j_hi - j_lo) < T + 2 * (pad - j_lo):    # the last window still fits the padding
+            k, pad = j_hi - j_lo + 1, pad - j_lo
+        else:
+            j_lo, j_hi = 0, k - 1
+        y = p.alloc(B * To * N)
+        scratch = p.alloc(B * (T + 2 * pad) * C) if (pad or x_rs != C) else 0
+        w_off, b_off = self._conv_weights(conv, j_lo, j_hi), self._conv_w[id(conv)][1]
+        p.emit(OP_CONV, x_off, x_rs, y, N, B, T, C, To, N, k, s, pad, w_off, b_off, scratch)
+        if isinstance(conv, nn.ConvTranspose1d):
+            return (y, N // 2, 2 * To, N // 2)               # (B, T, 2O) is (B, 2T, O)
+        return (y, N, To, N)
+
+    def _gn(self, p: _Program, norm: nn.GroupNorm, x: tuple, B: int, mode: int = 0, term_off: int = 0,
+            res: tuple | None = None) -> tuple:
+        x_off, x_rs, T, C = x
+        y = p.alloc(B * T * C)
+        g_off, b_off, eps_off = self._norm_w[id(norm)]
+        r_off, r_rs = (res[0], res[1]) if res is not None else (-1, 0)
+        p.emit(OP_GN, x_off, x_rs, y, C, B, T, C, norm.num_groups, g_off, b_off, eps_off, mode, term_off, r_off, r_rs)
+        return (y, C, T, C)
+
+    def _resblock(self, p: _Program, blk, x: tuple, B: int) -> tuple:
+        h = self._conv(p, blk.block1.conv, x, B)
+        h = self._gn(p, blk.block1.norm, h, B, mode=2 if blk.film else 1, term_off=self.term_off[id(blk)])
+        h = self._conv(p, blk.block2.conv, h, B)
+        res = x if isinstance(blk.skip, nn.Identity) else self._conv(p, blk.skip, x, B)
+        return self._gn(p, blk.block2.norm, h, B, res=res)
+
+    def _build(self, B: int, T: int) -> tuple:
+        net, p = self.net, _Program()
+        x_dim = net.final[1].out_channels
+        x_in = p.alloc(B * T * x_dim)
+        h = (x_in, x_dim, T, x_dim)
+        skips = []
+        for b1, b2, down in net.downs:
+            h = self._resblock(p, b2, self._resblock(p, b1, h, B), B)
+            skips.append(h)
+            if isinstance(down, nn.Conv1d):
+                h = self._conv(p, down, h, B)
+        for blk in net.mid:
+            h = self._resblock(p, blk, h, B)
+        for b1, b2, up in net.ups:
+            s = skips.pop()
+            assert s[2] == h[2]
+            C = h[3] + s[3]
+            cat = p.alloc(B * h[2] * C)
+            p.emit(OP_COPY, h[0], h[1], cat, C, B * h[2], h[3])
+            p.emit(OP_COPY, s[0], s[1], cat + h[3], C, B * h[2], s[3])
+            h = (cat, C, h[2], C)
+            h = self._resblock(p, b2, self._resblock(p, b1, h, B), B)
+            h = self._conv(p, up, h, B)
+        cb, out = net.final[0], net.final[1]
+        h = self._gn(p, cb.norm, self._conv(p, cb.conv, h, B), B)
+        h = self._conv(p, out, h, B)
+        assert h[1] == x_dim and h[2] == T
+        self._finish_weights()
+        prog = torch.tensor(p.ins, dtype=torch.int32).contiguous()
+        arena = torch.zeros(p.size, dtype=torch.float32)
+        return prog, arena, x_in, h[0]
+
+    def program(self, B: int, T: int) -> tuple:
+        key = (B, T)
+        if key not in self._programs:
+            self._programs[key] = self._build(B, T)
+        return self._programs[key]
+
+    # ---- calls --------------------------------------------------------------------------------
+    def terms(self, e: torch.Tensor) -> torch.Tensor:
+        """(…, E) embeddings -> (…, term_rs): every block's P·Mish(e) + b in one matmul."""
+        return torch.nn.functional.linear(torch.nn.functional.mish(e), self.proj_w, self.proj_b).contiguous()
+
+    def forward(self, x: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
+        """x (B, T, C) float32, terms (B, term_rs) -> network output (B, T, C)."""
+        B, T, C = x.shape
+        prog, arena, x_in, y_off = self.program(B, T)
+        n = B * T * C
+        arena[x_in:x_in + n] = x.reshape(-1)
+        terms = terms.contiguous()
+        rc = self.lib.dd_forward(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(), arena.data_ptr(),
+                                 terms.data_ptr(), self.term_rs)
+        if rc:
+            raise RuntimeError(f"native U-Net forward failed (code {rc})")
+        return arena[y_off:y_off + n].clone().view(B, T, C)
+
+    @staticmethod
+    def plan_tensors(plan: list[tuple]) -> tuple[torch.Tensor, torch.Tensor]:
+        """plan[i] = (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ) (``samplers.ancestral_plan``) -> (ts, coef)."""
+        return (torch.tensor([s[0] for s in plan], dtype=torch.int32),
+                torch.tensor([s[1:] for s in plan], dtype=torch.float32).contiguous())
+
+    def sample_ancestral(self, terms_all: torch.Tensor, noise: torch.Tensor, plan: tuple[torch.Tensor, torch.Tensor],
+                         pred_mode: int, clip: float | None) -> torch.Tensor:
+        """The whole ancestral sampler in one call. terms_all (K, B, term_rs); noise (n, B, T, C);
+        ``plan`` from :meth:`plan_tensors`."""
+        _, B, T, C = noise.shape
+        prog, arena, x_in, y_off = self.program(B, T)
+        noise = noise.contiguous()
+        terms_all = terms_all.contiguous()
+        ts, coef = plan
+        out = torch.empty(B, T, C, dtype=torch.float32)
+        rc = self.lib.dd_sample_ancestral(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(), arena.data_ptr(),
+                                          x_in, y_off, B * T * C, terms_all.data_ptr(), B * self.term_rs,
+                                          self.term_rs, ts.shape[0], ts.data_ptr(), coef.data_ptr(), pred_mode,
+                                          float(clip or 0.0), noise.data_ptr(), out.data_ptr())
+        if rc:
+            raise RuntimeError(f"native U-Net sampler failed (code {rc})")
+        return out

@@ -1,0 +1,286 @@
+/* Native forward pass and K-step ancestral sampler of the temporal U-Net (see native.py).
+ *
+ * One thread, no allocation, no Python between operators: the network is a short *program* of
+ * fixed-size instructions built by native.py from the PyTorch weights, executed over one float
+ * arena.  Activations are time-major, (B, T, C) with the channels of one (b, t) row contiguous,
+ * so that
+ *
+ *   Conv1d(kernel k, stride s, padding p):  y[b, t, o] = bias[o] + sum_q P[b, s*t*C + q] * W[q, o],
+ *       q = j*C + c runs over a contiguous window of the zero-padded input P (an im2col that is never
+ *       materialised), W[j*C + c, o] = weight[o, c, j];
+ *   ConvTranspose1d(stride 2, kernel 4, padding 1) = a kernel-3 convolution to 2*O channels whose
+ *       (B, T, 2*O) output *is* the (B, 2T, O) result (even outputs then odd outputs per row);
+ *   GroupNorm + Mish (+ embedding term | FiLM | residual) is one fused pass.
+ *
+ * Vectors use GCC/Clang vector extensions (16 floats), lowered to AVX-512, AVX2 or SSE by the
+ * compiler: the matrix kernel keeps an (MR rows x NV*16 columns) accumulator block in registers.
+ * Mish uses a Cephes-style exp (rel. error ~1e-7): mish(x) = x*n/(n+2), n = e^x (e^x + 2),
+ * which equals x*tanh(softplus(x)).
+ */
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+typedef float v16 __attribute__((vector_size(64)));
+typedef float v16u __attribute__((vector_size(64), aligned(4)));
+typedef int32_t i16 __attribute__((vector_size(64)));
+
+#define LD(p) (*(const v16u *)(p))
+#define ST(p, v) (*(v16u *)(p) = (v))
+
+static inline v16 splat(float s) { return (v16){s, s, s, s, s, s, s, s, s, s, s, s, s, s, s, s}; }
+static inline v16 vsel(i16 m, v16 a, v16 b) { return (v16)(((i16)a & m) | ((i16)b & ~m)); }
+static inline v16 vmin(v16 a, v16 b) { return vsel(a < b, a, b); }
+static inline v16 vmax(v16 a, v16 b) { return vsel(a > b, a, b); }
+
+/* e^x for x in [-87, 88]: 2^n * p(r), r = x - n ln2 (Cephes expf polynomial). */
+static inline v16 vexp(v16 x) {
+    x = vmax(vmin(x, splat(88.0f)), splat(-87.0f));
+    v16 n = (x * splat(1.44269504088896341f) + splat(12582912.0f)) - splat(12582912.0f);
+    v16 r = x - n * splat(0.693359375f);
+    r = r - n * splat(-2.12194440e-4f);
+    v16 p = splat(1.9875691500e-4f);
+    p = p * r + splat(1.3981999507e-3f);
+    p = p * r + splat(8.3334519073e-3f);
+    p = p * r + splat(4.1665795894e-2f);
+    p = p * r + splat(1.6666665459e-1f);
+    p = p * r + splat(5.0000001201e-1f);
+    p = p * (r * r) + r + splat(1.0f);
+    i16 bits = (__builtin_convertvector(n, i16) + 127) << 23;
+    return p * (v16)bits;
+}
+
+static inline v16 vmish(v16 x) {
+    v16 e = vexp(vmin(x, splat(20.0f)));
+    v16 n = e * (e + splat(2.0f));
+    return x * n / (n + splat(2.0f));
+}
+
+static inline float smish(float x) {
+    float e = expf(fminf(x, 20.0f));
+    float n = e * (e + 2.0f);
+    return x * n / (n + 2.0f);
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Y[r, 0:16*NV] = bias + sum_q rows[r][q] * W[q, 0:16*NV] for MR rows (W row stride ldw floats). */
+#define KERNEL(MR, NV)                                                                              \
+    static void kern_##MR##_##NV(const float *const *rows, int Kd, const float *W, int ldw,        \
+                                 const float *bias, float *const *yrows) {                         \
+        v16 acc[MR][NV];                                                                            \
+        for (int r = 0; r < MR; r++)                                                                \
+            for (int v = 0; v < NV; v++) acc[r][v] = LD(bias + 16 * v);                             \
+        for (int q = 0; q < Kd; q++) {                                                              \
+            const float *w = W + (size_t)q * ldw;                                                   \
+            v16 wv[NV];                                                                             \
+            for (int v = 0; v < NV; v++) wv[v] = LD(w + 16 * v);                                    \
+            for (int r = 0; r < MR; r++) {                                                          \
+                v16 xv = splat(rows[r][q]);                                                         \
+                for (int v = 0; v < NV; v++) acc[r][v] += xv * wv[v];                               \
+            }                                                                                       \
+        }                                                                                           \
+        for (int r = 0; r < MR; r++)                                                                \
+            for (int v = 0; v < NV; v++) ST(yrows[r] + 16 * v, acc[r][v]);                          \
+    }
+
+KERNEL(1, 1) KERNEL(2, 1) KERNEL(3, 1) KERNEL(4, 1) KERNEL(5, 1) KERNEL(6, 1) KERNEL(7, 1) KERNEL(8, 1)
+KERNEL(1, 2) KERNEL(2, 2) KERNEL(3, 2) KERNEL(4, 2) KERNEL(5, 2) KERNEL(6, 2) KERNEL(7, 2) KERNEL(8, 2)
+KERNEL(1, 4) KERNEL(2, 4) KERNEL(3, 4) KERNEL(4, 4) KERNEL(5, 4) KERNEL(6, 4)
+
+typedef void (*kern_fn)(const float *const *, int, const float *, int, const float *, float *const *);
+/* KERNELS[nv index][MR - 1]; at most 24 accumulators (of 32 vector registers on AVX-512). */
+static const kern_fn KERNELS[3][8] = {
+    {kern_1_1, kern_2_1, kern_3_1, kern_4_1, kern_5_1, kern_6_1, kern_7_1, kern_8_1},
+    {kern_1_2, kern_2_2, kern_3_2, kern_4_2, kern_5_2, kern_6_2, kern_7_2, kern_8_2},
+    {kern_1_4, kern_2_4, kern_3_4, kern_4_4, kern_5_4, kern_6_4, NULL, NULL},
+};
+static const int MR_MAX[3] = {8, 8, 6};
+
+/* Y (M rows, row pointers) = bias + rows · W for a (Kd x N) matrix W stored as column *panels*:
+ * widths 64, 64, …, then 32, 16 and a last panel of the < 16 remaining columns, each panel row-major
+ * (Kd x width) and the panel of column n0 at W + n0*Kd (native.py packs it so). Every panel is
+ * read front to back once per row block: at batch 1 the weights stream from memory sequentially.
+ * Row blocks of at most MR_MAX rows spread evenly (20 rows -> 5+5+5+5, not 6+6+6+2). */
+static void gemm_rows(const float *const *rows, float *const *yrows, int M, int Kd, const float *W, int N,
+                      const float *bias) {
+    int n0 = 0;
+    while (n0 < N) {
+        int left = N - n0, nvi, nv;
+        if (left >= 64) { nvi = 2; nv = 4; }
+        else if (left >= 32) { nvi = 1; nv = 2; }
+        else if (left >= 16) { nvi = 0; nv = 1; }
+        else break;
+        int nblk = (M + MR_MAX[nvi] - 1) / MR_MAX[nvi];
+        for (int bi = 0, r0 = 0; bi < nblk; bi++) {
+            int rest = M - r0, mr = (rest + (nblk - bi) - 1) / (nblk - bi);
+            float *yr[8];
+            for (int r = 0; r < mr; r++) yr[r] = yrows[r0 + r] + n0;
+            KERNELS[nvi][mr - 1](rows + r0, Kd, W + (size_t)n0 * Kd, 16 * nv, bias + n0, yr);
+            r0 += mr;
+        }
+        n0 += 16 * nv;
+    }
+    const float *Wt = W + (size_t)n0 * Kd;     /* scalar tail (e.g. the final 1x1 conv to 3 channels) */
+    const int wt = N - n0;
+    for (int n = 0; n < wt; n++)
+        for (int r = 0; r < M; r++) {
+            const float *x = rows[r];
+            float a = bias[n0 + n];
+            for (int q = 0; q < Kd; q++) a += x[q] * Wt[(size_t)q * wt + n];
+            yrows[r][n0 + n] = a;
+        }
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * Instructions: 16 int32 each, ins[0] the opcode. Offsets index the arena A (activations) or the
+ * weight buffer W (w_*, b_*, g_*, eps).                                                          */
+enum { OP_CONV = 1, OP_GN = 2, OP_COPY = 3 };
+#define INS 16
+#define ROWCHUNK 480              /* rows per matrix call (a multiple of 6 and 8) */
+#define MAXC 1024                 /* GroupNorm channels (native.py checks) */
+
+/* CONV: x_off x_rs y_off y_rs B T_in C_in T_out N k s p w_off b_off pad_off */
+static void op_conv(const int32_t *a, const float *Wb, float *A) {
+    const int x_off = a[1], x_rs = a[2], y_off = a[3], y_rs = a[4], B = a[5], T = a[6], C = a[7];
+    const int To = a[8], N = a[9], k = a[10], s = a[11], p = a[12];
+    const float *W = Wb + a[13], *bias = Wb + a[14];
+    const float *P;
+    int Tp, prs;
+    if (p == 0 && x_rs == C) {
+        P = A + x_off; Tp = T; prs = C;
+    } else {                                   /* zero-padded contiguous copy (B, T + 2p, C) */
+        float *Q = A + a[15];
+        Tp = T + 2 * p; prs = C;
+        for (int b = 0; b < B; b++) {
+            float *q = Q + (size_t)b * Tp * C;
+            memset(q, 0, sizeof(float) * (size_t)p * C);
+            for (int t = 0; t < T; t++) memcpy(q + (size_t)(p + t) * C, A + x_off + (size_t)(b * T + t) * x_rs,
+                                               sizeof(float) * C);
+            memset(q + (size_t)(p + T) * C, 0, sizeof(float) * (size_t)p * C);
+        }
+        P = Q;
+    }
+    const float *rows[ROWCHUNK];
+    float *yrows[ROWCHUNK];
+    const int total = B * To;
+    for (int r0 = 0; r0 < total; r0 += ROWCHUNK) {       /* any batch size, in chunks of rows */
+        int M = total - r0 < ROWCHUNK ? total - r0 : ROWCHUNK;
+        for (int i = 0; i < M; i++) {
+            int r = r0 + i, b = r / To, t = r % To;
+            rows[i] = P + ((size_t)b * Tp + (size_t)t * s) * prs;
+            yrows[i] = A + y_off + (size_t)r * y_rs;
+        }
+        gemm_rows(rows, yrows, M, k * C, W, N, bias);
+    }
+}
+
+/* GN: x_off x_rs y_off y_rs B T C G g_off beta_off eps_off term_mode term_off res_off res_rs
+ * y = mish(GroupNorm(x)) then  + term[b, c] (mode 1) | * (1 + term[b, c]) + term[b, C + c] (mode 2),
+ * then + res (res_off >= 0).  Stats over the T rows and C/G channels of a group (biased variance). */
+static void op_gn(const int32_t *a, const float *Wb, float *A, const float *terms, int term_rs) {
+    const int x_off = a[1], x_rs = a[2], y_off = a[3], y_rs = a[4], B = a[5], T = a[6], C = a[7], G = a[8];
+    const float *gamma = Wb + a[9], *beta = Wb + a[10];
+    const float eps = Wb[a[11]];
+    const int mode = a[12], term_off = a[13], res_off = a[14], res_rs = a[15];
+    const int cg = C / G;
+    float scale[MAXC], shift[MAXC], csum[MAXC], csq[MAXC];
+    for (int b = 0; b < B; b++) {
+        const float *x = A + x_off + (size_t)b * T * x_rs;
+        for (int c = 0; c < C; c++) { csum[c] = 0.0f; csq[c] = 0.0f; }
+        for (int t = 0; t < T; t++) {
+            const float *xr = x + (size_t)t * x_rs;
+            for (int c = 0; c < C; c++) { csum[c] += xr[c]; csq[c] += xr[c] * xr[c]; }
+        }
+        for (int g = 0; g < G; g++) {
+            double s1 = 0.0, s2 = 0.0;
+            for (int c = g * cg; c < (g + 1) * cg; c++) { s1 += csum[c]; s2 += csq[c]; }
+            double n = (double)T * cg, mean = s1 / n, var = s2 / n - mean * mean;
+            if (var < 0.0) var = 0.0;
+            float rstd = (float)(1.0 / sqrt(var + (double)eps));
+            for (int c = g * cg; c < (g + 1) * cg; c++) {
+                scale[c] = rstd * gamma[c];
+                shift[c] = beta[c] - (float)mean * scale[c];
+            }
+        }
+        const float *tm = terms ? terms + (size_t)b * term_rs + term_off : NULL;
+        for (int t = 0; t < T; t++) {
+            const float *xr = x + (size_t)t * x_rs;
+            float *yr = A + y_off + (size_t)(b * T + t) * y_rs;
+            const float *rr = res_off >= 0 ? A + res_off + (size_t)(b * T + t) * res_rs : NULL;
+            int c = 0;
+            for (; c + 16 <= C; c += 16) {
+                v16 h = vmish(LD(xr + c) * LD(scale + c) + LD(shift + c));
+                if (mode == 1) h = h + LD(tm + c);
+                else if (mode == 2) h = h * (splat(1.0f) + LD(tm + c)) + LD(tm + C + c);
+                if (rr) h = h + LD(rr + c);
+                ST(yr + c, h);
+            }
+            for (; c < C; c++) {
+                float h = smish(xr[c] * scale[c] + shift[c]);
+                if (mode == 1) h += tm[c];
+                else if (mode == 2) h = h * (1.0f + tm[c]) + tm[C + c];
+                if (rr) h += rr[c];
+                yr[c] = h;
+            }
+        }
+    }
+}
+
+/* COPY: src_off src_rs dst_off dst_rs rows C */
+static void op_copy(const int32_t *a, float *A) {
+    for (int r = 0; r < a[5]; r++)
+        memcpy(A + a[3] + (size_t)r * a[4], A + a[1] + (size_t)r * a[2], sizeof(float) * a[6]);
+}
+
+/* One network evaluation: input at its arena offset, output at its arena offset (see native.py).
+ * terms: the per-(b) embedding terms of this diffusion step, term_rs floats per b. */
+int dd_forward(const int32_t *prog, int n_ins, const float *Wb, float *A, const float *terms, int term_rs) {
+    for (int i = 0; i < n_ins; i++) {
+        const int32_t *a = prog + (size_t)i * INS;
+        switch (a[0]) {
+            case OP_CONV: op_conv(a, Wb, A); break;
+            case OP_GN:
+                if (a[7] > MAXC) return -3;
+                op_gn(a, Wb, A, terms, term_rs);
+                break;
+            case OP_COPY: op_copy(a, A); break;
+            default: return -1;
+        }
+    }
+    return 0;
+}
+
+/* Ancestral sampler (samplers._ancestral), all steps in one call.
+ * coef: n_steps x 5 floats (sqrt(ab_t), sqrt(1-ab_t), c0, ck, sigma) per step i; ts[i] the index.
+ * pred_mode 0: eps-skip  x0 = sa*x - s1a*f;  1: eps  x0 = (x - s1a*f)/sa;  2: x0-prediction.
+ * clip > 0 clamps x0 to [-clip, clip].  x_{next} = c0*x0 + ck*x + sigma*noise[i+1].
+ * terms_all: (K, B, term_rs); noise: (n_steps, n_x) with noise[0] = x_K.  Result into x_out. */
+int dd_sample_ancestral(const int32_t *prog, int n_ins, const float *Wb, float *A, int in_off, int out_off,
+                        int n_x, const float *terms_all, int term_stride_k, int term_rs, int n_steps,
+                        const int32_t *ts, const float *coef, int pred_mode, float clip,
+                        const float *noise, float *x_out) {
+    float *x = A + in_off;
+    const float *f = A + out_off;
+    memcpy(x, noise, sizeof(float) * (size_t)n_x);
+    for (int i = 0; i < n_steps; i++) {
+        int rc = dd_forward(prog, n_ins, Wb, A, terms_all + (size_t)ts[i] * term_stride_k, term_rs);
+        if (rc) return rc;
+        const float *cf = coef + 5 * i;
+        const float sa = cf[0], s1a = cf[1], c0 = cf[2], ck = cf[3], sd = cf[4];
+        const float *z = i + 1 < n_steps ? noise + (size_t)(i + 1) * n_x : NULL;
+        for (int j = 0; j < n_x; j++) {
+            float x0;
+            if (pred_mode == 0) x0 = sa * x[j] - s1a * f[j];
+            else if (pred_mode == 1) x0 = (x[j] - s1a * f[j]) / sa;
+            else x0 = f[j];
+            if (clip > 0.0f) x0 = x0 < -clip ? -clip : (x0 > clip ? clip : x0);
+            float xn = c0 * x0 + ck * x[j];
+            if (z) xn += sd * z[j];
+            x[j] = xn;
+        }
+    }
+    memcpy(x_out, x, sizeof(float) * (size_t)n_x);
+    return 0;
+}
+
+int dd_abi_version(void) { return 2; }
