@@ -93,9 +93,8 @@ class DiffusionCore:
     def _ema_update(self) -> None:
         n = self.ema_updates
         d = min(self.ema_decay, (1.0 + n) / (10.0 + n))
-        with torch.no_grad():
-            for pe, p in zip(self.ema.parameters(), self.net.parameters()):
-                pe.mul_(d).add_(p.detach(), alpha=1.0 - d)
+        with torch.no_grad():                      # θ_ema ← d·θ_ema + (1 - d)·θ, one fused call
+            torch._foreach_lerp_(list(self.ema.parameters()), [p.detach() for p in self.net.parameters()], 1.0 - d)
         self.ema_updates += 1
         self._fast_sampler = None
 
@@ -117,7 +116,7 @@ class DiffusionCore:
             raise UserError(f"ddpm: need steps >= 0, batch >= 1, lr > 0 (got {steps}, {batch}, {lr})")
         if val is not None:
             val_t = self._check_arrays(*val, "validation")
-        opt = torch.optim.Adam(self.net.parameters(), lr=lr)
+        opt = torch.optim.Adam(self.net.parameters(), lr=lr, fused=True)   # one fused multi-tensor kernel
         g = torch.Generator().manual_seed(self.seed + 1)
         curve: list[dict] = []
         start = 0
@@ -138,7 +137,7 @@ class DiffusionCore:
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if grad_clip:
-                torch.nn.utils.clip_grad_norm_(self.net.parameters(), grad_clip)
+                torch.nn.utils.clip_grad_norm_(self.net.parameters(), grad_clip, foreach=True)
             opt.step()
             self._ema_update()
             self.steps_done = step

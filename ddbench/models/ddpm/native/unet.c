@@ -20,6 +20,16 @@
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#if defined(__SSE__)
+#include <xmmintrin.h>
+/* Denormal operands cost ~100 cycles each on x86; an untrained or saturated net produces many.
+ * Flush-to-zero + denormals-are-zero inside our calls only (results differ by < 1e-37). */
+#define FTZ_ENTER unsigned int csr_saved_ = _mm_getcsr(); _mm_setcsr(csr_saved_ | 0x8040)
+#define FTZ_LEAVE _mm_setcsr(csr_saved_)
+#else
+#define FTZ_ENTER
+#define FTZ_LEAVE
+#endif
 
 typedef float v16 __attribute__((vector_size(64)));
 typedef float v16u __attribute__((vector_size(64), aligned(4)));
@@ -234,7 +244,7 @@ static void op_copy(const int32_t *a, float *A) {
 
 /* One network evaluation: input at its arena offset, output at its arena offset (see native.py).
  * terms: the per-(b) embedding terms of this diffusion step, term_rs floats per b. */
-int dd_forward(const int32_t *prog, int n_ins, const float *Wb, float *A, const float *terms, int term_rs) {
+static int run_program(const int32_t *prog, int n_ins, const float *Wb, float *A, const float *terms, int term_rs) {
     for (int i = 0; i < n_ins; i++) {
         const int32_t *a = prog + (size_t)i * INS;
         switch (a[0]) {
@@ -250,6 +260,13 @@ int dd_forward(const int32_t *prog, int n_ins, const float *Wb, float *A, const 
     return 0;
 }
 
+int dd_forward(const int32_t *prog, int n_ins, const float *Wb, float *A, const float *terms, int term_rs) {
+    FTZ_ENTER;
+    int rc = run_program(prog, n_ins, Wb, A, terms, term_rs);
+    FTZ_LEAVE;
+    return rc;
+}
+
 /* Ancestral sampler (samplers._ancestral), all steps in one call.
  * coef: n_steps x 5 floats (sqrt(ab_t), sqrt(1-ab_t), c0, ck, sigma) per step i; ts[i] the index.
  * pred_mode 0: eps-skip  x0 = sa*x - s1a*f;  1: eps  x0 = (x - s1a*f)/sa;  2: x0-prediction.
@@ -262,9 +279,10 @@ int dd_sample_ancestral(const int32_t *prog, int n_ins, const float *Wb, float *
     float *x = A + in_off;
     const float *f = A + out_off;
     memcpy(x, noise, sizeof(float) * (size_t)n_x);
+    FTZ_ENTER;
     for (int i = 0; i < n_steps; i++) {
-        int rc = dd_forward(prog, n_ins, Wb, A, terms_all + (size_t)ts[i] * term_stride_k, term_rs);
-        if (rc) return rc;
+        int rc = run_program(prog, n_ins, Wb, A, terms_all + (size_t)ts[i] * term_stride_k, term_rs);
+        if (rc) { FTZ_LEAVE; return rc; }
         const float *cf = coef + 5 * i;
         const float sa = cf[0], s1a = cf[1], c0 = cf[2], ck = cf[3], sd = cf[4];
         const float *z = i + 1 < n_steps ? noise + (size_t)(i + 1) * n_x : NULL;
@@ -279,6 +297,7 @@ int dd_sample_ancestral(const int32_t *prog, int n_ins, const float *Wb, float *
             x[j] = xn;
         }
     }
+    FTZ_LEAVE;
     memcpy(x_out, x, sizeof(float) * (size_t)n_x);
     return 0;
 }
