@@ -189,6 +189,7 @@ class NativeUnet:
         self._norm_w: dict[int, tuple[int, int, int]] = {}
         self.weights = None
         self._programs: dict[tuple[int, int], tuple] = {}
+        self._call_lock = threading.Lock()        # one arena per batch size: one call at a time
         self._prepare_weights()
 
     # ---- weights ------------------------------------------------------------------------------
@@ -322,9 +323,13 @@ class NativeUnet:
         return prog, arena, x_in, h[0]
 
     def program(self, B: int, T: int) -> tuple:
+        """(instructions, arena, input offset, output offset) for batch B and horizon T (built once;
+        building may append tap-restricted matrices to the weights, so it runs under the call lock)."""
         key = (B, T)
         if key not in self._programs:
-            self._programs[key] = self._build(B, T)
+            with self._call_lock:
+                if key not in self._programs:
+                    self._programs[key] = self._build(B, T)
         return self._programs[key]
 
     # ---- calls --------------------------------------------------------------------------------
@@ -337,13 +342,15 @@ class NativeUnet:
         B, T, C = x.shape
         prog, arena, x_in, y_off = self.program(B, T)
         n = B * T * C
-        arena[x_in:x_in + n] = x.reshape(-1)
         terms = terms.contiguous()
-        rc = self.lib.dd_forward(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(), arena.data_ptr(),
-                                 terms.data_ptr(), self.term_rs)
+        with self._call_lock:
+            arena[x_in:x_in + n] = x.reshape(-1)
+            rc = self.lib.dd_forward(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(), arena.data_ptr(),
+                                     terms.data_ptr(), self.term_rs)
+            y = arena[y_off:y_off + n].clone().view(B, T, C)
         if rc:
             raise RuntimeError(f"native U-Net forward failed (code {rc})")
-        return arena[y_off:y_off + n].clone().view(B, T, C)
+        return y
 
     @staticmethod
     def plan_tensors(plan: list[tuple]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -361,10 +368,11 @@ class NativeUnet:
         terms_all = terms_all.contiguous()
         ts, coef = plan
         out = torch.empty(B, T, C, dtype=torch.float32)
-        rc = self.lib.dd_sample_ancestral(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(), arena.data_ptr(),
-                                          x_in, y_off, B * T * C, terms_all.data_ptr(), B * self.term_rs,
-                                          self.term_rs, ts.shape[0], ts.data_ptr(), coef.data_ptr(), pred_mode,
-                                          float(clip or 0.0), noise.data_ptr(), out.data_ptr())
+        with self._call_lock:
+            rc = self.lib.dd_sample_ancestral(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(), arena.data_ptr(),
+                                              x_in, y_off, B * T * C, terms_all.data_ptr(), B * self.term_rs,
+                                              self.term_rs, ts.shape[0], ts.data_ptr(), coef.data_ptr(), pred_mode,
+                                              float(clip or 0.0), noise.data_ptr(), out.data_ptr())
         if rc:
             raise RuntimeError(f"native U-Net sampler failed (code {rc})")
         return out
