@@ -87,12 +87,31 @@ def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 2
     return out
 
 
-def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1) -> dict:
-    """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256.
+def _plain_eager_steps(core: DiffusionCore, c: np.ndarray, x: np.ndarray, steps: int, batch: int,
+                       lr: float = 2e-4) -> None:
+    """The textbook PyTorch loop the baseline is: per-parameter Adam, clipping and EMA updates."""
+    net, ema = core.net, core.ema
+    opt = torch.optim.Adam(net.parameters(), lr=lr, foreach=False)
+    g = torch.Generator().manual_seed(0)
+    ct, xt = torch.from_numpy(c), torch.from_numpy(x)
+    for _ in range(steps):
+        idx = torch.randint(0, len(ct), (batch,), generator=g)
+        loss = core.loss(ct[idx], xt[idx], g)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0, foreach=False)
+        opt.step()
+        with torch.no_grad():
+            for pe, p in zip(ema.parameters(), net.parameters()):
+                pe.mul_(0.995).add_(p.detach(), alpha=0.005)
 
-    Only the eager training path exists (``train_eager_ms`` wall, ``train_eager_cpu_ms`` process CPU
-    time); no faster training path is implemented. ``threads`` torch threads (on a shared 2-core
-    machine 2 threads were > 10× slower than 1: OpenMP workers wait on descheduled siblings).
+
+def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1, rounds: int = 3) -> dict:
+    """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256:
+    ``DiffusionCore.fit`` (fused Adam, multi-tensor EMA and clipping) against the plain per-parameter
+    eager loop, interleaved over ``rounds`` in the same run (medians). The network's forward and
+    backward are PyTorch's in both: a faster training path for them (torch.compile, im2col convs)
+    measured slower here. ``threads`` torch threads (2 threads gained only 1.1–1.2× on this machine).
     """
     torch.set_num_threads(threads)
     core = paper_core(horizon)
@@ -100,12 +119,20 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
     x = rng.normal(size=(batch * 4, horizon, 3)).astype(np.float32)
     core.fit(c, x, steps=1, batch=batch, lr=2e-4)               # warm-up
-    t0, c0 = time.perf_counter(), time.process_time()
-    core.fit(c, x, steps=steps, batch=batch, lr=2e-4)
-    ms = (time.perf_counter() - t0) / steps * 1e3
-    cpu_ms = (time.process_time() - c0) / steps * 1e3
-    return {"train_eager_ms": ms, "train_eager_cpu_ms": cpu_ms, "batch": batch,
-            "train_threads": torch.get_num_threads(), "paper_50k_steps_h": ms * 50_000 / 3.6e6}
+    _plain_eager_steps(core, c, x, 1, batch)
+    ours, plain, cpu = [], [], []
+    for _ in range(rounds):
+        t0, c0 = time.perf_counter(), time.process_time()
+        core.fit(c, x, steps=steps, batch=batch, lr=2e-4)
+        ours.append((time.perf_counter() - t0) / steps * 1e3)
+        cpu.append((time.process_time() - c0) / steps * 1e3)
+        t0 = time.perf_counter()
+        _plain_eager_steps(core, c, x, steps, batch)
+        plain.append((time.perf_counter() - t0) / steps * 1e3)
+    ms, base = float(np.median(ours)), float(np.median(plain))
+    return {"train_ms": ms, "train_cpu_ms": float(np.median(cpu)), "train_plain_eager_ms": base,
+            "train_speedup_vs_plain": base / ms, "train_vs_jax_reference_561ms": 561.0 / ms,
+            "batch": batch, "train_threads": torch.get_num_threads(), "paper_50k_steps_h": ms * 50_000 / 3.6e6}
 
 
 def energy_score(samples: np.ndarray, y: np.ndarray) -> float:
