@@ -155,7 +155,11 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
     except ValidationError as err:
         raise UserError(format_validation_error(err, "fly options")) from None
     ctrl = build_controller(controller, gains, has_model=mdl is not None)
-    res = run_fly(spec, ctrl, mdl, [seed + i for i in range(trials)])
+    with _progress() as prog:                      # over simulated seconds
+        task = prog.add_task("flight (sim s)", total=spec.duration or None)
+        res = run_fly(spec, ctrl, mdl, [seed + i for i in range(trials)],
+                      progress=lambda t, total: prog.update(task, completed=round(t, 1), total=round(total, 1)))
+        prog.update(task, completed=prog.tasks[0].total or 0)
     files = []
     if out is not None:
         from ddbench.report.flight_plot import flight_plot
@@ -182,9 +186,10 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
            **agg, "crashed": any(r["crashed"] for r in m), "crashes": int(sum(r["crashed"] for r in m)),
            "faults": int(sum(r["faults"] for r in m)), "trials": m, "files": files,
            "sim_s": float(res.logs[0].t[-1]), "wall_s": res.wall_s}
+    model_part = (f", model {agg['model_ms']:.2f} ms, ETE {agg['ete']:.3f}" if np.isfinite(agg["model_ms"]) else "")
     human = (f"{controller}{'+' + mdl.name if mdl else ''} on {trajectory}: RMSE {agg['rmse_m']:.4f} m, "
-             f"max {agg['max_error_m']:.3f} m, crashed {obj['crashes']}/{len(m)}, model {agg['model_ms']:.2f} ms, "
-             f"ETE {agg['ete']:.3f}, faults {obj['faults']}, wall {res.wall_s:.1f} s")
+             f"max {agg['max_error_m']:.3f} m, crashed {obj['crashes']}/{len(m)}{model_part}, "
+             f"faults {obj['faults']}, wall {res.wall_s:.1f} s")
     emit(obj, as_json, human)
 
 
@@ -450,7 +455,9 @@ def toy(config: Path = typer.Option(Path("tasks/toy.toml"), help="toy experiment
     if not config.is_file() and (_REPO_TASKS / config.name).is_file():
         config = _REPO_TASKS / config.name
     cfg = toy_mod.load_toy_config(config)
-    res = toy_mod.run_toy(cfg, progress=_log)
+    with _progress() as prog:                      # one tick per fitted model
+        task = prog.add_task("toy fits", total=len(cfg.noises) * len(cfg.seeds) * len(cfg.models))
+        res = toy_mod.run_toy(cfg, progress=lambda msg: prog.advance(task))
     files = toy_mod.write_toy_outputs(res, out)
     emit({"table": res["table"].to_dict(orient="records"), "files": [str(f) for f in files.values()]}, as_json,
          toy_mod.toy_markdown(res))
