@@ -66,7 +66,7 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     t_all = time.perf_counter()
     cfgs = {name: _shrink(load_task(name)) if tiny else load_task(name) for name in TASKS}
     t0 = time.perf_counter()
-    _train_all(cfgs, workers, cache, log)
+    jobs = _train_all(cfgs, workers, cache, log)
     stages["training"] = round(time.perf_counter() - t0, 1)
     for name in TASKS:
         t0 = time.perf_counter()
@@ -88,10 +88,12 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
                         + (" (tiny variant)" if tiny else ""))
         stages[name] = round(time.perf_counter() - t0, 1)
     t0 = time.perf_counter()
-    _multimodality(out / "multimodality", tiny, cache, log)
+    tsne_models = [j.out for j in jobs if j.label.endswith("for paper-adaptation")]
+    _multimodality(out / "multimodality", tiny, cache, log, tsne_models)
     stages["multimodality"] = round(time.perf_counter() - t0, 1)
     commands.append(f"ddbench data collect --preset multimodal-infinity --out DATA && "
-                    f"ddbench multimodality analysis DATA --out {out / 'multimodality'}")
+                    f"ddbench multimodality analysis DATA --out {out / 'multimodality'}/SCENARIO "
+                    f"[--models CHECKPOINTS of paper-adaptation, for the t-SNE of the multimodal scenario]")
     t0 = time.perf_counter()
     _toy(out / "toy", tiny)
     stages["toy"] = round(time.perf_counter() - t0, 1)
@@ -111,9 +113,10 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     return res
 
 
-def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> None:
+def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> list:
     """Collect every task's training data, then train every model of every task in one pool (the
-    longest first): a task with a single model (the horizon study) then leaves no core idle."""
+    longest first): a task with a single model (the horizon study) then leaves no core idle.
+    Returns the TrainJobs (label "MODEL for TASK", checkpoint folder ``out``)."""
     from dataclasses import replace
 
     from ddbench.eval.matrix import default_cache, ensure_data, train_jobs, train_missing, used_models
@@ -125,6 +128,7 @@ def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> None:
             data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log)
             jobs += [replace(j, label=f"{j.label} for {name}") for j in train_jobs(cfg, data_dir, cache)]
     train_missing(jobs, log, workers)
+    return jobs
 
 
 def _horizon_outputs(run_dir: Path) -> None:
@@ -138,8 +142,13 @@ def _horizon_outputs(run_dir: Path) -> None:
     horizon_figure(table, run_dir / "horizon.png")
 
 
-def _multimodality(out: Path, tiny: bool, cache, log) -> None:
+def _multimodality(out: Path, tiny: bool, cache, log, tsne_models=()) -> None:
+    """Table III for the multimodal and nominal scenarios, the density figures of two segments
+    (Figs. 4/10/11) and, for the multimodal scenario, the t-SNE of observed H against the samples of
+    the paper-adaptation models (Fig. 5)."""
+    from ddbench.analysis.figures import density_figure, segment_model_samples, tsne_figure
     from ddbench.analysis.multimodality import analyse
+    from ddbench.models.base import load_checkpoint
     from ddbench.data.collect import CollectSpec, PRESETS, collect
     from ddbench.data.flightlog import load_logs
     from ddbench.eval.matrix import default_cache
@@ -154,13 +163,23 @@ def _multimodality(out: Path, tiny: bool, cache, log) -> None:
         spec = CollectSpec(**{**base, "scenarios": [scen]})
         data = cache / "data" / f"mm-{scen}-{'tiny' if tiny else 'full'}"
         collect(spec, data)
-        res = analyse(load_logs(data), segments=segments)
+        flights = load_logs(data)
+        res = analyse(flights, segments=segments)
         d = out / scen
         d.mkdir(parents=True, exist_ok=True)
         write_text(d / "multimodality.md", res.to_markdown())
         write_text(d / "multimodality.tex", res.to_latex())
         res.to_csv(d / "multimodality-segments.csv")
         write_json(d / "multimodality.json", res.to_json())
+        for sgm in (segments // 4, segments // 2):
+            density_figure(flights, sgm, segments, d / f"density-seg{sgm}.png")
+        if scen == "multimodal" and tsne_models:
+            models = {}
+            for ck in tsne_models:
+                m = load_checkpoint(ck)
+                models[m.name if m.name not in models else f"{m.name}:{Path(ck).name}"] = m
+            observed, samples = segment_model_samples(flights, models, segments // 2, segments, 0)
+            tsne_figure(observed, samples, d / f"tsne-seg{segments // 2}.png", seed=0)
         log(f"multimodality ({scen}): {res.verdict.get('overall', '')}")
 
 

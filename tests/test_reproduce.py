@@ -37,6 +37,8 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     assert (out / "hover-horizon" / "horizon.md").is_file() and (out / "hover-horizon" / "horizon.png").is_file()
     for scen in ("multimodal", "nominal"):
         assert json.loads((out / "multimodality" / scen / "multimodality.json").read_text())
+        assert len(list((out / "multimodality" / scen).glob("density-seg*.png"))) == 2   # Figs. 4/10/11
+    assert list((out / "multimodality" / "multimodal").glob("tsne-seg*.png"))            # Fig. 5
     assert list((out / "toy").iterdir())
     comparison = (out / "COMPARISON.md").read_text()  # ours beside the paper's published figures
     assert "Table I" in comparison and "Table II" in comparison and "Table III" in comparison

@@ -23,6 +23,13 @@ from ddbench.io import atomic_path
 
 COLORS = {"observed": "tab:red", "ddpm": "tab:blue", "gp": "tab:green", "dnn": "tab:orange",
           "sn_dnn": "tab:orange", "gpt": "tab:purple", "none": "tab:gray", "oracle": "black"}
+_SPARE = ["tab:brown", "tab:pink", "tab:olive", "tab:cyan"]
+
+
+def color_of(name: str, i: int = 0) -> str:
+    """A fixed colour per model (registry names such as "sn-dnn" included); spares for others."""
+    base = name.lower().split(":")[0].replace("-", "_")
+    return COLORS.get(base, _SPARE[i % len(_SPARE)])
 
 
 def _save(fig: Figure, path: str | Path) -> Path:
@@ -87,10 +94,10 @@ def tsne_figure(observed: np.ndarray, samples: dict[str, np.ndarray], path: str 
     fig = Figure(figsize=(5, 4.5))
     ax = fig.add_subplot(1, 1, 1)
     i = 0
-    for k, v in sets.items():
+    for j, (k, v) in enumerate(sets.items()):
         e = emb[i:i + len(v)]
         i += len(v)
-        ax.scatter(e[:, 0], e[:, 1], s=6, alpha=0.6, label=k, color=COLORS.get(k.lower()))
+        ax.scatter(e[:, 0], e[:, 1], s=6, alpha=0.6, label=k, color=color_of(k, j))
     ax.legend(markerscale=3, fontsize=8)
     ax.set(title="t-SNE of H (observed) and model samples", xticks=[], yticks=[])
     return _save(fig, path)
@@ -122,9 +129,9 @@ def convergence_figure(t: np.ndarray, traces: dict[str, dict[str, np.ndarray]], 
     fig = Figure(figsize=(5 * len(noises), 3.6))
     for i, noise in enumerate(noises):
         ax = fig.add_subplot(1, len(noises), i + 1)
-        for model, x in traces[noise].items():
+        for j, (model, x) in enumerate(traces[noise].items()):
             ax_ = np.abs(np.asarray(x))
-            c = COLORS.get(model.lower())
+            c = color_of(model, j)
             ax.plot(t, np.median(ax_, 0), label=model, color=c, lw=1.5, ls="--" if model == "oracle" else "-")
             ax.fill_between(t, np.quantile(ax_, 0.1, 0), np.quantile(ax_, 0.9, 0), color=c, alpha=0.15, lw=0)
         ax.set(yscale="log", xlabel="t [s]", ylabel="|x|", title=f"d {noise}")
