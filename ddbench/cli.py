@@ -249,6 +249,7 @@ def train(model: str = typer.Option(..., help="registered model name"),
           out: Optional[Path] = typer.Option(None, help="checkpoint folder (default runs/models/MODEL-PRESET)"),
           set_: list[str] = typer.Option([], "--set", help="config override KEY=VALUE (TOML value)"),
           threads: int = typer.Option(1, min=1, help="torch threads"),
+          workers: int = typer.Option(1, min=1, help="ddpm: data-parallel training processes (batch/W each)"),
           as_json: bool = typer.Option(False, "--json")) -> None:
     """Train a residual model; writes an atomic, resumable checkpoint with provenance and a curve PNG."""
     import tomllib
@@ -264,6 +265,10 @@ def train(model: str = typer.Option(..., help="registered model name"),
             overrides[k] = tomllib.loads(f"v = {v}")["v"]
         except tomllib.TOMLDecodeError:
             overrides[k] = v
+    if workers > 1:
+        if model != "ddpm":
+            raise UserError(f"--workers {workers}: data-parallel training exists for ddpm only, not '{model}'")
+        overrides["train_workers"] = workers
     out = out or Path("runs") / "models" / f"{model}-{preset}"
     bar: dict[str, Any] = {}
 

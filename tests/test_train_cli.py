@@ -53,3 +53,4 @@ def test_train_then_eval_prediction_and_bad_inputs(tmp_path):
     # not a flight-log folder; unknown model
     one_line_exit2(cli("train", "--model", "gp", "--data", str(tmp_path / "nowhere")), "nowhere")
     one_line_exit2(cli("train", "--model", "oracle-9000", "--data", str(data)), "oracle-9000", "ddpm")
+    one_line_exit2(cli("train", "--model", "gp", "--data", str(data), "--workers", "2"), "--workers", "ddpm only")

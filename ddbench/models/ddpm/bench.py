@@ -106,12 +106,14 @@ def _plain_eager_steps(core: DiffusionCore, c: np.ndarray, x: np.ndarray, steps:
                 pe.mul_(0.995).add_(p.detach(), alpha=0.005)
 
 
-def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1, rounds: int = 3) -> dict:
+def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1, rounds: int = 3,
+                workers: int = 2) -> dict:
     """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256:
     ``DiffusionCore.fit`` (fused Adam, multi-tensor EMA and clipping) against the plain per-parameter
     eager loop, interleaved over ``rounds`` in the same run (medians). The network's forward and
     backward are PyTorch's in both: a faster training path for them (torch.compile, im2col convs)
     measured slower here. ``threads`` torch threads (2 threads gained only 1.1–1.2× on this machine).
+    With ``workers`` > 1 also data-parallel training (:func:`parallel_train_bench`).
     """
     torch.set_num_threads(threads)
     core = paper_core(horizon)
@@ -130,9 +132,36 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
         _plain_eager_steps(core, c, x, steps, batch)
         plain.append((time.perf_counter() - t0) / steps * 1e3)
     ms, base = float(np.median(ours)), float(np.median(plain))
-    return {"train_ms": ms, "train_cpu_ms": float(np.median(cpu)), "train_plain_eager_ms": base,
-            "train_speedup_vs_plain": base / ms, "train_vs_jax_reference_561ms": 561.0 / ms,
-            "batch": batch, "train_threads": torch.get_num_threads(), "paper_50k_steps_h": ms * 50_000 / 3.6e6}
+    out = {"train_ms": ms, "train_cpu_ms": float(np.median(cpu)), "train_plain_eager_ms": base,
+           "train_speedup_vs_plain": base / ms, "train_vs_jax_reference_561ms": 561.0 / ms,
+           "batch": batch, "train_threads": torch.get_num_threads(), "paper_50k_steps_h": ms * 50_000 / 3.6e6}
+    if workers > 1:
+        out.update(parallel_train_bench(core, c, x, steps, batch, workers))
+    return out
+
+
+def parallel_train_bench(core: DiffusionCore, c: np.ndarray, x: np.ndarray, steps: int, batch: int,
+                         workers: int) -> dict:
+    """Data-parallel ``fit(workers=W)`` (W one-thread processes) against the plain eager loop with W
+    torch threads, in the same run. The per-step time excludes the helpers' start-up: it is
+    (t(steps + 2) - t(2)) / steps."""
+    def dp(n):
+        t0 = time.perf_counter()
+        core.fit(c, x, steps=n, batch=batch, lr=2e-4, workers=workers)
+        return time.perf_counter() - t0
+
+    dp_ms = (dp(steps + 2) - dp(2)) / steps * 1e3
+    torch.set_num_threads(workers)
+    try:
+        _plain_eager_steps(core, c, x, 1, batch)
+        t0 = time.perf_counter()
+        _plain_eager_steps(core, c, x, steps, batch)
+        threads_ms = (time.perf_counter() - t0) / steps * 1e3
+    finally:
+        torch.set_num_threads(1)
+    return {f"train_dp{workers}_ms": dp_ms, f"train_plain_eager_{workers}threads_ms": threads_ms,
+            f"train_dp{workers}_speedup_vs_plain_{workers}threads": threads_ms / dp_ms,
+            f"train_dp{workers}_vs_jax_reference_561ms": 561.0 / dp_ms}
 
 
 def energy_score(samples: np.ndarray, y: np.ndarray) -> float:

@@ -101,25 +101,31 @@ class DiffusionCore:
     def fit(self, cond: np.ndarray, x: np.ndarray, *, steps: int, batch: int, lr: float,
             val: tuple[np.ndarray, np.ndarray] | None = None, progress=None, eval_every: int = 0,
             val_metric: Callable[[DiffusionCore], dict] | None = None, checkpoint_every: int | None = None,
-            checkpoint_path: str | Path | None = None, resume: bool = False, grad_clip: float = 1.0
-            ) -> list[dict]:
+            checkpoint_path: str | Path | None = None, resume: bool = False, grad_clip: float = 1.0,
+            workers: int = 1) -> list[dict]:
         """Train ``steps`` Adam steps on normalised (cond (N, cond_dim), x (N, horizon, x_dim)).
 
         Returns the curve: one record per ``eval_every`` steps (and the last) with ``step``,
         ``train_loss`` (mean since the previous record), ``val_loss`` if ``val`` is given, plus
         whatever ``val_metric(self)`` returns. ``progress(step, steps, info)`` is called alongside.
         With ``checkpoint_every`` and ``checkpoint_path`` the weights, EMA, optimiser and RNG state are
-        saved atomically; ``resume=True`` continues from that file if it exists.
+        saved atomically; ``resume=True`` continues from that file if it exists. ``workers`` > 1
+        trains data-parallel over that many local processes (:mod:`.parallel`), batch/workers each.
         """
         cond_t, x_t = self._check_arrays(cond, x, "training")
         if steps < 0 or batch < 1 or not lr > 0:
             raise UserError(f"ddpm: need steps >= 0, batch >= 1, lr > 0 (got {steps}, {batch}, {lr})")
-        if val is not None:
-            val_t = self._check_arrays(*val, "validation")
+        val_t = self._check_arrays(*val, "validation") if val is not None else None
+        workers = int(workers)
+        if workers < 1 or batch % workers:
+            raise UserError(f"ddpm: workers must be >= 1 and divide the batch (got workers={workers}, batch={batch})")
+        from ddbench.models.ddpm.parallel import Group, pack_state, rank_seed
+
         opt = torch.optim.Adam(self.net.parameters(), lr=lr, fused=True)   # one fused multi-tensor kernel
-        g = torch.Generator().manual_seed(self.seed + 1)
+        g = torch.Generator().manual_seed(rank_seed(self.seed, 0))
         curve: list[dict] = []
         start = 0
+        gens = None
         ck = Path(checkpoint_path) if checkpoint_path is not None else None
         if resume and ck is not None and ck.is_file():
             st = self._read_checkpoint(ck)
@@ -127,36 +133,73 @@ class DiffusionCore:
             opt.load_state_dict(st["opt"])
             g.set_state(st["gen"])
             start, curve = int(st["step"]), list(st["curve"])
+            gens = st.get("gens")                       # per-rank generators of a data-parallel run
         eval_every = int(eval_every) or max(1, steps)
         N = len(cond_t)
+        ck_every = checkpoint_every if ck is not None else None
+        group = None
+        if workers > 1 and start < steps:
+            group = Group(workers, {"state": pack_state(self, opt.state_dict() if start else None), "gens": gens,
+                                    "cond": cond_t, "x": x_t, "steps": steps, "start": start,
+                                    "batch": batch // workers, "lr": lr, "grad_clip": grad_clip,
+                                    "ck_every": ck_every})
         self.net.train()
         acc, n_acc, t0 = 0.0, 0, time.perf_counter()
-        for step in range(start + 1, steps + 1):
-            idx = torch.randint(0, N, (batch,), generator=g)
-            loss = self.loss(cond_t[idx], x_t[idx], g)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if grad_clip:
-                torch.nn.utils.clip_grad_norm_(self.net.parameters(), grad_clip, foreach=True)
-            opt.step()
-            self._ema_update()
-            self.steps_done = step
-            acc += float(loss.detach())
-            n_acc += 1
-            if step % eval_every == 0 or step == steps:
-                rec: dict[str, Any] = {"step": step, "train_loss": acc / n_acc, "wall_s": time.perf_counter() - t0}
-                if val is not None:
-                    rec["val_loss"] = self.val_loss(*val_t)
-                if val_metric is not None:
-                    rec.update(val_metric(self))
-                curve.append(rec)
-                acc, n_acc = 0.0, 0
-                if progress is not None:
-                    progress(step, steps, rec)
-            if ck is not None and checkpoint_every and (step % checkpoint_every == 0 or step == steps):
-                self._write_checkpoint(ck, opt, g, step, curve)
+        ok = False
+        try:
+            for step in range(start + 1, steps + 1):
+                loss = self.train_step(opt, g, cond_t, x_t, N, batch // workers, grad_clip, workers)
+                self._ema_update()
+                self.steps_done = step
+                acc += loss
+                n_acc += 1
+                self._after_step(step, steps, eval_every, acc, n_acc, t0, curve, val_t, val_metric, progress,
+                                 ck, ck_every, opt, g, workers)
+                if step % eval_every == 0 or step == steps:
+                    acc, n_acc = 0.0, 0
+            ok = True
+        finally:
+            if group is not None:
+                group.close(ok)
         self.net.eval()
         return curve
+
+    def train_step(self, opt, g: torch.Generator, cond_t: torch.Tensor, x_t: torch.Tensor, N: int, batch: int,
+                   grad_clip: float, world: int = 1) -> float:
+        """One Adam step on ``batch`` windows drawn with ``g``; with ``world`` > 1 the gradients (and
+        the returned loss) are averaged over the process group first."""
+        idx = torch.randint(0, N, (batch,), generator=g)
+        loss = self.loss(cond_t[idx], x_t[idx], g)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if world > 1:
+            from ddbench.models.ddpm.parallel import allreduce_mean
+
+            value = allreduce_mean(self.net, loss, world)
+        else:
+            value = float(loss.detach())
+        if grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), grad_clip, foreach=True)
+        opt.step()
+        return value
+
+    def _after_step(self, step, steps, eval_every, acc, n_acc, t0, curve, val, val_metric, progress, ck,
+                    ck_every, opt, g, workers) -> None:
+        """Rank 0's bookkeeping after a step: the curve record, progress, checkpoint."""
+        from ddbench.models.ddpm.parallel import gather_generators
+
+        if step % eval_every == 0 or step == steps:
+            rec: dict[str, Any] = {"step": step, "train_loss": acc / n_acc, "wall_s": time.perf_counter() - t0}
+            if val is not None:
+                rec["val_loss"] = self.val_loss(*val)
+            if val_metric is not None:
+                rec.update(val_metric(self))
+            curve.append(rec)
+            if progress is not None:
+                progress(step, steps, rec)
+        if ck is not None and ck_every and (step % ck_every == 0 or step == steps):
+            gens = gather_generators(g, workers) if workers > 1 else None
+            self._write_checkpoint(ck, opt, g, step, curve, gens)
 
     @torch.no_grad()
     def val_loss(self, c: torch.Tensor, x0: torch.Tensor, max_n: int = 4096) -> float:
@@ -241,10 +284,10 @@ class DiffusionCore:
             raise DataError(f"ddpm: NaN or inf in {what} data")
         return torch.from_numpy(cond), torch.from_numpy(np.ascontiguousarray(x))
 
-    def _write_checkpoint(self, path: Path, opt, g, step, curve) -> None:
+    def _write_checkpoint(self, path: Path, opt, g, step, curve, gens=None) -> None:
         with atomic_path(path) as tmp:
             torch.save({"core": self.state_dict(), "opt": opt.state_dict(), "gen": g.get_state(),
-                        "step": step, "curve": curve}, tmp)
+                        "step": step, "curve": curve, "gens": gens}, tmp)
 
     @staticmethod
     def _read_checkpoint(path: Path) -> dict:

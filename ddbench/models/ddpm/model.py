@@ -129,6 +129,7 @@ class DDPMResidualModel(ResidualModel):
         ck_path = Path(checkpoint_dir) / "ddpm_train_state.pt" if checkpoint_dir is not None else None
         t0 = time.perf_counter()
         curve = self.core.fit(cond, x, steps=int(c["steps"]), batch=int(c["batch"]), lr=float(c["lr"]),
+                              workers=int(c["train_workers"]),
                               progress=progress, eval_every=int(c["eval_every"]), val_metric=val_metric,
                               checkpoint_every=ck_every, checkpoint_path=ck_path, resume=resume)
         last = curve[-1] if curve else {}

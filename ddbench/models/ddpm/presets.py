@@ -10,6 +10,9 @@
 * ``tiny``  — tests and the 5-minute demo (≈ 30 s on one idle core): dim 16, mults (1, 2), batch 64,
   800 steps, lr 2e-3.
 
+``train_workers`` (default 1): data-parallel training over that many local processes, batch/W
+windows each (``ddbench train --workers W``; see :mod:`.parallel`).
+
 ``linear_mean`` (default on): the diffusion model learns H minus a ridge-regression map of the
 condition, fitted on the training windows (see :mod:`.model`).
 
@@ -31,7 +34,7 @@ PRESETS: dict[str, dict] = {
 COMMON: dict = {"K": 20, "prediction": "epsilon", "clip": 8.0, "film": False, "ema_decay": 0.995, "sampler": "ddpm",
                     "sampler_steps": None, "variance": "beta_tilde", "net": "unet", "seed": 0, "fast": True, "eps_skip": True,
                     "groups": 8, "linear_mean": True,
-                    "val_rows": 512, "checkpoint_every": None}
+                    "val_rows": 512, "checkpoint_every": None, "train_workers": 1}
 
 
 def resolve(preset: str, overrides: dict) -> dict:

@@ -1,0 +1,123 @@
+"""Data-parallel DDPM training over W local processes (``DiffusionCore.fit(workers=W)``).
+
+Why: one PyTorch process with 2 intra-op threads trains the paper-size U-Net only 1.1–1.2× faster
+than with 1 thread on these machines, while W single-threaded processes each working on batch/W
+windows scale almost linearly. Every rank holds the same weights and optimiser state; per step
+
+    g = (1/W) Σ_r ∇ L_r(θ)        (one gloo all-reduce of the flattened gradients and the loss)
+
+then the same clipping and Adam update on every rank — so the weights stay identical, and the mean
+of the W half-batch losses is the batch-``batch`` loss of eq. 7. Rank 0 is the calling process: it
+keeps the EMA, the curve, validation and checkpoints; ranks 1 … W-1 are spawned helpers. Rank r
+draws its windows, noise and k from its own generator (seed + 1 for rank 0, as single-process
+training, and seed + 1 + 1000 r for the others), and a checkpoint stores all W generator states, so
+a run is reproducible from its seed and W, and resumes exactly.
+"""
+
+from __future__ import annotations
+
+import datetime
+import io
+import os
+import tempfile
+
+import torch
+import torch.distributed as dist
+
+from ddbench.errors import UserError
+
+TIMEOUT_S = 300.0
+
+
+def rank_seed(seed: int, rank: int) -> int:
+    return seed + 1 if rank == 0 else seed + 1 + 1000 * rank
+
+
+def allreduce_mean(net: torch.nn.Module, loss: torch.Tensor, world: int) -> float:
+    """Average the gradients of ``net`` and the loss over all ranks in place; returns the mean loss."""
+    params = [p for p in net.parameters() if p.grad is not None]
+    flat = torch.cat([p.grad.reshape(-1) for p in params] + [loss.detach().reshape(1)])
+    dist.all_reduce(flat)
+    flat /= world
+    i = 0
+    for p in params:
+        n = p.numel()
+        p.grad.copy_(flat[i:i + n].view_as(p.grad))
+        i += n
+    return float(flat[-1])
+
+
+def gather_generators(g: torch.Generator, world: int) -> list[torch.Tensor]:
+    """Every rank's generator state (a collective: all ranks call it at the same step)."""
+    mine = g.get_state()
+    out = [torch.empty_like(mine) for _ in range(world)]
+    dist.all_gather(out, mine)
+    return out
+
+
+def _helper(rank: int, world: int, init_file: str, payload: dict) -> None:
+    """Ranks 1 … W-1: the same steps as rank 0 without EMA, validation or writing."""
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world,
+                            timeout=datetime.timedelta(seconds=TIMEOUT_S))
+    try:
+        state = torch.load(io.BytesIO(payload["state"]), weights_only=False)
+        core = state["core"]
+        net = core.net.train()
+        opt = torch.optim.Adam(net.parameters(), lr=payload["lr"], fused=True)
+        if state["opt"] is not None:
+            opt.load_state_dict(state["opt"])
+        g = torch.Generator().manual_seed(rank_seed(core.seed, rank))
+        if payload["gens"] is not None and rank < len(payload["gens"]):
+            g.set_state(payload["gens"][rank])
+        cond_t, x_t = payload["cond"], payload["x"]
+        N, batch, clip = len(cond_t), payload["batch"], payload["grad_clip"]
+        for step in range(payload["start"] + 1, payload["steps"] + 1):
+            core.train_step(opt, g, cond_t, x_t, N, batch, clip, world)
+            if payload["ck_every"] and (step % payload["ck_every"] == 0 or step == payload["steps"]):
+                gather_generators(g, world)
+    finally:
+        dist.destroy_process_group()
+
+
+def pack_state(core, opt_state: dict | None) -> bytes:
+    """The core and optimiser state as bytes. Passing the tensors themselves to a spawned process
+    would move them to shared memory: both processes would then update *one* set of weights."""
+    buf = io.BytesIO()
+    torch.save({"core": core, "opt": opt_state}, buf)
+    return buf.getvalue()
+
+
+class Group:
+    """Rank 0's side: spawn the helpers, join the process group; ``close()`` waits for them.
+    ``payload["state"]`` comes from :func:`pack_state`; the training tensors in it are read-only."""
+
+    def __init__(self, world: int, payload: dict):
+        import torch.multiprocessing as mp
+
+        if world < 2:
+            raise UserError(f"ddpm: data-parallel training needs workers >= 2 (got {world})")
+        self.world = world
+        self._dir = tempfile.TemporaryDirectory(prefix="ddbench-dp-")
+        init_file = os.path.join(self._dir.name, "pg")
+        ctx = mp.get_context("spawn")
+        self.procs = [ctx.Process(target=_helper, args=(r, world, init_file, payload), daemon=True)
+                      for r in range(1, world)]
+        for p in self.procs:
+            p.start()
+        dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=0, world_size=world,
+                                timeout=datetime.timedelta(seconds=TIMEOUT_S))
+
+    def close(self, ok: bool = True) -> None:
+        try:
+            dist.destroy_process_group()
+        finally:
+            for p in self.procs:
+                p.join(timeout=None if ok else 5)
+                if p.is_alive():
+                    p.terminate()
+            self._dir.cleanup()
+        bad = [p.exitcode for p in self.procs if p.exitcode not in (0, None)]
+        if ok and bad:
+            raise RuntimeError(f"ddpm: a data-parallel training helper exited with code {bad[0]}")
+
