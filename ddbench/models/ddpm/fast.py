@@ -203,6 +203,18 @@ def _script(body: nn.Module):
 
 
 BACKENDS = ("native", "torchscript", "module")
+_warned = False
+
+
+def _warn_fallback() -> None:
+    """Say once per process why the native sampler is not used (unless the user switched it off)."""
+    global _warned
+    from ddbench.models.ddpm.native import native_disabled_reason
+
+    reason = native_disabled_reason() or "unknown"
+    if not _warned and not reason.startswith("disabled"):
+        warnings.warn(f"ddpm: native sampler unavailable ({reason}); using TorchScript, ≈ 10× slower", stacklevel=3)
+        _warned = True
 
 
 def _backend_choice(backend: str | None) -> str:
@@ -241,6 +253,8 @@ class FastSampler:
                 from ddbench.models.ddpm.native import NativeUnet, load_library
 
                 lib = load_library()
+                if lib is None:
+                    _warn_fallback()
                 try:
                     self.native = NativeUnet(net, lib) if lib is not None else None
                 except NotImplementedError:          # a configuration the C program does not cover
@@ -286,7 +300,10 @@ class FastSampler:
                 if sampler == "ddpm":
                     plan = self._plan(steps)
                     if noise.shape[0] < plan[0].shape[0]:
-                        S.sample(None, core.sched, core.pred, noise, sampler, steps, core.variance)  # raises
+                        from ddbench.errors import UserError
+
+                        raise UserError(f"ddpm: sampler 'ddpm' needs {plan[0].shape[0]} noise tensors, "
+                                        f"got {noise.shape[0]}")
                     return self.native.sample_ancestral(terms_all, noise, plan, core.pred.mode, core.pred.clip)
                 native = self.native
                 net_fn = lambda x, k: native.forward(x, terms_all[k])
