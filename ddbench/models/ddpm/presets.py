@@ -6,7 +6,9 @@
   level fewer, mults (1, 2, 4) (≈ 0.25 M parameters), batch 128, 6 000 steps, lr 1e-3 (a larger lr
   compensates for fewer samples seen). Measured full runs, one thread, shared 2-core machine:
   10.1 min on paper-train, 11.1 min on paper-sim-train beside a second training. Accuracy
-  relative to ``paper`` is not verified: the paper preset needs ≈ 3 h on one core here.
+  relative to ``paper``, both trained on ``paper-train`` (the paper preset took ≈ 2 h of CPU):
+  validation RMSE 0.201 vs 0.203 N; held-out complex A–D at 0.4 kg RMSE 0.201 vs 0.215 N, energy
+  score 0.097 vs 0.116 N — as accurate.
 * ``tiny``  — tests and the 5-minute demo (≈ 30 s on one idle core): dim 16, mults (1, 2), batch 64,
   800 steps, lr 2e-3.
 
