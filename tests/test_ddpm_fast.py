@@ -102,8 +102,12 @@ def test_native_build_falls_back_without_a_compiler(tmp_path, monkeypatch):
     monkeypatch.setenv("DDBENCH_NATIVE_CACHE", str(tmp_path / "cache"))
     assert R.load_library() is None
     assert "no C compiler" in R.native_disabled_reason()
+    import ddbench.models.ddpm.fast as fast_mod
+
+    monkeypatch.setattr(fast_mod, "_warned", False)
     core = DiffusionCore(12, 3, 8, dim=16, dim_mults=(1, 2))
-    assert core.fast_sampler().backend == "torchscript"
+    with pytest.warns(UserWarning, match="native sampler unavailable"):   # said once, not silent
+        assert core.fast_sampler().backend == "torchscript"
     c = torch.randn(2, 12)
     noise = core.draw(2, "ddpm", None, torch.Generator().manual_seed(0))
     assert float((core.sample_tensor(c, noise=noise, fast=True) - core.sample_tensor(c, noise=noise, fast=False))

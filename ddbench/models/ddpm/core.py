@@ -31,6 +31,7 @@ import torch
 from ddbench.errors import DataError, UserError
 from ddbench.io import atomic_path
 from ddbench.models.ddpm import samplers as S
+from ddbench.models.ddpm.parallel import Group, allreduce_mean, gather_generators, pack_state, rank_seed
 from ddbench.models.ddpm.schedule import Schedule
 from ddbench.models.ddpm.unet import MLPDenoiser, TemporalUnet, check_horizon, n_params
 
@@ -119,8 +120,6 @@ class DiffusionCore:
         workers = int(workers)
         if workers < 1 or batch % workers:
             raise UserError(f"ddpm: workers must be >= 1 and divide the batch (got workers={workers}, batch={batch})")
-        from ddbench.models.ddpm.parallel import Group, pack_state, rank_seed
-
         opt = torch.optim.Adam(self.net.parameters(), lr=lr, fused=True)   # one fused multi-tensor kernel
         g = torch.Generator().manual_seed(rank_seed(self.seed, 0))
         curve: list[dict] = []
@@ -173,8 +172,6 @@ class DiffusionCore:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if world > 1:
-            from ddbench.models.ddpm.parallel import allreduce_mean
-
             value = allreduce_mean(self.net, loss, world)
         else:
             value = float(loss.detach())
@@ -186,8 +183,6 @@ class DiffusionCore:
     def _after_step(self, step, steps, eval_every, acc, n_acc, t0, curve, val, val_metric, progress, ck,
                     ck_every, opt, g, workers) -> None:
         """Rank 0's bookkeeping after a step: the curve record, progress, checkpoint."""
-        from ddbench.models.ddpm.parallel import gather_generators
-
         if step % eval_every == 0 or step == steps:
             rec: dict[str, Any] = {"step": step, "train_loss": acc / n_acc, "wall_s": time.perf_counter() - t0}
             if val is not None:

@@ -185,7 +185,10 @@ class NativeUnet:
         with torch.no_grad():
             self.proj_w = torch.cat([blk.emb[1].weight.detach() for blk in blocks], 0).contiguous()   # (n_terms, E)
             self.proj_b = torch.cat([blk.emb[1].bias.detach() for blk in blocks], 0).contiguous()
-        self._conv_w: dict[int, tuple[int, int]] = {}
+        # conv id -> (its full (k·C, N) matrix, bias offset); matrices restricted to the taps a
+        # program uses are packed into the weight buffer on demand (_taps: (id, j_lo, j_hi) -> offset)
+        self._conv_w: dict[int, tuple[torch.Tensor, int]] = {}
+        self._taps: dict[tuple[int, int, int], int] = {}
         self._norm_w: dict[int, tuple[int, int, int]] = {}
         self.weights = None
         self._programs: dict[tuple[int, int], tuple] = {}
@@ -214,7 +217,6 @@ class NativeUnet:
             O, C, k = w.shape
             wmat, bias = w.permute(2, 1, 0).reshape(k * C, O), conv.bias.detach()
         self._conv_w[id(conv)] = (wmat.float(), self._put(bias.numpy()))
-        self._taps: dict = getattr(self, "_taps", {})
 
     def _conv_weights(self, conv: nn.Module, j_lo: int, j_hi: int) -> int:
         """Weight-buffer offset of ``conv``'s matrix restricted to taps j_lo … j_hi (rows j·C + c)."""
@@ -239,7 +241,6 @@ class NativeUnet:
                 self._add_conv(m)
             elif isinstance(m, nn.GroupNorm):
                 self._add_norm(m)
-        self._taps = {}
 
     def _finish_weights(self) -> None:
         """Concatenate the weight chunks (after a program added its tap-restricted matrices)."""
