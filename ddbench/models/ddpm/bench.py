@@ -89,52 +89,83 @@ def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 2
 
 def _plain_eager_steps(core: DiffusionCore, c: np.ndarray, x: np.ndarray, steps: int, batch: int,
                        lr: float = 2e-4) -> None:
-    """The textbook PyTorch loop the baseline is: per-parameter Adam, clipping and EMA updates."""
+    """The textbook PyTorch loop the baseline is: the eager network (never :mod:`.train_fast`),
+    per-parameter Adam, clipping and EMA updates."""
     net, ema = core.net, core.ema
     opt = torch.optim.Adam(net.parameters(), lr=lr, foreach=False)
     g = torch.Generator().manual_seed(0)
     ct, xt = torch.from_numpy(c), torch.from_numpy(x)
-    for _ in range(steps):
-        idx = torch.randint(0, len(ct), (batch,), generator=g)
-        loss = core.loss(ct[idx], xt[idx], g)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0, foreach=False)
-        opt.step()
-        with torch.no_grad():
-            for pe, p in zip(ema.parameters(), net.parameters()):
-                pe.mul_(0.995).add_(p.detach(), alpha=0.005)
+    fast_train, core.fast_train = core.fast_train, False
+    try:
+        for _ in range(steps):
+            idx = torch.randint(0, len(ct), (batch,), generator=g)
+            loss = core.loss(ct[idx], xt[idx], g)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0, foreach=False)
+            opt.step()
+            with torch.no_grad():
+                for pe, p in zip(ema.parameters(), net.parameters()):
+                    pe.mul_(0.995).add_(p.detach(), alpha=0.005)
+    finally:
+        core.fast_train = fast_train
 
 
 def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1, rounds: int = 3,
                 workers: int = 2) -> dict:
-    """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256:
-    ``DiffusionCore.fit`` (fused Adam, multi-tensor EMA and clipping) against the plain per-parameter
-    eager loop, interleaved over ``rounds`` in the same run (medians). The network's forward and
-    backward are PyTorch's in both: a faster training path for them (torch.compile, im2col convs)
-    measured slower here. ``threads`` torch threads (2 threads gained only 1.1–1.2× on this machine).
-    With ``workers`` > 1 also data-parallel training (:func:`parallel_train_bench`).
+    """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256,
+    interleaved over ``rounds`` in the same run (medians):
+
+    * ``train_ms``: ``DiffusionCore.fit`` as ``ddbench train`` runs it — the :mod:`.train_fast`
+      network path (C kernels + GEMM convolutions), fused Adam, multi-tensor EMA and clipping —
+      with ``threads`` torch threads (1: a second thread was measured to gain nothing here);
+    * ``train_plain_eager_ms`` / ``train_plain_eager_2threads_ms``: the plain eager loop
+      (:func:`_plain_eager_steps`) with 1 and 2 torch threads; the baseline of the speed-up is the
+      faster of the two, so the ratio is against eager PyTorch given both cores;
+    * ``train_eager_fit_ms``: ``fit`` with the eager network (what the optimiser fusions alone give).
+
+    With ``workers`` > 1 also data-parallel training of the fast path (:func:`parallel_train_bench`).
     """
     torch.set_num_threads(threads)
-    core = paper_core(horizon)
+    core = paper_core(horizon, fast_train=True)
     rng = np.random.default_rng(0)
     c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
     x = rng.normal(size=(batch * 4, horizon, 3)).astype(np.float32)
-    core.fit(c, x, steps=1, batch=batch, lr=2e-4)               # warm-up
-    _plain_eager_steps(core, c, x, 1, batch)
-    ours, plain, cpu = [], [], []
+
+    def fit(fast_train: bool):
+        core.fast_train = fast_train
+        try:
+            core.fit(c, x, steps=steps, batch=batch, lr=2e-4)
+        finally:
+            core.fast_train = True
+
+    def plain(n_threads: int):
+        torch.set_num_threads(n_threads)
+        try:
+            _plain_eager_steps(core, c, x, steps, batch)
+        finally:
+            torch.set_num_threads(threads)
+
+    runs = {"train_ms": lambda: fit(True), "train_eager_fit_ms": lambda: fit(False),
+            "train_plain_eager_ms": lambda: plain(1), "train_plain_eager_2threads_ms": lambda: plain(2)}
+    for f in runs.values():                                        # warm-up (builds the kernels too)
+        f()
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    cpu: list[float] = []
     for _ in range(rounds):
-        t0, c0 = time.perf_counter(), time.process_time()
-        core.fit(c, x, steps=steps, batch=batch, lr=2e-4)
-        ours.append((time.perf_counter() - t0) / steps * 1e3)
-        cpu.append((time.process_time() - c0) / steps * 1e3)
-        t0 = time.perf_counter()
-        _plain_eager_steps(core, c, x, steps, batch)
-        plain.append((time.perf_counter() - t0) / steps * 1e3)
-    ms, base = float(np.median(ours)), float(np.median(plain))
-    out = {"train_ms": ms, "train_cpu_ms": float(np.median(cpu)), "train_plain_eager_ms": base,
-           "train_speedup_vs_plain": base / ms, "train_vs_jax_reference_561ms": 561.0 / ms,
-           "batch": batch, "train_threads": torch.get_num_threads(), "paper_50k_steps_h": ms * 50_000 / 3.6e6}
+        for k, f in runs.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            f()
+            times[k].append((time.perf_counter() - t0) / steps * 1e3)
+            if k == "train_ms":
+                cpu.append((time.process_time() - c0) / steps * 1e3)
+    out = {k: float(np.median(v)) for k, v in times.items()}
+    ms = out["train_ms"]
+    base = min(out["train_plain_eager_ms"], out["train_plain_eager_2threads_ms"])
+    out.update({"train_cpu_ms": float(np.median(cpu)), "train_backend": core.train_backend,
+                "train_speedup_vs_plain": base / ms, "train_vs_jax_reference_561ms": 561.0 / ms,
+                "train_meets_2x": base / ms >= 2.0, "batch": batch, "train_threads": threads,
+                "paper_50k_steps_h": ms * 50_000 / 3.6e6})
     if workers > 1:
         out.update(parallel_train_bench(core, c, x, steps, batch, workers))
     return out

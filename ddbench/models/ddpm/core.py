@@ -43,7 +43,7 @@ class DiffusionCore:
                  prediction: str = "epsilon", clip: float | None = 8.0, dim: int = 16,
                  dim_mults: tuple = (1, 2, 4, 8), film: bool = False, ema_decay: float = 0.995, seed: int = 0,
                  variance: str = "beta_tilde", hidden: int = 128, eps_skip: bool = True, groups: int = 8,
-                 fast: bool = False):
+                 fast: bool = False, fast_train: bool = False):
         if net not in NETS:
             raise UserError(f"ddpm: net must be one of {', '.join(NETS)} (got '{net}')")
         if not 0.0 <= ema_decay < 1.0:
@@ -73,6 +73,9 @@ class DiffusionCore:
         self.steps_done = 0
         self.fast = bool(fast)
         self._fast_sampler = None
+        #: train through :mod:`.train_fast` (same function and gradients, C kernels) when it is built
+        self.fast_train = bool(fast_train)
+        self._train_fast_ok: bool | None = None
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -86,10 +89,32 @@ class DiffusionCore:
         k = torch.randint(0, self.K, (B,), generator=g)
         eps = torch.randn(x0.shape, generator=g)
         xk = self.sched.q_sample(x0, k, eps)
-        out = net(xk, k, c)
+        out = self._train_forward(net, xk, k, c)
         if self.prediction == "epsilon":
             return torch.mean((self.pred.eps_of(xk, out, k) - eps) ** 2)
         return torch.mean((out - x0) ** 2)
+
+    def _train_forward(self, net, xk: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """net(xk, k, c), on the :mod:`.train_fast` path for the training network when enabled."""
+        if net is self.net and getattr(self, "fast_train", False) and torch.is_grad_enabled():
+            if getattr(self, "_train_fast_ok", None) is None:
+                from ddbench.models.ddpm import train_fast
+
+                self._train_fast_ok = train_fast.available(net)
+            if self._train_fast_ok:
+                from ddbench.models.ddpm.train_fast import forward
+
+                return forward(net, xk, k, c)
+        return net(xk, k, c)
+
+    @property
+    def train_backend(self) -> str:
+        """'native' when training runs through :mod:`.train_fast`, else 'eager'."""
+        if not self.fast_train:
+            return "eager"
+        from ddbench.models.ddpm import train_fast
+
+        return "native" if train_fast.available(self.net) else "eager"
 
     def _ema_update(self) -> None:
         n = self.ema_updates
@@ -139,6 +164,7 @@ class DiffusionCore:
         group = None
         if workers > 1 and start < steps:
             group = Group(workers, {"state": pack_state(self, opt.state_dict() if start else None), "gens": gens,
+                                    "n_params": self.n_params,
                                     "cond": cond_t, "x": x_t, "steps": steps, "start": start,
                                     "batch": batch // workers, "lr": lr, "grad_clip": grad_clip,
                                     "ck_every": ck_every})
@@ -236,6 +262,7 @@ class DiffusionCore:
     def __getstate__(self):        # picklable (e.g. for a process pool): the fast path is rebuilt lazily
         d = dict(self.__dict__)
         d["_fast_sampler"] = None
+        d["_train_fast_ok"] = None             # the other process checks its own build
         return d
 
     # ------------------------------------------------------------------------------------------

@@ -8,7 +8,8 @@ samples x̂0 in normalised units, returned as Ĥ = norm.H_inv(x̂0) in N, world 
 Config keys (override the preset): sampler ("ddpm" | "ddim" | "dpmpp"), sampler_steps (None = K),
 prediction ("epsilon" | "x0"), eps_skip, clip (σ, None = off), film, variance ("beta_tilde" | "beta"),
 steps, batch, lr, dim, dim_mults, groups, K, ema_decay, seed, fast (default True: the
-:mod:`.fast` path, equal to eager within 1e-4), net ("unet" | "mlp"), val_rows, eval_every,
+:mod:`.fast` path, equal to eager within 1e-4), fast_train (default True: the :mod:`.train_fast`
+path, the same function and gradients to float rounding), net ("unet" | "mlp"), val_rows, eval_every,
 checkpoint_every, linear_mean. ``n_out_of_range`` counts condition rows beyond ±8σ of the training data.
 
 ``linear_mean`` (default True; a departure from the paper, which does not say how H is scaled):
@@ -59,7 +60,8 @@ class DDPMResidualModel(ResidualModel):
         self.core = DiffusionCore(COND_DIM, H_DIM, self.horizon, net=c["net"], K=c["K"], prediction=c["prediction"],
                                   clip=c["clip"], dim=c["dim"], dim_mults=c["dim_mults"], film=c["film"],
                                   ema_decay=c["ema_decay"], seed=c["seed"], variance=c["variance"],
-                                  eps_skip=c["eps_skip"], groups=c["groups"], fast=c["fast"])
+                                  eps_skip=c["eps_skip"], groups=c["groups"], fast=c["fast"],
+                                  fast_train=c["fast_train"])
         self._gen = torch.Generator().manual_seed(int(c["seed"]))
         #: condition rows seen by predict/sample with some |normalised entry| > OOR_SIGMA (extrapolation)
         self.n_out_of_range = 0

@@ -4,7 +4,8 @@ Why: one PyTorch process with 2 intra-op threads trains the paper-size U-Net onl
 than with 1 thread on these machines, while W single-threaded processes each working on batch/W
 windows scale almost linearly. Every rank holds the same weights and optimiser state; per step
 
-    g = (1/W) Σ_r ∇ L_r(θ)        (one gloo all-reduce of the flattened gradients and the loss)
+    g = (1/W) Σ_r ∇ L_r(θ)        (one shared-memory all-reduce of the flattened gradients and the
+                                   loss, :class:`SharedGradients`)
 
 then the same clipping and Adam update on every rank — so the weights stay identical, and the mean
 of the W half-batch losses is the batch-``batch`` loss of eq. 7. Rank 0 is the calling process: it
@@ -33,8 +34,66 @@ def rank_seed(seed: int, rank: int) -> int:
     return seed + 1 if rank == 0 else seed + 1 + 1000 * rank
 
 
+class SharedGradients:
+    """The per-step gradient all-reduce of W local processes through shared memory.
+
+    Why not gloo: on these machines its TCP loopback all-reduce of the ≈ 1 M gradients cost 10–60 ms
+    per step and ~30 % of both cores in system time, more than the half-batch it saved. Here every
+    rank copies its flattened gradients (and its loss) into its row of one shared (W, n) tensor,
+    waits at a barrier, sums the W rows in rank order (the same on every rank, so the weights stay
+    bitwise identical), and waits again before the rows may be overwritten. Rare collectives
+    (generator states for checkpoints) still go through the gloo process group.
+    """
+
+    def __init__(self, world: int, n: int, ctx):
+        self.world, self.rank = world, 0
+        self.buf = torch.zeros(world, n).share_memory_()
+        self.barrier = ctx.Barrier(world, timeout=TIMEOUT_S)
+
+    def _wait(self) -> None:
+        import threading
+
+        try:
+            self.barrier.wait()
+        except threading.BrokenBarrierError:
+            raise RuntimeError(f"ddpm: a data-parallel training rank did not reach the gradient exchange "
+                               f"within {TIMEOUT_S:.0f} s (did a helper process die?)") from None
+
+    def mean_(self, net: torch.nn.Module, loss: torch.Tensor) -> float:
+        params = list(net.parameters())
+        mine = self.buf[self.rank]
+        i = 0
+        for p in params:
+            n = p.numel()
+            if p.grad is None:
+                mine[i:i + n].zero_()
+            else:
+                mine[i:i + n].copy_(p.grad.reshape(-1))
+            i += n
+        mine[i] = loss.detach()
+        self._wait()
+        total = self.buf.sum(0)
+        self._wait()                       # every rank has read every row
+        total /= self.world
+        i = 0
+        for p in params:
+            n = p.numel()
+            if p.grad is None:
+                p.grad = total[i:i + n].view_as(p).clone()
+            else:
+                p.grad.copy_(total[i:i + n].view_as(p.grad))
+            i += n
+        return float(total[-1])
+
+
+#: the shared-memory reducer of the running data-parallel group in this process (None: use gloo)
+_shared: SharedGradients | None = None
+
+
 def allreduce_mean(net: torch.nn.Module, loss: torch.Tensor, world: int) -> float:
     """Average the gradients of ``net`` and the loss over all ranks in place; returns the mean loss."""
+    if _shared is not None:
+        return _shared.mean_(net, loss)
     params = [p for p in net.parameters() if p.grad is not None]
     flat = torch.cat([p.grad.reshape(-1) for p in params] + [loss.detach().reshape(1)])
     dist.all_reduce(flat)
@@ -55,9 +114,13 @@ def gather_generators(g: torch.Generator, world: int) -> list[torch.Tensor]:
     return out
 
 
-def _helper(rank: int, world: int, init_file: str, payload: dict) -> None:
+def _helper(rank: int, world: int, init_file: str, payload: dict, shared: SharedGradients | None = None) -> None:
     """Ranks 1 … W-1: the same steps as rank 0 without EMA, validation or writing."""
+    global _shared
     torch.set_num_threads(1)
+    if shared is not None:
+        shared.rank = rank
+        _shared = shared
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world,
                             timeout=datetime.timedelta(seconds=TIMEOUT_S))
     try:
@@ -77,6 +140,7 @@ def _helper(rank: int, world: int, init_file: str, payload: dict) -> None:
             if payload["ck_every"] and (step % payload["ck_every"] == 0 or step == payload["steps"]):
                 gather_generators(g, world)
     finally:
+        _shared = None
         dist.destroy_process_group()
 
 
@@ -90,7 +154,8 @@ def pack_state(core, opt_state: dict | None) -> bytes:
 
 class Group:
     """Rank 0's side: spawn the helpers, join the process group; ``close()`` waits for them.
-    ``payload["state"]`` comes from :func:`pack_state`; the training tensors in it are read-only."""
+    ``payload["state"]`` comes from :func:`pack_state`, ``payload["n_params"]`` is the network's
+    parameter count; the training tensors in it are read-only."""
 
     def __init__(self, world: int, payload: dict):
         import torch.multiprocessing as mp
@@ -101,14 +166,19 @@ class Group:
         self._dir = tempfile.TemporaryDirectory(prefix="ddbench-dp-")
         init_file = os.path.join(self._dir.name, "pg")
         ctx = mp.get_context("spawn")
-        self.procs = [ctx.Process(target=_helper, args=(r, world, init_file, payload), daemon=True)
+        global _shared
+        shared = SharedGradients(world, int(payload["n_params"]) + 1, ctx)
+        self.procs = [ctx.Process(target=_helper, args=(r, world, init_file, payload, shared), daemon=True)
                       for r in range(1, world)]
         for p in self.procs:
             p.start()
         dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=0, world_size=world,
                                 timeout=datetime.timedelta(seconds=TIMEOUT_S))
+        _shared = shared
 
     def close(self, ok: bool = True) -> None:
+        global _shared
+        _shared = None
         try:
             dist.destroy_process_group()
         finally:

@@ -34,7 +34,8 @@ PRESETS: dict[str, dict] = {
 
 #: defaults shared by every preset (overridable through the model config)
 COMMON: dict = {"K": 20, "prediction": "epsilon", "clip": 8.0, "film": False, "ema_decay": 0.995, "sampler": "ddpm",
-                    "sampler_steps": None, "variance": "beta_tilde", "net": "unet", "seed": 0, "fast": True, "eps_skip": True,
+                    "sampler_steps": None, "variance": "beta_tilde", "net": "unet", "seed": 0, "fast": True,
+                    "fast_train": True, "eps_skip": True,
                     "groups": 8, "linear_mean": True,
                     "val_rows": 512, "checkpoint_every": None, "train_workers": 1}
 

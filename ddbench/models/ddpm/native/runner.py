@@ -60,9 +60,10 @@ def _cpu_key() -> str:
     return platform.machine() + platform.processor()
 
 
-def _compile(cc: str, out: Path, march: bool) -> None:
+def _compile(cc: str, source: Path, out: Path, march: bool) -> None:
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    cmd = [cc, *FLAGS, *(["-march=native"] if march else []), str(SOURCE), "-o", str(tmp), "-lm"]
+    cmd = [cc, *FLAGS, *(["-march=native"] if march else []), f"-I{source.parent}", str(source), "-o", str(tmp),
+           "-lm"]
     try:
         subprocess.run(cmd, check=True, capture_output=True, timeout=120)
         os.replace(tmp, out)
@@ -70,40 +71,48 @@ def _compile(cc: str, out: Path, march: bool) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def build(source: Path, stem: str) -> tuple[ctypes.CDLL | None, str | None]:
+    """Compile ``source`` (with the headers beside it) once into the cache and load it.
+
+    Returns (library, None) or (None, why not). The cache key covers the source and header texts,
+    the compiler's version, the CPU flags and the compiler flags."""
+    if os.environ.get("DDBENCH_NATIVE", "1") == "0":
+        return None, "disabled by DDBENCH_NATIVE=0"
+    cc = os.environ.get("CC", "cc")
+    try:
+        version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError) as e:
+        return None, f"no C compiler ({cc}): {e}"
+    texts = [source.read_text(), *(h.read_text() for h in sorted(source.parent.glob("*.h")))]
+    key = hashlib.sha256("\0".join([*texts, version, _cpu_key(), " ".join(FLAGS)]).encode()).hexdigest()
+    reason = None
+    for d in (_cache_dir(), Path(tempfile.gettempdir()) / "ddbench-native"):
+        path = d / f"{stem}-{key[:16]}.so"
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            if not path.exists():
+                try:
+                    _compile(cc, source, path, march=True)
+                except subprocess.CalledProcessError:
+                    _compile(cc, source, path, march=False)      # a compiler without -march=native
+            return ctypes.CDLL(str(path)), None
+        except (OSError, subprocess.SubprocessError) as e:
+            reason = f"could not build {source.name} with {cc}: {e}"
+    return None, reason
+
+
 def load_library() -> ctypes.CDLL | None:
-    """The compiled library (built on first use), or None with :func:`native_disabled_reason` set."""
+    """The compiled sampler library (built on first use), or None with :func:`native_disabled_reason` set."""
     global _lib, _reason, _tried
     with _lock:
         if _tried:
             return _lib
         _tried = True
-        if os.environ.get("DDBENCH_NATIVE", "1") == "0":
-            _reason = "disabled by DDBENCH_NATIVE=0"
-            return None
-        cc = os.environ.get("CC", "cc")
-        try:
-            version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
-        except (OSError, subprocess.SubprocessError) as e:
-            _reason = f"no C compiler ({cc}): {e}"
-            return None
-        key = hashlib.sha256("\0".join([SOURCE.read_text(), version, _cpu_key(), " ".join(FLAGS)]).encode()).hexdigest()
-        for d in (_cache_dir(), Path(tempfile.gettempdir()) / "ddbench-native"):
-            path = d / f"ddunet-{key[:16]}.so"
-            try:
-                d.mkdir(parents=True, exist_ok=True)
-                if not path.exists():
-                    try:
-                        _compile(cc, path, march=True)
-                    except subprocess.CalledProcessError:
-                        _compile(cc, path, march=False)      # a compiler without -march=native
-                lib = ctypes.CDLL(str(path))
-                break
-            except (OSError, subprocess.SubprocessError) as e:
-                _reason = f"could not build {SOURCE.name} with {cc}: {e}"
-        else:
+        lib, _reason = build(SOURCE, "ddunet")
+        if lib is None:
             return None
         if lib.dd_abi_version() != ABI_VERSION:
-            _reason = f"{path} has ABI {lib.dd_abi_version()}, expected {ABI_VERSION}"
+            _reason = f"{lib._name} has ABI {lib.dd_abi_version()}, expected {ABI_VERSION}"
             return None
         P, I = ctypes.c_void_p, ctypes.c_int
         lib.dd_forward.argtypes = [P, I, P, P, P, I]

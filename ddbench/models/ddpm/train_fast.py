@@ -1,0 +1,255 @@
+"""Fast training forward of the temporal U-Net: the function of ``TemporalUnet.forward`` (equal to
+float rounding, gradients included; tested), computed in a way that is cheap to differentiate on a CPU.
+
+Why: in a paper-preset training step at batch 256, PyTorch's CPU ``convolution_backward`` for these
+thin 1-D convolutions takes ≈ 3.5× its forward, and GroupNorm and Mish run at ≈ 3–5 ns per element
+(measured with ``torch.profiler``). Here
+
+* activations stay time-major, (B, T, C), so no transposes are needed between layers;
+* every convolution is one matrix product on an explicit im2col, with a hand-written backward
+  (taps that only meet the zero padding, as at the U-Net's deepest level, are left out):
+  y = cols·Wᵀ + b,  ∂W = gᵀ·cols,  ∂b = Σ g,  ∂x = col2im(g·W)  (``train.c`` does im2col/col2im,
+  PyTorch's GEMM does the products, at ≈ 140 GFLOP/s per core here);
+* ConvTranspose1d(kernel 4, stride 2, padding 1) is a kernel-3 convolution to 2·C channels whose
+  (B, T, 2C) output is the (B, 2T, C) result (even steps, then odd steps, per row):
+  y[2s] = x[s−1]·W₃ + x[s]·W₁,  y[2s+1] = x[s]·W₂ + x[s+1]·W₀;
+* GroupNorm followed by Mish is one fused C pass forward and one backward (``train.c`` gives the
+  equations).
+
+Weights are the network's own parameters (only re-viewed), so the optimiser, EMA, checkpoints and
+the sampler are unchanged. Without a C compiler (or ``DDBENCH_NATIVE=0``) :func:`available` is
+False and training uses the eager network.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import threading
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ddbench.models.ddpm.unet import TemporalUnet
+
+SOURCE = Path(__file__).with_name("native") / "train.c"
+ABI_VERSION = 3
+MAX_CHANNELS = 4096                   # MAXC in train.c
+
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_reason: str | None = None
+_tried = False
+
+
+def load_library() -> ctypes.CDLL | None:
+    """The compiled training kernels (built once into the native cache), or None (see :func:`why_not`)."""
+    global _lib, _reason, _tried
+    with _lock:
+        if _tried:
+            return _lib
+        _tried = True
+        from ddbench.models.ddpm.native.runner import build
+
+        lib, _reason = build(SOURCE, "ddtrain")
+        if lib is None:
+            return None
+        if lib.dd_train_abi_version() != ABI_VERSION:
+            _reason = f"{lib._name} has ABI {lib.dd_train_abi_version()}, expected {ABI_VERSION}"
+            return None
+        P, I, Fl = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
+        lib.dd_gn_mish_fwd.argtypes = [P, I, I, I, I, P, P, Fl, P, P, P, P, P]
+        lib.dd_gn_mish_bwd.argtypes = [P, P, I, I, I, I, P, P, P, P, P, P, P, P]
+        lib.dd_gn_mish_fwd.restype = lib.dd_gn_mish_bwd.restype = I
+        lib.dd_im2col.argtypes = lib.dd_col2im.argtypes = [P, I, I, I, I, I, I, I, P]
+        lib.dd_im2col.restype = lib.dd_col2im.restype = None
+        lib.dd_wpack.argtypes = lib.dd_wunpack.argtypes = [P, I, I, I, I, I, P]
+        lib.dd_wpack.restype = lib.dd_wunpack.restype = None
+        _lib = lib
+        return lib
+
+
+def why_not() -> str | None:
+    """Why :func:`load_library` returned None (None when it loaded or was not tried)."""
+    return _reason
+
+
+def available(net: nn.Module) -> bool:
+    """True when ``net`` is a TemporalUnet this path supports and the kernels are built."""
+    if not isinstance(net, TemporalUnet):
+        return False
+    if any(m.num_channels > MAX_CHANNELS for m in net.modules() if isinstance(m, nn.GroupNorm)):
+        return False
+    return load_library() is not None
+
+
+def _ptr(t: torch.Tensor) -> int:
+    return t.data_ptr()
+
+
+class _Conv(torch.autograd.Function):
+    """y (B, To, N) = im2col(x; k, s, p) · wmatᵀ + bias, x (B, T, C) contiguous.
+
+    ``weight`` is either a Conv1d weight (N, C, k_full) of which taps lo … hi-1 are used (packed to
+    wmat (N, (hi-lo)·C), wmat[o, (j-lo)·C + c] = weight[o, c, j], in C; the gradient of the unused
+    taps is zero), or, with ``lo = -1``, an already packed wmat (N, k·C)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, k: int, s: int, p: int, lo: int):
+        B, T, C = x.shape
+        To = (T + 2 * p - k) // s + 1
+        if lo >= 0:
+            N, _, k_full = weight.shape
+            wmat = torch.empty(N, k * C)
+            _lib.dd_wpack(_ptr(weight), N, C, k_full, lo, lo + k, _ptr(wmat))
+        else:
+            wmat = weight
+        cols = torch.empty(B * To, k * C)
+        _lib.dd_im2col(_ptr(x), B, T, C, k, s, p, To, _ptr(cols))
+        y = torch.addmm(bias, cols, wmat.t())
+        ctx.save_for_backward(cols, wmat)
+        ctx.dims = (B, T, C, k, s, p, To, lo, weight.shape)
+        return y.view(B, To, -1)
+
+    @staticmethod
+    def backward(ctx, gy):
+        cols, wmat = ctx.saved_tensors
+        B, T, C, k, s, p, To, lo, wshape = ctx.dims
+        g = gy.reshape(B * To, -1)
+        if not g.is_contiguous():
+            g = g.contiguous()
+        dx = dw = db = None
+        if ctx.needs_input_grad[0]:
+            dcols = g.mm(wmat)
+            dx = torch.empty(B, T, C)
+            _lib.dd_col2im(_ptr(dcols), B, T, C, k, s, p, To, _ptr(dx))
+        if ctx.needs_input_grad[1]:
+            dwm = g.t().mm(cols)
+            if lo >= 0:
+                dw = torch.empty(wshape)
+                _lib.dd_wunpack(_ptr(dwm), wshape[0], C, wshape[2], lo, lo + k, _ptr(dw))
+            else:
+                dw = dwm
+        if ctx.needs_input_grad[2]:
+            db = g.sum(0)
+        return dx, dw, db, None, None, None, None
+
+
+class _GroupNormMish(torch.autograd.Function):
+    """y = mish(GroupNorm_G(x)·γ + β) [+ term (B, C) broadcast over T] [+ res (B, T, C)] over x (B, T, C)
+    (statistics per sample and group, over T and C/G). ``term`` / ``res`` may be None."""
+
+    @staticmethod
+    def forward(ctx, x, gamma, beta, term, res, G: int, eps: float):
+        B, T, C = x.shape
+        y = torch.empty_like(x)
+        mean, rstd = torch.empty(B, G), torch.empty(B, G)
+        term = None if term is None else term.contiguous()
+        res = None if res is None else res.contiguous()
+        if _lib.dd_gn_mish_fwd(_ptr(x), B, T, C, G, _ptr(gamma), _ptr(beta), eps,
+                               None if term is None else _ptr(term), None if res is None else _ptr(res),
+                               _ptr(y), _ptr(mean), _ptr(rstd)):
+            raise ValueError(f"GroupNorm: {C} channels in {G} groups is not supported")
+        ctx.save_for_backward(x, gamma, beta, mean, rstd)
+        ctx.G, ctx.has = G, (term is not None, res is not None)
+        return y
+
+    @staticmethod
+    def backward(ctx, dy):
+        x, gamma, beta, mean, rstd = ctx.saved_tensors
+        B, T, C = x.shape
+        dy = dy.contiguous()
+        dx, dg, db = torch.empty_like(x), torch.empty(C), torch.empty(C)
+        dterm = torch.empty(B, C) if ctx.has[0] and ctx.needs_input_grad[3] else None
+        _lib.dd_gn_mish_bwd(_ptr(x), _ptr(dy), B, T, C, ctx.G, _ptr(gamma), _ptr(beta), _ptr(mean), _ptr(rstd),
+                            _ptr(dx), _ptr(dg), _ptr(db), None if dterm is None else _ptr(dterm))
+        return dx, dg, db, dterm, (dy if ctx.has[1] else None), None, None
+
+
+def _used_taps(T: int, k: int, s: int, p: int) -> tuple[int, int]:
+    """Taps lo … hi-1 of a stride-1 kernel that meet the input of length T for some output; the
+    others only ever multiply the zero padding (e.g. taps 0 and 4 of a kernel-5 convolution at
+    T = 2). Dropping them changes no number (their gradient is zero) and saves their FLOPs."""
+    if s != 1:
+        return 0, k
+    lo, hi = max(0, p - (T - 1)), min(k, p + T)
+    if lo >= hi or (T + 2 * (p - lo) - (hi - lo)) != (T + 2 * p - k):
+        return 0, k
+    return lo, hi
+
+
+def _conv(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+    W = conv.weight
+    N, C, k = W.shape
+    s, p = conv.stride[0], conv.padding[0]
+    if k == 1 and p == 0 and s == 1:
+        return F.linear(x, W.view(N, C), conv.bias)
+    lo, hi = _used_taps(x.shape[1], k, s, p)
+    return _Conv.apply(x.contiguous(), W.contiguous(), conv.bias, hi - lo, s, p - lo, lo)
+
+
+def _conv_transpose(x: torch.Tensor, ct: nn.ConvTranspose1d) -> torch.Tensor:
+    """ConvTranspose1d(C, C, 4, stride 2, padding 1) on (B, T, C) -> (B, 2T, C) (see module doc)."""
+    W = ct.weight                                        # (C_in, C_out, 4)
+    B, T, C = x.shape
+    zero = torch.zeros_like(W[:, :, 0].t())
+    even = torch.stack([W[:, :, 3].t(), W[:, :, 1].t(), zero], dim=1)      # (C_out, 3 taps, C_in)
+    odd = torch.stack([zero, W[:, :, 2].t(), W[:, :, 0].t()], dim=1)
+    wmat = torch.cat([even, odd], dim=0).reshape(2 * W.shape[1], 3 * C)
+    y = _Conv.apply(x.contiguous(), wmat, torch.cat([ct.bias, ct.bias]), 3, 1, 1, -1)
+    return y.view(B, 2 * T, W.shape[1])
+
+
+def _block(x: torch.Tensor, cb, term: torch.Tensor | None = None, res: torch.Tensor | None = None) -> torch.Tensor:
+    """ConvBlock: mish(GN(conv(x))) [+ term] [+ res], the additions fused into the GroupNorm pass."""
+    n = cb.norm
+    return _GroupNormMish.apply(_conv(x, cb.conv), n.weight, n.bias, term, res, n.num_groups, float(n.eps))
+
+
+def _resblock(x: torch.Tensor, blk, term: torch.Tensor) -> torch.Tensor:
+    if blk.film:
+        h = _block(x, blk.block1)
+        h = h * (1.0 + term[:, None, : blk.c_out]) + term[:, None, blk.c_out:]
+    else:
+        h = _block(x, blk.block1, term=term)
+    skip = x if isinstance(blk.skip, nn.Identity) else _conv(x, blk.skip)
+    return _block(h, blk.block2, res=skip)
+
+
+def _check_supported(net: TemporalUnet) -> None:
+    for lvl in net.downs:
+        d = lvl[2]
+        if not isinstance(d, nn.Identity) and (d.kernel_size[0], d.stride[0], d.padding[0]) != (3, 2, 1):
+            raise ValueError("train_fast: down-sampling must be Conv1d(kernel 3, stride 2, padding 1)")
+    for lvl in net.ups:
+        u = lvl[2]
+        if (u.kernel_size[0], u.stride[0], u.padding[0], u.output_padding[0]) != (4, 2, 1, 0):
+            raise ValueError("train_fast: up-sampling must be ConvTranspose1d(kernel 4, stride 2, padding 1)")
+
+
+def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """``net(x, k, c)`` computed on the fast path: x (B, T, C_x) -> (B, T, C_x), differentiable."""
+    if load_library() is None:
+        raise RuntimeError(f"train_fast: kernels not available ({why_not()})")
+    _check_supported(net)
+    e = net.embedding(k, c)
+    terms = [blk.emb(e) for blk in net.res_blocks()]
+    h = x.contiguous()
+    skips = []
+    i = 0
+    for b1, b2, down in net.downs:
+        h = _resblock(_resblock(h, b1, terms[i]), b2, terms[i + 1])
+        i += 2
+        skips.append(h)
+        if not isinstance(down, nn.Identity):
+            h = _conv(h, down)
+    for blk in net.mid:
+        h = _resblock(h, blk, terms[i])
+        i += 1
+    for b1, b2, up in net.ups:
+        h = torch.cat([h, skips.pop()], dim=2)
+        h = _resblock(_resblock(h, b1, terms[i]), b2, terms[i + 1])
+        i += 2
+        h = _conv_transpose(h, up)
+    return _conv(_block(h, net.final[0]), net.final[1])
