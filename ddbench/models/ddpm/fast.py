@@ -2,8 +2,8 @@
 
 Two back ends for the U-Net (``FastSampler.backend``):
 
-* ``native`` (default) — the C program of :mod:`ddbench.models.ddpm.native`: the whole K-step
-  ancestral sampler in one call (≈ 2–3 ms for K = 20 at B = 1 with the paper-size net, one thread,
+* ``native`` (default) — the C program of :mod:`ddbench.models.ddpm.native`: the whole sampler
+  (ancestral, DDIM or DPM-Solver++, as a plan of linear steps from :mod:`.samplers`) in one call (≈ 2–3 ms for K = 20 at B = 1 with the paper-size net, one thread,
   against ≈ 45 ms eager and ≈ 21 ms TorchScript; measured by ``ddbench bench sampler``).
   Built on first use with the system C compiler; without one the TorchScript body below is used.
 * ``torchscript`` — the body below, scripted.
@@ -271,13 +271,14 @@ class FastSampler:
             self.body = net.forward_terms
             self.backend = "module"
 
-    def _plan(self, steps: int | None) -> tuple:
-        """The ancestral sampler's per-step constants for ``steps`` (cached: fixed per model)."""
+    def _plan(self, sampler: str, steps: int | None) -> tuple:
+        """The sampler's per-step constants for ``steps`` (cached: fixed per model)."""
         core = self.core
-        if steps not in self._plans:
+        key = (sampler, steps)
+        if key not in self._plans:
             ts = S.trailing_timesteps(core.K, steps or core.K)
-            self._plans[steps] = self.native.plan_tensors(S.ancestral_plan(core.sched, core.pred, ts, core.variance))
-        return self._plans[steps]
+            self._plans[key] = self.native.plan_tensors(S.plan(sampler, core.sched, core.pred, ts, core.variance))
+        return self._plans[key]
 
     def _embeddings(self, c: torch.Tensor) -> torch.Tensor:
         """(K, B, E): the combined embedding e(k, c) for every diffusion step k and row of c."""
@@ -297,18 +298,15 @@ class FastSampler:
         with torch.inference_mode():
             if self.native is not None:
                 terms_all = self.native.terms(self._embeddings(c))            # (K, B, n_terms)
-                if sampler == "ddpm":
-                    plan = self._plan(steps)
-                    if noise.shape[0] < plan[0].shape[0]:
-                        from ddbench.errors import UserError
+                S.check_sampler(sampler)
+                need = S.n_noise(sampler, core.K, steps)
+                if noise.shape[0] < need:
+                    from ddbench.errors import UserError
 
-                        raise UserError(f"ddpm: sampler 'ddpm' needs {plan[0].shape[0]} noise tensors, "
-                                        f"got {noise.shape[0]}")
-                    return self.native.sample_ancestral(terms_all, noise, plan, core.pred.mode, core.pred.clip)
-                native = self.native
-                net_fn = lambda x, k: native.forward(x, terms_all[k])
-            else:
-                terms = self.terms(c)
-                body = self.body
-                net_fn = lambda x, k: body(x, terms[k])
-            return S.sample(net_fn, core.sched, core.pred, noise, sampler, steps, core.variance)
+                    raise UserError(f"ddpm: sampler '{sampler}' needs {need} noise tensors, got {noise.shape[0]}")
+                return self.native.sample_plan(terms_all, noise, self._plan(sampler, steps), core.pred.mode,
+                                               core.pred.clip)
+            terms = self.terms(c)
+            body = self.body
+            return S.sample(lambda x, k: body(x, terms[k]), core.sched, core.pred, noise, sampler, steps,
+                            core.variance)

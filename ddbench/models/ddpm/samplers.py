@@ -141,6 +141,58 @@ def ancestral_plan(sched: Schedule, pred: Predictor, ts: list[int], variance: st
     return plan
 
 
+def ddim_plan(sched: Schedule, pred: Predictor, ts: list[int]) -> list[tuple]:
+    """DDIM (η = 0) as linear steps for the native sampler: with ε̂ = (x_t - sqrt ᾱ_t·x̂0)/sqrt(1-ᾱ_t)
+    (what :class:`Predictor` returns once x̂0 is clipped, and algebraically what it returns otherwise),
+    x_s = sqrt ᾱ_s·x̂0 + sqrt(1-ᾱ_s)·ε̂ = c0·x̂0 + ck·x_t with
+    c0 = sqrt ᾱ_s - sqrt(1-ᾱ_s)·sqrt ᾱ_t/sqrt(1-ᾱ_t), ck = sqrt(1-ᾱ_s)/sqrt(1-ᾱ_t); the last step x = x̂0.
+    Rows (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ = 0)."""
+    ab = sched.alpha_bar_floats
+    plan = []
+    for i, t in enumerate(ts):
+        s = ts[i + 1] if i + 1 < len(ts) else -1
+        if s < 0:
+            c0, ck = 1.0, 0.0
+        else:
+            ck = math.sqrt(1.0 - ab[s]) / pred.s1a[t]
+            c0 = math.sqrt(ab[s]) - ck * pred.sa[t]
+        plan.append((t, pred.sa[t], pred.s1a[t], c0, ck, 0.0))
+    return plan
+
+
+def dpmpp_plan(sched: Schedule, pred: Predictor, ts: list[int]) -> list[tuple]:
+    """DPM-Solver++(2M) (:func:`_dpmpp_2m`) as linear steps: x_s = (σ_s/σ_t)·x_t − α_s·expm1(−h)·D,
+    D = (1 + 1/(2r))·x̂0 − 1/(2r)·x̂0_prev (D = x̂0 at the first step), the last step x = x̂0.
+    Rows (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ = 0, cp) with x_s = c0·x̂0 + ck·x_t + cp·x̂0_prev."""
+    ab = sched.alpha_bar_floats
+    lam = lambda a: 0.5 * math.log(a / (1.0 - a))
+    plan, h_prev = [], None
+    for i, t in enumerate(ts):
+        s = ts[i + 1] if i + 1 < len(ts) else -1
+        if s < 0:
+            plan.append((t, pred.sa[t], pred.s1a[t], 1.0, 0.0, 0.0, 0.0))
+            break
+        h = lam(ab[s]) - lam(ab[t])
+        m = -math.sqrt(ab[s]) * math.expm1(-h)
+        ck = math.sqrt(1.0 - ab[s]) / math.sqrt(1.0 - ab[t])
+        if h_prev is None:
+            c0, cp = m, 0.0
+        else:
+            r = h_prev / h
+            c0, cp = m * (1.0 + 0.5 / r), -m * (0.5 / r)
+        plan.append((t, pred.sa[t], pred.s1a[t], c0, ck, 0.0, cp))
+        h_prev = h
+    return plan
+
+
+def plan(sampler: str, sched: Schedule, pred: Predictor, ts: list[int], variance: str) -> list[tuple]:
+    """The native sampler's plan for ``sampler`` ("ddpm" | "ddim" | "dpmpp")."""
+    check_sampler(sampler)
+    if sampler == "ddpm":
+        return ancestral_plan(sched, pred, ts, variance)
+    return ddim_plan(sched, pred, ts) if sampler == "ddim" else dpmpp_plan(sched, pred, ts)
+
+
 def _ancestral(net, sched, pred, noise, ts, variance):
     x = noise[0]
     for i, (t, _, _, c0, ck, sd) in enumerate(ancestral_plan(sched, pred, ts, variance)):

@@ -31,7 +31,7 @@ from torch import nn
 
 SOURCE = Path(__file__).with_name("unet.c")
 FLAGS = ["-O3", "-std=gnu11", "-fPIC", "-shared", "-ffp-contract=fast"]
-ABI_VERSION = 2
+ABI_VERSION = 3
 INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
 MAX_GN_CHANNELS = 1024                 # MAXC in unet.c
@@ -117,8 +117,8 @@ def load_library() -> ctypes.CDLL | None:
         P, I = ctypes.c_void_p, ctypes.c_int
         lib.dd_forward.argtypes = [P, I, P, P, P, I]
         lib.dd_forward.restype = I
-        lib.dd_sample_ancestral.argtypes = [P, I, P, P, I, I, I, P, I, I, I, P, P, I, ctypes.c_float, P, P]
-        lib.dd_sample_ancestral.restype = I
+        lib.dd_sample_plan.argtypes = [P, I, P, P, I, I, I, P, I, I, I, P, P, I, ctypes.c_float, P, P, P]
+        lib.dd_sample_plan.restype = I
         _lib, _reason = lib, None
         return lib
 
@@ -364,25 +364,31 @@ class NativeUnet:
 
     @staticmethod
     def plan_tensors(plan: list[tuple]) -> tuple[torch.Tensor, torch.Tensor]:
-        """plan[i] = (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ) (``samplers.ancestral_plan``) -> (ts, coef)."""
-        return (torch.tensor([s[0] for s in plan], dtype=torch.int32),
-                torch.tensor([s[1:] for s in plan], dtype=torch.float32).contiguous())
+        """plan[i] = (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ[, cp]) (``samplers.*_plan``) -> (ts, coef (n, 6))."""
+        rows = [tuple(r[1:]) + (0.0,) * (7 - len(r)) for r in plan]
+        return (torch.tensor([r[0] for r in plan], dtype=torch.int32),
+                torch.tensor(rows, dtype=torch.float32).contiguous())
 
-    def sample_ancestral(self, terms_all: torch.Tensor, noise: torch.Tensor, plan: tuple[torch.Tensor, torch.Tensor],
-                         pred_mode: int, clip: float | None) -> torch.Tensor:
-        """The whole ancestral sampler in one call. terms_all (K, B, term_rs); noise (n, B, T, C);
-        ``plan`` from :meth:`plan_tensors`."""
+    def sample_plan(self, terms_all: torch.Tensor, noise: torch.Tensor, plan: tuple[torch.Tensor, torch.Tensor],
+                    pred_mode: int, clip: float | None) -> torch.Tensor:
+        """A whole sampler in one call (ancestral, DDIM or DPM-Solver++ by its plan). terms_all
+        (K, B, term_rs); noise (n, B, T, C) (n = 1 unless the plan adds noise); ``plan`` from
+        :meth:`plan_tensors`."""
         _, B, T, C = noise.shape
         prog, arena, x_in, y_off = self.program(B, T)
         noise = noise.contiguous()
         terms_all = terms_all.contiguous()
         ts, coef = plan
+        if bool((coef[:-1, 4] != 0).any()) and noise.shape[0] < ts.shape[0]:
+            raise RuntimeError(f"native sampler: the plan adds noise at {ts.shape[0] - 1} steps, "
+                               f"got {noise.shape[0]} noise tensors")
         out = torch.empty(B, T, C, dtype=torch.float32)
+        scratch = torch.empty(B * T * C, dtype=torch.float32)
         with self._call_lock:
-            rc = self.lib.dd_sample_ancestral(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(), arena.data_ptr(),
-                                              x_in, y_off, B * T * C, terms_all.data_ptr(), B * self.term_rs,
-                                              self.term_rs, ts.shape[0], ts.data_ptr(), coef.data_ptr(), pred_mode,
-                                              float(clip or 0.0), noise.data_ptr(), out.data_ptr())
+            rc = self.lib.dd_sample_plan(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(), arena.data_ptr(),
+                                         x_in, y_off, B * T * C, terms_all.data_ptr(), B * self.term_rs,
+                                         self.term_rs, ts.shape[0], ts.data_ptr(), coef.data_ptr(), pred_mode,
+                                         float(clip or 0.0), noise.data_ptr(), scratch.data_ptr(), out.data_ptr())
         if rc:
             raise RuntimeError(f"native U-Net sampler failed (code {rc})")
         return out

@@ -232,20 +232,26 @@ int dd_forward(const int32_t *prog, int n_ins, const float *Wb, float *A, const 
  * pred_mode 0: eps-skip  x0 = sa*x - s1a*f;  1: eps  x0 = (x - s1a*f)/sa;  2: x0-prediction.
  * clip > 0 clamps x0 to [-clip, clip].  x_{next} = c0*x0 + ck*x + sigma*noise[i+1].
  * terms_all: (K, B, term_rs); noise: (n_steps, n_x) with noise[0] = x_K.  Result into x_out. */
-int dd_sample_ancestral(const int32_t *prog, int n_ins, const float *Wb, float *A, int in_off, int out_off,
-                        int n_x, const float *terms_all, int term_stride_k, int term_rs, int n_steps,
-                        const int32_t *ts, const float *coef, int pred_mode, float clip,
-                        const float *noise, float *x_out) {
+/* A whole sampler in one call, as a plan of linear steps (samplers.py builds the plans):
+ *   x̂0 = prediction(x, f) clipped to ±clip,   x <- c0·x̂0 + ck·x + cp·x̂0_prev + σ·z_{i+1},
+ * coef row i = (sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ, cp). Ancestral DDPM: cp = 0; DDIM: σ = cp = 0;
+ * DPM-Solver++(2M): σ = 0 and cp the multistep term. z_{i+1} (noise + (i+1)·n_x) is read only where
+ * σ ≠ 0; x0_prev is caller scratch of n_x floats. */
+int dd_sample_plan(const int32_t *prog, int n_ins, const float *Wb, float *A, int in_off, int out_off,
+                   int n_x, const float *terms_all, int term_stride_k, int term_rs, int n_steps,
+                   const int32_t *ts, const float *coef, int pred_mode, float clip,
+                   const float *noise, float *x0_prev, float *x_out) {
     float *x = A + in_off;
     const float *f = A + out_off;
     memcpy(x, noise, sizeof(float) * (size_t)n_x);
+    memset(x0_prev, 0, sizeof(float) * (size_t)n_x);
     FTZ_ENTER;
     for (int i = 0; i < n_steps; i++) {
         int rc = run_program(prog, n_ins, Wb, A, terms_all + (size_t)ts[i] * term_stride_k, term_rs);
         if (rc) { FTZ_LEAVE; return rc; }
-        const float *cf = coef + 5 * i;
-        const float sa = cf[0], s1a = cf[1], c0 = cf[2], ck = cf[3], sd = cf[4];
-        const float *z = i + 1 < n_steps ? noise + (size_t)(i + 1) * n_x : NULL;
+        const float *cf = coef + 6 * i;
+        const float sa = cf[0], s1a = cf[1], c0 = cf[2], ck = cf[3], sd = cf[4], cp = cf[5];
+        const float *z = (sd != 0.0f && i + 1 < n_steps) ? noise + (size_t)(i + 1) * n_x : NULL;
         for (int j = 0; j < n_x; j++) {
             float x0;
             if (pred_mode == 0) x0 = sa * x[j] - s1a * f[j];
@@ -253,7 +259,9 @@ int dd_sample_ancestral(const int32_t *prog, int n_ins, const float *Wb, float *
             else x0 = f[j];
             if (clip > 0.0f) x0 = x0 < -clip ? -clip : (x0 > clip ? clip : x0);
             float xn = c0 * x0 + ck * x[j];
+            if (cp != 0.0f) xn += cp * x0_prev[j];
             if (z) xn += sd * z[j];
+            x0_prev[j] = x0;
             x[j] = xn;
         }
     }
@@ -262,4 +270,4 @@ int dd_sample_ancestral(const int32_t *prog, int n_ins, const float *Wb, float *
     return 0;
 }
 
-int dd_abi_version(void) { return 2; }
+int dd_abi_version(void) { return 3; }
