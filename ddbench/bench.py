@@ -5,8 +5,9 @@
   fast path vs the same network in plain eager PyTorch (``ddbench.models.ddpm.bench``).
 * ``train``   — paper-preset training step at batch 256: fast vs eager.
 * ``sim``     — physics steps per second with every stage, B = 1 and B = 10 (baseline: B = 1).
-* ``flight``  — sim-seconds per wall-second of a PID hover flight, and of a 60 s DM-AC flight at
-  K = 20 with the paper-size network (target ≥ 20× real time on one core).
+* ``flight``  — sim-seconds per wall-second of a PID hover flight, and of 60 s DM-AC flights at
+  K = 20 with the paper-size network and the default ``cpu``-size one (target ≥ 20× real time on
+  one core).
 """
 
 from __future__ import annotations
@@ -52,6 +53,9 @@ def sim_dt(sim) -> float:
 
 
 def flight_bench(duration: float = 60.0, with_ddpm: bool = True) -> dict[str, Any]:
+    """Real-time factors (simulated s per wall s) of a PID hover and of 60 s DM-AC hovers at K = 20
+    with the paper-size DDPM (``dmac_k20_*``) and with the default ``cpu``-preset size
+    (``dmac_cpu_k20_*``, the network ``ddbench train`` builds unless told otherwise)."""
     from ddbench.control.pid import PIDController
     from ddbench.eval.closed_loop import FlightSpec, fly
 
@@ -62,12 +66,14 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True) -> dict[str, An
     if with_ddpm:
         from ddbench.eval.matrix import build_controller
 
-        model = untrained_paper_ddpm()
-        res = fly(FlightSpec(trajectory="hover", duration=duration, hold=0.0), build_controller("ac", has_model=True),
-                  model, [0])
-        out["dmac_k20_60s_wall_s"] = round(res.wall_s, 2)
-        out["dmac_k20_realtime_factor"] = round(duration / res.wall_s, 1)
-        out["dmac_model_ms"] = round(res.metrics[0]["model_ms"], 3)
+        for key, preset in (("dmac_k20", "paper"), ("dmac_cpu_k20", "cpu")):
+            model = untrained_paper_ddpm(preset=preset)
+            res = fly(FlightSpec(trajectory="hover", duration=duration, hold=0.0),
+                      build_controller("ac", has_model=True), model, [0])
+            out[f"{key}_60s_wall_s"] = round(res.wall_s, 2)
+            out[f"{key}_realtime_factor"] = round(duration / res.wall_s, 1)
+            out[f"{key}_model_ms"] = round(res.metrics[0]["model_ms"], 3)
+        out["dmac_model_ms"] = out["dmac_k20_model_ms"]
     return out
 
 
@@ -116,8 +122,9 @@ def few_step_bench(checkpoint: str, data: str, repeats: int = 10) -> dict[str, A
     return out
 
 
-def untrained_paper_ddpm(horizon: int = 16):
-    """A paper-size DDPM with identity normalisation: latency is what is measured, not accuracy.
+def untrained_paper_ddpm(horizon: int = 16, preset: str = "paper"):
+    """A DDPM of the ``preset``'s size (default the paper's) with identity normalisation: latency is
+    what is measured, not accuracy.
 
     Its outputs are arbitrary; the closed-loop guard rejects absurd values, so the flight is a
     speed measurement only.
@@ -125,7 +132,7 @@ def untrained_paper_ddpm(horizon: int = 16):
     from ddbench.data.dataset import Normaliser
     from ddbench.models.ddpm.model import DDPMResidualModel
 
-    m = DDPMResidualModel(horizon=horizon, preset="paper")
+    m = DDPMResidualModel(horizon=horizon, preset=preset)
     m.norm = Normaliser(np.zeros(12), np.ones(12), np.array([0, 0, 15.0]), np.ones(3))
     return m
 

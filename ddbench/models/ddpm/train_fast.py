@@ -13,11 +13,12 @@ thin 1-D convolutions takes ≈ 3.5× its forward, and GroupNorm and Mish run at
 * ConvTranspose1d(kernel 4, stride 2, padding 1) is a kernel-3 convolution to 2·C channels whose
   (B, T, 2C) output is the (B, 2T, C) result (even steps, then odd steps, per row):
   y[2s] = x[s−1]·W₃ + x[s]·W₁,  y[2s+1] = x[s]·W₂ + x[s+1]·W₀;
-* GroupNorm followed by Mish is one fused C pass forward and one backward (``train.c`` gives the
-  equations).
+* GroupNorm followed by Mish — plus the residual block's embedding term or its residual input —
+  is one fused C pass forward and one backward (``train.c`` gives the equations).
 
-Weights are the network's own parameters (only re-viewed), so the optimiser, EMA, checkpoints and
-the sampler are unchanged. Without a C compiler (or ``DDBENCH_NATIVE=0``) :func:`available` is
+Measured (``ddbench bench train``, paper preset, batch 256, one thread): ≈ 70 ms per ``fit`` step
+against ≈ 135 ms for the plain eager loop. Weights are the network's own parameters (packed into
+the im2col order per step, in C), so the optimiser, EMA, checkpoints and the sampler are unchanged. Without a C compiler (or ``DDBENCH_NATIVE=0``) :func:`available` is
 False and training uses the eager network.
 """
 
