@@ -24,27 +24,36 @@ def force_to_attitude(u: np.ndarray, yaw: np.ndarray | float, max_thrust: float,
         raise UserError("force_to_attitude: u contains NaN or inf")
     B = u.shape[0]
     yaw = np.broadcast_to(np.asarray(yaw, dtype=float), (B,))
-    uh = u[:, :2]
-    nh = np.linalg.norm(uh, axis=1)
-    tilt = np.minimum(np.arctan2(nh, u[:, 2]), max_tilt_rad)
-    dirh = np.where(nh[:, None] > 1e-12, uh / np.maximum(nh, 1e-12)[:, None], 0.0)
-    zb = np.column_stack([np.sin(tilt)[:, None] * dirh, np.cos(tilt)])
-    xc = np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros(B)])
-    yb = np.cross(zb, xc)
-    yb /= np.linalg.norm(yb, axis=1, keepdims=True)
-    xb = np.cross(yb, zb)
-    R = np.stack([xb, yb, zb], axis=-1)
-    T = np.clip(np.einsum("bi,bi->b", u, zb), 0.0, max_thrust)
-    return T, _rot_to_quat(R)
+    # Component-wise (the same arithmetic as the vector formulas above, ≈ 4× fewer numpy calls).
+    ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
+    nh = np.sqrt(ux * ux + uy * uy)
+    tilt = np.minimum(np.arctan2(nh, uz), max_tilt_rad)
+    big = nh > 1e-12
+    den = np.maximum(nh, 1e-12)
+    st, ct = np.sin(tilt), np.cos(tilt)
+    zx, zy, zz = st * np.where(big, ux / den, 0.0), st * np.where(big, uy / den, 0.0), ct
+    cx, cy = np.cos(yaw), np.sin(yaw)
+    yx, yy, yz = zy * 0.0 - zz * cy, zz * cx - zx * 0.0, zx * cy - zy * cx          # z_b × x_c
+    ny = np.sqrt(yx * yx + yy * yy + yz * yz)
+    yx, yy, yz = yx / ny, yy / ny, yz / ny
+    xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx           # y_b × z_b
+    T = np.clip(ux * zx + uy * zy + uz * zz, 0.0, max_thrust)
+    return T, _quat_of(xx, yy, zz, yz - zy, zx - xz, xy - yx)
+
+
+def _quat_of(d0, d1, d2, s21, s02, s10) -> np.ndarray:
+    """(B, 4) (w, x, y, z), w >= 0, from the diagonal d and the skew differences s21 = R21 - R12,
+    s02 = R02 - R20, s10 = R10 - R01 of a rotation matrix (see :func:`_rot_to_quat`)."""
+    q = np.empty((len(d0), 4))
+    q[:, 0] = 0.5 * np.sqrt(np.maximum(0.0, 1 + d0 + d1 + d2))
+    q[:, 1] = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1 + d0 - d1 - d2)), s21)
+    q[:, 2] = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1 - d0 + d1 - d2)), s02)
+    q[:, 3] = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1 - d0 - d1 + d2)), s10)
+    return q / np.sqrt(np.add.reduce(q * q, axis=1))[:, None]
 
 
 def _rot_to_quat(R: np.ndarray) -> np.ndarray:
     """(B, 3, 3) -> (B, 4) (w, x, y, z), w >= 0: magnitudes from the diagonal, signs from the
     skew part (|q_i| = sqrt(max(0, 1 +- R00 +- R11 +- R22))/2), stable for every rotation."""
-    d0, d1, d2 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
-    w = 0.5 * np.sqrt(np.maximum(0.0, 1 + d0 + d1 + d2))
-    x = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1 + d0 - d1 - d2)), R[:, 2, 1] - R[:, 1, 2])
-    y = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1 - d0 + d1 - d2)), R[:, 0, 2] - R[:, 2, 0])
-    z = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1 - d0 - d1 + d2)), R[:, 1, 0] - R[:, 0, 1])
-    q = np.stack([w, x, y, z], axis=1)
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
+    return _quat_of(R[:, 0, 0], R[:, 1, 1], R[:, 2, 2], R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
+                    R[:, 1, 0] - R[:, 0, 1])

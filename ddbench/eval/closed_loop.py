@@ -91,9 +91,8 @@ class ModelGuard:
         """Append the (cond_k, H_k) of a finished step (H_k is known one step later)."""
         if self.C == 0:
             return
-        self.hist_cond = np.roll(self.hist_cond, -1, axis=1)
-        self.hist_H = np.roll(self.hist_H, -1, axis=1)
-        self.hist_mask = np.roll(self.hist_mask, -1, axis=1)
+        for h in (self.hist_cond, self.hist_H, self.hist_mask):     # shift left by one step, in place
+            h[:, :-1] = h[:, 1:]
         self.hist_cond[:, -1] = cond
         self.hist_H[:, -1] = H
         self.hist_mask[:, -1] = True

@@ -28,11 +28,14 @@ _VAR_FLOOR = 1e-12
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product (..., 4) (w, x, y, z)."""
-    aw, av = a[..., :1], a[..., 1:]
-    bw, bv = b[..., :1], b[..., 1:]
-    w = aw * bw - np.sum(av * bv, axis=-1, keepdims=True)
-    v = aw * bv + bw * av + np.cross(av, bv)
-    return np.concatenate([w, v], axis=-1)
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = aw * bw - (ax * bx + ay * by + az * bz)
+    out[..., 1] = aw * bx + bw * ax + (ay * bz - az * by)        # w_a v_b + w_b v_a + v_a × v_b
+    out[..., 2] = aw * by + bw * ay + (az * bx - ax * bz)
+    out[..., 3] = aw * bz + bw * az + (ax * by - ay * bx)
+    return out
 
 
 class Sensors:
@@ -76,7 +79,9 @@ class Sensors:
             self.x = self.x + (z - self.x @ kf.H.T) @ K.T
         q = truth.q
         if self.noise.attitude > 0:
-            dq = np.concatenate([np.ones((self.batch, 1)), 0.5 * n[:, 6:9]], axis=1)
+            dq = np.empty((self.batch, 4))
+            dq[:, 0] = 1.0
+            dq[:, 1:] = 0.5 * n[:, 6:9]
             q = quat_mul(q, dq)
-            q /= np.linalg.norm(q, axis=1, keepdims=True)
+            q /= np.sqrt(np.add.reduce(q * q, axis=1))[:, None]
         return State(p=p, v=v, a=self.x[:, :, 2].copy(), q=q.copy(), omega=truth.omega + n[:, 9:12])

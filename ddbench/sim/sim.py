@@ -5,7 +5,9 @@ Each physics step runs the named stages (default order)
 
     wind -> thrust_scale -> command_delay -> inner_loop -> motors -> aero -> impulses
 
-on a shared :class:`~ddbench.sim.stage.StepState`, applies the world wrench
+on a shared :class:`~ddbench.sim.stage.StepState` (the built-in inner loop, motors and aero run as
+one C call, :mod:`~ddbench.sim.native_rotor`, unless ``native_rotor=False``, ``DDBENCH_NATIVE=0``,
+no C compiler, or one of them is replaced), applies the world wrench
 (force_thrust + force_aero + force_ext, torque) at the CoM through ``xfrc_applied`` and advances
 every live trial one RK4 step in a persistent ``mujoco.batch.Batch``. A crashed trial is frozen.
 
@@ -49,7 +51,7 @@ class QuadSim:
                  wind: WindModel | str | dict | None = None, payload_kg: float | np.ndarray = 0.0,
                  seeds: Sequence[int] | None = None, p0=(0.0, 0.0, 0.8), yaw0: float = 0.0,
                  dt: float = 0.002, outer_hz: float = 30.0,
-                 payload_events: Sequence[tuple[float, float]] = ()):
+                 payload_events: Sequence[tuple[float, float]] = (), native_rotor: bool = True):
         if not isinstance(vehicle, Vehicle):
             raise UserError(f"QuadSim: vehicle must be a Vehicle (load_vehicle), got {type(vehicle).__name__}")
         if int(batch) < 1:
@@ -144,6 +146,9 @@ class QuadSim:
         self._a_true = np.zeros((B, 3))
         #: True if the mass changed inside the last outer period (the momentum identity then mixes masses)
         self.mass_changed = False
+        self._native_rotor = bool(native_rotor)
+        self._rotor_key: tuple | None = None
+        self._rotor = None
         self._est = self.sensors.measure(self._truth_state(np.zeros((B, 3))))
 
     # ---- public API ---------------------------------------------------------------------------------
@@ -195,14 +200,36 @@ class QuadSim:
         pos_stage = mujoco.mjtStage.mjSTAGE_POS
         events = self.payload.has_pending
         impulses = self.scenario.impulses.rate > 0 or any(x.name not in _BUILTIN for x in stages)
+        fused = self._rotor_plan()
+        if fused is not None:                      # inner loop + motors + aero in one C call
+            i0, rotor = fused
+            before, after = stages[:i0], stages[i0 + 3:]
+            rotor.target(xf, xm, sum_t, sum_a)
+            # nothing after the rotor stages acts (no impulses): the C call may apply the wrench too
+            direct = not impulses and all(type(x) is ImpulseStage and not x.on for x in after)
+        mj_step = self._mj.step
         while self._n_phys * self.dt < t_end - 1e-9 * self.dt:
             st.t = self._n_phys * self.dt
             if events and self.payload.due(st.t):
                 self._set_mass()
                 self.mass_changed = True
                 events = self.payload.has_pending
-            for s in stages:
-                s(st)
+            if fused is None:
+                for s in stages:
+                    s(st)
+            else:
+                for s in before:
+                    s(st)
+                if direct and self._all_live:
+                    # the C call also applies the wrench and adds to the sums (the branch below)
+                    rotor(st, apply=True)
+                    mj_step(nstep=1, stage=pos_stage)
+                    self._n_phys += 1
+                    n += 1
+                    continue
+                rotor(st)
+                for s in after:
+                    s(st)
             f_other = st.force_aero + st.force_ext if impulses else st.force_aero
             xf[:] = st.force_thrust + f_other
             xm[:] = st.torque
@@ -250,7 +277,24 @@ class QuadSim:
     def rotor_omega(self) -> np.ndarray:
         return self.state.rotor_omega.copy()
 
+    @property
+    def rotor_backend(self) -> str:
+        """'native' when the inner loop, motors and aero run in one C call (:mod:`.native_rotor`), else 'numpy'."""
+        return "native" if self._rotor_plan() is not None else "numpy"
+
     # ---- internals -------------------------------------------------------------------------------
+    def _rotor_plan(self):
+        """(index, NativeRotor) for the built-in inner loop / motors / aero stages, or None (replanned
+        whenever the stage list changes)."""
+        key = tuple(map(id, self.stages))
+        if key != self._rotor_key:
+            from ddbench.sim import native_rotor
+
+            prev = self._rotor[1] if self._rotor is not None else None
+            self._rotor = native_rotor.fused_for(self.stages, self.state, prev) if self._native_rotor else None
+            self._rotor_key = key
+        return self._rotor
+
     def _truth_state(self, a: np.ndarray) -> State:
         st = self.state
         return State(st.p.copy(), st.v.copy(), a.copy(), st.q.copy(), st.omega.copy())

@@ -245,6 +245,7 @@ class FastSampler:
         self.net = net
         self.native = None
         self._plans: dict = {}
+        self._need: dict = {}                # (sampler, steps) -> noise tensors it needs
         with torch.inference_mode():
             self.e_t = net.embedding.time(torch.arange(core.K))          # (K, E_t)
         if isinstance(net, TemporalUnet):
@@ -298,8 +299,10 @@ class FastSampler:
         with torch.inference_mode():
             if self.native is not None:
                 terms_all = self.native.terms(self._embeddings(c))            # (K, B, n_terms)
-                S.check_sampler(sampler)
-                need = S.n_noise(sampler, core.K, steps)
+                need = self._need.get((sampler, steps))
+                if need is None:
+                    S.check_sampler(sampler)
+                    need = self._need[(sampler, steps)] = S.n_noise(sampler, core.K, steps)
                 if noise.shape[0] < need:
                     from ddbench.errors import UserError
 

@@ -5,7 +5,8 @@
 * ``cpu``   — meant to train in ≤ 15 min on 2 CPU cores: the paper's block design at dim 16 with one
   level fewer, mults (1, 2, 4) (≈ 0.25 M parameters), batch 128, 6 000 steps, lr 1e-3 (a larger lr
   compensates for fewer samples seen). Measured full runs, one thread, shared 2-core machine:
-  10.1 min on paper-train, 11.1 min on paper-sim-train beside a second training. Accuracy
+  5.0 min on paper-train with the fast training path (:mod:`.train_fast`; 10.0 min eager, the
+  same validation RMSE 0.2009 N), 11.1 min on paper-sim-train beside a second training (eager). Accuracy
   relative to ``paper``, both trained on ``paper-train`` (the paper preset took ≈ 2 h of CPU):
   validation RMSE 0.201 vs 0.203 N; held-out complex A–D at 0.4 kg RMSE 0.201 vs 0.215 N, energy
   score 0.097 vs 0.116 N — as accurate.

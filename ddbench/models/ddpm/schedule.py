@@ -14,8 +14,8 @@ All constants are computed in float64 and stored as float32 torch tensors (dimen
 
 from __future__ import annotations
 
-import math
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,5 +83,10 @@ def trailing_timesteps(K: int, steps: int) -> list[int]:
     """
     if int(steps) != steps or not 1 <= steps <= K:
         raise UserError(f"ddpm: sampler steps must be an integer in 1..{K} (got {steps})")
+    return list(_trailing(int(K), int(steps)))
+
+
+@functools.lru_cache(maxsize=256)
+def _trailing(K: int, steps: int) -> tuple[int, ...]:
     ts = np.round(K - np.arange(steps) * (K / steps)).astype(int) - 1
-    return [int(t) for t in ts]
+    return tuple(int(t) for t in ts)

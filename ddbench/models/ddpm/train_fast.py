@@ -51,9 +51,9 @@ def load_library() -> ctypes.CDLL | None:
         if _tried:
             return _lib
         _tried = True
-        from ddbench.models.ddpm.native.runner import build
+        from ddbench.nativebuild import build
 
-        lib, _reason = build(SOURCE, "ddtrain")
+        lib, _reason = build(SOURCE, "ddtrain", ["-ffp-contract=fast"])
         if lib is None:
             return None
         if lib.dd_train_abi_version() != ABI_VERSION:

@@ -7,21 +7,14 @@ forward, TorchScript included. Here the network becomes a list of ≈ 80 fixed-s
 the whole ancestral sampler runs in one call too. Nothing is approximated: the numbers equal the
 eager network's to float rounding (tested, max |Δ| ≤ 1e-4 under the same noise).
 
-Building: the source is compiled once per (source, compiler, CPU flags) into the user cache
-(``$DDBENCH_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/ddbench/native``, else ``~/.cache/ddbench/native``)
-with ``$CC`` (default ``cc``) and ``-O3 -march=native``; the file is written under a temporary name
-and renamed, so concurrent workers never load half a library. Without a working C compiler, or
-with ``DDBENCH_NATIVE=0``, :func:`load_library` returns None and callers use the TorchScript path.
+Building: :func:`ddbench.nativebuild.build` compiles the source once per (source, compiler, CPU
+flags) into the user cache. Without a working C compiler, or with ``DDBENCH_NATIVE=0``,
+:func:`load_library` returns None and callers use the TorchScript path.
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import platform
-import subprocess
-import tempfile
 import threading
 from pathlib import Path
 
@@ -29,8 +22,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from ddbench.nativebuild import build
+
 SOURCE = Path(__file__).with_name("unet.c")
-FLAGS = ["-O3", "-std=gnu11", "-fPIC", "-shared", "-ffp-contract=fast"]
 ABI_VERSION = 3
 INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
@@ -42,65 +36,6 @@ _reason: str | None = None
 _tried = False
 
 
-def _cache_dir() -> Path:
-    if os.environ.get("DDBENCH_NATIVE_CACHE"):
-        return Path(os.environ["DDBENCH_NATIVE_CACHE"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "ddbench" / "native"
-
-
-def _cpu_key() -> str:
-    """The CPU feature set the library is built for (-march=native code must not move between CPUs)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
-    except OSError:
-        pass
-    return platform.machine() + platform.processor()
-
-
-def _compile(cc: str, source: Path, out: Path, march: bool) -> None:
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    cmd = [cc, *FLAGS, *(["-march=native"] if march else []), f"-I{source.parent}", str(source), "-o", str(tmp),
-           "-lm"]
-    try:
-        subprocess.run(cmd, check=True, capture_output=True, timeout=120)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def build(source: Path, stem: str) -> tuple[ctypes.CDLL | None, str | None]:
-    """Compile ``source`` (with the headers beside it) once into the cache and load it.
-
-    Returns (library, None) or (None, why not). The cache key covers the source and header texts,
-    the compiler's version, the CPU flags and the compiler flags."""
-    if os.environ.get("DDBENCH_NATIVE", "1") == "0":
-        return None, "disabled by DDBENCH_NATIVE=0"
-    cc = os.environ.get("CC", "cc")
-    try:
-        version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
-    except (OSError, subprocess.SubprocessError) as e:
-        return None, f"no C compiler ({cc}): {e}"
-    texts = [source.read_text(), *(h.read_text() for h in sorted(source.parent.glob("*.h")))]
-    key = hashlib.sha256("\0".join([*texts, version, _cpu_key(), " ".join(FLAGS)]).encode()).hexdigest()
-    reason = None
-    for d in (_cache_dir(), Path(tempfile.gettempdir()) / "ddbench-native"):
-        path = d / f"{stem}-{key[:16]}.so"
-        try:
-            d.mkdir(parents=True, exist_ok=True)
-            if not path.exists():
-                try:
-                    _compile(cc, source, path, march=True)
-                except subprocess.CalledProcessError:
-                    _compile(cc, source, path, march=False)      # a compiler without -march=native
-            return ctypes.CDLL(str(path)), None
-        except (OSError, subprocess.SubprocessError) as e:
-            reason = f"could not build {source.name} with {cc}: {e}"
-    return None, reason
-
-
 def load_library() -> ctypes.CDLL | None:
     """The compiled sampler library (built on first use), or None with :func:`native_disabled_reason` set."""
     global _lib, _reason, _tried
@@ -108,7 +43,7 @@ def load_library() -> ctypes.CDLL | None:
         if _tried:
             return _lib
         _tried = True
-        lib, _reason = build(SOURCE, "ddunet")
+        lib, _reason = build(SOURCE, "ddunet", ["-ffp-contract=fast"])
         if lib is None:
             return None
         if lib.dd_abi_version() != ABI_VERSION:
@@ -363,13 +298,14 @@ class NativeUnet:
         return y
 
     @staticmethod
-    def plan_tensors(plan: list[tuple]) -> tuple[torch.Tensor, torch.Tensor]:
-        """plan[i] = (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ[, cp]) (``samplers.*_plan``) -> (ts, coef (n, 6))."""
+    def plan_tensors(plan: list[tuple]) -> tuple[torch.Tensor, torch.Tensor, bool]:
+        """plan[i] = (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ[, cp]) (``samplers.*_plan``) -> (ts, coef (n, 6),
+        whether any step adds noise)."""
         rows = [tuple(r[1:]) + (0.0,) * (7 - len(r)) for r in plan]
-        return (torch.tensor([r[0] for r in plan], dtype=torch.int32),
-                torch.tensor(rows, dtype=torch.float32).contiguous())
+        coef = torch.tensor(rows, dtype=torch.float32).contiguous()
+        return (torch.tensor([r[0] for r in plan], dtype=torch.int32), coef, bool((coef[:-1, 4] != 0).any()))
 
-    def sample_plan(self, terms_all: torch.Tensor, noise: torch.Tensor, plan: tuple[torch.Tensor, torch.Tensor],
+    def sample_plan(self, terms_all: torch.Tensor, noise: torch.Tensor, plan: tuple[torch.Tensor, torch.Tensor, bool],
                     pred_mode: int, clip: float | None) -> torch.Tensor:
         """A whole sampler in one call (ancestral, DDIM or DPM-Solver++ by its plan). terms_all
         (K, B, term_rs); noise (n, B, T, C) (n = 1 unless the plan adds noise); ``plan`` from
@@ -378,8 +314,8 @@ class NativeUnet:
         prog, arena, x_in, y_off = self.program(B, T)
         noise = noise.contiguous()
         terms_all = terms_all.contiguous()
-        ts, coef = plan
-        if bool((coef[:-1, 4] != 0).any()) and noise.shape[0] < ts.shape[0]:
+        ts, coef, noisy = plan
+        if noisy and noise.shape[0] < ts.shape[0]:
             raise RuntimeError(f"native sampler: the plan adds noise at {ts.shape[0] - 1} steps, "
                                f"got {noise.shape[0]} noise tensors")
         out = torch.empty(B, T, C, dtype=torch.float32)

@@ -1,0 +1,151 @@
+"""The inner loop, motors and aerodynamics of one physics step in one C call (``native/rotor.c``).
+
+Why: at B = 1 the three numpy stages cost ≈ 60 µs of a ≈ 77 µs physics step — a few dozen small
+numpy operations, each ≈ 1–2 µs of dispatch for a handful of numbers. ``rotor.c`` evaluates the
+same equations (:mod:`.inner_loop`, :mod:`.motors`, :mod:`.aero`; its header lists them) in the
+same order in double precision, compiled without FMA contraction, so states and forces equal the
+numpy stages' to rounding (tested).
+
+:class:`QuadSim` uses it when its stage list still holds the built-in ``inner_loop``, ``motors``
+and ``aero`` stages next to each other (a replaced or inserted stage there switches back to the
+numpy stages), unless ``DDBENCH_NATIVE=0`` or no C compiler is found.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from ddbench.sim.aero import AeroStage
+from ddbench.sim.inner_loop import InnerLoopStage
+from ddbench.sim.motors import MotorStage
+from ddbench.sim.stage import StepState
+
+SOURCE = Path(__file__).with_name("native") / "rotor.c"
+ABI_VERSION = 2
+MAX_ROTORS = 16
+
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_reason: str | None = None
+_tried = False
+
+
+def load_library() -> ctypes.CDLL | None:
+    """The compiled rotor pipeline (built once into the native cache), or None (see :func:`why_not`)."""
+    global _lib, _reason, _tried
+    with _lock:
+        if _tried:
+            return _lib
+        _tried = True
+        from ddbench.nativebuild import build
+
+        lib, _reason = build(SOURCE, "ddrotor", ["-ffp-contract=off"])
+        if lib is None:
+            return None
+        if lib.dd_rotor_abi_version() != ABI_VERSION:
+            _reason = f"{lib._name} has ABI {lib.dd_rotor_abi_version()}, expected {ABI_VERSION}"
+            return None
+        lib.dd_rotor_step.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                      ctypes.c_int]
+        lib.dd_rotor_step.restype = ctypes.c_int
+        _lib = lib
+        return lib
+
+
+def why_not() -> str | None:
+    """Why :func:`load_library` returned None (None when it loaded or was not tried)."""
+    return _reason
+
+
+def _params(inner: InnerLoopStage, motors: MotorStage, aero: AeroStage) -> np.ndarray:
+    """The parameter block of ``dd_rotor_step`` (layout in rotor.c)."""
+    head = np.concatenate([inner.k2, inner.rate_max, inner.kp, inner.ki_dt, inner.kd_dt, inner.ilim,
+                           [inner.t_max, inner.inv_kf, motors.a_up, motors.a_down, motors.w_max, aero.k_f,
+                            aero.inv_vloss, float(aero.ground), aero.ge_c, aero.h_min, float(aero.body_drag)],
+                           np.broadcast_to(aero.c_body, (3,))]).astype(float)
+    assert head.size == 32
+    return np.ascontiguousarray(np.concatenate([head, inner.mix_T, inner.mix_M.ravel(), aero.Mv.ravel(),
+                                                aero.K.ravel(), aero.rT.ravel()]), dtype=float)
+
+
+class NativeRotor:
+    """Drives ``dd_rotor_step`` for the stages (inner, motors, aero) on a StepState."""
+
+    def __init__(self, lib: ctypes.CDLL, inner: InnerLoopStage, motors: MotorStage, aero: AeroStage, st: StepState):
+        self.lib, self.stages = lib, (inner, motors, aero)
+        self.B, self.n = st.batch, st.n_rotors
+        self.P = _params(inner, motors, aero)
+        self.omega_cmd = np.zeros((self.B, self.n))
+        self.force_thrust = np.zeros((self.B, 3))
+        self.force_aero = np.zeros((self.B, 3))
+        self.torque = np.zeros((self.B, 3))
+        self.rotor_thrust = np.zeros((self.B, self.n))
+        self.ptr = np.zeros(21, dtype=np.int64)
+        self.stride = np.zeros(22, dtype=np.int64)
+        self._cache: list = [None] * 21        # the arrays the pointers were taken from
+        self._keep: list = [None] * 21         # and what they point into (a copy, if one was needed)
+        self._P, self._ptr, self._stride = self.P.ctypes.data, self.ptr.ctypes.data, self.stride.ctypes.data
+
+    def matches(self, inner, motors, aero) -> bool:
+        return self.stages == (inner, motors, aero)
+
+    def _set(self, i: int, a: np.ndarray) -> None:
+        """Point slot i at the rows of ``a`` ((B,) or (B, ...) float64, each row contiguous; copied
+        otherwise, e.g. a broadcast wind)."""
+        src = a
+        ok = a.dtype == np.float64 and a.strides[0] != 0 and (a.ndim == 1 or a[0].flags.c_contiguous)
+        if not ok:
+            if i >= 9:
+                raise ValueError(f"native rotor: state array {i} must be float64 with contiguous rows")
+            a = np.ascontiguousarray(a, dtype=np.float64)
+        self.ptr[i] = a.ctypes.data
+        self.stride[i] = a.strides[0] // 8
+        self._cache[i] = src
+        self._keep[i] = a
+
+    def target(self, xf: np.ndarray, xm: np.ndarray, sum_t: np.ndarray, sum_a: np.ndarray) -> None:
+        """Where ``__call__(st, apply=True)`` writes the wrench (MuJoCo's xfrc_applied force and torque
+        rows) and accumulates F_thrust and F_aero; all (B, 3) with contiguous rows."""
+        for i, a in zip(range(17, 21), (xf, xm, sum_t, sum_a)):
+            if self._cache[i] is not a:
+                self._set(i, a)
+                if self._keep[i] is not a:
+                    raise ValueError("native rotor: wrench targets must be float64 with contiguous rows")
+
+    def __call__(self, st: StepState, apply: bool = False) -> None:
+        inner = self.stages[0]
+        ts = st.thrust_scale
+        arrays = (st.q, st.cmd_q, st.cmd_thrust, st.omega, st.v, st.wind, st.p, st.R, ts, inner.integ, inner.w_prev,
+                  st.rotor_omega, self.omega_cmd, self.force_thrust, self.force_aero, self.torque, self.rotor_thrust)
+        cache = self._cache
+        for i, a in enumerate(arrays):
+            if cache[i] is not a:
+                self._set(i, a)
+        self.stride[21] = 1 if ts.ndim > 1 and ts.shape[1] > 1 else 0
+        rc = self.lib.dd_rotor_step(self.B, self.n, self._P, self._ptr, self._stride, 1 if apply else 0)
+        if rc:
+            raise RuntimeError(f"native rotor pipeline failed (code {rc})")
+        st.omega_cmd = self.omega_cmd
+        st.force_thrust = self.force_thrust
+        st.force_aero = self.force_aero
+        st.torque = self.torque
+        st.extra["rotor_thrust"] = self.rotor_thrust
+
+
+def fused_for(stages: list, st: StepState, current: NativeRotor | None) -> tuple[int, NativeRotor] | None:
+    """(index of the inner-loop stage, a NativeRotor) when ``stages`` holds the built-in inner loop,
+    motors and aero stages consecutively and the library is available; else None."""
+    for i in range(len(stages) - 2):
+        a, b, c = stages[i:i + 3]
+        if type(a) is InnerLoopStage and type(b) is MotorStage and type(c) is AeroStage:
+            if current is not None and current.matches(a, b, c):
+                return i, current
+            if st.n_rotors > MAX_ROTORS:
+                return None
+            lib = load_library()
+            return (i, NativeRotor(lib, a, b, c, st)) if lib is not None else None
+    return None
