@@ -4,6 +4,8 @@
 
 * physics steps/s with all stages active (Dryden wind, impulses, delay, battery sag, noise) for
   B = 1 and B = 10 (trial-steps/s = B x steps/s), and the B = 10 / B = 1 cost ratio per step;
+* the same with the numpy rotor stages instead of the native pipeline (the baseline of
+  ``native_over_numpy_*``, measured in the same run);
 * sim-seconds per wall-second of a PID hover flight (B = 1, nominal scenario, sensing included).
 """
 
@@ -21,9 +23,9 @@ from ddbench.sim.vehicle import load_vehicle
 from ddbench.types import RefSample
 
 
-def physics_rate(batch: int, seconds: float) -> dict:
+def physics_rate(batch: int, seconds: float, native: bool = True) -> dict:
     v = load_vehicle()
-    sim = QuadSim(v, batch, scenario="heavy-tailed", wind="dryden-moderate", seeds=range(batch))
+    sim = QuadSim(v, batch, scenario="heavy-tailed", wind="dryden-moderate", seeds=range(batch), native_rotor=native)
     T = np.full(batch, v.hover_thrust)
     q = np.tile([1.0, 0, 0, 0], (batch, 1))
     n_outer = int(seconds * sim.outer_hz)
@@ -33,8 +35,8 @@ def physics_rate(batch: int, seconds: float) -> dict:
         sim.step(T, q)
     wall = time.perf_counter() - t0
     steps = sim._n_phys - n0
-    return {"batch": batch, "physics_steps_per_s": steps / wall, "us_per_step": 1e6 * wall / steps,
-            "trial_steps_per_s": batch * steps / wall}
+    return {"batch": batch, "rotor_backend": sim.rotor_backend, "physics_steps_per_s": steps / wall,
+            "us_per_step": 1e6 * wall / steps, "trial_steps_per_s": batch * steps / wall}
 
 
 def pid_flight(seconds: float) -> dict:
@@ -79,7 +81,12 @@ def main() -> None:
     best = lambda f, key: max((f() for _ in range(args.repeats)), key=lambda r: r[key])
     b1 = best(lambda: physics_rate(1, args.seconds), "physics_steps_per_s")
     b10 = best(lambda: physics_rate(10, args.seconds), "physics_steps_per_s")
+    n1 = best(lambda: physics_rate(1, args.seconds, native=False), "physics_steps_per_s")
+    n10 = best(lambda: physics_rate(10, args.seconds, native=False), "physics_steps_per_s")
     out = {"physics_all_stages": [b1, b10], "b10_over_b1_cost_per_step": b10["us_per_step"] / b1["us_per_step"],
+           "physics_numpy_stages": [n1, n10],
+           "native_over_numpy_b1": b1["physics_steps_per_s"] / n1["physics_steps_per_s"],
+           "native_over_numpy_b10": b10["physics_steps_per_s"] / n10["physics_steps_per_s"],
            "pid_flight_b1": best(lambda: pid_flight(args.seconds), "realtime_factor"),
            "calibration": calibration()}
     print(json.dumps(out, indent=2))

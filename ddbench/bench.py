@@ -4,7 +4,8 @@
 * ``sampler`` — K = 20 ancestral sample, horizon 16, paper-size U-Net, one thread, B = 1 and 10:
   fast path vs the same network in plain eager PyTorch (``ddbench.models.ddpm.bench``).
 * ``train``   — paper-preset training step at batch 256: fast vs eager.
-* ``sim``     — physics steps per second with every stage, B = 1 and B = 10 (baseline: B = 1).
+* ``sim``     — physics steps per second with every stage, B = 1 and B = 10, native rotor pipeline
+  against the numpy stages (and B = 10 against B = 1).
 * ``flight``  — sim-seconds per wall-second of a PID hover flight, and of 60 s DM-AC flights at
   K = 20 with the paper-size network and the default ``cpu``-size one (target ≥ 20× real time on
   one core).
@@ -25,26 +26,33 @@ def _threads1() -> None:
 
 
 def sim_bench(seconds: float = 2.0) -> dict[str, Any]:
-    from ddbench.control.attitude import force_to_attitude  # noqa: F401
+    """Physics steps per second (every stage, Dryden wind, sensors each outer tick) at B = 1 and 10,
+    with the native rotor pipeline (:mod:`ddbench.sim.native_rotor`) and, as the baseline in the
+    same run, the numpy stages."""
     from ddbench.sim.sim import QuadSim
     from ddbench.sim.vehicle import load_vehicle
 
     veh = load_vehicle("iris")
     out: dict[str, Any] = {}
-    for B in (1, 10):
-        sim = QuadSim(veh, B, scenario="nominal", wind="dryden-light", seeds=list(range(B)))
-        u = np.tile([0.0, 0.0, veh.mass * 9.81], (B, 1))
-        n = int(seconds / sim.dt_outer)
-        sim.step_force(u, 0.0)
-        t0 = time.perf_counter()
-        for _ in range(n):
+    for native, tag in ((True, ""), (False, "_numpy")):
+        for B in (1, 10):
+            sim = QuadSim(veh, B, scenario="nominal", wind="dryden-light", seeds=list(range(B)), native_rotor=native)
+            u = np.tile([0.0, 0.0, veh.mass * 9.81], (B, 1))
+            n = int(seconds / sim.dt_outer)
             sim.step_force(u, 0.0)
-            sim.observe()
-        wall = time.perf_counter() - t0
-        steps = n * sim.dt_outer / sim_dt(sim)
-        out[f"physics_steps_per_s_b{B}"] = round(steps / wall, 0)
-        out[f"trial_steps_per_s_b{B}"] = round(steps * B / wall, 0)
+            t0 = time.perf_counter()
+            for _ in range(n):
+                sim.step_force(u, 0.0)
+                sim.observe()
+            wall = time.perf_counter() - t0
+            steps = n * sim.dt_outer / sim_dt(sim)
+            out[f"physics_steps_per_s_b{B}{tag}"] = round(steps / wall, 0)
+            out[f"trial_steps_per_s_b{B}{tag}"] = round(steps * B / wall, 0)
+        if native:
+            out["rotor_backend"] = sim.rotor_backend
     out["ratio_b10_vs_b1_wall_per_step"] = round(out["physics_steps_per_s_b1"] / out["physics_steps_per_s_b10"], 2)
+    out["native_vs_numpy_b1"] = round(out["physics_steps_per_s_b1"] / out["physics_steps_per_s_b1_numpy"], 2)
+    out["native_vs_numpy_b10"] = round(out["physics_steps_per_s_b10"] / out["physics_steps_per_s_b10_numpy"], 2)
     return out
 
 
