@@ -80,6 +80,21 @@ def test_fast_equals_eager_variants(kw, backend):
     assert float((fast - eager).abs().max()) <= tol
 
 
+def test_native_single_forward_equals_the_eager_network():
+    """NativeUnet.forward (one network evaluation, the building block of every plan) == eager."""
+    _native_or_skip()
+    core = _perturbed(paper_core(16))
+    fs = core.fast_sampler()
+    assert fs.backend == "native"
+    c, x = torch.randn(3, 12), torch.randn(3, 16, 3)
+    for k in (0, 7, 19):
+        kk = torch.full((3,), k, dtype=torch.long)
+        with torch.no_grad():
+            eager = core.ema(x, kk, c)
+        native = fs.native.forward(x, fs.native.terms(fs._embeddings(c))[k])
+        assert float((native - eager).abs().max()) <= 1e-4
+
+
 def test_native_large_lockstep_batch_equals_eager():
     """B·T beyond one row chunk of the C matrix kernel (480 rows), horizon 64 as in the horizon study."""
     _native_or_skip()

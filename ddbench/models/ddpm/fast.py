@@ -3,8 +3,9 @@
 Two back ends for the U-Net (``FastSampler.backend``):
 
 * ``native`` (default) — the C program of :mod:`ddbench.models.ddpm.native`: the whole sampler
-  (ancestral, DDIM or DPM-Solver++, as a plan of linear steps from :mod:`.samplers`) in one call (≈ 2–3 ms for K = 20 at B = 1 with the paper-size net, one thread,
-  against ≈ 45 ms eager and ≈ 21 ms TorchScript; measured by ``ddbench bench sampler``).
+  (ancestral, DDIM or DPM-Solver++, as a plan of linear steps from :mod:`.samplers`) in one call
+  (≈ 2–3 ms for K = 20 at B = 1 with the paper-size net, one thread, against ≈ 45 ms eager and
+  ≈ 21 ms TorchScript; measured by ``ddbench bench sampler``).
   Built on first use with the system C compiler; without one the TorchScript body below is used.
 * ``torchscript`` — the body below, scripted.
 

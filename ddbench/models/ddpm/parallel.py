@@ -1,8 +1,11 @@
 """Data-parallel DDPM training over W local processes (``DiffusionCore.fit(workers=W)``).
 
-Why: one PyTorch process with 2 intra-op threads trains the paper-size U-Net only 1.1–1.2× faster
-than with 1 thread on these machines, while W single-threaded processes each working on batch/W
-windows scale almost linearly. Every rank holds the same weights and optimiser state; per step
+Why: one PyTorch process with 2 intra-op threads trains the paper-size U-Net only 1.1–1.5× faster
+than with 1 thread on these machines, and the fast training path (:mod:`.train_fast`) not at all;
+W single-threaded processes each work on batch/W windows instead. Measured (``ddbench bench
+train``): 69–108 ms per step with 2 processes against 69–98 ms for one — two processes slow each
+other down here, so the default stays 1. Every rank holds the same weights and optimiser state;
+per step
 
     g = (1/W) Σ_r ∇ L_r(θ)        (one shared-memory all-reduce of the flattened gradients and the
                                    loss, :class:`SharedGradients`)
@@ -178,6 +181,8 @@ class Group:
 
     def close(self, ok: bool = True) -> None:
         global _shared
+        if _shared is not None and not ok:
+            _shared.barrier.abort()            # helpers waiting at the gradient exchange fail now
         _shared = None
         try:
             dist.destroy_process_group()
