@@ -81,3 +81,40 @@ def build(source: Path, stem: str, flags: list[str] | None = None) -> tuple[ctyp
         except (OSError, subprocess.SubprocessError) as e:
             reason = f"could not build {source.name} with {cc}: {e}"
     return None, reason
+
+
+class NativeLibrary:
+    """One C source, built and loaded at most once per process (thread-safe).
+
+    ``get()`` returns the ``ctypes.CDLL`` with its prototypes set by ``setup(lib)``, or None — then
+    ``reason`` says why (no compiler, ``DDBENCH_NATIVE=0``, a failed build, an ABI mismatch against
+    the integer the ``abi_symbol`` function returns). ``reset()`` forgets the attempt (tests)."""
+
+    def __init__(self, source: Path, stem: str, flags: list[str], abi_symbol: str, abi: int, setup):
+        import threading
+
+        self.source, self.stem, self.flags = source, stem, list(flags)
+        self.abi_symbol, self.abi, self.setup = abi_symbol, int(abi), setup
+        self._lock = threading.Lock()
+        self.reset()
+
+    def reset(self) -> None:
+        self.lib: ctypes.CDLL | None = None
+        self.reason: str | None = None
+        self.tried = False
+
+    def get(self) -> ctypes.CDLL | None:
+        with self._lock:
+            if self.tried:
+                return self.lib
+            self.tried = True
+            lib, self.reason = build(self.source, self.stem, self.flags)
+            if lib is None:
+                return None
+            found = getattr(lib, self.abi_symbol)()
+            if found != self.abi:
+                self.reason = f"{lib._name} has ABI {found}, expected {self.abi}"
+                return None
+            self.setup(lib)
+            self.lib = lib
+            return lib

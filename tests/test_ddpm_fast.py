@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import os
 import pickle
 import shutil
@@ -110,9 +111,8 @@ def test_native_build_falls_back_without_a_compiler(tmp_path, monkeypatch):
     """A broken $CC: the library is not built, the reason is kept, and sampling still works (TorchScript)."""
     import ddbench.models.ddpm.native.runner as R
 
-    monkeypatch.setattr(R, "_tried", False)
-    monkeypatch.setattr(R, "_lib", None)
-    monkeypatch.setattr(R, "_reason", None)
+    monkeypatch.setattr(R, "_LIB", copy.copy(R._LIB))   # a fresh attempt, undone after the test
+    R._LIB.reset()
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     monkeypatch.setenv("DDBENCH_NATIVE_CACHE", str(tmp_path / "cache"))
     assert R.load_library() is None
@@ -127,25 +127,22 @@ def test_native_build_falls_back_without_a_compiler(tmp_path, monkeypatch):
     noise = core.draw(2, "ddpm", None, torch.Generator().manual_seed(0))
     assert float((core.sample_tensor(c, noise=noise, fast=True) - core.sample_tensor(c, noise=noise, fast=False))
                  .abs().max()) <= 1e-4
-    monkeypatch.setattr(R, "_tried", False)             # the next user rebuilds normally
 
 
 def test_native_library_is_built_once_into_the_cache(tmp_path, monkeypatch):
     _native_or_skip()
     import ddbench.models.ddpm.native.runner as R
 
-    monkeypatch.setattr(R, "_tried", False)
-    monkeypatch.setattr(R, "_lib", None)
-    monkeypatch.setattr(R, "_reason", None)
+    monkeypatch.setattr(R, "_LIB", copy.copy(R._LIB))   # a fresh attempt, undone after the test
+    R._LIB.reset()
     monkeypatch.setenv("DDBENCH_NATIVE_CACHE", str(tmp_path))
     assert R.load_library() is not None
     built = sorted(p.name for p in tmp_path.iterdir())
     assert len(built) == 1 and built[0].endswith(".so")          # no temporary file left behind
-    monkeypatch.setattr(R, "_tried", False)
+    R._LIB.reset()
     mtime = (tmp_path / built[0]).stat().st_mtime_ns
     assert R.load_library() is not None
     assert (tmp_path / built[0]).stat().st_mtime_ns == mtime    # reused, not rebuilt
-    monkeypatch.setattr(R, "_tried", False)
 
 
 def test_fast_path_follows_weight_updates_and_pickles():

@@ -3,6 +3,7 @@ used by ``fit`` by default, and a clean fallback to eager without a C compiler."
 
 from __future__ import annotations
 
+import copy
 import os
 import shutil
 
@@ -95,9 +96,8 @@ def test_fast_and_eager_training_agree():
 
 
 def test_training_falls_back_to_eager_without_a_compiler(tmp_path, monkeypatch):
-    monkeypatch.setattr(TF, "_tried", False)
-    monkeypatch.setattr(TF, "_lib", None)
-    monkeypatch.setattr(TF, "_reason", None)
+    monkeypatch.setattr(TF, "_LIB", copy.copy(TF._LIB))   # a fresh attempt, undone after the test
+    TF._LIB.reset()
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     monkeypatch.setenv("DDBENCH_NATIVE_CACHE", str(tmp_path / "cache"))
     core = DiffusionCore(12, 3, 8, dim=16, dim_mults=(1, 2), fast_train=True)
@@ -106,4 +106,3 @@ def test_training_falls_back_to_eager_without_a_compiler(tmp_path, monkeypatch):
     curve = core.fit(rng.normal(size=(64, 12)).astype(np.float32), rng.normal(size=(64, 8, 3)).astype(np.float32),
                      steps=3, batch=16, lr=1e-3)
     assert np.isfinite(curve[-1]["train_loss"])
-    monkeypatch.setattr(TF, "_tried", False)            # the next user rebuilds normally

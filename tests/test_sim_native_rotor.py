@@ -3,6 +3,7 @@ simulator falls back to them when a stage is replaced, on request, or without a 
 
 from __future__ import annotations
 
+import copy
 import os
 import shutil
 
@@ -112,13 +113,11 @@ def test_replacing_a_rotor_stage_switches_to_numpy_and_back():
 
 
 def test_native_rotor_falls_back_without_a_compiler(tmp_path, monkeypatch):
-    monkeypatch.setattr(native_rotor, "_tried", False)
-    monkeypatch.setattr(native_rotor, "_lib", None)
-    monkeypatch.setattr(native_rotor, "_reason", None)
+    monkeypatch.setattr(native_rotor, "_LIB", copy.copy(native_rotor._LIB))   # a fresh attempt, undone after the test
+    native_rotor._LIB.reset()
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     monkeypatch.setenv("DDBENCH_NATIVE_CACHE", str(tmp_path / "cache"))
     sim = QuadSim(VEH, 1)
     assert sim.rotor_backend == "numpy" and "no C compiler" in native_rotor.why_not()
     sim.step_force(np.array([[0.0, 0.0, VEH.mass * 9.81]]))
     assert np.all(np.isfinite(sim.truth().p))
-    monkeypatch.setattr(native_rotor, "_tried", False)

@@ -14,11 +14,11 @@ numpy stages), unless ``DDBENCH_NATIVE=0`` or no C compiler is found.
 from __future__ import annotations
 
 import ctypes
-import threading
 from pathlib import Path
 
 import numpy as np
 
+from ddbench.nativebuild import NativeLibrary
 from ddbench.sim.aero import AeroStage
 from ddbench.sim.inner_loop import InnerLoopStage
 from ddbench.sim.motors import MotorStage
@@ -28,37 +28,23 @@ SOURCE = Path(__file__).with_name("native") / "rotor.c"
 ABI_VERSION = 2
 MAX_ROTORS = 16
 
-_lock = threading.Lock()
-_lib: ctypes.CDLL | None = None
-_reason: str | None = None
-_tried = False
+def _setup(lib: ctypes.CDLL) -> None:
+    lib.dd_rotor_step.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                  ctypes.c_int]
+    lib.dd_rotor_step.restype = ctypes.c_int
+
+
+_LIB = NativeLibrary(SOURCE, "ddrotor", ["-ffp-contract=off"], "dd_rotor_abi_version", ABI_VERSION, _setup)
 
 
 def load_library() -> ctypes.CDLL | None:
     """The compiled rotor pipeline (built once into the native cache), or None (see :func:`why_not`)."""
-    global _lib, _reason, _tried
-    with _lock:
-        if _tried:
-            return _lib
-        _tried = True
-        from ddbench.nativebuild import build
-
-        lib, _reason = build(SOURCE, "ddrotor", ["-ffp-contract=off"])
-        if lib is None:
-            return None
-        if lib.dd_rotor_abi_version() != ABI_VERSION:
-            _reason = f"{lib._name} has ABI {lib.dd_rotor_abi_version()}, expected {ABI_VERSION}"
-            return None
-        lib.dd_rotor_step.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                                      ctypes.c_int]
-        lib.dd_rotor_step.restype = ctypes.c_int
-        _lib = lib
-        return lib
+    return _LIB.get()
 
 
 def why_not() -> str | None:
     """Why :func:`load_library` returned None (None when it loaded or was not tried)."""
-    return _reason
+    return _LIB.reason
 
 
 def _params(inner: InnerLoopStage, motors: MotorStage, aero: AeroStage) -> np.ndarray:

@@ -25,7 +25,6 @@ False and training uses the eager network.
 from __future__ import annotations
 
 import ctypes
-import threading
 from pathlib import Path
 
 import torch
@@ -33,47 +32,37 @@ import torch.nn.functional as F
 from torch import nn
 
 from ddbench.models.ddpm.unet import TemporalUnet
+from ddbench.nativebuild import NativeLibrary
 
 SOURCE = Path(__file__).with_name("native") / "train.c"
 ABI_VERSION = 3
 MAX_CHANNELS = 4096                   # MAXC in train.c
 
-_lock = threading.Lock()
-_lib: ctypes.CDLL | None = None
-_reason: str | None = None
-_tried = False
+def _setup(lib: ctypes.CDLL) -> None:
+    P, I, Fl = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
+    lib.dd_gn_mish_fwd.argtypes = [P, I, I, I, I, P, P, Fl, P, P, P, P, P]
+    lib.dd_gn_mish_bwd.argtypes = [P, P, I, I, I, I, P, P, P, P, P, P, P, P]
+    lib.dd_gn_mish_fwd.restype = lib.dd_gn_mish_bwd.restype = I
+    lib.dd_im2col.argtypes = lib.dd_col2im.argtypes = [P, I, I, I, I, I, I, I, P]
+    lib.dd_im2col.restype = lib.dd_col2im.restype = None
+    lib.dd_wpack.argtypes = lib.dd_wunpack.argtypes = [P, I, I, I, I, I, P]
+    lib.dd_wpack.restype = lib.dd_wunpack.restype = None
+
+
+_LIB = NativeLibrary(SOURCE, "ddtrain", ["-ffp-contract=fast"], "dd_train_abi_version", ABI_VERSION, _setup)
+_lib: ctypes.CDLL | None = None        # set by load_library() for the autograd functions below
 
 
 def load_library() -> ctypes.CDLL | None:
     """The compiled training kernels (built once into the native cache), or None (see :func:`why_not`)."""
-    global _lib, _reason, _tried
-    with _lock:
-        if _tried:
-            return _lib
-        _tried = True
-        from ddbench.nativebuild import build
-
-        lib, _reason = build(SOURCE, "ddtrain", ["-ffp-contract=fast"])
-        if lib is None:
-            return None
-        if lib.dd_train_abi_version() != ABI_VERSION:
-            _reason = f"{lib._name} has ABI {lib.dd_train_abi_version()}, expected {ABI_VERSION}"
-            return None
-        P, I, Fl = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
-        lib.dd_gn_mish_fwd.argtypes = [P, I, I, I, I, P, P, Fl, P, P, P, P, P]
-        lib.dd_gn_mish_bwd.argtypes = [P, P, I, I, I, I, P, P, P, P, P, P, P, P]
-        lib.dd_gn_mish_fwd.restype = lib.dd_gn_mish_bwd.restype = I
-        lib.dd_im2col.argtypes = lib.dd_col2im.argtypes = [P, I, I, I, I, I, I, I, P]
-        lib.dd_im2col.restype = lib.dd_col2im.restype = None
-        lib.dd_wpack.argtypes = lib.dd_wunpack.argtypes = [P, I, I, I, I, I, P]
-        lib.dd_wpack.restype = lib.dd_wunpack.restype = None
-        _lib = lib
-        return lib
+    global _lib
+    _lib = _LIB.get()
+    return _lib
 
 
 def why_not() -> str | None:
     """Why :func:`load_library` returned None (None when it loaded or was not tried)."""
-    return _reason
+    return _LIB.reason
 
 
 def available(net: nn.Module) -> bool:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ddbench.nativebuild import build
+from ddbench.nativebuild import NativeLibrary
 
 SOURCE = Path(__file__).with_name("unet.c")
 ABI_VERSION = 3
@@ -30,37 +30,25 @@ INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
 MAX_GN_CHANNELS = 1024                 # MAXC in unet.c
 
-_lock = threading.Lock()
-_lib: ctypes.CDLL | None = None
-_reason: str | None = None
-_tried = False
+def _setup(lib: ctypes.CDLL) -> None:
+    P, I = ctypes.c_void_p, ctypes.c_int
+    lib.dd_forward.argtypes = [P, I, P, P, P, I]
+    lib.dd_forward.restype = I
+    lib.dd_sample_plan.argtypes = [P, I, P, P, I, I, I, P, I, I, I, P, P, I, ctypes.c_float, P, P, P]
+    lib.dd_sample_plan.restype = I
+
+
+_LIB = NativeLibrary(SOURCE, "ddunet", ["-ffp-contract=fast"], "dd_abi_version", ABI_VERSION, _setup)
 
 
 def load_library() -> ctypes.CDLL | None:
     """The compiled sampler library (built on first use), or None with :func:`native_disabled_reason` set."""
-    global _lib, _reason, _tried
-    with _lock:
-        if _tried:
-            return _lib
-        _tried = True
-        lib, _reason = build(SOURCE, "ddunet", ["-ffp-contract=fast"])
-        if lib is None:
-            return None
-        if lib.dd_abi_version() != ABI_VERSION:
-            _reason = f"{lib._name} has ABI {lib.dd_abi_version()}, expected {ABI_VERSION}"
-            return None
-        P, I = ctypes.c_void_p, ctypes.c_int
-        lib.dd_forward.argtypes = [P, I, P, P, P, I]
-        lib.dd_forward.restype = I
-        lib.dd_sample_plan.argtypes = [P, I, P, P, I, I, I, P, I, I, I, P, P, I, ctypes.c_float, P, P, P]
-        lib.dd_sample_plan.restype = I
-        _lib, _reason = lib, None
-        return lib
+    return _LIB.get()
 
 
 def native_disabled_reason() -> str | None:
     """Why :func:`load_library` returned None (None when it loaded or was not tried)."""
-    return _reason
+    return _LIB.reason
 
 
 def panel_widths(N: int) -> list[int]:
