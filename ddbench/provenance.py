@@ -51,6 +51,22 @@ def machine() -> dict[str, Any]:
             "cpus": os.cpu_count(), "hostname": platform.node()}
 
 
+def native_paths() -> dict[str, str]:
+    """Which compiled paths this process has used so far: "native", the reason it fell back, or
+    "not used" (a path is only built when first needed; results agree to float rounding either way)."""
+    import sys
+
+    out = {}
+    for key, mod in (("ddpm_sampler", "ddbench.models.ddpm.native.runner"),
+                     ("ddpm_training", "ddbench.models.ddpm.train_fast"), ("sim_rotor", "ddbench.sim.native_rotor")):
+        lib = getattr(sys.modules[mod], "_LIB", None) if mod in sys.modules else None
+        if lib is None or not lib.tried:
+            out[key] = "not used"
+        else:
+            out[key] = "native" if lib.lib is not None else f"fallback ({lib.reason})"
+    return out
+
+
 def config_hash(obj: Any) -> str:
     """Stable short hash of a JSON-able config (sorted keys)."""
     blob = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
@@ -67,5 +83,6 @@ def provenance(config: Any = None, seed: int | None = None, **extra: Any) -> dic
         "versions": package_versions(),
         "git_revision": git_revision(),
         "machine": machine(),
+        "native": native_paths(),
         **extra,
     }

@@ -80,6 +80,9 @@ def test_fit_uses_the_fast_path_and_is_reproducible():
     for pa, pb in zip(a.net.parameters(), b.net.parameters()):
         assert torch.equal(pa, pb)                                  # same seed: the same weights
     assert curve[-1]["train_loss"] < 0.8 * curve[0]["train_loss"]   # and it learns
+    from ddbench.provenance import provenance
+
+    assert provenance()["native"]["ddpm_training"] == "native"      # and the results record it
 
 
 def test_fast_and_eager_training_agree():

@@ -34,7 +34,8 @@ def test_train_then_eval_prediction_and_bad_inputs(tmp_path):
     res = json.loads(r.stdout)
     assert res["steps"] == 150 and (ck / "model.json").is_file() and (ck / "training-curve.png").is_file()
     prov = json.loads((ck / "model.json").read_text())["provenance"]
-    assert {"config", "seed", "versions", "git_revision"} <= set(prov)
+    assert {"config", "seed", "versions", "git_revision", "native"} <= set(prov)
+    assert prov["native"]["ddpm_training"] == "not used"          # an SN-DNN run builds no DDPM kernels
 
     r = cli("eval", "prediction", "--models", str(ck), "--data", str(test), "--json")
     assert r.returncode == 0, r.stderr
