@@ -14,7 +14,8 @@
 from __future__ import annotations
 
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -110,10 +111,10 @@ def few_step_bench(checkpoint: str, data: str, repeats: int = 10) -> dict[str, A
     """DDIM and DPM-Solver++ at 1–20 steps against the K-step ancestral sampler of a trained DDPM
     checkpoint on 256 windows of held-out flight logs ``data`` (e.g. a ``paper-test`` collection):
     latency at B = 1, RMSE and energy score (N)."""
+    from ddbench.data.dataset import SequenceDataset
     from ddbench.errors import UserError
     from ddbench.models.base import load_checkpoint
     from ddbench.models.ddpm.bench import few_step_curve
-    from ddbench.data.dataset import SequenceDataset
 
     _threads1()
     model = load_checkpoint(checkpoint)

@@ -61,7 +61,7 @@ def build(source: Path, stem: str, flags: list[str] | None = None) -> tuple[ctyp
         return None, "disabled by DDBENCH_NATIVE=0"
     cc = os.environ.get("CC", "cc")
     try:
-        version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
+        version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30, check=False).stdout
     except (OSError, subprocess.SubprocessError) as e:
         return None, f"no C compiler ({cc}): {e}"
     texts = [source.read_text(), *(h.read_text() for h in sorted(source.parent.glob("*.h")))]
