@@ -52,11 +52,13 @@ def _compile(cc: str, source: Path, out: Path, march: bool, flags: list[str]) ->
         tmp.unlink(missing_ok=True)
 
 
-def build(source: Path, stem: str, flags: list[str] | None = None) -> tuple[ctypes.CDLL | None, str | None]:
+def build(source: Path, stem: str, flags: list[str] | None = None,
+          optional: list[str] | None = None) -> tuple[ctypes.CDLL | None, str | None]:
     """Compile ``source`` (with the headers beside it) once into the cache and load it.
 
-    Returns (library, None) or (None, why not). The cache key covers the source and header texts,
-    the compiler's version, the CPU flags and the compiler flags."""
+    ``optional`` flags (e.g. ``-fopenmp``) are dropped if the compiler rejects them. Returns
+    (library, None) or (None, why not). The cache key covers the source and header texts, the
+    compiler's version, the CPU flags and the compiler flags."""
     if os.environ.get("DDBENCH_NATIVE", "1") == "0":
         return None, "disabled by DDBENCH_NATIVE=0"
     cc = os.environ.get("CC", "cc")
@@ -65,18 +67,24 @@ def build(source: Path, stem: str, flags: list[str] | None = None) -> tuple[ctyp
     except (OSError, subprocess.SubprocessError) as e:
         return None, f"no C compiler ({cc}): {e}"
     texts = [source.read_text(), *(h.read_text() for h in sorted(source.parent.glob("*.h")))]
-    flags = list(flags or [])
-    key = hashlib.sha256("\0".join([*texts, version, _cpu_key(), " ".join(FLAGS + flags)]).encode()).hexdigest()
+    flags, optional = list(flags or []), list(optional or [])
+    key = hashlib.sha256("\0".join([*texts, version, _cpu_key(), " ".join(FLAGS + flags + optional)])
+                         .encode()).hexdigest()
     reason = None
     for d in (_cache_dir(), Path(tempfile.gettempdir()) / "ddbench-native"):
         path = d / f"{stem}-{key[:16]}.so"
         try:
             d.mkdir(parents=True, exist_ok=True)
             if not path.exists():
-                try:
-                    _compile(cc, source, path, True, flags)
-                except subprocess.CalledProcessError:
-                    _compile(cc, source, path, False, flags)      # a compiler without -march=native
+                # retried without -march=native, then without the optional flags
+                attempts = [(m, fl) for fl in ((flags + optional, flags) if optional else (flags,)) for m in (True, False)]
+                for i, (march, fl) in enumerate(attempts):
+                    try:
+                        _compile(cc, source, path, march, fl)
+                        break
+                    except subprocess.CalledProcessError:
+                        if i == len(attempts) - 1:
+                            raise
             return ctypes.CDLL(str(path)), None
         except (OSError, subprocess.SubprocessError) as e:
             reason = f"could not build {source.name} with {cc}: {e}"
@@ -90,10 +98,11 @@ class NativeLibrary:
     ``reason`` says why (no compiler, ``DDBENCH_NATIVE=0``, a failed build, an ABI mismatch against
     the integer the ``abi_symbol`` function returns). ``reset()`` forgets the attempt (tests)."""
 
-    def __init__(self, source: Path, stem: str, flags: list[str], abi_symbol: str, abi: int, setup):
+    def __init__(self, source: Path, stem: str, flags: list[str], abi_symbol: str, abi: int, setup,
+                 optional: list[str] | None = None):
         import threading
 
-        self.source, self.stem, self.flags = source, stem, list(flags)
+        self.source, self.stem, self.flags, self.optional = source, stem, list(flags), list(optional or [])
         self.abi_symbol, self.abi, self.setup = abi_symbol, int(abi), setup
         self._lock = threading.Lock()
         self.reset()
@@ -108,7 +117,7 @@ class NativeLibrary:
             if self.tried:
                 return self.lib
             self.tried = True
-            lib, self.reason = build(self.source, self.stem, self.flags)
+            lib, self.reason = build(self.source, self.stem, self.flags, self.optional)
             if lib is None:
                 return None
             found = getattr(lib, self.abi_symbol)()

@@ -109,3 +109,28 @@ def test_training_falls_back_to_eager_without_a_compiler(tmp_path, monkeypatch):
     curve = core.fit(rng.normal(size=(64, 12)).astype(np.float32), rng.normal(size=(64, 8, 3)).astype(np.float32),
                      steps=3, batch=16, lr=1e-3)
     assert np.isfinite(curve[-1]["train_loss"])
+
+
+def test_threaded_kernels_give_the_same_bits():
+    """The C kernels split their batch loops over torch's threads and reduce over samples in order:
+    1 and 2 threads give identical GroupNorm + Mish outputs and gradients."""
+    TF.load_library()
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(64, 8, 32, generator=g)
+    gamma, beta = torch.randn(32, generator=g), torch.randn(32, generator=g)
+    term, res, dy = torch.randn(64, 32, generator=g), torch.randn(64, 8, 32, generator=g), torch.randn(64, 8, 32,
+                                                                                                        generator=g)
+    out = []
+    before = torch.get_num_threads()
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            TF._lib.dd_train_set_threads(n)
+            xs, gs, bs, ts = (t.clone().requires_grad_(True) for t in (x, gamma, beta, term))
+            y = TF._GroupNormMish.apply(xs, gs, bs, ts, res, 8, 1e-5)
+            y.backward(dy)
+            out.append([y.detach(), xs.grad, gs.grad, bs.grad, ts.grad])
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(*out):
+        assert torch.equal(a, b)

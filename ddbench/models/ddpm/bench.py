@@ -116,16 +116,16 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256,
     interleaved over ``rounds`` in the same run (medians):
 
-    * ``train_ms``: ``DiffusionCore.fit`` as ``ddbench train`` runs it — the :mod:`.train_fast`
-      network path (C kernels + GEMM convolutions), fused Adam, multi-tensor EMA and clipping —
-      with ``threads`` torch threads (1: a second thread was measured to gain nothing here);
+    * ``train_ms`` / ``train_2threads_ms``: ``DiffusionCore.fit`` as ``ddbench train [--threads 2]``
+      runs it — the :mod:`.train_fast` network path (C kernels + GEMM convolutions), fused Adam,
+      multi-tensor EMA and clipping — with ``threads`` (default 1) and with 2 torch threads;
     * ``train_plain_eager_ms`` / ``train_plain_eager_2threads_ms``: the plain eager loop
       (:func:`_plain_eager_steps`) with 1 and 2 torch threads; the baseline of the speed-up is the
       faster of the two, so the ratio is against eager PyTorch given both cores;
     * ``train_eager_fit_ms``: ``fit`` with the eager network (what the optimiser fusions alone give).
 
-    With ``workers`` > 1 also data-parallel training of the fast path (:func:`parallel_train_bench`);
-    ``train_best_ms`` is then the faster of the two ways to use the machine, and ``train_meets_2x``
+    With ``workers`` > 1 also data-parallel training of the fast path (:func:`parallel_train_bench`).
+    ``train_best_ms`` is the fastest of these ways to use the machine, and ``train_meets_2x``
     compares it with the faster eager baseline.
     """
     torch.set_num_threads(threads)
@@ -134,12 +134,14 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
     x = rng.normal(size=(batch * 4, horizon, 3)).astype(np.float32)
 
-    def fit(fast_train: bool):
+    def fit(fast_train: bool, n_threads: int = threads):
         core.fast_train = fast_train
+        torch.set_num_threads(n_threads)
         try:
             core.fit(c, x, steps=steps, batch=batch, lr=2e-4)
         finally:
             core.fast_train = True
+            torch.set_num_threads(threads)
 
     def plain(n_threads: int):
         torch.set_num_threads(n_threads)
@@ -148,7 +150,8 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
         finally:
             torch.set_num_threads(threads)
 
-    runs = {"train_ms": lambda: fit(True), "train_eager_fit_ms": lambda: fit(False),
+    runs = {"train_ms": lambda: fit(True), "train_2threads_ms": lambda: fit(True, 2),
+            "train_eager_fit_ms": lambda: fit(False),
             "train_plain_eager_ms": lambda: plain(1), "train_plain_eager_2threads_ms": lambda: plain(2)}
     for f in runs.values():                                        # warm-up (builds the kernels too)
         f()
@@ -168,11 +171,11 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
                 "train_speedup_vs_plain": base / ms, "train_vs_jax_reference_561ms": 561.0 / ms,
                 "train_meets_2x": base / ms >= 2.0, "batch": batch, "train_threads": threads,
                 "paper_50k_steps_h": ms * 50_000 / 3.6e6})
+    best = min(ms, out["train_2threads_ms"])
     if workers > 1:
         out.update(parallel_train_bench(core, c, x, 4 * steps, batch, workers))
-        best = min(ms, out[f"train_dp{workers}_ms"])
-        out.update({"train_best_ms": best, "train_best_speedup_vs_plain": base / best,
-                    "train_meets_2x": base / best >= 2.0})
+        best = min(best, out[f"train_dp{workers}_ms"])
+    out.update({"train_best_ms": best, "train_best_speedup_vs_plain": base / best, "train_meets_2x": base / best >= 2.0})
     return out
 
 

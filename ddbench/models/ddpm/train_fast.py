@@ -35,7 +35,7 @@ from ddbench.models.ddpm.unet import TemporalUnet
 from ddbench.nativebuild import NativeLibrary
 
 SOURCE = Path(__file__).with_name("native") / "train.c"
-ABI_VERSION = 3
+ABI_VERSION = 4
 MAX_CHANNELS = 4096                   # MAXC in train.c
 
 def _setup(lib: ctypes.CDLL) -> None:
@@ -47,9 +47,12 @@ def _setup(lib: ctypes.CDLL) -> None:
     lib.dd_im2col.restype = lib.dd_col2im.restype = None
     lib.dd_wpack.argtypes = lib.dd_wunpack.argtypes = [P, I, I, I, I, I, P]
     lib.dd_wpack.restype = lib.dd_wunpack.restype = None
+    lib.dd_train_set_threads.argtypes = [I]
+    lib.dd_train_set_threads.restype = None
 
 
-_LIB = NativeLibrary(SOURCE, "ddtrain", ["-ffp-contract=fast"], "dd_train_abi_version", ABI_VERSION, _setup)
+_LIB = NativeLibrary(SOURCE, "ddtrain", ["-ffp-contract=fast"], "dd_train_abi_version", ABI_VERSION, _setup,
+                     optional=["-fopenmp"])
 _lib: ctypes.CDLL | None = None        # set by load_library() for the autograd functions below
 
 
@@ -223,6 +226,7 @@ def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor
     if load_library() is None:
         raise RuntimeError(f"train_fast: kernels not available ({why_not()})")
     _check_supported(net)
+    _lib.dd_train_set_threads(torch.get_num_threads())      # the batch loops use torch's threads
     e = net.embedding(k, c)
     terms = [blk.emb(e) for blk in net.res_blocks()]
     h = x.contiguous()

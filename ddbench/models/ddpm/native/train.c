@@ -29,6 +29,13 @@
 
 #define MAXC 4096
 
+/* Threads for the batch loops below (OpenMP, when compiled with it; the runtime is the one PyTorch
+ * loaded, so these threads are its threads). Every result is independent of the thread count:
+ * per-sample work is split by sample, and sums over samples are reduced serially in sample order. */
+static int g_threads = 1;
+void dd_train_set_threads(int n) { g_threads = n < 1 ? 1 : n; }
+#define PAR_FOR _Pragma("omp parallel for num_threads(g_threads) schedule(static) if(g_threads > 1)")
+
 /* 1/d to ~1 ulp: the hardware estimate (14 bits) and one Newton step where AVX-512 has it
  * (a division costs ~16 cycles per vector there), else a division. */
 static inline v16 vrecip(v16 d) {
@@ -110,8 +117,9 @@ static void gn_stats(const float *x, int T, int C, int G, float eps, const float
 int dd_gn_mish_fwd(const float *x, int B, int T, int C, int G, const float *gamma, const float *beta, float eps,
                    const float *term, const float *res, float *y, float *mean, float *rstd) {
     if (C > MAXC || G < 1 || C % G) return -1;
-    float scale[MAXC], shift[MAXC];
+    PAR_FOR
     for (int b = 0; b < B; b++) {
+        float scale[MAXC], shift[MAXC];
         const float *xb = x + (size_t)b * T * C;
         float *yb = y + (size_t)b * T * C;
         gn_stats(xb, T, C, G, eps, gamma, beta, mean + (size_t)b * G, rstd + (size_t)b * G, scale, shift);
@@ -140,10 +148,12 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
                    float *dbeta, float *dterm) {
     if (C > MAXC || G < 1 || C % G) return -1;
     const int cg = C / G;
-    float scale[MAXC], shift[MAXC], a1[MAXC], a2[MAXC], k1[MAXC], k2[MAXC];
-    double dg[MAXC], db[MAXC];
-    for (int c = 0; c < C; c++) { dg[c] = 0.0; db[c] = 0.0; }
+    float *part = malloc(sizeof(float) * 2 * (size_t)B * C);    /* per-sample dbeta, dgamma terms */
+    if (!part) return -2;
+    PAR_FOR
     for (int b = 0; b < B; b++) {
+        float scale[MAXC], shift[MAXC], a1[MAXC], a2[MAXC], k1[MAXC], k2[MAXC];
+        float *pdb = part + 2 * (size_t)b * C, *pdg = pdb + C;
         const float *xb = x + (size_t)b * T * C, *gb = dy + (size_t)b * T * C;
         float *dxb = dx + (size_t)b * T * C;
         const float *mu = mean + (size_t)b * G, *rs = rstd + (size_t)b * G;
@@ -193,8 +203,8 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
             for (int c = g * cg; c < (g + 1) * cg; c++) {
                 s1 += (double)gamma[c] * a1[c];
                 s2 += (double)gamma[c] * a2[c];
-                db[c] += a1[c];
-                dg[c] += a2[c];
+                pdb[c] = a1[c];
+                pdg[c] = a2[c];
             }
             const double n = (double)T * cg, m1 = s1 / n, m2 = s2 / n, r = rs[g];
             for (int c = g * cg; c < (g + 1) * cg; c++) {
@@ -211,13 +221,23 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
             for (; c < C; c++) dr[c] = dr[c] * scale[c] + xr[c] * a1[c] + a2[c];
         }
     }
-    for (int c = 0; c < C; c++) { dgamma[c] = (float)dg[c]; dbeta[c] = (float)db[c]; }
+    for (int c = 0; c < C; c++) {                   /* serial, in sample order: thread-count independent */
+        double dg = 0.0, db = 0.0;
+        for (int b = 0; b < B; b++) {
+            db += part[2 * (size_t)b * C + c];
+            dg += part[2 * (size_t)b * C + C + c];
+        }
+        dgamma[c] = (float)dg;
+        dbeta[c] = (float)db;
+    }
+    free(part);
     return 0;
 }
 
 /* cols (B*To, k*C) from x (B, T, C): kernel k, stride s, zero padding p, To output steps. */
 void dd_im2col(const float *x, int B, int T, int C, int k, int s, int p, int To, float *cols) {
     const size_t row = (size_t)k * C;
+    PAR_FOR
     for (int b = 0; b < B; b++)
         for (int t = 0; t < To; t++) {
             float *cr = cols + ((size_t)b * To + t) * row;
@@ -236,6 +256,7 @@ void dd_im2col(const float *x, int B, int T, int C, int k, int s, int p, int To,
 void dd_col2im(const float *dcols, int B, int T, int C, int k, int s, int p, int To, float *dx) {
     const size_t row = (size_t)k * C;
     memset(dx, 0, sizeof(float) * (size_t)B * T * C);
+    PAR_FOR
     for (int b = 0; b < B; b++)
         for (int t = 0; t < To; t++) {
             const float *cr = dcols + ((size_t)b * To + t) * row;
@@ -269,4 +290,4 @@ void dd_wunpack(const float *dwmat, int N, int C, int k, int lo, int hi, float *
                 dW[((size_t)o * C + c) * k + j] = (j >= lo && j < hi) ? dwmat[((size_t)o * kk + (j - lo)) * C + c] : 0.0f;
 }
 
-int dd_train_abi_version(void) { return 3; }
+int dd_train_abi_version(void) { return 4; }
