@@ -248,7 +248,7 @@ def train(model: str = typer.Option(..., help="registered model name"),
           resume: bool = typer.Option(False, help="continue from the last training checkpoint in OUT/train-state (ddpm, sn-dnn, gpt; gp has no iterative state and refits)"),
           out: Optional[Path] = typer.Option(None, help="checkpoint folder (default runs/models/MODEL-PRESET)"),
           set_: list[str] = typer.Option([], "--set", help="config override KEY=VALUE (TOML value)"),
-          threads: int = typer.Option(1, min=1, help="torch threads"),
+          threads: int = typer.Option(1, min=1, help="torch threads (ddpm: 2 are ≈ 1.2× faster on 2 free cores)"),
           workers: int = typer.Option(1, min=1, help="ddpm: data-parallel training processes (batch/W each)"),
           as_json: bool = typer.Option(False, "--json")) -> None:
     """Train a residual model; writes an atomic, resumable checkpoint with provenance and a curve PNG."""

@@ -16,8 +16,9 @@ thin 1-D convolutions takes ≈ 3.5× its forward, and GroupNorm and Mish run at
 * GroupNorm followed by Mish — plus the residual block's embedding term or its residual input —
   is one fused C pass forward and one backward (``train.c`` gives the equations).
 
-Measured (``ddbench bench train``, paper preset, batch 256, one thread): ≈ 70 ms per ``fit`` step
-against ≈ 135 ms for the plain eager loop. Weights are the network's own parameters (packed into
+The C kernels' batch loops run on torch's OpenMP threads (their results do not depend on the
+thread count). Measured (``ddbench bench train``, paper preset, batch 256): 55–66 ms per ``fit``
+step with 2 threads, 73–76 ms with 1, against 92–113 ms for the plain eager loop on 2 threads. Weights are the network's own parameters (packed into
 the im2col order per step, in C), so the optimiser, EMA, checkpoints and the sampler are unchanged. Without a C compiler (or ``DDBENCH_NATIVE=0``) :func:`available` is
 False and training uses the eager network.
 """
