@@ -276,6 +276,7 @@ void dd_col2im(const float *dcols, int B, int T, int C, int k, int s, int p, int
 /* wmat (N, (hi-lo)*C) with wmat[o, (j-lo)*C + c] = W[o, c, j] for taps lo <= j < hi; W (N, C, k). */
 void dd_wpack(const float *W, int N, int C, int k, int lo, int hi, float *wmat) {
     const int kk = hi - lo;
+    PAR_FOR
     for (int o = 0; o < N; o++)
         for (int c = 0; c < C; c++)
             for (int j = lo; j < hi; j++) wmat[((size_t)o * kk + (j - lo)) * C + c] = W[((size_t)o * C + c) * k + j];
@@ -284,6 +285,7 @@ void dd_wpack(const float *W, int N, int C, int k, int lo, int hi, float *wmat) 
 /* Adjoint of dd_wpack: dW (N, C, k) from dwmat, zero at the taps outside lo … hi-1. */
 void dd_wunpack(const float *dwmat, int N, int C, int k, int lo, int hi, float *dW) {
     const int kk = hi - lo;
+    PAR_FOR
     for (int o = 0; o < N; o++)
         for (int c = 0; c < C; c++)
             for (int j = 0; j < k; j++)
