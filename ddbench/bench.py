@@ -61,27 +61,32 @@ def sim_dt(sim) -> float:
     return float(getattr(sim, "dt", 0.002))
 
 
-def flight_bench(duration: float = 60.0, with_ddpm: bool = True) -> dict[str, Any]:
+def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 3) -> dict[str, Any]:
     """Real-time factors (simulated s per wall s) of a PID hover and of 60 s DM-AC hovers at K = 20
     with the paper-size DDPM (``dmac_k20_*``) and with the default ``cpu``-preset size
-    (``dmac_cpu_k20_*``, the network ``ddbench train`` builds unless told otherwise)."""
+    (``dmac_cpu_k20_*``, the network ``ddbench train`` builds unless told otherwise); each the
+    median of ``repeats`` flights (these machines are noisy)."""
     from ddbench.control.pid import PIDController
     from ddbench.eval.closed_loop import FlightSpec, fly
 
     _threads1()
     out: dict[str, Any] = {}
-    res = fly(FlightSpec(trajectory="hover", duration=20.0), PIDController(), None, [0])
-    out["pid_hover_realtime_factor"] = round(20.0 / res.wall_s, 1)
+    walls = [fly(FlightSpec(trajectory="hover", duration=20.0), PIDController(), None, [0]).wall_s
+             for _ in range(repeats)]
+    out["pid_hover_realtime_factor"] = round(20.0 / float(np.median(walls)), 1)
     if with_ddpm:
         from ddbench.eval.matrix import build_controller
 
         for key, preset in (("dmac_k20", "paper"), ("dmac_cpu_k20", "cpu")):
             model = untrained_paper_ddpm(preset=preset)
-            res = fly(FlightSpec(trajectory="hover", duration=duration, hold=0.0),
-                      build_controller("ac", has_model=True), model, [0])
-            out[f"{key}_60s_wall_s"] = round(res.wall_s, 2)
-            out[f"{key}_realtime_factor"] = round(duration / res.wall_s, 1)
-            out[f"{key}_model_ms"] = round(res.metrics[0]["model_ms"], 3)
+            runs = [fly(FlightSpec(trajectory="hover", duration=duration, hold=0.0),
+                        build_controller("ac", has_model=True), model, [0]) for _ in range(repeats)]
+            wall = float(np.median([r.wall_s for r in runs]))
+            out[f"{key}_60s_wall_s"] = round(wall, 2)
+            out[f"{key}_realtime_factor"] = round(duration / wall, 1)
+            out[f"{key}_realtime_factor_range"] = [round(duration / max(r.wall_s for r in runs), 1),
+                                                   round(duration / min(r.wall_s for r in runs), 1)]
+            out[f"{key}_model_ms"] = round(float(np.median([r.metrics[0]["model_ms"] for r in runs])), 3)
         out["dmac_model_ms"] = out["dmac_k20_model_ms"]
     return out
 
