@@ -105,6 +105,13 @@ def test_bad_config_is_a_user_error():
         DDPMResidualModel(preset="tiny", sampler="ddim", sampler_steps=50)
     with pytest.raises(UserError, match="unknown preset"):
         DDPMResidualModel(preset="huge")
+    with pytest.raises(UserError, match="'fast_train' must be true or false, got 'yes'"):
+        DDPMResidualModel(preset="tiny", fast_train="yes")        # a string would switch it on silently
+    with pytest.raises(UserError, match="'steps' must be an integer"):
+        DDPMResidualModel(preset="tiny", steps=1.5)
+    with pytest.raises(UserError, match="'dim_mults' must be a list of integers"):
+        DDPMResidualModel(preset="tiny", dim_mults="12")
+    DDPMResidualModel(preset="tiny", clip=None, lr=1, sampler_steps=None)   # None and an int lr are fine
 
 
 # ---- trained model -----------------------------------------------------------------------------

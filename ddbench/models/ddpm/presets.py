@@ -42,13 +42,39 @@ COMMON: dict = {"K": 20, "prediction": "epsilon", "clip": 8.0, "film": False, "e
 
 
 def resolve(preset: str, overrides: dict) -> dict:
-    """COMMON ∪ PRESETS[preset] ∪ overrides; unknown override keys raise UserError."""
+    """COMMON ∪ PRESETS[preset] ∪ overrides; unknown keys and values of the wrong type raise UserError."""
     if preset not in PRESETS:
         raise UserError(f"ddpm: unknown preset '{preset}'; expected one of {', '.join(PRESETS)}")
     cfg = {**COMMON, **PRESETS[preset]}
     bad = sorted(set(overrides) - set(cfg))
     if bad:
         raise UserError(f"ddpm: unknown config key(s) {', '.join(bad)}; expected some of {', '.join(sorted(cfg))}")
+    for key, value in overrides.items():
+        _check_type(key, value, cfg[key])
     cfg.update(overrides)
     cfg["dim_mults"] = tuple(cfg["dim_mults"])
     return cfg
+
+
+#: keys whose value may be None although their default is not (clip = None: no x̂0 clipping)
+_NULLABLE = {"clip"}
+
+
+def _check_type(key: str, value, default) -> None:
+    """An override must have its default's type (ints where an int is expected, true/false for
+    switches, …): a string such as "yes" would otherwise switch an option on silently."""
+    if value is None and (default is None or key in _NULLABLE):
+        return
+    if isinstance(default, bool):
+        ok, want = isinstance(value, bool), "true or false"
+    elif isinstance(default, int) or default is None:       # None defaults: sampler_steps, checkpoint_every
+        ok, want = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    elif isinstance(default, float):
+        ok, want = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+    elif isinstance(default, str):
+        ok, want = isinstance(value, str), "a string"
+    else:                                                    # dim_mults
+        ok = isinstance(value, (list, tuple)) and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+        want = "a list of integers"
+    if not ok:
+        raise UserError(f"ddpm: config key '{key}' must be {want}, got {value!r}")
