@@ -18,6 +18,7 @@ import os
 import platform
 import subprocess
 import tempfile
+import threading
 from pathlib import Path
 
 FLAGS = ["-O3", "-std=gnu11", "-fPIC", "-shared"]
@@ -100,8 +101,6 @@ class NativeLibrary:
 
     def __init__(self, source: Path, stem: str, flags: list[str], abi_symbol: str, abi: int, setup,
                  optional: list[str] | None = None):
-        import threading
-
         self.source, self.stem, self.flags, self.optional = source, stem, list(flags), list(optional or [])
         self.abi_symbol, self.abi, self.setup = abi_symbol, int(abi), setup
         self._lock = threading.Lock()

@@ -42,18 +42,12 @@ def force_to_attitude(u: np.ndarray, yaw: np.ndarray | float, max_thrust: float,
 
 
 def _quat_of(d0, d1, d2, s21, s02, s10) -> np.ndarray:
-    """(B, 4) (w, x, y, z), w >= 0, from the diagonal d and the skew differences s21 = R21 - R12,
-    s02 = R02 - R20, s10 = R10 - R01 of a rotation matrix (see :func:`_rot_to_quat`)."""
+    """(B, 4) (w, x, y, z), w >= 0, of a rotation matrix given its diagonal d and skew differences
+    s21 = R21 - R12, s02 = R02 - R20, s10 = R10 - R01: magnitudes from the diagonal,
+    |q_i| = sqrt(max(0, 1 ± R00 ± R11 ± R22))/2, signs from the skew part; stable for every rotation."""
     q = np.empty((len(d0), 4))
     q[:, 0] = 0.5 * np.sqrt(np.maximum(0.0, 1 + d0 + d1 + d2))
     q[:, 1] = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1 + d0 - d1 - d2)), s21)
     q[:, 2] = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1 - d0 + d1 - d2)), s02)
     q[:, 3] = np.copysign(0.5 * np.sqrt(np.maximum(0.0, 1 - d0 - d1 + d2)), s10)
     return q / np.sqrt(np.add.reduce(q * q, axis=1))[:, None]
-
-
-def _rot_to_quat(R: np.ndarray) -> np.ndarray:
-    """(B, 3, 3) -> (B, 4) (w, x, y, z), w >= 0: magnitudes from the diagonal, signs from the
-    skew part (|q_i| = sqrt(max(0, 1 +- R00 +- R11 +- R22))/2), stable for every rotation."""
-    return _quat_of(R[:, 0, 0], R[:, 1, 1], R[:, 2, 2], R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
-                    R[:, 1, 0] - R[:, 0, 1])

@@ -85,7 +85,7 @@ class NativeRotor:
         src = a
         ok = a.dtype == np.float64 and a.strides[0] != 0 and (a.ndim == 1 or a[0].flags.c_contiguous)
         if not ok:
-            if i >= 9:
+            if i >= 9:                         # written by the C call: a copy would lose the writes
                 raise ValueError(f"native rotor: state array {i} must be float64 with contiguous rows")
             a = np.ascontiguousarray(a, dtype=np.float64)
         self.ptr[i] = a.ctypes.data
@@ -98,9 +98,7 @@ class NativeRotor:
         rows) and accumulates F_thrust and F_aero; all (B, 3) with contiguous rows."""
         for i, a in zip(range(17, 21), (xf, xm, sum_t, sum_a)):
             if self._cache[i] is not a:
-                self._set(i, a)
-                if self._keep[i] is not a:
-                    raise ValueError("native rotor: wrench targets must be float64 with contiguous rows")
+                self._set(i, a)                # written to: must not need a copy (_set raises)
 
     def __call__(self, st: StepState, apply: bool = False) -> None:
         inner = self.stages[0]

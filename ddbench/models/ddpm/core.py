@@ -31,6 +31,7 @@ import torch
 from ddbench.errors import DataError, UserError
 from ddbench.io import atomic_path
 from ddbench.models.ddpm import samplers as S
+from ddbench.models.ddpm import train_fast
 from ddbench.models.ddpm.parallel import Group, allreduce_mean, gather_generators, pack_state, rank_seed
 from ddbench.models.ddpm.schedule import Schedule
 from ddbench.models.ddpm.unet import MLPDenoiser, TemporalUnet, check_horizon, n_params
@@ -98,13 +99,9 @@ class DiffusionCore:
         """net(xk, k, c), on the :mod:`.train_fast` path for the training network when enabled."""
         if net is self.net and getattr(self, "fast_train", False) and torch.is_grad_enabled():
             if getattr(self, "_train_fast_ok", None) is None:
-                from ddbench.models.ddpm import train_fast
-
                 self._train_fast_ok = train_fast.available(net)
             if self._train_fast_ok:
-                from ddbench.models.ddpm.train_fast import forward
-
-                return forward(net, xk, k, c)
+                return train_fast.forward(net, xk, k, c)
         return net(xk, k, c)
 
     @property
@@ -112,8 +109,6 @@ class DiffusionCore:
         """'native' when training runs through :mod:`.train_fast`, else 'eager'."""
         if not self.fast_train:
             return "eager"
-        from ddbench.models.ddpm import train_fast
-
         return "native" if train_fast.available(self.net) else "eager"
 
     def _ema_update(self) -> None:
@@ -198,7 +193,7 @@ class DiffusionCore:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if world > 1:
-            value = allreduce_mean(self.net, loss, world)
+            value = allreduce_mean(self.net, loss)
         else:
             value = float(loss.detach())
         if grad_clip:

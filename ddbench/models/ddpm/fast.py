@@ -301,8 +301,7 @@ class FastSampler:
             if self.native is not None:
                 terms_all = self.native.terms(self._embeddings(c))            # (K, B, n_terms)
                 need = self._need.get((sampler, steps))
-                if need is None:
-                    S.check_sampler(sampler)
+                if need is None:                                           # n_noise checks the name
                     need = self._need[(sampler, steps)] = S.n_noise(sampler, core.K, steps)
                 if noise.shape[0] < need:
                     from ddbench.errors import UserError

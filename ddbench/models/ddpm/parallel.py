@@ -89,24 +89,16 @@ class SharedGradients:
         return float(total[-1])
 
 
-#: the shared-memory reducer of the running data-parallel group in this process (None: use gloo)
+#: the shared-memory reducer of the running data-parallel group in this process
 _shared: SharedGradients | None = None
 
 
-def allreduce_mean(net: torch.nn.Module, loss: torch.Tensor, world: int) -> float:
-    """Average the gradients of ``net`` and the loss over all ranks in place; returns the mean loss."""
-    if _shared is not None:
-        return _shared.mean_(net, loss)
-    params = [p for p in net.parameters() if p.grad is not None]
-    flat = torch.cat([p.grad.reshape(-1) for p in params] + [loss.detach().reshape(1)])
-    dist.all_reduce(flat)
-    flat /= world
-    i = 0
-    for p in params:
-        n = p.numel()
-        p.grad.copy_(flat[i:i + n].view_as(p.grad))
-        i += n
-    return float(flat[-1])
+def allreduce_mean(net: torch.nn.Module, loss: torch.Tensor) -> float:
+    """Average the gradients of ``net`` and the loss over all ranks in place; returns the mean loss.
+    Called by every rank of a running :class:`Group` (whose :class:`SharedGradients` it uses)."""
+    if _shared is None:
+        raise RuntimeError("ddpm: allreduce_mean outside a data-parallel group")
+    return _shared.mean_(net, loss)
 
 
 def gather_generators(g: torch.Generator, world: int) -> list[torch.Tensor]:
