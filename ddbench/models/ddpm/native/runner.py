@@ -4,7 +4,7 @@ Why C: at the paper's widths (≈ 5 MFLOP per forward) a K = 20 sample is bound 
 overhead — PyTorch spends 3–20 µs in dispatch per operator and the U-Net has ≈ 250 of them per
 forward, TorchScript included. Here the network becomes a list of ≈ 80 fixed-size instructions
 (convolution, fused GroupNorm + Mish + embedding term or residual, copy) executed in one C call;
-the whole ancestral sampler runs in one call too. Nothing is approximated: the numbers equal the
+a whole sampler (ancestral, DDIM or DPM-Solver++, by its plan) runs in one call too. Nothing is approximated: the numbers equal the
 eager network's to float rounding (tested, max |Δ| ≤ 1e-4 under the same noise).
 
 Building: :func:`ddbench.nativebuild.build` compiles the source once per (source, compiler, CPU
@@ -29,6 +29,7 @@ ABI_VERSION = 3
 INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
 MAX_GN_CHANNELS = 1024                 # MAXC in unet.c
+
 
 def _setup(lib: ctypes.CDLL) -> None:
     P, I = ctypes.c_void_p, ctypes.c_int
