@@ -111,22 +111,26 @@ def _plain_eager_steps(core: DiffusionCore, c: np.ndarray, x: np.ndarray, steps:
         core.fast_train = fast_train
 
 
-def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1, rounds: int = 3,
+def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1, rounds: int = 5,
                 workers: int = 2) -> dict:
-    """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256,
-    interleaved over ``rounds`` in the same run (medians):
+    """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256.
+
+    Ways of running a step, each timed over ``steps`` steps after one untimed warm-up step (the
+    first step after a change of thread count pays for re-sizing the thread pools, which a training
+    run does once), all of them in every one of ``rounds`` rounds of the same run:
 
     * ``train_ms`` / ``train_2threads_ms``: ``DiffusionCore.fit`` as ``ddbench train [--threads 2]``
-      runs it — the :mod:`.train_fast` network path (C kernels + GEMM convolutions), fused Adam,
-      multi-tensor EMA and clipping — with ``threads`` (default 1) and with 2 torch threads;
+      runs it — the :mod:`.train_fast` network path (C kernels + GEMM convolutions), Adam, clipping
+      and EMA each one call on flat buffers (:mod:`.flat`) — with ``threads`` (default 1) and 2 threads;
     * ``train_plain_eager_ms`` / ``train_plain_eager_2threads_ms``: the plain eager loop
-      (:func:`_plain_eager_steps`) with 1 and 2 torch threads; the baseline of the speed-up is the
-      faster of the two, so the ratio is against eager PyTorch given both cores;
-    * ``train_eager_fit_ms``: ``fit`` with the eager network (what the optimiser fusions alone give).
+      (:func:`_plain_eager_steps`) with 1 and 2 torch threads;
+    * ``train_eager_fit_ms``: ``fit`` with the eager network (what the bookkeeping alone gives).
 
-    With ``workers`` > 1 also data-parallel training of the fast path (:func:`parallel_train_bench`).
-    ``train_best_ms`` is the fastest of these ways to use the machine, and ``train_meets_2x``
-    compares it with the faster eager baseline.
+    Times are medians over the rounds. The speed-up is paired: per round, the faster eager loop
+    (1 or 2 threads: eager PyTorch given both cores) over the faster ``fit`` (1 or 2 threads), and
+    ``train_best_speedup_vs_plain`` is the median of those ratios (``..._range`` their min and max),
+    so that the machine's drift between rounds cancels. With ``workers`` > 1 also data-parallel
+    training (:func:`parallel_train_bench`, reported apart, in its own processes).
     """
     torch.set_num_threads(threads)
     core = paper_core(horizon, fast_train=True)
@@ -134,48 +138,54 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
     x = rng.normal(size=(batch * 4, horizon, 3)).astype(np.float32)
 
-    def fit(fast_train: bool, n_threads: int = threads):
+    def fit(fast_train: bool, n_threads: int, n_steps: int):
         core.fast_train = fast_train
         torch.set_num_threads(n_threads)
         try:
-            core.fit(c, x, steps=steps, batch=batch, lr=2e-4)
+            core.fit(c, x, steps=n_steps, batch=batch, lr=2e-4)
         finally:
             core.fast_train = True
-            torch.set_num_threads(threads)
 
-    def plain(n_threads: int):
+    def plain(n_threads: int, n_steps: int):
         torch.set_num_threads(n_threads)
-        try:
-            _plain_eager_steps(core, c, x, steps, batch)
-        finally:
-            torch.set_num_threads(threads)
+        _plain_eager_steps(core, c, x, n_steps, batch)
 
-    runs = {"train_ms": lambda: fit(True), "train_2threads_ms": lambda: fit(True, 2),
-            "train_eager_fit_ms": lambda: fit(False),
-            "train_plain_eager_ms": lambda: plain(1), "train_plain_eager_2threads_ms": lambda: plain(2)}
-    for f in runs.values():                                        # warm-up (builds the kernels too)
-        f()
+    runs = {"train_ms": lambda n: fit(True, threads, n), "train_2threads_ms": lambda n: fit(True, 2, n),
+            "train_eager_fit_ms": lambda n: fit(False, threads, n),
+            "train_plain_eager_ms": lambda n: plain(1, n), "train_plain_eager_2threads_ms": lambda n: plain(2, n)}
     times: dict[str, list[float]] = {k: [] for k in runs}
     cpu: list[float] = []
-    for _ in range(rounds):
-        for k, f in runs.items():
-            t0, c0 = time.perf_counter(), time.process_time()
-            f()
-            times[k].append((time.perf_counter() - t0) / steps * 1e3)
-            if k == "train_ms":
-                cpu.append((time.process_time() - c0) / steps * 1e3)
+    ratios: list[float] = []
+    try:
+        for f in runs.values():                                    # warm-up (builds the kernels too)
+            f(2)
+        for _ in range(rounds):
+            for k, f in runs.items():
+                f(1)                                               # untimed: after the thread switch
+                t0, c0 = time.perf_counter(), time.process_time()
+                f(steps)
+                times[k].append((time.perf_counter() - t0) / steps * 1e3)
+                if k == "train_ms":
+                    cpu.append((time.process_time() - c0) / steps * 1e3)
+            best = min(times["train_ms"][-1], times["train_2threads_ms"][-1])
+            base = min(times["train_plain_eager_ms"][-1], times["train_plain_eager_2threads_ms"][-1])
+            ratios.append(base / best)
+    finally:
+        torch.set_num_threads(threads)
     out = {k: float(np.median(v)) for k, v in times.items()}
     ms = out["train_ms"]
     base = min(out["train_plain_eager_ms"], out["train_plain_eager_2threads_ms"])
+    best = min(ms, out["train_2threads_ms"])
+    speedup = float(np.median(ratios))
     out.update({"train_cpu_ms": float(np.median(cpu)), "train_backend": core.train_backend,
                 "train_speedup_vs_plain": base / ms, "train_vs_jax_reference_561ms": 561.0 / ms,
-                "train_meets_2x": base / ms >= 2.0, "batch": batch, "train_threads": threads,
-                "paper_50k_steps_h": ms * 50_000 / 3.6e6})
-    best = min(ms, out["train_2threads_ms"])
+                "train_best_ms": best, "train_best_speedup_vs_plain": speedup,
+                "train_best_speedup_vs_plain_range": [float(min(ratios)), float(max(ratios))],
+                "train_best_vs_jax_reference_561ms": 561.0 / best,
+                "train_meets_2x": speedup >= 2.0, "batch": batch, "train_threads": threads, "rounds": rounds,
+                "paper_50k_steps_h": best * 50_000 / 3.6e6})
     if workers > 1:
         out.update(parallel_train_bench(core, c, x, 4 * steps, batch, workers))
-        best = min(best, out[f"train_dp{workers}_ms"])
-    out.update({"train_best_ms": best, "train_best_speedup_vs_plain": base / best, "train_meets_2x": base / best >= 2.0})
     return out
 
 

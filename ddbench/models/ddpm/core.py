@@ -20,6 +20,7 @@ toy 1-D experiment (``net="mlp"``).
 from __future__ import annotations
 
 import copy
+import gc
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -32,6 +33,7 @@ from ddbench.errors import DataError, UserError
 from ddbench.io import atomic_path
 from ddbench.models.ddpm import samplers as S
 from ddbench.models.ddpm import train_fast
+from ddbench.models.ddpm.flat import GC_EVERY, FlatAdam, flatten_, is_flat, young_gc
 from ddbench.models.ddpm.parallel import Group, allreduce_mean, gather_generators, pack_state, rank_seed
 from ddbench.models.ddpm.schedule import Schedule
 from ddbench.models.ddpm.unet import MLPDenoiser, TemporalUnet, check_horizon, n_params
@@ -111,13 +113,19 @@ class DiffusionCore:
             return "eager"
         return "native" if train_fast.available(self.net) else "eager"
 
-    def _ema_update(self) -> None:
+    def _ema_weight(self) -> float:
+        """1 - d of the next EMA update, d = min(decay, (1 + n)/(10 + n)) (module doc); counts it."""
         n = self.ema_updates
-        d = min(self.ema_decay, (1.0 + n) / (10.0 + n))
-        with torch.no_grad():                      # θ_ema ← d·θ_ema + (1 - d)·θ, one fused call
-            torch._foreach_lerp_(list(self.ema.parameters()), [p.detach() for p in self.net.parameters()], 1.0 - d)
         self.ema_updates += 1
         self._fast_sampler = None
+        return 1.0 - min(self.ema_decay, (1.0 + n) / (10.0 + n))
+
+    def _ema_target(self, flat: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """(EMA buffer, weight) for FlatAdam.step, the EMA parameters made views of one buffer."""
+        ema_params = list(self.ema.parameters())
+        if not is_flat(ema_params, getattr(self, "_ema_flat", None)):
+            self._ema_flat = flatten_(ema_params)
+        return self._ema_flat, self._ema_weight()
 
     def fit(self, cond: np.ndarray, x: np.ndarray, *, steps: int, batch: int, lr: float,
             val: tuple[np.ndarray, np.ndarray] | None = None, progress=None, eval_every: int = 0,
@@ -140,7 +148,7 @@ class DiffusionCore:
         workers = int(workers)
         if workers < 1 or batch % workers:
             raise UserError(f"ddpm: workers must be >= 1 and divide the batch (got workers={workers}, batch={batch})")
-        opt = torch.optim.Adam(self.net.parameters(), lr=lr, fused=True)   # one fused multi-tensor kernel
+        opt = FlatAdam(self.net.parameters(), lr=lr)         # Adam, clipping and EMA each one call (.flat)
         g = torch.Generator().manual_seed(rank_seed(self.seed, 0))
         curve: list[dict] = []
         start = 0
@@ -166,10 +174,13 @@ class DiffusionCore:
         self.net.train()
         acc, n_acc, t0 = 0.0, 0, time.perf_counter()
         ok = False
+        gc_on = gc.isenabled()
+        gc.disable()        # see flat.young_gc
         try:
             for step in range(start + 1, steps + 1):
-                loss = self.train_step(opt, g, cond_t, x_t, N, batch // workers, grad_clip, workers)
-                self._ema_update()
+                if step % GC_EVERY == 0:
+                    young_gc()
+                loss = self.train_step(opt, g, cond_t, x_t, N, batch // workers, grad_clip, workers, ema=True)
                 self.steps_done = step
                 acc += loss
                 n_acc += 1
@@ -179,26 +190,28 @@ class DiffusionCore:
                     acc, n_acc = 0.0, 0
             ok = True
         finally:
+            if gc_on:
+                young_gc()          # else the pending count sets off a full collection right away
+                gc.enable()
             if group is not None:
                 group.close(ok)
         self.net.eval()
         return curve
 
-    def train_step(self, opt, g: torch.Generator, cond_t: torch.Tensor, x_t: torch.Tensor, N: int, batch: int,
-                   grad_clip: float, world: int = 1) -> float:
+    def train_step(self, opt: FlatAdam, g: torch.Generator, cond_t: torch.Tensor, x_t: torch.Tensor, N: int,
+                   batch: int, grad_clip: float, world: int = 1, ema: bool = False) -> float:
         """One Adam step on ``batch`` windows drawn with ``g``; with ``world`` > 1 the gradients (and
-        the returned loss) are averaged over the process group first."""
+        the returned loss) are averaged over the process group first; with ``ema`` the EMA update
+        rides in the same pass (:meth:`FlatAdam.step`)."""
         idx = torch.randint(0, N, (batch,), generator=g)
         loss = self.loss(cond_t[idx], x_t[idx], g)
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad()
         loss.backward()
         if world > 1:
             value = allreduce_mean(self.net, loss)
         else:
             value = float(loss.detach())
-        if grad_clip:
-            torch.nn.utils.clip_grad_norm_(self.net.parameters(), grad_clip, foreach=True)
-        opt.step()
+        opt.step(grad_clip or 0.0, self._ema_target(opt.flat) if ema else None)
         return value
 
     def _after_step(self, step, steps, eval_every, acc, n_acc, t0, curve, val, val_metric, progress, ck,
@@ -258,6 +271,7 @@ class DiffusionCore:
         d = dict(self.__dict__)
         d["_fast_sampler"] = None
         d["_train_fast_ok"] = None             # the other process checks its own build
+        d["_ema_flat"] = None                  # the EMA's flat buffer (.flat), rebuilt there
         return d
 
     # ------------------------------------------------------------------------------------------

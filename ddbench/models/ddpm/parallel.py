@@ -21,6 +21,7 @@ a run is reproducible from its seed and W, and resumes exactly.
 from __future__ import annotations
 
 import datetime
+import gc
 import io
 import os
 import tempfile
@@ -29,6 +30,7 @@ import torch
 import torch.distributed as dist
 
 from ddbench.errors import UserError
+from ddbench.models.ddpm.flat import GC_EVERY, FlatAdam, young_gc
 
 TIMEOUT_S = 300.0
 
@@ -122,7 +124,7 @@ def _helper(rank: int, world: int, init_file: str, payload: dict, shared: Shared
         state = torch.load(io.BytesIO(payload["state"]), weights_only=False)
         core = state["core"]
         net = core.net.train()
-        opt = torch.optim.Adam(net.parameters(), lr=payload["lr"], fused=True)
+        opt = FlatAdam(net.parameters(), lr=payload["lr"])       # the optimiser rank 0 runs (bitwise the same)
         if state["opt"] is not None:
             opt.load_state_dict(state["opt"])
         g = torch.Generator().manual_seed(rank_seed(core.seed, rank))
@@ -130,7 +132,10 @@ def _helper(rank: int, world: int, init_file: str, payload: dict, shared: Shared
             g.set_state(payload["gens"][rank])
         cond_t, x_t = payload["cond"], payload["x"]
         N, batch, clip = len(cond_t), payload["batch"], payload["grad_clip"]
+        gc.disable()                         # as in DiffusionCore.fit (see flat.young_gc)
         for step in range(payload["start"] + 1, payload["steps"] + 1):
+            if step % GC_EVERY == 0:
+                young_gc()
             core.train_step(opt, g, cond_t, x_t, N, batch, clip, world)
             if payload["ck_every"] and (step % payload["ck_every"] == 0 or step == payload["steps"]):
                 gather_generators(g, world)

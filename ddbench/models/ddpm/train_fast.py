@@ -36,7 +36,7 @@ from ddbench.models.ddpm.unet import TemporalUnet
 from ddbench.nativebuild import NativeLibrary
 
 SOURCE = Path(__file__).with_name("native") / "train.c"
-ABI_VERSION = 4
+ABI_VERSION = 8
 MAX_CHANNELS = 4096                   # MAXC in train.c
 
 def _setup(lib: ctypes.CDLL) -> None:
@@ -44,10 +44,17 @@ def _setup(lib: ctypes.CDLL) -> None:
     lib.dd_gn_mish_fwd.argtypes = [P, I, I, I, I, P, P, Fl, P, P, P, P, P]
     lib.dd_gn_mish_bwd.argtypes = [P, P, I, I, I, I, P, P, P, P, P, P, P, P]
     lib.dd_gn_mish_fwd.restype = lib.dd_gn_mish_bwd.restype = I
-    lib.dd_im2col.argtypes = lib.dd_col2im.argtypes = [P, I, I, I, I, I, I, I, P]
+    lib.dd_im2col.argtypes = lib.dd_col2im.argtypes = [P, I, I, I, I, I, I, I, P, I]
     lib.dd_im2col.restype = lib.dd_col2im.restype = None
-    lib.dd_wpack.argtypes = lib.dd_wunpack.argtypes = [P, I, I, I, I, I, P]
+    lib.dd_wpack.argtypes = [P, I, I, I, I, I, P, P, I]
+    lib.dd_wunpack.argtypes = [P, I, I, I, I, I, P, I, P]
     lib.dd_wpack.restype = lib.dd_wunpack.restype = None
+    lib.dd_shift_sum.argtypes = [P, I, I, I, I, I, P, P]
+    lib.dd_shift_spread.argtypes = [P, I, I, I, I, I, P]
+    lib.dd_shift_sum.restype = lib.dd_shift_spread.restype = None
+    D, L = ctypes.c_double, ctypes.c_long
+    lib.dd_adam_step.argtypes = [P, P, P, P, P, L, D, D, D, D, D, D, D]
+    lib.dd_adam_step.restype = D
     lib.dd_train_set_threads.argtypes = [I]
     lib.dd_train_set_threads.restype = None
 
@@ -87,47 +94,90 @@ class _Conv(torch.autograd.Function):
 
     ``weight`` is either a Conv1d weight (N, C, k_full) of which taps lo … hi-1 are used (packed to
     wmat (N, (hi-lo)·C), wmat[o, (j-lo)·C + c] = weight[o, c, j], in C; the gradient of the unused
-    taps is zero), or, with ``lo = -1``, an already packed wmat (N, k·C)."""
+    taps is zero), or, with ``lo = -1``, an already packed wmat (N, k·C).
+
+    The bias rides in the product: cols get a last column of ones and wmat the bias as its last
+    column, so y = cols·[W | b]ᵀ is one GEMM (no broadcast copy of the bias into the output, which
+    ``addmm`` makes) and ∂b is the last column of ∂[W | b] = gᵀ·cols (no separate sum)."""
 
     @staticmethod
     def forward(ctx, x, weight, bias, k: int, s: int, p: int, lo: int):
         B, T, C = x.shape
         To = (T + 2 * p - k) // s + 1
+        kc = k * C
+        ld = kc + 1
+        N = weight.shape[0]
         if lo >= 0:
-            N, _, k_full = weight.shape
-            wmat = torch.empty(N, k * C)
-            _lib.dd_wpack(_ptr(weight), N, C, k_full, lo, lo + k, _ptr(wmat))
+            wmat = torch.empty(N, ld)
+            _lib.dd_wpack(_ptr(weight), N, C, weight.shape[2], lo, lo + k, _ptr(bias), _ptr(wmat), ld)
         else:
-            wmat = weight
-        cols = torch.empty(B * To, k * C)
-        _lib.dd_im2col(_ptr(x), B, T, C, k, s, p, To, _ptr(cols))
-        y = torch.addmm(bias, cols, wmat.t())
+            wmat = torch.cat([weight, bias[:, None]], dim=1)
+        cols = torch.empty(B * To, ld)
+        _lib.dd_im2col(_ptr(x), B, T, C, k, s, p, To, _ptr(cols), ld)
+        y = cols.mm(wmat.t())
         ctx.save_for_backward(cols, wmat)
         ctx.dims = (B, T, C, k, s, p, To, lo, weight.shape)
-        return y.view(B, To, -1)
+        return y.view(B, To, N)
 
     @staticmethod
     def backward(ctx, gy):
         cols, wmat = ctx.saved_tensors
         B, T, C, k, s, p, To, lo, wshape = ctx.dims
+        kc = k * C
         g = gy.reshape(B * To, -1)
         if not g.is_contiguous():
             g = g.contiguous()
         dx = dw = db = None
         if ctx.needs_input_grad[0]:
-            dcols = g.mm(wmat)
+            dcols = g.mm(wmat[:, :kc])
             dx = torch.empty(B, T, C)
-            _lib.dd_col2im(_ptr(dcols), B, T, C, k, s, p, To, _ptr(dx))
-        if ctx.needs_input_grad[1]:
-            dwm = g.t().mm(cols)
+            _lib.dd_col2im(_ptr(dcols), B, T, C, k, s, p, To, _ptr(dx), kc)
+        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            dwm = g.t().mm(cols)                                    # (N, k·C + 1): [∂W | ∂b]
             if lo >= 0:
-                dw = torch.empty(wshape)
-                _lib.dd_wunpack(_ptr(dwm), wshape[0], C, wshape[2], lo, lo + k, _ptr(dw))
+                dw, db = torch.empty(wshape), torch.empty(wshape[0])
+                _lib.dd_wunpack(_ptr(dwm), wshape[0], C, wshape[2], lo, lo + k, _ptr(dw), kc + 1, _ptr(db))
             else:
-                dw = dwm
-        if ctx.needs_input_grad[2]:
-            db = g.sum(0)
+                dw, db = dwm[:, :kc], dwm[:, kc]
         return dx, dw, db, None, None, None, None
+
+
+class _ConvOut(torch.autograd.Function):
+    """The same stride-1 convolution as :class:`_Conv`, arranged on the output side, for layers with
+    more input than output channels (the first convolution of each up-sampling level, 2C → C/2):
+    Z = x·W_allᵀ (B·T, k·N), y[b, t] = b + Σ_j Z[b, t+j-p, block j] (``dd_shift_sum``).
+    Backward: dZ = spread(g) (``dd_shift_spread``), ∂x = dZ·W_all, ∂W_all = dZᵀ·x, ∂b = Σ g.
+    The matrices are k·N wide instead of im2col's k·C, and x itself is what backward keeps."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, lo: int, hi: int, p: int):
+        B, T, C = x.shape
+        N, k = weight.shape[0], hi - lo
+        wall = weight[:, :, lo:hi].permute(2, 0, 1).reshape(k * N, C)     # W_all[j·N + o, c]
+        z = x.view(B * T, C).mm(wall.t())
+        y = torch.empty(B, T, N)
+        _lib.dd_shift_sum(_ptr(z), B, T, N, k, p, _ptr(bias.contiguous()), _ptr(y))
+        ctx.save_for_backward(x, wall)
+        ctx.dims = (B, T, C, N, k, lo, p, weight.shape)
+        return y
+
+    @staticmethod
+    def backward(ctx, gy):
+        x, wall = ctx.saved_tensors
+        B, T, C, N, k, lo, p, wshape = ctx.dims
+        g = gy.contiguous()
+        dz = torch.empty(B * T, k * N)
+        _lib.dd_shift_spread(_ptr(g), B, T, N, k, p, _ptr(dz))
+        dx = dw = db = None
+        if ctx.needs_input_grad[0]:
+            dx = dz.mm(wall).view(B, T, C)
+        if ctx.needs_input_grad[1]:
+            dwall = dz.t().mm(x.view(B * T, C))                               # (k·N, C)
+            dw = torch.zeros(wshape)
+            dw[:, :, lo:lo + k] = dwall.view(k, N, C).permute(1, 2, 0)
+        if ctx.needs_input_grad[2]:
+            db = g.view(B * T, N).sum(0)
+        return dx, dw, db, None, None, None
 
 
 class _GroupNormMish(torch.autograd.Function):
@@ -180,7 +230,10 @@ def _conv(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
     if k == 1 and p == 0 and s == 1:
         return F.linear(x, W.view(N, C), conv.bias)
     lo, hi = _used_taps(x.shape[1], k, s, p)
-    return _Conv.apply(x.contiguous(), W.contiguous(), conv.bias, hi - lo, s, p - lo, lo)
+    bias = conv.bias if conv.bias is not None else W.new_zeros(N)
+    if s == 1 and C > N:                     # the narrower arrangement (see _ConvOut)
+        return _ConvOut.apply(x.contiguous(), W, bias, lo, hi, p - lo)
+    return _Conv.apply(x.contiguous(), W.contiguous(), bias, hi - lo, s, p - lo, lo)
 
 
 def _conv_transpose(x: torch.Tensor, ct: nn.ConvTranspose1d) -> torch.Tensor:
@@ -222,14 +275,22 @@ def _check_supported(net: TemporalUnet) -> None:
             raise ValueError("train_fast: up-sampling must be ConvTranspose1d(kernel 4, stride 2, padding 1)")
 
 
+def _emb_terms(net: TemporalUnet, e: torch.Tensor) -> list[torch.Tensor]:
+    """Every block's ``blk.emb(e)`` = P_blk·Mish(e) + b_blk (B, C_blk), as one Mish and one matrix
+    product with the blocks' projections stacked (instead of a Mish and a Linear per block)."""
+    lins = [blk.emb[1] for blk in net.res_blocks()]
+    W = torch.cat([m.weight for m in lins])
+    b = torch.cat([m.bias for m in lins])
+    return list(F.linear(F.mish(e), W, b).split([m.out_features for m in lins], dim=1))
+
+
 def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
     """``net(x, k, c)`` computed on the fast path: x (B, T, C_x) -> (B, T, C_x), differentiable."""
     if load_library() is None:
         raise RuntimeError(f"train_fast: kernels not available ({why_not()})")
     _check_supported(net)
     _lib.dd_train_set_threads(torch.get_num_threads())      # the batch loops use torch's threads
-    e = net.embedding(k, c)
-    terms = [blk.emb(e) for blk in net.res_blocks()]
+    terms = _emb_terms(net, net.embedding(k, c))
     h = x.contiguous()
     skips = []
     i = 0

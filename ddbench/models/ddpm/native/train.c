@@ -11,8 +11,8 @@
  *                                dx = rstd * (dxhat - mean_g(dxhat) - xhat * mean_g(dxhat * xhat)).
  *       mish'(z) = t + z * sigmoid(z) * (1 - t^2),  t = tanh(softplus(z)) = n / (n + 2),
  *       n = e^z (e^z + 2),  1 - t^2 = 4 (n + 1) / (n + 2)^2  (no cancellation near t = 1).
- *   im2col:  cols[b*To + t, j*C + c] = x[b, s*t + j - p, c]  (0 outside 0..T-1), so that a
- *            Conv1d is cols @ W^T with W[o, j*C + c] = weight[o, c, j];
+ *   im2col:  cols[b*To + t, j*C + c] = x[b, s*t + j - p, c]  (0 outside 0..T-1) and, as a last
+ *            column, 1, so that a Conv1d is cols @ [W | b]^T with W[o, j*C + c] = weight[o, c, j];
  *   col2im:  its adjoint, dx[b, i, c] = sum over (t, j) with s*t + j - p = i of dcols[b*To + t, j*C + c].
  *
  * Statistics: two passes (mean, then squared deviations), group totals in double.
@@ -75,30 +75,42 @@ static void gn_stats(const float *x, int T, int C, int G, float eps, const float
     const int cg = C / G;
     const double n = (double)T * cg;
     float acc[MAXC], mu_c[MAXC];
-    for (int c = 0; c < C; c++) acc[c] = 0.0f;
-    for (int t = 0; t < T; t++) {
-        const float *xr = x + (size_t)t * C;
-        int c = 0;
-        for (; c + 16 <= C; c += 16) ST(acc + c, LD(acc + c) + LD(xr + c));
-        for (; c < C; c++) acc[c] += xr[c];
+    /* channel block outer, time inner: the partial sums stay in registers (summing into acc[] row by
+     * row made every add wait on the previous store, ~3x slower at these widths); the order of the
+     * additions over t is the same either way */
+    int c0 = 0;
+    for (; c0 + 16 <= C; c0 += 16) {
+        v16 s = splat(0.0f);
+        for (int t = 0; t < T; t++) s = s + LD(x + (size_t)t * C + c0);
+        ST(acc + c0, s);
+    }
+    for (int c = c0; c < C; c++) {
+        float s = 0.0f;
+        for (int t = 0; t < T; t++) s += x[(size_t)t * C + c];
+        acc[c] = s;
     }
     for (int g = 0; g < G; g++) {
         double s = 0.0;
         for (int c = g * cg; c < (g + 1) * cg; c++) s += acc[c];
         mean[g] = (float)(s / n);
-        for (int c = g * cg; c < (g + 1) * cg; c++) { mu_c[c] = mean[g]; acc[c] = 0.0f; }
+        for (int c = g * cg; c < (g + 1) * cg; c++) mu_c[c] = mean[g];
     }
-    for (int t = 0; t < T; t++) {
-        const float *xr = x + (size_t)t * C;
-        int c = 0;
-        for (; c + 16 <= C; c += 16) {
-            v16 d = LD(xr + c) - LD(mu_c + c);
-            ST(acc + c, LD(acc + c) + d * d);
+    for (c0 = 0; c0 + 16 <= C; c0 += 16) {
+        const v16 mu = LD(mu_c + c0);
+        v16 s = splat(0.0f);
+        for (int t = 0; t < T; t++) {
+            v16 d = LD(x + (size_t)t * C + c0) - mu;
+            s = s + d * d;
         }
-        for (; c < C; c++) {
-            float d = xr[c] - mu_c[c];
-            acc[c] += d * d;
+        ST(acc + c0, s);
+    }
+    for (int c = c0; c < C; c++) {
+        float s = 0.0f;
+        for (int t = 0; t < T; t++) {
+            float d = x[(size_t)t * C + c] - mu_c[c];
+            s += d * d;
         }
+        acc[c] = s;
     }
     for (int g = 0; g < G; g++) {
         double q = 0.0;
@@ -164,37 +176,39 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
                 k1[c] = rs[g];                      /* xhat = x * k1 + k2 */
                 k2[c] = -mu[g] * rs[g];
             }
-        for (int c = 0; c < C; c++) { a1[c] = 0.0f; a2[c] = 0.0f; }
-        if (dterm) {
-            float *dt = dterm + (size_t)b * C;
-            for (int c = 0; c < C; c++) dt[c] = 0.0f;
+        float *dt = dterm ? dterm + (size_t)b * C : NULL;
+        /* pass 1: dz, its per-channel sums (for dbeta, dgamma and the group means) and those of dy
+         * (dterm); dz -> dx. Channel block outer, time inner: the sums stay in registers. */
+        int c0 = 0;
+        for (; c0 + 16 <= C; c0 += 16) {
+            const v16 sc = LD(scale + c0), sh = LD(shift + c0), q1 = LD(k1 + c0), q2 = LD(k2 + c0);
+            v16 s1 = splat(0.0f), s2 = splat(0.0f), st = splat(0.0f);
             for (int t = 0; t < T; t++) {
-                const float *gr = gb + (size_t)t * C;
-                int c = 0;
-                for (; c + 16 <= C; c += 16) ST(dt + c, LD(dt + c) + LD(gr + c));
-                for (; c < C; c++) dt[c] += gr[c];
+                const size_t o = (size_t)t * C + c0;
+                v16 xv = LD(xb + o), gv = LD(gb + o);
+                v16 dz = gv * vmish_grad(xv * sc + sh);
+                st = st + gv;
+                s1 = s1 + dz;
+                s2 = s2 + dz * (xv * q1 + q2);
+                ST(dxb + o, dz);
             }
+            ST(a1 + c0, s1);
+            ST(a2 + c0, s2);
+            if (dt) ST(dt + c0, st);
         }
-        /* pass 1: dz, its per-channel sums (for dbeta, dgamma and the group means); dxhat -> dx */
-        for (int t = 0; t < T; t++) {
-            const float *xr = xb + (size_t)t * C, *gr = gb + (size_t)t * C;
-            float *dr = dxb + (size_t)t * C;
-            int c = 0;
-            for (; c + 16 <= C; c += 16) {
-                v16 xv = LD(xr + c);
-                v16 dz = LD(gr + c) * vmish_grad(xv * LD(scale + c) + LD(shift + c));
-                v16 xh = xv * LD(k1 + c) + LD(k2 + c);
-                ST(a1 + c, LD(a1 + c) + dz);
-                ST(a2 + c, LD(a2 + c) + dz * xh);
-                ST(dr + c, dz);
+        for (int c = c0; c < C; c++) {
+            float s1 = 0.0f, s2 = 0.0f, st = 0.0f;
+            for (int t = 0; t < T; t++) {
+                const size_t o = (size_t)t * C + c;
+                float dz = gb[o] * smish_grad(xb[o] * scale[c] + shift[c]);
+                st += gb[o];
+                s1 += dz;
+                s2 += dz * (xb[o] * k1[c] + k2[c]);
+                dxb[o] = dz;
             }
-            for (; c < C; c++) {
-                float dz = gr[c] * smish_grad(xr[c] * scale[c] + shift[c]);
-                float xh = xr[c] * k1[c] + k2[c];
-                a1[c] += dz;
-                a2[c] += dz * xh;
-                dr[c] = dz;
-            }
+            a1[c] = s1;
+            a2[c] = s2;
+            if (dt) dt[c] = st;
         }
         /* group means of dxhat = gamma dz and of dxhat * xhat, as per-channel coefficients:
          * dx = rstd gamma dz - rstd m1 - xhat rstd m2  =  dz * scale + x * u + w  */
@@ -221,75 +235,207 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
             for (; c < C; c++) dr[c] = dr[c] * scale[c] + xr[c] * a1[c] + a2[c];
         }
     }
-    for (int c = 0; c < C; c++) {                   /* serial, in sample order: thread-count independent */
-        double dg = 0.0, db = 0.0;
-        for (int b = 0; b < B; b++) {
-            db += part[2 * (size_t)b * C + c];
-            dg += part[2 * (size_t)b * C + C + c];
-        }
-        dgamma[c] = (float)dg;
-        dbeta[c] = (float)db;
+    /* sums over samples, serial in sample order (thread-count independent); the loop over channels
+     * inside, so that the channels' sums run side by side in vector registers (a channel-outer loop
+     * made one dependent chain of 2·B·C double additions, ~90 us at B = 256, C = 128) */
+    double sums[2 * MAXC];
+    for (int c = 0; c < 2 * C; c++) sums[c] = 0.0;
+    for (int b = 0; b < B; b++) {
+        const float *pb = part + 2 * (size_t)b * C;
+        for (int c = 0; c < 2 * C; c++) sums[c] += (double)pb[c];
+    }
+    for (int c = 0; c < C; c++) {
+        dbeta[c] = (float)sums[c];
+        dgamma[c] = (float)sums[C + c];
     }
     free(part);
     return 0;
 }
 
-/* cols (B*To, k*C) from x (B, T, C): kernel k, stride s, zero padding p, To output steps. */
-void dd_im2col(const float *x, int B, int T, int C, int k, int s, int p, int To, float *cols) {
-    const size_t row = (size_t)k * C;
+static inline void copy_floats(float *d, const float *s, int n) {
+    int i = 0;
+    for (; i + 16 <= n; i += 16) ST(d + i, LD(s + i));
+    for (; i < n; i++) d[i] = s[i];
+}
+
+static inline void zero_floats(float *d, int n) {
+    int i = 0;
+    for (; i + 16 <= n; i += 16) ST(d + i, splat(0.0f));
+    for (; i < n; i++) d[i] = 0.0f;
+}
+
+/* cols (B*To rows of ld floats) from x (B, T, C): kernel k, stride s, zero padding p, To output
+ * steps; with ld > k*C column k*C is 1 (the bias column: cols @ [W | b]^T = conv + b). Inline
+ * vector copies: a memcpy/memset per tap of these short rows cost more than the copy. */
+void dd_im2col(const float *x, int B, int T, int C, int k, int s, int p, int To, float *cols, int ld) {
+    const int kc = k * C;
     PAR_FOR
     for (int b = 0; b < B; b++)
         for (int t = 0; t < To; t++) {
-            float *cr = cols + ((size_t)b * To + t) * row;
+            float *cr = cols + ((size_t)b * To + t) * ld;
             const int i0 = s * t - p;                  /* input step of tap 0 */
             int j_lo = i0 < 0 ? -i0 : 0;
             int j_hi = i0 + k > T ? T - i0 : k;        /* taps j_lo .. j_hi-1 are inside */
             if (j_hi < j_lo) j_hi = j_lo;
-            if (j_lo) memset(cr, 0, sizeof(float) * (size_t)j_lo * C);
-            if (j_hi > j_lo)
-                memcpy(cr + (size_t)j_lo * C, x + ((size_t)b * T + i0 + j_lo) * C, sizeof(float) * (size_t)(j_hi - j_lo) * C);
-            if (j_hi < k) memset(cr + (size_t)j_hi * C, 0, sizeof(float) * (size_t)(k - j_hi) * C);
+            if (j_lo) zero_floats(cr, j_lo * C);
+            if (j_hi > j_lo) copy_floats(cr + (size_t)j_lo * C, x + ((size_t)b * T + i0 + j_lo) * C, (j_hi - j_lo) * C);
+            if (j_hi < k) zero_floats(cr + (size_t)j_hi * C, (k - j_hi) * C);
+            if (ld > kc) cr[kc] = 1.0f;
         }
 }
 
-/* dx (B, T, C) = col2im(dcols), the adjoint of dd_im2col (dx is overwritten). */
-void dd_col2im(const float *dcols, int B, int T, int C, int k, int s, int p, int To, float *dx) {
-    const size_t row = (size_t)k * C;
-    memset(dx, 0, sizeof(float) * (size_t)B * T * C);
+/* dx (B, T, C) = col2im(dcols), the adjoint of dd_im2col (dx is overwritten; rows of ld floats, of
+ * which the first k*C are read). */
+void dd_col2im(const float *dcols, int B, int T, int C, int k, int s, int p, int To, float *dx, int ld) {
     PAR_FOR
-    for (int b = 0; b < B; b++)
+    for (int b = 0; b < B; b++) {
+        float *db = dx + (size_t)b * T * C;
+        zero_floats(db, T * C);
         for (int t = 0; t < To; t++) {
-            const float *cr = dcols + ((size_t)b * To + t) * row;
+            const float *cr = dcols + ((size_t)b * To + t) * ld;
             const int i0 = s * t - p;
             for (int j = 0; j < k; j++) {
                 const int i = i0 + j;
                 if (i < 0 || i >= T) continue;
-                float *d = dx + ((size_t)b * T + i) * C;
+                float *d = db + (size_t)i * C;
                 const float *g = cr + (size_t)j * C;
                 int c = 0;
                 for (; c + 16 <= C; c += 16) ST(d + c, LD(d + c) + LD(g + c));
                 for (; c < C; c++) d[c] += g[c];
             }
         }
+    }
 }
 
-/* wmat (N, (hi-lo)*C) with wmat[o, (j-lo)*C + c] = W[o, c, j] for taps lo <= j < hi; W (N, C, k). */
-void dd_wpack(const float *W, int N, int C, int k, int lo, int hi, float *wmat) {
+/* Output-side convolution (for C_in > C_out, see _ConvOut in ../train_fast.py): with
+ * Z (B*T, k*N) = x W_all^T, W_all[j*N + o, c] = weight[o, c, j], the stride-1 convolution is
+ *   y[b, t, o] = bias[o] + sum_j Z[b, t + j - p, j*N + o]   (rows outside 0..T-1 skipped).
+ * dd_shift_sum computes y (B, T, N); dd_shift_spread its adjoint in Z,
+ *   dZ[b, i, j*N + o] = g[b, i - j + p, o]   (0 outside), the gradient that dx and dW_all need. */
+void dd_shift_sum(const float *Z, int B, int T, int N, int k, int p, const float *bias, float *y) {
+    const int kn = k * N;
+    PAR_FOR
+    for (int b = 0; b < B; b++)
+        for (int t = 0; t < T; t++) {
+            float *yr = y + ((size_t)b * T + t) * N;
+            copy_floats(yr, bias, N);
+            for (int j = 0; j < k; j++) {
+                const int i = t + j - p;
+                if (i < 0 || i >= T) continue;
+                const float *zr = Z + ((size_t)b * T + i) * kn + (size_t)j * N;
+                int o = 0;
+                for (; o + 16 <= N; o += 16) ST(yr + o, LD(yr + o) + LD(zr + o));
+                for (; o < N; o++) yr[o] += zr[o];
+            }
+        }
+}
+
+void dd_shift_spread(const float *g, int B, int T, int N, int k, int p, float *dZ) {
+    const int kn = k * N;
+    PAR_FOR
+    for (int b = 0; b < B; b++)
+        for (int i = 0; i < T; i++) {
+            float *dr = dZ + ((size_t)b * T + i) * kn;
+            for (int j = 0; j < k; j++) {
+                const int t = i - j + p;
+                if (t < 0 || t >= T) zero_floats(dr + (size_t)j * N, N);
+                else copy_floats(dr + (size_t)j * N, g + ((size_t)b * T + t) * N, N);
+            }
+        }
+}
+
+/* wmat (N rows of ld floats) with wmat[o, (j-lo)*C + c] = W[o, c, j] for taps lo <= j < hi; W (N, C, k);
+ * with bias (N) not NULL, wmat[o, (hi-lo)*C] = bias[o] (ld > (hi-lo)*C). */
+void dd_wpack(const float *W, int N, int C, int k, int lo, int hi, const float *bias, float *wmat, int ld) {
     const int kk = hi - lo;
     PAR_FOR
-    for (int o = 0; o < N; o++)
+    for (int o = 0; o < N; o++) {
         for (int c = 0; c < C; c++)
-            for (int j = lo; j < hi; j++) wmat[((size_t)o * kk + (j - lo)) * C + c] = W[((size_t)o * C + c) * k + j];
+            for (int j = lo; j < hi; j++) wmat[(size_t)o * ld + (size_t)(j - lo) * C + c] = W[((size_t)o * C + c) * k + j];
+        if (bias) wmat[(size_t)o * ld + (size_t)kk * C] = bias[o];
+    }
 }
 
-/* Adjoint of dd_wpack: dW (N, C, k) from dwmat, zero at the taps outside lo … hi-1. */
-void dd_wunpack(const float *dwmat, int N, int C, int k, int lo, int hi, float *dW) {
+/* Adjoint of dd_wpack: dW (N, C, k) from dwmat, zero at the taps outside lo … hi-1; with db not
+ * NULL, db[o] = dwmat[o, (hi-lo)*C] (the bias column). */
+void dd_wunpack(const float *dwmat, int N, int C, int k, int lo, int hi, float *dW, int ld, float *db) {
     const int kk = hi - lo;
     PAR_FOR
-    for (int o = 0; o < N; o++)
+    for (int o = 0; o < N; o++) {
         for (int c = 0; c < C; c++)
             for (int j = 0; j < k; j++)
-                dW[((size_t)o * C + c) * k + j] = (j >= lo && j < hi) ? dwmat[((size_t)o * kk + (j - lo)) * C + c] : 0.0f;
+                dW[((size_t)o * C + c) * k + j] = (j >= lo && j < hi) ? dwmat[(size_t)o * ld + (size_t)(j - lo) * C + c] : 0.0f;
+        if (db) db[o] = dwmat[(size_t)o * ld + (size_t)kk * C];
+    }
 }
 
-int dd_train_abi_version(void) { return 4; }
+/* ---------------------------------------------------------------------------------------------
+ * The optimiser step on flat buffers (../flat.py), one pass after one norm pass:
+ *   c = min(1, max_norm / (||g||_2 + 1e-6))     (global-norm clipping; max_norm <= 0: c = 1)
+ *   g' = c g,  m <- b1 m + (1 - b1) g',  v <- b2 v + (1 - b2) g'^2,
+ *   theta <- theta - (lr / (1 - b1^t)) m / (sqrt(v) / sqrt(1 - b2^t) + eps)     (torch.optim.Adam)
+ *   ema <- ema + w (theta - ema)       (when ema is not NULL)
+ * The norm is summed in double over fixed chunks, then the chunks in order: the same for any
+ * thread count. Returns ||g||_2 (before clipping). */
+#define ADAM_CHUNKS 64
+
+static inline v16 vsqrt(v16 x) {
+#if defined(__AVX512F__)
+    return (v16)_mm512_sqrt_ps((__m512)x);
+#else
+    v16 r;
+    for (int l = 0; l < 16; l++) r[l] = sqrtf(x[l]);
+    return r;
+#endif
+}
+double dd_adam_step(float *theta, const float *g, float *m, float *v, float *ema, long n, double max_norm,
+                    double lr, double b1, double b2, double eps, double t, double w) {
+    double part[ADAM_CHUNKS];
+    const long chunk = (n + ADAM_CHUNKS - 1) / ADAM_CHUNKS;
+    PAR_FOR
+    for (int k = 0; k < ADAM_CHUNKS; k++) {
+        const long lo = k * chunk, hi = lo + chunk < n ? lo + chunk : n;
+        double s = 0.0;
+        for (long i = lo; i < hi; i++) s += (double)g[i] * g[i];
+        part[k] = s;
+    }
+    double ss = 0.0;
+    for (int k = 0; k < ADAM_CHUNKS; k++) ss += part[k];
+    const double norm = sqrt(ss);
+    double c = 1.0;
+    if (max_norm > 0.0) {
+        c = max_norm / (norm + 1e-6);
+        if (c > 1.0) c = 1.0;
+    }
+    const float cf = (float)c, fb1 = (float)b1, fb2 = (float)b2, ob1 = (float)(1.0 - b1), ob2 = (float)(1.0 - b2);
+    const float step = (float)(lr / (1.0 - pow(b1, t))), bc2 = (float)sqrt(1.0 - pow(b2, t)), feps = (float)eps;
+    const float fw = (float)w;
+    const v16 vc = splat(cf), vb1 = splat(fb1), vb2 = splat(fb2), vo1 = splat(ob1), vo2 = splat(ob2);
+    const v16 vstep = splat(step), vbc2 = splat(bc2), veps = splat(feps), vw = splat(fw);
+    PAR_FOR
+    for (int k = 0; k < ADAM_CHUNKS; k++) {
+        const long lo = k * chunk, hi = lo + chunk < n ? lo + chunk : n;
+        long i = lo;
+        for (; i + 16 <= hi; i += 16) {
+            v16 gi = LD(g + i) * vc;
+            v16 mi = LD(m + i) * vb1 + gi * vo1;
+            v16 vi = LD(v + i) * vb2 + (gi * gi) * vo2;
+            ST(m + i, mi);
+            ST(v + i, vi);
+            v16 sq = vsqrt(vi);
+            v16 th = LD(theta + i) - vstep * mi / (sq / vbc2 + veps);
+            ST(theta + i, th);
+            if (ema) ST(ema + i, LD(ema + i) + vw * (th - LD(ema + i)));
+        }
+        for (; i < hi; i++) {
+            float gi = g[i] * cf;
+            m[i] = m[i] * fb1 + gi * ob1;
+            v[i] = v[i] * fb2 + (gi * gi) * ob2;
+            theta[i] = theta[i] - step * m[i] / (sqrtf(v[i]) / bc2 + feps);
+            if (ema) ema[i] = ema[i] + fw * (theta[i] - ema[i]);
+        }
+    }
+    return norm;
+}
+
+int dd_train_abi_version(void) { return 8; }
