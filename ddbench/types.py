@@ -47,9 +47,11 @@ class RefSample:
     yaw: np.ndarray | float = 0.0
 
     def broadcast(self, batch: int) -> "RefSample":
-        def b(x):
+        def b(x):                              # a (batch, …) copy (filled in place: cheaper per call)
             x = np.asarray(x, dtype=float)
-            return np.broadcast_to(x, (batch,) + x.shape[-1:] if x.ndim else (batch,)).copy()
+            out = np.empty((batch,) + x.shape[-1:] if x.ndim else (batch,))
+            out[...] = x
+            return out
 
         return RefSample(b(self.p), b(self.v), b(self.a), b(self.jerk), b(self.snap), b(self.yaw))
 

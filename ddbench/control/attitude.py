@@ -20,10 +20,12 @@ def force_to_attitude(u: np.ndarray, yaw: np.ndarray | float, max_thrust: float,
     u = np.asarray(u, dtype=float)
     if u.ndim != 2 or u.shape[1] != 3:
         raise UserError(f"force_to_attitude: u must have shape (B, 3), got {u.shape}")
-    if not np.all(np.isfinite(u)):
+    if not np.isfinite(u).all():
         raise UserError("force_to_attitude: u contains NaN or inf")
     B = u.shape[0]
-    yaw = np.broadcast_to(np.asarray(yaw, dtype=float), (B,))
+    yaw = np.asarray(yaw, dtype=float)
+    if yaw.shape != (B,):
+        yaw = np.broadcast_to(yaw, (B,))
     # Component-wise (the same arithmetic as the vector formulas above, ≈ 4× fewer numpy calls).
     ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
     nh = np.sqrt(ux * ux + uy * uy)

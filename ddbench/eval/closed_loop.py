@@ -190,8 +190,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         if bad.any():  # a controller fed garbage keeps the previous command
             F[bad] = F_prev[bad]
             fault |= bad
-        yaw = np.broadcast_to(np.asarray(ref.yaw, dtype=float), (B,))
-        thrust, q_des = force_to_attitude(F, yaw, vehicle.max_thrust)
+        thrust, q_des = force_to_attitude(F, ref.yaw, vehicle.max_thrust)   # ref.yaw is (B,) here
         u = est.rotation()[:, :, 2] * thrust[:, None]      # u = R [0, 0, T], R measured
         alive = ~sim.crashed.copy()
         rows["t"].append(np.full(B, t)); rows["p"].append(est.p); rows["v"].append(est.v); rows["a"].append(est.a)
@@ -202,13 +201,15 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         rows["h_hat"].append(h_hat if h_hat is not None else np.full((B, 3), np.nan))
         rows["alive"].append(alive)
         for key, val in controller.diagnostics().items():
-            diag_rows.setdefault(key, []).append(np.broadcast_to(np.asarray(val, dtype=float), (B,)).copy())
+            row = np.empty(B)
+            row[...] = val                                   # a (B,) copy of a scalar or (B,) value
+            diag_rows.setdefault(key, []).append(row)
         sim.step(thrust, q_des)
         tr = sim.truth()
         rows["true_p"].append(tr.p); rows["true_v"].append(tr.v); rows["true_a"].append(tr.a)
         rows["f_aero"].append(np.array(sim.f_aero, dtype=float)); rows["f_thrust"].append(np.array(sim.f_thrust, dtype=float))
         rows["mass"].append(np.array(sim.mass, dtype=float))
-        sim.check_crash(traj.at(sim.t).broadcast(B).p)
+        sim.check_crash(traj.at(sim.t).p)             # (3,) or (B, 3); check_crash broadcasts
         est = sim.observe()
         if guard is not None:
             guard.push_history(cond, u - m_bar * est.a)

@@ -21,6 +21,23 @@ class WindStage(Stage):
     def __call__(self, st: StepState) -> None:
         st.wind = self.model.velocity(st.t, st.p)
 
+    def sequence(self, times: np.ndarray, st: StepState) -> np.ndarray | None:
+        """The winds that calls at ``times`` (one outer period's physics steps) would set, stacked
+        (len(times), B, 3), or (1, B, 3) when constant; None if the model reads the position
+        (which the physics steps change). Leaves ``st.wind`` as the last call would."""
+        m = self.model
+        if m.uses_position:
+            return None
+        if m.constant_in_time:
+            w = m.velocity(float(times[-1]), st.p)
+            st.wind = w
+            return np.ascontiguousarray(np.broadcast_to(w, st.p.shape), dtype=float)[None]
+        out = np.empty((len(times),) + st.p.shape)
+        for i, t in enumerate(times):
+            out[i] = w = m.velocity(float(t), st.p)
+        st.wind = w
+        return out
+
 
 class ThrustScaleStage(Stage):
     """Thrust scale s_b(t) = s0_b * max(1 - sag * t, floor): motor health x air density x battery."""
@@ -37,6 +54,15 @@ class ThrustScaleStage(Stage):
     def __call__(self, st: StepState) -> None:
         if self.sag > 0:
             st.thrust_scale = self.s0 * max(1.0 - self.sag * st.t, self.floor)
+
+    def sequence(self, times: np.ndarray, st: StepState) -> np.ndarray:
+        """The scales that calls at ``times`` would set, stacked (len(times), *shape), or (1, *shape)
+        when constant; leaves ``st.thrust_scale`` as the last call would."""
+        if not self.sag > 0:
+            return np.ascontiguousarray(st.thrust_scale, dtype=float)[None]
+        out = np.stack([self.s0 * max(1.0 - self.sag * float(t), self.floor) for t in times])
+        st.thrust_scale = out[-1].copy()
+        return out
 
 
 class CommandDelayStage(Stage):
@@ -61,6 +87,27 @@ class CommandDelayStage(Stage):
         self.T[self.i], self.Q[self.i] = self.cur_T, self.cur_Q
         self.i = (self.i + 1) % self.n
         st.cmd_thrust, st.cmd_q = self.T[self.i], self.Q[self.i]   # oldest entry: steps ago
+
+    def sequence(self, nsub: int, st: StepState) -> tuple[np.ndarray, np.ndarray]:
+        """What ``nsub`` calls would hand the inner loop, stacked: thrust (nsub, B) and attitude
+        (nsub, B, 4) — or (1, …) when constant — with the ring buffer advanced as they would.
+
+        Call s (0-based) writes slot (i + s) mod n and reads slot (i + s + 1) mod n, which holds
+        this period's command if some call s' <= s wrote it, i.e. if s + 1 - n >= 0, else what the
+        ring held before."""
+        if self.n == 1:
+            st.cmd_thrust, st.cmd_q = self.cur_T, self.cur_Q
+            return np.ascontiguousarray(self.cur_T)[None], np.ascontiguousarray(self.cur_Q)[None]
+        s = np.arange(nsub)
+        read = (self.i + 1 + s) % self.n
+        new = s + 1 - self.n >= 0
+        T = np.where(new[:, None], self.cur_T[None], self.T[read])
+        Q = np.where(new[:, None, None], self.cur_Q[None], self.Q[read])
+        written = np.unique((self.i + s) % self.n)
+        self.T[written], self.Q[written] = self.cur_T, self.cur_Q
+        self.i = (self.i + nsub) % self.n
+        st.cmd_thrust, st.cmd_q = self.T[self.i], self.Q[self.i]
+        return T, Q
 
 
 class ImpulseStage(Stage):

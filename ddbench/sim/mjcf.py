@@ -23,6 +23,7 @@ def build_mjcf(vehicle: Vehicle, dt: float = 0.002) -> str:
         for i, r in enumerate(vehicle.rotors))
     return f"""<mujoco model="{vehicle.name}">
   <compiler inertiafromgeom="false" angle="radian"/>
+  <size nuserdata="1"/>
   <option timestep="{dt}" gravity="0 0 {-GRAVITY}" density="0" viscosity="0" integrator="RK4">
     <flag contact="disable"/>
   </option>

@@ -14,6 +14,7 @@ numpy stages), unless ``DDBENCH_NATIVE=0`` or no C compiler is found.
 from __future__ import annotations
 
 import ctypes
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -25,16 +26,29 @@ from ddbench.sim.motors import MotorStage
 from ddbench.sim.stage import StepState
 
 SOURCE = Path(__file__).with_name("native") / "rotor.c"
-ABI_VERSION = 2
+ABI_VERSION = 3
 MAX_ROTORS = 16
 
 def _setup(lib: ctypes.CDLL) -> None:
-    lib.dd_rotor_step.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                                  ctypes.c_int]
+    I, P = ctypes.c_int, ctypes.c_void_p
+    lib.dd_rotor_step.argtypes = [I, I, P, P, P, I]
     lib.dd_rotor_step.restype = ctypes.c_int
+    if hasattr(lib, "dd_rotor_cb"):                    # built with MuJoCo's headers (see rotor.c)
+        lib.dd_rotor_period_begin.argtypes = [I, I, I, I, P, P, P, P]
+        lib.dd_rotor_period_end.argtypes = [P, I]
+        lib.dd_rotor_period_begin.restype = lib.dd_rotor_period_end.restype = I
+        lib.control_callback = ctypes.CFUNCTYPE(None, P, P)(("dd_rotor_cb", lib))
 
 
-_LIB = NativeLibrary(SOURCE, "ddrotor", ["-ffp-contract=off"], "dd_rotor_abi_version", ABI_VERSION, _setup)
+def _mujoco_include() -> str:
+    import mujoco
+
+    return str(Path(mujoco.__file__).parent / "include")
+
+
+_LIB = NativeLibrary(SOURCE, "ddrotor", ["-ffp-contract=off"], "dd_rotor_abi_version", ABI_VERSION, _setup,
+                     optional=["-DDD_WITH_MUJOCO", f"-I{_mujoco_include()}"])
+_PERIOD_LOCK = threading.Lock()         # mjcb_control is one process-wide pointer
 
 
 def load_library() -> ctypes.CDLL | None:
@@ -75,6 +89,8 @@ class NativeRotor:
         self._cache: list = [None] * 21        # the arrays the pointers were taken from
         self._keep: list = [None] * 21         # and what they point into (a copy, if one was needed)
         self._P, self._ptr, self._stride = self.P.ctypes.data, self.ptr.ctypes.data, self.stride.ctypes.data
+        self._sstride = np.zeros(22, dtype=np.int64)    # per-physics-step strides of a period's inputs
+        self._ids = np.arange(self.B, dtype=np.int32)
 
     def matches(self, inner, motors, aero) -> bool:
         return self.stages == (inner, motors, aero)
@@ -99,6 +115,56 @@ class NativeRotor:
         for i, a in zip(range(17, 21), (xf, xm, sum_t, sum_a)):
             if self._cache[i] is not a:
                 self._set(i, a)                # written to: must not need a copy (_set raises)
+
+    @property
+    def has_period(self) -> bool:
+        """Whether the library can run a whole outer period inside MuJoCo (:meth:`period`)."""
+        return hasattr(self.lib, "control_callback")
+
+    def period(self, mj, st: StepState, inputs: dict[int, np.ndarray], nsub: int, stage: int) -> None:
+        """``nsub`` physics steps of every trial in one ``mj.step(nstep=nsub)`` call, this pipeline
+        running inside MuJoCo as its control callback (rotor.c) and applying the wrench itself.
+
+        ``inputs`` maps the per-step input slots (1 cmd_q, 2 cmd_thrust, 5 wind, 8 thrust_scale) to
+        stacks (nsub, B, …) or (1, B, …) (the same at every step). The caller checked that nothing
+        else acts between the steps: no other stage, impulse, payload event or crash, and no other
+        control callback installed. Requires the model's userdata[0] to hold each trial's index."""
+        import mujoco
+
+        inner = self.stages[0]
+        for i, a in ((9, inner.integ), (10, inner.w_prev), (11, st.rotor_omega), (12, self.omega_cmd),
+                     (13, self.force_thrust), (14, self.force_aero), (15, self.torque), (16, self.rotor_thrust)):
+            if self._cache[i] is not a:
+                self._set(i, a)
+        sstride = self._sstride
+        for i, a in inputs.items():
+            self._set(i, a[0])
+            self._cache[i] = None              # a temporary: re-point at the next step-by-step call
+            sstride[i] = a.strides[0] // 8 if a.shape[0] > 1 else 0
+        ts = inputs[8][0]
+        self.stride[21] = 1 if ts.ndim > 1 and ts.shape[1] > 1 else 0
+        lib = self.lib
+        with _PERIOD_LOCK:
+            if mujoco.get_mjcb_control() is not None:
+                raise RuntimeError("native rotor: another MuJoCo control callback is installed")
+            rc = lib.dd_rotor_period_begin(self.B, self.n, nsub, 1, self._P, self._ptr, self._stride,
+                                           sstride.ctypes.data)
+            if rc:
+                raise RuntimeError(f"native rotor: period set-up failed (code {rc})")
+            mujoco.set_mjcb_control(lib.control_callback)
+            try:
+                mj.step(nstep=nsub, stage=stage)
+            finally:
+                mujoco.set_mjcb_control(None)
+                rc = lib.dd_rotor_period_end(self._ids.ctypes.data, self.B)
+        sstride[:] = 0
+        if rc:
+            raise RuntimeError(f"native rotor: the physics steps inside MuJoCo went wrong (code {rc})")
+        st.omega_cmd = self.omega_cmd
+        st.force_thrust = self.force_thrust
+        st.force_aero = self.force_aero
+        st.torque = self.torque
+        st.extra["rotor_thrust"] = self.rotor_thrust
 
     def __call__(self, st: StepState, apply: bool = False) -> None:
         inner = self.stages[0]

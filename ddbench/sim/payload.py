@@ -47,6 +47,10 @@ class PayloadSchedule:
     def has_pending(self) -> bool:
         return self._next < len(self.events)
 
+    def pending_by(self, t: float, eps: float = 1e-12) -> bool:
+        """True if an event with time <= t is still to be applied (what ``due(t)`` would apply)."""
+        return self._next < len(self.events) and self.events[self._next][0] <= t + eps
+
     def due(self, t: float, eps: float = 1e-12) -> bool:
         """Apply every event with time <= t; True if the mass changed."""
         changed = False

@@ -51,7 +51,8 @@ class QuadSim:
                  wind: WindModel | str | dict | None = None, payload_kg: float | np.ndarray = 0.0,
                  seeds: Sequence[int] | None = None, p0=(0.0, 0.0, 0.8), yaw0: float = 0.0,
                  dt: float = 0.002, outer_hz: float = 30.0,
-                 payload_events: Sequence[tuple[float, float]] = (), native_rotor: bool = True):
+                 payload_events: Sequence[tuple[float, float]] = (), native_rotor: bool = True,
+                 native_period: bool = True):
         if not isinstance(vehicle, Vehicle):
             raise UserError(f"QuadSim: vehicle must be a Vehicle (load_vehicle), got {type(vehicle).__name__}")
         if int(batch) < 1:
@@ -109,6 +110,7 @@ class QuadSim:
         self._qpos[:, 4:6] = 0.0
         self._qpos[:, 6] = np.sin(yaw0 / 2)
         self._qvel[:] = 0.0
+        self._mj.bind("userdata")[:, 0] = np.arange(B)      # each trial's index, for rotor.c's callback
         self._mj.forward()
         self._xmat = self._mj.bind("xmat")
 
@@ -147,6 +149,7 @@ class QuadSim:
         #: True if the mass changed inside the last outer period (the momentum identity then mixes masses)
         self.mass_changed = False
         self._native_rotor = bool(native_rotor)
+        self._native_period = bool(native_period)
         self._rotor_key: tuple | None = None
         self._rotor = None
         self._est = self.sensors.measure(self._truth_state(np.zeros((B, 3))))
@@ -179,12 +182,15 @@ class QuadSim:
     def step(self, thrust: np.ndarray, q_des: np.ndarray) -> None:
         """Hold (thrust (B,) N, q_des (B, 4)) and integrate physics + inner loop up to the next outer tick."""
         B = self.batch
-        thrust = np.broadcast_to(np.asarray(thrust, dtype=float), (B,))
-        q_des = np.broadcast_to(np.asarray(q_des, dtype=float), (B, 4))
-        if not (np.all(np.isfinite(thrust)) and np.all(np.isfinite(q_des))):
+        thrust, q_des = np.asarray(thrust, dtype=float), np.asarray(q_des, dtype=float)
+        if thrust.shape != (B,):
+            thrust = np.broadcast_to(thrust, (B,))
+        if q_des.shape != (B, 4):
+            q_des = np.broadcast_to(q_des, (B, 4))
+        if not (np.isfinite(thrust).all() and np.isfinite(q_des).all()):
             raise UserError("QuadSim.step: thrust or q_des contains NaN or inf")
-        nq = np.linalg.norm(q_des, axis=1, keepdims=True)
-        if np.any(nq < 1e-9):
+        nq = np.sqrt(np.add.reduce(q_des * q_des, axis=1))[:, None]
+        if (nq < 1e-9).any():
             raise UserError("QuadSim.step: q_des must be non-zero quaternions (w, x, y, z)")
         self.delay.hold(thrust, q_des / nq)
         self._k_outer += 1
@@ -208,6 +214,17 @@ class QuadSim:
             # nothing after the rotor stages acts (no impulses): the C call may apply the wrench too
             direct = not impulses and all(type(x) is ImpulseStage and not x.on for x in after)
         mj_step = self._mj.step
+        if (fused is not None and direct and self._all_live and self._native_period and rotor.has_period
+                and mujoco.get_mjcb_control() is None):
+            # the whole period inside MuJoCo when nothing but these stages acts between its steps
+            nsub, t_last = self._substeps(t_end)
+            if nsub and not (events and self.payload.pending_by(t_last)):
+                inputs = self._period_inputs(before, nsub, st)
+                if inputs is not None:
+                    rotor.period(self._mj, st, inputs, nsub, pos_stage)
+                    st.t = t_last
+                    self._n_phys += nsub
+                    n = nsub
         while self._n_phys * self.dt < t_end - 1e-9 * self.dt:
             st.t = self._n_phys * self.dt
             if events and self.payload.due(st.t):
@@ -294,6 +311,39 @@ class QuadSim:
             self._rotor = native_rotor.fused_for(self.stages, self.state, prev) if self._native_rotor else None
             self._rotor_key = key
         return self._rotor
+
+    @property
+    def period_backend(self) -> str:
+        """'native' when a whole outer period can run inside MuJoCo's loop (the rotor pipeline as its
+        control callback, :meth:`NativeRotor.period`), else 'python' (one Python iteration per
+        physics step). Which one a given period used also depends on it having no impulses, payload
+        events or crashed trials (then it runs step by step)."""
+        plan = self._rotor_plan()
+        return "native" if plan is not None and self._native_period and plan[1].has_period else "python"
+
+    def _substeps(self, t_end: float) -> tuple[int, float]:
+        """(number of physics steps before t_end, time of the last one), as the step loop counts."""
+        k = self._n_phys
+        while k * self.dt < t_end - 1e-9 * self.dt:
+            k += 1
+        return k - self._n_phys, (k - 1) * self.dt
+
+    def _period_inputs(self, before: list, nsub: int, st: StepState) -> dict[int, np.ndarray] | None:
+        """The per-step inputs of the next ``nsub`` steps (the slots of NativeRotor.period) from the
+        stages ahead of the rotor pipeline — or None, changing nothing, unless those are built-in
+        wind (not reading the position), thrust-scale and command-delay stages."""
+        kinds = {type(x): x for x in before}
+        if len(kinds) != len(before) or set(kinds) - {WindStage, ThrustScaleStage, CommandDelayStage}:
+            return None
+        wind, scale, delay = kinds.get(WindStage), kinds.get(ThrustScaleStage), kinds.get(CommandDelayStage)
+        if wind is not None and wind.model.uses_position:
+            return None
+        times = (self._n_phys + np.arange(nsub)) * self.dt
+        w = wind.sequence(times, st) if wind is not None else st.wind[None]
+        ts = scale.sequence(times, st) if scale is not None else st.thrust_scale[None]
+        T, Q = delay.sequence(nsub, st) if delay is not None else (st.cmd_thrust[None], st.cmd_q[None])
+        c = lambda a: np.ascontiguousarray(a, dtype=np.float64)
+        return {1: c(Q), 2: c(T), 5: c(w), 8: c(ts)}
 
     def _truth_state(self, a: np.ndarray) -> State:
         st = self.state

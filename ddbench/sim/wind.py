@@ -33,6 +33,11 @@ class WindModel(ABC):
     """Air velocity field. Subclasses implement ``velocity``; stochastic ones also ``reset``."""
 
     batch: int = 1
+    #: whether ``velocity`` reads ``pos`` (the safe default; a model that ignores it says False, and
+    #: the simulator may then evaluate a whole outer period's winds ahead of its physics steps)
+    uses_position: bool = True
+    #: whether ``velocity`` is the same at every time (one evaluation serves a whole period)
+    constant_in_time: bool = False
 
     def reset(self, rngs: Sequence[np.random.Generator], dt: float) -> None:
         self.batch = len(rngs)
@@ -45,6 +50,9 @@ class WindModel(ABC):
 
 class ConstantWind(WindModel):
     """w = w0."""
+
+    uses_position = False
+    constant_in_time = True
 
     def __init__(self, velocity: Vec3):
         self.w0 = np.asarray(velocity, dtype=float)
@@ -61,6 +69,8 @@ class ConstantWind(WindModel):
 class SinusoidWind(WindModel):
     """w_j(t) = mean_j + A_j sin(2 pi f_j (t + phase_j)) per axis j (A m/s, f Hz, phase s)."""
 
+    uses_position = False
+
     def __init__(self, amplitude: Vec3, frequency: Vec3, phase: Vec3 = (0, 0, 0), mean: Vec3 = (0, 0, 0)):
         self.A, self.f = np.asarray(amplitude, float), np.asarray(frequency, float)
         self.ph, self.mean = np.asarray(phase, float), np.asarray(mean, float)
@@ -71,6 +81,8 @@ class SinusoidWind(WindModel):
 
 class StepWind(WindModel):
     """Piecewise constant: w = values[k] for times[k] <= t < times[k+1]; zero before times[0]."""
+
+    uses_position = False
 
     def __init__(self, times: Sequence[float], values: Sequence[Vec3]):
         if len(times) != len(values) or not len(times):
@@ -87,6 +99,8 @@ class StepWind(WindModel):
 
 class GustWind(WindModel):
     """1-cos gust: w = mean + (W/2)(1 - cos(2 pi (t - t0)/d)) for t0 <= t <= t0 + d, W (3,) m/s peak."""
+
+    uses_position = False
 
     def __init__(self, amplitude: Vec3, start: float, duration: float, mean: Vec3 = (0, 0, 0)):
         self.W, self.t0, self.d = np.asarray(amplitude, float), float(start), float(duration)
@@ -124,6 +138,8 @@ class DrydenWind(WindModel):
     the spec at any dt; for dt -> 0 this is the "N(0,1) sqrt(pi/dt)" drive (REFERENCE §2.4). The
     state starts from the stationary covariance (no transient).
     """
+
+    uses_position = False
 
     def __init__(self, sigma: Vec3, length: Vec3, mean: Vec3 = (0, 0, 0), v_floor: float = 1.0):
         self.sigma = np.asarray(sigma, float)
@@ -212,6 +228,10 @@ class FanWind(WindModel):
 class SumWind(WindModel):
     """w = sum of the parts' velocities."""
 
+    @property
+    def uses_position(self) -> bool:
+        return any(p.uses_position for p in self.parts)
+
     def __init__(self, parts: Sequence[WindModel]):
         self.parts = list(parts)
 
@@ -231,6 +251,10 @@ class MarkovWind(WindModel):
     """Regime-switching wind: each trial is in one of K regimes (each a wind model); every step it
     leaves its regime with probability dt/mean_dwell for a uniformly chosen other one. Trials start
     in a regime drawn uniformly. w = regime_k(t, x)."""
+
+    @property
+    def uses_position(self) -> bool:
+        return any(p.uses_position for p in self.regimes)
 
     def __init__(self, regimes: Sequence[WindModel], mean_dwell: float):
         self.regimes = list(regimes)

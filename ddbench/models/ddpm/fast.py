@@ -249,6 +249,9 @@ class FastSampler:
         self._need: dict = {}                # (sampler, steps) -> noise tensors it needs
         with torch.inference_mode():
             self.e_t = net.embedding.time(torch.arange(core.K))          # (K, E_t)
+        lin1, act, lin2 = net.embedding.cond
+        assert isinstance(act, nn.Mish)
+        self._cond_mlp = ((lin1.weight.detach(), lin1.bias.detach()), (lin2.weight.detach(), lin2.bias.detach()))
         if isinstance(net, TemporalUnet):
             choice = _backend_choice(backend if script else "module")
             if choice == "native":
@@ -283,10 +286,16 @@ class FastSampler:
         return self._plans[key]
 
     def _embeddings(self, c: torch.Tensor) -> torch.Tensor:
-        """(K, B, E): the combined embedding e(k, c) for every diffusion step k and row of c."""
+        """(K, B, E): the combined embedding e(k, c) for every diffusion step k and row of c.
+
+        The condition MLP (Linear, Mish, Linear) is called on its weights directly — the same
+        kernels as ``emb.cond(c)``, without three module calls' overhead on every control step."""
         emb = self.net.embedding
         K, B = self.e_t.shape[0], c.shape[0]
-        e_c = emb.cond(c)
+        (w1, b1), (w2, b2) = self._cond_mlp
+        e_c = F.linear(F.mish(F.linear(c, w1, b1)), w2, b2)
+        if not emb.film:                          # e = e_t + e_c (see unet.Embedding.combine)
+            return self.e_t[:, None] + e_c[None]
         return emb.combine(self.e_t[:, None].expand(K, B, -1), e_c[None].expand(K, B, -1))
 
     def terms(self, c: torch.Tensor) -> list:
@@ -296,20 +305,25 @@ class FastSampler:
         return [[t[k] for t in per_block] for k in range(K)]
 
     def __call__(self, c: torch.Tensor, noise: torch.Tensor, sampler: str, steps: int | None) -> torch.Tensor:
-        core = self.core
+        if torch.is_inference_mode_enabled():      # the usual caller (sample_tensor) is already inside
+            return self._sample(c, noise, sampler, steps)
         with torch.inference_mode():
-            if self.native is not None:
-                terms_all = self.native.terms(self._embeddings(c))            # (K, B, n_terms)
-                need = self._need.get((sampler, steps))
-                if need is None:                                           # n_noise checks the name
-                    need = self._need[(sampler, steps)] = S.n_noise(sampler, core.K, steps)
-                if noise.shape[0] < need:
-                    from ddbench.errors import UserError
+            return self._sample(c, noise, sampler, steps)
 
-                    raise UserError(f"ddpm: sampler '{sampler}' needs {need} noise tensors, got {noise.shape[0]}")
-                return self.native.sample_plan(terms_all, noise, self._plan(sampler, steps), core.pred.mode,
-                                               core.pred.clip)
-            terms = self.terms(c)
-            body = self.body
-            return S.sample(lambda x, k: body(x, terms[k]), core.sched, core.pred, noise, sampler, steps,
-                            core.variance)
+    def _sample(self, c: torch.Tensor, noise: torch.Tensor, sampler: str, steps: int | None) -> torch.Tensor:
+        core = self.core
+        if self.native is not None:
+            terms_all = self.native.terms(self._embeddings(c))            # (K, B, n_terms)
+            need = self._need.get((sampler, steps))
+            if need is None:                                           # n_noise checks the name
+                need = self._need[(sampler, steps)] = S.n_noise(sampler, core.K, steps)
+            if noise.shape[0] < need:
+                from ddbench.errors import UserError
+
+                raise UserError(f"ddpm: sampler '{sampler}' needs {need} noise tensors, got {noise.shape[0]}")
+            return self.native.sample_plan(terms_all, noise, self._plan(sampler, steps), core.pred.mode,
+                                           core.pred.clip)
+        terms = self.terms(c)
+        body = self.body
+        return S.sample(lambda x, k: body(x, terms[k]), core.sched, core.pred, noise, sampler, steps,
+                        core.variance)

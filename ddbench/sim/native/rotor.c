@@ -33,25 +33,14 @@ enum { P_K2 = 0, P_RMAX = 3, P_KP = 6, P_KI = 9, P_KD = 12, P_ILIM = 15, P_TMAX 
        P_AUP = 20, P_ADOWN = 21, P_WMAX = 22, P_KF = 23, P_INVVL = 24, P_GROUND = 25, P_GEC = 26,
        P_HMIN = 27, P_BODY = 28, P_CBODY = 29, P_END = 32 };
 
-/* ptr[]: 0 q, 1 cmd_q, 2 cmd_thrust, 3 omega, 4 v, 5 wind, 6 p, 7 R, 8 thrust_scale, 9 integ,
- *        10 w_prev, 11 rotor_omega, 12 omega_cmd (out), 13 force_thrust (out), 14 force_aero (out),
- *        15 torque (out), 16 rotor_thrust (out)
- *        17 xfrc force (in/out), 18 xfrc torque, 19 sum_thrust (B, 3), 20 sum_other (B, 3)
- * stride[]: row strides in doubles of the same arrays; stride[21] = 1 if thrust_scale is per rotor.
- * With apply != 0 the wrench is also written to MuJoCo's xfrc_applied (force = F_thrust + F_aero,
- * torque) and F_thrust, F_aero are added to the outer period's sums — the caller's job otherwise.
- * Returns 0, or -1 for too many rotors. */
-int dd_rotor_step(int B, int n, const double *P, const int64_t *ptr, const int64_t *stride, int apply) {
-    if (n > MAXN || n < 1) return -1;
+/* One trial: the state q, omega, v, p, R; the commands qd, cmdT, the wind and the thrust scale ts;
+ * the rotor state integ, wprev, w (updated); the outputs wcmd, Fth, Fa, tq, Tout. */
+static void rotor_trial(int n, const double *P, int ts_per_rotor, const double *q, const double *qd,
+                        const double *cmdT, const double *om, const double *v, const double *wind,
+                        const double *p, const double *R, const double *ts, double *integ, double *wprev,
+                        double *w, double *wcmd, double *Fth, double *Fa, double *tq, double *Tout) {
     const double *mixT = P + P_END, *mixM = mixT + n, *Mv = mixM + 3 * n, *K = Mv + 6 * 3 * n, *rT = K + 3 * n * 6;
-    const int ts_per_rotor = (int)stride[21];
-    for (int b = 0; b < B; b++) {
-#define ROW(i) ((double *)(intptr_t)ptr[i] + (size_t)b * (size_t)stride[i])
-        const double *q = ROW(0), *qd = ROW(1), *cmdT = ROW(2), *om = ROW(3), *v = ROW(4), *wind = ROW(5);
-        const double *p = ROW(6), *R = ROW(7), *ts = ROW(8);
-        double *integ = ROW(9), *wprev = ROW(10), *w = ROW(11), *wcmd = ROW(12);
-        double *Fth = ROW(13), *Fa = ROW(14), *tq = ROW(15), *Tout = ROW(16);
-#undef ROW
+    {
         /* ---- inner loop */
         double qe[4];
         for (int k = 0; k < 4; k++) {
@@ -119,6 +108,26 @@ int dd_rotor_step(int B, int n, const double *P, const int64_t *ptr, const int64
             Fa[i] = R[3 * i] * W[0] + R[3 * i + 1] * W[1] + R[3 * i + 2] * W[2];
             tq[i] = R[3 * i] * W[3] + R[3 * i + 1] * W[4] + R[3 * i + 2] * W[5];
         }
+    }
+}
+
+/* ptr[]: 0 q, 1 cmd_q, 2 cmd_thrust, 3 omega, 4 v, 5 wind, 6 p, 7 R, 8 thrust_scale, 9 integ,
+ *        10 w_prev, 11 rotor_omega, 12 omega_cmd (out), 13 force_thrust (out), 14 force_aero (out),
+ *        15 torque (out), 16 rotor_thrust (out)
+ *        17 xfrc force (in/out), 18 xfrc torque, 19 sum_thrust (B, 3), 20 sum_other (B, 3)
+ * stride[]: row strides in doubles of the same arrays; stride[21] = 1 if thrust_scale is per rotor.
+ * With apply != 0 the wrench is also written to MuJoCo's xfrc_applied (force = F_thrust + F_aero,
+ * torque) and F_thrust, F_aero are added to the outer period's sums — the caller's job otherwise.
+ * Returns 0, or -1 for too many rotors. */
+int dd_rotor_step(int B, int n, const double *P, const int64_t *ptr, const int64_t *stride, int apply) {
+    if (n > MAXN || n < 1) return -1;
+    const int ts_per_rotor = (int)stride[21];
+    for (int b = 0; b < B; b++) {
+#define ROW(i) ((double *)(intptr_t)ptr[i] + (size_t)b * (size_t)stride[i])
+        double *Fth = ROW(13), *Fa = ROW(14), *tq = ROW(15);
+        rotor_trial(n, P, ts_per_rotor, ROW(0), ROW(1), ROW(2), ROW(3), ROW(4), ROW(5), ROW(6), ROW(7), ROW(8),
+                    ROW(9), ROW(10), ROW(11), ROW(12), Fth, Fa, tq, ROW(16));
+#undef ROW
         if (apply) {
             double *xf = (double *)(intptr_t)ptr[17] + (size_t)b * (size_t)stride[17];
             double *xm = (double *)(intptr_t)ptr[18] + (size_t)b * (size_t)stride[18];
@@ -135,4 +144,71 @@ int dd_rotor_step(int B, int n, const double *P, const int64_t *ptr, const int64
     return 0;
 }
 
-int dd_rotor_abi_version(void) { return 2; }
+/* ---------------------------------------------------------------------------------------------
+ * A whole outer period in MuJoCo's own loop (built with -DDD_WITH_MUJOCO and MuJoCo's headers):
+ * installed as mjcb_control, dd_rotor_cb runs the pipeline above inside every mj_step of a
+ * Batch.step(nstep = nsub) call, so no Python runs between the physics steps.
+ *
+ * The trial is d->userdata[0] (QuadSim writes it); its state is read from d (qpos = [p, q],
+ * qvel = [v, omega], xmat of body `body`) and the wrench written to d->xfrc_applied. MuJoCo calls
+ * the callback at every stage of an RK4 step (4 per step, at t, t+h/2, t+h/2, t+h): the pipeline
+ * runs at the first and the wrench is held over the step, as the step-by-step path holds it.
+ * Per-step inputs (slots 1 cmd_q, 2 cmd_thrust, 5 wind, 8 thrust_scale) are stacked per physics
+ * step: row of trial b at step s at ptr + b*stride + s*sstride (sstride 0: the same every step). */
+#ifdef DD_WITH_MUJOCO
+#include <string.h>
+#include <mujoco/mujoco.h>
+
+#define MAXB 65536
+static struct {
+    int B, n, nsub, body, active, err;
+    const double *P;
+    const int64_t *ptr, *stride, *sstride;
+    int calls[MAXB];
+} G;
+
+int dd_rotor_period_begin(int B, int n, int nsub, int body, const double *P, const int64_t *ptr,
+                          const int64_t *stride, const int64_t *sstride) {
+    if (B < 1 || B > MAXB || n > MAXN || n < 1 || nsub < 1) return -1;
+    G.B = B; G.n = n; G.nsub = nsub; G.body = body; G.P = P;
+    G.ptr = ptr; G.stride = stride; G.sstride = sstride;
+    memset(G.calls, 0, sizeof(int) * (size_t)B);
+    G.err = 0;
+    G.active = 1;
+    return 0;
+}
+
+void dd_rotor_cb(const mjModel *m, mjData *d) {
+    if (!G.active) return;
+    if (m->nuserdata < 1 || m->nq != 7 || m->nv != 6 || m->opt.integrator != mjINT_RK4) { G.err = 1; return; }
+    const int b = (int)d->userdata[0];
+    if (b < 0 || b >= G.B) { G.err = 2; return; }
+    const int c = G.calls[b]++;
+    if (c % 4) return;                              /* RK4's later stages: the wrench is held */
+    const int s = c / 4;
+    if (s >= G.nsub) { G.err = 3; return; }
+#define ROW(i) ((double *)(intptr_t)G.ptr[i] + (size_t)b * (size_t)G.stride[i] + (size_t)s * (size_t)G.sstride[i])
+    double *Fth = ROW(13), *Fa = ROW(14), *tq = ROW(15), *st = ROW(19), *sa = ROW(20);
+    rotor_trial(G.n, G.P, (int)G.stride[21], d->qpos + 3, ROW(1), ROW(2), d->qvel + 3, d->qvel, ROW(5), d->qpos,
+                d->xmat + 9 * G.body, ROW(8), ROW(9), ROW(10), ROW(11), ROW(12), Fth, Fa, tq, ROW(16));
+#undef ROW
+    double *xf = d->xfrc_applied + 6 * G.body;
+    for (int i = 0; i < 3; i++) {
+        xf[i] = Fth[i] + Fa[i];
+        xf[3 + i] = tq[i];
+        st[i] += Fth[i];
+        sa[i] += Fa[i];
+    }
+}
+
+/* Ends the period: 0 if every trial in ids (n_ids of them) ran exactly nsub steps, else an error code. */
+int dd_rotor_period_end(const int *ids, int n_ids) {
+    G.active = 0;
+    if (G.err) return G.err;
+    for (int i = 0; i < n_ids; i++)
+        if (ids[i] < 0 || ids[i] >= G.B || G.calls[ids[i]] != 4 * G.nsub) return 4;
+    return 0;
+}
+#endif
+
+int dd_rotor_abi_version(void) { return 3; }
