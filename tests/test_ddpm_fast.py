@@ -96,6 +96,20 @@ def test_native_single_forward_equals_the_eager_network():
         assert float((native - eager).abs().max()) <= 1e-4
 
 
+def test_native_embedding_terms_equal_the_torch_layers():
+    """dd_embed_terms (condition MLP, + e_t[k], every block's projection, one C call) == the torch layers."""
+    _native_or_skip()
+    core = _perturbed(paper_core(16))
+    fs = core.fast_sampler()
+    c = torch.randn(5, 12) * 2
+    with torch.no_grad():
+        e = core.ema.embedding(torch.arange(20).repeat_interleave(5), c.repeat(20, 1)).view(20, 5, -1)
+        want = torch.stack([torch.cat([blk.emb(e[k]) for blk in core.ema.res_blocks()], 1) for k in range(20)])
+    got = fs.native.embed_terms(c, fs._cond_mlp, fs.e_t)
+    assert got.shape == want.shape
+    assert float((got - want).abs().max()) <= 1e-5 * max(1.0, float(want.abs().max()))
+
+
 def test_native_large_lockstep_batch_equals_eager():
     """B·T beyond one row chunk of the C matrix kernel (480 rows), horizon 64 as in the horizon study."""
     _native_or_skip()

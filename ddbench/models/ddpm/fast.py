@@ -251,7 +251,7 @@ class FastSampler:
             self.e_t = net.embedding.time(torch.arange(core.K))          # (K, E_t)
         lin1, act, lin2 = net.embedding.cond
         assert isinstance(act, nn.Mish)
-        self._cond_mlp = ((lin1.weight.detach(), lin1.bias.detach()), (lin2.weight.detach(), lin2.bias.detach()))
+        self._cond_mlp = tuple((m.weight.detach().contiguous(), m.bias.detach().contiguous()) for m in (lin1, lin2))
         if isinstance(net, TemporalUnet):
             choice = _backend_choice(backend if script else "module")
             if choice == "native":
@@ -313,7 +313,10 @@ class FastSampler:
     def _sample(self, c: torch.Tensor, noise: torch.Tensor, sampler: str, steps: int | None) -> torch.Tensor:
         core = self.core
         if self.native is not None:
-            terms_all = self.native.terms(self._embeddings(c))            # (K, B, n_terms)
+            if self.net.embedding.film:
+                terms_all = self.native.terms(self._embeddings(c))        # (K, B, n_terms)
+            else:                                                          # the same in one C call
+                terms_all = self.native.embed_terms(c, self._cond_mlp, self.e_t)
             need = self._need.get((sampler, steps))
             if need is None:                                           # n_noise checks the name
                 need = self._need[(sampler, steps)] = S.n_noise(sampler, core.K, steps)

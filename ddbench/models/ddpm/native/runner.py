@@ -25,7 +25,7 @@ from torch import nn
 from ddbench.nativebuild import NativeLibrary
 
 SOURCE = Path(__file__).with_name("unet.c")
-ABI_VERSION = 3
+ABI_VERSION = 4
 INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
 MAX_GN_CHANNELS = 1024                 # MAXC in unet.c
@@ -37,6 +37,8 @@ def _setup(lib: ctypes.CDLL) -> None:
     lib.dd_forward.restype = I
     lib.dd_sample_plan.argtypes = [P, I, P, P, I, I, I, P, I, I, I, P, P, I, ctypes.c_float, P, P, P]
     lib.dd_sample_plan.restype = I
+    lib.dd_embed_terms.argtypes = [P, I, I, P, P, I, P, P, I, P, I, P, P, I, P]
+    lib.dd_embed_terms.restype = I
 
 
 _LIB = NativeLibrary(SOURCE, "ddunet", ["-ffp-contract=fast"], "dd_abi_version", ABI_VERSION, _setup)
@@ -118,6 +120,7 @@ class NativeUnet:
         with torch.no_grad():
             self.proj_w = torch.cat([blk.emb[1].weight.detach() for blk in blocks], 0).contiguous()   # (n_terms, E)
             self.proj_b = torch.cat([blk.emb[1].bias.detach() for blk in blocks], 0).contiguous()
+        self._pt: torch.Tensor | None = None            # proj_w transposed, for embed_terms
         # conv id -> (its full (k·C, N) matrix, bias offset); matrices restricted to the taps a
         # program uses are packed into the weight buffer on demand (_taps: (id, j_lo, j_hi) -> offset)
         self._conv_w: dict[int, tuple[torch.Tensor, int]] = {}
@@ -267,6 +270,24 @@ class NativeUnet:
         return self._programs[key]
 
     # ---- calls --------------------------------------------------------------------------------
+    def embed_terms(self, c: torch.Tensor, cond_mlp, e_t: torch.Tensor) -> torch.Tensor:
+        """(K, B, term_rs) terms of every step for conditions c (B, D): the additive embedding
+        e_t[k] + MLP(c) and every block's projection of its Mish, in one C call (``dd_embed_terms``;
+        the same function as :meth:`terms` of FastSampler's embeddings, to float rounding)."""
+        (w1, b1), (w2, b2) = cond_mlp
+        if self._pt is None:
+            self._pt = self.proj_w.t().contiguous()
+        c = c.contiguous()
+        B, D = c.shape
+        K, E = e_t.shape
+        out = torch.empty(K, B, self.term_rs)
+        rc = self.lib.dd_embed_terms(c.data_ptr(), B, D, w1.data_ptr(), b1.data_ptr(), w1.shape[0], w2.data_ptr(),
+                                     b2.data_ptr(), E, e_t.data_ptr(), K, self._pt.data_ptr(), self.proj_b.data_ptr(),
+                                     self.term_rs, out.data_ptr())
+        if rc:
+            raise RuntimeError(f"native embedding terms failed (code {rc})")
+        return out
+
     def terms(self, e: torch.Tensor) -> torch.Tensor:
         """(…, E) embeddings -> (…, term_rs): every block's P·Mish(e) + b in one matmul."""
         return torch.nn.functional.linear(torch.nn.functional.mish(e), self.proj_w, self.proj_b).contiguous()

@@ -270,4 +270,39 @@ int dd_sample_plan(const int32_t *prog, int n_ins, const float *Wb, float *A, in
     return 0;
 }
 
-int dd_abi_version(void) { return 3; }
+/* Embedding terms of every diffusion step for B conditions (additive embedding, unet.py):
+ *   h = Mish(W1 c + b1) (H),  e_c = W2 h + b2 (E),  e_k = e_t[k] + e_c,
+ *   terms[k, b, r] = pb[r] + sum_o PT[o, r] Mish(e_k)[o]     (R = term_rs; PT = P^T, (E, R))
+ * W1 (H, D) and W2 (E, H) in torch's Linear layout. One call instead of five small torch operators
+ * per control step (each ~30 us there with the caches cold between control steps). */
+int dd_embed_terms(const float *c, int B, int D, const float *W1, const float *b1, int H, const float *W2,
+                   const float *b2, int E, const float *e_t, int K, const float *PT, const float *pb, int R,
+                   float *out) {
+    if (H > 1024 || E > 1024) return -1;
+    for (int b = 0; b < B; b++) {
+        float h[1024], ec[1024], m[1024];
+        const float *cb = c + (size_t)b * D;
+        for (int j = 0; j < H; j++) {
+            float s = b1[j];
+            for (int i = 0; i < D; i++) s += W1[(size_t)j * D + i] * cb[i];
+            h[j] = smish(s);
+        }
+        for (int o = 0; o < E; o++) {
+            float s = b2[o];
+            for (int j = 0; j < H; j++) s += W2[(size_t)o * H + j] * h[j];
+            ec[o] = s;
+        }
+        for (int k = 0; k < K; k++) {
+            float *y = out + ((size_t)k * B + b) * R;
+            for (int o = 0; o < E; o++) m[o] = smish(e_t[(size_t)k * E + o] + ec[o]);
+            for (int r = 0; r < R; r++) y[r] = pb[r];
+            for (int o = 0; o < E; o++) {
+                const float mo = m[o], *pr = PT + (size_t)o * R;
+                for (int r = 0; r < R; r++) y[r] += mo * pr[r];
+            }
+        }
+    }
+    return 0;
+}
+
+int dd_abi_version(void) { return 4; }
