@@ -27,17 +27,19 @@ def _threads1() -> None:
 
 
 def sim_bench(seconds: float = 2.0) -> dict[str, Any]:
-    """Physics steps per second (every stage, Dryden wind, sensors each outer tick) at B = 1 and 10,
-    with the native rotor pipeline (:mod:`ddbench.sim.native_rotor`) and, as the baseline in the
-    same run, the numpy stages."""
+    """Physics steps per second (every stage, Dryden wind, sensors each outer tick) at B = 1 and 10:
+    the default (the native rotor pipeline, :mod:`ddbench.sim.native_rotor`, running whole outer
+    periods inside MuJoCo), and as baselines in the same run the same pipeline called once per
+    physics step from Python (``_stepwise``) and the numpy stages (``_numpy``)."""
     from ddbench.sim.sim import QuadSim
     from ddbench.sim.vehicle import load_vehicle
 
     veh = load_vehicle("iris")
     out: dict[str, Any] = {}
-    for native, tag in ((True, ""), (False, "_numpy")):
+    for native, period, tag in ((True, True, ""), (True, False, "_stepwise"), (False, False, "_numpy")):
         for B in (1, 10):
-            sim = QuadSim(veh, B, scenario="nominal", wind="dryden-light", seeds=list(range(B)), native_rotor=native)
+            sim = QuadSim(veh, B, scenario="nominal", wind="dryden-light", seeds=list(range(B)), native_rotor=native,
+                          native_period=period)
             u = np.tile([0.0, 0.0, veh.mass * 9.81], (B, 1))
             n = int(seconds / sim.dt_outer)
             sim.step_force(u, 0.0)
@@ -49,11 +51,14 @@ def sim_bench(seconds: float = 2.0) -> dict[str, Any]:
             steps = n * sim.dt_outer / sim_dt(sim)
             out[f"physics_steps_per_s_b{B}{tag}"] = round(steps / wall, 0)
             out[f"trial_steps_per_s_b{B}{tag}"] = round(steps * B / wall, 0)
-        if native:
-            out["rotor_backend"] = sim.rotor_backend
+        if native and period:
+            out["rotor_backend"], out["period_backend"] = sim.rotor_backend, sim.period_backend
     out["ratio_b10_vs_b1_wall_per_step"] = round(out["physics_steps_per_s_b1"] / out["physics_steps_per_s_b10"], 2)
     out["native_vs_numpy_b1"] = round(out["physics_steps_per_s_b1"] / out["physics_steps_per_s_b1_numpy"], 2)
     out["native_vs_numpy_b10"] = round(out["physics_steps_per_s_b10"] / out["physics_steps_per_s_b10_numpy"], 2)
+    for B in (1, 10):
+        out[f"period_vs_stepwise_b{B}"] = round(out[f"physics_steps_per_s_b{B}"]
+                                                / out[f"physics_steps_per_s_b{B}_stepwise"], 2)
     return out
 
 

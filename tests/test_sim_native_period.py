@@ -108,3 +108,13 @@ def test_command_delay_sequence_equals_its_calls():
             assert np.array_equal(np.broadcast_to(got_T, want_T.shape), want_T)
             assert np.array_equal(np.broadcast_to(got_Q, want_Q.shape), want_Q)
             assert np.array_equal(sa.cmd_thrust, sb.cmd_thrust) and np.array_equal(sa.cmd_q, sb.cmd_q)
+
+
+def test_bench_sim_reports_the_three_paths():
+    from ddbench.bench import sim_bench
+
+    out = sim_bench(seconds=0.2)
+    assert out["period_backend"] == "native" and out["rotor_backend"] == "native"
+    for tag in ("", "_stepwise", "_numpy"):
+        assert out[f"physics_steps_per_s_b1{tag}"] > 0 and out[f"trial_steps_per_s_b10{tag}"] > 0
+    assert out["period_vs_stepwise_b10"] > 0

@@ -11,6 +11,13 @@ no C compiler, or one of them is replaced), applies the world wrench
 (force_thrust + force_aero + force_ext, torque) at the CoM through ``xfrc_applied`` and advances
 every live trial one RK4 step in a persistent ``mujoco.batch.Batch``. A crashed trial is frozen.
 
+When nothing but the built-in stages acts between the physics steps of an outer period (no
+impulses, payload event or crashed trial, a wind that does not depend on the position), the whole
+period runs in one ``Batch.step(nstep=n)`` call with the C pipeline installed as MuJoCo's control
+callback — no Python between the physics steps; the stages ahead of it are evaluated for the n
+steps first (``sequence`` methods). The flight is the same bit for bit (tested); ``native_period=False``
+turns it off (``period_backend``).
+
 Momentum bookkeeping: over one outer period of n physics steps,
     a_true = (v_end - v_start)/(n dt) = g_v + mean_k(F_thrust,k + F_other,k)/m
 exactly (RK4 integrates a held wrench on the CoM exactly), so

@@ -8,19 +8,25 @@ thin 1-D convolutions takes ≈ 3.5× its forward, and GroupNorm and Mish run at
 * activations stay time-major, (B, T, C), so no transposes are needed between layers;
 * every convolution is one matrix product on an explicit im2col, with a hand-written backward
   (taps that only meet the zero padding, as at the U-Net's deepest level, are left out):
-  y = cols·Wᵀ + b,  ∂W = gᵀ·cols,  ∂b = Σ g,  ∂x = col2im(g·W)  (``train.c`` does im2col/col2im,
-  PyTorch's GEMM does the products, at ≈ 140 GFLOP/s per core here);
+  y = [cols | 1]·[W | b]ᵀ,  ∂[W | b] = gᵀ·[cols | 1],  ∂x = col2im(g·W)  (``train.c`` does
+  im2col/col2im, PyTorch's GEMM does the products, at ≈ 100–140 GFLOP/s per core here; the bias
+  rides in the product as a column of ones, so there is no broadcast copy and no separate sum);
+* a convolution with more input than output channels (each up-sampling level's first, 2C → C/2)
+  is arranged on the output side instead, Z = x·W_allᵀ, y = b + shift-sum of Z (:class:`_ConvOut`):
+  its matrices are k·N wide instead of k·C;
 * ConvTranspose1d(kernel 4, stride 2, padding 1) is a kernel-3 convolution to 2·C channels whose
   (B, T, 2C) output is the (B, 2T, C) result (even steps, then odd steps, per row):
   y[2s] = x[s−1]·W₃ + x[s]·W₁,  y[2s+1] = x[s]·W₂ + x[s+1]·W₀;
 * GroupNorm followed by Mish — plus the residual block's embedding term or its residual input —
-  is one fused C pass forward and one backward (``train.c`` gives the equations).
+  is one fused C pass forward and one backward (``train.c`` gives the equations);
+* every block's embedding term P_blk·Mish(e) + b_blk is one matrix product for all blocks.
 
 The C kernels' batch loops run on torch's OpenMP threads (their results do not depend on the
-thread count). Measured (``ddbench bench train``, paper preset, batch 256): 55–66 ms per ``fit``
-step with 2 threads, 73–76 ms with 1, against 92–113 ms for the plain eager loop on 2 threads. Weights are the network's own parameters (packed into
-the im2col order per step, in C), so the optimiser, EMA, checkpoints and the sampler are unchanged. Without a C compiler (or ``DDBENCH_NATIVE=0``) :func:`available` is
-False and training uses the eager network.
+thread count). Weights are the network's own parameters (packed into the im2col order per step, in
+C), so the optimiser, EMA, checkpoints and the sampler are unchanged. Without a C compiler (or
+``DDBENCH_NATIVE=0``) :func:`available` is False and training uses the eager network. The rest of
+a training step (Adam, clipping, EMA, the garbage collector) is :mod:`.flat`'s; figures are in
+``ddbench bench train`` (:func:`.bench.train_bench`) and the README.
 """
 
 from __future__ import annotations
