@@ -160,11 +160,7 @@ class NativeRotor:
         sstride[:] = 0
         if rc:
             raise RuntimeError(f"native rotor: the physics steps inside MuJoCo went wrong (code {rc})")
-        st.omega_cmd = self.omega_cmd
-        st.force_thrust = self.force_thrust
-        st.force_aero = self.force_aero
-        st.torque = self.torque
-        st.extra["rotor_thrust"] = self.rotor_thrust
+        self._publish(st)
 
     def __call__(self, st: StepState, apply: bool = False) -> None:
         inner = self.stages[0]
@@ -179,6 +175,10 @@ class NativeRotor:
         rc = self.lib.dd_rotor_step(self.B, self.n, self._P, self._ptr, self._stride, 1 if apply else 0)
         if rc:
             raise RuntimeError(f"native rotor pipeline failed (code {rc})")
+        self._publish(st)
+
+    def _publish(self, st: StepState) -> None:
+        """Point the step state's outputs at the arrays the C code wrote."""
         st.omega_cmd = self.omega_cmd
         st.force_thrust = self.force_thrust
         st.force_aero = self.force_aero

@@ -148,7 +148,7 @@ class DiffusionCore:
         workers = int(workers)
         if workers < 1 or batch % workers:
             raise UserError(f"ddpm: workers must be >= 1 and divide the batch (got workers={workers}, batch={batch})")
-        opt = FlatAdam(self.net.parameters(), lr=lr)         # Adam, clipping and EMA each one call (.flat)
+        opt = FlatAdam(self.net.parameters(), lr=lr)         # Adam, clipping and EMA in one pass (.flat)
         g = torch.Generator().manual_seed(rank_seed(self.seed, 0))
         curve: list[dict] = []
         start = 0

@@ -107,9 +107,6 @@ class FlatAdam:
             if p.grad is not g:
                 p.grad = g
 
-    def grads_attached(self) -> bool:
-        return all(p.grad is g for p, g in zip(self.params, self._gviews))
-
     def step(self, max_norm: float = 0.0, ema: tuple[torch.Tensor, float] | None = None) -> float:
         """Clip the gradient to global norm ``max_norm`` (0: no clipping), take the Adam step and,
         with ``ema = (ema_flat, w)``, update the EMA buffer: ema ← ema + w·(θ - ema). Returns the
