@@ -120,6 +120,8 @@ class QuadSim:
         self._mj.bind("userdata")[:, 0] = np.arange(B)      # each trial's index, for rotor.c's callback
         self._mj.forward()
         self._xmat = self._mj.bind("xmat")
+        self._xfrc_body = (self._xfrc[:, 1, :3], self._xfrc[:, 1, 3:])     # the vehicle's force, torque rows
+        self._sums = (np.zeros((B, 3)), np.zeros((B, 3)))                 # F_thrust, F_other over a period
 
         # ---- step state and stages -------------------------------------------------------------
         st = self.state = StepState(B, vehicle.n_rotors, self.dt)
@@ -204,12 +206,13 @@ class QuadSim:
         t_end = self._k_outer * self.dt_outer
         st = self.state
         v0 = self._qvel[:, :3].copy()
-        sum_t = np.zeros((B, 3))
-        sum_a = np.zeros((B, 3))
+        sum_t, sum_a = self._sums                  # reused (so the C call's pointers stay valid)
+        sum_t.fill(0.0)
+        sum_a.fill(0.0)
         n = 0
         self.mass_changed = False
         stages = self.stages
-        xf, xm = self._xfrc[:, 1, :3], self._xfrc[:, 1, 3:]
+        xf, xm = self._xfrc_body
         pos_stage = mujoco.mjtStage.mjSTAGE_POS
         events = self.payload.has_pending
         impulses = self.scenario.impulses.rate > 0 or any(x.name not in _BUILTIN for x in stages)
