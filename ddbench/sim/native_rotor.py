@@ -26,7 +26,7 @@ from ddbench.sim.motors import MotorStage
 from ddbench.sim.stage import StepState
 
 SOURCE = Path(__file__).with_name("native") / "rotor.c"
-ABI_VERSION = 3
+ABI_VERSION = 4
 MAX_ROTORS = 16
 
 def _setup(lib: ctypes.CDLL) -> None:

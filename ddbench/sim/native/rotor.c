@@ -156,11 +156,13 @@ int dd_rotor_step(int B, int n, const double *P, const int64_t *ptr, const int64
  * Per-step inputs (slots 1 cmd_q, 2 cmd_thrust, 5 wind, 8 thrust_scale) are stacked per physics
  * step: row of trial b at step s at ptr + b*stride + s*sstride (sstride 0: the same every step). */
 #ifdef DD_WITH_MUJOCO
+#include <pthread.h>
 #include <string.h>
 #include <mujoco/mujoco.h>
 
 #define MAXB 65536
 static struct {
+    pthread_t owner;                /* the thread inside Batch.step: MuJoCo's callback is process-wide */
     int B, n, nsub, body, active, err;
     const double *P;
     const int64_t *ptr, *stride, *sstride;
@@ -174,12 +176,13 @@ int dd_rotor_period_begin(int B, int n, int nsub, int body, const double *P, con
     G.ptr = ptr; G.stride = stride; G.sstride = sstride;
     memset(G.calls, 0, sizeof(int) * (size_t)B);
     G.err = 0;
+    G.owner = pthread_self();
     G.active = 1;
     return 0;
 }
 
 void dd_rotor_cb(const mjModel *m, mjData *d) {
-    if (!G.active) return;
+    if (!G.active || !pthread_equal(G.owner, pthread_self())) return;   /* another thread's simulation */
     if (m->nuserdata < 1 || m->nq != 7 || m->nv != 6 || m->opt.integrator != mjINT_RK4) { G.err = 1; return; }
     const int b = (int)d->userdata[0];
     if (b < 0 || b >= G.B) { G.err = 2; return; }
@@ -211,4 +214,4 @@ int dd_rotor_period_end(const int *ids, int n_ids) {
 }
 #endif
 
-int dd_rotor_abi_version(void) { return 3; }
+int dd_rotor_abi_version(void) { return 4; }
