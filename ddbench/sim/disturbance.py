@@ -21,13 +21,12 @@ class WindStage(Stage):
     def __call__(self, st: StepState) -> None:
         st.wind = self.model.velocity(st.t, st.p)
 
-    def sequence(self, times: np.ndarray, st: StepState) -> np.ndarray | None:
+    def sequence(self, times: np.ndarray, st: StepState) -> np.ndarray:
         """The winds that calls at ``times`` (one outer period's physics steps) would set, stacked
-        (len(times), B, 3), or (1, B, 3) when constant; None if the model reads the position
-        (which the physics steps change). Leaves ``st.wind`` as the last call would."""
+        (len(times), B, 3), or (1, B, 3) when constant; leaves ``st.wind`` as the last call would.
+        Only for a model that does not read the position (``uses_position``): the physics steps
+        would change it."""
         m = self.model
-        if m.uses_position:
-            return None
         if m.constant_in_time:
             w = m.velocity(float(times[-1]), st.p)
             st.wind = w
@@ -51,16 +50,19 @@ class ThrustScaleStage(Stage):
     def reset(self, st, rngs):
         st.thrust_scale = self.s0.copy()
 
+    def scale_at(self, t: float) -> np.ndarray:
+        return self.s0 * max(1.0 - self.sag * t, self.floor)
+
     def __call__(self, st: StepState) -> None:
         if self.sag > 0:
-            st.thrust_scale = self.s0 * max(1.0 - self.sag * st.t, self.floor)
+            st.thrust_scale = self.scale_at(st.t)
 
     def sequence(self, times: np.ndarray, st: StepState) -> np.ndarray:
         """The scales that calls at ``times`` would set, stacked (len(times), *shape), or (1, *shape)
         when constant; leaves ``st.thrust_scale`` as the last call would."""
         if not self.sag > 0:
             return np.ascontiguousarray(st.thrust_scale, dtype=float)[None]
-        out = np.stack([self.s0 * max(1.0 - self.sag * float(t), self.floor) for t in times])
+        out = np.stack([self.scale_at(float(t)) for t in times])
         st.thrust_scale = out[-1].copy()
         return out
 

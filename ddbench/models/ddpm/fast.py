@@ -249,8 +249,9 @@ class FastSampler:
         self._need: dict = {}                # (sampler, steps) -> noise tensors it needs
         with torch.inference_mode():
             self.e_t = net.embedding.time(torch.arange(core.K))          # (K, E_t)
-        lin1, act, lin2 = net.embedding.cond
+        lin1, act, lin2 = net.embedding.cond                   # Linear, Mish, Linear (unet.mlp2)
         assert isinstance(act, nn.Mish)
+        #: the condition MLP's weights for NativeUnet.embed_terms
         self._cond_mlp = tuple((m.weight.detach().contiguous(), m.bias.detach().contiguous()) for m in (lin1, lin2))
         if isinstance(net, TemporalUnet):
             choice = _backend_choice(backend if script else "module")
@@ -286,16 +287,11 @@ class FastSampler:
         return self._plans[key]
 
     def _embeddings(self, c: torch.Tensor) -> torch.Tensor:
-        """(K, B, E): the combined embedding e(k, c) for every diffusion step k and row of c.
-
-        The condition MLP (Linear, Mish, Linear) is called on its weights directly — the same
-        kernels as ``emb.cond(c)``, without three module calls' overhead on every control step."""
+        """(K, B, E): the combined embedding e(k, c) for every diffusion step k and row of c
+        (the native path with an additive embedding does this and the terms in C, embed_terms)."""
         emb = self.net.embedding
         K, B = self.e_t.shape[0], c.shape[0]
-        (w1, b1), (w2, b2) = self._cond_mlp
-        e_c = F.linear(F.mish(F.linear(c, w1, b1)), w2, b2)
-        if not emb.film:                          # e = e_t + e_c (see unet.Embedding.combine)
-            return self.e_t[:, None] + e_c[None]
+        e_c = emb.cond(c)
         return emb.combine(self.e_t[:, None].expand(K, B, -1), e_c[None].expand(K, B, -1))
 
     def terms(self, c: torch.Tensor) -> list:
