@@ -21,6 +21,12 @@ thin 1-D convolutions takes ≈ 3.5× its forward, and GroupNorm and Mish run at
   is one fused C pass forward and one backward (``train.c`` gives the equations);
 * every block's embedding term P_blk·Mish(e) + b_blk is one matrix product for all blocks.
 
+For an additive-conditioning network (the default) :func:`forward` runs these same layers as one
+autograd node on buffers reused from step to step, with the weight gradients produced straight into
+``.grad`` and the two deepest levels (T ≤ kernel) as dense block-Toeplitz products
+(:mod:`.train_tape`); FiLM networks keep one autograd node per layer (the classes below), which is
+also the reference the tape is tested against (``USE_TAPE = False``).
+
 The C kernels' batch loops run on torch's OpenMP threads (their results do not depend on the
 thread count). Weights are the network's own parameters (packed into the im2col order per step, in
 C), so the optimiser, EMA, checkpoints and the sampler are unchanged. Without a C compiler (or
@@ -42,22 +48,26 @@ from ddbench.models.ddpm.unet import TemporalUnet
 from ddbench.nativebuild import NativeLibrary
 
 SOURCE = Path(__file__).with_name("native") / "train.c"
-ABI_VERSION = 8
+ABI_VERSION = 11
 MAX_CHANNELS = 4096                   # MAXC in train.c
 
 def _setup(lib: ctypes.CDLL) -> None:
     P, I, Fl = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
-    lib.dd_gn_mish_fwd.argtypes = [P, I, I, I, I, P, P, Fl, P, P, P, P, P]
-    lib.dd_gn_mish_bwd.argtypes = [P, P, I, I, I, I, P, P, P, P, P, P, P, P]
+    lib.dd_gn_mish_fwd.argtypes = [P, I, I, I, I, P, P, Fl, P, I, P, P, P, P]
+    lib.dd_gn_mish_bwd.argtypes = [P, P, I, I, I, I, P, P, P, P, P, P, P, P, I]
     lib.dd_gn_mish_fwd.restype = lib.dd_gn_mish_bwd.restype = I
-    lib.dd_im2col.argtypes = lib.dd_col2im.argtypes = [P, I, I, I, I, I, I, I, P, I]
+    lib.dd_im2col.argtypes = [P, I, I, I, I, I, I, I, P, I]
+    lib.dd_col2im.argtypes = [P, I, I, I, I, I, I, I, P, I, I]
     lib.dd_im2col.restype = lib.dd_col2im.restype = None
     lib.dd_wpack.argtypes = [P, I, I, I, I, I, P, P, I]
-    lib.dd_wunpack.argtypes = [P, I, I, I, I, I, P, I, P]
+    lib.dd_wunpack.argtypes = [P, I, I, I, I, I, P, I, P, I]
     lib.dd_wpack.restype = lib.dd_wunpack.restype = None
     lib.dd_shift_sum.argtypes = [P, I, I, I, I, I, P, P]
     lib.dd_shift_spread.argtypes = [P, I, I, I, I, I, P]
     lib.dd_shift_sum.restype = lib.dd_shift_spread.restype = None
+    lib.dd_toep_pack.argtypes = [P, I, I, I, I, I, P]
+    lib.dd_toep_unpack.argtypes = [P, I, I, I, I, I, P]
+    lib.dd_toep_pack.restype = lib.dd_toep_unpack.restype = None
     D, L = ctypes.c_double, ctypes.c_long
     lib.dd_adam_step.argtypes = [P, P, P, P, P, L, D, D, D, D, D, D, D]
     lib.dd_adam_step.restype = D
@@ -137,12 +147,12 @@ class _Conv(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             dcols = g.mm(wmat[:, :kc])
             dx = torch.empty(B, T, C)
-            _lib.dd_col2im(_ptr(dcols), B, T, C, k, s, p, To, _ptr(dx), kc)
+            _lib.dd_col2im(_ptr(dcols), B, T, C, k, s, p, To, _ptr(dx), kc, 0)
         if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
             dwm = g.t().mm(cols)                                    # (N, k·C + 1): [∂W | ∂b]
             if lo >= 0:
                 dw, db = torch.empty(wshape), torch.empty(wshape[0])
-                _lib.dd_wunpack(_ptr(dwm), wshape[0], C, wshape[2], lo, lo + k, _ptr(dw), kc + 1, _ptr(db))
+                _lib.dd_wunpack(_ptr(dwm), wshape[0], C, wshape[2], lo, lo + k, _ptr(dw), kc + 1, _ptr(db), 0)
             else:
                 dw, db = dwm[:, :kc], dwm[:, kc]
         return dx, dw, db, None, None, None, None
@@ -198,7 +208,7 @@ class _GroupNormMish(torch.autograd.Function):
         term = None if term is None else term.contiguous()
         res = None if res is None else res.contiguous()
         if _lib.dd_gn_mish_fwd(_ptr(x), B, T, C, G, _ptr(gamma), _ptr(beta), eps,
-                               None if term is None else _ptr(term), None if res is None else _ptr(res),
+                               None if term is None else _ptr(term), C, None if res is None else _ptr(res),
                                _ptr(y), _ptr(mean), _ptr(rstd)):
             raise ValueError(f"GroupNorm: {C} channels in {G} groups is not supported")
         ctx.save_for_backward(x, gamma, beta, mean, rstd)
@@ -210,10 +220,10 @@ class _GroupNormMish(torch.autograd.Function):
         x, gamma, beta, mean, rstd = ctx.saved_tensors
         B, T, C = x.shape
         dy = dy.contiguous()
-        dx, dg, db = torch.empty_like(x), torch.empty(C), torch.empty(C)
+        dx, dg, db = torch.empty_like(x), torch.zeros(C), torch.zeros(C)
         dterm = torch.empty(B, C) if ctx.has[0] and ctx.needs_input_grad[3] else None
         _lib.dd_gn_mish_bwd(_ptr(x), _ptr(dy), B, T, C, ctx.G, _ptr(gamma), _ptr(beta), _ptr(mean), _ptr(rstd),
-                            _ptr(dx), _ptr(dg), _ptr(db), None if dterm is None else _ptr(dterm))
+                            _ptr(dx), _ptr(dg), _ptr(db), None if dterm is None else _ptr(dterm), C)
         return dx, dg, db, dterm, (dy if ctx.has[1] else None), None, None
 
 
@@ -281,13 +291,25 @@ def _check_supported(net: TemporalUnet) -> None:
             raise ValueError("train_fast: up-sampling must be ConvTranspose1d(kernel 4, stride 2, padding 1)")
 
 
-def _emb_terms(net: TemporalUnet, e: torch.Tensor) -> list[torch.Tensor]:
-    """Every block's ``blk.emb(e)`` = P_blk·Mish(e) + b_blk (B, C_blk), as one Mish and one matrix
-    product with the blocks' projections stacked (instead of a Mish and a Linear per block)."""
+def _emb_terms_cat(net: TemporalUnet, e: torch.Tensor) -> torch.Tensor:
+    """Every block's ``blk.emb(e)`` = P_blk·Mish(e) + b_blk, concatenated (B, ΣC_blk) in
+    ``net.res_blocks()`` order, as one Mish and one matrix product with the blocks' projections
+    stacked (instead of a Mish and a Linear per block)."""
     lins = [blk.emb[1] for blk in net.res_blocks()]
     W = torch.cat([m.weight for m in lins])
     b = torch.cat([m.bias for m in lins])
-    return list(F.linear(F.mish(e), W, b).split([m.out_features for m in lins], dim=1))
+    return F.linear(F.mish(e), W, b)
+
+
+def _emb_terms(net: TemporalUnet, e: torch.Tensor) -> list[torch.Tensor]:
+    """:func:`_emb_terms_cat`, split per block."""
+    sizes = [blk.emb[1].out_features for blk in net.res_blocks()]
+    return list(_emb_terms_cat(net, e).split(sizes, dim=1))
+
+
+#: run the U-Net body as one autograd node on reused buffers (:mod:`.train_tape`) where it applies;
+#: False keeps one autograd node per layer (the reference the tape is tested against)
+USE_TAPE = True
 
 
 def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
@@ -296,7 +318,12 @@ def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor
         raise RuntimeError(f"train_fast: kernels not available ({why_not()})")
     _check_supported(net)
     _lib.dd_train_set_threads(torch.get_num_threads())      # the batch loops use torch's threads
-    terms = _emb_terms(net, net.embedding(k, c))
+    e = net.embedding(k, c)
+    if USE_TAPE:
+        from ddbench.models.ddpm import train_tape       # imports this module
+        if train_tape.supports(net):
+            return train_tape.body(net, x, _emb_terms_cat(net, e))
+    terms = _emb_terms(net, e)
     h = x.contiguous()
     skips = []
     i = 0

@@ -124,19 +124,141 @@ static void gn_stats(const float *x, int T, int C, int G, float eps, const float
     }
 }
 
-/* y = mish(GroupNorm(x)) [+ term[b, c]] [+ res[b, t, c]]; term (B, C) and res (B, T, C) may be NULL.
+/* ---- GroupNorm with every per-channel quantity in vector registers (C % 16 == 0 and C/G a power of
+ * two <= 16, which covers the U-Net's 16 ... 128 channels in 8 groups). One channel block of 16 at a
+ * time, its T rows read from L1: group totals by an xor butterfly inside the vector (each lane ends
+ * with its group's total, and the lanes of one group get the same bits since float addition is
+ * commutative), statistics in float. The scalar version below does per-group double arithmetic and
+ * per-channel scalar loops, which cost more than the vector work itself at T = 2 ... 16. */
+#if defined(__clang__)
+#define XSHUF(v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q) \
+    __builtin_shufflevector(v, v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q)
+#else
+#define XSHUF(v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q) \
+    __builtin_shuffle(v, (i16){a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q})
+#endif
+
+static inline v16 seg_sum(v16 v, int cg) {
+    if (cg >= 2) v = v + XSHUF(v, 1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14);
+    if (cg >= 4) v = v + XSHUF(v, 2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13);
+    if (cg >= 8) v = v + XSHUF(v, 4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11);
+    if (cg >= 16) v = v + XSHUF(v, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7);
+    return v;
+}
+
+/* lanes l of channels c0 .. c0+15: gv[(c0 + l) >> lg] (per-group values spread to their channels) */
+static inline v16 expand_groups(const float *gv, int c0, int lg) {
+#if defined(__AVX512F__)
+    const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
+    const int ng = 16 >> lg;
+    __m512 vals = _mm512_maskz_loadu_ps((__mmask16)((1u << ng) - 1u), gv + (c0 >> lg));
+    return (v16)_mm512_permutexvar_ps(_mm512_srli_epi32(lane, (unsigned)lg), vals);
+#else
+    v16 r;
+    for (int l = 0; l < 16; l++) r[l] = gv[(c0 + l) >> lg];
+    return r;
+#endif
+}
+
+static inline v16 vsqrt_(v16 x) {
+#if defined(__AVX512F__)
+    return (v16)_mm512_sqrt_ps((__m512)x);
+#else
+    v16 r;
+    for (int l = 0; l < 16; l++) r[l] = sqrtf(x[l]);
+    return r;
+#endif
+}
+
+/* log2(C/G) when the vector GroupNorm applies, else -1 */
+static int gn_vec_lg(int C, int G) {
+    const int cg = C / G;
+    if (C % 16) return -1;
+    for (int lg = 0; lg <= 4; lg++)
+        if (cg == 1 << lg) return lg;
+    return -1;
+}
+
+static void gn_fwd_sample_vec(const float *xb, int T, int C, int lg, float eps, const float *gamma,
+                              const float *beta, const float *add, const float *rb, float *yb, float *mean,
+                              float *rstd) {
+    const int cg = 1 << lg;
+    const v16 inv_n = splat(1.0f / (float)(T * cg));
+    for (int c0 = 0; c0 < C; c0 += 16) {
+        v16 s = splat(0.0f), q = splat(0.0f);
+        for (int t = 0; t < T; t++) s = s + LD(xb + (size_t)t * C + c0);
+        const v16 mu = seg_sum(s, cg) * inv_n;
+        for (int t = 0; t < T; t++) {
+            v16 d = LD(xb + (size_t)t * C + c0) - mu;
+            q = q + d * d;
+        }
+        const v16 r = splat(1.0f) / vsqrt_(seg_sum(q, cg) * inv_n + splat(eps));
+        const v16 sc = r * LD(gamma + c0), sh = LD(beta + c0) - mu * sc;
+        for (int l = 0; l < 16; l += cg) {
+            mean[(c0 + l) >> lg] = mu[l];
+            rstd[(c0 + l) >> lg] = r[l];
+        }
+        const v16 a = add ? LD(add + c0) : splat(0.0f);
+        for (int t = 0; t < T; t++) {
+            const size_t o = (size_t)t * C + c0;
+            v16 h = vmish_fast(LD(xb + o) * sc + sh) + a;
+            if (rb) h = h + LD(rb + o);
+            ST(yb + o, h);
+        }
+    }
+}
+
+/* one sample's backward (see dd_gn_mish_bwd); pdb, pdg get its per-channel dbeta, dgamma terms */
+static void gn_bwd_sample_vec(const float *xb, const float *gb, int T, int C, int lg, const float *gamma,
+                              const float *beta, const float *mu_g, const float *rs_g, float *dxb, float *pdb,
+                              float *pdg, float *dt) {
+    const int cg = 1 << lg;
+    const v16 inv_n = splat(1.0f / (float)(T * cg));
+    for (int c0 = 0; c0 < C; c0 += 16) {
+        const v16 mu = expand_groups(mu_g, c0, lg), r = expand_groups(rs_g, c0, lg), ga = LD(gamma + c0);
+        const v16 sc = r * ga, sh = LD(beta + c0) - mu * sc, q2 = -mu * r;
+        v16 s1 = splat(0.0f), s2 = splat(0.0f), st = splat(0.0f);
+        for (int t = 0; t < T; t++) {
+            const size_t o = (size_t)t * C + c0;
+            v16 xv = LD(xb + o), gv = LD(gb + o);
+            v16 dz = gv * vmish_grad(xv * sc + sh);
+            st = st + gv;
+            s1 = s1 + dz;
+            s2 = s2 + dz * (xv * r + q2);
+            ST(dxb + o, dz);
+        }
+        ST(pdb + c0, s1);
+        ST(pdg + c0, s2);
+        if (dt) ST(dt + c0, st);
+        const v16 m1 = seg_sum(ga * s1, cg) * inv_n, m2 = seg_sum(ga * s2, cg) * inv_n;
+        const v16 u = -r * m2 * r, w = -r * m1 + r * m2 * r * mu;
+        for (int t = 0; t < T; t++) {
+            const size_t o = (size_t)t * C + c0;
+            ST(dxb + o, LD(dxb + o) * sc + LD(xb + o) * u + w);
+        }
+    }
+}
+
+/* y = mish(GroupNorm(x)) [+ term[b, c]] [+ res[b, t, c]]; term (B rows of ldt floats, C used) and res
+ * (B, T, C) may be NULL.
  * mean, rstd (B, G) are saved for the backward pass. Returns 0, or -1 for a bad channel/group count. */
 int dd_gn_mish_fwd(const float *x, int B, int T, int C, int G, const float *gamma, const float *beta, float eps,
-                   const float *term, const float *res, float *y, float *mean, float *rstd) {
+                   const float *term, int ldt, const float *res, float *y, float *mean, float *rstd) {
     if (C > MAXC || G < 1 || C % G) return -1;
+    const int lg = gn_vec_lg(C, G);
     PAR_FOR
     for (int b = 0; b < B; b++) {
         float scale[MAXC], shift[MAXC];
         const float *xb = x + (size_t)b * T * C;
         float *yb = y + (size_t)b * T * C;
+        if (lg >= 0) {
+            gn_fwd_sample_vec(xb, T, C, lg, eps, gamma, beta, term ? term + (size_t)b * ldt : NULL,
+                              res ? res + (size_t)b * T * C : NULL, yb, mean + (size_t)b * G, rstd + (size_t)b * G);
+            continue;
+        }
         gn_stats(xb, T, C, G, eps, gamma, beta, mean + (size_t)b * G, rstd + (size_t)b * G, scale, shift);
         float add[MAXC];
-        for (int c = 0; c < C; c++) add[c] = term ? term[(size_t)b * C + c] : 0.0f;
+        for (int c = 0; c < C; c++) add[c] = term ? term[(size_t)b * ldt + c] : 0.0f;
         for (int t = 0; t < T; t++) {
             const float *xr = xb + (size_t)t * C;
             const float *rr = res ? res + ((size_t)b * T + t) * C : NULL;
@@ -153,15 +275,17 @@ int dd_gn_mish_fwd(const float *x, int B, int T, int C, int G, const float *gamm
     return 0;
 }
 
-/* Backward of dd_gn_mish_fwd: dx (B, T, C); dgamma, dbeta (C) are overwritten (summed over B, T);
- * dterm (B, C) = sum over t of dy when not NULL (the residual's gradient is dy itself). */
+/* Backward of dd_gn_mish_fwd: dx (B, T, C) is overwritten; the sums over B, T of dgamma, dbeta (C) are
+ * added to those arrays (so they can be a parameter's .grad); dterm (B rows of ldt floats) = sum over t
+ * of dy when not NULL (the residual's gradient is dy itself). */
 int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, const float *gamma,
                    const float *beta, const float *mean, const float *rstd, float *dx, float *dgamma,
-                   float *dbeta, float *dterm) {
+                   float *dbeta, float *dterm, int ldt) {
     if (C > MAXC || G < 1 || C % G) return -1;
     const int cg = C / G;
     float *part = malloc(sizeof(float) * 2 * (size_t)B * C);    /* per-sample dbeta, dgamma terms */
     if (!part) return -2;
+    const int lg = gn_vec_lg(C, G);
     PAR_FOR
     for (int b = 0; b < B; b++) {
         float scale[MAXC], shift[MAXC], a1[MAXC], a2[MAXC], k1[MAXC], k2[MAXC];
@@ -169,6 +293,11 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
         const float *xb = x + (size_t)b * T * C, *gb = dy + (size_t)b * T * C;
         float *dxb = dx + (size_t)b * T * C;
         const float *mu = mean + (size_t)b * G, *rs = rstd + (size_t)b * G;
+        if (lg >= 0) {
+            gn_bwd_sample_vec(xb, gb, T, C, lg, gamma, beta, mu, rs, dxb, pdb, pdg,
+                              dterm ? dterm + (size_t)b * ldt : NULL);
+            continue;
+        }
         for (int g = 0; g < G; g++)
             for (int c = g * cg; c < (g + 1) * cg; c++) {
                 scale[c] = rs[g] * gamma[c];
@@ -176,7 +305,7 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
                 k1[c] = rs[g];                      /* xhat = x * k1 + k2 */
                 k2[c] = -mu[g] * rs[g];
             }
-        float *dt = dterm ? dterm + (size_t)b * C : NULL;
+        float *dt = dterm ? dterm + (size_t)b * ldt : NULL;
         /* pass 1: dz, its per-channel sums (for dbeta, dgamma and the group means) and those of dy
          * (dterm); dz -> dx. Channel block outer, time inner: the sums stay in registers. */
         int c0 = 0;
@@ -245,8 +374,8 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
         for (int c = 0; c < 2 * C; c++) sums[c] += (double)pb[c];
     }
     for (int c = 0; c < C; c++) {
-        dbeta[c] = (float)sums[c];
-        dgamma[c] = (float)sums[C + c];
+        dbeta[c] += (float)sums[c];
+        dgamma[c] += (float)sums[C + c];
     }
     free(part);
     return 0;
@@ -284,13 +413,13 @@ void dd_im2col(const float *x, int B, int T, int C, int k, int s, int p, int To,
         }
 }
 
-/* dx (B, T, C) = col2im(dcols), the adjoint of dd_im2col (dx is overwritten; rows of ld floats, of
- * which the first k*C are read). */
-void dd_col2im(const float *dcols, int B, int T, int C, int k, int s, int p, int To, float *dx, int ld) {
+/* dx (B, T, C) = col2im(dcols), the adjoint of dd_im2col (dx is overwritten, or added to with acc != 0;
+ * rows of ld floats, of which the first k*C are read). */
+void dd_col2im(const float *dcols, int B, int T, int C, int k, int s, int p, int To, float *dx, int ld, int acc) {
     PAR_FOR
     for (int b = 0; b < B; b++) {
         float *db = dx + (size_t)b * T * C;
-        zero_floats(db, T * C);
+        if (!acc) zero_floats(db, T * C);
         for (int t = 0; t < To; t++) {
             const float *cr = dcols + ((size_t)b * To + t) * ld;
             const int i0 = s * t - p;
@@ -357,16 +486,74 @@ void dd_wpack(const float *W, int N, int C, int k, int lo, int hi, const float *
 }
 
 /* Adjoint of dd_wpack: dW (N, C, k) from dwmat, zero at the taps outside lo … hi-1; with db not
- * NULL, db[o] = dwmat[o, (hi-lo)*C] (the bias column). */
-void dd_wunpack(const float *dwmat, int N, int C, int k, int lo, int hi, float *dW, int ld, float *db) {
+ * NULL, db[o] = dwmat[o, (hi-lo)*C] (the bias column). With acc != 0 both are added to instead
+ * (so that they can be a parameter's .grad). */
+void dd_wunpack(const float *dwmat, int N, int C, int k, int lo, int hi, float *dW, int ld, float *db, int acc) {
     const int kk = hi - lo;
     PAR_FOR
     for (int o = 0; o < N; o++) {
         for (int c = 0; c < C; c++)
-            for (int j = 0; j < k; j++)
-                dW[((size_t)o * C + c) * k + j] = (j >= lo && j < hi) ? dwmat[(size_t)o * ld + (size_t)(j - lo) * C + c] : 0.0f;
-        if (db) db[o] = dwmat[(size_t)o * ld + (size_t)kk * C];
+            for (int j = 0; j < k; j++) {
+                const float v = (j >= lo && j < hi) ? dwmat[(size_t)o * ld + (size_t)(j - lo) * C + c] : 0.0f;
+                float *d = dW + ((size_t)o * C + c) * k + j;
+                *d = acc ? *d + v : v;
+            }
+        if (db) db[o] = (acc ? db[o] : 0.0f) + dwmat[(size_t)o * ld + (size_t)kk * C];
     }
+}
+
+/* A short stride-1 convolution as one dense product (../train_tape.py, _Toeplitz): for T <= k every
+ * output step sees most taps, so the whole (T*C) -> (T*N) map of one sample is a block-Toeplitz matrix
+ *   Wt[i*C + c, t*N + o] = W[o, c, i - t + p]   (0 when i - t + p is outside 0 .. k-1),
+ * and y (B, T*N) = x (B, T*C) · Wt + b, with no im2col. dd_toep_pack writes the non-zero blocks (the
+ * zero ones are written once by the caller); dd_toep_unpack adds the blocks of dWt back onto dW
+ * (N, C, k): dW[o, c, j] += sum over (i, t) with i - t + p = j of dWt[i*C + c, t*N + o]. */
+void dd_toep_pack(const float *W, int N, int C, int k, int T, int p, float *Wt) {
+    const size_t tn = (size_t)T * N;
+    /* in 16 x 16 (c, o) tiles (W is read across its rows; the tile keeps those rows in cache) */
+    PAR_FOR
+    for (int i = 0; i < T; i++)
+        for (int t = 0; t < T; t++) {
+            const int j = i - t + p;
+            if (j < 0 || j >= k) continue;
+            for (int c0 = 0; c0 < C; c0 += 16)
+                for (int o0 = 0; o0 < N; o0 += 16)
+                    for (int c = c0; c < c0 + 16 && c < C; c++) {
+                        float *d = Wt + ((size_t)i * C + c) * tn + (size_t)t * N;
+                        for (int o = o0; o < o0 + 16 && o < N; o++) d[o] = W[((size_t)o * C + c) * k + j];
+                    }
+        }
+}
+
+void dd_toep_unpack(const float *dWt, int N, int C, int k, int T, int p, float *dW) {
+    const size_t tn = (size_t)T * N;
+    /* the blocks of each diagonal j summed into acc[j] (C, N) with contiguous vector adds (in the
+     * order i = 0 .. T-1), then added onto dW's (N, C, k) layout in one strided pass */
+    float *acc = calloc((size_t)k * C * N, sizeof(float));
+    if (!acc) return;
+    PAR_FOR
+    for (int j = 0; j < k; j++)
+        for (int i = 0; i < T; i++) {
+            const int t = i - j + p;
+            if (t < 0 || t >= T) continue;
+            for (int c = 0; c < C; c++) {
+                float *a = acc + ((size_t)j * C + c) * N;
+                const float *g = dWt + ((size_t)i * C + c) * tn + (size_t)t * N;
+                int o = 0;
+                for (; o + 16 <= N; o += 16) ST(a + o, LD(a + o) + LD(g + o));
+                for (; o < N; o++) a[o] += g[o];
+            }
+        }
+    /* in 16 x 16 (o, c) tiles, so that both sides of this transpose stay in cache */
+    PAR_FOR
+    for (int o0 = 0; o0 < N; o0 += 16)
+        for (int c0 = 0; c0 < C; c0 += 16)
+            for (int o = o0; o < o0 + 16 && o < N; o++)
+                for (int c = c0; c < c0 + 16 && c < C; c++) {
+                    float *d = dW + ((size_t)o * C + c) * k;
+                    for (int j = 0; j < k; j++) d[j] += acc[((size_t)j * C + c) * N + o];
+                }
+    free(acc);
 }
 
 /* ---------------------------------------------------------------------------------------------
@@ -438,4 +625,4 @@ double dd_adam_step(float *theta, const float *g, float *m, float *v, float *ema
     return norm;
 }
 
-int dd_train_abi_version(void) { return 8; }
+int dd_train_abi_version(void) { return 11; }
