@@ -37,6 +37,7 @@ from ddbench.config import StrictModel
 from ddbench.control.base import Controller
 from ddbench.data.flightlog import FlightLog
 from ddbench.errors import UserError
+from ddbench.gcpause import young_collections_only
 from ddbench.types import Context, H_DIM, COND_DIM, make_cond
 
 #: |Ĥ| above this many vehicle weights is treated as absurd (fault)
@@ -172,53 +173,55 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     plan_idx = 0
     plan = None
     diag_rows: dict[str, list[np.ndarray]] = {}
-    for k in range(n_steps):
-        t = sim.t
-        ref = traj.at(t).broadcast(B)
-        cond = make_cond(est.p, est.v, est.a, u_prev)
-        fault = np.zeros(B, dtype=bool)
-        ms = np.nan
-        h_hat = None
-        if guard is not None:
-            if plan is None or plan_idx >= min(spec.reuse, plan.shape[1]):
-                plan, fault, ms = guard.query(cond)
-                plan_idx = 0
-            h_hat = plan[:, plan_idx].copy()
-            plan_idx += 1
-        F = np.asarray(controller.command(t, est, ref, h_hat), dtype=float)
-        bad = ~np.all(np.isfinite(F), axis=1)
-        if bad.any():  # a controller fed garbage keeps the previous command
-            F[bad] = F_prev[bad]
-            fault |= bad
-        thrust, q_des = force_to_attitude(F, ref.yaw, vehicle.max_thrust)   # ref.yaw is (B,) here
-        u = est.rotation()[:, :, 2] * thrust[:, None]      # u = R [0, 0, T], R measured
-        alive = ~sim.crashed.copy()
-        rows["t"].append(np.full(B, t)); rows["p"].append(est.p); rows["v"].append(est.v); rows["a"].append(est.a)
-        rows["q"].append(est.q); rows["omega"].append(est.omega); rows["u"].append(u); rows["u_prev"].append(u_prev)
-        rows["u_cmd"].append(F)
-        rows["ref_p"].append(ref.p); rows["ref_v"].append(ref.v); rows["ref_a"].append(ref.a)
-        rows["fault"].append(fault.astype(np.int8)); rows["model_ms"].append(np.full(B, ms))
-        rows["h_hat"].append(h_hat if h_hat is not None else np.full((B, 3), np.nan))
-        rows["alive"].append(alive)
-        for key, val in controller.diagnostics().items():
-            row = np.empty(B)
-            row[...] = val                                   # a (B,) copy of a scalar or (B,) value
-            diag_rows.setdefault(key, []).append(row)
-        sim.step(thrust, q_des)
-        tr = sim.truth()
-        rows["true_p"].append(tr.p); rows["true_v"].append(tr.v); rows["true_a"].append(tr.a)
-        rows["f_aero"].append(np.array(sim.f_aero, dtype=float)); rows["f_thrust"].append(np.array(sim.f_thrust, dtype=float))
-        rows["mass"].append(np.array(sim.mass, dtype=float))
-        sim.check_crash(traj.at(sim.t).p)             # (3,) or (B, 3); check_crash broadcasts
-        est = sim.observe()
-        if guard is not None:
-            guard.push_history(cond, u - m_bar * est.a)
-        u_prev = u
-        F_prev = F
-        if progress is not None and k % 30 == 0:
-            progress(t, total_t)
-        if sim.crashed.all():
-            break
+    with young_collections_only() as gc_tick:      # no full collections mid-flight (see ddbench.gcpause)
+        for k in range(n_steps):
+            gc_tick()
+            t = sim.t
+            ref = traj.at(t).broadcast(B)
+            cond = make_cond(est.p, est.v, est.a, u_prev)
+            fault = np.zeros(B, dtype=bool)
+            ms = np.nan
+            h_hat = None
+            if guard is not None:
+                if plan is None or plan_idx >= min(spec.reuse, plan.shape[1]):
+                    plan, fault, ms = guard.query(cond)
+                    plan_idx = 0
+                h_hat = plan[:, plan_idx].copy()
+                plan_idx += 1
+            F = np.asarray(controller.command(t, est, ref, h_hat), dtype=float)
+            bad = ~np.all(np.isfinite(F), axis=1)
+            if bad.any():  # a controller fed garbage keeps the previous command
+                F[bad] = F_prev[bad]
+                fault |= bad
+            thrust, q_des = force_to_attitude(F, ref.yaw, vehicle.max_thrust)   # ref.yaw is (B,) here
+            u = est.rotation()[:, :, 2] * thrust[:, None]      # u = R [0, 0, T], R measured
+            alive = ~sim.crashed.copy()
+            rows["t"].append(np.full(B, t)); rows["p"].append(est.p); rows["v"].append(est.v); rows["a"].append(est.a)
+            rows["q"].append(est.q); rows["omega"].append(est.omega); rows["u"].append(u); rows["u_prev"].append(u_prev)
+            rows["u_cmd"].append(F)
+            rows["ref_p"].append(ref.p); rows["ref_v"].append(ref.v); rows["ref_a"].append(ref.a)
+            rows["fault"].append(fault.astype(np.int8)); rows["model_ms"].append(np.full(B, ms))
+            rows["h_hat"].append(h_hat if h_hat is not None else np.full((B, 3), np.nan))
+            rows["alive"].append(alive)
+            for key, val in controller.diagnostics().items():
+                row = np.empty(B)
+                row[...] = val                                   # a (B,) copy of a scalar or (B,) value
+                diag_rows.setdefault(key, []).append(row)
+            sim.step(thrust, q_des)
+            tr = sim.truth()
+            rows["true_p"].append(tr.p); rows["true_v"].append(tr.v); rows["true_a"].append(tr.a)
+            rows["f_aero"].append(np.array(sim.f_aero, dtype=float)); rows["f_thrust"].append(np.array(sim.f_thrust, dtype=float))
+            rows["mass"].append(np.array(sim.mass, dtype=float))
+            sim.check_crash(traj.at(sim.t).p)             # (3,) or (B, 3); check_crash broadcasts
+            est = sim.observe()
+            if guard is not None:
+                guard.push_history(cond, u - m_bar * est.a)
+            u_prev = u
+            F_prev = F
+            if progress is not None and k % 30 == 0:
+                progress(t, total_t)
+            if sim.crashed.all():
+                break
     a_next = np.stack(rows["a"][1:] + [est.a])  # (T, B, 3): â_{k+1}
     arr = {k: np.stack(v) for k, v in rows.items()}
     arr["H"] = arr["u"] - m_bar * a_next

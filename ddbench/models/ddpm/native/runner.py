@@ -25,7 +25,7 @@ from torch import nn
 from ddbench.nativebuild import NativeLibrary
 
 SOURCE = Path(__file__).with_name("unet.c")
-ABI_VERSION = 4
+ABI_VERSION = 5
 INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
 MAX_GN_CHANNELS = 1024                 # MAXC in unet.c

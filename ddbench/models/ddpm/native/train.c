@@ -36,23 +36,6 @@ static int g_threads = 1;
 void dd_train_set_threads(int n) { g_threads = n < 1 ? 1 : n; }
 #define PAR_FOR _Pragma("omp parallel for num_threads(g_threads) schedule(static) if(g_threads > 1)")
 
-/* 1/d to ~1 ulp: the hardware estimate (14 bits) and one Newton step where AVX-512 has it
- * (a division costs ~16 cycles per vector there), else a division. */
-static inline v16 vrecip(v16 d) {
-#if defined(__AVX512F__)
-    v16 r = (v16)_mm512_rcp14_ps((__m512)d);
-    return r * (splat(2.0f) - d * r);
-#else
-    return splat(1.0f) / d;
-#endif
-}
-
-static inline v16 vmish_fast(v16 x) {
-    v16 e = vexp(vmin(x, splat(20.0f)));
-    v16 n = e * (e + splat(2.0f));
-    return x * n * vrecip(n + splat(2.0f));
-}
-
 static inline v16 vmish_grad(v16 z) {
     v16 e = vexp(vmin(z, splat(20.0f)));
     v16 n = e * (e + splat(2.0f));
@@ -126,26 +109,8 @@ static void gn_stats(const float *x, int T, int C, int G, float eps, const float
 
 /* ---- GroupNorm with every per-channel quantity in vector registers (C % 16 == 0 and C/G a power of
  * two <= 16, which covers the U-Net's 16 ... 128 channels in 8 groups). One channel block of 16 at a
- * time, its T rows read from L1: group totals by an xor butterfly inside the vector (each lane ends
- * with its group's total, and the lanes of one group get the same bits since float addition is
- * commutative), statistics in float. The scalar version below does per-group double arithmetic and
+ * time, its T rows read from L1: group totals by seg_sum (vecmath.h), statistics in float. The scalar version below does per-group double arithmetic and
  * per-channel scalar loops, which cost more than the vector work itself at T = 2 ... 16. */
-#if defined(__clang__)
-#define XSHUF(v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q) \
-    __builtin_shufflevector(v, v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q)
-#else
-#define XSHUF(v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q) \
-    __builtin_shuffle(v, (i16){a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q})
-#endif
-
-static inline v16 seg_sum(v16 v, int cg) {
-    if (cg >= 2) v = v + XSHUF(v, 1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14);
-    if (cg >= 4) v = v + XSHUF(v, 2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13);
-    if (cg >= 8) v = v + XSHUF(v, 4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11);
-    if (cg >= 16) v = v + XSHUF(v, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7);
-    return v;
-}
-
 /* lanes l of channels c0 .. c0+15: gv[(c0 + l) >> lg] (per-group values spread to their channels) */
 static inline v16 expand_groups(const float *gv, int c0, int lg) {
 #if defined(__AVX512F__)
@@ -158,25 +123,6 @@ static inline v16 expand_groups(const float *gv, int c0, int lg) {
     for (int l = 0; l < 16; l++) r[l] = gv[(c0 + l) >> lg];
     return r;
 #endif
-}
-
-static inline v16 vsqrt_(v16 x) {
-#if defined(__AVX512F__)
-    return (v16)_mm512_sqrt_ps((__m512)x);
-#else
-    v16 r;
-    for (int l = 0; l < 16; l++) r[l] = sqrtf(x[l]);
-    return r;
-#endif
-}
-
-/* log2(C/G) when the vector GroupNorm applies, else -1 */
-static int gn_vec_lg(int C, int G) {
-    const int cg = C / G;
-    if (C % 16) return -1;
-    for (int lg = 0; lg <= 4; lg++)
-        if (cg == 1 << lg) return lg;
-    return -1;
 }
 
 static void gn_fwd_sample_vec(const float *xb, int T, int C, int lg, float eps, const float *gamma,

@@ -144,6 +144,37 @@ static void op_conv(const int32_t *a, const float *Wb, float *A) {
     }
 }
 
+/* One sample of op_gn below with C % 16 == 0 and C/G a power of two <= 16 (every GroupNorm of the
+ * U-Net's 16 ... 128 channels in 8 groups): one block of 16 channels at a time, its T rows in L1;
+ * group statistics by seg_sum (vecmath.h), two passes (mean, then squared deviations), in float.
+ * The general loop's per-group double arithmetic and per-channel scalar loops cost more than its
+ * vector work at these sizes (≈ 25 % of a sample). */
+static void gn_sample_vec(const float *x, int x_rs, float *y, int y_rs, int T, int C, int cg, const float *gamma,
+                          const float *beta, float eps, int mode, const float *tm, const float *res, int res_rs) {
+    const v16 inv_n = splat(1.0f / (float)(T * cg));
+    for (int c0 = 0; c0 < C; c0 += 16) {
+        v16 s = splat(0.0f), q = splat(0.0f);
+        for (int t = 0; t < T; t++) s = s + LD(x + (size_t)t * x_rs + c0);
+        const v16 mu = seg_sum(s, cg) * inv_n;
+        for (int t = 0; t < T; t++) {
+            v16 d = LD(x + (size_t)t * x_rs + c0) - mu;
+            q = q + d * d;
+        }
+        const v16 r = splat(1.0f) / vsqrt_(seg_sum(q, cg) * inv_n + splat(eps));
+        const v16 sc = r * LD(gamma + c0), sh = LD(beta + c0) - mu * sc;
+        v16 m1 = splat(0.0f), m2 = splat(0.0f);
+        if (mode == 1) m2 = LD(tm + c0);
+        else if (mode == 2) { m1 = LD(tm + c0); m2 = LD(tm + C + c0); }
+        for (int t = 0; t < T; t++) {
+            v16 h = vmish_fast(LD(x + (size_t)t * x_rs + c0) * sc + sh);
+            if (mode == 2) h = h * (splat(1.0f) + m1);
+            h = h + m2;
+            if (res) h = h + LD(res + (size_t)t * res_rs + c0);
+            ST(y + (size_t)t * y_rs + c0, h);
+        }
+    }
+}
+
 /* GN: x_off x_rs y_off y_rs B T C G g_off beta_off eps_off term_mode term_off res_off res_rs
  * y = mish(GroupNorm(x)) then  + term[b, c] (mode 1) | * (1 + term[b, c]) + term[b, C + c] (mode 2),
  * then + res (res_off >= 0).  Stats over the T rows and C/G channels of a group (biased variance). */
@@ -152,10 +183,16 @@ static void op_gn(const int32_t *a, const float *Wb, float *A, const float *term
     const float *gamma = Wb + a[9], *beta = Wb + a[10];
     const float eps = Wb[a[11]];
     const int mode = a[12], term_off = a[13], res_off = a[14], res_rs = a[15];
-    const int cg = C / G;
+    const int cg = C / G, lg = gn_vec_lg(C, G);
     float scale[MAXC], shift[MAXC], csum[MAXC], csq[MAXC];
     for (int b = 0; b < B; b++) {
         const float *x = A + x_off + (size_t)b * T * x_rs;
+        if (lg >= 0) {             /* statistics in vector registers (see gn_sample_vec) */
+            gn_sample_vec(x, x_rs, A + y_off + (size_t)b * T * y_rs, y_rs, T, C, cg, gamma, beta, eps, mode,
+                          terms ? terms + (size_t)b * term_rs + term_off : NULL,
+                          res_off >= 0 ? A + res_off + (size_t)b * T * res_rs : NULL, res_rs);
+            continue;
+        }
         for (int c = 0; c < C; c++) { csum[c] = 0.0f; csq[c] = 0.0f; }
         for (int t = 0; t < T; t++) {
             const float *xr = x + (size_t)t * x_rs;
@@ -305,4 +342,4 @@ int dd_embed_terms(const float *c, int B, int D, const float *W1, const float *b
     return 0;
 }
 
-int dd_abi_version(void) { return 4; }
+int dd_abi_version(void) { return 5; }

@@ -8,6 +8,9 @@
 #define DD_VECMATH_H
 #include <math.h>
 #include <stdint.h>
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 typedef float v16 __attribute__((vector_size(64)));
 typedef float v16u __attribute__((vector_size(64), aligned(4)));
@@ -48,6 +51,61 @@ static inline float smish(float x) {
     float e = expf(fminf(x, 20.0f));
     float n = e * (e + 2.0f);
     return x * n / (n + 2.0f);
+}
+
+/* 1/d to ~1 ulp: the hardware estimate (14 bits) and one Newton step where AVX-512 has it
+ * (a division costs ~16 cycles per vector there), else a division. */
+static inline v16 vrecip(v16 d) {
+#if defined(__AVX512F__)
+    v16 r = (v16)_mm512_rcp14_ps((__m512)d);
+    return r * (splat(2.0f) - d * r);
+#else
+    return splat(1.0f) / d;
+#endif
+}
+
+static inline v16 vmish_fast(v16 x) {
+    v16 e = vexp(vmin(x, splat(20.0f)));
+    v16 n = e * (e + splat(2.0f));
+    return x * n * vrecip(n + splat(2.0f));
+}
+
+/* Totals of aligned groups of cg lanes (cg = 1, 2, 4, 8 or 16), each lane ending with its group's
+ * total: an xor butterfly inside the vector. The lanes of one group get the same bits (float addition
+ * is commutative), so a GroupNorm's per-channel statistics stay identical within a group. */
+#if defined(__clang__)
+#define XSHUF(v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q) \
+    __builtin_shufflevector(v, v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q)
+#else
+#define XSHUF(v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q) \
+    __builtin_shuffle(v, (i16){a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q})
+#endif
+
+static inline v16 seg_sum(v16 v, int cg) {
+    if (cg >= 2) v = v + XSHUF(v, 1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14);
+    if (cg >= 4) v = v + XSHUF(v, 2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13);
+    if (cg >= 8) v = v + XSHUF(v, 4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11);
+    if (cg >= 16) v = v + XSHUF(v, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7);
+    return v;
+}
+
+static inline v16 vsqrt_(v16 x) {
+#if defined(__AVX512F__)
+    return (v16)_mm512_sqrt_ps((__m512)x);
+#else
+    v16 r;
+    for (int l = 0; l < 16; l++) r[l] = sqrtf(x[l]);
+    return r;
+#endif
+}
+
+/* log2(C/G) when the vector GroupNorm applies, else -1 */
+static inline int gn_vec_lg(int C, int G) {
+    const int cg = C / G;
+    if (C % 16) return -1;
+    for (int lg = 0; lg <= 4; lg++)
+        if (cg == 1 << lg) return lg;
+    return -1;
 }
 
 #endif
