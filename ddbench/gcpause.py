@@ -3,8 +3,9 @@
 A long loop that keeps many of the arrays it makes (a flight's per-step rows, a training run's
 allocations) makes Python's collector run *full* collections over every object the process holds
 (≈ 275 k after importing torch, numpy, scipy and MuJoCo): measured ≈ 0.2 s in one 60 s DM-AC
-flight, 7 % of its wall time, and ≈ 70 ms every ~20 steps of a paper-preset training loop (see
-``ddbench.models.ddpm.flat.young_gc``). These loops make no reference cycles of their own; the
+flight, 7 % of its wall time, and ≈ 70 ms every ~20 steps of a paper-preset training loop (≈ 4 %
+of a step; a training step makes no reference cycles: 0 unreachable objects after 50 steps with the
+collector off). These loops make no reference cycles of their own; the
 automatic collector is switched off inside them and the objects made since the last collection (the
 young generations only) are collected every ``every`` iterations and at the end, so that a cycle a
 callback makes is still freed. The collector's previous state is restored.

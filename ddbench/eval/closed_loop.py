@@ -38,7 +38,7 @@ from ddbench.control.base import Controller
 from ddbench.data.flightlog import FlightLog
 from ddbench.errors import UserError
 from ddbench.gcpause import young_collections_only
-from ddbench.types import Context, H_DIM, COND_DIM, make_cond
+from ddbench.types import COND_DIM, H_DIM, Context, make_cond
 
 #: |Ĥ| above this many vehicle weights is treated as absurd (fault)
 ABSURD_WEIGHTS = 5.0

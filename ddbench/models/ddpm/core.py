@@ -20,7 +20,6 @@ toy 1-D experiment (``net="mlp"``).
 from __future__ import annotations
 
 import copy
-import gc
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -30,10 +29,11 @@ import numpy as np
 import torch
 
 from ddbench.errors import DataError, UserError
+from ddbench.gcpause import young_collections_only
 from ddbench.io import atomic_path
 from ddbench.models.ddpm import samplers as S
 from ddbench.models.ddpm import train_fast
-from ddbench.models.ddpm.flat import GC_EVERY, FlatAdam, flatten_, is_flat, young_gc
+from ddbench.models.ddpm.flat import FlatAdam, flatten_, is_flat
 from ddbench.models.ddpm.parallel import Group, allreduce_mean, gather_generators, pack_state, rank_seed
 from ddbench.models.ddpm.schedule import Schedule
 from ddbench.models.ddpm.unet import MLPDenoiser, TemporalUnet, check_horizon, n_params
@@ -174,25 +174,20 @@ class DiffusionCore:
         self.net.train()
         acc, n_acc, t0 = 0.0, 0, time.perf_counter()
         ok = False
-        gc_on = gc.isenabled()
-        gc.disable()        # see flat.young_gc
         try:
-            for step in range(start + 1, steps + 1):
-                if step % GC_EVERY == 0:
-                    young_gc()
-                loss = self.train_step(opt, g, cond_t, x_t, N, batch // workers, grad_clip, workers, ema=True)
-                self.steps_done = step
-                acc += loss
-                n_acc += 1
-                self._after_step(step, steps, eval_every, acc, n_acc, t0, curve, val_t, val_metric, progress,
-                                 ck, ck_every, opt, g, workers)
-                if step % eval_every == 0 or step == steps:
-                    acc, n_acc = 0.0, 0
+            with young_collections_only() as gc_tick:     # no full collections mid-training (ddbench.gcpause)
+                for step in range(start + 1, steps + 1):
+                    gc_tick()
+                    loss = self.train_step(opt, g, cond_t, x_t, N, batch // workers, grad_clip, workers, ema=True)
+                    self.steps_done = step
+                    acc += loss
+                    n_acc += 1
+                    self._after_step(step, steps, eval_every, acc, n_acc, t0, curve, val_t, val_metric, progress,
+                                     ck, ck_every, opt, g, workers)
+                    if step % eval_every == 0 or step == steps:
+                        acc, n_acc = 0.0, 0
             ok = True
         finally:
-            if gc_on:
-                young_gc()          # else the pending count sets off a full collection right away
-                gc.enable()
             if group is not None:
                 group.close(ok)
         self.net.eval()

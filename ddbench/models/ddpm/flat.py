@@ -1,5 +1,5 @@
-"""Adam, gradient clipping and the EMA on one flat buffer each, and the garbage-collector policy
-(the training step's bookkeeping).
+"""Adam, gradient clipping and the EMA on one flat buffer each (the training step's bookkeeping;
+the training loops' garbage-collector policy is :mod:`ddbench.gcpause`'s).
 
 The paper net has ~200 parameter tensors. ``torch.optim.Adam(fused=True)``, ``clip_grad_norm_`` and
 a multi-tensor EMA still pay per-tensor costs (Python, dispatch, small loops) and read and write the
@@ -21,23 +21,9 @@ written before this module resume here and the other way round.
 
 from __future__ import annotations
 
-import gc
 from collections.abc import Iterable
 
 import torch
-
-GC_EVERY = 1000       # training steps between collections of the young generations (young_gc)
-
-
-def young_gc() -> None:
-    """Collect the objects made since the last collection (not the whole heap).
-
-    A training step makes no reference cycles (checked: 0 unreachable objects after 50 steps with
-    the collector off), but its allocations let Python's cyclic collector run full collections
-    over the ~170 k objects torch and numpy keep alive: ≈ 70 ms every ~20 steps, ≈ 4 % of a
-    paper-preset step here. So the training loops switch the automatic collector off and call
-    this every ``GC_EVERY`` steps (for cycles a progress or metric callback might make)."""
-    gc.collect(1)
 
 
 def _kernels():

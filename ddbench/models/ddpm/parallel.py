@@ -21,7 +21,6 @@ a run is reproducible from its seed and W, and resumes exactly.
 from __future__ import annotations
 
 import datetime
-import gc
 import io
 import os
 import tempfile
@@ -30,7 +29,8 @@ import torch
 import torch.distributed as dist
 
 from ddbench.errors import UserError
-from ddbench.models.ddpm.flat import GC_EVERY, FlatAdam, young_gc
+from ddbench.gcpause import young_collections_only
+from ddbench.models.ddpm.flat import FlatAdam
 
 TIMEOUT_S = 300.0
 
@@ -132,13 +132,12 @@ def _helper(rank: int, world: int, init_file: str, payload: dict, shared: Shared
             g.set_state(payload["gens"][rank])
         cond_t, x_t = payload["cond"], payload["x"]
         N, batch, clip = len(cond_t), payload["batch"], payload["grad_clip"]
-        gc.disable()                         # as in DiffusionCore.fit (see flat.young_gc)
-        for step in range(payload["start"] + 1, payload["steps"] + 1):
-            if step % GC_EVERY == 0:
-                young_gc()
-            core.train_step(opt, g, cond_t, x_t, N, batch, clip, world)
-            if payload["ck_every"] and (step % payload["ck_every"] == 0 or step == payload["steps"]):
-                gather_generators(g, world)
+        with young_collections_only() as gc_tick:       # as in DiffusionCore.fit
+            for step in range(payload["start"] + 1, payload["steps"] + 1):
+                gc_tick()
+                core.train_step(opt, g, cond_t, x_t, N, batch, clip, world)
+                if payload["ck_every"] and (step % payload["ck_every"] == 0 or step == payload["steps"]):
+                    gather_generators(g, world)
     finally:
         _shared = None
         dist.destroy_process_group()

@@ -31,7 +31,7 @@ The C kernels' batch loops run on torch's OpenMP threads (their results do not d
 thread count). Weights are the network's own parameters (packed into the im2col order per step, in
 C), so the optimiser, EMA, checkpoints and the sampler are unchanged. Without a C compiler (or
 ``DDBENCH_NATIVE=0``) :func:`available` is False and training uses the eager network. The rest of
-a training step (Adam, clipping, EMA, the garbage collector) is :mod:`.flat`'s; figures are in
+a training step (Adam, clipping, EMA) is :mod:`.flat`'s, the collector policy :mod:`ddbench.gcpause`'s; figures are in
 ``ddbench bench train`` (:func:`.bench.train_bench`) and the README.
 """
 

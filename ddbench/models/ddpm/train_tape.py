@@ -46,7 +46,7 @@ def _p(t: torch.Tensor) -> int:
 class _Act:
     """One activation buffer (B, T, C) and its gradient buffer."""
 
-    __slots__ = ("t", "g", "written", "needs_grad")
+    __slots__ = ("g", "needs_grad", "t", "written")
 
     def __init__(self, B: int, T: int, C: int, needs_grad: bool = True):
         self.t = torch.empty(B, T, C)
@@ -195,7 +195,7 @@ class _Im2colConv:
 
     def __init__(self, plan: _Plan, x: _Act, y: _Act, conv, k=None, s=None, p=None, lo=None, N=None):
         self.plan, self.x, self.y, self.conv = plan, x, y, conv
-        B, T, C = x.shape
+        _, T, C = x.shape
         if k is None:
             W = conv.weight
             kf, s, p = W.shape[2], conv.stride[0], conv.padding[0]
@@ -315,7 +315,7 @@ class _Toeplitz:
 
     def __init__(self, plan: _Plan, x: _Act, y: _Act, conv: nn.Conv1d):
         self.x, self.y, self.conv = x, y, conv
-        B, T, C = x.shape
+        _, T, C = x.shape
         N, _, self.k = conv.weight.shape
         self.N, self.p, self.T = N, conv.padding[0], T
         self.wt = torch.zeros(T * C, T * N)           # the blocks outside the band stay zero
@@ -430,7 +430,7 @@ class _Body(torch.autograd.Function):
         return dx, dterms, None
 
 
-_PLANS: "weakref.WeakKeyDictionary[nn.Module, dict]" = weakref.WeakKeyDictionary()
+_PLANS: weakref.WeakKeyDictionary[nn.Module, dict] = weakref.WeakKeyDictionary()
 
 
 def supports(net: nn.Module) -> bool:
