@@ -138,7 +138,7 @@ static void gn_fwd_sample_vec(const float *xb, int T, int C, int lg, float eps, 
             v16 d = LD(xb + (size_t)t * C + c0) - mu;
             q = q + d * d;
         }
-        const v16 r = splat(1.0f) / vsqrt_(seg_sum(q, cg) * inv_n + splat(eps));
+        const v16 r = vrsqrt(seg_sum(q, cg) * inv_n + splat(eps));
         const v16 sc = r * LD(gamma + c0), sh = LD(beta + c0) - mu * sc;
         for (int l = 0; l < 16; l += cg) {
             mean[(c0 + l) >> lg] = mu[l];

@@ -160,7 +160,7 @@ static void gn_sample_vec(const float *x, int x_rs, float *y, int y_rs, int T, i
             v16 d = LD(x + (size_t)t * x_rs + c0) - mu;
             q = q + d * d;
         }
-        const v16 r = splat(1.0f) / vsqrt_(seg_sum(q, cg) * inv_n + splat(eps));
+        const v16 r = vrsqrt(seg_sum(q, cg) * inv_n + splat(eps));
         const v16 sc = r * LD(gamma + c0), sh = LD(beta + c0) - mu * sc;
         v16 m1 = splat(0.0f), m2 = splat(0.0f);
         if (mode == 1) m2 = LD(tm + c0);

@@ -99,6 +99,18 @@ static inline v16 vsqrt_(v16 x) {
 #endif
 }
 
+/* 1/sqrt(x) for x > 0 to a few ulp: the hardware estimate (14 bits) and one Newton step where
+ * AVX-512 has it (a 512-bit sqrt and a division cost ~16 cycles of throughput each there), else
+ * the two operations. */
+static inline v16 vrsqrt(v16 x) {
+#if defined(__AVX512F__)
+    v16 r = (v16)_mm512_rsqrt14_ps((__m512)x);
+    return r * (splat(1.5f) - splat(0.5f) * x * r * r);
+#else
+    return splat(1.0f) / vsqrt_(x);
+#endif
+}
+
 /* log2(C/G) when the vector GroupNorm applies, else -1 */
 static inline int gn_vec_lg(int C, int G) {
     const int cg = C / G;
