@@ -121,6 +121,25 @@ def test_native_large_lockstep_batch_equals_eager():
     assert float((fast - eager).abs().max()) <= 1e-4
 
 
+@pytest.mark.parametrize("B", [1, 4, 10])
+def test_native_short_convolutions_as_dense_toeplitz_products(B):
+    """From TOEPLITZ_MIN_BATCH on, the T = 2 level's convolutions run as one (T·C) -> (T·N) product
+    per sample (runner.NativeUnet._conv_toeplitz); below it as tap-restricted im2col. Both equal eager."""
+    _native_or_skip()
+    import ddbench.models.ddpm.native.runner as R
+
+    core = _with_backend(_perturbed(paper_core()), "native")
+    c = torch.randn(B, 12, generator=torch.Generator().manual_seed(B))
+    noise = core.draw(B, "ddpm", None, torch.Generator().manual_seed(2))
+    eager = core.sample_tensor(c, noise=noise, fast=False)
+    fast = core.sample_tensor(c, noise=noise, fast=True)
+    assert float((fast - eager).abs().max()) <= 1e-4
+    prog = core.fast_sampler().native.program(B, 16)[0].view(-1, 16)
+    conv = prog[prog[:, 0] == R.OP_CONV]
+    dense = conv[(conv[:, 6] == 1) & (conv[:, 10] == 1) & (conv[:, 7] == 2 * 128)]     # T_in 1, k 1, C_in 2·128
+    assert (len(dense) > 0) == (B >= R.TOEPLITZ_MIN_BATCH)
+
+
 def test_native_build_falls_back_without_a_compiler(tmp_path, monkeypatch):
     """A broken $CC: the library is not built, the reason is kept, and sampling still works (TorchScript)."""
     import ddbench.models.ddpm.native.runner as R

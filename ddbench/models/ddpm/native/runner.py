@@ -28,6 +28,10 @@ SOURCE = Path(__file__).with_name("unet.c")
 ABI_VERSION = 5
 INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
+#: the dense block-Toeplitz form of a short convolution (NativeUnet._conv_toeplitz) from this batch size
+TOEPLITZ_MIN_BATCH = 4
+#: ... where its T·T blocks are at most this many times the im2col taps it replaces (T = 2: 4 vs 3)
+TOEPLITZ_MAX_GROWTH = 1.5
 MAX_GN_CHANNELS = 1024                 # MAXC in unet.c
 
 
@@ -199,6 +203,9 @@ class NativeUnet:
         # levels, which bound the batch-1 latency (≈ 3 MB of weights streamed per forward).
         used = [j for j in range(k) if any(0 <= t * s + j - pad < T for t in range(To))]
         j_lo, j_hi = used[0], used[-1]
+        if (B >= TOEPLITZ_MIN_BATCH and s == 1 and x_rs == C and not isinstance(conv, nn.ConvTranspose1d)
+                and T * T <= TOEPLITZ_MAX_GROWTH * (j_hi - j_lo + 1)):
+            return self._conv_toeplitz(p, conv, x, B, pad)
         if (To - 1) * s + (j_hi - j_lo) < T + 2 * (pad - j_lo):    # the last window still fits the padding
             k, pad = j_hi - j_lo + 1, pad - j_lo
         else:
@@ -210,6 +217,42 @@ class NativeUnet:
         if isinstance(conv, nn.ConvTranspose1d):
             return (y, N // 2, 2 * To, N // 2)               # (B, T, 2O) is (B, 2T, O)
         return (y, N, To, N)
+
+    def _conv_toeplitz(self, p: _Program, conv: nn.Conv1d, x: tuple, B: int, pad: int) -> tuple:
+        """A stride-1 convolution over a horizon this short as one dense (T·C) -> (T·N) product per
+        sample, the block-Toeplitz Wt[i·C + c, t·N + o] = weight[o, c, i − t + pad] (as the training
+        path's ``train_tape._Toeplitz``): a 1×1 convolution on the sample's whole row. At T = 2 it
+        needs 4 blocks against im2col's 2 × 3 taps: 1.5× fewer multiplications, for 4/3 of the
+        weight bytes, so it is used only at batch sizes where the products, not the weight stream,
+        bound the time (TOEPLITZ_MIN_BATCH; measured in ``ddbench bench sampler``)."""
+        x_off, _, T, C = x
+        N, k = conv.out_channels, conv.kernel_size[0]
+        key = (id(conv), "toeplitz", T)
+        if key not in self._taps:
+            wmat = self._conv_w[id(conv)][0]                       # (k·C, N), rows j·C + c
+            wt = torch.zeros(T * C, T * N)
+            for i in range(T):
+                for t in range(T):
+                    j = i - t + pad
+                    if 0 <= j < k:
+                        wt[i * C:(i + 1) * C, t * N:(t + 1) * N] = wmat[j * C:(j + 1) * C]
+            bias = self._weights_slice(self._conv_w[id(conv)][1], N)
+            self._taps[key] = (self._put(pack_panels(wt)), self._put(np.tile(bias, T)))
+        w_off, b_off = self._taps[key]
+        y = p.alloc(B * T * N)
+        p.emit(OP_CONV, x_off, T * C, y, T * N, B, 1, T * C, 1, T * N, 1, 1, 0, w_off, b_off, 0)
+        return (y, N, T, N)
+
+    def _weights_slice(self, off: int, n: int) -> np.ndarray:
+        """n floats at ``off`` of the weight buffer, whether already concatenated or still a chunk."""
+        if self.weights is not None and off < self.weights.numel():
+            return self.weights[off:off + n].numpy().copy()
+        start = self.weights.numel() if self.weights is not None else 0
+        for ch in self._chunks:
+            if off < start + ch.size:
+                return ch[off - start:off - start + n].copy()
+            start += ch.size
+        raise KeyError(off)
 
     def _gn(self, p: _Program, norm: nn.GroupNorm, x: tuple, B: int, mode: int = 0, term_off: int = 0,
             res: tuple | None = None) -> tuple:
