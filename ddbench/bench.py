@@ -26,18 +26,24 @@ def _threads1() -> None:
     torch.set_num_threads(1)
 
 
-def sim_bench(seconds: float = 2.0) -> dict[str, Any]:
+def sim_bench(seconds: float = 2.0, rounds: int = 3) -> dict[str, Any]:
     """Physics steps per second (every stage, Dryden wind, sensors each outer tick) at B = 1 and 10:
     the default (the native rotor pipeline, :mod:`ddbench.sim.native_rotor`, running whole outer
     periods inside MuJoCo), and as baselines in the same run the same pipeline called once per
-    physics step from Python (``_stepwise``) and the numpy stages (``_numpy``)."""
+    physics step from Python (``_stepwise``) and the numpy stages (``_numpy``). Medians over
+    ``rounds`` rounds that visit every configuration in turn (``seconds`` of simulated flight each):
+    timing each configuration once, in a fixed order, charged the process's first-use costs to
+    whichever came first."""
     from ddbench.sim.sim import QuadSim
     from ddbench.sim.vehicle import load_vehicle
 
     veh = load_vehicle("iris")
     out: dict[str, Any] = {}
-    for native, period, tag in ((True, True, ""), (True, False, "_stepwise"), (False, False, "_numpy")):
-        for B in (1, 10):
+    walls: dict[tuple, list[float]] = {}      # physics steps per second, per round
+    configs = [(native, period, tag, B) for native, period, tag in
+               ((True, True, ""), (True, False, "_stepwise"), (False, False, "_numpy")) for B in (1, 10)]
+    for _ in range(rounds):
+        for native, period, tag, B in configs:
             sim = QuadSim(veh, B, scenario="nominal", wind="dryden-light", seeds=list(range(B)), native_rotor=native,
                           native_period=period)
             u = np.tile([0.0, 0.0, veh.mass * 9.81], (B, 1))
@@ -48,11 +54,13 @@ def sim_bench(seconds: float = 2.0) -> dict[str, Any]:
                 sim.step_force(u, 0.0)
                 sim.observe()
             wall = time.perf_counter() - t0
-            steps = n * sim.dt_outer / sim_dt(sim)
-            out[f"physics_steps_per_s_b{B}{tag}"] = round(steps / wall, 0)
-            out[f"trial_steps_per_s_b{B}{tag}"] = round(steps * B / wall, 0)
-        if native and period:
-            out["rotor_backend"], out["period_backend"] = sim.rotor_backend, sim.period_backend
+            walls.setdefault((tag, B), []).append(n * sim.dt_outer / sim_dt(sim) / wall)
+            if native and period:
+                out["rotor_backend"], out["period_backend"] = sim.rotor_backend, sim.period_backend
+    for (tag, B), rates in walls.items():
+        rate = float(np.median(rates))
+        out[f"physics_steps_per_s_b{B}{tag}"] = round(rate, 0)
+        out[f"trial_steps_per_s_b{B}{tag}"] = round(rate * B, 0)
     out["ratio_b10_vs_b1_wall_per_step"] = round(out["physics_steps_per_s_b1"] / out["physics_steps_per_s_b10"], 2)
     out["native_vs_numpy_b1"] = round(out["physics_steps_per_s_b1"] / out["physics_steps_per_s_b1_numpy"], 2)
     out["native_vs_numpy_b10"] = round(out["physics_steps_per_s_b10"] / out["physics_steps_per_s_b10_numpy"], 2)

@@ -106,6 +106,20 @@ def test_second_backward_after_buffer_reuse_is_refused():
         loss.backward()
 
 
+def test_plans_do_not_keep_a_network_alive():
+    import gc
+    import weakref
+
+    net = _net()
+    x, k, c = _inputs(4, 16)
+    _run(net, x, k, c, tape=True)
+    assert net in TT._PLANS
+    ref = weakref.ref(net)
+    del net
+    gc.collect()
+    assert ref() is None
+
+
 def test_film_and_frozen_networks_keep_the_per_layer_path():
     assert TT.supports(_net())
     assert not TT.supports(TemporalUnet(3, 12, 16, 16, (1, 2, 4, 8), film=True))

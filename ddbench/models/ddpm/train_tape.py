@@ -83,10 +83,12 @@ def _grad_of(p: nn.Parameter) -> torch.Tensor:
 
 
 class _Plan:
-    """Buffers and the operation list for one (network, B, T)."""
+    """Buffers and the operation list for one (network, B, T). It keeps the network's layers, not the
+    network itself: the plans live in a WeakKeyDictionary keyed by the network, so a reference to it
+    here would keep every trained network (and its buffers, ≈ 70 MB at batch 256) alive."""
 
     def __init__(self, net: TemporalUnet, B: int, T: int, cx: int, n_terms: int):
-        self.net, self.B, self.T = net, B, T
+        self.B, self.T = B, T
         self.ops: list = []
         self.acts: list[_Act] = []
         self._scratch: dict[tuple, torch.Tensor] = {}
