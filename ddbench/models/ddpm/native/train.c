@@ -129,17 +129,9 @@ static void gn_fwd_sample_vec(const float *xb, int T, int C, int lg, float eps, 
                               const float *beta, const float *add, const float *rb, float *yb, float *mean,
                               float *rstd) {
     const int cg = 1 << lg;
-    const v16 inv_n = splat(1.0f / (float)(T * cg));
     for (int c0 = 0; c0 < C; c0 += 16) {
-        v16 s = splat(0.0f), q = splat(0.0f);
-        for (int t = 0; t < T; t++) s = s + LD(xb + (size_t)t * C + c0);
-        const v16 mu = seg_sum(s, cg) * inv_n;
-        for (int t = 0; t < T; t++) {
-            v16 d = LD(xb + (size_t)t * C + c0) - mu;
-            q = q + d * d;
-        }
-        const v16 r = vrsqrt(seg_sum(q, cg) * inv_n + splat(eps));
-        const v16 sc = r * LD(gamma + c0), sh = LD(beta + c0) - mu * sc;
+        v16 mu, r, sc, sh;
+        gn_block_stats(xb, (size_t)C, T, c0, cg, eps, gamma, beta, &mu, &r, &sc, &sh);
         for (int l = 0; l < 16; l += cg) {
             mean[(c0 + l) >> lg] = mu[l];
             rstd[(c0 + l) >> lg] = r[l];
@@ -154,6 +146,26 @@ static void gn_fwd_sample_vec(const float *xb, int T, int C, int lg, float eps, 
     }
 }
 
+/* Backward pass 1 over channels c0 .. c0+15 of one sample: dz = dy * mish'(x*sc + sh) -> dx, and the
+ * per-channel sums of dz (s1), of dz * xhat with xhat = x*q1 + q2 (s2) and of dy (st), in registers
+ * (channel block outer, time inner). */
+static inline void gn_bwd_block_pass1(const float *xb, const float *gb, int T, int C, int c0, v16 sc, v16 sh, v16 q1,
+                                      v16 q2, float *dxb, v16 *s1_out, v16 *s2_out, v16 *st_out) {
+    v16 s1 = splat(0.0f), s2 = splat(0.0f), st = splat(0.0f);
+    for (int t = 0; t < T; t++) {
+        const size_t o = (size_t)t * C + c0;
+        v16 xv = LD(xb + o), gv = LD(gb + o);
+        v16 dz = gv * vmish_grad(xv * sc + sh);
+        st = st + gv;
+        s1 = s1 + dz;
+        s2 = s2 + dz * (xv * q1 + q2);
+        ST(dxb + o, dz);
+    }
+    *s1_out = s1;
+    *s2_out = s2;
+    *st_out = st;
+}
+
 /* one sample's backward (see dd_gn_mish_bwd); pdb, pdg get its per-channel dbeta, dgamma terms */
 static void gn_bwd_sample_vec(const float *xb, const float *gb, int T, int C, int lg, const float *gamma,
                               const float *beta, const float *mu_g, const float *rs_g, float *dxb, float *pdb,
@@ -162,17 +174,9 @@ static void gn_bwd_sample_vec(const float *xb, const float *gb, int T, int C, in
     const v16 inv_n = splat(1.0f / (float)(T * cg));
     for (int c0 = 0; c0 < C; c0 += 16) {
         const v16 mu = expand_groups(mu_g, c0, lg), r = expand_groups(rs_g, c0, lg), ga = LD(gamma + c0);
-        const v16 sc = r * ga, sh = LD(beta + c0) - mu * sc, q2 = -mu * r;
-        v16 s1 = splat(0.0f), s2 = splat(0.0f), st = splat(0.0f);
-        for (int t = 0; t < T; t++) {
-            const size_t o = (size_t)t * C + c0;
-            v16 xv = LD(xb + o), gv = LD(gb + o);
-            v16 dz = gv * vmish_grad(xv * sc + sh);
-            st = st + gv;
-            s1 = s1 + dz;
-            s2 = s2 + dz * (xv * r + q2);
-            ST(dxb + o, dz);
-        }
+        const v16 sc = r * ga, sh = LD(beta + c0) - mu * sc;
+        v16 s1, s2, st;
+        gn_bwd_block_pass1(xb, gb, T, C, c0, sc, sh, r, -mu * r, dxb, &s1, &s2, &st);
         ST(pdb + c0, s1);
         ST(pdg + c0, s2);
         if (dt) ST(dt + c0, st);
@@ -256,17 +260,9 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
          * (dterm); dz -> dx. Channel block outer, time inner: the sums stay in registers. */
         int c0 = 0;
         for (; c0 + 16 <= C; c0 += 16) {
-            const v16 sc = LD(scale + c0), sh = LD(shift + c0), q1 = LD(k1 + c0), q2 = LD(k2 + c0);
-            v16 s1 = splat(0.0f), s2 = splat(0.0f), st = splat(0.0f);
-            for (int t = 0; t < T; t++) {
-                const size_t o = (size_t)t * C + c0;
-                v16 xv = LD(xb + o), gv = LD(gb + o);
-                v16 dz = gv * vmish_grad(xv * sc + sh);
-                st = st + gv;
-                s1 = s1 + dz;
-                s2 = s2 + dz * (xv * q1 + q2);
-                ST(dxb + o, dz);
-            }
+            v16 s1, s2, st;
+            gn_bwd_block_pass1(xb, gb, T, C, c0, LD(scale + c0), LD(shift + c0), LD(k1 + c0), LD(k2 + c0), dxb, &s1,
+                               &s2, &st);
             ST(a1 + c0, s1);
             ST(a2 + c0, s2);
             if (dt) ST(dt + c0, st);
@@ -512,15 +508,6 @@ void dd_toep_unpack(const float *dWt, int N, int C, int k, int T, int p, float *
  * thread count. Returns ||g||_2 (before clipping). */
 #define ADAM_CHUNKS 64
 
-static inline v16 vsqrt(v16 x) {
-#if defined(__AVX512F__)
-    return (v16)_mm512_sqrt_ps((__m512)x);
-#else
-    v16 r;
-    for (int l = 0; l < 16; l++) r[l] = sqrtf(x[l]);
-    return r;
-#endif
-}
 double dd_adam_step(float *theta, const float *g, float *m, float *v, float *ema, long n, double max_norm,
                     double lr, double b1, double b2, double eps, double t, double w) {
     double part[ADAM_CHUNKS];

@@ -151,17 +151,9 @@ static void op_conv(const int32_t *a, const float *Wb, float *A) {
  * vector work at these sizes (≈ 25 % of a sample). */
 static void gn_sample_vec(const float *x, int x_rs, float *y, int y_rs, int T, int C, int cg, const float *gamma,
                           const float *beta, float eps, int mode, const float *tm, const float *res, int res_rs) {
-    const v16 inv_n = splat(1.0f / (float)(T * cg));
     for (int c0 = 0; c0 < C; c0 += 16) {
-        v16 s = splat(0.0f), q = splat(0.0f);
-        for (int t = 0; t < T; t++) s = s + LD(x + (size_t)t * x_rs + c0);
-        const v16 mu = seg_sum(s, cg) * inv_n;
-        for (int t = 0; t < T; t++) {
-            v16 d = LD(x + (size_t)t * x_rs + c0) - mu;
-            q = q + d * d;
-        }
-        const v16 r = vrsqrt(seg_sum(q, cg) * inv_n + splat(eps));
-        const v16 sc = r * LD(gamma + c0), sh = LD(beta + c0) - mu * sc;
+        v16 mu, r, sc, sh;
+        gn_block_stats(x, (size_t)x_rs, T, c0, cg, eps, gamma, beta, &mu, &r, &sc, &sh);
         v16 m1 = splat(0.0f), m2 = splat(0.0f);
         if (mode == 1) m2 = LD(tm + c0);
         else if (mode == 2) { m1 = LD(tm + c0); m2 = LD(tm + C + c0); }

@@ -89,7 +89,7 @@ static inline v16 seg_sum(v16 v, int cg) {
     return v;
 }
 
-static inline v16 vsqrt_(v16 x) {
+static inline v16 vsqrt(v16 x) {
 #if defined(__AVX512F__)
     return (v16)_mm512_sqrt_ps((__m512)x);
 #else
@@ -107,8 +107,28 @@ static inline v16 vrsqrt(v16 x) {
     v16 r = (v16)_mm512_rsqrt14_ps((__m512)x);
     return r * (splat(1.5f) - splat(0.5f) * x * r * r);
 #else
-    return splat(1.0f) / vsqrt_(x);
+    return splat(1.0f) / vsqrt(x);
 #endif
+}
+
+/* GroupNorm statistics of channels c0 .. c0+15 of one sample, rows x + t*rs (t < T), groups of cg
+ * channels: mu and r = 1/sqrt(var + eps) per lane (two passes: mean, then squared deviations; biased
+ * variance, as torch.nn.GroupNorm), and the affine map z = x*sc + sh with gamma, beta. */
+static inline void gn_block_stats(const float *x, size_t rs, int T, int c0, int cg, float eps, const float *gamma,
+                                  const float *beta, v16 *mu_out, v16 *r_out, v16 *sc, v16 *sh) {
+    const v16 inv_n = splat(1.0f / (float)(T * cg));
+    v16 s = splat(0.0f), q = splat(0.0f);
+    for (int t = 0; t < T; t++) s = s + LD(x + (size_t)t * rs + c0);
+    const v16 mu = seg_sum(s, cg) * inv_n;
+    for (int t = 0; t < T; t++) {
+        v16 d = LD(x + (size_t)t * rs + c0) - mu;
+        q = q + d * d;
+    }
+    const v16 r = vrsqrt(seg_sum(q, cg) * inv_n + splat(eps));
+    *mu_out = mu;
+    *r_out = r;
+    *sc = r * LD(gamma + c0);
+    *sh = LD(beta + c0) - mu * *sc;
 }
 
 /* log2(C/G) when the vector GroupNorm applies, else -1 */
