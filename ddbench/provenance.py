@@ -64,6 +64,10 @@ def native_paths() -> dict[str, str]:
             out[key] = "not used"
         else:
             out[key] = "native" if lib.lib is not None else f"fallback ({lib.reason})"
+    tape = sys.modules.get("ddbench.models.ddpm.train_tape")
+    if out["ddpm_training"] == "native":
+        # the whole-network body (default) and the per-layer one differ in float rounding
+        out["ddpm_training_body"] = "tape" if tape is not None and tape.USED else "per-layer"
     return out
 
 

@@ -83,6 +83,7 @@ def test_fit_uses_the_fast_path_and_is_reproducible():
     from ddbench.provenance import provenance
 
     assert provenance()["native"]["ddpm_training"] == "native"      # and the results record it
+    assert provenance()["native"]["ddpm_training_body"] == "tape"  # the whole-network body (train_tape)
 
 
 def test_fast_and_eager_training_agree():

@@ -433,6 +433,7 @@ class _Body(torch.autograd.Function):
 
 
 _PLANS: weakref.WeakKeyDictionary[nn.Module, dict] = weakref.WeakKeyDictionary()
+USED = False          # set by body(): provenance records which training body a run used
 
 
 def supports(net: nn.Module) -> bool:
@@ -447,6 +448,8 @@ def body(net: TemporalUnet, x: torch.Tensor, terms: torch.Tensor) -> torch.Tenso
     """The U-Net after its embedding: x (B, T, C_x), terms (B, ΣC) the blocks' embedding terms
     concatenated in ``net.res_blocks()`` order -> (B, T, C_x); differentiable in x and terms, and
     the body's parameters get their gradients in ``.grad`` on backward."""
+    global USED
+    USED = True
     B, T, cx = x.shape
     key = (B, T, cx)
     plans = _PLANS.setdefault(net, {})
