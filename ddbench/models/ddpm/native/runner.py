@@ -236,23 +236,12 @@ class NativeUnet:
                     j = i - t + pad
                     if 0 <= j < k:
                         wt[i * C:(i + 1) * C, t * N:(t + 1) * N] = wmat[j * C:(j + 1) * C]
-            bias = self._weights_slice(self._conv_w[id(conv)][1], N)
+            bias = conv.bias.detach().float().numpy()
             self._taps[key] = (self._put(pack_panels(wt)), self._put(np.tile(bias, T)))
         w_off, b_off = self._taps[key]
         y = p.alloc(B * T * N)
         p.emit(OP_CONV, x_off, T * C, y, T * N, B, 1, T * C, 1, T * N, 1, 1, 0, w_off, b_off, 0)
         return (y, N, T, N)
-
-    def _weights_slice(self, off: int, n: int) -> np.ndarray:
-        """n floats at ``off`` of the weight buffer, whether already concatenated or still a chunk."""
-        if self.weights is not None and off < self.weights.numel():
-            return self.weights[off:off + n].numpy().copy()
-        start = self.weights.numel() if self.weights is not None else 0
-        for ch in self._chunks:
-            if off < start + ch.size:
-                return ch[off - start:off - start + n].copy()
-            start += ch.size
-        raise KeyError(off)
 
     def _gn(self, p: _Program, norm: nn.GroupNorm, x: tuple, B: int, mode: int = 0, term_off: int = 0,
             res: tuple | None = None) -> tuple:
