@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ddbench.models.ddpm.unet import TemporalUnet
+from ddbench.models.ddpm.unet import POLYPHASE, TemporalUnet
 from ddbench.nativebuild import NativeLibrary
 
 SOURCE = Path(__file__).with_name("native") / "train.c"
@@ -257,9 +257,10 @@ def _conv_transpose(x: torch.Tensor, ct: nn.ConvTranspose1d) -> torch.Tensor:
     W = ct.weight                                        # (C_in, C_out, 4)
     B, T, C = x.shape
     zero = torch.zeros_like(W[:, :, 0].t())
-    even = torch.stack([W[:, :, 3].t(), W[:, :, 1].t(), zero], dim=1)      # (C_out, 3 taps, C_in)
-    odd = torch.stack([zero, W[:, :, 2].t(), W[:, :, 0].t()], dim=1)
-    wmat = torch.cat([even, odd], dim=0).reshape(2 * W.shape[1], 3 * C)
+    slots = [[zero, zero, zero], [zero, zero, zero]]
+    for r, t, j in POLYPHASE:
+        slots[r][t] = W[:, :, j].t()
+    wmat = torch.stack([torch.stack(slots[0], dim=1), torch.stack(slots[1], dim=1)]).reshape(2 * W.shape[1], 3 * C)
     y = _Conv.apply(x.contiguous(), wmat, torch.cat([ct.bias, ct.bias]), 3, 1, 1, -1)
     return y.view(B, 2 * T, W.shape[1])
 
@@ -320,7 +321,7 @@ def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor
     _lib.dd_train_set_threads(torch.get_num_threads())      # the batch loops use torch's threads
     e = net.embedding(k, c)
     if USE_TAPE:
-        from ddbench.models.ddpm import train_tape       # imports this module
+        from ddbench.models.ddpm import train_tape  # imports this module
         if train_tape.supports(net):
             return train_tape.body(net, x, _emb_terms_cat(net, e))
     terms = _emb_terms(net, e)

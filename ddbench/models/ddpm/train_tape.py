@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 from ddbench.models.ddpm import train_fast as TF
-from ddbench.models.ddpm.unet import TemporalUnet
+from ddbench.models.ddpm.unet import POLYPHASE, TemporalUnet
 
 
 def _p(t: torch.Tensor) -> int:
@@ -88,7 +88,7 @@ class _Plan:
     here would keep every trained network (and its buffers, ≈ 70 MB at batch 256) alive."""
 
     def __init__(self, net: TemporalUnet, B: int, T: int, cx: int, n_terms: int):
-        self.B, self.T = B, T
+        self.B = B
         self.ops: list = []
         self.acts: list[_Act] = []
         self._scratch: dict[tuple, torch.Tensor] = {}
@@ -96,7 +96,7 @@ class _Plan:
         self.gen = 0
         self.x = self._act(T, cx, needs_grad=False)
         self.n_terms = n_terms
-        self.terms = torch.empty(B, n_terms)
+        self.terms: torch.Tensor | None = None      # the caller's (B, n_terms), during forward only
         self.dterms: torch.Tensor | None = None
         self.out = self._build(net)
 
@@ -169,10 +169,13 @@ class _Plan:
 
     # -- running -------------------------------------------------------------------------------
     def forward(self, x: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
-        self.x.t.copy_(x)
-        self.terms.copy_(terms)
-        for op in self.ops:
-            op.forward()
+        self.x.t.copy_(x)                  # kept: the first 1×1 skip convolution's ∂W needs it
+        self.terms = terms                 # read in place (contiguous); backward does not need it
+        try:
+            for op in self.ops:
+                op.forward()
+        finally:
+            self.terms = None
         return self.out.t.clone()
 
     def backward(self, gy: torch.Tensor, need_x: bool, need_terms: bool):
@@ -254,8 +257,7 @@ class _ConvTranspose(_Im2colConv):
         self.wmat.zero_()                     # the two zero blocks stay zero
         n = ct.weight.shape[1]
         wm = self.wmat[:, :3 * C].view(2, n, 3, C)
-        # (row block, tap) ← ConvTranspose tap: even rows use x[s−1]·W₃ + x[s]·W₁, odd x[s]·W₂ + x[s+1]·W₀
-        self.blocks = [(wm[0, :, 0, :], 3), (wm[0, :, 1, :], 1), (wm[1, :, 1, :], 2), (wm[1, :, 2, :], 0)]
+        self.blocks = [(wm[r, :, t, :], j) for r, t, j in POLYPHASE]      # the other two stay zero
         self.n = n
 
     def pack(self) -> None:
@@ -270,7 +272,7 @@ class _ConvTranspose(_Im2colConv):
         gW, gb = _grad_of(W), _grad_of(b)
         C, n = W.shape[0], self.n
         d = dwm[:, :3 * C].view(2, n, 3, C)
-        for (r, t), j in zip(((0, 0), (0, 1), (1, 1), (1, 2)), (3, 1, 2, 0)):
+        for r, t, j in POLYPHASE:
             gW[:, :, j].add_(d[r, :, t, :].t())
         gb.add_(dwm[:n, self.kc] + dwm[n:, self.kc])
 
@@ -319,7 +321,7 @@ class _Toeplitz:
         self.x, self.y, self.conv = x, y, conv
         _, T, C = x.shape
         N, _, self.k = conv.weight.shape
-        self.N, self.p, self.T = N, conv.padding[0], T
+        self.N, self.p = N, conv.padding[0]
         self.wt = torch.zeros(T * C, T * N)           # the blocks outside the band stay zero
         self.bias = torch.empty(T, N)
         self.dwt = plan.scratch("dwt", T * C, T * N)

@@ -41,6 +41,12 @@ EMB_DIM = 16
 EMB_HIDDEN = 64
 
 
+#: The up-sampling ConvTranspose1d(kernel 4, stride 2, padding 1) as a kernel-3 convolution to 2·C_out channels:
+#: (output row block: 0 even steps, 1 odd steps; kernel-3 tap; ConvTranspose tap), i.e.
+#: y[2s] = x[s−1]·W₃ + x[s]·W₁, y[2s+1] = x[s]·W₂ + x[s+1]·W₀; the other two (block, tap) pairs are zero
+POLYPHASE = ((0, 0, 3), (0, 1, 1), (1, 1, 2), (1, 2, 0))
+
+
 def check_horizon(horizon: int, dim_mults: tuple) -> None:
     """Raise UserError unless the U-Net's down/up path fits ``horizon`` exactly."""
     n_down = len(dim_mults) - 1

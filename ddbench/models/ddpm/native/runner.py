@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ddbench.models.ddpm.unet import POLYPHASE
 from ddbench.nativebuild import NativeLibrary
 
 SOURCE = Path(__file__).with_name("unet.c")
@@ -149,9 +150,9 @@ class NativeUnet:
         if isinstance(conv, nn.ConvTranspose1d):            # polyphase, see module doc of unet.c
             C, O, k = w.shape
             assert k == 4 and conv.stride[0] == 2 and conv.padding[0] == 1
-            wc = torch.zeros(3, C, 2, O, dtype=torch.float64)
-            wc[0, :, 0], wc[1, :, 0] = w[:, :, 3], w[:, :, 1]      # even outputs: x[m-1]·W3 + x[m]·W1
-            wc[1, :, 1], wc[2, :, 1] = w[:, :, 2], w[:, :, 0]      # odd outputs:  x[m]·W2 + x[m+1]·W0
+            wc = torch.zeros(3, C, 2, O, dtype=torch.float64)      # (tap, C_in, even | odd, C_out)
+            for r, t, j in POLYPHASE:                               # even: x[m-1]·W3 + x[m]·W1, odd: x[m]·W2 + x[m+1]·W0
+                wc[t, :, r] = w[:, :, j]
             wmat, bias = wc.reshape(3 * C, 2 * O), conv.bias.detach().repeat(2)
         else:
             O, C, k = w.shape
