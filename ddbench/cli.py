@@ -537,6 +537,22 @@ def report_compare(results: Path = typer.Argument(Path("results"), help="folder 
     emit({"markdown": md, "out": str(out) if out else None}, as_json, md)
 
 
+@report_app.command("readme")
+def report_readme(results: Path = typer.Argument(Path("results"), help="results folder"),
+                  readme: Path = typer.Option(Path("README.md"), help="README holding the results markers"),
+                  check: bool = typer.Option(False, "--check", help="write nothing; exit 1 if README differs"),
+                  as_json: bool = typer.Option(False, "--json")) -> None:
+    """README's Results section, generated from RESULTS between its two markers (ddbench/report/readme.py)."""
+    from ddbench.report.readme import write_readme
+
+    same = write_readme(results, readme, check=check)
+    if check and not same:
+        emit({"up_to_date": False}, as_json, f"{readme}: Results section differs from `ddbench report readme {results}`")
+        raise typer.Exit(1)
+    emit({"up_to_date": True, "readme": str(readme)}, as_json,
+         f"{readme}: Results section {'matches' if check else 'written from'} {results}")
+
+
 # ---- analyses ----------------------------------------------------------------------------------
 @mm_app.command("analysis")
 def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repeated flights of one path"),
