@@ -7,7 +7,8 @@ import pandas as pd
 import pytest
 
 from ddbench.analysis.horizon import horizon_figure, horizon_table
-from ddbench.analysis.toy import ToyConfig, d0, load_toy_config, run_toy, training_data, write_toy_outputs
+from ddbench.analysis.toy import (ToyConfig, d0, load_toy_config, run_toy, training_data, treatment,
+                                  write_toy_outputs)
 from ddbench.errors import ConfigError, UserError
 from ddbench.eval.task import builtin_tasks
 
@@ -34,19 +35,36 @@ def _get(res, noise, model, col):
     return float(tab.loc[(tab.noise == noise) & (tab.model == model), col].iloc[0])
 
 
-def test_gp_good_with_gaussian_worse_with_cauchy_ddpm_converges_in_both(toy_result):
+def test_every_model_compensates_under_equal_treatment(toy_result):
     g = lambda n, m, c="excess_median": _get(toy_result, n, m, c)
     # compensation matters: without it x settles near d0(0) / (K - a) = 0.5 (plus noise)
     for noise in ("gaussian", "cauchy"):
         assert g(noise, "none", "final_abs_x_median") > 0.4
-    # GP: near the oracle with Gaussian d, clearly worse with heavy-tailed d (same scale parameter)
-    assert g("gaussian", "gp") < 0.03  # within a few 0.01 of the oracle (none: ~0.9)
-    assert g("cauchy", "gp", "d_rmse") > 3 * g("gaussian", "gp", "d_rmse")  # its fit of d0 is off
-    assert g("cauchy", "gp") > g("gaussian", "gp")  # ... and so is where the loop settles
-    # DDPM converges in both: final |x| at the oracle's noise floor, model-caused error tiny
+    # every model, given the same (asinh) targets and the same statistic (the median), brings the
+    # loop to within a few percent of the no-compensation error of the oracle, under both noises
     for noise in ("gaussian", "cauchy"):
-        assert g(noise, "ddpm") < 0.05 * g(noise, "none")
-        assert g(noise, "ddpm", "final_abs_x_median") < 0.2 * g(noise, "none", "final_abs_x_median")
+        for m in ("gp", "dnn", "ddpm"):
+            assert g(noise, m) < 0.05 * g(noise, "none"), (noise, m)
+    tab = toy_result["table"]
+    assert set(tab.loc[tab.model.isin(["gp", "dnn", "ddpm"]), "treatment"]) == {"asinh/median"}
+
+
+def test_squared_error_on_raw_heavy_tailed_targets_breaks_the_fit():
+    """What the robust targets are for: the same DNN on raw standardised targets with the squared error
+    (the first wave's GP/DNN treatment) fits d0 far worse under Cauchy noise than under equal treatment."""
+    kw = {**SMALL, "models": ["dnn"], "noises": ["cauchy"]}
+    robust = run_toy(ToyConfig(**kw))
+    raw = run_toy(ToyConfig(**kw, transform="none", estimate="mean"))
+    d_rmse = lambda r: float(r["table"].set_index("model").loc["dnn", "d_rmse"])
+    assert d_rmse(raw) > 3 * d_rmse(robust)
+
+
+def test_the_ddpm_only_ablation_gives_the_ddpm_alone_its_settings():
+    cfg = load_toy_config(builtin_tasks(matrix_only=False)["toy-ddpm-only"])
+    assert treatment(cfg, "gp") == treatment(cfg, "dnn") == ("none", "mean")
+    assert treatment(cfg, "ddpm") == ("asinh", "median") and cfg.ddpm.clip == 8.0
+    fair = load_toy_config(builtin_tasks(matrix_only=False)["toy"])
+    assert {treatment(fair, m) for m in fair.models} == {("asinh", "median")} and fair.ddpm.clip is None
 
 
 def test_outputs_written(toy_result, tmp_path):

@@ -11,15 +11,20 @@ exploration input u_t = -K x_t + K r(t), r(t) = explore_amp sin(2 pi t / explore
 over the range of the initial conditions); labels by finite differences,
 d_t = (x_{t+1} - x_t)/dt - a x_t - u_t. Each model learns d from x:
 
-* ``gp``   sklearn GaussianProcessRegressor, C * RBF + White kernel, posterior mean.
-* ``dnn``  small torch MLP (tanh), mean-squared error, Adam.
+* ``gp``   sklearn GaussianProcessRegressor, C * RBF + White kernel, posterior mean (= the median of
+  its Gaussian predictive distribution).
+* ``dnn``  small torch MLP (tanh), Adam; the loss is the squared error for ``estimate = "mean"`` (it
+  learns the conditional mean) and the absolute error for ``"median"`` (the conditional median).
 * ``ddpm`` :class:`ddbench.models.ddpm.core.DiffusionCore` (cond_dim=1, x_dim=1, horizon=1,
-  net="mlp"); d_hat = the median of ``n_samples`` conditional samples (a robust location of the
-  learned distribution p(d | x)); ``estimate = "sample"`` uses one sample, "mean" their mean.
-  With ``transform = "asinh"`` (default) the DDPM models z = asinh(d~) of the standardised target
-  d~ and samples are mapped back by sinh: a monotone change of coordinates, so it is still a model
-  of p(d | x) and the median maps exactly. Without it, one Cauchy label hundreds of robust-sigma
-  out (they occur in 800 draws) wrecks the DDPM fit (measured: d RMSE 0.35 vs 0.05).
+  net="mlp"); d_hat = the mean or the median of ``n_samples`` conditional samples (``"sample"``:
+  one draw); x̂0 clipped at ``ddpm.clip`` (none by default).
+
+Equal treatment. Every model is given the same target coordinates (``transform``) and estimates the
+same statistic (``estimate``), both top-level keys: with ``transform = "asinh"`` each model learns
+z = asinh(d~) of the robustly standardised target d~ and its estimate is mapped back by sinh (a
+monotone change of coordinates: the median maps exactly). A model section may override either key —
+the named ablation ``toy-ddpm-only`` does, giving the DDPM alone the asinh targets, the median of 16
+draws and x̂0 clipping (the first wave's settings), to measure what those settings are worth.
 
 Reference rows: ``none`` (d_hat = 0) and ``oracle`` (d_hat = d0(x), the best any model can do).
 All models see the same inputs/targets, standardised with robust statistics (median, IQR / 1.349).
@@ -58,7 +63,12 @@ MODELS = ("gp", "dnn", "ddpm")
 REFERENCES = ("none", "oracle")
 
 
+Transform = Literal["asinh", "none"]
+Estimate = Literal["median", "mean"]
+
+
 class GPCfg(StrictModel):
+    transform: Transform | None = None     # None: the top-level ``transform``
     length_scale: PosF = 1.0
     noise_level: PosF = 0.1
     restarts: int = 0
@@ -66,6 +76,8 @@ class GPCfg(StrictModel):
 
 
 class DNNCfg(StrictModel):
+    transform: Transform | None = None
+    estimate: Estimate | None = None       # None: the top-level ``estimate``
     hidden: Pos = 64
     layers: Pos = 2
     steps: Pos = 800
@@ -79,14 +91,17 @@ class DDPMCfg(StrictModel):
     batch: Pos = 256
     lr: PosF = 2e-3
     n_samples: Pos = 16
-    estimate: Literal["median", "mean", "sample"] = "median"
+    transform: Transform | None = None
+    estimate: Literal["median", "mean", "sample"] | None = None
+    clip: PosF | None = None        # x̂0 clipping in the sampler (standardised target units); None: none
     sampler: str = "ddpm"
     sample_steps: int | None = None
     fast: bool = True               # DiffusionCore's fast inference path (same numbers as eager)
-    transform: Literal["asinh", "none"] = "asinh"   # target coordinates the DDPM models (module doc)
 
 
 class ToyConfig(StrictModel):
+    transform: Transform = "asinh"      # target coordinates of every model (module doc: equal treatment)
+    estimate: Estimate = "median"       # the statistic every model estimates
     a: float = 1.0
     K: float = 2.0
     dt: PosF = 0.01
@@ -161,6 +176,25 @@ class _Robust:
 # ------------------------------------------------------------------------------------------------
 # models: each returns a predictor d_hat(x: (B,)) -> (B,)
 # ------------------------------------------------------------------------------------------------
+def treatment(cfg: ToyConfig, model: str) -> tuple[str, str]:
+    """(transform, estimate) a model is given: its own section's keys, else the top-level ones."""
+    sec = getattr(cfg, model)
+    return sec.transform or cfg.transform, getattr(sec, "estimate", None) or cfg.estimate
+
+
+def _treatment_label(cfg: ToyConfig, model: str) -> str:
+    """"asinh/median", with ", x̂0 clip 8" for a clipped DDPM; "" for the reference rows."""
+    if model not in cfg.models:
+        return ""
+    clip = f", x̂0 clip {cfg.ddpm.clip:g}" if model == "ddpm" and cfg.ddpm.clip else ""
+    return "/".join(treatment(cfg, model)) + clip
+
+
+def _coords(transform: str):
+    """(forward, inverse) of the target coordinates."""
+    return (np.arcsinh, np.sinh) if transform == "asinh" else (np.asarray, np.asarray)
+
+
 def fit_gp(x, d, cfg: ToyConfig, seed: int):
     from sklearn.gaussian_process import GaussianProcessRegressor
     from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
@@ -169,16 +203,19 @@ def fit_gp(x, d, cfg: ToyConfig, seed: int):
     if len(x) > cfg.gp.max_points:
         idx = np.random.default_rng(seed).choice(len(x), cfg.gp.max_points, replace=False)
         x, d = x[idx], d[idx]
+    fwd, inv = _coords(treatment(cfg, "gp")[0])
     kern = ConstantKernel(1.0) * RBF(cfg.gp.length_scale) + WhiteKernel(cfg.gp.noise_level)
     gp = GaussianProcessRegressor(kern, n_restarts_optimizer=cfg.gp.restarts, random_state=seed)
-    gp.fit(nx.fwd(x)[:, None], nd.fwd(d))
-    return lambda xq: nd.inv(gp.predict(nx.fwd(xq)[:, None]))
+    gp.fit(nx.fwd(x)[:, None], fwd(nd.fwd(d)))
+    return lambda xq: nd.inv(inv(gp.predict(nx.fwd(xq)[:, None])))
 
 
 def fit_dnn(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
     import torch
 
     nx, nd = _Robust(x), _Robust(d)
+    transform, estimate = treatment(cfg, "dnn")
+    fwd, inv = _coords(transform)
     torch.manual_seed(seed)
     layers, w = [], 1
     for _ in range(cfg.dnn.layers):
@@ -186,11 +223,12 @@ def fit_dnn(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
         w = cfg.dnn.hidden
     net = torch.nn.Sequential(*layers, torch.nn.Linear(w, 1)).to(device)
     X = torch.as_tensor(nx.fwd(x), dtype=torch.float32, device=device)[:, None]
-    Y = torch.as_tensor(nd.fwd(d), dtype=torch.float32, device=device)[:, None]
+    Y = torch.as_tensor(fwd(nd.fwd(d)), dtype=torch.float32, device=device)[:, None]
     opt = torch.optim.Adam(net.parameters(), lr=cfg.dnn.lr)
     for _ in range(cfg.dnn.steps):  # full batch: 800 samples
         opt.zero_grad()
-        loss = torch.mean((net(X) - Y) ** 2)
+        err = net(X) - Y
+        loss = torch.mean(err ** 2) if estimate == "mean" else torch.mean(err.abs())
         loss.backward()
         opt.step()
     net.eval()
@@ -198,7 +236,7 @@ def fit_dnn(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
     def predict(xq):
         with torch.no_grad():
             xt = torch.as_tensor(nx.fwd(xq), dtype=torch.float32, device=device)[:, None]
-            return nd.inv(net(xt).cpu().numpy()[:, 0])
+            return nd.inv(inv(net(xt).cpu().numpy()[:, 0]))
 
     return predict
 
@@ -210,22 +248,22 @@ def fit_ddpm(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
 
     c = cfg.ddpm
     nx, nd = _Robust(x), _Robust(d)
-    core = DiffusionCore(cond_dim=1, x_dim=1, horizon=1, net="mlp", K=c.K, hidden=c.hidden, seed=seed)
+    transform, estimate = treatment(cfg, "ddpm")
+    core = DiffusionCore(cond_dim=1, x_dim=1, horizon=1, net="mlp", K=c.K, hidden=c.hidden, seed=seed, clip=c.clip)
     if device != "cpu":
         core.to_device(device)
-    fwd, inv = (np.arcsinh, np.sinh) if c.transform == "asinh" else (np.asarray, np.asarray)
+    fwd, inv = _coords(transform)
     core.fit(nx.fwd(x)[:, None].astype(np.float32), fwd(nd.fwd(d))[:, None, None].astype(np.float32),
              steps=c.steps, batch=c.batch, lr=c.lr)
     gen = torch.Generator().manual_seed(seed + 7)
-    m = 1 if c.estimate == "sample" else c.n_samples
+    m = 1 if estimate == "sample" else c.n_samples
 
     def predict(xq):
         cond = np.repeat(nx.fwd(xq)[:, None], m, axis=0).astype(np.float32)
         s = core.sample(cond, generator=gen, sampler=c.sampler, steps=c.sample_steps,
                         fast=c.fast)[:, 0, 0].reshape(len(xq), m)
-        s = inv(s)
-        est = np.median(s, 1) if c.estimate == "median" else s.mean(1)
-        return nd.inv(est)
+        est = np.median(s, 1) if estimate == "median" else s.mean(1)     # the statistic in model coordinates,
+        return nd.inv(inv(est))                                          # as the GP's and the DNN's
 
     return predict
 
@@ -307,7 +345,8 @@ def _run_toy(cfg: ToyConfig, progress=None, device: str = "cpu") -> dict:
             traces[kind][m] = X
             final = np.mean(np.abs(X[:, -n_last:]), axis=1)
             excess = np.mean(np.abs(X[:, -n_last:] - Xo[:, -n_last:]), axis=1)
-            rows.append({"noise": kind, "model": m, "runs": len(final), "final_abs_x_mean": float(np.mean(final)),
+            rows.append({"noise": kind, "model": m,
+                         "treatment": _treatment_label(cfg, m), "runs": len(final), "final_abs_x_mean": float(np.mean(final)),
                              "final_abs_x_std": float(np.std(final)), "final_abs_x_median": float(np.median(final)),
                              "final_abs_x_max": float(np.max(final)),
                              "excess_mean": float(np.mean(excess)), "excess_std": float(np.std(excess)),
@@ -321,15 +360,17 @@ def _run_toy(cfg: ToyConfig, progress=None, device: str = "cpu") -> dict:
 def toy_markdown(result: dict) -> str:
     tab = result["table"]
     lines = ["# Toy 1-D experiment: final error over the last second, over runs (seeds x initial conditions)", "",
-             ("| noise | model | runs | mean abs(x) | std | median | max | excess mean | excess median | "
-             "d RMSE |"), "|---|---|---|---|---|---|---|---|---|---|"]
+             ("| noise | model | targets/estimate | runs | mean abs(x) | std | median | max | excess mean | "
+              "excess median | d RMSE |"), "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in tab.itertuples():
-        lines.append(f"| {r.noise} | {r.model} | {r.runs} | {r.final_abs_x_mean:.4f} | {r.final_abs_x_std:.4f} | "
+        lines.append(f"| {r.noise} | {r.model} | {r.treatment} | {r.runs} | {r.final_abs_x_mean:.4f} | {r.final_abs_x_std:.4f} | "
                      f"{r.final_abs_x_median:.4f} | {r.final_abs_x_max:.4f} | {r.excess_mean:.4f} | "
                      f"{r.excess_median:.4f} | {r.d_rmse:.4f} |")
     lines += ["", ("`none`: no compensation (d_hat = 0); `oracle`: d_hat = d0(x), the noise floor. "
               "excess = mean abs(x - x_oracle) over the last second with the same disturbance draws (the "
-              "error due to the model alone); d RMSE = RMS of d_hat - d0 on the initial-condition range."), ""]
+              "error due to the model alone); d RMSE = RMS of d_hat - d0 on the initial-condition range. "
+              "targets/estimate: the target coordinates each model learns in and the statistic of its "
+              "predictive distribution it is flown with (ddbench/analysis/toy.py, equal treatment)."), ""]
     return "\n".join(lines)
 
 
