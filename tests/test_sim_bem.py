@@ -199,38 +199,49 @@ def test_no_nan_on_a_grid_of_speeds_and_rotor_rates():
     assert np.all(np.abs(out["residual"][~ring & (w > 0)]) < 1e-3 * scale[~ring & (w > 0)])
 
 
-def test_simulator_chooses_the_numpy_bem_stage_and_says_so():
+def test_simulator_runs_bem_in_the_c_pipeline_and_records_it():
     sim = QuadSim(VEH, 1, seeds=[0])
     assert type(sim.stage("aero")) is BEMStage
-    assert sim.aero_backend == "numpy-bem" and "bem" in sim.aero_backend_reason
-    assert sim.period_backend == "python"                 # the BEM stage runs between the physics steps
+    imp = sim.implementation
+    assert imp["aero"] == "bem" and imp["rotor"] == "c" and imp["period"] == "c"   # nominal: whole periods in C
+    assert imp["stages"]["aero"] == "c" and sim.stage("aero").path == "c"
     lin = QuadSim(load_vehicle("iris"), 1)
     assert type(lin.stage("aero")) is not BEMStage        # the linear laws stay the default
-    assert lin.aero_backend == lin.rotor_backend
+    assert lin.implementation["aero"] == "linear"
 
 
-def test_c_inner_loop_with_numpy_bem_equals_all_numpy():
-    """The C call for inner loop + motors (aero zeroed) followed by the BEM stage = the numpy stages."""
+def _descent_flight(native, period, scenario="nominal", wind=None, periods=45):
+    """A hover command while sinking through the vortex ring (V_c from -5 m/s towards 0) from 30 m."""
+    sim = QuadSim(VEH, 2, scenario=scenario, wind=wind, seeds=[4, 5], native_rotor=native, native_period=period)
+    sim.set_state(p=[0.0, 0.0, 30.0], v=[[0.5, 0.0, -5.0], [0.0, -1.0, -4.0]])
+    out = []
+    for k in range(periods):
+        sim.step_force(np.tile([0.3 * np.sin(k / 7), 0.0, VEH.mass * GRAVITY], (2, 1)), 0.1 * k)
+        tr = sim.truth()
+        out.append(np.concatenate([tr.p, tr.v, tr.q, tr.omega, sim.f_thrust, sim.f_aero, sim.rotor_omega,
+                                   sim.state.extra["rotor_thrust"], sim.state.extra["rotor_torque"]], axis=1))
+    return sim, np.array(out)
+
+
+def test_c_bem_equals_the_numpy_bem_stage_over_flights():
+    """The C pipeline's BEM (rotor.c) against the numpy definition (bem.py) through the vortex ring (VRS
+    fluctuation on) and in heavy-tailed gusty flight: states and forces within 1e-12 (relative to their
+    scale: measured 2e-16) over 1.5 s; whole C periods equal C step by step exactly."""
     from ddbench.sim import native_rotor
 
     if native_rotor.load_library() is None:
         pytest.skip(f"no native rotor library: {native_rotor.why_not()}")
-    sims = [QuadSim(VEH, 2, scenario="heavy-tailed", wind="dryden-moderate", seeds=[4, 5], native_rotor=nat)
-            for nat in (True, False)]
-    assert [s.rotor_backend for s in sims] == ["native", "numpy"]
-    pid = [PIDController(), PIDController()]
-    ref = np.array([0.0, 0.0, 0.8])
-    for p, s in zip(pid, sims):
-        p.reset(2, VEH, s.dt_outer)
-    from ddbench.types import RefSample
-    r = RefSample(ref, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
-    for _ in range(30):
-        for p, s in zip(pid, sims):
-            s.step_force(p.command(s.t, s.observe(), r, None), 0.0)
-    a, b = sims
-    np.testing.assert_allclose(a.truth().p, b.truth().p, atol=1e-9)
-    np.testing.assert_allclose(a.f_thrust, b.f_thrust, rtol=1e-9)
-    np.testing.assert_allclose(a.state.rotor_omega, b.state.rotor_omega, rtol=1e-9)
+    c, a = _descent_flight(True, True)
+    assert c.implementation["period"] == "c" and not c.period_fallbacks
+    assert (a[:10, :, 5] < -2.0).all() and VEH.bem.vrs_fluctuation > 0     # sinking inside the ring
+    _, b = _descent_flight(False, False)
+    assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max()
+    _, s = _descent_flight(True, False)
+    assert np.array_equal(a, s)
+    c, a = _descent_flight(True, True, "heavy-tailed", "dryden-moderate", periods=20)
+    assert c.implementation["period"] == "python" and "impulses" in c.implementation["period_reason"]
+    _, b = _descent_flight(False, False, "heavy-tailed", "dryden-moderate", periods=20)
+    assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max()
 
 
 def test_bem_without_blade_table_is_a_config_error(tmp_path):

@@ -60,7 +60,7 @@ def test_one_step_equals_the_numpy_stages():
         s.reset(b, None)
     py[0].integ = rng.normal(size=(B, 3)) * 0.01
     cc[0].integ = py[0].integ.copy()
-    _, rotor = native_rotor.fused_for(cc, b, None)
+    rotor = native_rotor.NativeRotor(native_rotor.load_library(), *cc, b)
     for _ in range(3):                                  # three steps: integrator and motor states carry over
         _numpy_step(py, a)
         rotor(b)

@@ -1,5 +1,6 @@
 """Blade-element momentum (BEM) rotor aerodynamics: a Stage that replaces ``aero`` when the vehicle
-says ``aero = "bem"`` (numpy; the C rotor pipeline implements only the linear laws of :mod:`.aero`).
+says ``aero = "bem"``. This numpy stage is the definition; the simulator normally runs the same
+equations inside the C rotor pipeline (``native/rotor.c``, :mod:`.native_rotor`), tested against it.
 
 Rotor i (radius R, N_b blades, speed Omega_i >= 0, spin sign d_i = +1 ccw) moves through the air with
 the hub airspeed of :class:`~ddbench.sim.aero.AeroStage`, v_i = R^T (v - w_wind) + Omega_body x r_i
@@ -69,8 +70,8 @@ by 2.1861 deg, solved so that hover thrust equals k_f w^2 (3.789 N at w_h = 805.
 variant's km_over_kf), thrust -40 % in a 5 m/s climb, +13 % at 5 m/s edgewise, H-force slope
 0.0123 N/(m/s) per rotor — 11x below the linear model's lambda w_h = 0.141 (no blade flapping here).
 
-Speed: the C rotor pipeline still runs the inner loop and motors (its aero zeroed); this stage adds
-about 80 small numpy operations per physics step (see ``benchmarks/bench_bem.py``).
+Speed: as numpy this stage adds about 80 small numpy operations per physics step; in the C pipeline
+(the default) a BEM physics step costs about 1.1x a linear one (``benchmarks/bench_bem.py``).
 """
 
 from __future__ import annotations

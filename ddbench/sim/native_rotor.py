@@ -1,44 +1,92 @@
 """The inner loop, motors and aerodynamics of one physics step in one C call (``native/rotor.c``).
 
-Why: at B = 1 the three numpy stages cost ≈ 60 µs of a ≈ 77 µs physics step — a few dozen small
-numpy operations, each ≈ 1–2 µs of dispatch for a handful of numbers. ``rotor.c`` evaluates the
-same equations (:mod:`.inner_loop`, :mod:`.motors`, :mod:`.aero`; its header lists them) in the
-same order in double precision, compiled without FMA contraction, so states and forces equal the
-numpy stages' to rounding (tested).
+Why: at B = 1 the three numpy stages cost ≈ 60 µs of a ≈ 77 µs physics step with the linear laws —
+a few dozen small numpy operations, each ≈ 1–2 µs of dispatch for a handful of numbers — and the
+blade-element stage another ≈ 80 such operations. ``rotor.c`` evaluates the equations of the numpy
+stages (:mod:`.inner_loop`, :mod:`.motors`, :mod:`.aero` or :mod:`.bem`; its header lists them) in
+the same order in double precision, compiled without FMA contraction; its parameters are read from
+the numpy stage objects (one definition), and it is tested against them (linear: equal to rounding;
+BEM: to 1e-9 over a flight — numpy's matrix products sum in another order).
 
-:class:`QuadSim` uses it when its stage list still holds the built-in ``inner_loop``, ``motors``
-and ``aero`` stages next to each other (a replaced or inserted stage there switches back to the
-numpy stages), unless ``DDBENCH_NATIVE=0`` or no C compiler is found. When the aero stage is the
-blade-element :class:`~ddbench.sim.bem.BEMStage` (``aero = "bem"``, numpy only) the C call runs the
-inner loop and motors with its aerodynamics zeroed (:class:`NoAero`) and the BEM stage follows it
-(``NativeRotor.width == 2``).
+The arrays are passed as named fields of a C struct (:class:`IO`, ``dd_rotor_io``), each a
+(base, row stride, per-step stride) triple, and the parameters as :class:`Params` /
+:class:`BemParams` (``dd_rotor_params``, ``dd_bem_params``). :mod:`.plan` decides at construction
+whether the simulator uses it.
 """
 
 from __future__ import annotations
 
 import ctypes
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ddbench.nativebuild import NativeLibrary
-from ddbench.sim.aero import AeroStage
 from ddbench.sim.bem import BEMStage
-from ddbench.sim.inner_loop import InnerLoopStage
-from ddbench.sim.motors import MotorStage
 from ddbench.sim.stage import StepState
 
 SOURCE = Path(__file__).with_name("native") / "rotor.c"
-ABI_VERSION = 4
+ABI_VERSION = 5
 MAX_ROTORS = 16
+
+_D, _I32, _I64, _P = ctypes.c_double, ctypes.c_int32, ctypes.c_int64, ctypes.c_void_p
+
+
+class Arr(ctypes.Structure):
+    """``dd_arr``: row of trial b at physics step s at base + b*stride + s*step (doubles)."""
+    _fields_ = [("base", _P), ("stride", _I64), ("step", _I64)]
+
+
+class BemParams(ctypes.Structure):
+    """``dd_bem_params``: the blade-element rotor of :class:`~ddbench.sim.bem.BEMStage`."""
+    _fields_ = [("J", _I32), ("M", _I32), ("n_table", _I32), ("iterations", _I32), ("cold_iterations", _I32),
+                ("_pad", _I32), *((k, _D) for k in ("cl_max", "cd0", "cd_k", "eps2", "dv_max", "amp", "inv_2rhoA",
+                                                     "two_rhoA")),
+                *((k, _P) for k in ("r", "s", "a_sin", "a_cos", "kq", "c4", "cD", "w", "K", "S_h", "H_h"))]
+
+
+class Params(ctypes.Structure):
+    """``dd_rotor_params``: inner loop, motors and linear aero constants; ``bp`` NULL for the linear laws."""
+    _fields_ = [("n", _I32), ("bem", _I32), ("ground", _I32), ("body_drag", _I32),
+                *((k, _D * 3) for k in ("k2", "rate_max", "kp", "ki_dt", "kd_dt", "ilim")),
+                *((k, _D) for k in ("t_max", "inv_kf", "a_up", "a_down", "w_max", "k_f", "inv_vloss", "ge_c", "h_min")),
+                ("c_body", _D * 3), *((k, _P) for k in ("mix_T", "mix_M", "Mv", "K", "rT")),
+                ("bp", ctypes.POINTER(BemParams))]
+
+
+#: the per-step inputs (a period stacks them), the StepState arrays read, the rotor state and the outputs
+STEP_INPUTS = ("cmd_q", "cmd_thrust", "wind", "thrust_scale", "eta")
+STATE_INPUTS = ("q", "omega", "v", "p", "R")
+ROTOR_STATE = ("integ", "w_prev", "rotor_omega", "inflow", "inflow_ok")
+OUTPUTS = ("omega_cmd", "force_thrust", "force_aero", "torque", "rotor_thrust", "rotor_torque")
+WRENCH = ("xfrc_force", "xfrc_torque", "sum_thrust", "sum_other")
+
+
+class IO(ctypes.Structure):
+    """``dd_rotor_io``: every array of one call, by name (the order of rotor.c's struct)."""
+    _fields_ = [(k, Arr) for k in ("q", "cmd_q", "cmd_thrust", "omega", "v", "wind", "p", "R", "thrust_scale", "eta",
+                                   *ROTOR_STATE, *OUTPUTS, *WRENCH)] + [("ts_per_rotor", _I32), ("apply", _I32)]
+
+
+@dataclass
+class PeriodInputs:
+    """The per-step inputs of one outer period, each stacked (nsub, B, …) or (1, B, …) (the same at every
+    step), as the stages ahead of the rotor pipeline would set them (their ``sequence`` methods)."""
+    cmd_q: np.ndarray
+    cmd_thrust: np.ndarray
+    wind: np.ndarray
+    thrust_scale: np.ndarray
+    eta: np.ndarray
+
 
 def _setup(lib: ctypes.CDLL) -> None:
     I, P = ctypes.c_int, ctypes.c_void_p
-    lib.dd_rotor_step.argtypes = [I, I, P, P, P, I]
-    lib.dd_rotor_step.restype = ctypes.c_int
+    lib.dd_rotor_step.argtypes = [I, P, P]
+    lib.dd_rotor_step.restype = I
     if hasattr(lib, "dd_rotor_cb"):                    # built with MuJoCo's headers (see rotor.c)
-        lib.dd_rotor_period_begin.argtypes = [I, I, I, I, P, P, P, P]
+        lib.dd_rotor_period_begin.argtypes = [I, I, I, P, P]
         lib.dd_rotor_period_end.argtypes = [P, I]
         lib.dd_rotor_period_begin.restype = lib.dd_rotor_period_end.restype = I
         lib.control_callback = ctypes.CFUNCTYPE(None, P, P)(("dd_rotor_cb", lib))
@@ -65,107 +113,150 @@ def why_not() -> str | None:
     return _LIB.reason
 
 
-def _params(inner: InnerLoopStage, motors: MotorStage, aero: AeroStage) -> np.ndarray:
-    """The parameter block of ``dd_rotor_step`` (layout in rotor.c)."""
-    head = np.concatenate([inner.k2, inner.rate_max, inner.kp, inner.ki_dt, inner.kd_dt, inner.ilim,
-                           [inner.t_max, inner.inv_kf, motors.a_up, motors.a_down, motors.w_max, aero.k_f,
-                            aero.inv_vloss, float(aero.ground), aero.ge_c, aero.h_min, float(aero.body_drag)],
-                           np.broadcast_to(aero.c_body, (3,))]).astype(float)
-    assert head.size == 32
-    return np.ascontiguousarray(np.concatenate([head, inner.mix_T, inner.mix_M.ravel(), aero.Mv.ravel(),
-                                                aero.K.ravel(), aero.rT.ravel()]), dtype=float)
-
-
-class NoAero:
-    """The aerodynamics parameters of ``dd_rotor_step`` set to zero (no thrust, drag or moment): the C
-    call then runs only the inner loop and motors, for a numpy aero stage that follows it."""
-
-    def __init__(self, n: int):
-        self.k_f = self.inv_vloss = self.ge_c = self.h_min = 0.0
-        self.ground = self.body_drag = False
-        self.c_body = np.zeros(3)
-        self.Mv, self.K, self.rT = np.zeros((6, 3 * n)), np.zeros((3 * n, 6)), np.zeros((3, n))
+def _c(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 class NativeRotor:
-    """Drives ``dd_rotor_step`` for the stages (inner, motors, aero) on a StepState. ``width``: how many
-    of them the C call replaces — 3, or 2 when ``aero`` is a numpy stage run after it (C aero zeroed)."""
+    """Drives ``dd_rotor_step`` for the built-in stages (inner, motors, aero) on a StepState; ``aero`` is
+    an :class:`~ddbench.sim.aero.AeroStage` or a :class:`~ddbench.sim.bem.BEMStage`."""
 
-    def __init__(self, lib: ctypes.CDLL, inner: InnerLoopStage, motors: MotorStage, aero, st: StepState):
+    def __init__(self, lib: ctypes.CDLL, inner, motors, aero, st: StepState):
         self.lib, self.stages = lib, (inner, motors, aero)
-        self.B, self.n = st.batch, st.n_rotors
-        self.width = 3 if type(aero) is AeroStage else 2
-        self.P = _params(inner, motors, aero if self.width == 3 else NoAero(self.n))
-        self.omega_cmd = np.zeros((self.B, self.n))
-        self.force_thrust = np.zeros((self.B, 3))
-        self.force_aero = np.zeros((self.B, 3))
-        self.torque = np.zeros((self.B, 3))
-        self.rotor_thrust = np.zeros((self.B, self.n))
-        self.ptr = np.zeros(21, dtype=np.int64)
-        self.stride = np.zeros(22, dtype=np.int64)
-        self._cache: list = [None] * 21        # the arrays the pointers were taken from
-        self._keep: list = [None] * 21         # and what they point into (a copy, if one was needed)
-        self._P, self._ptr, self._stride = self.P.ctypes.data, self.ptr.ctypes.data, self.stride.ctypes.data
-        self._sstride = np.zeros(22, dtype=np.int64)    # per-physics-step strides of a period's inputs
-        self._ids = np.arange(self.B, dtype=np.int32)
+        B, n = self.B, self.n = st.batch, st.n_rotors
+        self.bem = aero if isinstance(aero, BEMStage) else None
+        keep = self._keep_params = []                   # arrays the parameter pointers point into
+
+        def ptr(a):
+            a = _c(a)
+            keep.append(a)
+            return a.ctypes.data
+
+        P = self.params = Params(n=n, bem=int(self.bem is not None), ground=int(aero.ground),
+                                 body_drag=int(aero.body_drag), t_max=inner.t_max, inv_kf=inner.inv_kf,
+                                 a_up=motors.a_up, a_down=motors.a_down, w_max=motors.w_max, k_f=aero.k_f,
+                                 inv_vloss=getattr(aero, "inv_vloss", 0.0), ge_c=aero.ge_c, h_min=aero.h_min)
+        for k in ("k2", "rate_max", "kp", "ki_dt", "kd_dt", "ilim"):
+            setattr(P, k, (_D * 3)(*np.broadcast_to(getattr(inner, k), (3,))))
+        P.c_body = (_D * 3)(*np.broadcast_to(aero.c_body, (3,)))
+        P.mix_T, P.mix_M, P.Mv, P.rT = ptr(inner.mix_T), ptr(inner.mix_M), ptr(aero.Mv), ptr(aero.rT)
+        P.K = ptr(aero.K)
+        self.io = io = IO()
+        self._bound: dict[str, object] = {}
+        self.omega_cmd, self.force_thrust, self.force_aero, self.torque = (np.zeros((B, k)) for k in (n, 3, 3, 3))
+        self.rotor_thrust, self.rotor_torque = np.zeros((B, n)), np.zeros((B, n))
+        self.inflow_ok = np.zeros(B)
+        if self.bem is not None:
+            rot, bem = self.bem.rotor, self.bem
+            J = rot.J
+            self.bp = BemParams(J=J, M=rot.M, n_table=len(rot.S_h), iterations=bem.iterations, cold_iterations=30,
+                                cl_max=rot.cl_max, cd0=rot.cd0, cd_k=rot.cd_k, eps2=1e-6, dv_max=3.0, amp=bem.amp,
+                                inv_2rhoA=bem.inv_2rhoA, two_rhoA=2.0 * rot.rho * rot.area)
+            per_annulus = lambda x: x[::rot.M]                  # bem.py's per-element arrays repeat over M
+            for k, a in (("r", rot.r), ("s", rot.s), ("a_sin", per_annulus(rot.a_sin)),
+                         ("a_cos", per_annulus(rot.a_cos)), ("kq", per_annulus(rot.kq)), ("c4", rot.c4),
+                         ("cD", rot.cD), ("w", rot.w), ("K", bem.K), ("S_h", rot.S_h), ("H_h", rot.H_h)):
+                setattr(self.bp, k, ptr(a))
+            P.bp = ctypes.pointer(self.bp)
+            self.inflow = np.zeros((B, n * J))
+            self._eta0 = np.zeros((B, n))
+        else:
+            self.inflow = np.zeros((B, 1))
+            self._eta0 = np.zeros((B, 1))
+        for k in ("omega_cmd", "force_thrust", "force_aero", "torque", "rotor_thrust", "rotor_torque", "inflow",
+                  "inflow_ok"):
+            self._bind(k, getattr(self, k))
+        self._bind("eta", self._eta0)
+        self._P, self._io = ctypes.byref(P), ctypes.byref(io)
+        self._ids = np.arange(B, dtype=np.int32)
 
     def matches(self, inner, motors, aero) -> bool:
         return self.stages == (inner, motors, aero)
 
-    def _set(self, i: int, a: np.ndarray) -> None:
-        """Point slot i at the rows of ``a`` ((B,) or (B, ...) float64, each row contiguous; copied
-        otherwise, e.g. a broadcast wind)."""
+    def _bind(self, name: str, a: np.ndarray, step: int = 0) -> None:
+        """Point field ``name`` at the rows of ``a`` ((B,) or (B, ...) float64, each row contiguous; copied
+        otherwise, e.g. a broadcast wind — but not an array the call writes)."""
         src = a
-        ok = a.dtype == np.float64 and a.strides[0] != 0 and (a.ndim == 1 or a[0].flags.c_contiguous)
-        if not ok:
-            if i >= 9:                         # written by the C call: a copy would lose the writes
-                raise ValueError(f"native rotor: state array {i} must be float64 with contiguous rows")
-            a = np.ascontiguousarray(a, dtype=np.float64)
-        self.ptr[i] = a.ctypes.data
-        self.stride[i] = a.strides[0] // 8
-        self._cache[i] = src
-        self._keep[i] = a
+        if not (a.dtype == np.float64 and a.strides[0] != 0 and (a.ndim == 1 or a[0].flags.c_contiguous)):
+            if name not in STEP_INPUTS and name not in STATE_INPUTS:
+                raise ValueError(f"native rotor: {name} must be float64 with contiguous rows")
+            a = _c(a)
+        f = getattr(self.io, name)
+        f.base, f.stride, f.step = a.ctypes.data, a.strides[0] // 8, step
+        self._bound[name] = (src, a)
+
+    def _bind_state(self, st: StepState) -> None:
+        bound = self._bound
+        inner = self.stages[0]
+        for k in ("q", "omega", "v", "p", "R", "cmd_q", "cmd_thrust", "wind", "thrust_scale", "rotor_omega"):
+            a = getattr(st, k)
+            if bound.get(k, (None,))[0] is not a:
+                self._bind(k, a)
+        for k in ("integ", "w_prev"):
+            a = getattr(inner, k)
+            if bound.get(k, (None,))[0] is not a:
+                self._bind(k, a)
+        ts = st.thrust_scale
+        self.io.ts_per_rotor = int(ts.ndim > 1 and ts.shape[1] > 1)
+        if self.bem is not None:
+            bem = self.bem
+            if bem.v is not self._inflow_view():               # reset (None: cold start) or solved by numpy
+                if bem.v is None:
+                    self.inflow_ok[:] = 0.0
+                else:
+                    self.inflow[:] = bem.v.reshape(self.B, -1)
+                    self.inflow_ok[:] = 1.0
+                bem.v = self._inflow_view()
+            if bem.amp > 0.0:
+                self._bind("eta", bem.fluctuation(st.t, st.dt))
+
+    def _inflow_view(self) -> np.ndarray:
+        v = getattr(self, "_iv", None)
+        if v is None:
+            v = self._iv = self.inflow.reshape(-1, self.bem.rotor.J)
+        return v
 
     def target(self, xf: np.ndarray, xm: np.ndarray, sum_t: np.ndarray, sum_a: np.ndarray) -> None:
-        """Where ``__call__(st, apply=True)`` writes the wrench (MuJoCo's xfrc_applied force and torque
-        rows) and accumulates F_thrust and F_aero; all (B, 3) with contiguous rows."""
-        for i, a in zip(range(17, 21), (xf, xm, sum_t, sum_a)):
-            if self._cache[i] is not a:
-                self._set(i, a)                # written to: must not need a copy (_set raises)
+        """Where a call with ``apply`` writes the wrench (MuJoCo's xfrc_applied force and torque rows) and
+        accumulates F_thrust and F_aero; all (B, 3) with contiguous rows."""
+        for k, a in zip(WRENCH, (xf, xm, sum_t, sum_a)):
+            if self._bound.get(k, (None,))[0] is not a:
+                self._bind(k, a)
 
     @property
     def has_period(self) -> bool:
         """Whether the library can run a whole outer period inside MuJoCo (:meth:`period`)."""
         return hasattr(self.lib, "control_callback")
 
-    def period(self, mj, st: StepState, inputs: dict[int, np.ndarray], nsub: int, stage: int) -> None:
+    def __call__(self, st: StepState, apply: bool = False) -> None:
+        self._bind_state(st)
+        self.io.apply = int(apply)
+        rc = self.lib.dd_rotor_step(self.B, self._P, self._io)
+        if rc:
+            raise RuntimeError(f"native rotor pipeline failed (code {rc})")
+        self._publish(st)
+
+    def period(self, mj, st: StepState, inputs: PeriodInputs, nsub: int, stage: int) -> None:
         """``nsub`` physics steps of every trial in one ``mj.step(nstep=nsub)`` call, this pipeline
         running inside MuJoCo as its control callback (rotor.c) and applying the wrench itself.
 
-        ``inputs`` maps the per-step input slots (1 cmd_q, 2 cmd_thrust, 5 wind, 8 thrust_scale) to
-        stacks (nsub, B, …) or (1, B, …) (the same at every step). The caller checked that nothing
-        else acts between the steps: no other stage, impulse, payload event or crash, and no other
-        control callback installed. Requires the model's userdata[0] to hold each trial's index."""
+        The caller (:class:`~ddbench.sim.sim.QuadSim`, on its plan) checked that nothing else acts
+        between the steps: no other stage, impulse, payload event or crash, and no other control
+        callback installed. Requires the model's userdata[0] to hold each trial's index."""
         import mujoco
 
-        inner = self.stages[0]
-        for i, a in ((9, inner.integ), (10, inner.w_prev), (11, st.rotor_omega), (12, self.omega_cmd),
-                     (13, self.force_thrust), (14, self.force_aero), (15, self.torque), (16, self.rotor_thrust)):
-            if self._cache[i] is not a:
-                self._set(i, a)
-        sstride = self._sstride
-        for i, a in inputs.items():
-            self._set(i, a[0])
-            self._cache[i] = None              # a temporary: re-point at the next step-by-step call
-            sstride[i] = a.strides[0] // 8 if a.shape[0] > 1 else 0
-        ts = inputs[8][0]
-        self.stride[21] = 1 if ts.ndim > 1 and ts.shape[1] > 1 else 0
+        self._bind_state(st)
+        for k in STEP_INPUTS:
+            a = _c(getattr(inputs, k))
+            self._bind(k, a[0], a.strides[0] // 8 if a.shape[0] > 1 else 0)
+            self._bound[k] = (None, a)                   # a temporary: re-bound at the next call
+        ts = inputs.thrust_scale[0]
+        self.io.ts_per_rotor = int(ts.ndim > 1 and ts.shape[1] > 1)
         lib = self.lib
         with _PERIOD_LOCK:
             if mujoco.get_mjcb_control() is not None:
                 raise RuntimeError("native rotor: another MuJoCo control callback is installed")
-            rc = lib.dd_rotor_period_begin(self.B, self.n, nsub, 1, self._P, self._ptr, self._stride,
-                                           sstride.ctypes.data)
+            rc = lib.dd_rotor_period_begin(self.B, nsub, 1, self._P, self._io)
             if rc:
                 raise RuntimeError(f"native rotor: period set-up failed (code {rc})")
             mujoco.set_mjcb_control(lib.control_callback)
@@ -174,25 +265,18 @@ class NativeRotor:
             finally:
                 mujoco.set_mjcb_control(None)
                 rc = lib.dd_rotor_period_end(self._ids.ctypes.data, self.B)
-        sstride[:] = 0
+        for k in STEP_INPUTS:
+            getattr(self.io, k).step = 0
         if rc:
             raise RuntimeError(f"native rotor: the physics steps inside MuJoCo went wrong (code {rc})")
         self._publish(st)
 
-    def __call__(self, st: StepState, apply: bool = False) -> None:
-        inner = self.stages[0]
-        ts = st.thrust_scale
-        arrays = (st.q, st.cmd_q, st.cmd_thrust, st.omega, st.v, st.wind, st.p, st.R, ts, inner.integ, inner.w_prev,
-                  st.rotor_omega, self.omega_cmd, self.force_thrust, self.force_aero, self.torque, self.rotor_thrust)
-        cache = self._cache
-        for i, a in enumerate(arrays):
-            if cache[i] is not a:
-                self._set(i, a)
-        self.stride[21] = 1 if ts.ndim > 1 and ts.shape[1] > 1 else 0
-        rc = self.lib.dd_rotor_step(self.B, self.n, self._P, self._ptr, self._stride, 1 if apply else 0)
-        if rc:
-            raise RuntimeError(f"native rotor pipeline failed (code {rc})")
-        self._publish(st)
+    def eta_sequence(self, times: np.ndarray, st: StepState) -> np.ndarray:
+        """The VRS fluctuation inputs of the physics steps at ``times``, (len, B, n) or (1, B, …) when none."""
+        bem = self.bem
+        if bem is None or bem.amp == 0.0:
+            return self._eta0[None]
+        return np.stack([bem.fluctuation(float(t), st.dt) for t in times])
 
     def _publish(self, st: StepState) -> None:
         """Point the step state's outputs at the arrays the C code wrote."""
@@ -201,19 +285,5 @@ class NativeRotor:
         st.force_aero = self.force_aero
         st.torque = self.torque
         st.extra["rotor_thrust"] = self.rotor_thrust
-
-
-def fused_for(stages: list, st: StepState, current: NativeRotor | None) -> tuple[int, NativeRotor] | None:
-    """(index of the inner-loop stage, a NativeRotor) when ``stages`` holds the built-in inner loop,
-    motors and aero (linear, or BEM: then the C call covers the first two) stages consecutively and
-    the library is available; else None."""
-    for i in range(len(stages) - 2):
-        a, b, c = stages[i:i + 3]
-        if type(a) is InnerLoopStage and type(b) is MotorStage and type(c) in (AeroStage, BEMStage):
-            if current is not None and current.matches(a, b, c):
-                return i, current
-            if st.n_rotors > MAX_ROTORS:
-                return None
-            lib = load_library()
-            return (i, NativeRotor(lib, a, b, c, st)) if lib is not None else None
-    return None
+        if self.bem is not None:
+            st.extra["rotor_torque"] = self.rotor_torque

@@ -5,20 +5,23 @@ Each physics step runs the named stages (default order)
 
     wind -> thrust_scale -> command_delay -> inner_loop -> motors -> aero -> impulses
 
-on a shared :class:`~ddbench.sim.stage.StepState` (the built-in inner loop, motors and aero run as
-one C call, :mod:`~ddbench.sim.native_rotor`, unless ``native_rotor=False``, ``DDBENCH_NATIVE=0``,
-no C compiler, or one of them is replaced; a vehicle with ``aero = "bem"`` gets the numpy
-:class:`~ddbench.sim.bem.BEMStage` as its aero stage, chosen here at construction and reported by
-``aero_backend`` / ``aero_backend_reason``, after a C call for the inner loop and motors), applies the world wrench
-(force_thrust + force_aero + force_ext, torque) at the CoM through ``xfrc_applied`` and advances
-every live trial one RK4 step in a persistent ``mujoco.batch.Batch``. A crashed trial is frozen.
+on a shared :class:`~ddbench.sim.stage.StepState`, applies the world wrench (force_thrust +
+force_aero + force_ext, torque) at the CoM through ``xfrc_applied`` and advances every live trial
+one RK4 step in a persistent ``mujoco.batch.Batch``. A crashed trial is frozen. The aero stage is
+the linear :class:`~ddbench.sim.aero.AeroStage` or, for a vehicle with ``aero = "bem"``, the
+blade-element :class:`~ddbench.sim.bem.BEMStage`.
 
-When nothing but the built-in stages acts between the physics steps of an outer period (no
-impulses, payload event or crashed trial, a wind that does not depend on the position), the whole
-period runs in one ``Batch.step(nstep=n)`` call with the C pipeline installed as MuJoCo's control
-callback — no Python between the physics steps; the stages ahead of it are evaluated for the n
-steps first (``sequence`` methods). The flight is the same bit for bit (tested); ``native_period=False``
-turns it off (``period_backend``).
+How a step runs is planned once, at construction (and again only when a stage is replaced or
+inserted): :func:`~ddbench.sim.plan.build_plan` picks the C rotor pipeline
+(:mod:`~ddbench.sim.native_rotor`: inner loop, motors and aero in one call, derived from and tested
+against the numpy stages) or the numpy stages, and whether whole outer periods run in one
+``Batch.step(nstep=n)`` call with the C pipeline as MuJoCo's control callback — no Python between
+the physics steps, the stages ahead of it evaluated for the n steps first (``sequence`` methods),
+the same flight bit for bit (tested). That needs nothing but the built-in stages acting between the
+steps (no impulses, no custom stage, a wind that does not read the position, no cable payload).
+Every choice and its reason is in :attr:`QuadSim.implementation` (and each stage is told its path);
+a user's replacement that costs the C pipeline warns once. A period that must still go step by step
+(a crashed trial, a payload event inside it) is counted in ``period_fallbacks``.
 
 Momentum bookkeeping: over one outer period of n physics steps,
     a_true = (v_end - v_start)/(n dt) = g_v + mean_k(F_thrust,k + F_other,k)/m
@@ -28,8 +31,7 @@ exactly (RK4 integrates a held wrench on the CoM exactly), so
 Hidden states (scenario ``rotor_loss``, ``battery``: :mod:`.hidden`, factors of the thrust scale,
 drawn from a fifth per-trial stream; ``cable_payload``: a payload body on a ball joint, :mod:`.mjcf`).
 With a cable payload the C period path cannot run (its callback handles the vehicle's free joint
-only), so the simulator chooses the step-by-step path at construction (``period_backend`` 'python',
-``period_reason`` says why); the cable's pull on the vehicle over a period,
+only; the plan says so); the cable's pull on the vehicle over a period,
 F_cable = mass (v_end - v_start)/(n dt) - mass g_v - mean_k(F_thrust,k + F_other,k), is reported
 as ``f_cable`` and counted in ``f_aero`` so that the identity above still holds.
 """
@@ -52,7 +54,9 @@ from ddbench.sim.disturbance import CommandDelayStage, ImpulseStage, ThrustScale
 from ddbench.sim.inner_loop import InnerLoopStage
 from ddbench.sim.mjcf import build_model
 from ddbench.sim.motors import MotorStage
+from ddbench.sim.native_rotor import PeriodInputs
 from ddbench.sim.payload import PayloadSchedule
+from ddbench.sim.plan import StepPlan, build_plan
 from ddbench.sim.scenario import Scenario, draw_thrust_scales, load_scenario, trial_streams
 from ddbench.sim.sensors import Sensors
 from ddbench.sim.stage import Stage, StepState
@@ -61,7 +65,6 @@ from ddbench.sim.wind import MarkovWind, SumWind, WindModel, make_wind
 from ddbench.types import State
 
 G_V = np.array([0.0, 0.0, -GRAVITY])
-_BUILTIN = {"wind", "thrust_scale", "command_delay", "inner_loop", "motors", "aero", "impulses"}
 
 
 class QuadSim:
@@ -174,17 +177,15 @@ class QuadSim:
         self._a_true = np.zeros((B, 3))
         #: True if the mass changed inside the last outer period (the momentum identity then mixes masses)
         self.mass_changed = False
-        self._native_rotor = bool(native_rotor)
-        self._native_period = bool(native_period)
-        #: why the whole-period C path is off although asked for (None: it is not, or not asked for)
-        self.period_reason = None
-        if cable is not None and self._native_period:
-            self._native_period = False
-            self.period_reason = (f"scenario {sc.name}: cable_payload adds a ball joint (nq = {self.model.nq}); "
-                                  "the C period callback handles the vehicle's free joint only")
         self.f_cable = np.zeros((B, 3))
-        self._rotor_key: tuple | None = None
-        self._rotor = None
+        self._native_rotor, self._native_period = bool(native_rotor), bool(native_period)
+        self._blocked_period = None if cable is None else (
+            f"scenario {sc.name}: cable_payload adds a ball joint (nq = {self.model.nq}); "
+            "the C period callback handles the vehicle's free joint only")
+        #: periods that ran step by step although the plan runs them in C, by reason (payload event, crash)
+        self.period_fallbacks: dict[str, int] = {}
+        self._plan: StepPlan | None = None
+        self._replan(warn=True)
         self._est = self.sensors.measure(self._truth_state(np.zeros((B, 3))))
 
     # ---- public API ---------------------------------------------------------------------------------
@@ -200,17 +201,24 @@ class QuadSim:
         raise UserError(f"no stage '{name}'; stages: {', '.join(s.name for s in self.stages)}")
 
     def replace_stage(self, name: str, stage: Stage | None) -> None:
-        """Replace the stage called ``name`` (None removes it). The new stage is reset now."""
-        i = self.stages.index(self.stage(name))
-        if stage is None:
-            del self.stages[i]
-        else:
-            stage.reset(self.state, None)
-            self.stages[i] = stage
+        """Replace the stage called ``name`` (None removes it). The new stage is reset now and the step is
+        planned again (:mod:`.plan`): the stage learns its path through ``planned``, and a replacement
+        that costs the C rotor pipeline warns once with the reason."""
+        self._replace(name, stage, warn=True)
 
     def insert_stage(self, before: str, stage: Stage) -> None:
+        """Insert ``stage`` ahead of the stage called ``before``; reset and planned as in :meth:`replace_stage`."""
         stage.reset(self.state, None)
         self.stages.insert(self.stages.index(self.stage(before)), stage)
+        self._replan(warn=True)
+
+    @property
+    def implementation(self) -> dict:
+        """How a physics step runs (chosen at construction, see :mod:`.plan`): ``rotor`` 'c' or 'numpy'
+        (the inner loop, motors and aero as one C call or as the numpy stages), ``aero`` ('linear', 'bem'),
+        ``period`` 'c' (whole outer periods inside MuJoCo) or 'python', their reasons when not 'c', and
+        each stage's path. Periods that had to run step by step anyway are counted in ``period_fallbacks``."""
+        return {**self._plan.implementation(), "period_fallbacks": dict(self.period_fallbacks)}
 
     def step(self, thrust: np.ndarray, q_des: np.ndarray) -> None:
         """Hold (thrust (B,) N, q_des (B, 4)) and integrate physics + inner loop up to the next outer tick."""
@@ -228,74 +236,15 @@ class QuadSim:
         self.delay.hold(thrust, q_des / nq)
         self._k_outer += 1
         t_end = self._k_outer * self.dt_outer
-        st = self.state
         v0 = self._qvel[:, :3].copy()
         sum_t, sum_a = self._sums                  # reused (so the C call's pointers stay valid)
         sum_t.fill(0.0)
         sum_a.fill(0.0)
-        n = 0
         self.mass_changed = False
-        stages = self.stages
-        xf, xm = self._xfrc_body
-        pos_stage = mujoco.mjtStage.mjSTAGE_POS
-        events = self.payload.has_pending
-        impulses = self.scenario.impulses.rate > 0 or any(x.name not in _BUILTIN for x in stages)
-        fused = self._rotor_plan()
-        if fused is not None:                      # inner loop + motors (+ linear aero) in one C call
-            i0, rotor = fused
-            before, after = stages[:i0], stages[i0 + rotor.width:]
-            rotor.target(xf, xm, sum_t, sum_a)
-            # nothing after the rotor stages acts (no impulses): the C call may apply the wrench too
-            direct = rotor.width == 3 and not impulses and all(type(x) is ImpulseStage and not x.on for x in after)
-        mj_step = self._mj.step
-        if (fused is not None and direct and self._all_live and self._native_period and rotor.has_period
-                and mujoco.get_mjcb_control() is None):
-            # the whole period inside MuJoCo when nothing but these stages acts between its steps
-            nsub, t_last = self._substeps(t_end)
-            if nsub and not (events and self.payload.pending_by(t_last)):
-                inputs = self._period_inputs(before, nsub, st)
-                if inputs is not None:
-                    rotor.period(self._mj, st, inputs, nsub, pos_stage)
-                    st.t = t_last
-                    self._n_phys += nsub
-                    n = nsub
-        while self._n_phys * self.dt < t_end - 1e-9 * self.dt:
-            st.t = self._n_phys * self.dt
-            if events and self.payload.due(st.t):
-                self._set_mass()
-                self.mass_changed = True
-                events = self.payload.has_pending
-            if fused is None:
-                for s in stages:
-                    s(st)
-            else:
-                for s in before:
-                    s(st)
-                if direct and self._all_live:
-                    # the C call also applies the wrench and adds to the sums (the branch below)
-                    rotor(st, apply=True)
-                    mj_step(nstep=1, stage=pos_stage)
-                    self._n_phys += 1
-                    n += 1
-                    continue
-                rotor(st)
-                for s in after:
-                    s(st)
-            f_other = st.force_aero + st.force_ext if impulses else st.force_aero
-            xf[:] = st.force_thrust + f_other
-            xm[:] = st.torque
-            if self._all_live:
-                self._mj.step(nstep=1, stage=pos_stage)
-                sum_t += st.force_thrust
-                sum_a += f_other
-            else:
-                live = ~self.crashed
-                ids = np.flatnonzero(live)
-                if ids.size:
-                    self._mj.step(ids, nstep=1, stage=pos_stage)
-                sum_t[live] += st.force_thrust[live]
-                sum_a[live] += f_other[live]
-            self._n_phys += 1
+        nsub, t_last = self._substeps(t_end)
+        n = self._period(nsub, t_last) if self._plan.period and nsub else 0
+        while n < nsub:
+            self._physics_step()
             n += 1
         self.t = self._n_phys * self.dt
         self.f_thrust = sum_t / n
@@ -308,6 +257,72 @@ class QuadSim:
             self.f_aero = self.f_aero + self.f_cable
         self._check_physical()
         self._est = self.sensors.measure(self._truth_state(self._a_true))
+
+    def _physics_step(self) -> None:
+        """One physics step of the plan: the Python stages, the C pipeline (if planned) and the stages
+        after it, the wrench into MuJoCo, one RK4 step of the live trials, the period sums."""
+        st, plan = self.state, self._plan
+        st.t = self._n_phys * self.dt
+        if self.payload.has_pending and self.payload.due(st.t):
+            self._set_mass()
+            self.mass_changed = True
+        for s in plan.before:
+            s(st)
+        self._n_phys += 1
+        sum_t, sum_a = self._sums
+        if plan.rotor is not None:
+            if plan.apply_in_c and self._all_live:   # the C call writes the wrench and adds to the sums
+                plan.rotor(st, apply=True)
+                self._mj.step(nstep=1, stage=mujoco.mjtStage.mjSTAGE_POS)
+                return
+            plan.rotor(st)
+            for s in plan.after:
+                s(st)
+        f_other = st.force_aero + st.force_ext if plan.with_ext else st.force_aero
+        xf, xm = self._xfrc_body
+        xf[:] = st.force_thrust + f_other
+        xm[:] = st.torque
+        if self._all_live:
+            self._mj.step(nstep=1, stage=mujoco.mjtStage.mjSTAGE_POS)
+            sum_t += st.force_thrust
+            sum_a += f_other
+        else:
+            live = ~self.crashed
+            ids = np.flatnonzero(live)
+            if ids.size:
+                self._mj.step(ids, nstep=1, stage=mujoco.mjtStage.mjSTAGE_POS)
+            sum_t[live] += st.force_thrust[live]
+            sum_a[live] += f_other[live]
+
+    def _period(self, nsub: int, t_last: float) -> int:
+        """The next ``nsub`` physics steps inside MuJoCo (the C pipeline as its control callback), the
+        stages ahead of it evaluated for all of them first; returns nsub, or 0 (nothing changed) when this
+        period must go step by step — a crashed trial, a payload event inside it, another control
+        callback — counted in ``period_fallbacks``."""
+        why = None
+        if not self._all_live:
+            why = "a crashed trial"
+        elif self.payload.has_pending and self.payload.pending_by(t_last):
+            why = "a payload event"
+        elif mujoco.get_mjcb_control() is not None:
+            why = "another MuJoCo control callback"
+        if why is not None:
+            self.period_fallbacks[why] = self.period_fallbacks.get(why, 0) + 1
+            return 0
+        st, rotor = self.state, self._plan.rotor
+        kinds = {type(x): x for x in self._plan.before}
+        wind, scale, delay = kinds.get(WindStage), kinds.get(ThrustScaleStage), kinds.get(CommandDelayStage)
+        times = (self._n_phys + np.arange(nsub)) * self.dt
+        T, Q = delay.sequence(nsub, st) if delay is not None else (st.cmd_thrust[None], st.cmd_q[None])
+        inputs = PeriodInputs(cmd_q=Q, cmd_thrust=T, wind=wind.sequence(times, st) if wind is not None else st.wind[None],
+                              thrust_scale=scale.sequence(times, st) if scale is not None else st.thrust_scale[None],
+                              eta=rotor.eta_sequence(times, st))
+        xf, xm = self._xfrc_body
+        rotor.target(xf, xm, *self._sums)
+        rotor.period(self._mj, st, inputs, nsub, mujoco.mjtStage.mjSTAGE_POS)
+        st.t = t_last
+        self._n_phys += nsub
+        return nsub
 
     def set_state(self, p=None, v=None, q=None, omega=None, rotor_omega=None) -> None:
         """Set the full initial state before the first step (each (B, k) or (k,); None keeps the
@@ -364,7 +379,7 @@ class QuadSim:
         stage = self.stage("inner_loop")
         if not isinstance(stage, OpenLoopStage):
             stage = OpenLoopStage(self.vehicle, self.batch)
-            self.replace_stage("inner_loop", stage)
+            self._replace("inner_loop", stage, warn=False)      # the numpy stages, by design (recorded)
         stage.command(speeds, thrusts)
         self.step(self.state.cmd_thrust.copy(), self.state.cmd_q.copy())
 
@@ -394,37 +409,23 @@ class QuadSim:
 
     @property
     def rotor_backend(self) -> str:
-        """'native' when the inner loop and motors (and the linear aero, see :attr:`aero_backend`) run in one
-        C call (:mod:`.native_rotor`), else 'numpy'."""
-        return "native" if self._rotor_plan() is not None else "numpy"
-
-    @property
-    def aero_backend(self) -> str:
-        """'native' when rotor.c computes the (linear) aerodynamics, 'numpy' for the numpy AeroStage,
-        'numpy-bem' for the blade-element stage (always numpy; the inner loop and motors may be native)."""
-        if any(type(x) is BEMStage for x in self.stages):
-            return "numpy-bem"
-        plan = self._rotor_plan()
-        return "native" if plan is not None and plan[1].width == 3 else "numpy"
-
-    @property
-    def aero_backend_reason(self) -> str | None:
-        """Why :attr:`aero_backend` is not 'native' (None when it is)."""
-        if self.aero_backend == "numpy-bem":
-            return (f'vehicle {self.vehicle.name}: aero = "bem" runs the numpy BEM stage (the C rotor '
-                    "pipeline implements only the linear rotor laws; it runs the inner loop and motors)")
-        return self.rotor_backend_reason
+        """'native' when the inner loop, motors and aero run as one C call, else 'numpy' (see :attr:`implementation`)."""
+        return "native" if self._plan.rotor is not None else "numpy"
 
     @property
     def rotor_backend_reason(self) -> str | None:
         """Why :attr:`rotor_backend` is 'numpy' (None when it is 'native')."""
-        if self._rotor_plan() is not None:
-            return None
-        if not self._native_rotor:
-            return "native_rotor=False"
-        from ddbench.sim import native_rotor
+        return self._plan.rotor_reason
 
-        return native_rotor.why_not() or "the built-in inner_loop, motors and aero stages were replaced"
+    @property
+    def period_backend(self) -> str:
+        """'native' when whole outer periods run inside MuJoCo's loop, else 'python' (see :attr:`implementation`)."""
+        return "native" if self._plan.period else "python"
+
+    @property
+    def period_reason(self) -> str | None:
+        """Why :attr:`period_backend` is 'python' (None when it is 'native')."""
+        return self._plan.period_reason
 
     # ---- internals -------------------------------------------------------------------------------
     def _hidden_factors(self, sc: Scenario, n_rotors: int, rngs) -> list:
@@ -439,27 +440,23 @@ class QuadSim:
             out.append(BatterySag(sc.battery.soc_start, sc.battery.drain_per_s))
         return out
 
-    def _rotor_plan(self):
-        """(index, NativeRotor) for the built-in inner loop / motors / aero stages, or None (replanned
-        whenever the stage list changes)."""
-        key = tuple(map(id, self.stages))
-        if key != self._rotor_key:
-            from ddbench.sim import native_rotor
+    def _replace(self, name: str, stage: Stage | None, warn: bool) -> None:
+        i = self.stages.index(self.stage(name))
+        if stage is None:
+            del self.stages[i]
+        else:
+            stage.reset(self.state, None)
+            self.stages[i] = stage
+        self._replan(warn, stacklevel=5)
 
-            prev = self._rotor[1] if self._rotor is not None else None
-            self._rotor = native_rotor.fused_for(self.stages, self.state, prev) if self._native_rotor else None
-            self._rotor_key = key
-        return self._rotor
-
-    @property
-    def period_backend(self) -> str:
-        """'native' when a whole outer period can run inside MuJoCo's loop (the rotor pipeline as its
-        control callback, :meth:`NativeRotor.period`), else 'python' (one Python iteration per
-        physics step). Which one a given period used also depends on it having no impulses, payload
-        events or crashed trials (then it runs step by step)."""
-        plan = self._rotor_plan()
-        return ("native" if plan is not None and plan[1].width == 3 and self._native_period and plan[1].has_period
-                else "python")
+    def _replan(self, warn: bool, stacklevel: int = 4) -> None:
+        """Build the step plan (:mod:`.plan`) for the current stage list; the C call's outputs target
+        MuJoCo's wrench rows and the period sums."""
+        self._plan = build_plan(self.stages, self.state, native_rotor=self._native_rotor,
+                                native_period=self._native_period, blocked_period=self._blocked_period,
+                                previous=self._plan, warn=warn, stacklevel=stacklevel)
+        if self._plan.rotor is not None:
+            self._plan.rotor.target(*self._xfrc_body, *self._sums)
 
     def _substeps(self, t_end: float) -> tuple[int, float]:
         """(number of physics steps before t_end, time of the last one), as the step loop counts."""
@@ -467,23 +464,6 @@ class QuadSim:
         while k * self.dt < t_end - 1e-9 * self.dt:
             k += 1
         return k - self._n_phys, (k - 1) * self.dt
-
-    def _period_inputs(self, before: list, nsub: int, st: StepState) -> dict[int, np.ndarray] | None:
-        """The per-step inputs of the next ``nsub`` steps (the slots of NativeRotor.period) from the
-        stages ahead of the rotor pipeline — or None, changing nothing, unless those are built-in
-        wind (not reading the position), thrust-scale and command-delay stages."""
-        kinds = {type(x): x for x in before}
-        if len(kinds) != len(before) or set(kinds) - {WindStage, ThrustScaleStage, CommandDelayStage}:
-            return None
-        wind, scale, delay = kinds.get(WindStage), kinds.get(ThrustScaleStage), kinds.get(CommandDelayStage)
-        if wind is not None and wind.model.uses_position:
-            return None
-        times = (self._n_phys + np.arange(nsub)) * self.dt
-        w = wind.sequence(times, st) if wind is not None else st.wind[None]
-        ts = scale.sequence(times, st) if scale is not None else st.thrust_scale[None]
-        T, Q = delay.sequence(nsub, st) if delay is not None else (st.cmd_thrust[None], st.cmd_q[None])
-        c = lambda a: np.ascontiguousarray(a, dtype=np.float64)
-        return {1: c(Q), 2: c(T), 5: c(w), 8: c(ts)}
 
     def _truth_state(self, a: np.ndarray) -> State:
         st = self.state

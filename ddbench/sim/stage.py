@@ -52,9 +52,19 @@ class StepState:
 
 
 class Stage:
-    """A named step of the physics pipeline. ``reset`` at the start of a flight, ``__call__`` each step."""
+    """A named step of the physics pipeline. ``reset`` at the start of a flight, ``__call__`` each step.
+
+    The simulator tells every stage how it will run when it builds its plan (:mod:`.plan`), through
+    :meth:`planned`: ``"python-step"`` (``__call__`` at every physics step; every custom stage),
+    ``"c"`` (a built-in stage whose equations run in the C rotor pipeline) or ``"period-sequence"``
+    (a built-in stage evaluated ahead for a whole C period)."""
 
     name: str = "stage"
+    path: str | None = None
+
+    def planned(self, path: str) -> None:
+        """Told by the simulator how this stage runs (see the class docstring); override to react."""
+        self.path = path
 
     def reset(self, st: StepState, rngs) -> None:
         pass

@@ -1,145 +1,289 @@
-/* The rotor pipeline of one physics step — inner loop, motors, aerodynamics — for B trials in one
- * call (see ../native_rotor.py). The same equations as inner_loop.py, motors.py and aero.py, in the
- * same order, in double precision (results equal the numpy stages to rounding; tested):
+/* The rotor pipeline of one physics step — inner loop, motors, aerodynamics (linear or blade-element)
+ * — for B trials in one call (see ../native_rotor.py). The numpy stages are the definition
+ * (inner_loop.py, motors.py, aero.py, bem.py); this file evaluates the same equations in the same
+ * order in double precision, without FMA contraction, and is tested against them:
  *
  * inner loop:  q_e = q^{-1} (x) q_des;  w_sp = clip(2 K_att sign(q_e,w) q_e,xyz, +-w_max);
  *              e = w_sp - w;  I = clip(I + K_i dt e, +-I_lim);  tau = K_p e + I - K_d/dt (w - w_prev);
  *              T_i = clip(T mix_T,i + (tau . mix_M)_i, 0, T_max);  w_cmd,i = sqrt(T_i / k_f)
  * motors:      w_i += (clip(w_cmd,i, 0, w_max) - w_i)(a_down + (a_up - a_down)[err > 0])
- * aero:        v_b = R^T (v - wind);  v_hub = [v_b, Omega] Mv;  T_i = k_f s_i w_i^2 max(1 - |v_z,i|/V_loss, 0)
- *              [/(1 - c_ge / h_i^2), h_i = max(p_z + R[2,:] r_i, h_min)];
- *              W = [w_i v_x,i, w_i v_y,i, T_i] K  [- c_body |v_b| v_b on the force];
- *              F_thrust = R e_z sum_i T_i,  F_aero = R W_force,  torque = R W_moment.
+ * hub speeds:  v_b = R^T (v - wind);  v_hub = [v_b, Omega] Mv
+ * linear aero: T_i = k_f s_i w_i^2 max(1 - |v_z,i|/V_loss, 0) [/(1 - c_ge / h_i^2)];
+ *              W = [w_i v_x,i, w_i v_y,i, T_i] K
+ * BEM aero:    per rotor, warm-started Newton steps on the annulus inflow (bem.py: BEMRotor.evaluate,
+ *              .newton, .mass_flow), then T (x VRS fluctuation) [/(1 - c_ge / h_i^2)], and
+ *              W = s_i [T, H v_x/V_p, H v_y/V_p, M_r v_x/V_p, M_r v_y/V_p, Q] K_bem
+ * both:        [- c_body |v_b| v_b on the force];  F_thrust = R e_z sum_i T_i,  F_aero = R W_force,
+ *              torque = R W_moment.
  *
- * Arrays are double, row r of trial b at base + b*stride (strides in doubles, so MuJoCo's views of
- * qpos / qvel / xmat are read in place). */
+ * Arrays are named fields of dd_rotor_io (a dd_arr each: row of trial b at physics step s at
+ * base + b*stride + s*step, in doubles, so MuJoCo's views of qpos / qvel / xmat are read in place). */
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
 
 #define MAXN 16
+#define MAXJ 32
+#define MAXM 16
+
+typedef struct { double *base; int64_t stride, step; } dd_arr;
+
+typedef struct {               /* the BEM rotor (bem.py, BEMRotor / BEMStage), per-annulus arrays */
+    int32_t J, M, n_table, iterations, cold_iterations, _pad;
+    double cl_max, cd0, cd_k, eps2, dv_max, amp, inv_2rhoA, two_rhoA;
+    const double *r, *s, *a_sin, *a_cos, *kq, *c4, *cD, *w, *K, *S_h, *H_h;
+} dd_bem_params;
+
+typedef struct {
+    int32_t n, bem, ground, body_drag;
+    double k2[3], rate_max[3], kp[3], ki_dt[3], kd_dt[3], ilim[3];
+    double t_max, inv_kf, a_up, a_down, w_max, k_f, inv_vloss, ge_c, h_min, c_body[3];
+    const double *mix_T, *mix_M, *Mv, *K, *rT;    /* n, 3 x n, 6 x 3n, 3n x 6, 3 x n */
+    const dd_bem_params *bp;                         /* NULL: the linear laws */
+} dd_rotor_params;
+
+typedef struct {
+    dd_arr q, cmd_q, cmd_thrust, omega, v, wind, p, R, thrust_scale, eta;   /* inputs */
+    dd_arr integ, w_prev, rotor_omega, inflow, inflow_ok;                     /* state, updated */
+    dd_arr omega_cmd, force_thrust, force_aero, torque, rotor_thrust, rotor_torque;   /* outputs */
+    dd_arr xfrc_force, xfrc_torque, sum_thrust, sum_other;  /* written / summed when apply != 0 */
+    int32_t ts_per_rotor, apply;
+} dd_rotor_io;
+
+#define ROW(a, b, s) ((a).base + (size_t)(b) * (size_t)(a).stride + (size_t)(s) * (size_t)(a).step)
 
 static const int IDX[4][4] = {{0, 1, 2, 3}, {1, 0, 3, 2}, {2, 3, 0, 1}, {3, 2, 1, 0}};
 static const double SGN[4][4] = {{1, 1, 1, 1}, {-1, 1, 1, -1}, {-1, -1, 1, 1}, {-1, 1, -1, 1}};
 
-static inline double clampd(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+/* np.interp on a strictly increasing table (x inside it: the table's far nodes cover every speed) */
+static double interp(double x, const double *xp, const double *fp, int n) {
+    if (!(x > xp[0])) return fp[0];
+    if (!(x < xp[n - 1])) return fp[n - 1];
+    int lo = 0, hi = n - 1;
+    while (hi - lo > 1) {
+        int mid = (lo + hi) >> 1;
+        if (xp[mid] <= x) lo = mid; else hi = mid;
+    }
+    return (fp[hi] - fp[lo]) / (xp[hi] - xp[lo]) * (x - xp[lo]) + fp[lo];
+}
 
-/* Parameter block P (doubles), n rotors:
- *   0..2 k2, 3 rate_max(3) ..5, 6..8 kp, 9..11 ki_dt, 12..14 kd_dt, 15..17 ilim,
- *   18 t_max, 19 inv_kf, 20 a_up, 21 a_down, 22 w_max, 23 k_f, 24 inv_vloss, 25 ground, 26 ge_c,
- *   27 h_min, 28 body_drag, 29..31 c_body, then mix_T (n), mix_M (3 x n), Mv (6 x 3n), K (3n x 6),
- *   rT (3 x n). */
-enum { P_K2 = 0, P_RMAX = 3, P_KP = 6, P_KI = 9, P_KD = 12, P_ILIM = 15, P_TMAX = 18, P_INVKF = 19,
-       P_AUP = 20, P_ADOWN = 21, P_WMAX = 22, P_KF = 23, P_INVVL = 24, P_GROUND = 25, P_GEC = 26,
-       P_HMIN = 27, P_BODY = 28, P_CBODY = 29, P_END = 32 };
-
-/* One trial: the state q, omega, v, p, R; the commands qd, cmdT, the wind and the thrust scale ts;
- * the rotor state integ, wprev, w (updated); the outputs wcmd, Fth, Fa, tq, Tout. */
-static void rotor_trial(int n, const double *P, int ts_per_rotor, const double *q, const double *qd,
-                        const double *cmdT, const double *om, const double *v, const double *wind,
-                        const double *p, const double *R, const double *ts, double *integ, double *wprev,
-                        double *w, double *wcmd, double *Fth, double *Fa, double *tq, double *Tout) {
-    const double *mixT = P + P_END, *mixM = mixT + n, *Mv = mixM + 3 * n, *K = Mv + 6 * 3 * n, *rT = K + 3 * n * 6;
-    {
-        /* ---- inner loop */
-        double qe[4];
-        for (int k = 0; k < 4; k++) {
-            double s = 0.0;
-            for (int j = 0; j < 4; j++) s += SGN[k][j] * q[IDX[k][j]] * qd[j];
-            qe[k] = s;
-        }
-        double tau[3];
-        for (int a = 0; a < 3; a++) {
-            double wsp = copysign(P[P_K2 + a], qe[0]) * qe[1 + a];
-            wsp = fmin(fmax(wsp, -P[P_RMAX + a]), P[P_RMAX + a]);
-            double e = wsp - om[a];
-            integ[a] = fmin(fmax(integ[a] + P[P_KI + a] * e, -P[P_ILIM + a]), P[P_ILIM + a]);
-            tau[a] = P[P_KP + a] * e + integ[a] - P[P_KD + a] * (om[a] - wprev[a]);
-        }
-        for (int a = 0; a < 3; a++) wprev[a] = om[a];
-        for (int i = 0; i < n; i++) {
-            double Ti = cmdT[0] * mixT[i] + (tau[0] * mixM[i] + tau[1] * mixM[n + i] + tau[2] * mixM[2 * n + i]);
-            Ti = fmin(fmax(Ti, 0.0), P[P_TMAX]);
-            wcmd[i] = sqrt(Ti * P[P_INVKF]);
-        }
-        /* ---- motors */
-        const double a_up = P[P_AUP], a_down = P[P_ADOWN];
-        for (int i = 0; i < n; i++) {
-            double err = fmin(fmax(wcmd[i], 0.0), P[P_WMAX]) - w[i];
-            w[i] += err * (a_down + (a_up - a_down) * (err > 0.0 ? 1.0 : 0.0));
-        }
-        /* ---- aerodynamics */
-        double rel[3] = {v[0] - wind[0], v[1] - wind[1], v[2] - wind[2]}, vb[3], z6[6];
-        for (int j = 0; j < 3; j++) vb[j] = rel[0] * R[j] + rel[1] * R[3 + j] + rel[2] * R[6 + j];
-        z6[0] = vb[0]; z6[1] = vb[1]; z6[2] = vb[2]; z6[3] = om[0]; z6[4] = om[1]; z6[5] = om[2];
-        double vi[3 * MAXN], feat[3 * MAXN];
-        for (int c = 0; c < 3 * n; c++) {
-            double s = 0.0;
-            for (int r = 0; r < 6; r++) s += z6[r] * Mv[r * 3 * n + c];
-            vi[c] = s;
-        }
-        double Tsum = 0.0;
-        for (int i = 0; i < n; i++) {
-            double loss = 1.0 - fabs(vi[2 * n + i]) * P[P_INVVL];
-            double T = (P[P_KF] * ts[ts_per_rotor ? i : 0]) * (w[i] * w[i]) * fmax(loss, 0.0);
-            if (P[P_GROUND] != 0.0) {
-                double h = p[2] + (R[6] * rT[i] + R[7] * rT[n + i] + R[8] * rT[2 * n + i]);
-                h = fmax(h, P[P_HMIN]);
-                T = T / (1.0 - P[P_GEC] / (h * h));
+/* BEMRotor.evaluate: annulus thrust sums A[j] and, if full, [T, M_r, Q, H] */
+static void bem_evaluate(const dd_bem_params *bp, const double *UT, const double *Vc, const double *v,
+                         double *A, double *L, int full) {
+    const int J = bp->J, M = bp->M;
+    double T = 0.0, Mr = 0.0, Q = 0.0, H = 0.0;
+    for (int j = 0; j < J; j++) {
+        const double UP = Vc[0] + v[j], UP2 = UP * UP;
+        double aj = 0.0, mj = 0.0, qj = 0.0, hj = 0.0;
+        for (int m = 0; m < M; m++) {
+            const double ut = UT[j * M + m];
+            const double U = sqrt((ut * ut + 1e-24) + UP2);
+            const double k = U * bp->kq[j];
+            double cl = (bp->a_sin[j] * ut - bp->a_cos[j] * UP) / U;
+            cl = fmin(fmax(cl, -bp->cl_max), bp->cl_max);
+            const double cd = bp->cd_k * (cl * cl) + bp->cd0;
+            const double fT = k * (cl * ut - cd * UP);
+            aj += fT;
+            mj += fT * bp->s[m];
+            if (full) {
+                const double fQ = k * (cl * UP + cd * ut);
+                qj += fQ;
+                hj += fQ * bp->s[m];
             }
-            Tout[i] = T;
-            feat[i] = vi[i] * w[i];
-            feat[n + i] = vi[n + i] * w[i];
-            feat[2 * n + i] = T;
-            Tsum += T;
         }
-        double W[6];
-        for (int c = 0; c < 6; c++) {
-            double s = 0.0;
-            for (int r = 0; r < 3 * n; r++) s += feat[r] * K[r * 6 + c];
-            W[c] = s;
-        }
-        if (P[P_BODY] != 0.0) {
-            double sp = sqrt(vb[0] * vb[0] + vb[1] * vb[1] + vb[2] * vb[2]);
-            for (int j = 0; j < 3; j++) W[j] -= P[P_CBODY + j] * sp * vb[j];
-        }
-        for (int i = 0; i < 3; i++) {
-            Fth[i] = R[3 * i + 2] * Tsum;
-            Fa[i] = R[3 * i] * W[0] + R[3 * i + 1] * W[1] + R[3 * i + 2] * W[2];
-            tq[i] = R[3 * i] * W[3] + R[3 * i + 1] * W[4] + R[3 * i + 2] * W[5];
-        }
+        A[j] = aj;
+        T += aj * bp->w[j];
+        Mr += mj * (bp->w[j] * bp->r[j]);
+        Q += qj * (bp->w[j] * bp->r[j]);
+        H += hj * bp->w[j];
+    }
+    L[0] = T; L[1] = Mr; L[2] = Q; L[3] = H;
+}
+
+/* BEMRotor.newton (with .mass_flow): one damped Newton step on every annulus's inflow */
+static void bem_newton(const dd_bem_params *bp, double *v, const double *A, double D0, double Vc, double Vp2) {
+    for (int j = 0; j < bp->J; j++) {
+        const double vj = v[j];
+        const double s = Vc * vj / (vj * vj + bp->eps2);
+        const double g = fabs(vj) * interp(s, bp->S_h, bp->H_h, bp->n_table);
+        const double Um = sqrt(Vp2 + g * g), c4 = bp->c4[j];
+        const double dv = (A[j] - c4 * (vj * Um)) / (bp->cD[j] * D0 + 1e-9 + c4 * (Um + g));
+        v[j] = vj + fmin(fmax(dv, -bp->dv_max), bp->dv_max);
     }
 }
 
-/* ptr[]: 0 q, 1 cmd_q, 2 cmd_thrust, 3 omega, 4 v, 5 wind, 6 p, 7 R, 8 thrust_scale, 9 integ,
- *        10 w_prev, 11 rotor_omega, 12 omega_cmd (out), 13 force_thrust (out), 14 force_aero (out),
- *        15 torque (out), 16 rotor_thrust (out)
- *        17 xfrc force (in/out), 18 xfrc torque, 19 sum_thrust (B, 3), 20 sum_other (B, 3)
- * stride[]: row strides in doubles of the same arrays; stride[21] = 1 if thrust_scale is per rotor.
- * With apply != 0 the wrench is also written to MuJoCo's xfrc_applied (force = F_thrust + F_aero,
- * torque) and F_thrust, F_aero are added to the outer period's sums — the caller's job otherwise.
- * Returns 0, or -1 for too many rotors. */
-int dd_rotor_step(int B, int n, const double *P, const int64_t *ptr, const int64_t *stride, int apply) {
-    if (n > MAXN || n < 1) return -1;
-    const int ts_per_rotor = (int)stride[21];
-    for (int b = 0; b < B; b++) {
-#define ROW(i) ((double *)(intptr_t)ptr[i] + (size_t)b * (size_t)stride[i])
-        double *Fth = ROW(13), *Fa = ROW(14), *tq = ROW(15);
-        rotor_trial(n, P, ts_per_rotor, ROW(0), ROW(1), ROW(2), ROW(3), ROW(4), ROW(5), ROW(6), ROW(7), ROW(8),
-                    ROW(9), ROW(10), ROW(11), ROW(12), Fth, Fa, tq, ROW(16));
-#undef ROW
-        if (apply) {
-            double *xf = (double *)(intptr_t)ptr[17] + (size_t)b * (size_t)stride[17];
-            double *xm = (double *)(intptr_t)ptr[18] + (size_t)b * (size_t)stride[18];
-            double *st = (double *)(intptr_t)ptr[19] + (size_t)b * (size_t)stride[19];
-            double *sa = (double *)(intptr_t)ptr[20] + (size_t)b * (size_t)stride[20];
-            for (int i = 0; i < 3; i++) {
-                xf[i] = Fth[i] + Fa[i];
-                xm[i] = tq[i];
-                st[i] += Fth[i];
-                sa[i] += Fa[i];
-            }
+/* BEMStage.__call__ for one trial: the rotor features Z (6 blocks of n) -> W (body force, moment) */
+static void bem_aero(const dd_rotor_params *P, const double *vi, const double *w, const double *ts, int ts_per_rotor,
+                     const double *p, const double *R, const double *eta, double *inflow, double *ok,
+                     double *Tout, double *Qout, double *W) {
+    const dd_bem_params *bp = P->bp;
+    const int n = P->n, J = bp->J, M = bp->M;
+    double Z[6 * MAXN];
+    int iters = bp->iterations;
+    if (ok[0] == 0.0) {                                   /* cold start: the uniform momentum guess */
+        for (int i = 0; i < n; i++) {
+            const double v0 = sqrt(P->k_f * w[i] * w[i] / bp->two_rhoA);
+            for (int j = 0; j < J; j++) inflow[i * J + j] = v0;
         }
+        iters += bp->cold_iterations;
+        ok[0] = 1.0;
+    }
+    for (int i = 0; i < n; i++) {
+        const double Om = w[i], vx = vi[i], vy = vi[n + i], Vc = vi[2 * n + i];
+        const double Vp2 = vx * vx + vy * vy, Vp = sqrt(Vp2);
+        double UT[MAXJ * MAXM], A[MAXJ], L[4];
+        for (int j = 0; j < J; j++)
+            for (int m = 0; m < M; m++) UT[j * M + m] = Om * bp->r[j] + Vp * bp->s[m];
+        double *v = inflow + i * J;
+        for (int k = 0; k < iters; k++) {
+            bem_evaluate(bp, UT, &Vc, v, A, L, k == iters - 1);
+            bem_newton(bp, v, A, Om, Vc, Vp2);
+        }
+        double T = L[0];
+        if (bp->amp > 0.0 && Vc < 0.0) {                  /* vortex-ring fluctuation */
+            const double vh2 = fabs(T) * bp->inv_2rhoA + 1e-12;
+            const double x1 = Vc / sqrt(vh2) + 1.0;
+            const double wv = fmax(1.0 - x1 * x1 - Vp2 / vh2, 0.0);
+            T = T * (wv * eta[i] + 1.0);
+        }
+        if (P->ground) {
+            double h = p[2] + (R[6] * P->rT[i] + R[7] * P->rT[n + i] + R[8] * P->rT[2 * n + i]);
+            h = fmax(h, P->h_min);
+            T = T / (1.0 - P->ge_c / (h * h));
+        }
+        const double iv = 1.0 / (Vp + 1e-12), hs = L[3] * iv, ms = L[1] * iv, si = ts[ts_per_rotor ? i : 0];
+        Z[i] = T * si;
+        Z[n + i] = (hs * vx) * si;
+        Z[2 * n + i] = (hs * vy) * si;
+        Z[3 * n + i] = (ms * vx) * si;
+        Z[4 * n + i] = (ms * vy) * si;
+        Z[5 * n + i] = L[2] * si;
+        Tout[i] = Z[i];
+        Qout[i] = Z[5 * n + i];
+    }
+    for (int c = 0; c < 6; c++) {
+        double acc = 0.0;
+        for (int r = 0; r < 6 * n; r++) acc += Z[r] * bp->K[r * 6 + c];
+        W[c] = acc;
+    }
+}
+
+/* AeroStage.__call__ for one trial */
+static void linear_aero(const dd_rotor_params *P, const double *vi, const double *w, const double *ts, int ts_per_rotor,
+                        const double *p, const double *R, double *Tout, double *W) {
+    const int n = P->n;
+    double feat[3 * MAXN];
+    for (int i = 0; i < n; i++) {
+        double loss = 1.0 - fabs(vi[2 * n + i]) * P->inv_vloss;
+        double T = (P->k_f * ts[ts_per_rotor ? i : 0]) * (w[i] * w[i]) * fmax(loss, 0.0);
+        if (P->ground) {
+            double h = p[2] + (R[6] * P->rT[i] + R[7] * P->rT[n + i] + R[8] * P->rT[2 * n + i]);
+            h = fmax(h, P->h_min);
+            T = T / (1.0 - P->ge_c / (h * h));
+        }
+        Tout[i] = T;
+        feat[i] = vi[i] * w[i];
+        feat[n + i] = vi[n + i] * w[i];
+        feat[2 * n + i] = T;
+    }
+    for (int c = 0; c < 6; c++) {
+        double s = 0.0;
+        for (int r = 0; r < 3 * n; r++) s += feat[r] * P->K[r * 6 + c];
+        W[c] = s;
+    }
+}
+
+/* One trial b at per-step input row s; q, omega, v, p, R may come from MuJoCo (the period callback). */
+static void rotor_trial(const dd_rotor_params *P, const dd_rotor_io *io, int b, int s, const double *q,
+                        const double *om, const double *v, const double *p, const double *R) {
+    const int n = P->n;
+    const double *qd = ROW(io->cmd_q, b, s), *cmdT = ROW(io->cmd_thrust, b, s), *wind = ROW(io->wind, b, s);
+    const double *ts = ROW(io->thrust_scale, b, s);
+    double *integ = ROW(io->integ, b, 0), *wprev = ROW(io->w_prev, b, 0), *w = ROW(io->rotor_omega, b, 0);
+    double *wcmd = ROW(io->omega_cmd, b, 0), *Fth = ROW(io->force_thrust, b, 0), *Fa = ROW(io->force_aero, b, 0);
+    double *tq = ROW(io->torque, b, 0), *Tout = ROW(io->rotor_thrust, b, 0);
+    /* ---- inner loop */
+    double qe[4];
+    for (int k = 0; k < 4; k++) {
+        double acc = 0.0;
+        for (int j = 0; j < 4; j++) acc += SGN[k][j] * q[IDX[k][j]] * qd[j];
+        qe[k] = acc;
+    }
+    double tau[3];
+    for (int a = 0; a < 3; a++) {
+        double wsp = copysign(P->k2[a], qe[0]) * qe[1 + a];
+        wsp = fmin(fmax(wsp, -P->rate_max[a]), P->rate_max[a]);
+        double e = wsp - om[a];
+        integ[a] = fmin(fmax(integ[a] + P->ki_dt[a] * e, -P->ilim[a]), P->ilim[a]);
+        tau[a] = P->kp[a] * e + integ[a] - P->kd_dt[a] * (om[a] - wprev[a]);
+    }
+    for (int a = 0; a < 3; a++) wprev[a] = om[a];
+    const double *mixT = P->mix_T, *mixM = P->mix_M;
+    for (int i = 0; i < n; i++) {
+        double Ti = cmdT[0] * mixT[i] + (tau[0] * mixM[i] + tau[1] * mixM[n + i] + tau[2] * mixM[2 * n + i]);
+        Ti = fmin(fmax(Ti, 0.0), P->t_max);
+        wcmd[i] = sqrt(Ti * P->inv_kf);
+    }
+    /* ---- motors */
+    for (int i = 0; i < n; i++) {
+        double err = fmin(fmax(wcmd[i], 0.0), P->w_max) - w[i];
+        w[i] += err * (P->a_down + (P->a_up - P->a_down) * (err > 0.0 ? 1.0 : 0.0));
+    }
+    /* ---- hub airspeeds */
+    double rel[3] = {v[0] - wind[0], v[1] - wind[1], v[2] - wind[2]}, vb[3], z6[6], vi[3 * MAXN];
+    for (int j = 0; j < 3; j++) vb[j] = rel[0] * R[j] + rel[1] * R[3 + j] + rel[2] * R[6 + j];
+    z6[0] = vb[0]; z6[1] = vb[1]; z6[2] = vb[2]; z6[3] = om[0]; z6[4] = om[1]; z6[5] = om[2];
+    for (int c = 0; c < 3 * n; c++) {
+        double acc = 0.0;
+        for (int r = 0; r < 6; r++) acc += z6[r] * P->Mv[r * 3 * n + c];
+        vi[c] = acc;
+    }
+    /* ---- aerodynamics */
+    double W[6];
+    if (P->bp)
+        bem_aero(P, vi, w, ts, io->ts_per_rotor, p, R, ROW(io->eta, b, s), ROW(io->inflow, b, 0),
+                 ROW(io->inflow_ok, b, 0), Tout, ROW(io->rotor_torque, b, 0), W);
+    else
+        linear_aero(P, vi, w, ts, io->ts_per_rotor, p, R, Tout, W);
+    if (P->body_drag) {
+        double sp = sqrt(vb[0] * vb[0] + vb[1] * vb[1] + vb[2] * vb[2]);
+        for (int j = 0; j < 3; j++) W[j] -= P->c_body[j] * sp * vb[j];
+    }
+    double Tsum = 0.0;
+    for (int i = 0; i < n; i++) Tsum += Tout[i];
+    for (int i = 0; i < 3; i++) {
+        Fth[i] = R[3 * i + 2] * Tsum;
+        Fa[i] = R[3 * i] * W[0] + R[3 * i + 1] * W[1] + R[3 * i + 2] * W[2];
+        tq[i] = R[3 * i] * W[3] + R[3 * i + 1] * W[4] + R[3 * i + 2] * W[5];
+    }
+}
+
+/* the wrench into MuJoCo's xfrc_applied row, F_thrust and F_aero onto the outer period's sums */
+static void apply_wrench(const dd_rotor_io *io, int b, double *xf, double *xm) {
+    const double *Fth = ROW(io->force_thrust, b, 0), *Fa = ROW(io->force_aero, b, 0), *tq = ROW(io->torque, b, 0);
+    double *st = ROW(io->sum_thrust, b, 0), *sa = ROW(io->sum_other, b, 0);
+    for (int i = 0; i < 3; i++) {
+        xf[i] = Fth[i] + Fa[i];
+        xm[i] = tq[i];
+        st[i] += Fth[i];
+        sa[i] += Fa[i];
+    }
+}
+
+static int check(const dd_rotor_params *P, int B) {
+    if (B < 1 || P->n > MAXN || P->n < 1) return -1;
+    if (P->bp && (P->bp->J > MAXJ || P->bp->M > MAXM || P->bp->J < 1 || P->bp->M < 1)) return -1;
+    return 0;
+}
+
+/* One physics step of B trials (the per-step inputs at row 0). With io->apply the wrench is also written
+ * to xfrc_* and added to sum_* (the caller's job otherwise). Returns 0, or -1 for bad sizes. */
+int dd_rotor_step(int B, const dd_rotor_params *P, const dd_rotor_io *io) {
+    if (check(P, B)) return -1;
+    for (int b = 0; b < B; b++) {
+        rotor_trial(P, io, b, 0, ROW(io->q, b, 0), ROW(io->omega, b, 0), ROW(io->v, b, 0), ROW(io->p, b, 0),
+                    ROW(io->R, b, 0));
+        if (io->apply) apply_wrench(io, b, ROW(io->xfrc_force, b, 0), ROW(io->xfrc_torque, b, 0));
     }
     return 0;
 }
@@ -153,8 +297,7 @@ int dd_rotor_step(int B, int n, const double *P, const int64_t *ptr, const int64
  * qvel = [v, omega], xmat of body `body`) and the wrench written to d->xfrc_applied. MuJoCo calls
  * the callback at every stage of an RK4 step (4 per step, at t, t+h/2, t+h/2, t+h): the pipeline
  * runs at the first and the wrench is held over the step, as the step-by-step path holds it.
- * Per-step inputs (slots 1 cmd_q, 2 cmd_thrust, 5 wind, 8 thrust_scale) are stacked per physics
- * step: row of trial b at step s at ptr + b*stride + s*sstride (sstride 0: the same every step). */
+ * The per-step inputs (cmd_q, cmd_thrust, wind, thrust_scale, eta) advance by their `step`. */
 #ifdef DD_WITH_MUJOCO
 #include <pthread.h>
 #include <string.h>
@@ -163,17 +306,15 @@ int dd_rotor_step(int B, int n, const double *P, const int64_t *ptr, const int64
 #define MAXB 65536
 static struct {
     pthread_t owner;                /* the thread inside Batch.step: MuJoCo's callback is process-wide */
-    int B, n, nsub, body, active, err;
-    const double *P;
-    const int64_t *ptr, *stride, *sstride;
+    int B, nsub, body, active, err;
+    const dd_rotor_params *P;
+    const dd_rotor_io *io;
     int calls[MAXB];
 } G;
 
-int dd_rotor_period_begin(int B, int n, int nsub, int body, const double *P, const int64_t *ptr,
-                          const int64_t *stride, const int64_t *sstride) {
-    if (B < 1 || B > MAXB || n > MAXN || n < 1 || nsub < 1) return -1;
-    G.B = B; G.n = n; G.nsub = nsub; G.body = body; G.P = P;
-    G.ptr = ptr; G.stride = stride; G.sstride = sstride;
+int dd_rotor_period_begin(int B, int nsub, int body, const dd_rotor_params *P, const dd_rotor_io *io) {
+    if (B > MAXB || nsub < 1 || check(P, B)) return -1;
+    G.B = B; G.nsub = nsub; G.body = body; G.P = P; G.io = io;
     memset(G.calls, 0, sizeof(int) * (size_t)B);
     G.err = 0;
     G.owner = pthread_self();
@@ -190,18 +331,9 @@ void dd_rotor_cb(const mjModel *m, mjData *d) {
     if (c % 4) return;                              /* RK4's later stages: the wrench is held */
     const int s = c / 4;
     if (s >= G.nsub) { G.err = 3; return; }
-#define ROW(i) ((double *)(intptr_t)G.ptr[i] + (size_t)b * (size_t)G.stride[i] + (size_t)s * (size_t)G.sstride[i])
-    double *Fth = ROW(13), *Fa = ROW(14), *tq = ROW(15), *st = ROW(19), *sa = ROW(20);
-    rotor_trial(G.n, G.P, (int)G.stride[21], d->qpos + 3, ROW(1), ROW(2), d->qvel + 3, d->qvel, ROW(5), d->qpos,
-                d->xmat + 9 * G.body, ROW(8), ROW(9), ROW(10), ROW(11), ROW(12), Fth, Fa, tq, ROW(16));
-#undef ROW
+    rotor_trial(G.P, G.io, b, s, d->qpos + 3, d->qvel + 3, d->qvel, d->qpos, d->xmat + 9 * G.body);
     double *xf = d->xfrc_applied + 6 * G.body;
-    for (int i = 0; i < 3; i++) {
-        xf[i] = Fth[i] + Fa[i];
-        xf[3 + i] = tq[i];
-        st[i] += Fth[i];
-        sa[i] += Fa[i];
-    }
+    apply_wrench(G.io, b, xf, xf + 3);
 }
 
 /* Ends the period: 0 if every trial in ids (n_ids of them) ran exactly nsub steps, else an error code. */
@@ -214,4 +346,4 @@ int dd_rotor_period_end(const int *ids, int n_ids) {
 }
 #endif
 
-int dd_rotor_abi_version(void) { return 4; }
+int dd_rotor_abi_version(void) { return 5; }
