@@ -212,7 +212,7 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         write_json(out / "provenance.json", provenance(
             {**spec.model_dump(mode="json"), "controller": controller, "gains": gains,
              "checkpoint": str(checkpoint) if checkpoint else None}, seed, trials=trials,
-            device=mdl.device if mdl is not None else None))
+            device=mdl.device if mdl is not None else None, sim=res.extra.get("sim")))
         for i, log in enumerate(res.logs):
             stem = f"{controller}_{trajectory}_s{seed + i}"
             files.append(str(log.save(out / f"{stem}.parquet")))

@@ -253,7 +253,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     base_meta = {"m_bar": m_bar, "vehicle": spec.vehicle, "trajectory": spec.trajectory,
                  "speed": spec.speed, "payload": spec.payload, "wind": spec.wind, "scenario": spec.scenario,
                  "controller": controller.name, "model": getattr(model, "name", "") if model is not None else "",
-                 "reuse": spec.reuse, "dt_outer": dt, **(meta or {})}
+                 "reuse": spec.reuse, "dt_outer": dt, "sim": sim.implementation, **(meta or {})}
     for b in range(B):
         n = int(arr["alive"][:, b].sum()) if sim.crashed[b] else len(arr["t"])
         n = max(n, 2)
@@ -273,7 +273,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         log = FlightLog.from_arrays(arr["t"][sl, b], meta=meta_b, **cols)
         logs.append(log)
         metrics.append(flight_metrics(log, dt * spec.reuse, crashed, float(sim.crash_time[b])))
-    return FlightResult(logs, metrics, time.perf_counter() - t_wall)
+    return FlightResult(logs, metrics, time.perf_counter() - t_wall, {"sim": sim.implementation})
 
 
 def flight_metrics(log: FlightLog, query_period: float, crashed: bool, crash_time: float) -> dict[str, Any]:
