@@ -4,9 +4,11 @@
     .venv/bin/python benchmarks/bench_bem.py [--seconds 3] [--repeats 3]
 
 Same workload as ``bench_sim.py``'s physics rate (all stages: Dryden wind, impulses, delay, battery
-sag, noise). The two are measured alternately and each ratio uses the best of ``repeats``, so load
-from other processes on a shared machine hits both alike. Also reported: BEM against the linear laws
-in numpy (the cost of the BEM stage itself).
+sag, noise: one Python iteration per physics step), and the nominal scenario in light Dryden wind
+(``*_period``: whole outer periods inside MuJoCo). The variants are measured alternately and each
+ratio uses the best of ``repeats``, so load from other processes on a shared machine hits all alike.
+Also reported: BEM against the linear laws in numpy, and BEM in numpy (``bem_numpy``, the stage's
+definition) against BEM in C.
 """
 
 from __future__ import annotations
@@ -25,8 +27,11 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=3.0, help="simulated seconds per measurement")
     ap.add_argument("--repeats", type=int, default=3, help="best of N, alternating the variants")
     args = ap.parse_args()
+    nominal = {"scenario": "nominal", "wind": "dryden-light"}
     variants = {"default": {"native": True, "vehicle": "iris"}, "numpy_linear": {"native": False, "vehicle": "iris"},
-                "bem": {"native": True, "vehicle": "iris-bem"}}
+                "bem": {"native": True, "vehicle": "iris-bem"}, "bem_numpy": {"native": False, "vehicle": "iris-bem"},
+                "default_period": {"native": True, "vehicle": "iris", **nominal},
+                "bem_period": {"native": True, "vehicle": "iris-bem", **nominal}}
     out: dict = {}
     for B in (1, 10):
         best: dict[str, dict] = {}
@@ -39,6 +44,8 @@ def main() -> None:
         out[f"b{B}"] = best
         out[f"bem_over_default_b{B}"] = rate["bem"] / rate["default"]
         out[f"bem_over_numpy_linear_b{B}"] = rate["bem"] / rate["numpy_linear"]
+        out[f"bem_c_over_bem_numpy_b{B}"] = rate["bem"] / rate["bem_numpy"]
+        out[f"bem_over_default_period_b{B}"] = rate["bem_period"] / rate["default_period"]
     print(json.dumps(out, indent=2))
 
 

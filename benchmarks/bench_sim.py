@@ -23,9 +23,10 @@ from ddbench.sim.vehicle import load_vehicle
 from ddbench.types import RefSample
 
 
-def physics_rate(batch: int, seconds: float, native: bool = True, vehicle: str = "iris") -> dict:
+def physics_rate(batch: int, seconds: float, native: bool = True, vehicle: str = "iris",
+                 scenario: str = "heavy-tailed", wind: str = "dryden-moderate") -> dict:
     v = load_vehicle(vehicle)
-    sim = QuadSim(v, batch, scenario="heavy-tailed", wind="dryden-moderate", seeds=range(batch), native_rotor=native)
+    sim = QuadSim(v, batch, scenario=scenario, wind=wind, seeds=range(batch), native_rotor=native)
     T = np.full(batch, v.hover_thrust)
     q = np.tile([1.0, 0, 0, 0], (batch, 1))
     n_outer = int(seconds * sim.outer_hz)
@@ -35,7 +36,9 @@ def physics_rate(batch: int, seconds: float, native: bool = True, vehicle: str =
         sim.step(T, q)
     wall = time.perf_counter() - t0
     steps = sim._n_phys - n0
-    return {"batch": batch, "vehicle": vehicle, "rotor_backend": sim.rotor_backend, "physics_steps_per_s": steps / wall,
+    imp = sim.implementation
+    return {"batch": batch, "vehicle": vehicle, "scenario": scenario, "rotor": imp["rotor"], "period": imp["period"],
+            "physics_steps_per_s": steps / wall,
             "us_per_step": 1e6 * wall / steps, "trial_steps_per_s": batch * steps / wall}
 
 

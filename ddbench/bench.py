@@ -57,6 +57,7 @@ def sim_bench(seconds: float = 2.0, rounds: int = 3) -> dict[str, Any]:
             walls.setdefault((tag, B), []).append(n * sim.dt_outer / sim_dt(sim) / wall)
             if native and period:
                 out["rotor_backend"], out["period_backend"] = sim.rotor_backend, sim.period_backend
+                out["implementation"] = {k: sim.implementation[k] for k in ("rotor", "aero", "period")}
     for (tag, B), rates in walls.items():
         rate = float(np.median(rates))
         out[f"physics_steps_per_s_b{B}{tag}"] = round(rate, 0)

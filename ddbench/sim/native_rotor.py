@@ -159,6 +159,7 @@ class NativeRotor:
                 setattr(self.bp, k, ptr(a))
             P.bp = ctypes.pointer(self.bp)
             self.inflow = np.zeros((B, n * J))
+            self._inflow_view = self.inflow.reshape(B * n, J)        # BEMStage.v, as the C call updates it
             self._eta0 = np.zeros((B, n))
         else:
             self.inflow = np.zeros((B, 1))
@@ -200,21 +201,15 @@ class NativeRotor:
         self.io.ts_per_rotor = int(ts.ndim > 1 and ts.shape[1] > 1)
         if self.bem is not None:
             bem = self.bem
-            if bem.v is not self._inflow_view():               # reset (None: cold start) or solved by numpy
+            if bem.v is not self._inflow_view:                 # reset (None: cold start) or solved by numpy
                 if bem.v is None:
                     self.inflow_ok[:] = 0.0
                 else:
                     self.inflow[:] = bem.v.reshape(self.B, -1)
                     self.inflow_ok[:] = 1.0
-                bem.v = self._inflow_view()
+                bem.v = self._inflow_view
             if bem.amp > 0.0:
                 self._bind("eta", bem.fluctuation(st.t, st.dt))
-
-    def _inflow_view(self) -> np.ndarray:
-        v = getattr(self, "_iv", None)
-        if v is None:
-            v = self._iv = self.inflow.reshape(-1, self.bem.rotor.J)
-        return v
 
     def target(self, xf: np.ndarray, xm: np.ndarray, sum_t: np.ndarray, sum_a: np.ndarray) -> None:
         """Where a call with ``apply`` writes the wrench (MuJoCo's xfrc_applied force and torque rows) and

@@ -67,6 +67,14 @@ static double interp(double x, const double *xp, const double *fp, int n) {
     return (fp[hi] - fp[lo]) / (xp[hi] - xp[lo]) * (x - xp[lo]) + fp[lo];
 }
 
+/* aero.with_ground_effect(T, aero.rotor_heights(...)): T / (1 - c_ge / h^2), h = max(p_z + (R r_i)_z, h_min) */
+static double ground_effect(const dd_rotor_params *P, int i, const double *p, const double *R, double T) {
+    const int n = P->n;
+    double h = p[2] + (R[6] * P->rT[i] + R[7] * P->rT[n + i] + R[8] * P->rT[2 * n + i]);
+    h = fmax(h, P->h_min);
+    return T / (1.0 - P->ge_c / (h * h));
+}
+
 /* BEMRotor.evaluate: annulus thrust sums A[j] and, if full, [T, M_r, Q, H] */
 static void bem_evaluate(const dd_bem_params *bp, const double *UT, const double *Vc, const double *v,
                          double *A, double *L, int full) {
@@ -146,11 +154,7 @@ static void bem_aero(const dd_rotor_params *P, const double *vi, const double *w
             const double wv = fmax(1.0 - x1 * x1 - Vp2 / vh2, 0.0);
             T = T * (wv * eta[i] + 1.0);
         }
-        if (P->ground) {
-            double h = p[2] + (R[6] * P->rT[i] + R[7] * P->rT[n + i] + R[8] * P->rT[2 * n + i]);
-            h = fmax(h, P->h_min);
-            T = T / (1.0 - P->ge_c / (h * h));
-        }
+        if (P->ground) T = ground_effect(P, i, p, R, T);
         const double iv = 1.0 / (Vp + 1e-12), hs = L[3] * iv, ms = L[1] * iv, si = ts[ts_per_rotor ? i : 0];
         Z[i] = T * si;
         Z[n + i] = (hs * vx) * si;
@@ -176,11 +180,7 @@ static void linear_aero(const dd_rotor_params *P, const double *vi, const double
     for (int i = 0; i < n; i++) {
         double loss = 1.0 - fabs(vi[2 * n + i]) * P->inv_vloss;
         double T = (P->k_f * ts[ts_per_rotor ? i : 0]) * (w[i] * w[i]) * fmax(loss, 0.0);
-        if (P->ground) {
-            double h = p[2] + (R[6] * P->rT[i] + R[7] * P->rT[n + i] + R[8] * P->rT[2 * n + i]);
-            h = fmax(h, P->h_min);
-            T = T / (1.0 - P->ge_c / (h * h));
-        }
+        if (P->ground) T = ground_effect(P, i, p, R, T);
         Tout[i] = T;
         feat[i] = vi[i] * w[i];
         feat[n + i] = vi[n + i] * w[i];
