@@ -12,6 +12,7 @@ import pytest
 
 from ddbench.sim import native_rotor
 from ddbench.sim.aero import AeroStage
+from ddbench.sim.bem import BEMStage
 from ddbench.sim.inner_loop import InnerLoopStage
 from ddbench.sim.motors import MotorStage
 from ddbench.sim.sim import QuadSim
@@ -47,13 +48,22 @@ def _numpy_step(stages, st):
         s(st)
 
 
-def test_one_step_equals_the_numpy_stages():
+@pytest.mark.parametrize("vehicle", ["iris", "iris-bem"])
+def test_one_step_equals_the_numpy_stages(vehicle):
+    """Random states (some rotors in ground effect, some descending into the vortex ring, per-rotor
+    thrust scales): three C steps (a BEM cold start, then warm-started inflow) equal the numpy stages."""
+    veh = load_vehicle(vehicle)
     rng = np.random.default_rng(0)
     B = 7
     a = _random_state(B, rng)
     b = _random_state(B, np.random.default_rng(0))          # the same state, for the C path
-    py = [InnerLoopStage(VEH, 0.002), MotorStage(VEH, 0.002), AeroStage(VEH)]
-    cc = [InnerLoopStage(VEH, 0.002), MotorStage(VEH, 0.002), AeroStage(VEH)]
+    a.thrust_scale = b.thrust_scale = rng.uniform(0.6, 1.0, (B, veh.n_rotors))
+
+    def stages():
+        aero = BEMStage(veh, [np.random.default_rng(i) for i in range(B)]) if veh.aero == "bem" else AeroStage(veh)
+        return [InnerLoopStage(veh, 0.002), MotorStage(veh, 0.002), aero]
+
+    py, cc = stages(), stages()
     for s in py:
         s.reset(a, None)
     for s in cc:
@@ -61,14 +71,19 @@ def test_one_step_equals_the_numpy_stages():
     py[0].integ = rng.normal(size=(B, 3)) * 0.01
     cc[0].integ = py[0].integ.copy()
     rotor = native_rotor.NativeRotor(native_rotor.load_library(), *cc, b)
-    for _ in range(3):                                  # three steps: integrator and motor states carry over
+    for k in range(3):                                  # three steps: integrator, motor and inflow states carry over
+        a.t = b.t = k * 0.002
         _numpy_step(py, a)
         rotor(b)
+    tol = 1e-12 if veh.aero == "linear" else 1e-11      # BEM: numpy's matrix products sum in another order
     for name in ("omega_cmd", "rotor_omega", "force_thrust", "force_aero", "torque"):
         x, y = getattr(a, name), getattr(b, name)
-        assert np.allclose(x, y, rtol=1e-12, atol=1e-12), name
+        assert np.allclose(x, y, rtol=tol, atol=tol), name
     assert np.allclose(py[0].integ, cc[0].integ, rtol=1e-12, atol=1e-15)
-    assert np.allclose(a.extra["rotor_thrust"], b.extra["rotor_thrust"], rtol=1e-12)
+    assert np.allclose(a.extra["rotor_thrust"], b.extra["rotor_thrust"], rtol=tol)
+    if veh.aero == "bem":
+        assert np.allclose(a.extra["rotor_torque"], b.extra["rotor_torque"], rtol=tol)
+        assert np.allclose(py[2].v, cc[2].v, rtol=tol)            # the inflow state the next step starts from
 
 
 @pytest.mark.parametrize("scenario,wind", [("nominal", "dryden-light"), ("multimodal", None)])
