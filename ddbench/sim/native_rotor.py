@@ -28,7 +28,7 @@ from ddbench.sim.bem import BEMStage
 from ddbench.sim.stage import StepState
 
 SOURCE = Path(__file__).with_name("native") / "rotor.c"
-ABI_VERSION = 5
+ABI_VERSION = 6
 MAX_ROTORS = 16
 
 _D, _I32, _I64, _P = ctypes.c_double, ctypes.c_int32, ctypes.c_int64, ctypes.c_void_p
@@ -152,9 +152,8 @@ class NativeRotor:
             self.bp = BemParams(J=J, M=rot.M, n_table=len(rot.S_h), iterations=bem.iterations, cold_iterations=30,
                                 cl_max=rot.cl_max, cd0=rot.cd0, cd_k=rot.cd_k, eps2=1e-6, dv_max=3.0, amp=bem.amp,
                                 inv_2rhoA=bem.inv_2rhoA, two_rhoA=2.0 * rot.rho * rot.area)
-            per_annulus = lambda x: x[::rot.M]                  # bem.py's per-element arrays repeat over M
-            for k, a in (("r", rot.r), ("s", rot.s), ("a_sin", per_annulus(rot.a_sin)),
-                         ("a_cos", per_annulus(rot.a_cos)), ("kq", per_annulus(rot.kq)), ("c4", rot.c4),
+            for k, a in (("r", rot.r), ("s", rot.s), ("a_sin", rot.a_sin), ("a_cos", rot.a_cos), ("kq", rot.kq),
+                         ("c4", rot.c4),
                          ("cD", rot.cD), ("w", rot.w), ("K", bem.K), ("S_h", rot.S_h), ("H_h", rot.H_h)):
                 setattr(self.bp, k, ptr(a))
             P.bp = ctypes.pointer(self.bp)

@@ -28,7 +28,7 @@
 
 typedef struct { double *base; int64_t stride, step; } dd_arr;
 
-typedef struct {               /* the BEM rotor (bem.py, BEMRotor / BEMStage), per-annulus arrays */
+typedef struct {     /* the BEM rotor (bem.py, BEMRotor / BEMStage): a_sin, a_cos, kq per element (J*M), the rest per annulus */
     int32_t J, M, n_table, iterations, cold_iterations, _pad;
     double cl_max, cd0, cd_k, eps2, dv_max, amp, inv_2rhoA, two_rhoA;
     const double *r, *s, *a_sin, *a_cos, *kq, *c4, *cD, *w, *K, *S_h, *H_h;
@@ -55,49 +55,55 @@ typedef struct {
 static const int IDX[4][4] = {{0, 1, 2, 3}, {1, 0, 3, 2}, {2, 3, 0, 1}, {3, 2, 1, 0}};
 static const double SGN[4][4] = {{1, 1, 1, 1}, {-1, 1, 1, -1}, {-1, -1, 1, 1}, {-1, 1, -1, 1}};
 
-/* np.interp on a strictly increasing table (x inside it: the table's far nodes cover every speed) */
+/* np.interp on a strictly increasing table (x inside it: the table's far nodes cover every speed);
+ * the outer segments (|1 + s| outside the vortex ring, the common case) are tried first */
 static double interp(double x, const double *xp, const double *fp, int n) {
+    int lo;
     if (!(x > xp[0])) return fp[0];
     if (!(x < xp[n - 1])) return fp[n - 1];
-    int lo = 0, hi = n - 1;
-    while (hi - lo > 1) {
-        int mid = (lo + hi) >> 1;
-        if (xp[mid] <= x) lo = mid; else hi = mid;
+    if (x >= xp[n - 2]) lo = n - 2;
+    else if (x < xp[1]) lo = 0;
+    else {
+        int hi = n - 2;
+        lo = 1;
+        while (hi - lo > 1) {
+            int mid = (lo + hi) >> 1;
+            if (xp[mid] <= x) lo = mid; else hi = mid;
+        }
     }
-    return (fp[hi] - fp[lo]) / (xp[hi] - xp[lo]) * (x - xp[lo]) + fp[lo];
+    if (xp[lo] == x) return fp[lo];
+    return (fp[lo + 1] - fp[lo]) / (xp[lo + 1] - xp[lo]) * (x - xp[lo]) + fp[lo];
 }
 
-/* aero.with_ground_effect(T, aero.rotor_heights(...)): T / (1 - c_ge / h^2), h = max(p_z + (R r_i)_z, h_min) */
-static double ground_effect(const dd_rotor_params *P, int i, const double *p, const double *R, double T) {
-    const int n = P->n;
-    double h = p[2] + (R[6] * P->rT[i] + R[7] * P->rT[n + i] + R[8] * P->rT[2 * n + i]);
-    h = fmax(h, P->h_min);
-    return T / (1.0 - P->ge_c / (h * h));
-}
+static inline double clip(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
 
-/* BEMRotor.evaluate: annulus thrust sums A[j] and, if full, [T, M_r, Q, H] */
-static void bem_evaluate(const dd_bem_params *bp, const double *UT, const double *Vc, const double *v,
-                         double *A, double *L, int full) {
-    const int J = bp->J, M = bp->M;
+/* BEMRotor.evaluate: annulus thrust sums A[j] and L = [T, M_r, Q, H]. The element loop runs
+ * over flat (annulus, azimuth) arrays so that it vectorises. */
+static void bem_evaluate(const dd_bem_params *bp, const double *UT, double Vc, const double *v, double *A, double *L) {
+    const int J = bp->J, M = bp->M, JM = J * M;
+    const double clm = bp->cl_max, cd0 = bp->cd0, cdk = bp->cd_k;
+    const double *as = bp->a_sin, *ac = bp->a_cos, *kq = bp->kq;
+    double UP[MAXJ * MAXM], fT[MAXJ * MAXM], fQ[MAXJ * MAXM];
+    for (int j = 0; j < J; j++)
+        for (int m = 0; m < M; m++) UP[j * M + m] = Vc + v[j];
+    for (int e = 0; e < JM; e++) {
+        const double ut = UT[e], up = UP[e];
+        const double U = sqrt((ut * ut + 1e-24) + up * up);
+        const double k = U * kq[e];
+        const double cl = clip((as[e] * ut - ac[e] * up) / U, -clm, clm);
+        const double cd = cdk * (cl * cl) + cd0;
+        fT[e] = k * (cl * ut - cd * up);
+        fQ[e] = k * (cl * up + cd * ut);
+    }
     double T = 0.0, Mr = 0.0, Q = 0.0, H = 0.0;
     for (int j = 0; j < J; j++) {
-        const double UP = Vc[0] + v[j], UP2 = UP * UP;
         double aj = 0.0, mj = 0.0, qj = 0.0, hj = 0.0;
         for (int m = 0; m < M; m++) {
-            const double ut = UT[j * M + m];
-            const double U = sqrt((ut * ut + 1e-24) + UP2);
-            const double k = U * bp->kq[j];
-            double cl = (bp->a_sin[j] * ut - bp->a_cos[j] * UP) / U;
-            cl = fmin(fmax(cl, -bp->cl_max), bp->cl_max);
-            const double cd = bp->cd_k * (cl * cl) + bp->cd0;
-            const double fT = k * (cl * ut - cd * UP);
-            aj += fT;
-            mj += fT * bp->s[m];
-            if (full) {
-                const double fQ = k * (cl * UP + cd * ut);
-                qj += fQ;
-                hj += fQ * bp->s[m];
-            }
+            const double t = fT[j * M + m], q = fQ[j * M + m];
+            aj += t;
+            mj += t * bp->s[m];
+            qj += q;
+            hj += q * bp->s[m];
         }
         A[j] = aj;
         T += aj * bp->w[j];
@@ -106,6 +112,14 @@ static void bem_evaluate(const dd_bem_params *bp, const double *UT, const double
         H += hj * bp->w[j];
     }
     L[0] = T; L[1] = Mr; L[2] = Q; L[3] = H;
+}
+
+/* aero.with_ground_effect(T, aero.rotor_heights(...)): T / (1 - c_ge / h^2), h = max(p_z + (R r_i)_z, h_min) */
+static double ground_effect(const dd_rotor_params *P, int i, const double *p, const double *R, double T) {
+    const int n = P->n;
+    double h = p[2] + (R[6] * P->rT[i] + R[7] * P->rT[n + i] + R[8] * P->rT[2 * n + i]);
+    h = fmax(h, P->h_min);
+    return T / (1.0 - P->ge_c / (h * h));
 }
 
 /* BEMRotor.newton (with .mass_flow): one damped Newton step on every annulus's inflow */
@@ -130,7 +144,7 @@ static void bem_aero(const dd_rotor_params *P, const double *vi, const double *w
     int iters = bp->iterations;
     if (ok[0] == 0.0) {                                   /* cold start: the uniform momentum guess */
         for (int i = 0; i < n; i++) {
-            const double v0 = sqrt(P->k_f * w[i] * w[i] / bp->two_rhoA);
+            const double v0 = sqrt(P->k_f * w[i] * w[i] / bp->two_rhoA);   /* BEMRotor.initial_inflow */
             for (int j = 0; j < J; j++) inflow[i * J + j] = v0;
         }
         iters += bp->cold_iterations;
@@ -139,12 +153,12 @@ static void bem_aero(const dd_rotor_params *P, const double *vi, const double *w
     for (int i = 0; i < n; i++) {
         const double Om = w[i], vx = vi[i], vy = vi[n + i], Vc = vi[2 * n + i];
         const double Vp2 = vx * vx + vy * vy, Vp = sqrt(Vp2);
-        double UT[MAXJ * MAXM], A[MAXJ], L[4];
+        double UT[MAXJ * MAXM], A[MAXJ], L[4] = {0.0, 0.0, 0.0, 0.0};
         for (int j = 0; j < J; j++)
             for (int m = 0; m < M; m++) UT[j * M + m] = Om * bp->r[j] + Vp * bp->s[m];
         double *v = inflow + i * J;
         for (int k = 0; k < iters; k++) {
-            bem_evaluate(bp, UT, &Vc, v, A, L, k == iters - 1);
+            bem_evaluate(bp, UT, Vc, v, A, L);
             bem_newton(bp, v, A, Om, Vc, Vp2);
         }
         double T = L[0];
@@ -346,4 +360,4 @@ int dd_rotor_period_end(const int *ids, int n_ids) {
 }
 #endif
 
-int dd_rotor_abi_version(void) { return 5; }
+int dd_rotor_abi_version(void) { return 6; }
