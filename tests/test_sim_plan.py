@@ -40,8 +40,8 @@ class Probe(Stage):
 
 @needs_cc
 def test_the_implementation_is_recorded_on_the_simulator_and_in_the_flight_log(tmp_path):
-    from ddbench.data.flightlog import FlightLog
     from ddbench.control.pid import PIDController
+    from ddbench.data.flightlog import FlightLog
     from ddbench.eval.closed_loop import FlightSpec, fly
 
     sim = QuadSim(VEH, 2, wind="dryden-light")

@@ -68,7 +68,8 @@ def _find_pipeline(stages: list[Stage]) -> tuple[int | None, str | None]:
 
 
 def build_plan(stages: list[Stage], st: StepState, *, native_rotor: bool, native_period: bool,
-               blocked_period: str | None, previous: StepPlan | None = None, warn: bool = True, stacklevel: int = 2) -> StepPlan:
+               blocked_period: str | None, previous: StepPlan | None = None, warn: bool = True,
+               stacklevel: int = 2) -> StepPlan:
     """The plan for ``stages``; ``blocked_period``: a reason the model rules the C period out (a cable).
     ``previous``: the plan replaced, whose C pipeline is kept if it drives the same stage objects.
     ``warn``: a one-line warning when the C pipeline is lost to a replaced or inserted stage."""
@@ -90,10 +91,8 @@ def build_plan(stages: list[Stage], st: StepState, *, native_rotor: bool, native
             reason = f"no C rotor library: {nr.why_not()}"
         else:
             rotor = nr.NativeRotor(lib, *trio, st)
-        if reason is not None and warn:
-            warnings.warn(f"simulator: the rotor pipeline runs in numpy ({reason})", RuntimeWarning, stacklevel=stacklevel)
-    elif warn:
-        warnings.warn(f"simulator: the rotor pipeline runs in numpy ({reason}); the numpy stages are slower",
+    if native_rotor and rotor is None and warn:
+        warnings.warn(f"simulator: the rotor pipeline runs in numpy, about 2x slower per physics step ({reason})",
                       RuntimeWarning, stacklevel=stacklevel)
     if rotor is None:
         before, after = tuple(stages), ()

@@ -124,13 +124,16 @@ static double ground_effect(const dd_rotor_params *P, int i, const double *p, co
 
 /* BEMRotor.newton (with .mass_flow): one damped Newton step on every annulus's inflow */
 static void bem_newton(const dd_bem_params *bp, double *v, const double *A, double D0, double Vc, double Vp2) {
-    for (int j = 0; j < bp->J; j++) {
-        const double vj = v[j];
-        const double s = Vc * vj / (vj * vj + bp->eps2);
-        const double g = fabs(vj) * interp(s, bp->S_h, bp->H_h, bp->n_table);
+    const int J = bp->J;
+    const double dvm = bp->dv_max;
+    double h[MAXJ];
+    for (int j = 0; j < J; j++) h[j] = Vc * v[j] / (v[j] * v[j] + bp->eps2);        /* s = V_c / v */
+    for (int j = 0; j < J; j++) h[j] = interp(h[j], bp->S_h, bp->H_h, bp->n_table);   /* h(s) */
+    for (int j = 0; j < J; j++) {                                                     /* (vectorises) */
+        const double vj = v[j], g = fabs(vj) * h[j];
         const double Um = sqrt(Vp2 + g * g), c4 = bp->c4[j];
         const double dv = (A[j] - c4 * (vj * Um)) / (bp->cD[j] * D0 + 1e-9 + c4 * (Um + g));
-        v[j] = vj + fmin(fmax(dv, -bp->dv_max), bp->dv_max);
+        v[j] = vj + clip(dv, -dvm, dvm);
     }
 }
 
