@@ -34,6 +34,8 @@ def test_fly_pid_hover_json_and_files(tmp_path):
     assert pq and png and Path(png[0]).stat().st_size > 1000
     log = FlightLog.load(pq[0])
     assert abs(log.t[-1] - 5.0) < 1.1 and log.meta["controller"] == "pid"
+    prov = json.loads((tmp_path / "provenance.json").read_text())
+    assert prov["sim"] == log.meta["sim"] and prov["sim"]["rotor"] in ("c", "numpy")   # the simulator's plan
 
 
 def test_fly_unknown_controller_lists_names():
