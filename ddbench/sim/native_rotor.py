@@ -6,7 +6,7 @@ blade-element stage another ≈ 80 such operations. ``rotor.c`` evaluates the eq
 stages (:mod:`.inner_loop`, :mod:`.motors`, :mod:`.aero` or :mod:`.bem`; its header lists them) in
 the same order in double precision, compiled without FMA contraction; its parameters are read from
 the numpy stage objects (one definition), and it is tested against them (linear: equal to rounding;
-BEM: to 1e-9 over a flight — numpy's matrix products sum in another order).
+BEM: to 1e-12 over a flight — numpy's matrix products sum in another order).
 
 The arrays are passed as named fields of a C struct (:class:`IO`, ``dd_rotor_io``), each a
 (base, row stride, per-step stride) triple, and the parameters as :class:`Params` /
