@@ -33,6 +33,8 @@ def _shrink(cfg):
     cfg.trials = 2
     cfg.train_seeds = cfg.train_seeds[:2]       # still two seeds: the seed-level statistics run
     cfg.training.collect = "quick-train"
+    for ts in cfg.training_sets.values():
+        ts.collect, ts.dataset = "quick-train", None
     for m in cfg.models.values():
         m.preset = "tiny"
     for b in cfg.matrix:
@@ -45,6 +47,8 @@ def _shrink(cfg):
     if cfg.prediction is not None:
         cfg.prediction.collect = "quick-train"
         cfg.prediction.n_samples = 4
+    for ts in cfg.training_sets.values():
+        ts.horizon = min(ts.horizon, 16)
     if cfg.training.horizon > 16:
         cfg.training.horizon = 16
         for m in cfg.models.values():
@@ -124,14 +128,16 @@ def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> list:
     Returns the TrainJobs (label "MODEL for TASK", checkpoint folder ``out``)."""
     from dataclasses import replace
 
-    from ddbench.eval.matrix import default_cache, ensure_data, train_jobs, train_missing, used_models
+    from ddbench.eval.matrix import (default_cache, ensure_data, train_jobs, train_missing, training_data_dirs,
+                                     used_models)
 
     cache = Path(cache) if cache is not None else default_cache()
     jobs = []
     for name, cfg in cfgs.items():
         if used_models(cfg):
             data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log)
-            jobs += [replace(j, label=f"{j.label} for {name}") for j in train_jobs(cfg, data_dir, cache)]
+            jobs += [replace(j, label=f"{j.label} for {name}")
+                     for j in train_jobs(cfg, data_dir, cache, training_data_dirs(cfg, cache, log))]
     train_missing(jobs, log, workers)
     return jobs
 

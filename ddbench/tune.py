@@ -197,9 +197,14 @@ def _checkpoint(cfg, method: str, cache: Path, log: Log) -> Path | None:
     ms = cfg.methods[method]
     if ms.model is None:
         return None
-    data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log)
+    from ddbench.eval.task import training_spec
+
+    tspec = training_spec(cfg, ms.model)                  # [training], or the model's [training_sets] entry
+    data_dir = ensure_data(tspec.collect, tspec.dataset, cache, log)
+    sets = {cfg.models[ms.model].training: data_dir} if cfg.models[ms.model].training else None
     # the model trained with the task's first training seed (tuning flies one model per method)
-    jobs = [j for j in train_jobs(cfg, data_dir, cache) if j.model == ms.model and j.train_seed == cfg.train_seeds[0]]
+    jobs = [j for j in train_jobs(cfg, data_dir, cache, sets, models=[ms.model])
+            if j.train_seed == cfg.train_seeds[0]]
     train_missing(jobs, log)
     return jobs[0].out
 

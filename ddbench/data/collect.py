@@ -59,6 +59,14 @@ HIDDEN_STATE_SCENARIOS = ["nominal", "suspended-payload", "rotor-loss", "battery
 PRESETS: dict[str, dict[str, Any]] = {
     # Paper §III-B: single demonstrations of every primitive, payloads {0.2, 0.6} kg, speeds {0.2, 0.4} m/s.
     "paper-train": {"trajectories": ["primitives"], "payloads": [0.2, 0.6], "speeds": [0.2, 0.4]},
+    # Table II's in-distribution training set (tasks/paper-adaptation.toml, label "in-dist"): the primitives
+    # at paper-train's speeds, flown in the test conditions: the test scenario `multimodal-feasible` (motor
+    # health 100 % / 94 %, air-density spread), the test payloads {0.4, 0.8} kg, in still air and under the
+    # test's fan wind. Speed stays the paper's extrapolation (0.5 m/s is outside {0.2, 0.4}), so the in-dist /
+    # shifted contrast is about the scenario, payload and wind only. 144 flights, twice paper-train's 72
+    # (the wind doubles the conditions): the gap also holds that difference in the amount of data.
+    "paper-adaptation-indist": {"trajectories": ["primitives"], "payloads": [0.4, 0.8], "speeds": [0.2, 0.4],
+                                "winds": ["none", "fan"], "scenarios": ["multimodal-feasible"]},
     # Paper §III-A: primitives at 0.4 m/s (Table I training set).
     "paper-sim-train": {"trajectories": ["primitives"], "payloads": [0.0], "speeds": [0.4]},
     # PID-flown held-out complex trajectories (Table I, prediction error).

@@ -31,7 +31,7 @@ import pandas as pd
 from ddbench import registry
 from ddbench.errors import UserError
 from ddbench.eval.store import ResultStore
-from ddbench.eval.task import TaskConfig, cells, load_task
+from ddbench.eval.task import TaskConfig, cells, load_task, method_training_label, training_spec
 from ddbench.io import write_json
 from ddbench.provenance import config_hash, git_revision, package_versions, provenance
 from ddbench.tune import method_gains
@@ -70,12 +70,34 @@ def ensure_data(collect: str | None, dataset: str | None, cache: Path, log: Log)
     return out
 
 
+def training_data_dirs(cfg: TaskConfig, cache: Path, log: Log) -> dict[str, Path]:
+    """``ensure_data`` of every ``[training_sets]`` entry that a used model trains on: name -> folder
+    (the default ``[training]`` set is the ``data_dir`` argument of :func:`train_jobs`)."""
+    names = dict.fromkeys(cfg.models[m].training for m in used_models(cfg) if cfg.models[m].training)
+    return {n: ensure_data(cfg.training_sets[n].collect, cfg.training_sets[n].dataset, cache, log) for n in names}
+
+
+def model_data_dir(mname: str, cfg: TaskConfig, data_dir: Path, data_dirs: dict[str, Path] | None) -> Path:
+    """The training-flight folder of model ``mname``: ``data_dir`` for the default set, else its set's."""
+    t = cfg.models[mname].training
+    if t is None:
+        return data_dir
+    if not data_dirs or t not in data_dirs:
+        raise UserError(f"models.{mname}.training = {t!r}: that training set's data were not prepared "
+                        "(pass training_data_dirs(cfg, ...) as data_dirs)")
+    return data_dirs[t]
+
+
 def model_key(mname: str, cfg: TaskConfig, data_dir: Path, train_seed: int = 0) -> dict[str, Any]:
     """The cache key of model ``mname`` trained with training seed ``train_seed`` (its seed is the
-    model's own ``seed`` + ``train_seed``)."""
+    model's own ``seed`` + ``train_seed``) on the flights in ``data_dir``. Horizon and context come from
+    its training set (``[training]`` unless ``models.X.training`` names one); the set's name and label
+    are not in the key (the folder is), so a model without ``training`` keeps the key it always had
+    (tests/test_training_sets.py pins it)."""
     ms = cfg.models[mname]
+    tspec = training_spec(cfg, mname)
     return {"type": ms.type or mname, "preset": ms.preset, "config": ms.config, "seed": ms.seed + int(train_seed),
-            "horizon": ms.horizon or cfg.training.horizon, "context": cfg.training.context,
+            "horizon": ms.horizon or tspec.horizon, "context": tspec.context,
             **({"linear_head": True} if ms.linear_head else {}),
             "data": str(data_dir), "version": package_versions().get("ddbench"), "code": git_revision(),
             # the model's own distribution, version and source hash: a changed plugin retrains
@@ -110,15 +132,19 @@ def model_train_seeds(mname: str, cfg: TaskConfig) -> list[int]:
     return list(cfg.train_seeds) if getattr(cls, "seed_dependent", True) else [cfg.train_seeds[0]]
 
 
-def train_jobs(cfg: TaskConfig, data_dir: Path, cache: Path) -> list[TrainJob]:
+def train_jobs(cfg: TaskConfig, data_dir: Path, cache: Path, data_dirs: dict[str, Path] | None = None,
+               models: list[str] | None = None) -> list[TrainJob]:
     """One TrainJob per (used model, training seed) of ``cfg`` (label = the model's name in the task,
-    with its seed when it has several)."""
+    with its seed when it has several). ``data_dir``: the ``[training]`` flights; ``data_dirs``: those
+    of the ``[training_sets]`` (:func:`training_data_dirs`), for models that name one; ``models``: only
+    these (default: every used model)."""
     jobs = []
-    for m in used_models(cfg):
+    for m in (used_models(cfg) if models is None else models):
         seeds = model_train_seeds(m, cfg)
+        d = model_data_dir(m, cfg, data_dir, data_dirs)
         for s in seeds:
-            jobs.append(TrainJob(m if len(seeds) == 1 else f"{m} (train seed {s})", model_key(m, cfg, data_dir, s),
-                                 data_dir, model_dir(m, cfg, data_dir, cache, s), model=m, train_seed=s))
+            jobs.append(TrainJob(m if len(seeds) == 1 else f"{m} (train seed {s})", model_key(m, cfg, d, s),
+                                 d, model_dir(m, cfg, d, cache, s), model=m, train_seed=s))
     return jobs
 
 
@@ -201,6 +227,7 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
             "payload": cell["payload"], "speed": np.nan if cell["speed"] is None else cell["speed"],
             "wind": cell["wind"], "scenario": cell["scenario"], "reuse": cell["reuse"], "n_reuse": cell["reuse"],
             "method": cell["method"], "model": method.get("model_type") or "", "controller": method["controller"],
+            "training_set": job.get("training_set", ""),
             "config_hash": job["config_hash"], "git_revision": job["git_revision"], "versions": job["versions"]}
     try:
         model = load_checkpoint(job["checkpoint"]) if job.get("checkpoint") else None
@@ -272,7 +299,8 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
                                                    components=components))
 
     data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log) if cfg.models else None
-    jobs_t = train_jobs(cfg, data_dir, cache) if data_dir is not None else []
+    data_dirs = training_data_dirs(cfg, cache, log) if data_dir is not None else {}
+    jobs_t = train_jobs(cfg, data_dir, cache, data_dirs) if data_dir is not None else []
     train_missing(jobs_t, log, workers=workers if executor == "local" else 1)
     ckpts = {(j.model, j.train_seed): j.out for j in jobs_t}
 
@@ -288,7 +316,8 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
                 model = load_checkpoint(ck)
                 meths = [k for k, ms in cfg.methods.items() if ms.model == mname]
                 for r in evaluate_model(model, logs, n_samples=cfg.prediction.n_samples, seed=cfg.seed):
-                    row = {"model": model.name, "model_key": mname, "method": meths[0], **r}
+                    row = {"model": model.name, "model_key": mname, "method": meths[0],
+                           "training_set": method_training_label(cfg, meths[0]), **r}
                     # a deterministic model stands for every training seed (as in the records)
                     stands_for = cfg.train_seeds if len(model_train_seeds(mname, cfg)) == 1 else [ts]
                     for s in stands_for:
@@ -319,7 +348,8 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
             record_seeds = [ts] if len(fly_seeds) > 1 else list(cfg.train_seeds)
             ck = ckpts.get((ms.model, ts)) if ms.model else None
             h = config_hash({"cell": cell, "method": method,
-                             "model": model_key(ms.model, cfg, data_dir, ts) if ms.model else None,
+                             "model": model_key(ms.model, cfg, model_data_dir(ms.model, cfg, data_dir, data_dirs),
+                                                ts) if ms.model else None,
                              "seeds": seeds, "record_seeds": record_seeds, "task": cfg.name,
                              **({} if lockstep else {"lockstep": False})})
             all_ids.append(cell["cell_id"])
@@ -329,7 +359,7 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
             jobs.append({"cell": cell, "method": method, "checkpoint": str(ck) if ck else None, "seeds": seeds,
                          "record_seeds": record_seeds, "task": cfg.name, "config_hash": h, "git_revision": rev,
                          "versions": versions_s, "out": str(out), "save_flights": cfg.save_flights, "debug": debug,
-                         "lockstep": lockstep})
+                         "lockstep": lockstep, "training_set": method_training_label(cfg, cell0["method"])})
     # longest cells first: better packing on the pool
     jobs.sort(key=lambda j: 0 if j["cell"]["trajectory"] == "hover" else 1)
     run = make_executor(executor, workers, address)

@@ -17,6 +17,25 @@ Example::
     [[matrix]]                       # each block is a cross product; cells = union of blocks × methods
     trajectories = ["complex-a"]
     speeds = [0.4]
+
+Several training sets (the distribution-shift comparison of Table II)::
+
+    [training]
+    collect = "paper-train"          # the default set: every model without ``training = ...``
+    label = "shifted"                # its label in records and tables
+    [training_sets.indist]           # an extra named set: same fields as [training], plus
+    collect = "paper-adaptation-indist"
+    label = "in-dist"
+    reference_method = "DM-AC in-dist"   # this block's reference (default: the task's)
+    [models.ddpm-indist]
+    type = "ddpm"
+    training = "indist"              # trained on [training_sets.indist]
+    [methods]
+    "DM-AC in-dist" = { controller = "ac", model = "ddpm-indist" }
+
+A method's training set is its model's; records carry its label as ``training_set`` ("" for a method
+without a model or with a data-free one — nominal, indi, oracle — which stands in every block), and
+the reports show one block per label, each with its own tests, verdict and aggregates.
 """
 
 from __future__ import annotations
@@ -51,6 +70,18 @@ class TrainingSpec(StrictModel):
     dataset: str | None = Field(None, description="existing flight-log directory")
     horizon: int = Field(16, ge=1, le=256)
     context: int = Field(20, ge=0, le=256)
+    label: str | None = Field(None, min_length=1, max_length=40,
+                              description="the set's label in records and tables (required beside "
+                                          "[training_sets]); not part of any cache key")
+
+
+class TrainingSetSpec(TrainingSpec):
+    """An extra named training set ``[training_sets.NAME]``: the fields of ``[training]``, a required
+    ``label``, and the reference method of its report block."""
+
+    label: str = Field(min_length=1, max_length=40)
+    reference_method: str | None = Field(None, description="the reference method of this set's report "
+                                                           "block (default: the task's reference_method)")
 
 
 class ModelSpec(StrictModel):
@@ -61,6 +92,8 @@ class ModelSpec(StrictModel):
     seed: int = 0
     linear_head: bool = Field(False, description="learn H minus a ridge map of the condition "
                                                  "(ddbench.models.linear_head); give it to all models or none")
+    training: str | None = Field(None, description="name of a [training_sets] entry to train on "
+                                                   "(default: [training])")
 
 
 class MethodSpec(StrictModel):
@@ -96,6 +129,9 @@ class TaskConfig(StrictModel):
             if v < 1:
                 raise ValueError("a count of training seeds must be >= 1")
             return list(range(v))
+        if isinstance(v, (list, tuple)) and not v:
+            raise ValueError("expected at least one training seed: a list of distinct integers or a count "
+                             ">= 1")
         return v
 
     @field_validator("train_seeds")
@@ -119,6 +155,8 @@ class TaskConfig(StrictModel):
                                              "step for all); false flies them one by one, so that model_ms "
                                              "and ETE are one vehicle's latency, not a batch's")
     training: TrainingSpec = Field(default_factory=TrainingSpec)
+    training_sets: dict[str, TrainingSetSpec] = Field(default_factory=dict,
+                                                      description="extra named training sets (see the module doc)")
     models: dict[str, ModelSpec] = Field(default_factory=dict)
     methods: dict[str, MethodSpec] = Field(min_length=1)
     matrix: list[MatrixBlock] = Field(min_length=1)
@@ -142,7 +180,7 @@ def load_task(task: str | Path) -> TaskConfig:
     runs the same from any working directory."""
     path = resolve_task_path(task)
     cfg = validate(TaskConfig, read_toml(path), str(path))
-    for spec in (cfg.training, cfg.prediction):
+    for spec in (cfg.training, cfg.prediction, *cfg.training_sets.values()):
         if spec is not None:
             _resolve_paths(spec, path.parent)
     check_names(cfg, str(path))
@@ -211,8 +249,71 @@ def check_names(cfg: TaskConfig, src: str) -> None:
                 fail(f"matrix[{i}].methods", meth, sorted(cfg.methods))
     if cfg.training.collect is None and cfg.training.dataset is None and cfg.models:
         raise ConfigError(f"{src}: training: give collect = PRESET|SPEC or dataset = DIR (models need training data)")
+    check_training_sets(cfg, src)
     if not cells(cfg):
         raise ConfigError(f"{src}: matrix: the task has no cells (empty matrix)")
+
+
+def training_spec(cfg: TaskConfig, mname: str) -> TrainingSpec:
+    """The training set model ``mname`` is trained on: ``[training_sets.<its training>]`` or ``[training]``."""
+    t = cfg.models[mname].training
+    return cfg.training if t is None else cfg.training_sets[t]
+
+
+def learns_from_data(cfg: TaskConfig, mname: str) -> bool:
+    """Whether model ``mname``'s fit depends on its training flights (False for the parameter-free
+    references nominal, indi, oracle: class attribute ``learns_from_data``)."""
+    from ddbench import registry
+
+    return bool(getattr(registry.models.get(cfg.models[mname].type or mname), "learns_from_data", True))
+
+
+def method_training_label(cfg: TaskConfig, method: str) -> str:
+    """The training-set label of a method's records: its model's set label when the model learns from
+    data, else "" (no model, or a data-free reference: the row belongs to every block)."""
+    mname = cfg.methods[method].model
+    if mname is None or not learns_from_data(cfg, mname):
+        return ""
+    return training_spec(cfg, mname).label or ""
+
+
+def block_reference(cfg: TaskConfig, label: str) -> str:
+    """The reference method of the report block of training-set ``label``."""
+    for ts in cfg.training_sets.values():
+        if ts.label == label and ts.reference_method:
+            return ts.reference_method
+    return cfg.reference_method
+
+
+def check_training_sets(cfg: TaskConfig, src: str) -> None:
+    """``[training_sets]``: each has data, labels are distinct and [training] has one, every
+    ``models.X.training`` names a set, and each block's reference method flies in that block."""
+    names = sorted(cfg.training_sets)
+    for mname, m in cfg.models.items():
+        if m.training is not None and m.training not in cfg.training_sets:
+            raise ConfigError(f"{src}: models.{mname}.training: unknown training set {m.training!r}; "
+                              f"allowed: {', '.join(names) or '(no [training_sets] defined)'}")
+    if not cfg.training_sets:
+        return
+    if cfg.training.label is None:
+        raise ConfigError(f"{src}: training.label: required when [training_sets] are given "
+                          "(the default set's label in records and tables, e.g. \"shifted\")")
+    labels = [cfg.training.label] + [ts.label for ts in cfg.training_sets.values()]
+    if len(set(labels)) != len(labels):
+        raise ConfigError(f"{src}: training_sets: labels must be distinct (got {', '.join(labels)})")
+    for name, ts in cfg.training_sets.items():
+        if ts.collect is None and ts.dataset is None:
+            raise ConfigError(f"{src}: training_sets.{name}: give collect = PRESET|SPEC or dataset = DIR")
+    if cfg.table == "generic":
+        return
+    for label, key in [(cfg.training.label, "reference_method")] + \
+            [(ts.label, f"training_sets.{n}.reference_method") for n, ts in cfg.training_sets.items()]:
+        ref = block_reference(cfg, label)
+        if ref not in cfg.methods:
+            raise ConfigError(f"{src}: {key}: unknown method {ref!r}; allowed: {', '.join(sorted(cfg.methods))}")
+        if method_training_label(cfg, ref) not in ("", label):
+            raise ConfigError(f"{src}: {key}: {ref} is trained on the {method_training_label(cfg, ref)!r} set, "
+                              f"not on {label!r}; name a method of the {label!r} block")
 
 
 def conditions(cfg: TaskConfig) -> list[dict[str, Any]]:

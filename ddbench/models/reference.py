@@ -60,6 +60,9 @@ class ParameterFree(ResidualModel):
     normaliser, the checkpoint holds ``model.json`` only, training does not depend on the seed."""
 
     seed_dependent: ClassVar[bool] = False
+    #: nothing is learned from the flights (m̄ and the normaliser only): a task flies it once, in every
+    #: training-set block of a report (:func:`ddbench.eval.task.learns_from_data`)
+    learns_from_data: ClassVar[bool] = False
 
     def fit(self, data, progress=None) -> FitReport:
         self.check_data(data)

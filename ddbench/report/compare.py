@@ -23,6 +23,7 @@ import pandas as pd
 from scipy import stats
 
 from ddbench.errors import UserError
+from ddbench.report.aggregates import aggregates_section
 
 REFERENCE = Path(__file__).with_name("paper_reference.toml")
 ALPHA = 0.05
@@ -142,7 +143,7 @@ def compare_table1(results: Path, ref: dict[str, Any]) -> list[str]:
         ours = _ours_frame(df, prefix, _letter)
         out += _side_by_side(ref["table-I"][part], ours, title, d)
         out += [f"Orderings ({part}):", ""] + _orderings(ref["table-I"][part], ours) + [""]
-    return out + verdict_section(results / "paper-sim")
+    return out + verdict_section(results / "paper-sim") + aggregates_section(results / "paper-sim")
 
 
 def verdict_section(run_dir: Path) -> list[str]:
@@ -155,18 +156,33 @@ def verdict_section(run_dir: Path) -> list[str]:
             f"(Nominal-, INDI-, Ridge-, Oracle-AC); rerun the task to get one.*", ""]
 
 
+def _paper_method(method: str, names: list[str]) -> str:
+    """Our row name as the paper's: a block's suffixed row ("DM-AC in-dist") as its paper method ("DM-AC")."""
+    for n in names:
+        if method.startswith(n + " "):
+            return n
+    return method
+
+
 def compare_table2(results: Path, ref: dict[str, Any]) -> list[str]:
-    df = _read_csv(results / "paper-adaptation" / "tables" / "table-II.csv")
-    ours = {}
-    for _, r in df.iterrows():
-        col = _table2_column(r)
-        if col is not None:
-            ours[(r["method"], col)] = r
+    """Table II beside the paper: the first block (``table-II.csv``, the nominal training set, the
+    paper's set-up), then each further training-set block (``table-II-<label>.csv``, e.g. in-dist)."""
+    tables = results / "paper-adaptation" / "tables"
     ref2 = ref["table-II"]["tracking"]
-    out = ["### Table II — payload, speed and wind (paper: real flights; ours: `multimodal` scenario)", ""]
-    out += _side_by_side(ref2, ours, "Tracking RMSE", 3)
-    out += ["Orderings:", ""] + _orderings(ref2, ours, worst="L1") + [""]
-    return out + verdict_section(results / "paper-adaptation")
+    out = []
+    for path in [tables / "table-II.csv", *sorted(tables.glob("table-II-*.csv"))]:
+        df = _read_csv(path)
+        ours = {}
+        for _, r in df.iterrows():
+            col = _table2_column(r)
+            if col is not None:
+                ours[(_paper_method(str(r["method"]), _methods(ref2)), col)] = r
+        block = path.stem.removeprefix("table-II").lstrip("-")
+        out += [f"### Table II{' (' + block + ' training)' if block else ''} — payload, speed and wind "
+                "(paper: real flights; ours: `multimodal-feasible` scenario)", ""]
+        out += _side_by_side(ref2, ours, "Tracking RMSE", 3)
+        out += ["Orderings:", ""] + _orderings(ref2, ours, worst="L1") + [""]
+    return out + verdict_section(results / "paper-adaptation") + aggregates_section(results / "paper-adaptation")
 
 
 def compare_table3(results: Path, ref: dict[str, Any]) -> list[str]:

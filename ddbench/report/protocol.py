@@ -247,16 +247,19 @@ ScoreMatrix = Mapping[str, np.ndarray]     # column key -> run scores of one met
 
 
 def _clean(scores: ScoreMatrix) -> list[np.ndarray]:
+    """Each column's scores without NaN; ±inf stays (an error of +inf is a crashed run: worse than
+    any completed one, it ranks last in the IQM, the improvement probability and the profiles)."""
     cols = [np.asarray(v, dtype=float).ravel() for v in scores.values()]
-    return [c[np.isfinite(c)] for c in cols]
+    return [c[~np.isnan(c)] for c in cols]
 
 
 def iqm(scores: ScoreMatrix | np.ndarray) -> float:
     """Interquartile mean: ``scipy.stats.trim_mean(x, 0.25)`` of all (column, run) scores pooled,
-    i.e. the mean of the middle 50 % (rliable ``aggregate_iqm``)."""
+    i.e. the mean of the middle 50 % (rliable ``aggregate_iqm``). NaN is dropped; +inf (a crash) is
+    trimmed away while fewer than 25 % of the runs have it, else the IQM is +inf."""
     x = np.concatenate(_clean(scores)) if isinstance(scores, Mapping) else \
         np.asarray(scores, dtype=float).ravel()
-    x = x[np.isfinite(x)]
+    x = x[~np.isnan(x)]
     return float(stats.trim_mean(x, 0.25)) if x.size else float("nan")
 
 
@@ -505,8 +508,8 @@ def performance_profiles(mats: Mapping[str, ScoreMatrix], taus=None, n_tau: int 
     ``taus`` default: ``n_tau`` points from 0 to the largest score of any method (so every
     profile reaches 1)."""
     if taus is None:
-        top = max((float(np.nanmax(v)) for cols in mats.values() for v in cols.values()
-                   if np.isfinite(v).any()), default=1.0)
+        top = max((float(np.max(np.asarray(v, float)[np.isfinite(v)])) for cols in mats.values()
+                   for v in cols.values() if np.isfinite(v).any()), default=1.0)
         taus = np.linspace(0.0, top, int(n_tau))
     taus = np.asarray(taus, dtype=float)
     parts = [pd.DataFrame({"method": m, "tau": taus, "fraction": performance_profile(cols, taus)})

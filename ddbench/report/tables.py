@@ -762,9 +762,22 @@ def build_tables(run_dir: str | Path, n_boot: int = 2000, seed: int = 0) -> list
     axes = [a for a in varying_axes(records) if a != "method"]
     out: list[TableData] = []
     if kind == "II":
-        track = adaptation_table(records, reference=ref, n_boot=n_boot, seed=seed, source=rec_src)
-        track.title = f"Table II ({name}): tracking RMSE (m) under payload, speed and wind"
-        out.append(track)
+        from ddbench.report.blocks import block_footnote, block_name, training_blocks
+
+        blocks = training_blocks(records, task)     # one per training set (in-dist / shifted), see blocks.py
+        for i, b in enumerate(blocks):
+            track = adaptation_table(b.records, reference=b.reference, n_boot=n_boot, seed=seed, source=rec_src)
+            track.name = block_name(track.name, b, i == 0)
+            track.title = (f"Table II ({name}{', ' + b.label + ' training' if b.label else ''}): tracking RMSE (m) "
+                           "under payload, speed and wind")
+            if b.label:
+                track.footnotes.append(block_footnote(b))
+            out.append(track)
+            if len(blocks) > 1 and any(c.crashed for c in track.cells.values()):
+                out.append(crash_table(track, name=block_name("crash-rate", b, i == 0),
+                                       title=f"{name}, {b.label} training: crash rate"))
+        if len(blocks) > 1:
+            track = None                            # each block's crash table is in place
     elif kind == "I":
         cols = ["trajectory", *[a for a in axes if a != "trajectory"]]
         track = tracking_table(records, cols=cols, reference=ref, n_boot=n_boot, seed=seed,
@@ -797,7 +810,7 @@ def build_tables(run_dir: str | Path, n_boot: int = 2000, seed: int = 0) -> list
             out.append(prediction_table(pred, cols=pcols, reference=ref, n_boot=n_boot, seed=seed,
                                         source=pred_src, name="prediction",
                                         title=f"{name}: prediction RMSE of Ĥ (N)"))
-    if any(c.crashed for c in track.cells.values()):
+    if track is not None and any(c.crashed for c in track.cells.values()):
         out.append(crash_table(track, title=f"{name}: crash rate"))
     if pred is not None and (h := horizon_table(pred, reference=ref, n_boot=n_boot, seed=seed,
                                                 title=f"{name}: prediction of Ĥ by horizon step")):
@@ -808,8 +821,10 @@ def build_tables(run_dir: str | Path, n_boot: int = 2000, seed: int = 0) -> list
 def make_tables(run_dir: str | Path, fmt: str = "md", n_boot: int = 2000, seed: int = 0) -> dict[str, str]:
     """Render every table of ``run_dir`` in ``fmt`` (md | latex | csv) and write each atomically to
     ``run_dir/tables/<name>.<md|tex|csv>``, plus the discrimination verdicts of every table
-    (:mod:`ddbench.report.verdict`) as ``tables/verdict.md`` and ``tables/verdict.json``.
-    Returns ``{name: text}`` with the verdict section under ``"verdict"``."""
+    (:mod:`ddbench.report.verdict`) as ``tables/verdict.md`` and ``tables/verdict.json``, and the
+    aggregates over the cells (:mod:`ddbench.report.aggregates`: ``tables/aggregates.{md,json}``,
+    ``figures/profile-*.png``). Returns ``{name: text}`` with the verdict section under ``"verdict"``
+    and the aggregates under ``"aggregates"``."""
     from ddbench.io import write_json
     from ddbench.report.verdict import render_verdicts_markdown, table_verdicts
 
@@ -830,4 +845,9 @@ def make_tables(run_dir: str | Path, fmt: str = "md", n_boot: int = 2000, seed: 
         write_text(run_dir / "tables" / "verdict.md", text)
         write_json(run_dir / "tables" / "verdict.json", verdicts)
         out["verdict"] = text
+    from ddbench.report.aggregates import write_aggregates    # rliable-style aggregates over the cells
+
+    records, _, task = load_run(run_dir)
+    paths = write_aggregates(run_dir, records, task, n_boot=n_boot, seed=seed)
+    out["aggregates"] = paths["aggregates.md"].read_text()
     return out
