@@ -144,3 +144,13 @@ def test_compare_includes_the_aggregates_section(tmp_path):
     (tmp_path / "tables").mkdir()
     (tmp_path / "tables" / "aggregates.md").write_text("**Aggregates over the cells of x**\n")
     assert aggregates_section(tmp_path)[0].startswith("**Aggregates")
+
+
+def test_compare_maps_the_feasible_cells_to_the_paper_columns_not_the_stress_cell():
+    from ddbench.report.compare import _paper_method, _table2_column
+
+    row = lambda g, c: pd.Series({"group": g, "column": c})        # noqa: E731
+    assert _table2_column(row("Payload = 0.8 kg, multimodal-feasible", "v = 0.35 m/s")) == "0.8 kg, 0.35 m/s"
+    assert _table2_column(row("Payload = 0.4 kg", "v = 0.5 m/s")) == "0.4 kg, 0.5 m/s"
+    assert _table2_column(row("Payload = 0.8 kg, multimodal", "v = 0.35 m/s")) is None
+    assert _paper_method("DM-AC in-dist", ["L1", "DM-AC"]) == "DM-AC" and _paper_method("PID", ["DM-AC"]) == "PID"

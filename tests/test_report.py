@@ -242,7 +242,7 @@ def test_generic_horizon_study_reuse_columns_and_ete_table(tmp_path):
             rows.append({**rows[-1], "method": "PID", "n_reuse": n, "rmse_m": 0.1, "ete": np.nan,
                          "crashed": False, "status": "ok"})
     out = make_tables(write_run(tmp_path, pd.DataFrame(rows), "generic"), "md")
-    assert set(out) == {"tracking", "ete", "crash-rate", "verdict"}
+    assert set(out) == {"tracking", "ete", "crash-rate", "verdict", "aggregates"}
     assert "no verdict" in out["verdict"] and "headroom unknown" in out["verdict"]   # no nominal/oracle rows
     header = out["tracking"].splitlines()[2]
     assert header.split(" | ")[1:] == ["reuse 1", "reuse 4", "reuse 16 |"]

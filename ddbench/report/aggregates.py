@@ -35,7 +35,11 @@ rate). Failed flights (status failed) and infeasible draws (max T/W < 1.05) are 
   drawn seed (the two-level scheme of the tables, so trials of one trained model are not counted
   as independent methods' runs); X and Y resampled independently. Rows flown once for every seed
   (``train_seed_shared``) contribute one copy, resampled over trials;
-* performance profile F(τ) = fraction of flights with z ≤ τ, averaged over cells.
+* performance profile F(τ) = fraction of flights with z ≤ τ, averaged over cells (log τ axis).
+
+Caveat of any ratio score: a cell where PID is nearly perfect (calm hover, a few mm) spreads the
+ratios of the others over decades, and the pooled IQM leans on such cells; the per-cell tables keep
+the absolute errors, and P(better) is unaffected (it ranks within each cell).
 """
 
 from __future__ import annotations
@@ -197,9 +201,10 @@ def aggregate_block(records: pd.DataFrame, reference: str, *, label: str = "", y
                 poi_ci = _ci(bp, poi)
         out.methods.append(MethodAggregate(m, val, _ci(q, val), poi, poi_ci, len(cols), int(pooled.size),
                                            int(np.isinf(pooled).sum())))
-    finite = [float(r.values[np.isfinite(r.values)].max()) for cols in scores.values() for r in cols.values()
-              if np.isfinite(r.values).any()]
-    taus = np.linspace(0.0, max([1.5, *finite]), 301)
+    fin = [r.values[np.isfinite(r.values) & (r.values > 0)] for cols in scores.values() for r in cols.values()]
+    fin = np.concatenate(fin) if fin else np.zeros(0)
+    lo, hi = (min(0.5, float(fin.min())), max(2.0, float(fin.max()))) if fin.size else (0.5, 2.0)
+    taus = np.geomspace(lo / 1.05, hi * 1.05, 401)          # ratios: a log axis from the best to the worst
     out.profile = pd.concat([pd.DataFrame({"method": m, "tau": taus, "fraction": performance_profile(
         {c: r.values for c, r in cols.items()}, taus)}) for m, cols in scores.items()], ignore_index=True) \
         if scores else None
@@ -280,7 +285,8 @@ def write_aggregates(run_dir: str | Path, records: pd.DataFrame, task: dict, *, 
             continue
         fn = f"profile-{slug(a.label) if a.label else 'tracking'}.png"
         paths[fn] = performance_profile_figure(
-            a.profile, run_dir / "figures" / fn, xlabel=f"τ (tracking RMSE / {a.yardstick} mean in the cell)",
+            a.profile, run_dir / "figures" / fn, logx=True,
+            xlabel=f"τ (tracking RMSE / {a.yardstick} mean in the cell, log scale)",
             title=f"{name}{', ' + a.label + ' training' if a.label else ''}: performance profile")
     return paths
 

@@ -125,13 +125,22 @@ def _letter(r: pd.Series) -> str | None:
     return None
 
 
+#: the scenario of paper-adaptation's cells that stand for the paper's flights (its other windless
+#: scenario, `multimodal`, is the named stress cell: no paper column)
+PAPER_SCENARIO = "multimodal-feasible"
+
+
 def _table2_column(r: pd.Series) -> str | None:
+    """The paper's column of one Table II CSV row: ``"0.4 kg, 0.35 m/s"`` or ``"wind"``; the group holds
+    the scenario after a comma when the windless cells use several (then only PAPER_SCENARIO maps)."""
     g, c = str(r["group"]), str(r["column"])
     if g.startswith("External wind"):
         return "wind"
     if g.startswith("Payload = "):
-        kg = g.removeprefix("Payload = ").strip()
-        return f"{kg}, {c.removeprefix('v = ').strip()}"
+        kg, _, scen = g.removeprefix("Payload = ").partition(", ")
+        if scen.strip() not in ("", PAPER_SCENARIO):
+            return None
+        return f"{kg.strip()}, {c.removeprefix('v = ').strip()}"
     return None
 
 

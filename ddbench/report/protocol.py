@@ -518,9 +518,10 @@ def performance_profiles(mats: Mapping[str, ScoreMatrix], taus=None, n_tau: int 
 
 
 def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str = "",
-                               xlabel: str = "τ (error / reference mean error)") -> Path:
+                               xlabel: str = "τ (error / reference mean error)", logx: bool = False) -> Path:
     """Step plot F(τ) per method from :func:`performance_profiles` output; PNG written atomically
-    (matplotlib ``Figure``, no pyplot state, i.e. the Agg canvas)."""
+    (matplotlib ``Figure``, no pyplot state, i.e. the Agg canvas). ``logx``: τ on a log axis (ratios
+    spanning decades; τ ≤ 0 is then not drawn)."""
     missing = [c for c in PROFILE_COLUMNS if c not in df.columns]
     if missing:
         raise DataError(f"performance profile table: missing column(s) {', '.join(missing)}")
@@ -536,6 +537,8 @@ def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str
         g = g.sort_values("tau")
         ax.step(g["tau"], g["fraction"], where="post", label=str(m))
     ax.axvline(1.0, color="k", lw=0.8, ls=":")
+    if logx:
+        ax.set_xscale("log")
     ax.set(xlabel=xlabel, ylabel="fraction of runs with score ≤ τ", ylim=(0.0, 1.02), title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
