@@ -157,3 +157,51 @@ def test_bad_training_config_is_one_line_exit_2(tmp_path, capsys, edit, words):
     assert ex.value.code == 2 and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1 and words in err and str(task) in err, err
     assert not (tmp_path / "o" / "records.parquet").exists()
+
+
+#: sha256[:16] of the sorted (cell_id, config hash) pairs of paper-adaptation's 182 cells at b78a968,
+#: computed with the fakes of ``_dry_run`` — a resumed run of that commit keeps its stored cells
+PINNED_CELLS_B78A968 = ("0644bdb327d00900", 182)
+
+
+def _dry_run(monkeypatch, task) -> dict[str, tuple[str, str]]:
+    """cell_id -> (method, config hash) of every cell ``run_matrix`` would fly, without data, training or flights."""
+    import ddbench.eval.executors as executors
+
+    monkeypatch.setattr(matrix, "git_revision", lambda: "rev")
+    monkeypatch.setattr(matrix, "package_versions", lambda: {"ddbench": "0.1.0"})
+    monkeypatch.setattr(registry.models, "info", lambda name: {"module": name})
+    monkeypatch.setattr(matrix, "ensure_data", lambda collect, dataset, cache, log: Path(f"/data/{collect}"))
+    monkeypatch.setattr(matrix, "train_missing", lambda jobs, log, workers=1: None)
+    monkeypatch.setattr(matrix, "write_json", lambda *a, **k: None)
+    monkeypatch.setattr(matrix, "provenance", lambda *a, **k: {})
+    seen = {}
+
+    def fake_executor(kind, workers, address):
+        def run(jobs):
+            seen.update({j["cell"]["cell_id"]: (j["cell"]["method"], j["config_hash"]) for j in jobs})
+            return []
+        return run
+
+    class Store:
+        def __init__(self, out): pass
+        def any_records(self): return False
+        def consolidate(self, ids): return pd.DataFrame()
+
+    monkeypatch.setattr(executors, "executor", fake_executor)
+    monkeypatch.setattr(matrix, "ResultStore", Store)
+    matrix.run_matrix(task, "/nonexistent", cache="/nonexistent")
+    return seen
+
+
+def test_cells_of_the_shifted_set_keep_their_config_hash(monkeypatch):
+    import hashlib
+    import json
+
+    cfg = load_task("paper-adaptation")
+    seen = _dry_run(monkeypatch, cfg)
+    old = {c: h for c, (m, h) in seen.items() if method_training_label(cfg, m) != "in-dist"}
+    digest = hashlib.sha256(json.dumps(sorted(old.items())).encode()).hexdigest()[:16]
+    assert (digest, len(old)) == PINNED_CELLS_B78A968
+    # the in-dist rows are new cells: 4 learned models x 5 seeds + ridge once, in each of the 7 conditions
+    assert len(seen) - len(old) == (4 * 5 + 1) * 7
