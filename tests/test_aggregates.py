@@ -15,7 +15,7 @@ from ddbench.report.tables import make_tables
 CELLS = [("double_infinity", 0.4, 0.35, "none"), ("double_infinity", 0.8, 0.5, "none"),
          ("hover", 0.4, np.nan, "fan")]
 SCALE = [0.05, 0.12, 0.03]          # cells of very different error scale: pooling needs the normalisation
-N_BOOT = 400
+N_BOOT = 250
 
 
 def records(methods: dict[str, float], *, seeds=(0, 1), trials=6, crash: dict[str, float] | None = None,

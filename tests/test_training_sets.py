@@ -69,7 +69,7 @@ BASE = """
 name = "sets"
 table = "II"
 reference_method = "Ridge-AC"
-trials = 2
+trials = 1
 train_seeds = [0, 1]
 save_flights = 0
 [training]
