@@ -6,7 +6,9 @@ Input is a task-matrix run directory (``records.parquet``, optional ``prediction
 * ``"I"``   (paper Table I): rows = methods, left half prediction RMSE of Ĥ (N) per trajectory from
   ``prediction.parquet``, right half 3-D tracking RMSE (m) per trajectory from ``records.parquet``.
 * ``"II"``  (paper Table II): rows = methods, columns (payload, speed) pairs for the windless
-  flights, then one column per external wind (hover).
+  flights, then one column per external wind (hover); one table per training set when the records
+  carry several (``table-II`` for ``[training]``, ``table-II-<label>`` for the others; see
+  :mod:`ddbench.report.blocks`).
 * ``"generic"``: rows = methods, columns = every combination of the axes that vary.
 
 Cell statistics (see :mod:`ddbench.report.stats`): mean over trials, percentile-bootstrap CI of the
