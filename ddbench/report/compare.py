@@ -179,14 +179,17 @@ def compare_table2(results: Path, ref: dict[str, Any]) -> list[str]:
     tables = results / "paper-adaptation" / "tables"
     ref2 = ref["table-II"]["tracking"]
     out = []
-    for path in [tables / "table-II.csv", *sorted(tables.glob("table-II-*.csv"))]:
+    others = sorted(tables.glob("table-II-*.csv"))
+    task = results / "paper-adaptation" / "task.json"
+    first = (json.loads(task.read_text()).get("training") or {}).get("label") or "" if others and task.is_file() else ""
+    for path in [tables / "table-II.csv", *others]:
         df = _read_csv(path)
         ours = {}
         for _, r in df.iterrows():
             col = _table2_column(r)
             if col is not None:
                 ours[(_paper_method(str(r["method"]), _methods(ref2)), col)] = r
-        block = path.stem.removeprefix("table-II").lstrip("-")
+        block = path.stem.removeprefix("table-II").lstrip("-") or first
         out += [f"### Table II{' (' + block + ' training)' if block else ''} — payload, speed and wind "
                 "(paper: real flights; ours: `multimodal-feasible` scenario)", ""]
         out += _side_by_side(ref2, ours, "Tracking RMSE", 3)
