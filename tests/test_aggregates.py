@@ -89,7 +89,7 @@ def test_crashes_rank_last_and_a_cell_without_yardstick_is_left_out():
     rec2 = records({"PID": 1.0, "Ref": 0.8})
     hover = rec2.method.eq("PID") & rec2.trajectory.eq("hover")
     rec2.loc[hover, ["crashed", "status"]] = [True, "crashed"]
-    scores, kept, dropped = flight_scores(rec2)
+    _, kept, dropped = flight_scores(rec2)
     assert len(kept) == 2 and len(dropped) == 1 and dropped[0].startswith("hover")
 
 
@@ -149,7 +149,9 @@ def test_compare_includes_the_aggregates_section(tmp_path):
 def test_compare_maps_the_feasible_cells_to_the_paper_columns_not_the_stress_cell():
     from ddbench.report.compare import _paper_method, _table2_column
 
-    row = lambda g, c: pd.Series({"group": g, "column": c})        # noqa: E731
+    def row(g, c):
+        return pd.Series({"group": g, "column": c})
+
     assert _table2_column(row("Payload = 0.8 kg, multimodal-feasible", "v = 0.35 m/s")) == "0.8 kg, 0.35 m/s"
     assert _table2_column(row("Payload = 0.4 kg", "v = 0.5 m/s")) == "0.4 kg, 0.5 m/s"
     assert _table2_column(row("Payload = 0.8 kg, multimodal", "v = 0.35 m/s")) is None

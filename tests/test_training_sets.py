@@ -166,7 +166,7 @@ PINNED_CELLS_B78A968 = ("0644bdb327d00900", 182)
 
 def _dry_run(monkeypatch, task) -> dict[str, tuple[str, str]]:
     """cell_id -> (method, config hash) of every cell ``run_matrix`` would fly, without data, training or flights."""
-    import ddbench.eval.executors as executors
+    from ddbench.eval import executors
 
     monkeypatch.setattr(matrix, "git_revision", lambda: "rev")
     monkeypatch.setattr(matrix, "package_versions", lambda: {"ddbench": "0.1.0"})

@@ -253,15 +253,14 @@ def render_markdown(blocks: list[BlockAggregate], task_name: str, n_boot: int, s
             poi = "—" if np.isnan(m.poi) else f"{_txt(m.poi, 2)} [{_txt(m.poi_ci[0], 2)}, {_txt(m.poi_ci[1], 2)}]"
             lines.append(f"| {name} | {_txt(m.iqm)} [{_txt(m.iqm_ci[0])}, {_txt(m.iqm_ci[1])}] | {poi} | "
                          f"{m.n_cells} | {m.n_flights} | {m.n_crashed} |")
-        lines += ["", f"- Score: {NORMALISATION}. Aggregated over {len(b.cells)} cells"
-                      + (f"; left out (no completed {b.yardstick} flight): {', '.join(b.dropped)}" if b.dropped else "")
-                      + ".",
-                  "- IQM: mean of the middle 50 % of a method's flight scores over all cells (∞: more than a "
-                  "quarter crashed). P(better): per cell the probability that a random flight of the row "
-                  "scores lower than one of the reference (ties ½), averaged over cells; 0.5 = no difference.",
-                  f"- 95% CIs: stratified bootstrap (cells fixed; training seeds, then trials within a seed, "
-                  f"resampled in each cell), {n_boot} resamples, seed {seed}."
-                  + (f" {b.note}." if b.note else ""), ""]
+        left = f"; left out (no completed {b.yardstick} flight): {', '.join(b.dropped)}" if b.dropped else ""
+        lines += ["", f"- Score: {NORMALISATION}. Aggregated over {len(b.cells)} cells{left}.",
+                  ("- IQM: mean of the middle 50 % of a method's flight scores over all cells (∞: more than a "
+                   "quarter crashed). P(better): per cell the probability that a random flight of the row "
+                   "scores lower than one of the reference (ties ½), averaged over cells; 0.5 = no difference."),
+                  (f"- 95% CIs: stratified bootstrap (cells fixed; training seeds, then trials within a seed, "
+                   f"resampled in each cell), {n_boot} resamples, seed {seed}." + (f" {b.note}." if b.note else "")),
+                  ""]
     return "\n".join(lines)
 
 

@@ -190,8 +190,9 @@ def compare_table2(results: Path, ref: dict[str, Any]) -> list[str]:
             if col is not None:
                 ours[(_paper_method(str(r["method"]), _methods(ref2)), col)] = r
         block = path.stem.removeprefix("table-II").lstrip("-") or first
-        out += [f"### Table II{' (' + block + ' training)' if block else ''} — payload, speed and wind "
-                "(paper: real flights; ours: `multimodal-feasible` scenario)", ""]
+        which = f" ({block} training)" if block else ""
+        out += [f"### Table II{which} — payload, speed and wind (paper: real flights; ours: `multimodal-feasible` "
+                "scenario)", ""]
         out += _side_by_side(ref2, ours, "Tracking RMSE", 3)
         out += ["Orderings:", ""] + _orderings(ref2, ours, worst="L1") + [""]
     return out + verdict_section(results / "paper-adaptation") + aggregates_section(results / "paper-adaptation")

@@ -828,6 +828,7 @@ def make_tables(run_dir: str | Path, fmt: str = "md", n_boot: int = 2000, seed: 
     ``figures/profile-*.png``). Returns ``{name: text}`` with the verdict section under ``"verdict"``
     and the aggregates under ``"aggregates"``."""
     from ddbench.io import write_json
+    from ddbench.report.aggregates import write_aggregates  # rliable-style aggregates over the cells
     from ddbench.report.verdict import render_verdicts_markdown, table_verdicts
 
     if fmt not in FORMATS:
@@ -847,8 +848,6 @@ def make_tables(run_dir: str | Path, fmt: str = "md", n_boot: int = 2000, seed: 
         write_text(run_dir / "tables" / "verdict.md", text)
         write_json(run_dir / "tables" / "verdict.json", verdicts)
         out["verdict"] = text
-    from ddbench.report.aggregates import write_aggregates    # rliable-style aggregates over the cells
-
     records, _, task = load_run(run_dir)
     paths = write_aggregates(run_dir, records, task, n_boot=n_boot, seed=seed)
     out["aggregates"] = paths["aggregates.md"].read_text()
