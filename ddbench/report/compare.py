@@ -191,8 +191,7 @@ def compare_table2(results: Path, ref: dict[str, Any]) -> list[str]:
                 ours[(_paper_method(str(r["method"]), _methods(ref2)), col)] = r
         block = path.stem.removeprefix("table-II").lstrip("-") or first
         which = f" ({block} training)" if block else ""
-        out += [f"### Table II{which} — payload, speed and wind (paper: real flights; ours: `multimodal-feasible` "
-                "scenario)", ""]
+        out += [f"### Table II{which} — payload, speed and wind (paper: real flights; ours: `{PAPER_SCENARIO}`)", ""]
         out += _side_by_side(ref2, ours, "Tracking RMSE", 3)
         out += ["Orderings:", ""] + _orderings(ref2, ours, worst="L1") + [""]
     return out + verdict_section(results / "paper-adaptation") + aggregates_section(results / "paper-adaptation")
