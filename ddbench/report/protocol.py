@@ -247,16 +247,19 @@ ScoreMatrix = Mapping[str, np.ndarray]     # column key -> run scores of one met
 
 
 def _clean(scores: ScoreMatrix) -> list[np.ndarray]:
+    """Each column's scores without NaN; ±inf stays (an error of +inf is a crashed run: worse than
+    any completed one, it ranks last in the IQM, the improvement probability and the profiles)."""
     cols = [np.asarray(v, dtype=float).ravel() for v in scores.values()]
-    return [c[np.isfinite(c)] for c in cols]
+    return [c[~np.isnan(c)] for c in cols]
 
 
 def iqm(scores: ScoreMatrix | np.ndarray) -> float:
     """Interquartile mean: ``scipy.stats.trim_mean(x, 0.25)`` of all (column, run) scores pooled,
-    i.e. the mean of the middle 50 % (rliable ``aggregate_iqm``)."""
+    i.e. the mean of the middle 50 % (rliable ``aggregate_iqm``). NaN is dropped; +inf (a crash) is
+    trimmed away while fewer than 25 % of the runs have it, else the IQM is +inf."""
     x = np.concatenate(_clean(scores)) if isinstance(scores, Mapping) else \
         np.asarray(scores, dtype=float).ravel()
-    x = x[np.isfinite(x)]
+    x = x[~np.isnan(x)]
     return float(stats.trim_mean(x, 0.25)) if x.size else float("nan")
 
 
@@ -505,8 +508,8 @@ def performance_profiles(mats: Mapping[str, ScoreMatrix], taus=None, n_tau: int 
     ``taus`` default: ``n_tau`` points from 0 to the largest score of any method (so every
     profile reaches 1)."""
     if taus is None:
-        top = max((float(np.nanmax(v)) for cols in mats.values() for v in cols.values()
-                   if np.isfinite(v).any()), default=1.0)
+        top = max((float(np.max(np.asarray(v, float)[np.isfinite(v)])) for cols in mats.values()
+                   for v in cols.values() if np.isfinite(v).any()), default=1.0)
         taus = np.linspace(0.0, top, int(n_tau))
     taus = np.asarray(taus, dtype=float)
     parts = [pd.DataFrame({"method": m, "tau": taus, "fraction": performance_profile(cols, taus)})
@@ -515,9 +518,10 @@ def performance_profiles(mats: Mapping[str, ScoreMatrix], taus=None, n_tau: int 
 
 
 def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str = "",
-                               xlabel: str = "τ (error / reference mean error)") -> Path:
+                               xlabel: str = "τ (error / reference mean error)", logx: bool = False) -> Path:
     """Step plot F(τ) per method from :func:`performance_profiles` output; PNG written atomically
-    (matplotlib ``Figure``, no pyplot state, i.e. the Agg canvas)."""
+    (matplotlib ``Figure``, no pyplot state, i.e. the Agg canvas). ``logx``: τ on a log axis (ratios
+    spanning decades; τ ≤ 0 is then not drawn)."""
     missing = [c for c in PROFILE_COLUMNS if c not in df.columns]
     if missing:
         raise DataError(f"performance profile table: missing column(s) {', '.join(missing)}")
@@ -533,6 +537,8 @@ def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str
         g = g.sort_values("tau")
         ax.step(g["tau"], g["fraction"], where="post", label=str(m))
     ax.axvline(1.0, color="k", lw=0.8, ls=":")
+    if logx:
+        ax.set_xscale("log")
     ax.set(xlabel=xlabel, ylabel="fraction of runs with score ≤ τ", ylim=(0.0, 1.02), title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
