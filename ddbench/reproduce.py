@@ -8,12 +8,16 @@ Table II               eval matrix paper-adaptation          OUT/paper-adaptatio
 Fig. 12 horizon        eval matrix hover-horizon             OUT/hover-horizon/horizon.{md,png}
 Table III              data collect + multimodality          OUT/multimodality/{multimodal,nominal}/
 Fig. 2 toy             toy --config toy                      OUT/toy/
+toy ablation           toy --config toy-ddpm-only            OUT/toy-ddpm-only/
 =====================  ===================================  ==================================
 
 ``tiny=True`` runs a minutes-long version of the same pipeline (1–2 trials, tiny models, one
 trajectory per block, short hovers) — the CI smoke test that the command works end to end.
 All models of all tasks are trained first, in one pool of ``workers`` processes (longest first).
-Wall time of each stage is recorded in ``OUT/reproduce.json``.
+Wall time of each stage is recorded in ``OUT/reproduce.json``. Resumable (:mod:`ddbench.stages`): an
+interrupted run continues where it stopped — trained models and flown cells are cached, and a stage
+whose outputs still match its config is skipped, its wall time carried over from the run that made it
+— so the protocol can be run in pieces.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ from ddbench.io import write_json, write_text
 from ddbench.provenance import provenance
 
 TASKS = ("paper-sim", "paper-adaptation", "hover-horizon")
+#: the toy experiment under equal treatment, and the first wave's DDPM-only settings as its ablation
+TOYS = ("toy", "toy-ddpm-only")
 
 
 def _shrink(cfg):
@@ -60,61 +66,71 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     from ddbench.eval.task import load_task
     from ddbench.report.tables import make_tables
 
+    from ddbench.stages import Stages
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    stages: dict[str, float] = {}
+    stages = Stages(out, log, resume)
     commands: list[str] = []
     t_all = time.perf_counter()
     cfgs = {name: _shrink(load_task(name)) if tiny else load_task(name) for name in TASKS}
     t0 = time.perf_counter()
-    jobs = _train_all(cfgs, workers, cache, log)
-    stages["training"] = round(time.perf_counter() - t0, 1)
-    for name in TASKS:
-        t0 = time.perf_counter()
-        cfg = cfgs[name]
-        run_dir = out / name
-        log(f"== {name}: {cfg.description}")
-        run_matrix(cfg, run_dir, workers=workers, resume=resume, cache=cache, log=log)
-        for fmt in ("md", "latex", "csv"):
-            make_tables(run_dir, fmt)
-        try:
-            from ddbench.report.figures import make_figures
+    jobs = _train_all(cfgs, workers, cache, log)        # cached models are found, not retrained
+    stages.wall_s["training"] = round(time.perf_counter() - t0, 1)
 
-            make_figures(run_dir)
-        except Exception as err:  # figures are a convenience; the tables are the result
-            log(f"figures for {name} skipped: {err}")
-        if name == "hover-horizon":
-            _horizon_outputs(run_dir)
+    def files(d: Path):
+        return lambda: (p for p in d.rglob("*") if p.is_file())
+
+    for name in TASKS:
+        cfg, run_dir = cfgs[name], out / name
+
+        def run_task(cfg=cfg, run_dir=run_dir, name=name):
+            log(f"== {name}: {cfg.description}")
+            run_matrix(cfg, run_dir, workers=workers, resume=resume, cache=cache, log=log)
+            for fmt in ("md", "latex", "csv"):
+                make_tables(run_dir, fmt)
+            try:
+                from ddbench.report.figures import make_figures
+
+                make_figures(run_dir)
+            except Exception as err:  # figures are a convenience; the tables are the result
+                log(f"figures for {name} skipped: {err}")
+            if name == "hover-horizon":
+                _horizon_outputs(run_dir)
+
+        stages.run(name, {"task": cfg.model_dump(mode="json"), "tiny": tiny}, run_task, files(run_dir))
         commands.append(f"ddbench eval matrix {name} --out {run_dir} --workers {workers}"
                         + (" (tiny variant)" if tiny else ""))
-        stages[name] = round(time.perf_counter() - t0, 1)
-    t0 = time.perf_counter()
     from ddbench.models.reference import REFERENCE_MODELS
 
     # the learned models' samples (references have no distribution to embed; the oracle needs truth)
     tsne_models = [j.out for j in jobs if j.label.endswith("for paper-adaptation")
                    and j.key["type"] not in REFERENCE_MODELS]
-    _multimodality(out / "multimodality", tiny, cache, log, tsne_models)
-    stages["multimodality"] = round(time.perf_counter() - t0, 1)
+    stages.run("multimodality", {"tiny": tiny, "models": [j.key for j in jobs if j.out in tsne_models]},
+               lambda: _multimodality(out / "multimodality", tiny, cache, log, tsne_models),
+               files(out / "multimodality"))
     commands.append(f"ddbench data collect --preset multimodal-infinity --out DATA && "
                     f"ddbench multimodality analysis DATA --out {out / 'multimodality'}/SCENARIO "
                     f"[--models CHECKPOINTS of paper-adaptation, for the t-SNE of the multimodal scenario]")
-    t0 = time.perf_counter()
-    _toy(out / "toy", tiny)
-    stages["toy"] = round(time.perf_counter() - t0, 1)
-    commands.append(f"ddbench toy --config toy --out {out / 'toy'}")
+    for toy_name in TOYS:
+        cfg_toy = _toy_config(toy_name, tiny)
+        stages.run(toy_name, cfg_toy.model_dump(mode="json"), lambda c=cfg_toy, n=toy_name: _toy(c, out / n),
+                   files(out / toy_name))
+        commands.append(f"ddbench toy --config {toy_name} --out {out / toy_name}")
     from ddbench.report.compare import compare_results
 
     write_text(out / "COMPARISON.md", compare_results(out))
     commands.append(f"ddbench report compare {out} --out {out / 'COMPARISON.md'}")
-    total = round(time.perf_counter() - t_all, 1)
-    res = {"out": str(out), "tiny": tiny, "wall_s": total, "stages_s": stages}
+    total = round(sum(stages.wall_s.values()), 1)
+    res = {"out": str(out), "tiny": tiny, "wall_s": total, "stages_s": dict(stages.wall_s),
+           "skipped": list(stages.skipped), "this_run_s": round(time.perf_counter() - t_all, 1)}
     prov = provenance({"tiny": tiny, "workers": workers}, 0, **res)
     write_json(out / "reproduce.json", prov)
     write_json(out / "provenance.json", prov)
     write_text(out / "COMMANDS.md", "# How each file here was made\n\n"
                f"All at once: `ddbench reproduce paper --out {out}`{' --tiny' if tiny else ''} "
-               f"({total:.0f} s on this machine).\n\n" + "\n".join(f"- `{c}`" for c in commands) + "\n")
+               f"({total:.0f} s of stages on this machine, summed over the runs that made them).\n\n"
+               + "\n".join(f"- `{c}`" for c in commands) + "\n")
     return res
 
 
@@ -189,15 +205,19 @@ def _multimodality(out: Path, tiny: bool, cache, log, tsne_models=()) -> None:
         log(f"multimodality ({scen}): {res.verdict.get('overall', '')}")
 
 
-def _toy(out: Path, tiny: bool) -> None:
+def _toy_config(name: str, tiny: bool):
     from ddbench.analysis import toy
-
     from ddbench.eval.task import builtin_tasks
 
-    cfg = toy.load_toy_config(builtin_tasks(matrix_only=False)["toy"])
+    cfg = toy.load_toy_config(builtin_tasks(matrix_only=False)[name])
     if tiny:  # one seed, two initial conditions, short training
         cfg = cfg.model_copy(update={"seeds": [0], "x0": [-1.0, 1.0]})
         cfg.dnn.steps = 200
         cfg.ddpm.steps = 300
-    res = toy.run_toy(cfg)
-    toy.write_toy_outputs(res, out)
+    return cfg
+
+
+def _toy(cfg, out: Path) -> None:
+    from ddbench.analysis import toy
+
+    toy.write_toy_outputs(toy.run_toy(cfg), out)

@@ -22,7 +22,7 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout)
     assert res["tiny"] is True and set(res["stages_s"]) == {"training", "paper-sim", "paper-adaptation", "hover-horizon",
-                                                            "multimodality", "toy"}
+                                                            "multimodality", "toy", "toy-ddpm-only"}
     prov = json.loads((out / "provenance.json").read_text())
     assert {"git_revision", "versions", "seed", "config"} <= set(prov)
     for task, table in (("paper-sim", "table-I"), ("paper-adaptation", "table-II")):
@@ -42,9 +42,29 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     assert list((out / "toy").iterdir())
     comparison = (out / "COMPARISON.md").read_text()  # ours beside the paper's published figures
     assert "Table I" in comparison and "Table II" in comparison and "Table III" in comparison
-    assert "0.022" in comparison  # the paper's DM-AC tracking error on A, from paper_reference.toml
+    # our own outputs carry the protocol: learned models trained on >= 2 seeds, intervals over seeds,
+    # a discrimination verdict per table column
+    rec = pd.read_parquet(out / "paper-sim" / "records.parquet")
+    assert rec.loc[rec["method"] == "DM-AC", "train_seed"].nunique() >= 2
+    assert "training seeds" in (out / "paper-sim" / "tables" / "table-I.md").read_text()
+    verdicts = json.loads((out / "paper-sim" / "tables" / "verdict.json").read_text())
+    assert verdicts and all(v["verdict"] for vs in verdicts.values() for v in vs)
+    assert (out / "toy-ddpm-only" / "toy.md").is_file()
     r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "compare", str(tmp_path / "nothing")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     commands = (out / "COMMANDS.md").read_text()
     assert "ddbench reproduce paper" in commands and "ddbench eval matrix paper-sim " in commands
+
+    # resume: a rerun skips every stage whose outputs match its config; a stage whose output was lost
+    # (here the toy table) runs again, alone, and the stage wall times are carried over
+    table_i = (out / "paper-sim" / "tables" / "table-I.md").read_bytes()
+    (out / "toy" / "toy.md").unlink()
+    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "reproduce", "paper", "--tiny", "--out", str(out),
+                        "--json"], capture_output=True, text=True, env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res2 = json.loads(r.stdout)
+    assert set(res2["skipped"]) == set(res["stages_s"]) - {"training", "toy"}
+    assert (out / "toy" / "toy.md").is_file() and (out / "paper-sim" / "tables" / "table-I.md").read_bytes() == table_i
+    for k in ("paper-sim", "paper-adaptation", "multimodality"):
+        assert res2["stages_s"][k] == res["stages_s"][k]
