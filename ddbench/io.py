@@ -12,6 +12,11 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
+#: the process umask, read once at import (os.umask can only be read by setting it): the temporary
+#: file of mkstemp is created 0600, and the renamed result gets the mode a plain open() would give
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
@@ -31,6 +36,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         yield tmp_path
         with open(tmp_path, "rb+") as fh:
             os.fsync(fh.fileno())
+        os.chmod(tmp_path, 0o666 & ~_UMASK)
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():

@@ -23,3 +23,18 @@ def test_failed_write_keeps_previous_file_and_leaves_no_temp(tmp_path):
             tmp.write_text("new, half")
             raise RuntimeError("writer died")
     assert target.read_text() == "old\n" and sorted(tmp_path.iterdir()) == [target]
+
+
+def test_written_files_get_the_umask_mode_not_the_temporary_0600(tmp_path):
+    """Results written atomically must be readable by others as a plain open() would make them."""
+    import os
+    import stat
+
+    umask = os.umask(0o022)
+    try:
+        p = write_text(tmp_path / "t.md", "x")
+    finally:
+        os.umask(umask)
+    from ddbench.io import _UMASK
+
+    assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~_UMASK
