@@ -96,11 +96,68 @@ def _truth(model: ResidualModel, log: FlightLog, steps: np.ndarray) -> np.ndarra
 #: condition's u_{t−1} (zero at t = 0 by convention) and the history are padding, not measurements.
 CONTEXT = 20
 
+#: Rows (window × draw) per model call: bounds memory — the DDPM's noise for one call is
+#: (K + 1) × rows × horizon × 3 float32, 17 MB at K = 20, horizon 16, with the sampler's
+#: activations of the same order — while keeping batches in the hundreds of windows
+#: (256 windows × 16 draws).
+BATCH_ROWS = 4096
+
+#: Seed streams of :func:`window_seeds`: the point estimate and the draws of a window are independent.
+POINT_STREAM, DRAW_STREAM = 0, 1
+
+
+def window_seeds(seed: int, flight: int, steps: np.ndarray, stream: int) -> np.ndarray:
+    """(N,) seeds, one per window, from ``SeedSequence((seed, flight, stream, step))``: a window's draws
+    depend on the evaluation seed, its flight, the stream and the step the window starts at — not on
+    the stride, the warm-up or the batch it is scored in."""
+    if seed < 0:
+        raise UserError(f"eval prediction: seed must be >= 0 (got {seed})")
+    return np.array([np.random.SeedSequence((int(seed), int(flight), int(stream), int(s))).generate_state(1, np.uint64)[0]
+                     for s in steps], dtype=np.uint64)
+
+
+def _chunks(n: int, size: int):
+    return (slice(i, min(i + size, n)) for i in range(0, n, size))
+
+
+def model_outputs(model: ResidualModel, ctx: Callable[[Any], Any], steps: np.ndarray, idx: np.ndarray,
+                  n_samples: int, seed: int, flight: int, batch_rows: int = BATCH_ROWS
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(point estimates (N, h, 3) for every window, draws (len(idx), S, h, 3) for windows ``idx``),
+    with at most ``batch_rows`` rows (window × draw) per model call. ``ctx(rows)`` is the windows'
+    Context; ``steps`` (N,) their start steps.
+
+    Deterministic models (``stochastic`` False: GP, SN-DNN, GPT, references): ``predict`` per chunk,
+    and ``sample`` per chunk from one generator, ``default_rng(seed + flight)``, drawn in window order
+    (the draws of a chunk continue the stream of the previous one: the GP's draws do not depend on the
+    chunk size). Stochastic models (DDPM): ``sample_seeded`` with a seed per window
+    (:func:`window_seeds`); the point estimate is one seeded draw, which is what ``predict`` returns
+    for a stochastic model (:class:`ResidualModel`), so the scores do not depend on the batching.
+    """
+    if batch_rows < 1:
+        raise UserError(f"eval prediction: batch_rows must be >= 1 (got {batch_rows})")
+    N = len(steps)
+    per_call = max(1, batch_rows // max(n_samples, 1))            # windows per call when drawing
+    model.seed(seed + flight)
+    if getattr(model, "stochastic", False):
+        ps = window_seeds(seed, flight, steps, POINT_STREAM)
+        ds = window_seeds(seed, flight, steps[idx], DRAW_STREAM)
+        pred = np.concatenate([model.sample_seeded(ctx(r), 1, ps[r])[:, 0] for r in _chunks(N, batch_rows)])
+        samp = np.concatenate([model.sample_seeded(ctx(idx[r]), n_samples, ds[r])
+                               for r in _chunks(len(idx), per_call)])
+        return pred, samp
+    pred = np.concatenate([model.predict(ctx(r)) for r in _chunks(N, batch_rows)])
+    rng = np.random.default_rng(seed + flight)
+    samp = np.concatenate([model.sample(ctx(idx[r]), n_samples, rng) for r in _chunks(len(idx), per_call)])
+    return pred, samp
+
 
 def evaluate_model(model: ResidualModel, logs: Sequence[FlightLog], *, n_samples: int = 16, stride: int = 3,
-                   segments: int = 10, seed: int = 0, batch: int = 1024, warmup: int = CONTEXT) -> list[dict[str, Any]]:
+                   segments: int = 10, seed: int = 0, batch_rows: int = BATCH_ROWS,
+                   warmup: int = CONTEXT) -> list[dict[str, Any]]:
     """One row of scores per flight; ``*_h{k}`` columns score horizon step k (target H_{t+k-1}).
-    Windows starting before step ``warmup`` are not scored (every model is scored on the same rows)."""
+    Windows starting before step ``warmup`` are not scored (every model is scored on the same rows).
+    The model is called on batches of windows (:func:`model_outputs`, ``batch_rows`` rows each)."""
     from ddbench.data.features import FeatureSpec
 
     rows = []
@@ -121,13 +178,9 @@ def evaluate_model(model: ResidualModel, logs: Sequence[FlightLog], *, n_samples
 
         target = w.target.astype(float)                               # (N, h, 3)
         H = target[:, 0]
-        model.seed(seed + fi)
-        pred = np.concatenate([model.predict(ctx(slice(i, i + batch)))
-                               for i in range(0, len(w), batch)])         # (N, h, 3)
         idx = np.arange(0, len(w), stride)
-        rng = np.random.default_rng(seed + fi)
-        samp_all = np.concatenate([model.sample(ctx(idx[i:i + batch]), n_samples, rng)
-                                   for i in range(0, len(idx), batch)])   # (n, S, h, 3)
+        pred, samp_all = model_outputs(model, ctx, np.asarray(w.step), idx, n_samples, seed, fi,
+                                       batch_rows)                    # (N, h, 3), (n, S, h, 3)
         samp = samp_all[:, :, 0]
         y = H[idx]
         lo, hi = np.quantile(samp, 0.05, axis=1), np.quantile(samp, 0.95, axis=1)

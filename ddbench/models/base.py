@@ -52,6 +52,8 @@ class ResidualModel(ABC):
     * ``predict(ctx)`` -> (B, horizon, 3): a point estimate (stochastic models: one sample drawn with
       the model's own generator, seeded by :meth:`seed`; GP/DNN: the mean).
     * ``sample(ctx, n, rng)`` -> (B, n, horizon, 3): n draws (deterministic models repeat the mean).
+    * ``sample_seeded(ctx, n, seeds)`` -> (B, n, horizon, 3): row i's n draws from its own seed, the
+      same whatever the batch (``eval prediction`` batches windows through it; the default loops).
     """
 
     name: ClassVar[str] = "base"
@@ -93,6 +95,22 @@ class ResidualModel(ABC):
         """(B, n, horizon, 3). Default: repeat ``predict`` (deterministic models)."""
         mean = self.predict(ctx)
         return np.repeat(mean[:, None], n, axis=1)
+
+    def sample_seeded(self, ctx: Context, n: int, seeds) -> np.ndarray:
+        """(B, n, horizon, 3): row i's n draws are ``sample(row i, n, numpy.random.default_rng(seeds[i]))``,
+        so they do not depend on which other rows share the call (``seeds``: B non-negative ints).
+
+        Default: one :meth:`sample` call per row, so every model and plugin keeps working; a model whose
+        rows are independent given their noise overrides it with one batched call that gives the same
+        draws (the DDPM stacks rows × draws into one sampler call)."""
+        seeds = np.asarray(seeds)
+        if seeds.shape != (ctx.batch,):
+            raise UserError(f"{self.name}: sample_seeded needs one seed per context row "
+                            f"({ctx.batch}), got shape {seeds.shape}")
+        if ctx.batch == 0:
+            return np.zeros((0, n, self.horizon, H_DIM))
+        return np.concatenate([self.sample(context_rows(ctx, slice(i, i + 1)), n, np.random.default_rng(int(s)))
+                               for i, s in enumerate(seeds)])
 
     def to_device(self, device: str) -> "ResidualModel":
         """Train and sample on ``device`` (one of :attr:`devices`); torch models move their network
@@ -180,6 +198,12 @@ class ResidualModel(ABC):
         except Exception as err:
             raise DataError(f"{directory}: cannot read {cls.name} weights ({type(err).__name__}: {err})") from None
         return obj
+
+
+def context_rows(ctx: Context, rows) -> Context:
+    """The rows ``rows`` (a slice or index array) of every batched field of ``ctx``."""
+    return Context(ctx.cond[rows], ctx.hist_cond[rows], ctx.hist_H[rows], ctx.hist_mask[rows],
+                   None if ctx.h_true is None else np.asarray(ctx.h_true)[rows])
 
 
 def construct(cls: type, name: str, *, horizon: int | None = None, preset: str | None = None,

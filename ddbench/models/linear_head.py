@@ -98,6 +98,11 @@ class LinearHead(ResidualModel):
         lin, c = self._shift(ctx)
         return lin[:, None] + self.inner.sample(c, n, rng)
 
+    def sample_seeded(self, ctx: Context, n: int, seeds) -> np.ndarray:
+        """The inner model's seeded draws (batched where it batches them) plus the linear map."""
+        lin, c = self._shift(ctx)
+        return lin[:, None] + self.inner.sample_seeded(c, n, seeds)
+
     # ---- checkpoints ----------------------------------------------------------------------------
     def save(self, path: str | Path, provenance: dict[str, Any] | None = None) -> Path:
         directory = Path(path)

@@ -135,14 +135,32 @@ class DDPMResidualModel(ResidualModel):
         H = self._sample_N(np.repeat(ctx.cond, n, axis=0), g)
         return H.reshape(B, n, self.horizon, H_DIM)
 
-    def _sample_N(self, cond: np.ndarray, g: torch.Generator, sampler: str | None = None,
-                  steps: int | None = None) -> np.ndarray:
+    def sample_seeded(self, ctx: Context, n: int, seeds) -> np.ndarray:
+        """(B, n, horizon, 3) in N, row i's draws from ``seeds[i]`` alone, in one sampler call: the noise
+        of row i is drawn as :meth:`sample` draws it for that row on its own (a torch generator seeded
+        from ``numpy.random.default_rng(seeds[i])``, shape (n_noise, n, horizon, 3)), and the rows' noise
+        is stacked along the batch — the U-Net treats rows independently, so the draws equal the
+        row-by-row ones to float rounding."""
+        self.check_context(ctx)
+        seeds = np.asarray(seeds)
+        if seeds.shape != (ctx.batch,):
+            return super().sample_seeded(ctx, n, seeds)          # the one-line shape error
+        if ctx.batch == 0:
+            return np.zeros((0, n, self.horizon, H_DIM))
+        s, k = self.cfg["sampler"], self.cfg["sampler_steps"]
+        noise = torch.cat([self.core.draw(n, s, k, torch.Generator().manual_seed(
+            int(np.random.default_rng(int(sd)).integers(0, 2 ** 63 - 1)))) for sd in seeds], dim=1)
+        H = self._sample_N(np.repeat(ctx.cond, n, axis=0), None, noise=noise)
+        return H.reshape(ctx.batch, n, self.horizon, H_DIM)
+
+    def _sample_N(self, cond: np.ndarray, g: torch.Generator | None, sampler: str | None = None,
+                  steps: int | None = None, noise: torch.Tensor | None = None) -> np.ndarray:
         cn = self.norm.cond(cond)
         self.n_out_of_range += int(np.count_nonzero(np.any(np.abs(cn) > self.OOR_SIGMA, axis=1)))
         c = torch.from_numpy(cn.astype(np.float32))
         s = self.cfg["sampler"] if sampler is None else sampler
         k = self.cfg["sampler_steps"] if sampler is None else steps
-        xn = self.core.sample_tensor(c, generator=g, sampler=s, steps=k).numpy().astype(np.float64)
+        xn = self.core.sample_tensor(c, generator=g, sampler=s, steps=k, noise=noise).numpy().astype(np.float64)
         return self.norm.H_inv(xn)
 
     # ---- persistence ------------------------------------------------------------------------
