@@ -22,6 +22,11 @@ the bounds every learned model must beat (:mod:`ddbench.models.reference`).
   and the observed H pooled within path segments (``segments`` by time), averaged over segments.
 Deterministic models (DNN) have zero spread: their ES equals the mean error norm and coverage is
 the fraction of exact hits (≈ 0).
+
+Batching (:func:`model_outputs`): the windows of a flight, and their draws, go to the model in calls of
+at most :data:`BATCH_ROWS` rows (window × draw). A stochastic model's draws are seeded per window
+(:func:`window_seeds`, :meth:`ResidualModel.sample_seeded`), so its scores do not depend on the batch
+size; deterministic models are called as before (predict per chunk, one generator for the GP's draws).
 """
 
 from __future__ import annotations
