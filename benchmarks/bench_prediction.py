@@ -45,7 +45,7 @@ def rows_of(seconds: float, horizon: int, n_samples: int, stride: int = 3, rate:
     ``stride``-th ``n_samples`` times."""
     from ddbench.eval.prediction import CONTEXT
 
-    n = int(round(seconds * rate)) - horizon + 1 - CONTEXT
+    n = round(seconds * rate) - horizon + 1 - CONTEXT
     return n + -(-n // stride) * n_samples
 
 
@@ -76,7 +76,7 @@ def run(seconds: float = 50.0, repeats: int = 1, n_samples: int = 16, target_sec
     eager = DDPMResidualModel(horizon=native.horizon, preset="cpu", fast=False)
     eager.core.load_state_dict(native.core.state_dict())
     eager.norm = native.norm
-    log = synthetic_flight(np.random.default_rng(0), steps=int(round(seconds * 30)), name="bench")
+    log = synthetic_flight(np.random.default_rng(0), steps=round(seconds * 30), name="bench")
     w = windows(log, native.horizon, CONTEXT, 0)
     w = w.subset(np.flatnonzero(w.step >= CONTEXT))
     variants = {

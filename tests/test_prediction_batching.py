@@ -59,15 +59,46 @@ def _assert_rows_close(a, b, atol, rel=0.0):
             assert ra[k] == pytest.approx(rb[k], rel=rel, abs=atol, nan_ok=True), k
 
 
+class _GPLike(ResidualModel):
+    """A fast stand-in for the GP: deterministic mean (the training mean), draws mean + N(0, 0.1²)
+    from the generator it is given, like the GP's (stochastic = False)."""
+
+    name = "gp-like"
+
+    def fit(self, data, progress=None):
+        self.check_data(data)
+        self.norm = data.norm
+        return FitReport(self.name, self.preset)
+
+    def predict(self, ctx):
+        self.check_context(ctx)
+        return np.broadcast_to(self.norm.H_mean + 0.1 * np.tanh(ctx.cond[:, None, :3]), (ctx.batch, self.horizon, 3))
+
+    def sample(self, ctx, n, rng=None):
+        return self.predict(ctx)[:, None] + 0.1 * rng.standard_normal((ctx.batch, n, 1, 3))
+
+    def _save_weights(self, directory):
+        pass
+
+    def _load_weights(self, directory):
+        pass
+
+
+_slow = pytest.mark.slow     # the fast cases (references, gp-like) cover the same property
+
+
 @pytest.mark.parametrize("make, rel", [
     (lambda: NominalModel(horizon=H), 0.0), (lambda: IndiModel(horizon=H), 0.0), (lambda: RidgeModel(horizon=H), 0.0),
-    (lambda: GPResidualModel(horizon=H, preset="tiny", points=12), 0.0),
-    (lambda: SNDNNResidualModel(horizon=H, preset="tiny", steps=30), 1e-6),
-    (lambda: GPTResidualModel(horizon=H, preset="tiny", steps=5, context=8, width=16, layers=1, heads=1), 1e-6),
-], ids=["nominal", "indi", "ridge", "gp", "sn-dnn", "gpt"])
+    (lambda: _GPLike(horizon=H), 0.0),
+    pytest.param(lambda: GPResidualModel(horizon=H, preset="tiny", points=12), 0.0, marks=_slow),
+    pytest.param(lambda: SNDNNResidualModel(horizon=H, preset="tiny", steps=30), 1e-6, marks=_slow),
+    pytest.param(lambda: GPTResidualModel(horizon=H, preset="tiny", steps=5, context=8, width=16, layers=1, heads=1),
+                 1e-6, marks=_slow),
+], ids=["nominal", "indi", "ridge", "gp-like", "gp", "sn-dnn", "gpt"])
 def test_deterministic_models_score_the_same_in_one_batch_and_in_small_ones(make, rel, data, test_logs):
-    """Whole-flight batches give the metrics of 48-window calls to 1e-9 (the GP too: its draws continue
-    one generator across chunks, so even its energy score and coverage are unchanged). The float32
+    """Whole-flight batches give the metrics of 48-window calls to 1e-9 (models that draw from the
+    generator they are given, the GP: the chunks continue one generator, so even the energy score
+    and coverage are unchanged). The float32
     torch nets (SN-DNN, GPT) to 1e-6 relative: a float32 matrix product's rounding depends on how many
     rows it multiplies (measured: 1e-9 relative differences)."""
     m = make()
@@ -95,7 +126,7 @@ def test_ddpm_batched_draws_equal_the_row_by_row_draws(ddpm, data):
 
 
 def test_ddpm_scores_do_not_depend_on_the_batch_size(ddpm, short_logs):
-    """A flight scored in 4096-row calls (all windows at once) and in 4-row calls (one window's 4
+    """A flight scored in calls of the default size (all windows at once) and in 4-row calls (one window's 4
     draws per call) gives the same scores to 1e-5; another evaluation seed gives other draws."""
     big = evaluate_model(ddpm, short_logs, n_samples=4)
     _assert_rows_close(big, evaluate_model(ddpm, short_logs, n_samples=4, batch_rows=4), atol=1e-5)
@@ -165,7 +196,7 @@ def test_model_calls_stay_within_the_row_budget(ddpm, test_logs):
 
     ddpm._sample_N = spy
     try:
-        w_ctx = lambda r: Context(np.zeros((40, 12))[r])           # noqa: E731
+        w_ctx = lambda r: Context(np.zeros((40, 12))[r])
         pred, samp = model_outputs(ddpm, w_ctx, np.arange(20, 60), np.arange(0, 40, 3), 8, 0, 0, batch_rows=30)
     finally:
         del ddpm._sample_N

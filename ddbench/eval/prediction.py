@@ -101,11 +101,12 @@ def _truth(model: ResidualModel, log: FlightLog, steps: np.ndarray) -> np.ndarra
 #: condition's u_{t−1} (zero at t = 0 by convention) and the history are padding, not measurements.
 CONTEXT = 20
 
-#: Rows (window × draw) per model call: bounds memory — the DDPM's noise for one call is
-#: (K + 1) × rows × horizon × 3 float32, 17 MB at K = 20, horizon 16, with the sampler's
-#: activations of the same order — while keeping batches in the hundreds of windows
-#: (256 windows × 16 draws).
-BATCH_ROWS = 4096
+#: Rows (window × draw) per model call (64 windows × 16 draws): bounds memory. The DDPM's native
+#: sampler keeps a work arena of ≈ 97 KB per row for the ``cpu`` net (≈ 100 MB at 1024 rows; before
+#: batching by rows a call held up to 16 384 rows, 1.6 GB) and its noise is (K + 1) × 48 float32 per
+#: row (4 MB). Its per-row cost does not fall beyond a few rows (measured flat from 1 to 1024), so
+#: larger calls would buy nothing but memory.
+BATCH_ROWS = 1024
 
 #: Seed streams of :func:`window_seeds`: the point estimate and the draws of a window are independent.
 POINT_STREAM, DRAW_STREAM = 0, 1
