@@ -104,9 +104,8 @@ CONTEXT = 20
 #: Rows (window × draw) per model call (64 windows × 16 draws): bounds memory. The DDPM's native
 #: sampler keeps a work arena of ≈ 97 KB per row for the ``cpu`` net (≈ 100 MB at 1024 rows; before
 #: batching by rows a call held up to 16 384 rows, 1.6 GB) and its noise is (K + 1) × 48 float32 per
-#: row (4 MB). Its per-row cost does not fall with the batch (measured flat from 1 to 1024 rows on the
-#: AVX2 host, benchmarks/bench_prediction.py and issue 20), so
-#: larger calls would buy nothing but memory.
+#: row (4 MB). Its per-row cost does not fall with the batch (flat from 1 to 1024 rows on the AVX2
+#: host, issue 20), so larger calls would buy nothing but memory.
 BATCH_ROWS = 1024
 
 #: Seed streams of :func:`window_seeds`: the point estimate and the draws of a window are independent.
