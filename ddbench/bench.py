@@ -74,7 +74,8 @@ def sim_dt(sim) -> float:
     return float(getattr(sim, "dt", 0.002))
 
 
-def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 3) -> dict[str, Any]:
+def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 3,
+                 backend: str = "auto") -> dict[str, Any]:
     """Real-time factors (simulated s per wall s) of a PID hover and of 60 s DM-AC hovers at K = 20
     with the paper-size DDPM (``dmac_k20_*``) and with the default ``cpu``-preset size
     (``dmac_cpu_k20_*``, the network ``ddbench train`` builds unless told otherwise); each the
@@ -91,7 +92,7 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 
         from ddbench.eval.matrix import build_controller
 
         for key, preset in (("dmac_k20", "paper"), ("dmac_cpu_k20", "cpu")):
-            model = untrained_paper_ddpm(preset=preset)
+            model = untrained_paper_ddpm(preset=preset, backend=backend)
             runs = [fly(FlightSpec(trajectory="hover", duration=duration, hold=0.0),
                         build_controller("ac", has_model=True), model, [0]) for _ in range(repeats)]
             wall = float(np.median([r.wall_s for r in runs]))
@@ -104,7 +105,7 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 
     return out
 
 
-def lockstep_bench(batches=(1, 2, 4, 8, 16, 32, 64), duration: float = 4.0) -> dict[str, Any]:
+def lockstep_bench(batches=(1, 2, 4, 8, 16, 32, 64), duration: float = 4.0, backend: str = "auto") -> dict[str, Any]:
     """DM-AC hover flights of B lockstep trials (one model call per control step for all B):
     flights per minute, counted as 60 s flights (B·duration/60 per wall minute), and the gain over
     B = 1 measured in the same run. Paper-size DDPM, K = 20, one thread."""
@@ -112,7 +113,7 @@ def lockstep_bench(batches=(1, 2, 4, 8, 16, 32, 64), duration: float = 4.0) -> d
     from ddbench.eval.matrix import build_controller
 
     _threads1()
-    model = untrained_paper_ddpm()
+    model = untrained_paper_ddpm(backend=backend)
     out: dict[str, Any] = {"lockstep_duration_s": duration}
     base = None
     for B in batches:
@@ -125,7 +126,7 @@ def lockstep_bench(batches=(1, 2, 4, 8, 16, 32, 64), duration: float = 4.0) -> d
     return out
 
 
-def few_step_bench(checkpoint: str, data: str, repeats: int = 10) -> dict[str, Any]:
+def few_step_bench(checkpoint: str, data: str, repeats: int = 10, backend: str | None = None) -> dict[str, Any]:
     """DDIM and DPM-Solver++ at 1–20 steps against the K-step ancestral sampler of a trained DDPM
     checkpoint on 256 windows of held-out flight logs ``data`` (e.g. a ``paper-test`` collection):
     latency at B = 1, RMSE and energy score (N)."""
@@ -135,7 +136,7 @@ def few_step_bench(checkpoint: str, data: str, repeats: int = 10) -> dict[str, A
     from ddbench.models.ddpm.bench import few_step_curve
 
     _threads1()
-    model = load_checkpoint(checkpoint)
+    model = load_checkpoint(checkpoint, backend=backend)
     if model.name != "ddpm":
         raise UserError(f"{checkpoint}: bench few-step needs a ddpm checkpoint, got '{model.name}'")
     split = SequenceDataset.from_logs(data, horizon=model.horizon, val_fraction=0.0).train  # all held out
@@ -149,7 +150,7 @@ def few_step_bench(checkpoint: str, data: str, repeats: int = 10) -> dict[str, A
     return out
 
 
-def untrained_paper_ddpm(horizon: int = 16, preset: str = "paper"):
+def untrained_paper_ddpm(horizon: int = 16, preset: str = "paper", backend: str = "auto"):
     """A DDPM of the ``preset``'s size (default the paper's) with identity normalisation: latency is
     what is measured, not accuracy.
 
@@ -159,15 +160,15 @@ def untrained_paper_ddpm(horizon: int = 16, preset: str = "paper"):
     from ddbench.data.dataset import Normaliser
     from ddbench.models.ddpm.model import DDPMResidualModel
 
-    m = DDPMResidualModel(horizon=horizon, preset=preset)
+    m = DDPMResidualModel(horizon=horizon, preset=preset, backend=backend)
     m.norm = Normaliser(np.zeros(12), np.ones(12), np.array([0, 0, 15.0]), np.ones(3))
     return m
 
 
 def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print,
-        model: str | None = None, data: str | None = None) -> dict[str, Any]:
+        model: str | None = None, data: str | None = None, backend: str = "auto") -> dict[str, Any]:
     """``all`` runs the four that need no trained model; ``lockstep`` and ``few-step`` (needs
-    ``model`` and ``data``) run when named."""
+    ``model`` and ``data``) run when named. ``backend``: the DDPM's (:mod:`ddbench.accel.backend`)."""
     from ddbench.errors import UserError
 
     parts = ("sampler", "train", "sim", "flight")
@@ -185,17 +186,17 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
         if p == "sampler":
             from ddbench.models.ddpm.bench import sampler_bench
 
-            res.update(sampler_bench(repeats=repeats))
+            res.update(sampler_bench(repeats=repeats, backend=backend))
         elif p == "train":
             from ddbench.models.ddpm.bench import train_bench
 
-            res.update(train_bench())
+            res.update(train_bench(backend=backend))
         elif p == "sim":
             res.update(sim_bench())
         elif p == "flight":
-            res.update(flight_bench())
+            res.update(flight_bench(backend=backend))
         elif p == "lockstep":
-            res.update(lockstep_bench())
+            res.update(lockstep_bench(backend=backend))
         elif p == "few-step":
-            res.update(few_step_bench(model, data, repeats=max(3, repeats // 2)))
+            res.update(few_step_bench(model, data, repeats=max(3, repeats // 2), backend=backend))
     return res

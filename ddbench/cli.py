@@ -138,6 +138,28 @@ app.add_typer(check_app, name="check")
 
 
 # ---- fly ---------------------------------------------------------------------------------------
+BACKEND_HELP = ("ddpm: native | eager | auto — the compiled sampler and training tape, plain PyTorch, or native "
+                "where it can run (a fallback warns with its reason; default: the model's config, auto)")
+
+
+def _check_backend(backend: str) -> str:
+    from ddbench.accel.backend import check_choice
+
+    return check_choice(backend, "--backend")
+
+
+def _backend_override(model: str, backend: str) -> dict[str, Any]:
+    """{"backend": ...} for a model that has one; ``native`` for one that has not is an error."""
+    from ddbench import registry
+
+    _check_backend(backend)
+    if getattr(registry.models.get(model), "has_backend", False):
+        return {"backend": backend}
+    if backend == "native":
+        raise UserError(f"--backend native: model '{model}' has no native backend (use auto or eager)")
+    return {}
+
+
 @app.command()
 def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | any registered controller"),
         model: Optional[str] = typer.Option(None, help="registered model name (needs --checkpoint)"),
@@ -153,6 +175,7 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         payload_step: Optional[str] = typer.Option(None, help="TIME:KG mid-flight payload change, e.g. 10:0.4"),
         out: Optional[Path] = typer.Option(None, help="folder for the flight log(s) and plot"),
         device: Optional[str] = typer.Option(None, help="cpu | cuda | auto (default auto: a GPU when torch sees one)"),
+        backend: Optional[str] = typer.Option(None, help=BACKEND_HELP),
         as_json: bool = typer.Option(False, "--json")) -> None:
     """Fly one condition and report RMS tracking error, max error, crash, model time and ETE."""
     from ddbench.eval.closed_loop import FlightSpec, fly as run_fly
@@ -168,7 +191,9 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
 
         registry.models.get(model)
         raise UserError(f"--model {model} needs --checkpoint DIR (train one with `ddbench train --model {model}`)")
-    mdl = load_checkpoint(checkpoint) if checkpoint is not None else None
+    if backend is not None:
+        _check_backend(backend)
+    mdl = load_checkpoint(checkpoint, backend=backend) if checkpoint is not None else None
     if mdl is not None and model is not None and mdl.name != model:
         raise UserError(f"{checkpoint}: checkpoint is of model '{mdl.name}', not '{model}'")
     if mdl is not None:
@@ -206,13 +231,13 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         from ddbench.report.flight_plot import flight_plot
 
         from ddbench.io import write_json
-        from ddbench.provenance import provenance
+        from ddbench.provenance import backend_of, provenance
 
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "provenance.json", provenance(
             {**spec.model_dump(mode="json"), "controller": controller, "gains": gains,
              "checkpoint": str(checkpoint) if checkpoint else None}, seed, trials=trials,
-            device=mdl.device if mdl is not None else None))
+            device=mdl.device if mdl is not None else None, backend=backend_of(mdl)))
         for i, log in enumerate(res.logs):
             stem = f"{controller}_{trajectory}_s{seed + i}"
             files.append(str(log.save(out / f"{stem}.parquet")))
@@ -298,7 +323,7 @@ def train(model: str = typer.Option(..., help="registered model name"),
           out: Optional[Path] = typer.Option(None, help="checkpoint folder (default runs/models/MODEL-PRESET)"),
           set_: list[str] = typer.Option([], "--set", help="config override KEY=VALUE (TOML value)"),
           threads: int = typer.Option(1, min=1, help="torch threads (ddpm: 2 are ≈ 1.2× faster on 2 free cores)"),
-          workers: int = typer.Option(1, min=1, help="ddpm: data-parallel training processes (batch/W each)"),
+          backend: Optional[str] = typer.Option(None, help=BACKEND_HELP),
           val_split: Optional[str] = typer.Option(None, help="auto | by-time | by-flight | fraction (default auto: "
                                                   "by-flight with >= 5 flights, else the last part of each flight)"),
           val_fraction: Optional[float] = typer.Option(None, help="share held out for validation (default 0.2)"),
@@ -315,10 +340,8 @@ def train(model: str = typer.Option(..., help="registered model name"),
     from ddbench.train import train_model
 
     overrides = _overrides(set_)
-    if workers > 1:
-        if model != "ddpm":
-            raise UserError(f"--workers {workers}: data-parallel training exists for ddpm only, not '{model}'")
-        overrides["train_workers"] = workers
+    if backend is not None:
+        overrides.update(_backend_override(model, backend))
     out = out or Path("runs") / "models" / f"{model}-{preset}"
     from ddbench.data.features import FeatureSpec
 
@@ -629,12 +652,13 @@ def bench(what: str = typer.Argument("all", help="sampler | train | sim | flight
           repeats: int = typer.Option(20, help="timed repeats (medians reported)"),
           model: Optional[Path] = typer.Option(None, "--model", help="few-step: a trained ddpm checkpoint"),
           data: Optional[Path] = typer.Option(None, "--data", help="few-step: flight logs to evaluate on"),
+          backend: str = typer.Option("auto", help=BACKEND_HELP),
           as_json: bool = typer.Option(False, "--json")) -> None:
     """Speed figures as ratios against a baseline measured in the same run."""
     from ddbench import bench as bench_mod
 
     res = bench_mod.run(what, repeats=repeats, log=_log, model=str(model) if model else None,
-                        data=str(data) if data else None)
+                        data=str(data) if data else None, backend=_check_backend(backend))
     emit(res, as_json, "\n".join(f"{k}: {v}" for k, v in res.items()))
 
 

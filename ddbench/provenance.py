@@ -52,23 +52,24 @@ def machine() -> dict[str, Any]:
 
 
 def native_paths() -> dict[str, str]:
-    """Which compiled paths this process has used so far: "native", the reason it fell back, or
-    "not used" (a path is only built when first needed; results agree to float rounding either way)."""
+    """Whether the simulator's compiled rotor pipeline was used in this process: "native", the reason
+    it fell back, or "not used". (A model's backend is recorded from the model itself, :func:`backend_of`.)"""
     import sys
 
-    out = {}
-    for key, mod in (("ddpm_sampler", "ddbench.models.ddpm.native.runner"),
-                     ("ddpm_training", "ddbench.models.ddpm.train_fast"), ("sim_rotor", "ddbench.sim.native_rotor")):
-        lib = getattr(sys.modules[mod], "_LIB", None) if mod in sys.modules else None
-        if lib is None or not lib.tried:
-            out[key] = "not used"
-        else:
-            out[key] = "native" if lib.lib is not None else f"fallback ({lib.reason})"
-    tape = sys.modules.get("ddbench.models.ddpm.train_tape")
-    if out["ddpm_training"] == "native":
-        # the whole-network body (default) and the per-layer one differ in float rounding
-        out["ddpm_training_body"] = "tape" if tape is not None and tape.USED else "per-layer"
-    return out
+    mod = sys.modules.get("ddbench.sim.native_rotor")
+    lib = getattr(mod, "_LIB", None)
+    if lib is None or not lib.tried:
+        return {"sim_rotor": "not used"}
+    return {"sim_rotor": "native" if lib.lib is not None else f"fallback ({lib.reason})"}
+
+
+def backend_of(model: Any) -> dict[str, Any] | None:
+    """The backend a model was built with (:meth:`ddbench.accel.backend.Backend.record`), through a
+    linear head to the model it wraps; None for a model without one (it runs plain PyTorch / numpy)."""
+    while model is not None and not hasattr(model, "backend") and hasattr(model, "inner"):
+        model = model.inner
+    b = getattr(model, "backend", None)
+    return b.record() if hasattr(b, "record") else None
 
 
 def config_hash(obj: Any) -> str:

@@ -18,7 +18,7 @@ from ddbench.data.dataset import SequenceDataset
 from ddbench.data.features import FeatureSpec
 from ddbench.errors import UserError
 from ddbench.io import atomic_path, write_json
-from ddbench.provenance import provenance
+from ddbench.provenance import backend_of, provenance
 
 
 def load_dataset(data: str | Path, horizon: int, context: int = 20, seed: int = 0, val_split: str | None = None,
@@ -96,12 +96,13 @@ def train_model(name: str, data: str | Path, preset: str = "tiny", *, out: str |
                        "horizon": model.horizon, "features": ds.features}, seed, device=model.device, dataset={"train_windows": len(ds.train),
                                                                 "val_windows": len(ds.val),
                                                                 "flights": len(ds.flights), **ds.split},
-                      component=component)
+                      component=component, backend=backend_of(model))
     model.save(out, provenance=prov)
     write_json(out / "fit.json", report.to_dict())
     curve_png = training_curve(report, out / "training-curve.png")
     return {"model": name, "preset": preset, "checkpoint": str(out), "steps": report.steps, "device": model.device,
             "train_loss": report.train_loss, "val_rmse_n": report.val_rmse, "wall_s": report.wall_s,
+            "backend": backend_of(model),
             "curve_png": str(curve_png) if curve_png else None}
 
 

@@ -1,4 +1,4 @@
-"""Adam + clipping + EMA on flat buffers (ddpm/flat.py) is torch's Adam, clip_grad_norm_ and EMA,
+"""Adam + clipping + EMA on flat buffers (ddbench/accel/flat.py) is torch's Adam, clip_grad_norm_ and EMA,
 keeps torch's optimiser state format, and training leaves the garbage collector as it found it."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import pytest
 import torch
 from torch import nn
 
-from ddbench.models.ddpm import flat as FL
-from ddbench.models.ddpm import train_fast
+from ddbench.accel import flat as FL
+from ddbench.accel import train_kernels
 from ddbench.models.ddpm.core import DiffusionCore
 
 
@@ -39,8 +39,8 @@ def _reference_steps(net, ema, steps, lr=1e-2, clip=1.0, start=0, opt=None):
     return opt
 
 
-def _flat_steps(net, ema, steps, lr=1e-2, clip=1.0, start=0, opt=None):
-    opt = opt or FL.FlatAdam(net.parameters(), lr=lr)
+def _flat_steps(net, ema, steps, lr=1e-2, clip=1.0, start=0, opt=None, kernels=None):
+    opt = opt or FL.FlatAdam(net.parameters(), lr=lr, kernels=kernels)
     ema_flat = FL.flatten_(list(ema.parameters()))
     for k in range(start, start + steps):
         opt.zero_grad()
@@ -52,15 +52,14 @@ def _flat_steps(net, ema, steps, lr=1e-2, clip=1.0, start=0, opt=None):
 
 
 @pytest.mark.parametrize("native", [True, False])
-def test_flat_adam_equals_torch_adam_with_clipping_and_ema(native, monkeypatch):
-    if native and train_fast.load_library() is None:
+def test_flat_adam_equals_torch_adam_with_clipping_and_ema(native):
+    kernels = train_kernels.load() if native else None             # else torch's fused kernel
+    if native and kernels is None:
         pytest.skip("training kernels not built")
-    if not native:
-        monkeypatch.setattr(FL, "_kernels", lambda: None)          # torch's fused kernel instead
     a, b = _net(), _net()
     ea, eb = copy.deepcopy(a), copy.deepcopy(b)
     _reference_steps(a, ea, 12)
-    _flat_steps(b, eb, 12)
+    _flat_steps(b, eb, 12, kernels=kernels)
     for x, y in zip(list(a.parameters()) + list(ea.parameters()), list(b.parameters()) + list(eb.parameters())):
         assert torch.allclose(x, y, rtol=1e-5, atol=1e-6)
 
@@ -88,7 +87,7 @@ def test_optimiser_state_round_trips_through_torch_adam():
 
 
 def test_native_adam_step_does_not_depend_on_the_thread_count():
-    lib = train_fast.load_library()
+    lib = train_kernels.load()
     if lib is None:
         pytest.skip("training kernels not built")
     rng = np.random.default_rng(0)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import gc
 import weakref
 
-from ddbench.gcpause import young_collections_only
+from ddbench.accel.gcpause import young_collections_only
 
 
 class _Node:

@@ -35,7 +35,7 @@ def test_train_then_eval_prediction_and_bad_inputs(tmp_path):
     assert res["steps"] == 150 and (ck / "model.json").is_file() and (ck / "training-curve.png").is_file()
     prov = json.loads((ck / "model.json").read_text())["provenance"]
     assert {"config", "seed", "versions", "git_revision", "native"} <= set(prov)
-    assert prov["native"]["ddpm_training"] == "not used"          # an SN-DNN run builds no DDPM kernels
+    assert prov["backend"] is None and res["backend"] is None    # an SN-DNN has no native backend
 
     r = cli("eval", "prediction", "--models", str(ck), "--data", str(test), "--json")
     assert r.returncode == 0, r.stderr
@@ -54,4 +54,6 @@ def test_train_then_eval_prediction_and_bad_inputs(tmp_path):
     # not a flight-log folder; unknown model
     one_line_exit2(cli("train", "--model", "gp", "--data", str(tmp_path / "nowhere")), "nowhere")
     one_line_exit2(cli("train", "--model", "oracle-9000", "--data", str(data)), "oracle-9000", "ddpm")
-    one_line_exit2(cli("train", "--model", "gp", "--data", str(data), "--workers", "2"), "--workers", "ddpm only")
+    one_line_exit2(cli("train", "--model", "gp", "--data", str(data), "--backend", "native"), "--backend native",
+                   "no native backend")
+    one_line_exit2(cli("train", "--model", "ddpm", "--data", str(data), "--backend", "fast"), "--backend", "auto")

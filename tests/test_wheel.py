@@ -25,8 +25,7 @@ def _resources() -> dict[str, list[Path]]:
     """module -> the files it loads (a folder stands for the files in it)."""
     from ddbench.data import importers
     from ddbench.eval import task
-    from ddbench.models.ddpm import train_fast
-    from ddbench.models.ddpm.native import runner
+    from ddbench.accel import native_unet, train_kernels
     from ddbench.report import compare
     from ddbench.sim import native_rotor, scenario, vehicle
     from ddbench.trajectories import library
@@ -44,8 +43,8 @@ def _resources() -> dict[str, list[Path]]:
         "ddbench/data/importers/__init__.py": files(importers.MAPPING_DIR),
         "ddbench/report/compare.py": [compare.REFERENCE],
         "ddbench/sim/native_rotor.py": with_headers(native_rotor.SOURCE),
-        "ddbench/models/ddpm/native/runner.py": with_headers(runner.SOURCE),
-        "ddbench/models/ddpm/train_fast.py": with_headers(train_fast.SOURCE),
+        "ddbench/accel/native_unet.py": with_headers(native_unet.SOURCE),
+        "ddbench/accel/train_kernels.py": with_headers(train_kernels.SOURCE),
         "ddbench/trajectories/library.py": files(library._data_path("complex-a").parent),
         # the catalog lists vehicles and scenarios from the same folders as vehicle.py/scenario.py
         "ddbench/catalog.py": files(vehicle.VEHICLE_DIR) + files(scenario.SCENARIO_DIR),

@@ -82,7 +82,7 @@ class DDPMCfg(StrictModel):
     estimate: Literal["median", "mean", "sample"] = "median"
     sampler: str = "ddpm"
     sample_steps: int | None = None
-    fast: bool = True               # DiffusionCore's fast inference path (same numbers as eager)
+    backend: Literal["native", "eager", "auto"] = "auto"   # DiffusionCore's backend (ddbench.accel.backend)
     transform: Literal["asinh", "none"] = "asinh"   # target coordinates the DDPM models (module doc)
 
 
@@ -210,9 +210,8 @@ def fit_ddpm(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
 
     c = cfg.ddpm
     nx, nd = _Robust(x), _Robust(d)
-    core = DiffusionCore(cond_dim=1, x_dim=1, horizon=1, net="mlp", K=c.K, hidden=c.hidden, seed=seed)
-    if device != "cpu":
-        core.to_device(device)
+    core = DiffusionCore(cond_dim=1, x_dim=1, horizon=1, net="mlp", K=c.K, hidden=c.hidden, seed=seed,
+                         backend=c.backend, device=device)
     fwd, inv = (np.arcsinh, np.sinh) if c.transform == "asinh" else (np.asarray, np.asarray)
     core.fit(nx.fwd(x)[:, None].astype(np.float32), fwd(nd.fwd(d))[:, None, None].astype(np.float32),
              steps=c.steps, batch=c.batch, lr=c.lr)
@@ -221,8 +220,7 @@ def fit_ddpm(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
 
     def predict(xq):
         cond = np.repeat(nx.fwd(xq)[:, None], m, axis=0).astype(np.float32)
-        s = core.sample(cond, generator=gen, sampler=c.sampler, steps=c.sample_steps,
-                        fast=c.fast)[:, 0, 0].reshape(len(xq), m)
+        s = core.sample(cond, generator=gen, sampler=c.sampler, steps=c.sample_steps)[:, 0, 0].reshape(len(xq), m)
         s = inv(s)
         est = np.median(s, 1) if c.estimate == "median" else s.mean(1)
         return nd.inv(est)

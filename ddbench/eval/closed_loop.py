@@ -38,7 +38,7 @@ from ddbench.control.base import Controller
 from ddbench.data.flightlog import FlightLog
 from ddbench.data.residual import true_residual
 from ddbench.errors import UserError
-from ddbench.gcpause import young_collections_only
+from ddbench.accel.gcpause import young_collections_only
 from ddbench.types import COND_DIM, H_DIM, Context, make_cond
 
 #: |Ĥ| above this many vehicle weights is treated as absurd (fault)
@@ -191,7 +191,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     plan_idx = 0
     plan = None
     diag_rows: dict[str, list[np.ndarray]] = {}
-    with young_collections_only() as gc_tick:      # no full collections mid-flight (see ddbench.gcpause)
+    with young_collections_only() as gc_tick:      # no full collections mid-flight (see ddbench.accel.gcpause)
         for k in range(n_steps):
             gc_tick()
             t = sim.t

@@ -160,16 +160,25 @@ class ResidualModel(ABC):
         })
         return directory
 
+    #: the model takes a ``backend`` config key (native | eager | auto, :mod:`ddbench.accel.backend`)
+    has_backend: ClassVar[bool] = False
+
     @classmethod
-    def load(cls, path: str | Path) -> "ResidualModel":
+    def load(cls, path: str | Path, backend: str | None = None) -> "ResidualModel":
+        """The checkpoint's model; ``backend`` (``--backend``) replaces the saved one where the model has one."""
         from ddbench.data.dataset import Normaliser
 
         directory = Path(path)
         meta = read_model_json(directory)
         if meta["model"] != cls.name:
             raise DataError(f"{directory}: checkpoint is of model '{meta['model']}', not '{cls.name}'")
+        config = dict(meta.get("config", {}))
+        if backend is not None and cls.has_backend:
+            config["backend"] = backend
+        elif backend == "native":
+            raise UserError(f"--backend native: model '{cls.name}' has no native backend (use auto or eager)")
         obj = construct(cls, cls.name, horizon=meta["horizon"], preset=meta["preset"],
-                        config=meta.get("config", {}), where=f"{directory}: checkpoint config")
+                        config=config, where=f"{directory}: checkpoint config")
         obj.norm = Normaliser.from_dict(meta["norm"]) if meta.get("norm") else None
         obj.features = meta.get("features")
         obj.cond_dim = int(meta.get("cond_dim", COND_DIM))
@@ -216,14 +225,18 @@ def read_model_json(directory: Path) -> dict[str, Any]:
     return meta
 
 
-def load_checkpoint(path: str | Path) -> ResidualModel:
-    """Load any registered model's checkpoint directory."""
+def load_checkpoint(path: str | Path, backend: str | None = None) -> ResidualModel:
+    """Load any registered model's checkpoint directory (``backend``: see :meth:`ResidualModel.load`)."""
     from ddbench import registry
 
     meta = read_model_json(Path(path))
     if meta.get("linear_head"):
         from ddbench.models.linear_head import LinearHead
 
-        return LinearHead.load(path)
+        return LinearHead.load(path, backend=backend)
     cls = registry.models.get(meta["model"])
-    return cls.load(path)
+    if backend is None or not cls.has_backend:
+        if backend == "native":
+            raise UserError(f"--backend native: model '{cls.name}' has no native backend (use auto or eager)")
+        return cls.load(path)
+    return cls.load(path, backend=backend)

@@ -110,11 +110,11 @@ class LinearHead(ResidualModel):
         return directory
 
     @classmethod
-    def load(cls, path: str | Path) -> LinearHead:
+    def load(cls, path: str | Path, backend: str | None = None) -> LinearHead:
         from ddbench.models.base import load_checkpoint
 
         directory = Path(path)
-        obj = cls(load_checkpoint(directory / INNER))
+        obj = cls(load_checkpoint(directory / INNER, backend=backend))
         obj.head = RidgeModel.load(directory / HEAD)
         return obj
 

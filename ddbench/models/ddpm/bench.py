@@ -38,37 +38,33 @@ def paper_core(horizon: int = 16, seed: int = 0, **kw) -> DiffusionCore:
     return DiffusionCore(12, 3, horizon, dim=16, dim_mults=(1, 2, 4, 8), seed=seed, **kw)
 
 
-def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 20)) -> dict:
-    """K = 20 ancestral sample of the paper-size net, fast vs eager at B = 1 and 10, plus few-step
-    DDIM / DPM-Solver++ latencies (fast path, B = 1) and the eager-vs-fast max |Δ| under the same noise."""
-    from ddbench.models.ddpm.fast import FastSampler
-
+def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 20), backend: str = "auto") -> dict:
+    """K = 20 ancestral sample of the paper-size net, on ``backend`` vs eager at B = 1 and 10, plus
+    few-step DDIM / DPM-Solver++ latencies (``backend``, B = 1) and the max |Δ| to eager under the same noise."""
     torch.set_num_threads(1)
-    core = paper_core(horizon)
     t0 = time.perf_counter()
-    core.fast_sampler()
-    script = FastSampler(core, backend="torchscript")
+    core = paper_core(horizon, backend=backend)
+    if core.backend.native("sampler"):
+        core.native_sampler()
     out: dict = {"n_params": core.n_params, "fast_build_s": time.perf_counter() - t0, "repeats": repeats,
-                 "threads": torch.get_num_threads(), "horizon": horizon, "backend": core.fast_sampler().backend}
+                 "threads": torch.get_num_threads(), "horizon": horizon, "backend": core.backend.runs("sampler"),
+                 "backend_record": core.backend.record()}
     g = torch.Generator().manual_seed(0)
     max_diff = 0.0
     for B in (1, 10):
         c = torch.randn(B, 12, generator=g)
         noise = core.draw(B, "ddpm", None, g)
+
         def fast(c=c, noise=noise):
-            return core.sample_tensor(c, noise=noise, fast=True)
+            return core.sample_tensor(c, noise=noise)
 
         def eager(c=c, noise=noise):
-            return core.sample_tensor(c, noise=noise, fast=False)
+            return core.sample_tensor(c, noise=noise, backend="eager")
 
-        def torchscript(c=c, noise=noise):
-            return script(c, noise, "ddpm", None)
-
-        max_diff = max(max_diff, float((fast() - eager()).abs().max()), float((torchscript() - eager()).abs().max()))
-        r = _median_ms({"fast": fast, "eager": eager, "torchscript": torchscript}, repeats)
+        max_diff = max(max_diff, float((fast() - eager()).abs().max()))
+        r = _median_ms({"fast": fast, "eager": eager}, repeats)
         out[f"ddpm_k20_b{B}_ms"] = r["fast"]
         out[f"eager_k20_b{B}_ms"] = r["eager"]
-        out[f"torchscript_k20_b{B}_ms"] = r["torchscript"]
         out[f"speedup_b{B}"] = r["eager"] / r["fast"]
         r = _median_ms({"fast": fast, "eager": eager}, repeats, clock="cpu")
         out[f"ddpm_k20_b{B}_cpu_ms"] = r["fast"]
@@ -82,37 +78,33 @@ def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 2
         for s in few_steps:
             noise = core.draw(1, sampler, s, g)
             fns[f"{sampler}_s{s}_b1_ms"] = (lambda sm=sampler, st=s, nz=noise:
-                                           core.sample_tensor(c, noise=nz, sampler=sm, steps=st, fast=True))
+                                           core.sample_tensor(c, noise=nz, sampler=sm, steps=st))
     out.update(_median_ms(fns, repeats))
     return out
 
 
 def _plain_eager_steps(core: DiffusionCore, c: np.ndarray, x: np.ndarray, steps: int, batch: int,
                        lr: float = 2e-4) -> None:
-    """The textbook PyTorch loop the baseline is: the eager network (never :mod:`.train_fast`),
-    per-parameter Adam, clipping and EMA updates."""
+    """The textbook PyTorch loop the baseline is: the eager network (``core`` must have the eager
+    backend), per-parameter Adam, clipping and EMA updates."""
     net, ema = core.net, core.ema
     opt = torch.optim.Adam(net.parameters(), lr=lr, foreach=False)
     g = torch.Generator().manual_seed(0)
     ct, xt = torch.from_numpy(c), torch.from_numpy(x)
-    fast_train, core.fast_train = core.fast_train, False
-    try:
-        for _ in range(steps):
-            idx = torch.randint(0, len(ct), (batch,), generator=g)
-            loss = core.loss(ct[idx], xt[idx], g)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0, foreach=False)
-            opt.step()
-            with torch.no_grad():
-                for pe, p in zip(ema.parameters(), net.parameters()):
-                    pe.mul_(0.995).add_(p.detach(), alpha=0.005)
-    finally:
-        core.fast_train = fast_train
+    for _ in range(steps):
+        idx = torch.randint(0, len(ct), (batch,), generator=g)
+        loss = core.loss(ct[idx], xt[idx], g)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0, foreach=False)
+        opt.step()
+        with torch.no_grad():
+            for pe, p in zip(ema.parameters(), net.parameters()):
+                pe.mul_(0.995).add_(p.detach(), alpha=0.005)
 
 
 def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1, rounds: int = 5,
-                workers: int = 2) -> dict:
+                backend: str = "auto") -> dict:
     """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256.
 
     Ways of running a step, each timed over ``steps`` steps after one untimed warm-up step (the
@@ -120,38 +112,34 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     run does once), all of them in every one of ``rounds`` rounds of the same run:
 
     * ``train_ms`` / ``train_2threads_ms``: ``DiffusionCore.fit`` as ``ddbench train [--threads 2]``
-      runs it — the :mod:`.train_fast` network path (C kernels + GEMM convolutions), Adam, clipping
-      and EMA each one call on flat buffers (:mod:`.flat`) — with ``threads`` (default 1) and 2 threads;
+      runs it on ``backend`` (native: the training tape of :mod:`ddbench.accel.tape`, Adam, clipping
+      and EMA each one call on flat buffers, :mod:`ddbench.accel.flat`) with ``threads`` (default 1) and 2;
     * ``train_plain_eager_ms`` / ``train_plain_eager_2threads_ms``: the plain eager loop
       (:func:`_plain_eager_steps`) with 1 and 2 torch threads;
-    * ``train_eager_fit_ms``: ``fit`` with the eager network (what the bookkeeping alone gives).
+    * ``train_eager_fit_ms``: ``fit`` on the eager backend (what the bookkeeping alone gives).
 
     Times are medians over the rounds. The speed-up is paired: per round, the faster eager loop
     (1 or 2 threads: eager PyTorch given both cores) over the faster ``fit`` (1 or 2 threads), and
     ``train_best_speedup_vs_plain`` is the median of those ratios (``..._range`` their min and max),
-    so that the machine's drift between rounds cancels. With ``workers`` > 1 also data-parallel
-    training (:func:`parallel_train_bench`, reported apart, in its own processes).
+    so that the machine's drift between rounds cancels.
     """
     torch.set_num_threads(threads)
-    core = paper_core(horizon, fast_train=True)
+    core = paper_core(horizon, backend=backend)
+    eager = paper_core(horizon, backend="eager")
     rng = np.random.default_rng(0)
     c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
     x = rng.normal(size=(batch * 4, horizon, 3)).astype(np.float32)
 
-    def fit(fast_train: bool, n_threads: int, n_steps: int):
-        core.fast_train = fast_train
+    def fit(cr: DiffusionCore, n_threads: int, n_steps: int):
         torch.set_num_threads(n_threads)
-        try:
-            core.fit(c, x, steps=n_steps, batch=batch, lr=2e-4)
-        finally:
-            core.fast_train = True
+        cr.fit(c, x, steps=n_steps, batch=batch, lr=2e-4)
 
     def plain(n_threads: int, n_steps: int):
         torch.set_num_threads(n_threads)
-        _plain_eager_steps(core, c, x, n_steps, batch)
+        _plain_eager_steps(eager, c, x, n_steps, batch)
 
-    runs = {"train_ms": lambda n: fit(True, threads, n), "train_2threads_ms": lambda n: fit(True, 2, n),
-            "train_eager_fit_ms": lambda n: fit(False, threads, n),
+    runs = {"train_ms": lambda n: fit(core, threads, n), "train_2threads_ms": lambda n: fit(core, 2, n),
+            "train_eager_fit_ms": lambda n: fit(eager, threads, n),
             "train_plain_eager_ms": lambda n: plain(1, n), "train_plain_eager_2threads_ms": lambda n: plain(2, n)}
     times: dict[str, list[float]] = {k: [] for k in runs}
     cpu: list[float] = []
@@ -177,28 +165,15 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     base = min(out["train_plain_eager_ms"], out["train_plain_eager_2threads_ms"])
     best = min(ms, out["train_2threads_ms"])
     speedup = float(np.median(ratios))
-    out.update({"train_cpu_ms": float(np.median(cpu)), "train_backend": core.train_backend,
+    out.update({"train_cpu_ms": float(np.median(cpu)), "train_backend": core.backend.runs("training"),
+                "train_backend_record": core.backend.record(),
                 "train_speedup_vs_plain": base / ms, "train_vs_jax_reference_561ms": 561.0 / ms,
                 "train_best_ms": best, "train_best_speedup_vs_plain": speedup,
                 "train_best_speedup_vs_plain_range": [float(min(ratios)), float(max(ratios))],
                 "train_best_vs_jax_reference_561ms": 561.0 / best,
                 "train_meets_2x": speedup >= 2.0, "batch": batch, "train_threads": threads, "rounds": rounds,
                 "paper_50k_steps_h": best * 50_000 / 3.6e6})
-    if workers > 1:
-        out.update(parallel_train_bench(core, c, x, 4 * steps, batch, workers))
     return out
-
-
-def parallel_train_bench(core: DiffusionCore, c: np.ndarray, x: np.ndarray, steps: int, batch: int,
-                         workers: int) -> dict:
-    """Data-parallel ``fit(workers=W)`` (W one-thread processes, the fast training path, shared-memory
-    all-reduce): the median wall time between consecutive steps in rank 0, after 3 warm-up steps
-    (the helpers' start-up is not counted)."""
-    stamps: list[float] = []
-    core.fit(c, x, steps=steps + 3, batch=batch, lr=2e-4, workers=workers, eval_every=1,
-             progress=lambda *_: stamps.append(time.perf_counter()))
-    dp_ms = float(np.median(np.diff(stamps[3:]))) * 1e3
-    return {f"train_dp{workers}_ms": dp_ms, f"train_dp{workers}_vs_jax_reference_561ms": 561.0 / dp_ms}
 
 
 def energy_score(samples: np.ndarray, y: np.ndarray) -> float:

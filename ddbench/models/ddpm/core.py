@@ -15,6 +15,11 @@ gradient clipping at 1.0. Exponential moving average of the weights, used at inf
 
 (the warm-up term keeps short runs from evaluating near-initial EMA weights). Also used by the
 toy 1-D experiment (``net="mlp"``).
+
+``backend`` ("native" | "eager" | "auto", :mod:`ddbench.accel.backend`) is resolved once, here, for
+two parts: the ``sampler`` (the C program of :mod:`ddbench.accel.sampler`) and ``training`` (the
+tape of :mod:`ddbench.accel.tape` and the one-pass Adam of :mod:`ddbench.accel.flat`). The result,
+:attr:`DiffusionCore.backend`, is what runs and what provenance records.
 """
 
 from __future__ import annotations
@@ -28,13 +33,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from ddbench.accel import backend as accel_backend
+from ddbench.accel.flat import FlatAdam, flatten_, is_flat
+from ddbench.accel.gcpause import young_collections_only
 from ddbench.errors import DataError, UserError
-from ddbench.gcpause import young_collections_only
 from ddbench.io import atomic_path
 from ddbench.models.ddpm import samplers as S
-from ddbench.models.ddpm import train_fast
-from ddbench.models.ddpm.flat import FlatAdam, flatten_, is_flat
-from ddbench.models.ddpm.parallel import Group, allreduce_mean, gather_generators, pack_state, rank_seed
 from ddbench.models.ddpm.schedule import Schedule
 from ddbench.models.ddpm.unet import MLPDenoiser, TemporalUnet, check_horizon, n_params
 
@@ -46,7 +50,7 @@ class DiffusionCore:
                  prediction: str = "epsilon", clip: float | None = 8.0, dim: int = 16,
                  dim_mults: tuple = (1, 2, 4, 8), film: bool = False, ema_decay: float = 0.995, seed: int = 0,
                  variance: str = "beta_tilde", hidden: int = 128, eps_skip: bool = True, groups: int = 8,
-                 fast: bool = False, fast_train: bool = False):
+                 backend: str = "auto", device: str = "cpu"):
         if net not in NETS:
             raise UserError(f"ddpm: net must be one of {', '.join(NETS)} (got '{net}')")
         if not 0.0 <= ema_decay < 1.0:
@@ -74,18 +78,48 @@ class DiffusionCore:
         self.ema = copy.deepcopy(self.net).eval().requires_grad_(False)
         self.ema_updates = 0
         self.steps_done = 0
-        self.fast = bool(fast)
-        self._fast_sampler = None
-        #: train through :mod:`.train_fast` (same function and gradients, C kernels) when it is built
-        self.fast_train = bool(fast_train)
-        self._train_fast_ok: bool | None = None
+        self._native_sampler = None
         #: torch device of the networks (:meth:`to_device`); the native kernels run on "cpu" only
         self.device = "cpu"
+        self.requested_backend = accel_backend.check_choice(backend, "ddpm: backend")
+        if device != "cpu":
+            self._move(device)
+        #: what runs (sampler, training) and why a part runs eager (:mod:`ddbench.accel.backend`)
+        self.backend = self._choose_backend()
+
+    def _choose_backend(self) -> accel_backend.Backend:
+        from ddbench.accel import native_unet, tape, train_kernels
+
+        def off_cpu() -> str | None:
+            return None if self.on_cpu else f"the networks are on {self.device} (native runs on the CPU)"
+
+        def sampler() -> str | None:
+            if native_unet.load_library() is None:
+                return native_unet.native_disabled_reason()
+            return off_cpu() or native_unet.why_unsupported(self.ema)
+
+        def training() -> str | None:
+            if train_kernels.load() is None:
+                return train_kernels.why_not()
+            return off_cpu() or tape.why_unsupported(self.net)
+
+        requested = self.requested_backend
+        if self.net_kind == "mlp" and requested == "auto":    # no native path exists to fall back from
+            requested = "eager"
+        return accel_backend.choose("ddpm", requested, {"sampler": sampler, "training": training})
 
     def to_device(self, device: str) -> DiffusionCore:
         """Move the networks and schedule constants to ``device`` ("cpu" | "cuda"). Off the CPU the
-        native sampler and training kernels are not used (torch's kernels run instead); noise and
-        batch indices are still drawn on the CPU from the same generators, then moved."""
+        native sampler and training kernels cannot run: the backend is resolved again (``auto``
+        warns and runs eager, ``native`` is an error); noise and batch indices are still drawn on
+        the CPU from the same generators, then moved."""
+        if str(device) == self.device:
+            return self
+        self._move(device)
+        self.backend = self._choose_backend()
+        return self
+
+    def _move(self, device: str) -> None:
         import dataclasses
 
         self.device = str(device)
@@ -94,9 +128,8 @@ class DiffusionCore:
         self.sched = dataclasses.replace(self.sched, **{f.name: getattr(self.sched, f.name).to(self.device)
                                                         for f in dataclasses.fields(self.sched)})
         self.pred.sa_t, self.pred.s1a_t = self.pred.sa_t.to(self.device), self.pred.s1a_t.to(self.device)
-        self._fast_sampler = None
+        self._native_sampler = None
         self._ema_flat = None
-        return self
 
     @property
     def on_cpu(self) -> bool:
@@ -122,26 +155,19 @@ class DiffusionCore:
         return torch.mean((out - x0) ** 2)
 
     def _train_forward(self, net, xk: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """net(xk, k, c), on the :mod:`.train_fast` path for the training network when enabled."""
-        if net is self.net and getattr(self, "fast_train", False) and torch.is_grad_enabled() and self.on_cpu:
-            if getattr(self, "_train_fast_ok", None) is None:
-                self._train_fast_ok = train_fast.available(net)
-            if self._train_fast_ok:
-                return train_fast.forward(net, xk, k, c)
-        return net(xk, k, c)
+        """net(xk, k, c), on the training tape for the training network when the backend's training
+        part is native."""
+        if net is self.net and torch.is_grad_enabled() and self.backend.native("training"):
+            from ddbench.accel import tape
 
-    @property
-    def train_backend(self) -> str:
-        """'native' when training runs through :mod:`.train_fast`, else 'eager'."""
-        if not self.fast_train or not self.on_cpu:
-            return "eager"
-        return "native" if train_fast.available(self.net) else "eager"
+            return tape.forward(net, xk, k, c)
+        return net(xk, k, c)
 
     def _ema_weight(self) -> float:
         """1 - d of the next EMA update, d = min(decay, (1 + n)/(10 + n)) (module doc); counts it."""
         n = self.ema_updates
         self.ema_updates += 1
-        self._fast_sampler = None
+        self._native_sampler = None
         return 1.0 - min(self.ema_decay, (1.0 + n) / (10.0 + n))
 
     def _ema_target(self, flat: torch.Tensor) -> tuple[torch.Tensor, float]:
@@ -154,34 +180,31 @@ class DiffusionCore:
     def fit(self, cond: np.ndarray, x: np.ndarray, *, steps: int, batch: int, lr: float,
             val: tuple[np.ndarray, np.ndarray] | None = None, progress=None, eval_every: int = 0,
             val_metric: Callable[[DiffusionCore], dict] | None = None, checkpoint_every: int | None = None,
-            checkpoint_path: str | Path | None = None, resume: bool = False, grad_clip: float = 1.0,
-            workers: int = 1) -> list[dict]:
+            checkpoint_path: str | Path | None = None, resume: bool = False, grad_clip: float = 1.0) -> list[dict]:
         """Train ``steps`` Adam steps on normalised (cond (N, cond_dim), x (N, horizon, x_dim)).
 
         Returns the curve: one record per ``eval_every`` steps (and the last) with ``step``,
         ``train_loss`` (mean since the previous record), ``val_loss`` if ``val`` is given, plus
         whatever ``val_metric(self)`` returns. ``progress(step, steps, info)`` is called alongside.
         With ``checkpoint_every`` and ``checkpoint_path`` the weights, EMA, optimiser and RNG state are
-        saved atomically; ``resume=True`` continues from that file if it exists. ``workers`` > 1
-        trains data-parallel over that many local processes (:mod:`.parallel`), batch/workers each.
+        saved atomically; ``resume=True`` continues from that file if it exists.
         """
         cond_t, x_t = self._check_arrays(cond, x, "training")
         if steps < 0 or batch < 1 or not lr > 0:
             raise UserError(f"ddpm: need steps >= 0, batch >= 1, lr > 0 (got {steps}, {batch}, {lr})")
         val_t = self._check_arrays(*val, "validation") if val is not None else None
-        workers = int(workers)
-        if workers < 1 or batch % workers:
-            raise UserError(f"ddpm: workers must be >= 1 and divide the batch (got workers={workers}, batch={batch})")
-        if workers > 1 and not self.on_cpu:
-            raise UserError(f"ddpm: data-parallel training (workers={workers}) runs on the CPU only, not {self.device}")
         if not self.on_cpu:
             cond_t, x_t = cond_t.to(self.device), x_t.to(self.device)
             val_t = tuple(a.to(self.device) for a in val_t) if val_t is not None else None
-        opt = FlatAdam(self.net.parameters(), lr=lr)         # Adam, clipping and EMA in one pass (.flat)
-        g = torch.Generator().manual_seed(rank_seed(self.seed, 0))
+        kernels = None
+        if self.backend.native("training"):
+            from ddbench.accel import train_kernels
+
+            kernels = train_kernels.load()
+        opt = FlatAdam(self.net.parameters(), lr=lr, kernels=kernels)   # Adam, clipping and EMA in one pass
+        g = torch.Generator().manual_seed(self.seed + 1)
         curve: list[dict] = []
         start = 0
-        gens = None
         ck = Path(checkpoint_path) if checkpoint_path is not None else None
         if resume and ck is not None and ck.is_file():
             st = self._read_checkpoint(ck)
@@ -189,60 +212,45 @@ class DiffusionCore:
             opt.load_state_dict(st["opt"])
             g.set_state(st["gen"])
             start, curve = int(st["step"]), list(st["curve"])
-            gens = st.get("gens")                       # per-rank generators of a data-parallel run
+            if st.get("gens"):
+                raise DataError(f"{ck}: a data-parallel training state (several generators); "
+                                "data-parallel training was removed, restart the run")
         eval_every = int(eval_every) or max(1, steps)
         N = len(cond_t)
         ck_every = checkpoint_every if ck is not None else None
-        group = None
-        if workers > 1 and start < steps:
-            group = Group(workers, {"state": pack_state(self, opt.state_dict() if start else None), "gens": gens,
-                                    "n_params": self.n_params,
-                                    "cond": cond_t, "x": x_t, "steps": steps, "start": start,
-                                    "batch": batch // workers, "lr": lr, "grad_clip": grad_clip,
-                                    "ck_every": ck_every})
         self.net.train()
         acc, n_acc, t0 = 0.0, 0, time.perf_counter()
-        ok = False
-        try:
-            with young_collections_only() as gc_tick:     # no full collections mid-training (ddbench.gcpause)
-                for step in range(start + 1, steps + 1):
-                    gc_tick()
-                    loss = self.train_step(opt, g, cond_t, x_t, N, batch // workers, grad_clip, workers, ema=True)
-                    self.steps_done = step
-                    acc += loss
-                    n_acc += 1
-                    self._after_step(step, steps, eval_every, acc, n_acc, t0, curve, val_t, val_metric, progress,
-                                     ck, ck_every, opt, g, workers)
-                    if step % eval_every == 0 or step == steps:
-                        acc, n_acc = 0.0, 0
-            ok = True
-        finally:
-            if group is not None:
-                group.close(ok)
+        with young_collections_only() as gc_tick:     # no full collections mid-training (accel.gcpause)
+            for step in range(start + 1, steps + 1):
+                gc_tick()
+                loss = self.train_step(opt, g, cond_t, x_t, N, batch, grad_clip, ema=True)
+                self.steps_done = step
+                acc += loss
+                n_acc += 1
+                self._after_step(step, steps, eval_every, acc, n_acc, t0, curve, val_t, val_metric, progress,
+                                 ck, ck_every, opt, g)
+                if step % eval_every == 0 or step == steps:
+                    acc, n_acc = 0.0, 0
         self.net.eval()
         return curve
 
     def train_step(self, opt: FlatAdam, g: torch.Generator, cond_t: torch.Tensor, x_t: torch.Tensor, N: int,
-                   batch: int, grad_clip: float, world: int = 1, ema: bool = False) -> float:
-        """One Adam step on ``batch`` windows drawn with ``g``; with ``world`` > 1 the gradients (and
-        the returned loss) are averaged over the process group first; with ``ema`` the EMA update
-        rides in the same pass (:meth:`FlatAdam.step`)."""
+                   batch: int, grad_clip: float, ema: bool = False) -> float:
+        """One Adam step on ``batch`` windows drawn with ``g``; with ``ema`` the EMA update rides in
+        the same pass (:meth:`FlatAdam.step`)."""
         idx = torch.randint(0, N, (batch,), generator=g)
         if not self.on_cpu:
             idx = idx.to(cond_t.device)
         loss = self.loss(cond_t[idx], x_t[idx], g)
         opt.zero_grad()
         loss.backward()
-        if world > 1:
-            value = allreduce_mean(self.net, loss)
-        else:
-            value = float(loss.detach())
+        value = float(loss.detach())
         opt.step(grad_clip or 0.0, self._ema_target(opt.flat) if ema else None)
         return value
 
     def _after_step(self, step, steps, eval_every, acc, n_acc, t0, curve, val, val_metric, progress, ck,
-                    ck_every, opt, g, workers) -> None:
-        """Rank 0's bookkeeping after a step: the curve record, progress, checkpoint."""
+                    ck_every, opt, g) -> None:
+        """The bookkeeping after a step: the curve record, progress, checkpoint."""
         if step % eval_every == 0 or step == steps:
             rec: dict[str, Any] = {"step": step, "train_loss": acc / n_acc, "wall_s": time.perf_counter() - t0}
             if val is not None:
@@ -255,8 +263,7 @@ class DiffusionCore:
         elif progress is not None:                  # between records: the running loss, for progress lines
             progress(step, steps, {"train_loss": acc / n_acc})
         if ck is not None and ck_every and (step % ck_every == 0 or step == steps):
-            gens = gather_generators(g, workers) if workers > 1 else None
-            self._write_checkpoint(ck, opt, g, step, curve, gens)
+            self._write_checkpoint(ck, opt, g, step, curve)
 
     @torch.no_grad()
     def val_loss(self, c: torch.Tensor, x0: torch.Tensor, max_n: int = 4096) -> float:
@@ -266,25 +273,27 @@ class DiffusionCore:
 
     # ------------------------------------------------------------------------------------------
     def sample(self, cond: np.ndarray, *, generator: torch.Generator | None = None, sampler: str = "ddpm",
-               steps: int | None = None, fast: bool | None = None) -> np.ndarray:
+               steps: int | None = None) -> np.ndarray:
         """(B, horizon, x_dim) samples in normalised units, one per row of ``cond`` (B, cond_dim)."""
         c = torch.as_tensor(np.asarray(cond, dtype=np.float32))
         if c.ndim != 2 or c.shape[1] != self.cond_dim:
             raise UserError(f"ddpm: condition must have shape (B, {self.cond_dim}); got {tuple(c.shape)}")
-        return self.sample_tensor(c, generator=generator, sampler=sampler, steps=steps, fast=fast).numpy()
+        return self.sample_tensor(c, generator=generator, sampler=sampler, steps=steps).numpy()
 
     def draw(self, B: int, sampler: str, steps: int | None, generator: torch.Generator | None) -> torch.Tensor:
         return S.draw_noise(S.n_noise(sampler, self.K, steps), (B, self.horizon, self.x_dim), generator)
 
-    def sample_tensor(self, c: torch.Tensor, *, generator=None, sampler="ddpm", steps=None, fast=None,
-                      noise: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, horizon, x_dim) CPU tensor of samples; off the CPU (:meth:`to_device`) the eager
-        sampler runs on the device (noise drawn on the CPU, then moved)."""
+    def sample_tensor(self, c: torch.Tensor, *, generator=None, sampler="ddpm", steps=None,
+                      noise: torch.Tensor | None = None, backend: str | None = None) -> torch.Tensor:
+        """(B, horizon, x_dim) CPU tensor of samples, on the backend's sampler (``backend="eager"``
+        runs the eager sampler whatever the backend, e.g. to compare the two); off the CPU
+        (:meth:`to_device`) the eager sampler runs on the device (noise drawn on the CPU, then moved)."""
         noise = self.draw(c.shape[0], sampler, steps, generator) if noise is None else noise
-        use_fast = (self.fast if fast is None else fast) and self.on_cpu
+        if backend not in (None, "eager"):
+            raise UserError(f"ddpm: sample_tensor(backend=...) takes None or 'eager' (got {backend!r})")
         with torch.inference_mode():
-            if use_fast:
-                return self.fast_sampler()(c, noise, sampler, steps)
+            if backend is None and self.backend.native("sampler"):
+                return self.native_sampler()(c, noise, sampler, steps)
             if not self.on_cpu:
                 c, noise = c.to(self.device), noise.to(self.device)
             B = c.shape[0]
@@ -292,18 +301,18 @@ class DiffusionCore:
             net = lambda x, k: self.ema(x, ks[k], c)
             return S.sample(net, self.sched, self.pred, noise, sampler, steps, self.variance).cpu()
 
-    def fast_sampler(self):
-        if self._fast_sampler is None:
-            from ddbench.models.ddpm.fast import FastSampler
+    def native_sampler(self):
+        """The native sampler of the current EMA weights (built on first use after a weight change)."""
+        if self._native_sampler is None:
+            from ddbench.accel.sampler import NativeSampler
 
-            self._fast_sampler = FastSampler(self)
-        return self._fast_sampler
+            self._native_sampler = NativeSampler(self)
+        return self._native_sampler
 
-    def __getstate__(self):        # picklable (e.g. for a process pool): the fast path is rebuilt lazily
+    def __getstate__(self):        # picklable (e.g. for a process pool): the native parts are rebuilt there
         d = dict(self.__dict__)
-        d["_fast_sampler"] = None
-        d["_train_fast_ok"] = None             # the other process checks its own build
-        d["_ema_flat"] = None                  # the EMA's flat buffer (.flat), rebuilt there
+        d["_native_sampler"] = None
+        d["_ema_flat"] = None                  # the EMA's flat buffer (accel.flat), rebuilt there
         return d
 
     # ------------------------------------------------------------------------------------------
@@ -329,7 +338,7 @@ class DiffusionCore:
             raise DataError(f"ddpm: weights do not fit the network ({str(err).splitlines()[0]})") from None
         self.ema_updates = int(d.get("ema_updates", 0))
         self.steps_done = int(d.get("steps_done", 0))
-        self._fast_sampler = None
+        self._native_sampler = None
 
     # ------------------------------------------------------------------------------------------
     def _check_arrays(self, cond, x, what):
@@ -347,10 +356,10 @@ class DiffusionCore:
             raise DataError(f"ddpm: NaN or inf in {what} data")
         return torch.from_numpy(cond), torch.from_numpy(np.ascontiguousarray(x))
 
-    def _write_checkpoint(self, path: Path, opt, g, step, curve, gens=None) -> None:
+    def _write_checkpoint(self, path: Path, opt, g, step, curve) -> None:
         with atomic_path(path) as tmp:
             torch.save({"core": self.state_dict(), "opt": opt.state_dict(), "gen": g.get_state(),
-                        "step": step, "curve": curve, "gens": gens}, tmp)
+                        "step": step, "curve": curve}, tmp)
 
     @staticmethod
     def _read_checkpoint(path: Path) -> dict:

@@ -7,10 +7,10 @@ samples x̂0 in normalised units, returned as Ĥ = norm.H_inv(x̂0) in N, world 
 
 Config keys (override the preset): sampler ("ddpm" | "ddim" | "dpmpp"), sampler_steps (None = K),
 prediction ("epsilon" | "x0"), eps_skip, clip (σ, None = off), film, variance ("beta_tilde" | "beta"),
-steps, batch, lr, dim, dim_mults, groups, K, ema_decay, seed, fast (default True: the
-:mod:`.fast` path, equal to eager within 1e-4), fast_train (default True: the :mod:`.train_fast`
-path, the same function and gradients to float rounding), net ("unet" | "mlp"), val_rows, eval_every,
-checkpoint_every. ``n_out_of_range`` counts condition rows beyond ±8σ of the training data.
+steps, batch, lr, dim, dim_mults, groups, K, ema_decay, seed, backend ("auto" default | "native" |
+"eager": the compiled sampler and training tape of :mod:`ddbench.accel`, equal to eager within 1e-4,
+resolved once at construction; :attr:`backend` says what runs), net ("unet" | "mlp"), val_rows,
+eval_every, checkpoint_every. ``n_out_of_range`` counts condition rows beyond ±8σ of the training data.
 
 The linear head that the first wave gave the DDPM alone (``linear_mean``) is now a model-independent
 option, :mod:`ddbench.models.linear_head` (``linear_head = true`` for any model in a task).
@@ -40,6 +40,7 @@ LINEAR = "ddpm_linear_mean.npz"        # written by checkpoints from before the 
 
 class DDPMResidualModel(ResidualModel):
     name = "ddpm"
+    has_backend = True
     stochastic = True
     devices = ("cpu", "cuda")
 
@@ -61,9 +62,9 @@ class DDPMResidualModel(ResidualModel):
         core = DiffusionCore(cond_dim, H_DIM, self.horizon, net=c["net"], K=c["K"], prediction=c["prediction"],
                              clip=c["clip"], dim=c["dim"], dim_mults=c["dim_mults"], film=c["film"],
                              ema_decay=c["ema_decay"], seed=c["seed"], variance=c["variance"],
-                             eps_skip=c["eps_skip"], groups=c["groups"], fast=c["fast"],
-                             fast_train=c["fast_train"])
-        return core.to_device(self.device) if self.device != "cpu" else core
+                             eps_skip=c["eps_skip"], groups=c["groups"], backend=c["backend"],
+                             device=self.device)
+        return core
 
     def _fit_width(self) -> None:
         """Rebuild the core when the condition width (set from the data or checkpoint) differs."""
@@ -74,6 +75,11 @@ class DDPMResidualModel(ResidualModel):
 
     def _move(self, device: str) -> None:
         self.core.to_device(device)
+
+    @property
+    def backend(self):
+        """What runs (:class:`ddbench.accel.backend.Backend`); ``backend.record()`` is its provenance entry."""
+        return self.core.backend
 
     @property
     def n_params(self) -> int:
@@ -108,7 +114,6 @@ class DDPMResidualModel(ResidualModel):
         ck_path = Path(checkpoint_dir) / "ddpm_train_state.pt" if checkpoint_dir is not None else None
         t0 = time.perf_counter()
         curve = self.core.fit(cond, x, steps=int(c["steps"]), batch=int(c["batch"]), lr=float(c["lr"]),
-                              workers=int(c["train_workers"]),
                               progress=progress, eval_every=int(c["eval_every"]), val_metric=val_metric,
                               checkpoint_every=ck_every, checkpoint_path=ck_path, resume=resume)
         last = curve[-1] if curve else {}

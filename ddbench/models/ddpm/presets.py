@@ -5,7 +5,7 @@
 * ``cpu``   — meant to train in ≤ 15 min on 2 CPU cores: the paper's block design at dim 16 with one
   level fewer, mults (1, 2, 4) (≈ 0.25 M parameters), batch 128, 6 000 steps, lr 1e-3 (a larger lr
   compensates for fewer samples seen). Measured full runs, one thread, shared 2-core machine:
-  5.0 min on paper-train with the fast training path (:mod:`.train_fast`; 10.0 min eager, the
+  5.0 min on paper-train with the native training backend (:mod:`ddbench.accel.tape`; 10.0 min eager, the
   same validation RMSE 0.2009 N), 11.1 min on paper-sim-train beside a second training (eager). Accuracy
   relative to ``paper``, both trained on ``paper-train`` (the paper preset took ≈ 2 h of CPU):
   validation RMSE 0.201 vs 0.203 N; held-out complex A–D at 0.4 kg RMSE 0.201 vs 0.215 N, energy
@@ -13,8 +13,9 @@
 * ``tiny``  — tests and the 5-minute demo (≈ 30 s on one idle core): dim 16, mults (1, 2), batch 64,
   800 steps, lr 2e-3.
 
-``train_workers`` (default 1): data-parallel training over that many local processes, batch/W
-windows each (``ddbench train --workers W``; see :mod:`.parallel`).
+``backend`` (default "auto"): "native" | "eager" | "auto", the compiled sampler and training tape
+or plain PyTorch (:mod:`ddbench.accel.backend`; ``--backend`` on the command line). The keys
+``fast`` and ``fast_train`` of older checkpoints are read as ``backend``: false → "eager".
 
 The linear head (H minus a ridge map of the condition) is not a DDPM option: it wraps any model
 (:mod:`ddbench.models.linear_head`).
@@ -35,10 +36,11 @@ PRESETS: dict[str, dict] = {
 
 #: defaults shared by every preset (overridable through the model config)
 COMMON: dict = {"K": 20, "prediction": "epsilon", "clip": 8.0, "film": False, "ema_decay": 0.995, "sampler": "ddpm",
-                    "sampler_steps": None, "variance": "beta_tilde", "net": "unet", "seed": 0, "fast": True,
-                    "fast_train": True, "eps_skip": True,
-                    "groups": 8,
-                    "val_rows": 512, "checkpoint_every": None, "train_workers": 1}
+                    "sampler_steps": None, "variance": "beta_tilde", "net": "unet", "seed": 0, "backend": "auto",
+                    "eps_skip": True, "groups": 8, "val_rows": 512, "checkpoint_every": None}
+
+#: keys of older checkpoints, read as ``backend`` (False → "eager"; True leaves it "auto")
+LEGACY_BACKEND_KEYS = ("fast", "fast_train")
 
 
 def resolve(preset: str, overrides: dict) -> dict:
@@ -46,6 +48,15 @@ def resolve(preset: str, overrides: dict) -> dict:
     if preset not in PRESETS:
         raise UserError(f"ddpm: unknown preset '{preset}'; expected one of {', '.join(PRESETS)}")
     cfg = {**COMMON, **PRESETS[preset]}
+    overrides = dict(overrides)
+    for key in LEGACY_BACKEND_KEYS:
+        if key in overrides:
+            value = overrides.pop(key)
+            _check_type(key, value, True)
+            if value is False and "backend" not in overrides:
+                overrides["backend"] = "eager"
+    if overrides.get("backend", "auto") not in ("native", "eager", "auto"):
+        raise UserError(f"ddpm: config key 'backend' must be native, eager or auto, got {overrides['backend']!r}")
     bad = sorted(set(overrides) - set(cfg))
     if bad:
         raise UserError(f"ddpm: unknown config key(s) {', '.join(bad)}; expected some of {', '.join(sorted(cfg))}")

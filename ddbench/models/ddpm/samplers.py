@@ -1,7 +1,9 @@
 """Reverse-process samplers over a network output function ``f(x_k, k) -> ε̂ or x̂0``.
 
-All samplers take the pre-drawn Gaussian noise ``noise`` (see :func:`draw_noise`) so that two
-implementations of the same network (eager and fast) can be compared under identical noise, and a
+Each sampler is written once, as a plan of linear steps (``*_plan``) that :func:`run_plan` (eager)
+and the native sampler (:mod:`ddbench.accel.sampler`) both execute. All samplers take the pre-drawn
+Gaussian noise ``noise`` (see :func:`draw_noise`) so that the eager and native backends can be
+compared under identical noise, and a
 per-call ``torch.Generator`` makes every draw reproducible *and* different between calls.
 
 Prediction → (x̂0, ε̂) at index k (``to_x0_eps``):
@@ -115,17 +117,12 @@ def sample(net: NetFn, sched: Schedule, pred: Predictor, noise: torch.Tensor, sa
     ts = trailing_timesteps(K, steps or K)
     if noise.shape[0] < n_noise(sampler, K, steps):
         raise UserError(f"ddpm: sampler '{sampler}' needs {n_noise(sampler, K, steps)} noise tensors, got {noise.shape[0]}")
-    if sampler == "ddpm":
-        return _ancestral(net, sched, pred, noise, ts, variance)
-    if sampler == "ddim":
-        return _ddim(net, sched, pred, noise[0], ts)
-    return _dpmpp_2m(net, sched, pred, noise[0], ts)
+    return run_plan(net, pred, noise, plan(sampler, sched, pred, ts, variance))
 
 
 def ancestral_plan(sched: Schedule, pred: Predictor, ts: list[int], variance: str) -> list[tuple]:
     """Per-step constants of the ancestral sampler: (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ) for each
-    index t of ``ts``, so that x_s = c0·x̂0 + ck·x_t + σ·z (σ = 0 at the last step). Shared by the
-    eager loop below and the native sampler, which must agree number for number."""
+    index t of ``ts``, so that x_s = c0·x̂0 + ck·x_t + σ·z (σ = 0 at the last step)."""
     if variance not in ("beta_tilde", "beta"):
         raise UserError(f"ddpm: variance must be 'beta_tilde' or 'beta' (got '{variance}')")
     ab = sched.alpha_bar_floats
@@ -142,7 +139,7 @@ def ancestral_plan(sched: Schedule, pred: Predictor, ts: list[int], variance: st
 
 
 def ddim_plan(sched: Schedule, pred: Predictor, ts: list[int]) -> list[tuple]:
-    """DDIM (η = 0) as linear steps for the native sampler: with ε̂ = (x_t - sqrt ᾱ_t·x̂0)/sqrt(1-ᾱ_t)
+    """DDIM (η = 0) as linear steps: with ε̂ = (x_t - sqrt ᾱ_t·x̂0)/sqrt(1-ᾱ_t)
     (what :class:`Predictor` returns once x̂0 is clipped, and algebraically what it returns otherwise),
     x_s = sqrt ᾱ_s·x̂0 + sqrt(1-ᾱ_s)·ε̂ = c0·x̂0 + ck·x_t with
     c0 = sqrt ᾱ_s - sqrt(1-ᾱ_s)·sqrt ᾱ_t/sqrt(1-ᾱ_t), ck = sqrt(1-ᾱ_s)/sqrt(1-ᾱ_t); the last step x = x̂0.
@@ -161,7 +158,7 @@ def ddim_plan(sched: Schedule, pred: Predictor, ts: list[int]) -> list[tuple]:
 
 
 def dpmpp_plan(sched: Schedule, pred: Predictor, ts: list[int]) -> list[tuple]:
-    """DPM-Solver++(2M) (:func:`_dpmpp_2m`) as linear steps: x_s = (σ_s/σ_t)·x_t − α_s·expm1(−h)·D,
+    """DPM-Solver++(2M) as linear steps: x_s = (σ_s/σ_t)·x_t − α_s·expm1(−h)·D,
     D = (1 + 1/(2r))·x̂0 − 1/(2r)·x̂0_prev (D = x̂0 at the first step), the last step x = x̂0.
     Rows (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ = 0, cp) with x_s = c0·x̂0 + ck·x_t + cp·x̂0_prev."""
     ab = sched.alpha_bar_floats
@@ -186,49 +183,26 @@ def dpmpp_plan(sched: Schedule, pred: Predictor, ts: list[int]) -> list[tuple]:
 
 
 def plan(sampler: str, sched: Schedule, pred: Predictor, ts: list[int], variance: str) -> list[tuple]:
-    """The native sampler's plan for ``sampler`` ("ddpm" | "ddim" | "dpmpp")."""
+    """The plan of ``sampler`` ("ddpm" | "ddim" | "dpmpp"), run by :func:`run_plan` and the native sampler."""
     check_sampler(sampler)
     if sampler == "ddpm":
         return ancestral_plan(sched, pred, ts, variance)
     return ddim_plan(sched, pred, ts) if sampler == "ddim" else dpmpp_plan(sched, pred, ts)
 
 
-def _ancestral(net, sched, pred, noise, ts, variance):
-    x = noise[0]
-    for i, (t, _, _, c0, ck, sd) in enumerate(ancestral_plan(sched, pred, ts, variance)):
+def run_plan(net: NetFn, pred: Predictor, noise: torch.Tensor, rows: list[tuple]) -> torch.Tensor:
+    """Every sampler as its plan of linear steps (the only definition of their updates; the native
+    sampler runs the same rows): per row (t, ·, ·, c0, ck, σ[, cp]), with x̂0 from the network at t,
+    x ← c0·x̂0 + ck·x + cp·x̂0_prev + σ·z_{i+1}  (no noise after the last row)."""
+    x, x0_prev = noise[0], None
+    for i, row in enumerate(rows):
+        t, c0, ck, sd = row[0], row[3], row[4], row[5]
+        cp = row[6] if len(row) > 6 else 0.0
         x0, _ = pred(x, net(x, t), t)
-        x = c0 * x0 + ck * x
-        if i + 1 < len(ts):
-            x = x + sd * noise[i + 1]
-    return x
-
-
-def _ddim(net, sched, pred, x, ts):
-    ab = sched.alpha_bar_floats
-    for i, t in enumerate(ts):
-        s = ts[i + 1] if i + 1 < len(ts) else -1
-        x0, eps = pred(x, net(x, t), t)
-        ab_s = ab[s] if s >= 0 else 1.0
-        x = math.sqrt(ab_s) * x0 + math.sqrt(1.0 - ab_s) * eps if s >= 0 else x0
-    return x
-
-
-def _dpmpp_2m(net, sched, pred, x, ts):
-    ab = sched.alpha_bar_floats
-    lam = lambda a: 0.5 * math.log(a / (1.0 - a))
-    x0_prev, h_prev = None, None
-    for i, t in enumerate(ts):
-        s = ts[i + 1] if i + 1 < len(ts) else -1
-        x0, _ = pred(x, net(x, t), t)
-        if s < 0:                                   # final step to σ = 0: x = x̂0 (first order)
-            return x0
-        a_s, sig_s, sig_t = math.sqrt(ab[s]), math.sqrt(1.0 - ab[s]), math.sqrt(1.0 - ab[t])
-        h = lam(ab[s]) - lam(ab[t])
-        if x0_prev is None:
-            D = x0
-        else:
-            r = h_prev / h
-            D = (1.0 + 0.5 / r) * x0 - (0.5 / r) * x0_prev
-        x = (sig_s / sig_t) * x - a_s * math.expm1(-h) * D
-        x0_prev, h_prev = x0, h
+        x_new = c0 * x0 + ck * x
+        if cp:
+            x_new = x_new + cp * x0_prev
+        if sd and i + 1 < len(rows):
+            x_new = x_new + sd * noise[i + 1]
+        x, x0_prev = x_new, x0
     return x

@@ -24,12 +24,20 @@ U-Net: channels dim·(1, 2, 4, 8); on the way down two residual blocks per level
 convolution after every level but the last, two blocks in the middle, the mirror image with skip
 concatenation on the way up (transposed convolutions), then Conv-GN-Mish and a 1×1 conv to C.
 The horizon must therefore be divisible by 2^(len(dim_mults) - 1).
+
+The network is defined once, as the list of operations :meth:`TemporalUnet.program` yields for a
+horizon T (:class:`Conv` with the taps it uses, :class:`GNMish` with its embedding term or residual,
+:class:`Cat`, :class:`UpConv`), over numbered activations. The eager forward interprets that list;
+the native program builder and the training tape (:mod:`ddbench.accel`) translate it, so a change
+to the network is made here and nowhere else.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+import weakref
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -53,6 +61,90 @@ def check_horizon(horizon: int, dim_mults: tuple) -> None:
     if horizon < 1 or horizon % (2 ** n_down):
         raise UserError(f"ddpm: horizon {horizon} must be a positive multiple of 2^{n_down} = {2 ** n_down} "
                         f"for a U-Net with dim_mults {tuple(dim_mults)} ({n_down} down-samplings)")
+
+
+def used_taps(T: int, k: int, s: int, p: int) -> tuple[int, int]:
+    """Taps lo … hi-1 of a kernel-k, stride-s, padding-p convolution over an input of length T that
+    meet the input for some output; the others only ever multiply the zero padding (taps 0 and 4 of
+    a kernel-5 convolution at T = 2). Restricting the kernel to them (padding p − lo) changes no
+    number. (0, k) when the restricted windows would not fit the padded input."""
+    To = (T + 2 * p - k) // s + 1
+    used = [j for j in range(k) if any(0 <= t * s + j - p < T for t in range(To))]
+    lo, hi = used[0], used[-1] + 1
+    if lo <= p and (To - 1) * s + (hi - lo) <= T + 2 * (p - lo):
+        return lo, hi
+    return 0, k
+
+
+@dataclass(frozen=True)
+class Conv:
+    """a[y] = conv(a[x]), a Conv1d over length T (stride 1 or 2, or 1×1), of which taps lo … hi-1 meet
+    the input (:func:`used_taps`)."""
+
+    x: int
+    y: int
+    conv: nn.Conv1d
+    T: int
+    lo: int
+    hi: int
+
+    @property
+    def T_out(self) -> int:
+        k, s, p = self.conv.kernel_size[0], self.conv.stride[0], self.conv.padding[0]
+        return (self.T + 2 * p - k) // s + 1
+
+
+@dataclass(frozen=True)
+class GNMish:
+    """a[y] = Mish(GroupNorm(a[x])) then, with ``block`` (its index in :meth:`TemporalUnet.res_blocks`),
+    + that block's term (additive) or ·(1 + γ) + β (``film``); with ``res`` + a[res]."""
+
+    x: int
+    y: int
+    norm: nn.GroupNorm
+    T: int
+    block: int | None = None
+    film: bool = False
+    res: int | None = None
+
+
+@dataclass(frozen=True)
+class Cat:
+    """a[y] = [a[a0], a[a1]] along channels (the skip connection of an up-sampling level)."""
+
+    a0: int
+    a1: int
+    y: int
+    T: int
+
+
+@dataclass(frozen=True)
+class UpConv:
+    """a[y] = ConvTranspose1d(kernel 4, stride 2, padding 1)(a[x]): T -> 2T. As a kernel-3
+    convolution to 2·C_out channels (``POLYPHASE``), taps lo … hi-1 of which meet the input."""
+
+    x: int
+    y: int
+    conv: nn.ConvTranspose1d
+    T: int
+    lo: int
+    hi: int
+
+
+@dataclass(frozen=True)
+class Program:
+    """The U-Net body for horizon T: ``ops`` over activations 0 … n-1 (0 the input x, ``out`` the
+    output); ``term_offsets[i]`` is block i's slice start in the concatenated terms (``n_terms`` wide)."""
+
+    ops: tuple
+    n: int
+    out: int
+    term_offsets: tuple[int, ...]
+    n_terms: int
+
+
+#: network -> {T: Program}; weak, so that a network's programs go with it
+_PROGRAMS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -124,20 +216,10 @@ class ResBlock(nn.Module):
         self.emb = nn.Sequential(nn.Mish(), nn.Linear(emb_dim, 2 * c_out if film else c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def emb_term(self, e: torch.Tensor) -> torch.Tensor:
-        """The block's projection of e: (B, C_out, 1) additive or (B, 2·C_out, 1) FiLM."""
-        return self.emb(e)[:, :, None]
-
-    def forward_term(self, x: torch.Tensor, term: torch.Tensor) -> torch.Tensor:
-        h = self.block1(x)
-        if self.film:
-            h = h * (1.0 + term[:, : self.c_out]) + term[:, self.c_out:]
-        else:
-            h = h + term
-        return self.block2(h) + self.skip(x)
-
-    def forward(self, x, e):
-        return self.forward_term(x, self.emb_term(e))
+    @property
+    def term_width(self) -> int:
+        """Width of the block's embedding term P·Mish(e) + b: C_out additive, 2·C_out FiLM."""
+        return self.emb[1].out_features
 
 
 class TemporalUnet(nn.Module):
@@ -175,28 +257,96 @@ class TemporalUnet(nn.Module):
             out += [lvl[0], lvl[1]]
         return out
 
-    def emb_terms(self, e: torch.Tensor) -> list[torch.Tensor]:
-        return [blk.emb_term(e) for blk in self.res_blocks()]
+    def term_projection(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every block's projection stacked: (W (n_terms, E), b (n_terms,)) in ``res_blocks`` order."""
+        lins = [blk.emb[1] for blk in self.res_blocks()]
+        return torch.cat([m.weight for m in lins]), torch.cat([m.bias for m in lins])
 
-    def forward_terms(self, x: torch.Tensor, terms: list[torch.Tensor]) -> torch.Tensor:
-        """x: (B, T, C); terms from :meth:`emb_terms`. Returns (B, T, C)."""
-        h = x.transpose(1, 2)
-        skips = []
-        i = 0
-        for b1, b2, down in self.downs:
-            h = b2.forward_term(b1.forward_term(h, terms[i]), terms[i + 1])
-            i += 2
-            skips.append(h)
-            h = down(h)
-        for blk in self.mid:
-            h = blk.forward_term(h, terms[i])
-            i += 1
-        for b1, b2, up in self.ups:
-            h = torch.cat([h, skips.pop()], dim=1)
-            h = b2.forward_term(b1.forward_term(h, terms[i]), terms[i + 1])
-            i += 2
-            h = up(h)
-        return self.final(h).transpose(1, 2)
+    def emb_terms(self, e: torch.Tensor) -> torch.Tensor:
+        """(B, n_terms): every block's P·Mish(e) + b, concatenated, as one matrix product."""
+        W, b = self.term_projection()
+        return F.linear(F.mish(e), W, b)
+
+    def program(self, T: int) -> Program:
+        """The body's operations for horizon T (see the module doc); the one definition of the topology
+        (built once per network and T)."""
+        cache = _PROGRAMS.setdefault(self, {})
+        if T not in cache:
+            cache[T] = self._program(T)
+        return cache[T]
+
+    def _program(self, T: int) -> Program:
+        ops: list = []
+        n = 1
+        blocks = self.res_blocks()
+        offsets = list(itertools.accumulate([0] + [b.term_width for b in blocks]))
+        bi = 0
+
+        def new() -> int:
+            nonlocal n
+            n += 1
+            return n - 1
+
+        def conv(x: int, c: nn.Conv1d, t: int) -> tuple[int, int]:
+            op = Conv(x, new(), c, t, *used_taps(t, c.kernel_size[0], c.stride[0], c.padding[0]))
+            ops.append(op)
+            return op.y, op.T_out
+
+        def block(x: int, cb: ConvBlock, t: int, blk: int | None = None, film: bool = False,
+                  res: int | None = None) -> int:
+            a, t = conv(x, cb.conv, t)
+            ops.append(GNMish(a, new(), cb.norm, t, blk, film, res))
+            return ops[-1].y
+
+        def resblock(x: int, t: int) -> int:
+            nonlocal bi
+            rb = blocks[bi]
+            h = block(x, rb.block1, t, blk=bi, film=rb.film)
+            bi += 1
+            skip = x if isinstance(rb.skip, nn.Identity) else conv(x, rb.skip, t)[0]
+            return block(h, rb.block2, t, res=skip)
+
+        h, t, skips = 0, T, []
+        for _b1, _b2, down in self.downs:
+            h = resblock(resblock(h, t), t)
+            skips.append((h, t))
+            if isinstance(down, nn.Conv1d):
+                h, t = conv(h, down, t)
+        for _ in self.mid:
+            h = resblock(h, t)
+        for _b1, _b2, up in self.ups:
+            s, ts = skips.pop()
+            assert ts == t
+            ops.append(Cat(h, s, new(), t))
+            h = resblock(resblock(ops[-1].y, t), t)
+            ops.append(UpConv(h, new(), up, t, *used_taps(t, 3, 1, 1)))
+            h, t = ops[-1].y, 2 * t
+        h = block(h, self.final[0], t)
+        h, t = conv(h, self.final[1], t)
+        assert t == T
+        return Program(tuple(ops), n, h, tuple(offsets[:-1]), offsets[-1])
+
+    def forward_terms(self, x: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
+        """x: (B, T, C); terms (B, n_terms) from :meth:`emb_terms`. Returns (B, T, C): the program run
+        op by op with PyTorch's modules (channels-first)."""
+        prog = self.program(x.shape[1])
+        a: list = [None] * prog.n
+        a[0] = x.transpose(1, 2)
+        for op in prog.ops:
+            if isinstance(op, (Conv, UpConv)):
+                a[op.y] = op.conv(a[op.x])
+            elif isinstance(op, GNMish):
+                h = F.mish(op.norm(a[op.x]))
+                if op.block is not None:
+                    o, C = prog.term_offsets[op.block], h.shape[1]
+                    if op.film:
+                        h = h * (1.0 + terms[:, o:o + C, None]) + terms[:, o + C:o + 2 * C, None]
+                    else:
+                        h = h + terms[:, o:o + C, None]
+                a[op.y] = h if op.res is None else h + a[op.res]
+            else:
+                a[op.y] = torch.cat([a[op.a0], a[op.a1]], dim=1)
+        return a[prog.out].transpose(1, 2)
 
     def forward(self, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         return self.forward_terms(x, self.emb_terms(self.embedding(k, c)))
@@ -218,15 +368,9 @@ class MLPDenoiser(nn.Module):
                                  nn.Linear(hidden, hidden), nn.Mish(), nn.Linear(hidden, hidden), nn.Mish(),
                                  nn.Linear(hidden, n))
 
-    def emb_terms(self, e: torch.Tensor) -> list[torch.Tensor]:
-        return [e]
-
-    def forward_terms(self, x: torch.Tensor, terms: list[torch.Tensor]) -> torch.Tensor:
-        B = x.shape[0]
-        return self.net(torch.cat([x.reshape(B, -1), terms[0]], dim=-1)).view_as(x)
-
     def forward(self, x, k, c):
-        return self.forward_terms(x, self.emb_terms(self.embedding(k, c)))
+        B = x.shape[0]
+        return self.net(torch.cat([x.reshape(B, -1), self.embedding(k, c)], dim=-1)).view_as(x)
 
 
 def n_params(net: nn.Module) -> int:

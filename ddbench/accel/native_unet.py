@@ -2,14 +2,18 @@
 
 Why C: at the paper's widths (≈ 5 MFLOP per forward) a K = 20 sample is bound by per-operator
 overhead — PyTorch spends 3–20 µs in dispatch per operator and the U-Net has ≈ 250 of them per
-forward, TorchScript included. Here the network becomes a list of ≈ 80 fixed-size instructions
+forward. Here the network becomes a list of ≈ 80 fixed-size instructions
 (convolution, fused GroupNorm + Mish + embedding term or residual, copy) executed in one C call;
 a whole sampler (ancestral, DDIM or DPM-Solver++, by its plan) runs in one call too. Nothing is approximated: the numbers equal the
 eager network's to float rounding (tested, max |Δ| ≤ 1e-4 under the same noise).
 
+The program is a translation of the network's one definition, ``TemporalUnet.program(T)``
+(:mod:`ddbench.models.ddpm.unet`): each operation there becomes one or two instructions here.
+
 Building: :func:`ddbench.nativebuild.build` compiles the source once per (source, compiler, CPU
 flags) into the user cache. Without a working C compiler, or with ``DDBENCH_NATIVE=0``,
-:func:`load_library` returns None and callers use the TorchScript path.
+:func:`load_library` returns None with the reason (:func:`native_disabled_reason`), and the
+DDPM's backend (:mod:`.backend`) says so and runs eager, or refuses when ``native`` was requested.
 """
 
 from __future__ import annotations
@@ -22,10 +26,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from ddbench.models.ddpm.unet import POLYPHASE
+from ddbench.models.ddpm.unet import POLYPHASE, Cat, Conv, GNMish, TemporalUnet, UpConv
 from ddbench.nativebuild import NativeLibrary
 
-SOURCE = Path(__file__).with_name("unet.c")
+SOURCE = Path(__file__).resolve().parents[1] / "models" / "ddpm" / "native" / "unet.c"
 ABI_VERSION = 5
 INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
@@ -97,6 +101,16 @@ class _Program:
         self.ins.append(row)
 
 
+def why_unsupported(net) -> str | None:
+    """Why the C program cannot run ``net`` (None when it can)."""
+    if not isinstance(net, TemporalUnet):
+        return f"{type(net).__name__} has no native program (the temporal U-Net has)"
+    widest = max(m.num_channels for m in net.modules() if isinstance(m, nn.GroupNorm))
+    if widest > MAX_GN_CHANNELS:
+        return f"GroupNorm over {widest} channels (the C program takes at most {MAX_GN_CHANNELS})"
+    return None
+
+
 class NativeUnet:
     """A :class:`~ddbench.models.ddpm.unet.TemporalUnet`'s weights and programs for the C library.
 
@@ -104,32 +118,22 @@ class NativeUnet:
     per-(k, b) embedding-term vector; :meth:`terms` computes all of them with one stacked matmul.
     """
 
-    def __init__(self, net, lib: ctypes.CDLL):
-        from ddbench.models.ddpm.unet import TemporalUnet
-
-        assert isinstance(net, TemporalUnet)
-        widest = max(m.num_channels for m in net.modules() if isinstance(m, nn.GroupNorm))
-        if widest > MAX_GN_CHANNELS:
-            raise NotImplementedError(f"native U-Net: GroupNorm over {widest} channels (at most {MAX_GN_CHANNELS})")
+    def __init__(self, net: TemporalUnet, lib: ctypes.CDLL):
+        reason = why_unsupported(net)
+        if reason is not None:
+            raise ValueError(f"native U-Net: {reason}")
         self.lib = lib
         self.net = net
         self._chunks: list[np.ndarray] = []
         self._wsize = 0
-        blocks = net.res_blocks()
-        self.term_off = {}
-        off = 0
-        for i, blk in enumerate(blocks):
-            self.term_off[id(blk)] = off
-            off += blk.emb[1].out_features
-        self.term_rs = off
         with torch.no_grad():
-            self.proj_w = torch.cat([blk.emb[1].weight.detach() for blk in blocks], 0).contiguous()   # (n_terms, E)
-            self.proj_b = torch.cat([blk.emb[1].bias.detach() for blk in blocks], 0).contiguous()
+            self.proj_w, self.proj_b = (t.detach().contiguous() for t in net.term_projection())   # (n_terms, E)
+        self.term_rs = self.proj_w.shape[0]
         self._pt: torch.Tensor | None = None            # proj_w transposed, for embed_terms
         # conv id -> (its full (k·C, N) matrix, bias offset); matrices restricted to the taps a
         # program uses are packed into the weight buffer on demand (_taps: (id, j_lo, j_hi) -> offset)
         self._conv_w: dict[int, tuple[torch.Tensor, int]] = {}
-        self._taps: dict[tuple[int, int, int], int] = {}
+        self._taps: dict[tuple, object] = {}
         self._norm_w: dict[int, tuple[int, int, int]] = {}
         self.weights = None
         self._programs: dict[tuple[int, int], tuple] = {}
@@ -191,38 +195,33 @@ class NativeUnet:
             self._chunks = []
 
     # ---- programs -----------------------------------------------------------------------------
-    def _conv(self, p: _Program, conv: nn.Module, x: tuple, B: int) -> tuple:
-        """x = (offset, row_stride, T, C) -> y = (offset, N, T_out, N)."""
+    def _conv(self, p: _Program, op, x: tuple, B: int) -> tuple:
+        """A :class:`Conv` or :class:`UpConv` on x = (offset, row_stride, T, C) -> y = (offset, N, T_out, N).
+        Only the taps the op uses are multiplied (the rest only meet the zero padding: at T = 2, kernel
+        5, taps 1–3, 40 % less weight traffic at the deep levels, which bound the batch-1 latency)."""
         x_off, x_rs, T, C = x
-        if isinstance(conv, nn.ConvTranspose1d):
+        conv = op.conv
+        if isinstance(op, UpConv):
             k, s, pad, N, To = 3, 1, 1, 2 * conv.out_channels, T
         else:
-            k, s, pad, N = conv.kernel_size[0], conv.stride[0], conv.padding[0], conv.out_channels
-            To = (T + 2 * pad - k) // s + 1
-        # Taps that only ever meet the zero padding are dropped (exact: they multiply zeros). At
-        # T = 2, kernel 5, padding 2 only taps 1–3 are used: 40 % less weight traffic at the deep
-        # levels, which bound the batch-1 latency (≈ 3 MB of weights streamed per forward).
-        used = [j for j in range(k) if any(0 <= t * s + j - pad < T for t in range(To))]
-        j_lo, j_hi = used[0], used[-1]
-        if (B >= TOEPLITZ_MIN_BATCH and s == 1 and x_rs == C and not isinstance(conv, nn.ConvTranspose1d)
+            k, s, pad, N, To = conv.kernel_size[0], conv.stride[0], conv.padding[0], conv.out_channels, op.T_out
+        j_lo, j_hi = op.lo, op.hi - 1
+        if (B >= TOEPLITZ_MIN_BATCH and s == 1 and x_rs == C and isinstance(op, Conv)
                 and T * T <= TOEPLITZ_MAX_GROWTH * (j_hi - j_lo + 1)):
             return self._conv_toeplitz(p, conv, x, B, pad)
-        if (To - 1) * s + (j_hi - j_lo) < T + 2 * (pad - j_lo):    # the last window still fits the padding
-            k, pad = j_hi - j_lo + 1, pad - j_lo
-        else:
-            j_lo, j_hi = 0, k - 1
+        k, pad = j_hi - j_lo + 1, pad - j_lo
         y = p.alloc(B * To * N)
         scratch = p.alloc(B * (T + 2 * pad) * C) if (pad or x_rs != C) else 0
         w_off, b_off = self._conv_weights(conv, j_lo, j_hi), self._conv_w[id(conv)][1]
         p.emit(OP_CONV, x_off, x_rs, y, N, B, T, C, To, N, k, s, pad, w_off, b_off, scratch)
-        if isinstance(conv, nn.ConvTranspose1d):
+        if isinstance(op, UpConv):
             return (y, N // 2, 2 * To, N // 2)               # (B, T, 2O) is (B, 2T, O)
         return (y, N, To, N)
 
     def _conv_toeplitz(self, p: _Program, conv: nn.Conv1d, x: tuple, B: int, pad: int) -> tuple:
         """A stride-1 convolution over a horizon this short as one dense (T·C) -> (T·N) product per
         sample, the block-Toeplitz Wt[i·C + c, t·N + o] = weight[o, c, i − t + pad] (as the training
-        path's ``train_tape._Toeplitz``): a 1×1 convolution on the sample's whole row. At T = 2 it
+        tape's ``_Toeplitz``, :mod:`.tape`): a 1×1 convolution on the sample's whole row. At T = 2 it
         needs 4 blocks against im2col's 2 × 3 taps: 1.5× fewer multiplications, for 4/3 of the
         weight bytes, so it is used only at batch sizes where the products, not the weight stream,
         bound the time (TOEPLITZ_MIN_BATCH; measured in ``ddbench bench sampler``)."""
@@ -244,53 +243,42 @@ class NativeUnet:
         p.emit(OP_CONV, x_off, T * C, y, T * N, B, 1, T * C, 1, T * N, 1, 1, 0, w_off, b_off, 0)
         return (y, N, T, N)
 
-    def _gn(self, p: _Program, norm: nn.GroupNorm, x: tuple, B: int, mode: int = 0, term_off: int = 0,
-            res: tuple | None = None) -> tuple:
+    def _gn(self, p: _Program, op: GNMish, x: tuple, B: int, term_off: int, res: tuple | None) -> tuple:
         x_off, x_rs, T, C = x
+        norm = op.norm
         y = p.alloc(B * T * C)
         g_off, b_off, eps_off = self._norm_w[id(norm)]
+        mode = 0 if op.block is None else (2 if op.film else 1)
         r_off, r_rs = (res[0], res[1]) if res is not None else (-1, 0)
         p.emit(OP_GN, x_off, x_rs, y, C, B, T, C, norm.num_groups, g_off, b_off, eps_off, mode, term_off, r_off, r_rs)
         return (y, C, T, C)
 
-    def _resblock(self, p: _Program, blk, x: tuple, B: int) -> tuple:
-        h = self._conv(p, blk.block1.conv, x, B)
-        h = self._gn(p, blk.block1.norm, h, B, mode=2 if blk.film else 1, term_off=self.term_off[id(blk)])
-        h = self._conv(p, blk.block2.conv, h, B)
-        res = x if isinstance(blk.skip, nn.Identity) else self._conv(p, blk.skip, x, B)
-        return self._gn(p, blk.block2.norm, h, B, res=res)
-
     def _build(self, B: int, T: int) -> tuple:
-        net, p = self.net, _Program()
-        x_dim = net.final[1].out_channels
+        """The instructions for ``net.program(T)`` at batch B: every activation a (offset, row stride, T, C)."""
+        prog, p = self.net.program(T), _Program()
+        x_dim = self.net.final[1].out_channels
         x_in = p.alloc(B * T * x_dim)
-        h = (x_in, x_dim, T, x_dim)
-        skips = []
-        for b1, b2, down in net.downs:
-            h = self._resblock(p, b2, self._resblock(p, b1, h, B), B)
-            skips.append(h)
-            if isinstance(down, nn.Conv1d):
-                h = self._conv(p, down, h, B)
-        for blk in net.mid:
-            h = self._resblock(p, blk, h, B)
-        for b1, b2, up in net.ups:
-            s = skips.pop()
-            assert s[2] == h[2]
-            C = h[3] + s[3]
-            cat = p.alloc(B * h[2] * C)
-            p.emit(OP_COPY, h[0], h[1], cat, C, B * h[2], h[3])
-            p.emit(OP_COPY, s[0], s[1], cat + h[3], C, B * h[2], s[3])
-            h = (cat, C, h[2], C)
-            h = self._resblock(p, b2, self._resblock(p, b1, h, B), B)
-            h = self._conv(p, up, h, B)
-        cb, out = net.final[0], net.final[1]
-        h = self._gn(p, cb.norm, self._conv(p, cb.conv, h, B), B)
-        h = self._conv(p, out, h, B)
+        a: list = [None] * prog.n
+        a[0] = (x_in, x_dim, T, x_dim)
+        for op in prog.ops:
+            if isinstance(op, (Conv, UpConv)):
+                a[op.y] = self._conv(p, op, a[op.x], B)
+            elif isinstance(op, GNMish):
+                off = prog.term_offsets[op.block] if op.block is not None else 0
+                a[op.y] = self._gn(p, op, a[op.x], B, off, None if op.res is None else a[op.res])
+            else:
+                h, s = a[op.a0], a[op.a1]
+                C = h[3] + s[3]
+                cat = p.alloc(B * h[2] * C)
+                p.emit(OP_COPY, h[0], h[1], cat, C, B * h[2], h[3])
+                p.emit(OP_COPY, s[0], s[1], cat + h[3], C, B * h[2], s[3])
+                a[op.y] = (cat, C, h[2], C)
+        h = a[prog.out]
         assert h[1] == x_dim and h[2] == T
         self._finish_weights()
-        prog = torch.tensor(p.ins, dtype=torch.int32).contiguous()
+        ins = torch.tensor(p.ins, dtype=torch.int32).contiguous()
         arena = torch.zeros(p.size, dtype=torch.float32)
-        return prog, arena, x_in, h[0]
+        return ins, arena, x_in, h[0]
 
     def program(self, B: int, T: int) -> tuple:
         """(instructions, arena, input offset, output offset) for batch B and horizon T (built once;
@@ -306,7 +294,7 @@ class NativeUnet:
     def embed_terms(self, c: torch.Tensor, cond_mlp, e_t: torch.Tensor) -> torch.Tensor:
         """(K, B, term_rs) terms of every step for conditions c (B, D): the additive embedding
         e_t[k] + MLP(c) and every block's projection of its Mish, in one C call (``dd_embed_terms``;
-        the same function as :meth:`terms` of FastSampler's embeddings, to float rounding)."""
+        the same function as :meth:`terms` of the combined embeddings, to float rounding)."""
         (w1, b1), (w2, b2) = cond_mlp
         if self._pt is None:
             self._pt = self.proj_w.t().contiguous()

@@ -1,4 +1,5 @@
-"""The fast DDPM sampler gives the eager network's numbers under the same noise."""
+"""The native DDPM sampler (ddbench/accel/sampler.py, native_unet.py) gives the eager network's
+numbers under the same noise."""
 
 from __future__ import annotations
 
@@ -11,10 +12,9 @@ import numpy as np
 import pytest
 import torch
 
+from ddbench.accel import native_unet as R
 from ddbench.models.ddpm.bench import energy_score, paper_core
 from ddbench.models.ddpm.core import DiffusionCore
-from ddbench.models.ddpm.fast import FastSampler
-from ddbench.models.ddpm.native import native_disabled_reason
 
 torch.set_num_threads(1)
 
@@ -25,7 +25,7 @@ def _perturbed(core: DiffusionCore, seed: int = 0) -> DiffusionCore:
     with torch.no_grad():
         for p in core.ema.parameters():
             p.add_(0.05 * torch.randn(p.shape, generator=g))
-    core._fast_sampler = None
+    core._native_sampler = None
     return core
 
 
@@ -33,49 +33,37 @@ def _compiler() -> bool:
     return shutil.which(os.environ.get("CC", "cc")) is not None
 
 
-def _native_or_skip():
-    if not _compiler():
-        pytest.skip("no C compiler: the native path is not built (the TorchScript tests cover the fallback)")
+pytestmark = pytest.mark.skipif(not _compiler(), reason="no C compiler: the native sampler is not built "
+                                                       "(test_ddpm_backend.py covers the fallback)")
 
 
-def _with_backend(core: DiffusionCore, backend: str) -> DiffusionCore:
-    core._fast_sampler = FastSampler(core, backend=backend)
-    return core
-
-
-@pytest.mark.parametrize("backend", ["native", "torchscript"])
 @pytest.mark.parametrize("sampler,steps", [("ddpm", None), ("ddim", 4), ("dpmpp", 4), ("ddpm", 5), ("dpmpp", 20)])
 @pytest.mark.parametrize("B", [1, 10])
-def test_fast_equals_eager_paper_net(sampler, steps, B, backend):
-    if backend == "native":
-        _native_or_skip()
-    core = _with_backend(_perturbed(paper_core()), backend)
+def test_native_equals_eager_paper_net(sampler, steps, B):
+    core = _perturbed(paper_core(backend="native"))
     c = torch.randn(B, 12, generator=torch.Generator().manual_seed(B))
     noise = core.draw(B, sampler, steps, torch.Generator().manual_seed(1))
-    eager = core.sample_tensor(c, noise=noise, sampler=sampler, steps=steps, fast=False)
-    fast = core.sample_tensor(c, noise=noise, sampler=sampler, steps=steps, fast=True)
+    eager = core.sample_tensor(c, noise=noise, sampler=sampler, steps=steps, backend="eager")
+    fast = core.sample_tensor(c, noise=noise, sampler=sampler, steps=steps)
     assert fast.shape == (B, 16, 3)
-    assert core.fast_sampler().backend == backend       # no silent fallback
+    assert core.backend.runs("sampler") == "native"       # no silent fallback
     assert float((fast - eager).abs().max()) <= 1e-4
 
 
 def test_default_backend_is_native_where_a_compiler_exists():
-    _native_or_skip()
-    assert paper_core().fast_sampler().backend == "native", native_disabled_reason()
+    assert paper_core().backend.runs("sampler") == "native", R.native_disabled_reason()
 
 
-@pytest.mark.parametrize("backend", ["native", "torchscript"])
 @pytest.mark.parametrize("kw", [{"film": True}, {"prediction": "x0"}, {"eps_skip": False, "clip": None},
-                                {"dim": 16, "dim_mults": (1, 2)}, {"net": "mlp"}, {"dim": 24, "groups": 4}])
-def test_fast_equals_eager_variants(kw, backend):
-    if backend == "native":
-        _native_or_skip()
+                                {"dim": 16, "dim_mults": (1, 2)}, {"dim": 24, "groups": 4}])
+def test_native_equals_eager_variants(kw):
     horizon = 64 if kw.get("dim_mults") == (1, 2) else 16
-    core = _with_backend(_perturbed(DiffusionCore(12, 3, horizon, **kw)), backend)
+    core = _perturbed(DiffusionCore(12, 3, horizon, **kw))
+    assert core.backend.runs("sampler") == "native"
     c = torch.randn(3, 12, generator=torch.Generator().manual_seed(0))
     noise = core.draw(3, "ddpm", None, torch.Generator().manual_seed(1))
-    eager = core.sample_tensor(c, noise=noise, fast=False)
-    fast = core.sample_tensor(c, noise=noise, fast=True)
+    eager = core.sample_tensor(c, noise=noise, backend="eager")
+    fast = core.sample_tensor(c, noise=noise)
     # without clipping, plain ε-prediction amplifies rounding by 1/sqrt(ᾱ) ≈ 400 at the last step
     tol = 1e-3 if kw.get("eps_skip") is False else 1e-4
     assert float((fast - eager).abs().max()) <= tol
@@ -83,10 +71,8 @@ def test_fast_equals_eager_variants(kw, backend):
 
 def test_native_single_forward_equals_the_eager_network():
     """NativeUnet.forward (one network evaluation, the building block of every plan) == eager."""
-    _native_or_skip()
     core = _perturbed(paper_core(16))
-    fs = core.fast_sampler()
-    assert fs.backend == "native"
+    fs = core.native_sampler()
     c, x = torch.randn(3, 12), torch.randn(3, 16, 3)
     for k in (0, 7, 19):
         kk = torch.full((3,), k, dtype=torch.long)
@@ -98,9 +84,8 @@ def test_native_single_forward_equals_the_eager_network():
 
 def test_native_embedding_terms_equal_the_torch_layers():
     """dd_embed_terms (condition MLP, + e_t[k], every block's projection, one C call) == the torch layers."""
-    _native_or_skip()
     core = _perturbed(paper_core(16))
-    fs = core.fast_sampler()
+    fs = core.native_sampler()
     c = torch.randn(5, 12) * 2
     with torch.no_grad():
         e = core.ema.embedding(torch.arange(20).repeat_interleave(5), c.repeat(20, 1)).view(20, 5, -1)
@@ -112,60 +97,31 @@ def test_native_embedding_terms_equal_the_torch_layers():
 
 def test_native_large_lockstep_batch_equals_eager():
     """B·T beyond one row chunk of the C matrix kernel (480 rows), horizon 64 as in the horizon study."""
-    _native_or_skip()
-    core = _with_backend(_perturbed(DiffusionCore(12, 3, 64, dim=16, dim_mults=(1, 2))), "native")
+    core = _perturbed(DiffusionCore(12, 3, 64, dim=16, dim_mults=(1, 2), backend="native"))
     c = torch.randn(40, 12, generator=torch.Generator().manual_seed(3))
     noise = core.draw(40, "ddpm", 4, torch.Generator().manual_seed(4))
-    eager = core.sample_tensor(c, noise=noise, sampler="ddpm", steps=4, fast=False)
-    fast = core.sample_tensor(c, noise=noise, sampler="ddpm", steps=4, fast=True)
+    eager = core.sample_tensor(c, noise=noise, sampler="ddpm", steps=4, backend="eager")
+    fast = core.sample_tensor(c, noise=noise, sampler="ddpm", steps=4)
     assert float((fast - eager).abs().max()) <= 1e-4
 
 
 @pytest.mark.parametrize("B", [1, 4, 10])
 def test_native_short_convolutions_as_dense_toeplitz_products(B):
     """From TOEPLITZ_MIN_BATCH on, the T = 2 level's convolutions run as one (T·C) -> (T·N) product
-    per sample (runner.NativeUnet._conv_toeplitz); below it as tap-restricted im2col. Both equal eager."""
-    _native_or_skip()
-    import ddbench.models.ddpm.native.runner as R
-
-    core = _with_backend(_perturbed(paper_core()), "native")
+    per sample (NativeUnet._conv_toeplitz); below it as tap-restricted im2col. Both equal eager."""
+    core = _perturbed(paper_core(backend="native"))
     c = torch.randn(B, 12, generator=torch.Generator().manual_seed(B))
     noise = core.draw(B, "ddpm", None, torch.Generator().manual_seed(2))
-    eager = core.sample_tensor(c, noise=noise, fast=False)
-    fast = core.sample_tensor(c, noise=noise, fast=True)
+    eager = core.sample_tensor(c, noise=noise, backend="eager")
+    fast = core.sample_tensor(c, noise=noise)
     assert float((fast - eager).abs().max()) <= 1e-4
-    prog = core.fast_sampler().native.program(B, 16)[0].view(-1, 16)
+    prog = core.native_sampler().native.program(B, 16)[0].view(-1, 16)
     conv = prog[prog[:, 0] == R.OP_CONV]
     dense = conv[(conv[:, 6] == 1) & (conv[:, 10] == 1) & (conv[:, 7] == 2 * 128)]     # T_in 1, k 1, C_in 2·128
     assert (len(dense) > 0) == (B >= R.TOEPLITZ_MIN_BATCH)
 
 
-def test_native_build_falls_back_without_a_compiler(tmp_path, monkeypatch):
-    """A broken $CC: the library is not built, the reason is kept, and sampling still works (TorchScript)."""
-    import ddbench.models.ddpm.native.runner as R
-
-    monkeypatch.setattr(R, "_LIB", copy.copy(R._LIB))   # a fresh attempt, undone after the test
-    R._LIB.reset()
-    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
-    monkeypatch.setenv("DDBENCH_NATIVE_CACHE", str(tmp_path / "cache"))
-    assert R.load_library() is None
-    assert "no C compiler" in R.native_disabled_reason()
-    import ddbench.models.ddpm.fast as fast_mod
-
-    monkeypatch.setattr(fast_mod, "_warned", False)
-    core = DiffusionCore(12, 3, 8, dim=16, dim_mults=(1, 2))
-    with pytest.warns(UserWarning, match="native sampler unavailable"):   # said once, not silent
-        assert core.fast_sampler().backend == "torchscript"
-    c = torch.randn(2, 12)
-    noise = core.draw(2, "ddpm", None, torch.Generator().manual_seed(0))
-    assert float((core.sample_tensor(c, noise=noise, fast=True) - core.sample_tensor(c, noise=noise, fast=False))
-                 .abs().max()) <= 1e-4
-
-
 def test_native_library_is_built_once_into_the_cache(tmp_path, monkeypatch):
-    _native_or_skip()
-    import ddbench.models.ddpm.native.runner as R
-
     monkeypatch.setattr(R, "_LIB", copy.copy(R._LIB))   # a fresh attempt, undone after the test
     R._LIB.reset()
     monkeypatch.setenv("DDBENCH_NATIVE_CACHE", str(tmp_path))
@@ -178,16 +134,16 @@ def test_native_library_is_built_once_into_the_cache(tmp_path, monkeypatch):
     assert (tmp_path / built[0]).stat().st_mtime_ns == mtime    # reused, not rebuilt
 
 
-def test_fast_path_follows_weight_updates_and_pickles():
-    core = DiffusionCore(12, 3, 8, dim=16, dim_mults=(1, 2))
+def test_native_sampler_follows_weight_updates_and_pickles():
+    core = DiffusionCore(12, 3, 8, dim=16, dim_mults=(1, 2), backend="native")
     c = torch.randn(2, 12)
     noise = core.draw(2, "ddim", 3, torch.Generator().manual_seed(0))
-    before = core.sample_tensor(c, noise=noise, sampler="ddim", steps=3, fast=True)
+    before = core.sample_tensor(c, noise=noise, sampler="ddim", steps=3)
     rng = np.random.default_rng(0)
     core.fit(rng.normal(size=(64, 12)), rng.normal(size=(64, 8, 3)), steps=3, batch=16, lr=1e-2)
-    after = core.sample_tensor(c, noise=noise, sampler="ddim", steps=3, fast=True)
-    eager = core.sample_tensor(c, noise=noise, sampler="ddim", steps=3, fast=False)
-    assert float((after - before).abs().max()) > 1e-4       # the cached fast net was rebuilt
+    after = core.sample_tensor(c, noise=noise, sampler="ddim", steps=3)
+    eager = core.sample_tensor(c, noise=noise, sampler="ddim", steps=3, backend="eager")
+    assert float((after - before).abs().max()) > 1e-4       # the cached native program was rebuilt
     assert float((after - eager).abs().max()) <= 1e-4
     clone = pickle.loads(pickle.dumps(core))
     np.testing.assert_allclose(clone.sample_tensor(c, noise=noise, sampler="ddim", steps=3).numpy(),

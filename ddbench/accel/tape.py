@@ -1,11 +1,19 @@
 """The temporal U-Net's training forward and backward as one autograd node on reused buffers.
 
-:mod:`.train_fast` made each layer cheap (one GEMM on an im2col, fused GroupNorm + Mish in C), but
-it left every layer an autograd node: at batch 256 a paper-preset step still built ≈ 380 nodes
-(200 of them ``AccumulateGrad``), ran ≈ 250 PyTorch operators forward, allocated every activation
-and im2col matrix afresh (cold in cache), and added each weight gradient into ``.grad`` in a
-separate pass. Here the same layers, in the same order, are a fixed list ("tape") of operations
-on buffers allocated once per (network, batch, horizon):
+Why: in a paper-preset training step at batch 256, PyTorch's CPU ``convolution_backward`` for these
+thin 1-D convolutions takes ≈ 3.5× its forward, GroupNorm and Mish run at ≈ 3–5 ns per element, and
+the eager graph has ≈ 380 autograd nodes (200 of them ``AccumulateGrad``). Here the network's own
+list of operations (``TemporalUnet.program(T)``, :mod:`ddbench.models.ddpm.unet`) becomes a fixed
+list ("tape") of kernels on time-major (B, T, C) buffers allocated once per (network, batch, horizon):
+
+* every convolution is one matrix product on an explicit im2col over the taps it uses, with a
+  hand-written backward, y = [cols | 1]·[W | b]ᵀ, ∂[W | b] = gᵀ·[cols | 1], ∂x = col2im(g·W)
+  (``train.c`` does im2col/col2im, PyTorch's GEMM the products; the bias rides in the product as a
+  column of ones); a convolution with more input than output channels is arranged on the output
+  side (:class:`_ConvOut`), the two deepest levels (T ≤ kernel) are dense block-Toeplitz products;
+* ConvTranspose1d(kernel 4, stride 2, padding 1) is a kernel-3 convolution to 2·C channels whose
+  (B, T, 2C) output is the (B, 2T, C) result (``POLYPHASE``);
+* GroupNorm + Mish (+ the embedding term or the residual) is one fused C pass each way;
 
 * **forward** runs the list, keeping what each backward needs (im2col matrices, pre-norm
   activations, group statistics) in the plan's own buffers;
@@ -17,9 +25,9 @@ on buffers allocated once per (network, batch, horizon):
   embedding terms, concatenated (B, ΣC): the embedding MLP stays in ordinary autograd.
 
 The function and its gradients are those of ``TemporalUnet.forward`` (equal to float rounding;
-``tests/test_ddpm_train_tape.py`` checks them against eager and against :mod:`.train_fast`'s
-per-layer path). Additive conditioning only: a FiLM network, one with frozen parameters, or any
-architecture :func:`supports` rejects keeps the per-layer path.
+``tests/test_ddpm_train_tape.py`` checks them against autograd through the eager network).
+Additive conditioning only: a FiLM network, one with frozen parameters, or any architecture
+:func:`why_unsupported` rejects trains eager (the DDPM's backend says so, :mod:`.backend`).
 
 Buffer reuse is made safe this way: a plan is *busy* from its forward until its backward; a
 forward that finds the cached plan busy (a graph that was never back-propagated, or a second loss
@@ -35,8 +43,21 @@ import weakref
 import torch
 from torch import nn
 
-from ddbench.models.ddpm import train_fast as TF
-from ddbench.models.ddpm.unet import POLYPHASE, TemporalUnet
+from ddbench.accel import train_kernels
+from ddbench.models.ddpm.unet import POLYPHASE, Conv, GNMish, TemporalUnet, UpConv
+
+
+class _Kernels:
+    """The compiled training kernels, loaded on first use (``train_kernels.load``)."""
+
+    def __getattr__(self, name):
+        lib = train_kernels.load()
+        if lib is None:
+            raise RuntimeError(f"training tape: kernels not available ({train_kernels.why_not()})")
+        return getattr(lib, name)
+
+
+_lib = _Kernels()
 
 
 def _p(t: torch.Tensor) -> int:
@@ -114,58 +135,42 @@ class _Plan:
             t = self._scratch[(role, shape)] = torch.empty(*shape)
         return t
 
-    def _conv(self, x: _Act, conv: nn.Conv1d) -> _Act:
+    def _conv(self, x: _Act, op: Conv) -> _Act:
+        conv = op.conv
         N, C, k = conv.weight.shape
         s, p = conv.stride[0], conv.padding[0]
-        T = x.shape[1]
-        To = (T + 2 * p - k) // s + 1
+        y = self._act(op.T_out, N)
         if k == 1 and p == 0 and s == 1:
-            op = _Linear(self, x, self._act(To, N), conv)
-        elif s == 1 and T <= k:
-            op = _Toeplitz(self, x, self._act(To, N), conv)
-        elif s == 1 and C > N:
-            op = _ConvOut(self, x, self._act(To, N), conv)
-        else:
-            op = _Im2colConv(self, x, self._act(To, N), conv)
+            return self._op(_Linear(self, x, y, conv))
+        if s == 1 and op.T <= k:
+            return self._op(_Toeplitz(self, x, y, conv))
+        if s == 1 and C > N:
+            return self._op(_ConvOut(self, x, y, op))
+        return self._op(_Im2colConv(self, x, y, conv, k=op.hi - op.lo, s=s, p=p - op.lo, lo=op.lo, N=N))
+
+    def _op(self, op) -> _Act:
         self.ops.append(op)
         return op.y
-
-    def _block(self, x: _Act, cb, term: int | None = None, res: _Act | None = None) -> _Act:
-        a = self._conv(x, cb.conv)
-        op = _GNMish(self, a, self._act(a.shape[1], a.shape[2]), cb.norm, term, res)
-        self.ops.append(op)
-        return op.y
-
-    def _resblock(self, x: _Act, blk, off: int) -> _Act:
-        h = self._block(x, blk.block1, term=off)
-        skip = x if isinstance(blk.skip, nn.Identity) else self._conv(x, blk.skip)
-        return self._block(h, blk.block2, res=skip)
 
     def _build(self, net: TemporalUnet) -> _Act:
-        offs, o = [], 0
-        for blk in net.res_blocks():
-            offs.append(o)
-            o += blk.c_out
-        h, skips, i = self.x, [], 0
-        for b1, b2, down in net.downs:
-            h = self._resblock(self._resblock(h, b1, offs[i]), b2, offs[i + 1])
-            i += 2
-            skips.append(h)
-            if not isinstance(down, nn.Identity):
-                h = self._conv(h, down)
-        for blk in net.mid:
-            h = self._resblock(h, blk, offs[i])
-            i += 1
-        for b1, b2, up in net.ups:
-            s = skips.pop()
-            cat = _Cat(self, h, s, self._act(h.shape[1], h.shape[2] + s.shape[2]))
-            self.ops.append(cat)
-            h = self._resblock(self._resblock(cat.y, b1, offs[i]), b2, offs[i + 1])
-            i += 2
-            op = _ConvTranspose(self, h, self._act(2 * h.shape[1], up.weight.shape[1]), up)
-            self.ops.append(op)
-            h = op.y
-        return self._conv(self._block(h, net.final[0]), net.final[1])
+        prog = net.program(self.x.shape[1])
+        a: list = [None] * prog.n
+        a[0] = self.x
+        for op in prog.ops:
+            if isinstance(op, Conv):
+                a[op.y] = self._conv(a[op.x], op)
+            elif isinstance(op, GNMish):
+                x = a[op.x]
+                term = prog.term_offsets[op.block] if op.block is not None else None
+                res = a[op.res] if op.res is not None else None
+                a[op.y] = self._op(_GNMish(self, x, self._act(x.shape[1], x.shape[2]), op.norm, term, res))
+            elif isinstance(op, UpConv):
+                x = a[op.x]
+                a[op.y] = self._op(_ConvTranspose(self, x, self._act(2 * x.shape[1], op.conv.weight.shape[1]), op.conv))
+            else:
+                h, s = a[op.a0], a[op.a1]
+                a[op.y] = self._op(_Cat(self, h, s, self._act(h.shape[1], h.shape[2] + s.shape[2])))
+        return a[prog.out]
 
     # -- running -------------------------------------------------------------------------------
     def forward(self, x: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
@@ -196,17 +201,12 @@ class _Plan:
 
 class _Im2colConv:
     """Conv1d (or the even/odd arrangement of ConvTranspose1d, see subclass) as im2col + one GEMM,
-    y = [cols | 1]·[W | b]ᵀ; backward ∂[W | b] = gᵀ·[cols | 1], ∂x = col2im(g·W) (:mod:`.train_fast`)."""
+    y = [cols | 1]·[W | b]ᵀ; backward ∂[W | b] = gᵀ·[cols | 1], ∂x = col2im(g·W)."""
 
-    def __init__(self, plan: _Plan, x: _Act, y: _Act, conv, k=None, s=None, p=None, lo=None, N=None):
+    def __init__(self, plan: _Plan, x: _Act, y: _Act, conv, k: int, s: int, p: int, lo: int, N: int):
+        """Taps lo … lo+k-1 of ``conv`` with padding p (lo = -1: the weights are packed by ``pack``)."""
         self.plan, self.x, self.y, self.conv = plan, x, y, conv
         _, T, C = x.shape
-        if k is None:
-            W = conv.weight
-            kf, s, p = W.shape[2], conv.stride[0], conv.padding[0]
-            lo, hi = TF._used_taps(T, kf, s, p)
-            k, p = hi - lo, p - lo
-            N = W.shape[0]
         self.k, self.s, self.p, self.lo, self.N = k, s, p, lo, N
         self.To = y.shape[1] * y.shape[2] // N
         self.kc = k * C
@@ -214,7 +214,7 @@ class _Im2colConv:
 
     def pack(self) -> None:
         W = self.conv.weight
-        TF._lib.dd_wpack(_p(W), self.N, W.shape[1], W.shape[2], self.lo, self.lo + self.k, _p(self.conv.bias),
+        _lib.dd_wpack(_p(W), self.N, W.shape[1], W.shape[2], self.lo, self.lo + self.k, _p(self.conv.bias),
                          _p(self.wmat), self.kc + 1)
 
     def im2col(self) -> torch.Tensor:
@@ -222,7 +222,7 @@ class _Im2colConv:
         the GEMM reads it; backward computes it again rather than keep one matrix per layer)."""
         B, T, C = self.x.shape
         cols = self.plan.scratch("cols", B * self.To, self.kc + 1)
-        TF._lib.dd_im2col(_p(self.x.t), B, T, C, self.k, self.s, self.p, self.To, _p(cols), self.kc + 1)
+        _lib.dd_im2col(_p(self.x.t), B, T, C, self.k, self.s, self.p, self.To, _p(cols), self.kc + 1)
         return cols
 
     def forward(self) -> None:
@@ -235,7 +235,7 @@ class _Im2colConv:
         g = self.y.g.view(B * self.To, self.N)
         if self.x.needs_grad:
             dcols = torch.mm(g, self.wmat[:, :self.kc], out=self.plan.scratch("dcols", B * self.To, self.kc))
-            TF._lib.dd_col2im(_p(dcols), B, T, C, self.k, self.s, self.p, self.To, _p(self.x.g), self.kc,
+            _lib.dd_col2im(_p(dcols), B, T, C, self.k, self.s, self.p, self.To, _p(self.x.g), self.kc,
                               int(self.x.written))
             self.x.written = True
         dwm = torch.mm(g.t(), self.im2col(), out=self.plan.scratch("dw", self.N, self.kc + 1))
@@ -243,7 +243,7 @@ class _Im2colConv:
 
     def unpack(self, dwm: torch.Tensor) -> None:
         W, b = self.conv.weight, self.conv.bias
-        TF._lib.dd_wunpack(_p(dwm), self.N, W.shape[1], W.shape[2], self.lo, self.lo + self.k, _p(_grad_of(W)),
+        _lib.dd_wunpack(_p(dwm), self.N, W.shape[1], W.shape[2], self.lo, self.lo + self.k, _p(_grad_of(W)),
                            self.kc + 1, _p(_grad_of(b)), 1)
 
 
@@ -278,14 +278,17 @@ class _ConvTranspose(_Im2colConv):
 
 
 class _ConvOut:
-    """A stride-1 convolution with more input than output channels arranged on the output side
-    (:class:`.train_fast._ConvOut`): Z = x·W_allᵀ, y = b + shift-sum(Z); ∂x = dZ·W_all, ∂W_all = dZᵀ·x."""
+    """A stride-1 convolution with more input than output channels (each up-sampling level's first,
+    2C → C/2) arranged on the output side: Z = x·W_allᵀ (B·T, k·N), y[b, t] = b + Σ_j Z[b, t+j-p,
+    block j] (``dd_shift_sum``); ∂Z = spread(g), ∂x = ∂Z·W_all, ∂W_all = ∂Zᵀ·x. Its matrices are
+    k·N wide instead of im2col's k·C."""
 
-    def __init__(self, plan: _Plan, x: _Act, y: _Act, conv: nn.Conv1d):
-        self.plan, self.x, self.y, self.conv = plan, x, y, conv
+    def __init__(self, plan: _Plan, x: _Act, y: _Act, op: Conv):
+        self.plan, self.x, self.y, self.conv = plan, x, y, op.conv
+        conv = op.conv
         B, T, C = x.shape
-        N, _, kf = conv.weight.shape
-        lo, hi = TF._used_taps(T, kf, 1, conv.padding[0])
+        N = conv.weight.shape[0]
+        lo, hi = op.lo, op.hi
         self.lo, self.k, self.p, self.N = lo, hi - lo, conv.padding[0] - lo, N
         self.wall = torch.empty(self.k * N, C)
         self.z = torch.empty(B * T, self.k * N)
@@ -295,13 +298,13 @@ class _ConvOut:
         W = self.conv.weight
         self.wall.view(self.k, self.N, C).copy_(W[:, :, self.lo:self.lo + self.k].permute(2, 0, 1))
         torch.mm(self.x.t.view(B * T, C), self.wall.t(), out=self.z)
-        TF._lib.dd_shift_sum(_p(self.z), B, T, self.N, self.k, self.p, _p(self.conv.bias), _p(self.y.t))
+        _lib.dd_shift_sum(_p(self.z), B, T, self.N, self.k, self.p, _p(self.conv.bias), _p(self.y.t))
 
     def backward(self) -> None:
         B, T, C = self.x.shape
         N, k = self.N, self.k
         dz = self.plan.scratch("dz", B * T, k * N)
-        TF._lib.dd_shift_spread(_p(self.y.g), B, T, N, k, self.p, _p(dz))
+        _lib.dd_shift_spread(_p(self.y.g), B, T, N, k, self.p, _p(dz))
         if self.x.needs_grad:
             self.x.deliver_mm(dz, self.wall)
         dwall = torch.mm(dz.t(), self.x.t.view(B * T, C), out=self.plan.scratch("dw", k * N, C))
@@ -329,7 +332,7 @@ class _Toeplitz:
     def forward(self) -> None:
         B, T, C = self.x.shape
         W = self.conv.weight
-        TF._lib.dd_toep_pack(_p(W), self.N, C, self.k, T, self.p, _p(self.wt))
+        _lib.dd_toep_pack(_p(W), self.N, C, self.k, T, self.p, _p(self.wt))
         self.bias.copy_(self.conv.bias.expand(T, self.N))
         torch.addmm(self.bias.view(-1), self.x.t.view(B, T * C), self.wt, out=self.y.t.view(B, T * self.N))
 
@@ -339,7 +342,7 @@ class _Toeplitz:
         if self.x.needs_grad:
             self.x.deliver_mm(g, self.wt.t())
         torch.mm(self.x.t.view(B, T * C).t(), g, out=self.dwt)
-        TF._lib.dd_toep_unpack(_p(self.dwt), self.N, C, self.k, T, self.p, _p(_grad_of(self.conv.weight)))
+        _lib.dd_toep_unpack(_p(self.dwt), self.N, C, self.k, T, self.p, _p(_grad_of(self.conv.weight)))
         _grad_of(self.conv.bias).add_(g.sum(0).view(T, self.N).sum(0))
 
 
@@ -377,7 +380,7 @@ class _GNMish:
         B, T, C = self.a.shape
         n, pl = self.norm, self.plan
         term = None if self.term is None else _p(pl.terms) + 4 * self.term
-        if TF._lib.dd_gn_mish_fwd(_p(self.a.t), B, T, C, self.G, _p(n.weight), _p(n.bias), float(n.eps), term,
+        if _lib.dd_gn_mish_fwd(_p(self.a.t), B, T, C, self.G, _p(n.weight), _p(n.bias), float(n.eps), term,
                                   pl.n_terms, None if self.res is None else _p(self.res.t), _p(self.y.t),
                                   _p(self.mean), _p(self.rstd)):
             raise ValueError(f"GroupNorm: {C} channels in {self.G} groups is not supported")
@@ -389,7 +392,7 @@ class _GNMish:
         if self.term is not None and pl.dterms is not None:
             dterm = _p(pl.dterms) + 4 * self.term
         # a is this operation's input only (a convolution's output), so its gradient is written here
-        TF._lib.dd_gn_mish_bwd(_p(self.a.t), _p(self.y.g), B, T, C, self.G, _p(n.weight), _p(n.bias),
+        _lib.dd_gn_mish_bwd(_p(self.a.t), _p(self.y.g), B, T, C, self.G, _p(n.weight), _p(n.bias),
                                _p(self.mean), _p(self.rstd), _p(self.a.g), _p(_grad_of(n.weight)),
                                _p(_grad_of(n.bias)), dterm, pl.n_terms)
         self.a.written = True
@@ -424,9 +427,9 @@ class _Body(torch.autograd.Function):
     def backward(ctx, gy):
         plan = ctx.plan
         if ctx.gen != plan.gen or not plan.busy:
-            raise RuntimeError("train_tape: this graph's saved activations were reused by a later forward "
-                               "(a second backward through one graph is not supported on the fast training path; "
-                               "set fast_train=False for that)")
+            raise RuntimeError("training tape: this graph's saved activations were reused by a later forward "
+                               "(a second backward through one graph is not supported on the training tape; "
+                               "use backend 'eager' for that)")
         try:
             dx, dterms = plan.backward(gy.contiguous(), ctx.needs_input_grad[0], ctx.needs_input_grad[1])
         finally:
@@ -435,23 +438,34 @@ class _Body(torch.autograd.Function):
 
 
 _PLANS: weakref.WeakKeyDictionary[nn.Module, dict] = weakref.WeakKeyDictionary()
-USED = False          # set by body(): provenance records which training body a run used
 
 
-def supports(net: nn.Module) -> bool:
-    """True for an additive-conditioning TemporalUnet whose parameters all train (FiLM and frozen
-    parameters keep :mod:`.train_fast`'s per-layer path)."""
-    if not isinstance(net, TemporalUnet) or any(blk.film for blk in net.res_blocks()):
-        return False
-    return all(p.requires_grad for n, p in net.named_parameters() if not n.startswith("embedding."))
+def why_unsupported(net: nn.Module) -> str | None:
+    """Why the tape cannot train ``net`` (None when it can): it covers the additive-conditioning
+    TemporalUnet whose parameters all train, with GroupNorms of at most ``MAX_CHANNELS`` channels."""
+    if not isinstance(net, TemporalUnet):
+        return f"{type(net).__name__} has no training tape (the temporal U-Net has)"
+    if any(blk.film for blk in net.res_blocks()):
+        return "FiLM conditioning (the tape covers additive conditioning)"
+    if not all(p.requires_grad for n, p in net.named_parameters() if not n.startswith("embedding.")):
+        return "frozen parameters in the U-Net body"
+    widest = max(m.num_channels for m in net.modules() if isinstance(m, nn.GroupNorm))
+    if widest > train_kernels.MAX_CHANNELS:
+        return f"GroupNorm over {widest} channels (the kernels take at most {train_kernels.MAX_CHANNELS})"
+    return None
+
+
+def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """``net(x, k, c)`` with the U-Net body on the tape (the embedding MLP in ordinary autograd):
+    x (B, T, C_x) -> (B, T, C_x), differentiable in x, the terms and every parameter."""
+    _lib.dd_train_set_threads(torch.get_num_threads())      # the batch loops use torch's threads
+    return body(net, x, net.emb_terms(net.embedding(k, c)))
 
 
 def body(net: TemporalUnet, x: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
     """The U-Net after its embedding: x (B, T, C_x), terms (B, ΣC) the blocks' embedding terms
     concatenated in ``net.res_blocks()`` order -> (B, T, C_x); differentiable in x and terms, and
     the body's parameters get their gradients in ``.grad`` on backward."""
-    global USED
-    USED = True
     B, T, cx = x.shape
     key = (B, T, cx)
     plans = _PLANS.setdefault(net, {})

@@ -1,12 +1,13 @@
 """Adam, gradient clipping and the EMA on one flat buffer each (the training step's bookkeeping;
-the training loops' garbage-collector policy is :mod:`ddbench.gcpause`'s).
+the training loops' garbage-collector policy is :mod:`.gcpause`'s).
 
 The paper net has ~200 parameter tensors. ``torch.optim.Adam(fused=True)``, ``clip_grad_norm_`` and
 a multi-tensor EMA still pay per-tensor costs (Python, dispatch, small loops) and read and write the
 ~1 M parameters' buffers several times: ≈ 7–8 ms of a ≈ 75 ms paper-preset step at batch 256 on
 this machine (``torch.profiler``). Here the parameters are made views of one contiguous buffer,
-their gradients views of another, and the whole update is one pass (``dd_adam_step``, train.c;
-torch's kernels when it is not built):
+their gradients views of another, and the whole update is one pass (``dd_adam_step``, train.c,
+when the optimiser is given the training kernels — the DDPM's ``native`` training backend — else
+torch's fused Adam):
 
 * global-norm clipping as ``clip_grad_norm_``: g ← g·min(1, c / (‖g‖₂ + 1e-6));
 * Adam (Kingma & Ba; ``torch.optim.Adam`` defaults, no weight decay):
@@ -24,13 +25,6 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 import torch
-
-
-def _kernels():
-    """The training kernels of :mod:`.train_fast` (its Adam step), or None."""
-    from ddbench.models.ddpm import train_fast
-
-    return train_fast.load_library()
 
 
 def flatten_(params: list[torch.Tensor]) -> torch.Tensor:
@@ -70,9 +64,12 @@ class FlatAdam:
     """Adam over ``params`` made views of one buffer (:func:`flatten_`), gradients in another.
 
     Use: ``zero_grad()``, ``loss.backward()`` (the gradients accumulate in place into the flat
-    gradient buffer), then ``step(max_norm, ema)``."""
+    gradient buffer), then ``step(max_norm, ema)``. ``kernels``: the compiled training kernels
+    (:mod:`.train_kernels`) for the one-pass C step, or None for torch's."""
 
-    def __init__(self, params: Iterable[torch.nn.Parameter], lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
+    def __init__(self, params: Iterable[torch.nn.Parameter], lr: float, betas=(0.9, 0.999), eps: float = 1e-8,
+                 kernels=None):
+        self.kernels = kernels
         self.params = [p for p in params if p.requires_grad]
         self.lr, self.betas, self.eps = float(lr), (float(betas[0]), float(betas[1])), float(eps)
         self.flat = flatten_(self.params)
@@ -99,13 +96,13 @@ class FlatAdam:
         gradient norm before clipping.
 
         One C pass (``dd_adam_step`` in train.c, after a norm pass; the same for any thread count)
-        when the training kernels are built, else torch's ``vector_norm``, fused Adam and ``lerp_``.
+        with ``kernels`` on CPU memory, else torch's ``vector_norm``, fused Adam and ``lerp_``.
         The clipping scales the update, not the gradient buffer (which keeps the raw gradient)."""
         self._adopt_grads()
         if not is_flat(self.params, self.flat):
             raise RuntimeError("FlatAdam: the parameters no longer live in the optimiser's buffer")
         self.step_t += 1                                  # as torch.optim.Adam: t counts from 1
-        lib = _kernels() if self.flat.device.type == "cpu" else None    # C kernels: CPU memory only
+        lib = self.kernels if self.flat.device.type == "cpu" else None    # C kernels: CPU memory only
         if lib is not None:
             lib.dd_train_set_threads(torch.get_num_threads())
             e = ema[0].data_ptr() if ema is not None else None
