@@ -25,6 +25,7 @@ tape of :mod:`ddbench.accel.tape` and the one-pass Adam of :mod:`ddbench.accel.f
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -94,19 +95,21 @@ class DiffusionCore:
             return None if self.on_cpu else f"the networks are on {self.device} (native runs on the CPU)"
 
         def sampler() -> str | None:
-            if native_unet.load_library() is None:
-                return native_unet.native_disabled_reason()
-            return off_cpu() or native_unet.why_unsupported(self.ema)
+            why = off_cpu() or native_unet.why_unsupported(self.ema)
+            if why is None and native_unet.load_library() is None:
+                why = native_unet.native_disabled_reason()
+            return why
 
         def training() -> str | None:
-            if train_kernels.load() is None:
-                return train_kernels.why_not()
-            return off_cpu() or tape.why_unsupported(self.net)
+            why = off_cpu() or tape.why_unsupported(self.net)
+            if why is None and train_kernels.load() is None:
+                why = train_kernels.why_not()
+            return why
 
-        requested = self.requested_backend
-        if self.net_kind == "mlp" and requested == "auto":    # no native path exists to fall back from
-            requested = "eager"
-        return accel_backend.choose("ddpm", requested, {"sampler": sampler, "training": training})
+        parts = {"sampler": sampler, "training": training}
+        if self.net_kind == "mlp" and self.requested_backend == "auto":   # no native path to fall back from
+            return dataclasses.replace(accel_backend.choose("ddpm", "eager", parts), requested="auto")
+        return accel_backend.choose("ddpm", self.requested_backend, parts)
 
     def to_device(self, device: str) -> DiffusionCore:
         """Move the networks and schedule constants to ``device`` ("cpu" | "cuda"). Off the CPU the
@@ -120,8 +123,6 @@ class DiffusionCore:
         return self
 
     def _move(self, device: str) -> None:
-        import dataclasses
-
         self.device = str(device)
         self.net.to(self.device)
         self.ema.to(self.device)
