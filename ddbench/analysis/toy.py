@@ -96,7 +96,7 @@ class DDPMCfg(StrictModel):
     clip: PosF | None = None        # x̂0 clipping in the sampler (standardised target units); None: none
     sampler: str = "ddpm"
     sample_steps: int | None = None
-    fast: bool = True               # DiffusionCore's fast inference path (same numbers as eager)
+    backend: Literal["native", "eager", "auto"] = "auto"   # DiffusionCore's backend (ddbench.accel.backend)
 
 
 class ToyConfig(StrictModel):
@@ -249,9 +249,8 @@ def fit_ddpm(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
     c = cfg.ddpm
     nx, nd = _Robust(x), _Robust(d)
     transform, estimate = treatment(cfg, "ddpm")
-    core = DiffusionCore(cond_dim=1, x_dim=1, horizon=1, net="mlp", K=c.K, hidden=c.hidden, seed=seed, clip=c.clip)
-    if device != "cpu":
-        core.to_device(device)
+    core = DiffusionCore(cond_dim=1, x_dim=1, horizon=1, net="mlp", K=c.K, hidden=c.hidden, seed=seed, clip=c.clip,
+                         backend=c.backend, device=device)
     fwd, inv = _coords(transform)
     core.fit(nx.fwd(x)[:, None].astype(np.float32), fwd(nd.fwd(d))[:, None, None].astype(np.float32),
              steps=c.steps, batch=c.batch, lr=c.lr)
@@ -260,8 +259,7 @@ def fit_ddpm(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
 
     def predict(xq):
         cond = np.repeat(nx.fwd(xq)[:, None], m, axis=0).astype(np.float32)
-        s = core.sample(cond, generator=gen, sampler=c.sampler, steps=c.sample_steps,
-                        fast=c.fast)[:, 0, 0].reshape(len(xq), m)
+        s = core.sample(cond, generator=gen, sampler=c.sampler, steps=c.sample_steps)[:, 0, 0].reshape(len(xq), m)
         est = np.median(s, 1) if estimate == "median" else s.mean(1)     # the statistic in model coordinates,
         return nd.inv(inv(est))                                          # as the GP's and the DNN's
 
