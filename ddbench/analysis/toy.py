@@ -373,8 +373,10 @@ def toy_markdown(result: dict) -> str:
 
 
 def write_toy_outputs(result: dict, out_dir: str | Path) -> dict[str, Path]:
-    """toy.md, toy.csv, toy.json (table + config) and toy.png (convergence, as paper Fig. 2)."""
+    """toy.md, toy.csv, toy.json (table + config), toy.png (convergence, as paper Fig. 2) and
+    provenance.json (config, package versions, git revision)."""
     from ddbench.analysis.figures import convergence_figure
+    from ddbench.provenance import provenance
 
     out = Path(out_dir)
     paths = {"md": out / "toy.md", "csv": out / "toy.csv", "json": out / "toy.json", "png": out / "toy.png"}
@@ -383,4 +385,6 @@ def write_toy_outputs(result: dict, out_dir: str | Path) -> dict[str, Path]:
     write_json(paths["json"], {"table": result["table"].to_dict(orient="records"), "config": result["config"],
                                "device": result.get("device", "cpu")})
     convergence_figure(result["t"], result["traces"], paths["png"])
+    paths["provenance"] = write_json(out / "provenance.json", provenance(result["config"], None,
+                                                                          device=result.get("device", "cpu")))
     return paths

@@ -131,11 +131,11 @@ def results_section(results: str | Path) -> str:
             lines += [f"<!-- {name}/{run.name}/tables/{f.name} -->", _demote(f.read_text().strip()), ""]
         if (run / "horizon.md").is_file():
             lines += [f"<!-- {name}/{run.name}/horizon.md -->", _demote((run / "horizon.md").read_text().strip()), ""]
-    extra = [results / "toy" / "toy.md", *sorted(results.glob("multimodality/*/multimodality.md"))]
+    extra = [*sorted(results.glob("toy*/toy.md")), *sorted(results.glob("multimodality/*/multimodality.md"))]
     for f in extra:
         if f.is_file():
             rel = f.relative_to(results)
-            lines += [f"### `{name}/{rel.parent}`", "", f"<!-- {name}/{rel} -->", _demote(f.read_text().strip()), ""]
+            lines += [f"### `{name}/{rel.parent}`", "", f"<!-- {name}/{rel} -->", _demote(f.read_text().strip(), 3), ""]
     rep = results / "reproduce.json"
     if rep.is_file():
         r = json.loads(rep.read_text())

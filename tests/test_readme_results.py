@@ -1,0 +1,70 @@
+"""README's Results section is generated from results/ (ddbench/report/readme.py): it must equal the
+generated text, every decimal figure in it must occur in a file under results/, and a claim whose
+supporting figure is not in its file is refused."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ddbench.errors import DataError
+from ddbench.report.readme import BEGIN, END, load_claims, results_section, splice
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _section(text: str) -> str:
+    return text.split(BEGIN, 1)[1].split(END, 1)[0]
+
+
+def test_readme_results_section_is_the_generated_one():
+    readme = (ROOT / "README.md").read_text()
+    assert _section(readme).strip() == results_section(ROOT / "results").strip(), (
+        "README's Results section differs from `ddbench report readme results`: rerun it")
+
+
+def test_every_decimal_figure_of_the_section_is_in_a_results_file():
+    texts = "\n".join(p.read_text(errors="replace") for p in (ROOT / "results").rglob("*")
+                      if p.is_file() and p.suffix in (".md", ".json", ".csv", ".tex", ".toml"))
+    section = _section((ROOT / "README.md").read_text())
+    figures = set(re.findall(r"(?<![\w.])\d+\.\d+(?![\w.])", section))
+    assert figures, "the Results section quotes no figure"
+    missing = sorted(f for f in figures if f not in texts)
+    assert not missing, f"figures in README's Results with no file under results/: {missing[:10]}"
+
+
+def _results(tmp_path: Path, claim_figure: str) -> Path:
+    res = tmp_path / "results"
+    (res / "abl").mkdir(parents=True)
+    (res / "abl" / "t.md").write_text("| INDI-AC | 0.043 |\n")
+    (res / "claims.toml").write_text(
+        f'[[claim]]\ntext = "INDI-AC tracks as well."\nfile = "abl/t.md"\nfigure = "{claim_figure}"\n')
+    return res
+
+
+def test_a_supported_claim_is_cited_with_its_file(tmp_path):
+    res = _results(tmp_path, "0.043")
+    assert load_claims(res)[0]["file"] == "abl/t.md"
+    assert "INDI-AC tracks as well. (`results/abl/t.md`: 0.043)" in results_section(res)
+
+
+def test_a_claim_whose_figure_is_not_in_its_file_is_refused(tmp_path):
+    res = _results(tmp_path, "0.031")
+    with pytest.raises(DataError, match="does not occur"):
+        load_claims(res)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n{BEGIN}\nold\n{END}\ntail\n")
+    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "readme", str(res), "--readme", str(readme)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "claim[0]" in r.stderr
+    assert readme.read_text() == f"# x\n{BEGIN}\nold\n{END}\ntail\n"      # nothing half-written
+
+
+def test_splice_needs_both_markers_and_keeps_the_rest():
+    assert splice(f"a\n{BEGIN}\nold\n{END}\nb\n", "new\n") == f"a\n{BEGIN}\nnew\n{END}\nb\n"
+    with pytest.raises(DataError, match="expected one"):
+        splice("no markers here", "x")
