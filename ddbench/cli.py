@@ -560,6 +560,18 @@ def report_compare(results: Path = typer.Argument(Path("results"), help="folder 
     emit({"markdown": md, "out": str(out) if out else None}, as_json, md)
 
 
+@report_app.command("benchmarks")
+def report_benchmarks(bench_json: Path = typer.Argument(..., help="output of `ddbench bench all --json`"),
+                      out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown page to write"),
+                      as_json: bool = typer.Option(False, "--json")) -> None:
+    """The speed page (docs/benchmarks.md), generated from `bench all --json` with the machine in its header."""
+    from ddbench.report.benchmarks import write_benchmarks
+
+    _out_dir(out, file=True)
+    p = write_benchmarks(bench_json, out)
+    emit({"out": str(p)}, as_json, f"wrote {p}")
+
+
 @report_app.command("readme")
 def report_readme(results: Path = typer.Argument(Path("results"), help="results folder"),
                   readme: Path = typer.Option(Path("README.md"), help="README holding the results markers"),
