@@ -59,6 +59,10 @@ class FlightSpec(StrictModel):
                                                       description="(time s, delta kg) pick-up/drop events")
     hold: float = Field(1.0, ge=0.0, description="extra time at the final point after the trajectory, s")
     reuse: int = Field(1, ge=1, le=256, description="predictions used from one model sample")
+    scale: float | None = Field(None, gt=0, description="path enlargement at the same mean speed "
+                                                        "(ddbench.trajectories.ScaledTrajectory)")
+    a_max: float | None = Field(None, gt=0, description="scale the path so that its peak acceleration is "
+                                                        "<= a_max, m/s^2 (ddbench.trajectories.path_scale)")
 
 
 @dataclass
@@ -143,11 +147,14 @@ def check_flyable(model) -> None:
 def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[int] = (0,), *,
         record_truth: bool = True, progress: Callable[[float, float], None] | None = None,
         meta: dict[str, Any] | None = None, payloads: Sequence[float] | None = None,
-        trial_meta: Sequence[dict[str, Any]] | None = None) -> FlightResult:
+        trial_meta: Sequence[dict[str, Any]] | None = None,
+        latency_ms: float | str | None = None) -> FlightResult:
     """Fly ``len(seeds)`` trials of ``spec`` in lockstep; returns one FlightLog + metrics per trial.
 
     ``payloads`` (one per trial) overrides ``spec.payload`` so that flights differing only in payload
-    share one lockstep batch; ``trial_meta`` adds per-trial metadata to each log.
+    share one lockstep batch; ``trial_meta`` adds per-trial metadata to each log. ``latency_ms`` (a delay
+    in ms or "measured"; :mod:`ddbench.eval.latency`) applies each model estimate only once it would be
+    ready; the logs then hold the applied Ĥ and its age ``latency_steps``, the metrics ``delay_steps``.
     """
     from ddbench.control.attitude import force_to_attitude
     from ddbench.sim.sim import QuadSim
@@ -161,7 +168,8 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         raise UserError("fly: need at least one trial seed")
     check_flyable(model)
     vehicle = load_vehicle(spec.vehicle)
-    traj = get_trajectory(spec.trajectory, speed=spec.speed, duration=spec.duration)
+    traj = get_trajectory(spec.trajectory, speed=spec.speed, duration=spec.duration, scale=spec.scale,
+                          a_max=spec.a_max)
     ref0 = traj.at(0.0)
     payload_arr = np.full(B, spec.payload) if payloads is None else np.asarray(payloads, dtype=float)
     sim = QuadSim(vehicle, B, scenario=spec.scenario, wind=spec.wind, payload_kg=payload_arr, seeds=seeds,
@@ -176,6 +184,13 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
             model.seed(int(np.random.SeedSequence(seeds).generate_state(1)[0]))
         weight = (vehicle.mass + float(payload_arr.max()) + sum(d for _, d in spec.payload_events if d > 0)) * GRAVITY
         guard = ModelGuard(model, B, ABSURD_WEIGHTS * weight)
+    lat = None
+    if guard is not None and latency_ms is not None:
+        from ddbench.eval.latency import LatencyQueue
+
+        lat = LatencyQueue(latency_ms, dt, B)
+        rows_age: list[np.ndarray] = []
+        q_ready = 0
     total_t = traj.duration + spec.hold
     n_steps = int(math.ceil(total_t / dt - 1e-9))
 
@@ -204,8 +219,14 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
                 if plan is None or plan_idx >= min(spec.reuse, plan.shape[1]):
                     plan, fault, ms = guard.query(cond, h_true)
                     plan_idx = 0
+                    if lat is not None:
+                        q_ready = k + lat.steps_for(ms)
                 h_hat = plan[:, plan_idx].copy()
                 plan_idx += 1
+                if lat is not None:                      # the newest estimate ready by now
+                    lat.push(k, h_hat, max(k, q_ready))
+                    h_hat, age = lat.applied(k)
+                    rows_age.append(np.full(B, age))
             F = np.asarray(controller.command(t, est, ref, h_hat), dtype=float)
             bad = ~np.all(np.isfinite(F), axis=1)
             if bad.any():  # a controller fed garbage keeps the previous command
@@ -253,7 +274,8 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     base_meta = {"m_bar": m_bar, "vehicle": spec.vehicle, "trajectory": spec.trajectory,
                  "speed": spec.speed, "payload": spec.payload, "wind": spec.wind, "scenario": spec.scenario,
                  "controller": controller.name, "model": getattr(model, "name", "") if model is not None else "",
-                 "reuse": spec.reuse, "dt_outer": dt, **(meta or {})}
+                 "reuse": spec.reuse, "dt_outer": dt, **({"latency_ms": latency_ms} if lat is not None else {}),
+                 **(meta or {})}
     for b in range(B):
         n = int(arr["alive"][:, b].sum()) if sim.crashed[b] else len(arr["t"])
         n = max(n, 2)
@@ -263,6 +285,8 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         cols["h_hat"] = arr["h_hat"][sl, b]
         for dk, dv in diag.items():
             cols[dk] = dv[sl, b]
+        if lat is not None:
+            cols["latency_steps"] = np.stack(rows_age)[sl, b]
         if record_truth:
             for name in ("true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "H_true", "H_oracle"):
                 cols[name] = arr[name][sl, b]
@@ -273,6 +297,8 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         log = FlightLog.from_arrays(arr["t"][sl, b], meta=meta_b, **cols)
         logs.append(log)
         metrics.append(flight_metrics(log, dt * spec.reuse, crashed, float(sim.crash_time[b])))
+        if lat is not None:
+            metrics[-1]["delay_steps"] = float(np.mean(cols["latency_steps"]))
     return FlightResult(logs, metrics, time.perf_counter() - t_wall)
 
 

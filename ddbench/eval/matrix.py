@@ -208,13 +208,25 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
                                 has_model=model is not None)
         spec = FlightSpec(trajectory=cell["trajectory"], speed=cell["speed"], duration=cell.get("duration"),
                           payload=cell["payload"], wind=cell["wind"], scenario=cell["scenario"],
-                          payload_events=[tuple(e) for e in cell.get("payload_events", [])], reuse=cell["reuse"])
+                          payload_events=[tuple(e) for e in cell.get("payload_events", [])], reuse=cell["reuse"],
+                          vehicle=cell.get("vehicle", "iris"), a_max=cell.get("a_max"))
         feas = trial_feasibility(spec, job["seeds"])        # max_tw, feasible: known before the flight
+        if spec.a_max is not None:                          # speed-scaled path: the rule's outcome
+            from ddbench.sim.feasibility import spec_feasibility
+
+            pf = spec_feasibility(spec)
+            base.update(a_max=spec.a_max, path_scale=pf["path_scale"], peak_acc=pf["peak_acc"],
+                        peak_tilt_deg=pf["peak_tilt_deg"])
+        if spec.vehicle != "iris":
+            base["vehicle"] = spec.vehicle
         meta = {"task": job["task"], "method": cell["method"], "cell_id": cell["cell_id"]}
+        lat = method.get("latency_ms")
+        if lat is not None:
+            base["latency_ms"] = str(lat)                # "40.0" or "measured"
         if job.get("lockstep", True):
-            res = fly(spec, ctrl, model, job["seeds"], meta=meta)
+            res = fly(spec, ctrl, model, job["seeds"], meta=meta, latency_ms=lat)
         else:  # one flight at a time (the baseline of the lockstep speed-up)
-            parts = [fly(spec, ctrl, model, [s], meta=meta) for s in job["seeds"]]
+            parts = [fly(spec, ctrl, model, [s], meta=meta, latency_ms=lat) for s in job["seeds"]]
             res = type(parts[0])([lg for p in parts for lg in p.logs], [m for p in parts for m in p.metrics],
                                  sum(p.wall_s for p in parts))
     except Exception as err:  # record the failure, keep the matrix going
@@ -309,6 +321,8 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
         preset, params = method_gains(ms.gains, ms.controller, ms.params, f"methods.{cell0['method']}.gains")
         method = {"controller": ms.controller, "gains": preset, "params": params,
                   "model_type": (cfg.models[ms.model].type or ms.model) if ms.model else None}
+        if ms.latency_ms is not None:                    # only when set: other hashes stay as they were
+            method["latency_ms"] = ms.latency_ms
         # the same trial seeds for every training seed: trials pair across seeds and methods
         seeds = trial_seeds(cfg.seed, cfg.name, cell0["cond_id"], cfg.trials)
         fly_seeds = model_train_seeds(ms.model, cfg) if ms.model else [cfg.train_seeds[0]]

@@ -68,6 +68,16 @@ class MethodSpec(StrictModel):
     model: str | None = None
     gains: str = "paper"
     params: dict[str, Any] = Field(default_factory=dict, description="controller keyword overrides")
+    latency_ms: float | Literal["measured"] | None = Field(
+        None, description="apply each model estimate only once it would be ready: a fixed compute time "
+                          "(ms, >= 0) or \"measured\" (the model call's wall time; ddbench.eval.latency)")
+
+    @field_validator("latency_ms")
+    @classmethod
+    def _latency(cls, v):
+        if isinstance(v, float) and not v >= 0:
+            raise ValueError("latency_ms must be >= 0 ms or \"measured\"")
+        return v
 
 
 class MatrixBlock(StrictModel):
@@ -80,6 +90,10 @@ class MatrixBlock(StrictModel):
     duration: float | None = Field(None, gt=0, description="hover duration, s")
     payload_events: list[tuple[float, float]] = Field(default_factory=list)
     methods: list[str] | None = Field(None, description="subset of methods for this block (default all)")
+    vehicle: str = Field("iris", description="vehicle file name or path (ddbench/sim/vehicles)")
+    a_max: float | None = Field(None, gt=0, description="speed-scaled paths: enlarge each path so that its "
+                                                        "peak acceleration is <= a_max, m/s^2 "
+                                                        "(ddbench.trajectories.path_scale)")
 
 
 class PredictionSpec(StrictModel):
@@ -183,6 +197,9 @@ def check_names(cfg: TaskConfig, src: str) -> None:
         if ms.controller not in registry.controllers:
             fail(f"methods.{meth}.controller", ms.controller, registry.controllers.names())
         loadable(registry.controllers, f"methods.{meth}.controller", ms.controller)
+        if ms.latency_ms is not None and ms.model is None:
+            raise ConfigError(f"{src}: methods.{meth}.latency_ms: the method has no model whose estimate "
+                              "could be late; give latency_ms only with a model")
         if ms.model is not None and ms.model not in cfg.models:
             fail(f"methods.{meth}.model", ms.model, sorted(cfg.models) or ["(no [models] defined)"])
         if ms.gains.startswith("tuned:"):
@@ -206,6 +223,13 @@ def check_names(cfg: TaskConfig, src: str) -> None:
         for s in b.scenarios:
             if s not in scens and not Path(s).is_file():
                 fail(f"matrix[{i}].scenarios", s, sorted(scens))
+        if b.vehicle != "iris":
+            from ddbench.sim.vehicle import load_vehicle
+
+            try:
+                load_vehicle(b.vehicle)
+            except UserError as err:
+                raise ConfigError(f"{src}: matrix[{i}].vehicle: {err}") from None
         for meth in b.methods or []:
             if meth not in cfg.methods:
                 fail(f"matrix[{i}].methods", meth, sorted(cfg.methods))
@@ -225,6 +249,11 @@ def conditions(cfg: TaskConfig) -> list[dict[str, Any]]:
                     "wind": wind, "scenario": scen, "reuse": int(reuse),
                     "duration": b.duration if traj == "hover" else None,
                     "payload_events": [list(e) for e in b.payload_events]}
+            # only when set: the condition ids (and trial seeds) of tasks without them stay as they were
+            if b.vehicle != "iris":
+                cond["vehicle"] = b.vehicle
+            if b.a_max is not None and traj != "hover":
+                cond["a_max"] = float(b.a_max)
             key = config_hash(cond)
             entry = out.setdefault(key, {**cond, "cond_id": key, "methods": []})
             for m in (b.methods or list(cfg.methods)):
