@@ -37,6 +37,12 @@ class CollectSpec(StrictModel):
     vehicle: str = "iris"
     hold: float = Field(1.0, ge=0.0)
     hover_duration: float = Field(20.0, gt=0.0)
+    skip_infeasible: bool = Field(False, description="leave out the flights whose reference the vehicle cannot "
+                                                     "fly (ddbench.sim.feasibility.spec_feasibility); "
+                                                     "collect.json lists them")
+    a_max: float | None = Field(None, gt=0.0, description="speed-scaled paths: enlarge each path so that its "
+                                                          "peak acceleration is <= a_max, m/s^2 "
+                                                          "(ddbench.trajectories.path_scale)")
 
     @field_validator("payloads")
     @classmethod
@@ -56,6 +62,9 @@ class CollectSpec(StrictModel):
 #: nominal and the scenarios whose residual depends on a state the models do not see
 HIDDEN_STATE_SCENARIOS = ["nominal", "suspended-payload", "rotor-loss", "battery-sag"]
 
+#: tasks/agile.toml trains on one primitive of every shape, each plane twice
+AGILE_TRAIN = ["line-xy", "square-xz", "kite-yz", "circle-xy", "sine-yz", "spiral-xz"]
+
 PRESETS: dict[str, dict[str, Any]] = {
     # Paper §III-B: single demonstrations of every primitive, payloads {0.2, 0.6} kg, speeds {0.2, 0.4} m/s.
     "paper-train": {"trajectories": ["primitives"], "payloads": [0.2, 0.6], "speeds": [0.2, 0.4]},
@@ -74,6 +83,18 @@ PRESETS: dict[str, dict[str, Any]] = {
     # its PID-flown held-out test flights (prediction error): complex A and B, the same conditions.
     "hidden-state-test": {"trajectories": ["complex-a", "complex-b"], "speeds": [0.4, 1.0],
                           "winds": ["none", "hmm-regimes"], "scenarios": HIDDEN_STATE_SCENARIOS},
+    # tasks/agile.toml: six primitives (every shape, every plane) on the BEM Iris at 1, 3 and 5 m/s, each
+    # enlarged so that its peak acceleration is <= 4 m/s^2 (the task's rule), in still air and in the
+    # windy variant's 6 and 12 m/s mean winds: 54 planned, of which the 8 vertical-plane flights at 5 m/s that
+    # climb too fast for the BEM rotors' thrust (square-xz and sine-yz in still air, square-xz in 6 m/s,
+    # kite-yz in all three, spiral-xz in 6 and 12 m/s: thrust fraction > 0.85) are left out;
+    # collect.json lists them.
+    "agile-train": {"trajectories": AGILE_TRAIN, "speeds": [1.0, 3.0, 5.0], "vehicle": "iris-bem", "a_max": 4.0,
+                    "winds": ["none", "dryden-mean-6", "dryden-mean-12"], "skip_infeasible": True},
+    # its PID-flown held-out test flights (prediction error): the complex paths and the double infinity
+    # at the task's speeds, still air.
+    "agile-test": {"trajectories": ["complex", "double-infinity"], "speeds": [1.0, 3.0], "vehicle": "iris-bem",
+                   "a_max": 4.0},
     # A small set for the 5-minute demo and the tests.
     "quick-train": {"trajectories": ["line-xy", "circle-xy", "square-xz", "sine-yz"], "payloads": [0.0, 0.3],
                     "speeds": [0.5]},
@@ -115,7 +136,10 @@ def flight_seed(base: int, name: str) -> int:
     return int(np.random.SeedSequence([base, *name.encode()]).generate_state(1)[0])
 
 
-def plan(spec: CollectSpec) -> list[dict[str, Any]]:
+def plan(spec: CollectSpec, skipped: list[str] | None = None) -> list[dict[str, Any]]:
+    """The flights of ``spec``; with ``skip_infeasible`` those whose reference is infeasible are left out
+    and their names appended to ``skipped``."""
+    from ddbench.sim.feasibility import spec_feasibility
     from ddbench.sim.scenario import load_scenario
     from ddbench.sim.wind import make_wind
 
@@ -128,6 +152,12 @@ def plan(spec: CollectSpec) -> list[dict[str, Any]]:
                                                      spec.winds, spec.scenarios):
         for payload, rep in itertools.product(spec.payloads, range(spec.repeats)):
             name = flight_name(traj, speed, payload, wind, scen, rep)
+            if spec.skip_infeasible:
+                fs = flight_spec(spec, traj, speed, wind, scen).model_copy(update={"payload": payload})
+                if not spec_feasibility(fs)["feasible"]:
+                    if skipped is not None:
+                        skipped.append(name)
+                    continue
             flights.append({"name": name, "trajectory": traj, "speed": speed, "payload": payload, "wind": wind,
                             "scenario": scen, "repeat": rep, "seed": flight_seed(spec.seed, name)})
     return flights
@@ -140,7 +170,7 @@ def flight_spec(spec: CollectSpec, trajectory: str, speed: float, wind: str, sce
     hover = trajectory == "hover"
     return FlightSpec(trajectory=trajectory, speed=None if hover else speed,
                       duration=spec.hover_duration if hover else None, wind=wind, scenario=scenario,
-                      vehicle=spec.vehicle, hold=spec.hold)
+                      vehicle=spec.vehicle, hold=spec.hold, a_max=None if hover else spec.a_max)
 
 
 def _is_complete(path: Path) -> bool:
@@ -164,9 +194,11 @@ def collect(spec: CollectSpec, out_dir: str | Path,
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    flights = plan(spec)
+    skipped: list[str] = []
+    flights = plan(spec, skipped)
     todo = [f for f in flights if not _is_complete(out / f"{f['name']}.parquet")]
-    write_json(out / "collect.json", provenance(spec, spec.seed, flights=len(flights)))
+    write_json(out / "collect.json", provenance(spec, spec.seed, flights=len(flights),
+                                                **({"infeasible_skipped": skipped} if spec.skip_infeasible else {})))
     ctrl_cls = registry.controllers.get(spec.controller)
     groups: dict[tuple, list[dict]] = {}
     for f in todo:

@@ -371,6 +371,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # W20 = 15 kn (light) and 30 kn (moderate) at h = 2 m, with a mean wind
     "dryden-light": {"type": "dryden", "w20": 7.7, "altitude": 2.0, "mean": [2.0, 0.0, 0.0]},
     "dryden-moderate": {"type": "dryden", "w20": 15.4, "altitude": 2.0, "mean": [4.0, 0.0, 0.0]},
+    # tasks/agile.toml's windy variant: 6 and 12 m/s mean wind along +x with light Dryden turbulence
+    "dryden-mean-6": {"type": "dryden", "w20": 7.7, "altitude": 2.0, "mean": [6.0, 0.0, 0.0]},
+    "dryden-mean-12": {"type": "dryden", "w20": 7.7, "altitude": 2.0, "mean": [12.0, 0.0, 0.0]},
     # two fans like the paper's hardware set-up: jets crossing the flight area at about 0.8 m
     "fan": {"type": "sum", "parts": [
         {"type": "fan", "origin": [-2.0, 0.0, 0.8], "direction": [1.0, 0.0, 0.0], "speed": 5.0,

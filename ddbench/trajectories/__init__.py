@@ -15,22 +15,28 @@ from ddbench.trajectories.library import (
                                              get_trajectory,
                                              load_waypoint_file,
                                              names,
+                                             path_scale,
+                                             peak_acceleration,
                                              primitive_names,
                                              sample,
 )
-from ddbench.trajectories.trajectory import HOVER_POINT, HoverTrajectory, PolynomialTrajectory, Trajectory
+from ddbench.trajectories.trajectory import (HOVER_POINT, HoverTrajectory, PolynomialTrajectory, ScaledTrajectory,
+                                             Trajectory)
 
 __all__ = [
                                              "DEFAULT_SPEED",
                                              "HOVER_POINT",
                                              "HoverTrajectory",
                                              "PolynomialTrajectory",
+                                             "ScaledTrajectory",
                                              "Trajectory",
                                              "complex_names",
                                              "from_file",
                                              "get_trajectory",
                                              "load_waypoint_file",
                                              "names",
+                                             "path_scale",
+                                             "peak_acceleration",
                                              "primitive_names",
                                              "sample",
 ]

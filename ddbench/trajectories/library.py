@@ -20,7 +20,7 @@ from ddbench.errors import UserError
 from ddbench.trajectories.scaling import END_STRETCH
 from ddbench.trajectories import primitives
 from ddbench.trajectories.scaling import DEFAULT_SPEED, check_duration, check_positive, check_speed  # noqa: F401
-from ddbench.trajectories.trajectory import HoverTrajectory, PolynomialTrajectory, Trajectory
+from ddbench.trajectories.trajectory import HoverTrajectory, PolynomialTrajectory, ScaledTrajectory, Trajectory
 from ddbench.types import RefSample
 
 #: Default hover duration, s.
@@ -117,14 +117,29 @@ def _builtin(name: str, speed: float | None, duration: float | None) -> Trajecto
                                                end_stretch=END_STRETCH if sampled else 1.0)
 
 
-def get_trajectory(name: str, speed: float | None = None, duration: float | None = None) -> Trajectory:
+def get_trajectory(name: str, speed: float | None = None, duration: float | None = None,
+                   scale: float | None = None, a_max: float | None = None) -> Trajectory:
     """Trajectory ``name`` at mean ``speed`` (m/s, default 0.4; path length / duration).
 
     ``duration`` (s) applies only to ``hover`` (default 30 s) and is ignored by the speed-scaled
     trajectories; ``hover`` ignores ``speed``. Both are validated (> 0) whenever given, so one task
     matrix may pass both to every trajectory. Unknown names raise UserError listing the known ones.
     Returned built-ins are shared (cached) and must not be modified.
+
+    Speed-scaled paths (agile tasks; :class:`ScaledTrajectory`): ``scale`` s enlarges the path by s at
+    the same mean speed (peak acceleration / s); ``a_max`` (m/s^2) picks s = max(1, a_peak(speed) /
+    a_max) (:func:`path_scale`), so that the peak acceleration is at most a_max. At most one of the two;
+    ``hover`` ignores both.
     """
+    if scale is not None and a_max is not None:
+        raise UserError(f"trajectory '{name}': give scale or a_max, not both")
+    if a_max is not None:
+        scale = path_scale(name, speed, a_max)
+    if scale is not None:
+        scale = check_positive(scale, "scale", "path scale factor", "(dimensionless)")
+        if name != "hover" and scale != 1.0:
+            v = DEFAULT_SPEED if speed is None else check_speed(speed)
+            return ScaledTrajectory(get_trajectory(name, speed=v / scale), scale)
     if speed is not None:
         speed = check_speed(speed)
     if duration is not None:
@@ -144,6 +159,46 @@ def get_trajectory(name: str, speed: float | None = None, duration: float | None
     known = names() + [n for n in registry.trajectories.names() if n not in names()]
     raise UserError(f"unknown trajectory '{name}'; known trajectories: {', '.join(known)} "
                     "(or a path to a waypoint .toml file)")
+
+
+#: samples per polynomial segment in :func:`peak_acceleration`
+PEAK_SAMPLES_PER_SEGMENT = 256
+
+
+def peak_acceleration(traj: Trajectory) -> float:
+    """max_t |a(t)| (m/s^2): a min-snap trajectory on 256 points of normalised time per segment (the same
+    points at every speed, so the peak scales exactly as v^2), a scaled one as s times its base's, any
+    other on 2000 uniform samples per second."""
+    if isinstance(traj, ScaledTrajectory):
+        return traj.scale * peak_acceleration(traj.base)
+    if traj.duration <= 0:
+        return 0.0
+    if isinstance(traj, PolynomialTrajectory):
+        tau = np.linspace(0.0, 1.0, PEAK_SAMPLES_PER_SEGMENT)
+        t0, T = traj.breakpoints[:-1], traj.segment_times
+        t = (t0[:, None] + tau[None, :] * T[:, None]).ravel()
+        t = np.clip(t, 0.0, traj.duration * (1.0 - 1e-12))
+    else:
+        t = np.linspace(0.0, traj.duration, max(int(traj.duration * 2000), 2000))
+    return float(np.linalg.norm(traj.at(t).a, axis=1).max())
+
+
+@lru_cache(maxsize=256)
+def acceleration_constant(name: str) -> float:
+    """c = a_peak / v^2 (1/m) of trajectory ``name``: uniform time scaling gives a_peak(v) = c v^2
+    exactly, so c is the peak at 1 m/s (:func:`peak_acceleration`)."""
+    if name == "hover":
+        return 0.0
+    return peak_acceleration(get_trajectory(name, speed=1.0))
+
+
+def path_scale(name: str, speed: float | None, a_max: float) -> float:
+    """The agile-task rule: s = max(1, c v^2 / a_max) (dimensionless), the smallest enlargement of the
+    path ``name`` at mean speed v (m/s, default 0.4) whose peak acceleration c v^2 / s is <= a_max
+    (m/s^2); c from :func:`acceleration_constant`. s = 1 (the path as is) when it already complies."""
+    a_max = check_positive(a_max, "a_max", "peak acceleration", "m/s^2")
+    v = DEFAULT_SPEED if speed is None else check_speed(speed)
+    return max(1.0, acceleration_constant(name) * v * v / a_max)
 
 
 def sample(traj: Trajectory, rate_hz: float = 30.0) -> tuple[np.ndarray, RefSample]:

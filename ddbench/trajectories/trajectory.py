@@ -184,3 +184,49 @@ class HoverTrajectory(Trajectory):
         zz = np.zeros((n, 3))
         return RefSample(np.tile(self._p, (n, 1)), zz, zz.copy(), zz.copy(), zz.copy(),
                          np.full(n, self._yaw))
+
+
+class ScaledTrajectory(Trajectory):
+    """A path enlarged by a geometric factor s >= 1 at the same mean speed (agile tasks).
+
+    From ``base``, the trajectory at mean speed v/s (so the result flies at v):
+
+        p_s(t) = p_0 + s (p_b(t) - p_0) + h z,   h = max(0, s z_min - min_t z_s),
+        v_s = s v_b,  a_s = s a_b,  jerk_s = s jerk_b,  snap_s = s snap_b,  yaw_s = yaw_b,
+
+    p_0 the start point (m), z_min = 0.3 m the ground clearance of the built-ins, scaled with the path
+    (h lifts it so that its lowest point is at >= s z_min; h = 0 at s = 1). Since the base is the
+    path time-scaled to v/s, velocities are unchanged at equal ``s v_b`` and every acceleration is
+    divided by s: the peak acceleration at mean speed v is a_peak(v) / s = c v^2 / s, with
+    c = a_peak(1 m/s) the path's constant (m^-1). Duration s L / v, length s L (L: the base path's).
+    """
+
+    def __init__(self, base: Trajectory, scale: float, z_min: float = 0.3):
+        self.scale = scaling.check_positive(scale, "scale", "path scale factor", "(dimensionless)")
+        self.base = base
+        self.name = base.name
+        self.duration = base.duration
+        self._p0 = np.asarray(base.at(0.0).p, dtype=float)
+        s = self.scale
+        if s == 1.0:
+            self._lift = 0.0
+        else:
+            tt = np.linspace(0.0, base.duration, max(int(base.duration * 200), 200))
+            z = self._p0[2] + s * (base.at(tt).p[:, 2] - self._p0[2])
+            self._lift = float(max(0.0, s * z_min - z.min()))
+
+    def length(self) -> float:
+        return self.scale * self.base.length()
+
+    def waypoints(self) -> np.ndarray:
+        return self._map(self.base.waypoints())
+
+    def _map(self, p: np.ndarray) -> np.ndarray:
+        out = self._p0 + self.scale * (np.asarray(p, dtype=float) - self._p0)
+        out[..., 2] += self._lift
+        return out
+
+    def at(self, t):
+        r = self.base.at(t)
+        s = self.scale
+        return RefSample(self._map(r.p), s * r.v, s * r.a, s * r.jerk, s * r.snap, r.yaw)
