@@ -1,10 +1,13 @@
 """Compile a C source of ddbench once per machine and load it with ctypes.
 
-The source is compiled with ``$CC`` (default ``cc``) and ``-O3 -march=native`` (retried without
-``-march=native`` for compilers that lack it) into the user cache (``$DDBENCH_NATIVE_CACHE``, else
+The source is compiled with ``$CC`` (default ``cc``) and ``-O3`` plus the flags of a named
+instruction-set build (:data:`ISAS`; ``native`` is ``-march=native``, retried without it for
+compilers that lack it, and the flags actually used are recorded) into the user cache (``$DDBENCH_NATIVE_CACHE``, else
 ``$XDG_CACHE_HOME/ddbench/native``, else ``~/.cache/ddbench/native``; a temporary folder if that is
 not writable), under a name keyed by the source and the headers beside it, the compiler's version,
-the CPU flags and the compiler flags. The file is written under a temporary name and renamed, so
+the CPU flags and the compiler flags. The ISA build is chosen by the caller (a parameter, e.g.
+``--isa`` of ``ddbench bench``); the C sources pick their vector width and register blocking from
+the compiler's predefined macros for that ISA (``models/ddpm/native/vecmath.h``). The file is written under a temporary name and renamed, so
 concurrent workers never load half a library. ``DDBENCH_NATIVE=0`` switches every native path off.
 Users: the DDPM sampler (``models/ddpm/native``), its training kernels (``models/ddpm/train_fast``)
 and the simulator's rotor pipeline (``sim/native_rotor``).
@@ -22,6 +25,54 @@ import threading
 from pathlib import Path
 
 FLAGS = ["-O3", "-std=gnu11", "-fPIC", "-shared"]
+
+#: instruction-set builds: name -> the compiler flags that select it. ``native`` is this CPU's
+#: (-march=native); the x86-64 levels are the psABI microarchitecture levels: v4 AVX-512, v3
+#: AVX2 + FMA, v2 SSE4.2 (the C sources' generic 128-bit path).
+ISAS: dict[str, list[str]] = {"native": ["-march=native"], "x86-64-v4": ["-march=x86-64-v4"],
+                              "x86-64-v3": ["-march=x86-64-v3"], "x86-64-v2": ["-march=x86-64-v2"]}
+#: /proc/cpuinfo flags an x86-64 level needs to run (the level's defining features)
+_LEVEL_FLAGS = {"x86-64-v2": {"cx16", "popcnt", "sse4_1", "sse4_2", "ssse3"},
+                "x86-64-v3": {"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave"},
+                "x86-64-v4": {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"}}
+
+
+def check_isa(isa: str) -> None:
+    """UserError unless ``isa`` names a build of :data:`ISAS` that this CPU can execute."""
+    from ddbench.errors import UserError
+
+    if isa not in ISAS:
+        raise UserError(f"isa: unknown instruction-set build '{isa}'; expected one of {', '.join(ISAS)}")
+    why = _cannot_run(isa)
+    if why:
+        raise UserError(f"isa {isa}: {why}")
+
+
+def _cannot_run(isa: str) -> str | None:
+    if isa == "native":
+        return None
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return f"an x86-64 build, this machine is {platform.machine()}"
+    have = set(_cpu_key().split(":", 1)[-1].split())
+    need = set().union(*(f for lvl, f in _LEVEL_FLAGS.items() if lvl <= isa))
+    missing = sorted(need - have)
+    return f"this CPU lacks {' '.join(missing)}" if missing else None
+
+
+def executable_isas() -> list[str]:
+    """The builds of :data:`ISAS` this CPU can execute (``native`` always)."""
+    return [isa for isa in ISAS if _cannot_run(isa) is None]
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else :func:`platform.processor`."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("model name", "Model", "Hardware")):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _cache_dir() -> Path:
@@ -42,10 +93,9 @@ def _cpu_key() -> str:
     return platform.machine() + platform.processor()
 
 
-def _compile(cc: str, source: Path, out: Path, march: bool, flags: list[str]) -> None:
+def _compile(cc: str, source: Path, out: Path, flags: list[str]) -> None:
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    cmd = [cc, *FLAGS, *flags, *(["-march=native"] if march else []), f"-I{source.parent}", str(source), "-o",
-           str(tmp), "-lm"]
+    cmd = [cc, *FLAGS, *flags, f"-I{source.parent}", str(source), "-o", str(tmp), "-lm"]
     try:
         subprocess.run(cmd, check=True, capture_output=True, timeout=120)
         os.replace(tmp, out)
@@ -53,15 +103,37 @@ def _compile(cc: str, source: Path, out: Path, march: bool, flags: list[str]) ->
         tmp.unlink(missing_ok=True)
 
 
+class Built(ctypes.CDLL):
+    """A loaded library and how it was built: ``isa`` (the :data:`ISAS` name) and ``cflags`` (the
+    compiler flags actually used)."""
+
+    isa: str
+    cflags: str
+
+
+def _attempts(isa: str, flags: list[str], optional: list[str]) -> list[list[str]]:
+    """Flag lists to try in order: the optional flags dropped last; ``native`` retried without
+    -march=native (compilers without it), an explicit x86-64 level never (its flags are the point)."""
+    with_opt = (flags + optional, flags) if optional else (flags,)
+    march = [ISAS[isa]] + ([[]] if isa == "native" else [])
+    return [[*fl, *m] for fl in with_opt for m in march]
+
+
 def build(source: Path, stem: str, flags: list[str] | None = None,
-          optional: list[str] | None = None) -> tuple[ctypes.CDLL | None, str | None]:
-    """Compile ``source`` (with the headers beside it) once into the cache and load it.
+          optional: list[str] | None = None, isa: str = "native") -> tuple[Built | None, str | None]:
+    """Compile ``source`` (with the headers beside it) for the instruction-set build ``isa``
+    (:data:`ISAS`) once into the cache and load it.
 
     ``optional`` flags (e.g. ``-fopenmp``) are dropped if the compiler rejects them. Returns
     (library, None) or (None, why not). The cache key covers the source and header texts, the
     compiler's version, the CPU flags and the compiler flags."""
+    if isa not in ISAS:
+        return None, f"unknown instruction-set build '{isa}' (expected one of {', '.join(ISAS)})"
     if os.environ.get("DDBENCH_NATIVE", "1") == "0":
         return None, "disabled by DDBENCH_NATIVE=0"
+    why = _cannot_run(isa)
+    if why:
+        return None, f"{isa} build: {why}"
     cc = os.environ.get("CC", "cc")
     try:
         version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30, check=False).stdout
@@ -69,35 +141,37 @@ def build(source: Path, stem: str, flags: list[str] | None = None,
         return None, f"no C compiler ({cc}): {e}"
     texts = [source.read_text(), *(h.read_text() for h in sorted(source.parent.glob("*.h")))]
     flags, optional = list(flags or []), list(optional or [])
-    key = hashlib.sha256("\0".join([*texts, version, _cpu_key(), " ".join(FLAGS + flags + optional)])
-                         .encode()).hexdigest()
     reason = None
     for d in (_cache_dir(), Path(tempfile.gettempdir()) / "ddbench-native"):
-        path = d / f"{stem}-{key[:16]}.so"
         try:
             d.mkdir(parents=True, exist_ok=True)
-            if not path.exists():
-                # retried without -march=native, then without the optional flags
-                attempts = [(m, fl) for fl in ((flags + optional, flags) if optional else (flags,)) for m in (True, False)]
-                for i, (march, fl) in enumerate(attempts):
-                    try:
-                        _compile(cc, source, path, march, fl)
-                        break
-                    except subprocess.CalledProcessError:
-                        if i == len(attempts) - 1:
-                            raise
-            return ctypes.CDLL(str(path)), None
+            attempts = _attempts(isa, flags, optional)
+            for i, fl in enumerate(attempts):
+                key = hashlib.sha256("\0".join([*texts, version, _cpu_key(), " ".join(FLAGS + fl)])
+                                     .encode()).hexdigest()
+                path = d / f"{stem}-{key[:16]}.so"
+                try:
+                    if not path.exists():
+                        _compile(cc, source, path, fl)
+                    break
+                except subprocess.CalledProcessError as e:
+                    if i == len(attempts) - 1:
+                        raise OSError(f"{' '.join(e.cmd)}: {e.stderr.decode(errors='replace').strip()[:300]}") from e
+            lib = Built(str(path))
+            lib.isa, lib.cflags = isa, " ".join(FLAGS + fl)
+            return lib, None
         except (OSError, subprocess.SubprocessError) as e:
             reason = f"could not build {source.name} with {cc}: {e}"
     return None, reason
 
 
 class NativeLibrary:
-    """One C source, built and loaded at most once per process (thread-safe).
+    """One C source, built and loaded at most once per process and instruction-set build (thread-safe).
 
-    ``get()`` returns the ``ctypes.CDLL`` with its prototypes set by ``setup(lib)``, or None — then
-    ``reason`` says why (no compiler, ``DDBENCH_NATIVE=0``, a failed build, an ABI mismatch against
-    the integer the ``abi_symbol`` function returns). ``reset()`` forgets the attempt (tests)."""
+    ``get(isa)`` returns the library (a :class:`Built`) with its prototypes set by ``setup(lib)``, or
+    None — then ``reason(isa)`` says why (no compiler, ``DDBENCH_NATIVE=0``, a failed build, a CPU
+    that cannot run that ISA, an ABI mismatch against the integer the ``abi_symbol`` function
+    returns). ``describe()`` names what was built (provenance); ``reset()`` forgets every attempt (tests)."""
 
     def __init__(self, source: Path, stem: str, flags: list[str], abi_symbol: str, abi: int, setup,
                  optional: list[str] | None = None):
@@ -107,22 +181,33 @@ class NativeLibrary:
         self.reset()
 
     def reset(self) -> None:
-        self.lib: ctypes.CDLL | None = None
-        self.reason: str | None = None
-        self.tried = False
+        self._builds: dict[str, tuple[Built | None, str | None]] = {}
 
-    def get(self) -> ctypes.CDLL | None:
+    @property
+    def tried(self) -> bool:
+        return bool(self._builds)
+
+    def reason(self, isa: str = "native") -> str | None:
+        """Why ``get(isa)`` returned None (None when it loaded or was not tried)."""
+        return self._builds.get(isa, (None, None))[1]
+
+    def describe(self) -> str:
+        """'native (ISA: flags)' per build tried, or 'fallback (reason)'; 'not used' when none was."""
+        if not self._builds:
+            return "not used"
+        return "; ".join(f"native ({isa}: {lib.cflags})" if lib is not None else f"fallback ({isa}: {why})"
+                         for isa, (lib, why) in self._builds.items())
+
+    def get(self, isa: str = "native") -> Built | None:
         with self._lock:
-            if self.tried:
-                return self.lib
-            self.tried = True
-            lib, self.reason = build(self.source, self.stem, self.flags, self.optional)
-            if lib is None:
-                return None
-            found = getattr(lib, self.abi_symbol)()
-            if found != self.abi:
-                self.reason = f"{lib._name} has ABI {found}, expected {self.abi}"
-                return None
-            self.setup(lib)
-            self.lib = lib
+            if isa in self._builds:
+                return self._builds[isa][0]
+            lib, why = build(self.source, self.stem, self.flags, self.optional, isa=isa)
+            if lib is not None:
+                found = getattr(lib, self.abi_symbol)()
+                if found != self.abi:
+                    lib, why = None, f"{lib._name} has ABI {found}, expected {self.abi}"
+                else:
+                    self.setup(lib)
+            self._builds[isa] = (lib, why)
             return lib

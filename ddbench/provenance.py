@@ -60,12 +60,9 @@ def native_paths() -> dict[str, str]:
     for key, mod in (("ddpm_sampler", "ddbench.models.ddpm.native.runner"),
                      ("ddpm_training", "ddbench.models.ddpm.train_fast"), ("sim_rotor", "ddbench.sim.native_rotor")):
         lib = getattr(sys.modules[mod], "_LIB", None) if mod in sys.modules else None
-        if lib is None or not lib.tried:
-            out[key] = "not used"
-        else:
-            out[key] = "native" if lib.lib is not None else f"fallback ({lib.reason})"
+        out[key] = lib.describe() if lib is not None else "not used"
     tape = sys.modules.get("ddbench.models.ddpm.train_tape")
-    if out["ddpm_training"] == "native":
+    if out["ddpm_training"].startswith("native"):
         # the whole-network body (default) and the per-layer one differ in float rounding
         out["ddpm_training_body"] = "tape" if tape is not None and tape.USED else "per-layer"
     return out

@@ -62,7 +62,7 @@ def load_library() -> ctypes.CDLL | None:
 
 def why_not() -> str | None:
     """Why :func:`load_library` returned None (None when it loaded or was not tried)."""
-    return _LIB.reason
+    return _LIB.reason()
 
 
 def _params(inner: InnerLoopStage, motors: MotorStage, aero: AeroStage) -> np.ndarray:

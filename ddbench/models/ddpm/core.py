@@ -46,7 +46,7 @@ class DiffusionCore:
                  prediction: str = "epsilon", clip: float | None = 8.0, dim: int = 16,
                  dim_mults: tuple = (1, 2, 4, 8), film: bool = False, ema_decay: float = 0.995, seed: int = 0,
                  variance: str = "beta_tilde", hidden: int = 128, eps_skip: bool = True, groups: int = 8,
-                 fast: bool = False, fast_train: bool = False):
+                 fast: bool = False, fast_train: bool = False, isa: str = "native"):
         if net not in NETS:
             raise UserError(f"ddpm: net must be one of {', '.join(NETS)} (got '{net}')")
         if not 0.0 <= ema_decay < 1.0:
@@ -79,6 +79,8 @@ class DiffusionCore:
         #: train through :mod:`.train_fast` (same function and gradients, C kernels) when it is built
         self.fast_train = bool(fast_train)
         self._train_fast_ok: bool | None = None
+        #: instruction-set build of the native sampler and training kernels (ddbench.nativebuild.ISAS)
+        self.isa = str(isa)
         #: torch device of the networks (:meth:`to_device`); the native kernels run on "cpu" only
         self.device = "cpu"
 
@@ -125,9 +127,9 @@ class DiffusionCore:
         """net(xk, k, c), on the :mod:`.train_fast` path for the training network when enabled."""
         if net is self.net and getattr(self, "fast_train", False) and torch.is_grad_enabled() and self.on_cpu:
             if getattr(self, "_train_fast_ok", None) is None:
-                self._train_fast_ok = train_fast.available(net)
+                self._train_fast_ok = train_fast.available(net, self.isa)
             if self._train_fast_ok:
-                return train_fast.forward(net, xk, k, c)
+                return train_fast.forward(net, xk, k, c, isa=self.isa)
         return net(xk, k, c)
 
     @property
@@ -135,7 +137,7 @@ class DiffusionCore:
         """'native' when training runs through :mod:`.train_fast`, else 'eager'."""
         if not self.fast_train or not self.on_cpu:
             return "eager"
-        return "native" if train_fast.available(self.net) else "eager"
+        return "native" if train_fast.available(self.net, self.isa) else "eager"
 
     def _ema_weight(self) -> float:
         """1 - d of the next EMA update, d = min(decay, (1 + n)/(10 + n)) (module doc); counts it."""

@@ -207,12 +207,12 @@ BACKENDS = ("native", "torchscript", "module")
 _warned = False
 
 
-def _warn_fallback() -> None:
+def _warn_fallback(isa: str = "native") -> None:
     """Say once per process why the native sampler is not used (unless the user switched it off)."""
     global _warned
     from ddbench.models.ddpm.native import native_disabled_reason
 
-    reason = native_disabled_reason() or "unknown"
+    reason = native_disabled_reason(isa) or "unknown"
     if not _warned and not reason.startswith("disabled"):
         warnings.warn(f"ddpm: native sampler unavailable ({reason}); using TorchScript, ≈ 10× slower", stacklevel=3)
         _warned = True
@@ -240,8 +240,10 @@ class FastSampler:
     ``self.backend`` says which one is in use.
     """
 
-    def __init__(self, core, script: bool = True, backend: str | None = None):
+    def __init__(self, core, script: bool = True, backend: str | None = None, isa: str | None = None):
         self.core = core
+        #: the instruction-set build of the native library (:data:`ddbench.nativebuild.ISAS`)
+        self.isa = isa or getattr(core, "isa", "native")
         net = core.ema
         self.net = net
         self.native = None
@@ -258,9 +260,9 @@ class FastSampler:
             if choice == "native":
                 from ddbench.models.ddpm.native import NativeUnet, load_library
 
-                lib = load_library()
+                lib = load_library(self.isa)
                 if lib is None:
-                    _warn_fallback()
+                    _warn_fallback(self.isa)
                 try:
                     self.native = NativeUnet(net, lib) if lib is not None else None
                 except NotImplementedError:          # a configuration the C program does not cover

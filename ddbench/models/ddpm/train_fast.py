@@ -80,25 +80,26 @@ _LIB = NativeLibrary(SOURCE, "ddtrain", ["-ffp-contract=fast"], "dd_train_abi_ve
 _lib: ctypes.CDLL | None = None        # set by load_library() for the autograd functions below
 
 
-def load_library() -> ctypes.CDLL | None:
-    """The compiled training kernels (built once into the native cache), or None (see :func:`why_not`)."""
+def load_library(isa: str = "native") -> ctypes.CDLL | None:
+    """The training kernels compiled for the instruction-set build ``isa`` (built once into the
+    native cache), or None (see :func:`why_not`); the autograd functions below use the last one loaded."""
     global _lib
-    _lib = _LIB.get()
+    _lib = _LIB.get(isa)
     return _lib
 
 
-def why_not() -> str | None:
+def why_not(isa: str = "native") -> str | None:
     """Why :func:`load_library` returned None (None when it loaded or was not tried)."""
-    return _LIB.reason
+    return _LIB.reason(isa)
 
 
-def available(net: nn.Module) -> bool:
+def available(net: nn.Module, isa: str = "native") -> bool:
     """True when ``net`` is a TemporalUnet this path supports and the kernels are built."""
     if not isinstance(net, TemporalUnet):
         return False
     if any(m.num_channels > MAX_CHANNELS for m in net.modules() if isinstance(m, nn.GroupNorm)):
         return False
-    return load_library() is not None
+    return load_library(isa) is not None
 
 
 def _ptr(t: torch.Tensor) -> int:
@@ -313,10 +314,11 @@ def _emb_terms(net: TemporalUnet, e: torch.Tensor) -> list[torch.Tensor]:
 USE_TAPE = True
 
 
-def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """``net(x, k, c)`` computed on the fast path: x (B, T, C_x) -> (B, T, C_x), differentiable."""
-    if load_library() is None:
-        raise RuntimeError(f"train_fast: kernels not available ({why_not()})")
+def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor, isa: str = "native") -> torch.Tensor:
+    """``net(x, k, c)`` computed on the fast path (kernels of the ISA build ``isa``): x (B, T, C_x) ->
+    (B, T, C_x), differentiable."""
+    if load_library(isa) is None:
+        raise RuntimeError(f"train_fast: kernels not available ({why_not(isa)})")
     _check_supported(net)
     _lib.dd_train_set_threads(torch.get_num_threads())      # the batch loops use torch's threads
     e = net.embedding(k, c)

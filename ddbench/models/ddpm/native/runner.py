@@ -26,7 +26,7 @@ from ddbench.models.ddpm.unet import POLYPHASE
 from ddbench.nativebuild import NativeLibrary
 
 SOURCE = Path(__file__).with_name("unet.c")
-ABI_VERSION = 5
+ABI_VERSION = 6
 INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
 #: the dense block-Toeplitz form of a short convolution (NativeUnet._conv_toeplitz) from this batch size
@@ -44,36 +44,40 @@ def _setup(lib: ctypes.CDLL) -> None:
     lib.dd_sample_plan.restype = I
     lib.dd_embed_terms.argtypes = [P, I, I, P, P, I, P, P, I, P, I, P, P, I, P]
     lib.dd_embed_terms.restype = I
+    lib.dd_vec_floats.restype = I
+    lib.dd_isa.restype = ctypes.c_char_p
 
 
 _LIB = NativeLibrary(SOURCE, "ddunet", ["-ffp-contract=fast"], "dd_abi_version", ABI_VERSION, _setup)
 
 
-def load_library() -> ctypes.CDLL | None:
-    """The compiled sampler library (built on first use), or None with :func:`native_disabled_reason` set."""
-    return _LIB.get()
+def load_library(isa: str = "native") -> ctypes.CDLL | None:
+    """The sampler library compiled for the instruction-set build ``isa`` (:data:`ddbench.nativebuild.ISAS`;
+    built on first use), or None with :func:`native_disabled_reason` set."""
+    return _LIB.get(isa)
 
 
-def native_disabled_reason() -> str | None:
+def native_disabled_reason(isa: str = "native") -> str | None:
     """Why :func:`load_library` returned None (None when it loaded or was not tried)."""
-    return _LIB.reason
+    return _LIB.reason(isa)
 
 
-def panel_widths(N: int) -> list[int]:
-    """Column-panel widths of an N-column matrix, as gemm_rows in unet.c walks them."""
+def panel_widths(N: int, vl: int = 16) -> list[int]:
+    """Column-panel widths of an N-column matrix, as gemm_rows in unet.c walks them for a build of
+    ``vl`` floats per vector register (``dd_vec_floats``): 4·vl, …, 2·vl, vl, then the rest."""
     out, n0 = [], 0
-    while N - n0 >= 16:
-        w = 64 if N - n0 >= 64 else (32 if N - n0 >= 32 else 16)
+    while N - n0 >= vl:
+        w = 4 * vl if N - n0 >= 4 * vl else (2 * vl if N - n0 >= 2 * vl else vl)
         out.append(w)
         n0 += w
     return out + ([N - n0] if N > n0 else [])
 
 
-def pack_panels(wmat: torch.Tensor) -> np.ndarray:
+def pack_panels(wmat: torch.Tensor, vl: int = 16) -> np.ndarray:
     """(Kd, N) -> the panel-major float32 layout of unet.c: each panel (Kd, width) row-major, in order."""
     a = wmat.numpy().astype(np.float32)
     parts, n0 = [], 0
-    for w in panel_widths(a.shape[1]):
+    for w in panel_widths(a.shape[1], vl):
         parts.append(np.ascontiguousarray(a[:, n0:n0 + w]).ravel())
         n0 += w
     return np.concatenate(parts)
@@ -112,6 +116,7 @@ class NativeUnet:
         if widest > MAX_GN_CHANNELS:
             raise NotImplementedError(f"native U-Net: GroupNorm over {widest} channels (at most {MAX_GN_CHANNELS})")
         self.lib = lib
+        self.vl = int(lib.dd_vec_floats())          # panel width unit of this ISA build
         self.net = net
         self._chunks: list[np.ndarray] = []
         self._wsize = 0
@@ -165,7 +170,7 @@ class NativeUnet:
         if key not in self._taps:
             wmat = self._conv_w[id(conv)][0]
             C = wmat.shape[0] // self._kernel(conv)
-            self._taps[key] = self._put(pack_panels(wmat[j_lo * C:(j_hi + 1) * C]))
+            self._taps[key] = self._put(pack_panels(wmat[j_lo * C:(j_hi + 1) * C], self.vl))
         return self._taps[key]
 
     @staticmethod
@@ -238,7 +243,7 @@ class NativeUnet:
                     if 0 <= j < k:
                         wt[i * C:(i + 1) * C, t * N:(t + 1) * N] = wmat[j * C:(j + 1) * C]
             bias = conv.bias.detach().float().numpy()
-            self._taps[key] = (self._put(pack_panels(wt)), self._put(np.tile(bias, T)))
+            self._taps[key] = (self._put(pack_panels(wt, self.vl)), self._put(np.tile(bias, T)))
         w_off, b_off = self._taps[key]
         y = p.alloc(B * T * N)
         p.emit(OP_CONV, x_off, T * C, y, T * N, B, 1, T * C, 1, T * N, 1, 1, 0, w_off, b_off, 0)

@@ -1,7 +1,7 @@
-/* Native forward pass and K-step ancestral sampler of the temporal U-Net (see native.py).
+/* Native forward pass and K-step ancestral sampler of the temporal U-Net (see runner.py).
  *
  * One thread, no allocation, no Python between operators: the network is a short *program* of
- * fixed-size instructions built by native.py from the PyTorch weights, executed over one float
+ * fixed-size instructions built by runner.py from the PyTorch weights, executed over one float
  * arena.  Activations are time-major, (B, T, C) with the channels of one (b, t) row contiguous,
  * so that
  *
@@ -12,8 +12,9 @@
  *       (B, T, 2*O) output *is* the (B, 2T, O) result (even outputs then odd outputs per row);
  *   GroupNorm + Mish (+ embedding term | FiLM | residual) is one fused pass.
  *
- * Vectors use GCC/Clang vector extensions (16 floats), lowered to AVX-512, AVX2 or SSE by the
- * compiler: the matrix kernel keeps an (MR rows x NV*16 columns) accumulator block in registers.
+ * Vectors use GCC/Clang vector extensions: the matrix kernel keeps an (MR rows x NV*DD_VL columns)
+ * accumulator block in registers, DD_VL and the blocking chosen for the ISA compiled for
+ * (vecmath.h: AVX-512, AVX2+FMA, NEON, generic 128-bit).
  * Mish and exp: see vecmath.h.
  */
 #include <math.h>
@@ -32,25 +33,36 @@
 
 #include "vecmath.h"
 
+#ifndef DD_MR1                    /* rows per block on 16 registers (see MR_MAX) */
+#define DD_MR1 8
+#endif
+#ifndef DD_MR2
+#define DD_MR2 6
+#endif
+#ifndef DD_MR4
+#define DD_MR4 3
+#endif
+
 /* ---------------------------------------------------------------------------------------------
- * Y[r, 0:16*NV] = bias + sum_q rows[r][q] * W[q, 0:16*NV] for MR rows (W row stride ldw floats). */
+ * Y[r, 0:DD_VL*NV] = bias + sum_q rows[r][q] * W[q, 0:DD_VL*NV] for MR rows (W row stride ldw
+ * floats): an (MR x NV) block of accumulator registers, NV weight registers and one broadcast. */
 #define KERNEL(MR, NV)                                                                              \
     static void kern_##MR##_##NV(const float *const *rows, int Kd, const float *W, int ldw,        \
                                  const float *bias, float *const *yrows) {                         \
-        v16 acc[MR][NV];                                                                            \
+        vf acc[MR][NV];                                                                             \
         for (int r = 0; r < MR; r++)                                                                \
-            for (int v = 0; v < NV; v++) acc[r][v] = LD(bias + 16 * v);                             \
+            for (int v = 0; v < NV; v++) acc[r][v] = LDV(bias + DD_VL * v);                         \
         for (int q = 0; q < Kd; q++) {                                                              \
             const float *w = W + (size_t)q * ldw;                                                   \
-            v16 wv[NV];                                                                             \
-            for (int v = 0; v < NV; v++) wv[v] = LD(w + 16 * v);                                    \
+            vf wv[NV];                                                                              \
+            for (int v = 0; v < NV; v++) wv[v] = LDV(w + DD_VL * v);                                \
             for (int r = 0; r < MR; r++) {                                                          \
-                v16 xv = splat(rows[r][q]);                                                         \
+                vf xv = splatv(rows[r][q]);                                                         \
                 for (int v = 0; v < NV; v++) acc[r][v] += xv * wv[v];                               \
             }                                                                                       \
         }                                                                                           \
         for (int r = 0; r < MR; r++)                                                                \
-            for (int v = 0; v < NV; v++) ST(yrows[r] + 16 * v, acc[r][v]);                          \
+            for (int v = 0; v < NV; v++) STV(yrows[r] + DD_VL * v, acc[r][v]);                      \
     }
 
 KERNEL(1, 1) KERNEL(2, 1) KERNEL(3, 1) KERNEL(4, 1) KERNEL(5, 1) KERNEL(6, 1) KERNEL(7, 1) KERNEL(8, 1)
@@ -58,37 +70,44 @@ KERNEL(1, 2) KERNEL(2, 2) KERNEL(3, 2) KERNEL(4, 2) KERNEL(5, 2) KERNEL(6, 2) KE
 KERNEL(1, 4) KERNEL(2, 4) KERNEL(3, 4) KERNEL(4, 4) KERNEL(5, 4) KERNEL(6, 4)
 
 typedef void (*kern_fn)(const float *const *, int, const float *, int, const float *, float *const *);
-/* KERNELS[nv index][MR - 1]; at most 24 accumulators (of 32 vector registers on AVX-512). */
+/* KERNELS[nv index][MR - 1]; rows per block at most MR_MAX[nv index]: MR·NV accumulators + NV
+ * weights + 1 broadcast within the register file (32 registers: 24 accumulators at most; 16
+ * registers: 12, so 8 x 1, 6 x 2, 3 x 4 — the 32-register blocking spills on 16 registers). */
 static const kern_fn KERNELS[3][8] = {
     {kern_1_1, kern_2_1, kern_3_1, kern_4_1, kern_5_1, kern_6_1, kern_7_1, kern_8_1},
     {kern_1_2, kern_2_2, kern_3_2, kern_4_2, kern_5_2, kern_6_2, kern_7_2, kern_8_2},
     {kern_1_4, kern_2_4, kern_3_4, kern_4_4, kern_5_4, kern_6_4, NULL, NULL},
 };
+#if DD_NREG >= 32
 static const int MR_MAX[3] = {8, 8, 6};
+#else
+static const int MR_MAX[3] = {DD_MR1, DD_MR2, DD_MR4};
+#endif
 
 /* Y (M rows, row pointers) = bias + rows · W for a (Kd x N) matrix W stored as column *panels*:
- * widths 64, 64, …, then 32, 16 and a last panel of the < 16 remaining columns, each panel row-major
- * (Kd x width) and the panel of column n0 at W + n0*Kd (native.py packs it so). Every panel is
- * read front to back once per row block: at batch 1 the weights stream from memory sequentially.
+ * widths 4·DD_VL, …, then 2·DD_VL, DD_VL and a last panel of the < DD_VL remaining columns
+ * (AVX-512: 64, 32, 16), each panel row-major (Kd x width) and the panel of column n0 at
+ * W + n0*Kd (runner.py packs it so, for the width dd_vec_floats() reports). Every panel is read
+ * front to back once per row block: at batch 1 the weights stream from memory sequentially.
  * Row blocks of at most MR_MAX rows spread evenly (20 rows -> 5+5+5+5, not 6+6+6+2). */
 static void gemm_rows(const float *const *rows, float *const *yrows, int M, int Kd, const float *W, int N,
                       const float *bias) {
     int n0 = 0;
     while (n0 < N) {
         int left = N - n0, nvi, nv;
-        if (left >= 64) { nvi = 2; nv = 4; }
-        else if (left >= 32) { nvi = 1; nv = 2; }
-        else if (left >= 16) { nvi = 0; nv = 1; }
+        if (left >= 4 * DD_VL) { nvi = 2; nv = 4; }
+        else if (left >= 2 * DD_VL) { nvi = 1; nv = 2; }
+        else if (left >= DD_VL) { nvi = 0; nv = 1; }
         else break;
         int nblk = (M + MR_MAX[nvi] - 1) / MR_MAX[nvi];
         for (int bi = 0, r0 = 0; bi < nblk; bi++) {
             int rest = M - r0, mr = (rest + (nblk - bi) - 1) / (nblk - bi);
             float *yr[8];
             for (int r = 0; r < mr; r++) yr[r] = yrows[r0 + r] + n0;
-            KERNELS[nvi][mr - 1](rows + r0, Kd, W + (size_t)n0 * Kd, 16 * nv, bias + n0, yr);
+            KERNELS[nvi][mr - 1](rows + r0, Kd, W + (size_t)n0 * Kd, DD_VL * nv, bias + n0, yr);
             r0 += mr;
         }
-        n0 += 16 * nv;
+        n0 += DD_VL * nv;
     }
     const float *Wt = W + (size_t)n0 * Kd;     /* scalar tail (e.g. the final 1x1 conv to 3 channels) */
     const int wt = N - n0;
@@ -107,7 +126,7 @@ static void gemm_rows(const float *const *rows, float *const *yrows, int M, int 
 enum { OP_CONV = 1, OP_GN = 2, OP_COPY = 3 };
 #define INS 16
 #define ROWCHUNK 480              /* rows per matrix call (a multiple of 6 and 8) */
-#define MAXC 1024                 /* GroupNorm channels (native.py checks) */
+#define MAXC 1024                 /* GroupNorm channels (runner.py checks) */
 
 /* CONV: x_off x_rs y_off y_rs B T_in C_in T_out N k s p w_off b_off pad_off */
 static void op_conv(const int32_t *a, const float *Wb, float *A) {
@@ -231,7 +250,7 @@ static void op_copy(const int32_t *a, float *A) {
         memcpy(A + a[3] + (size_t)r * a[4], A + a[1] + (size_t)r * a[2], sizeof(float) * a[6]);
 }
 
-/* One network evaluation: input at its arena offset, output at its arena offset (see native.py).
+/* One network evaluation: input at its arena offset, output at its arena offset (see runner.py).
  * terms: the per-(b) embedding terms of this diffusion step, term_rs floats per b. */
 static int run_program(const int32_t *prog, int n_ins, const float *Wb, float *A, const float *terms, int term_rs) {
     for (int i = 0; i < n_ins; i++) {
@@ -334,4 +353,10 @@ int dd_embed_terms(const float *c, int B, int D, const float *W1, const float *b
     return 0;
 }
 
-int dd_abi_version(void) { return 5; }
+/* Floats per vector register of this build: the panel width unit of the packed weights. */
+int dd_vec_floats(void) { return DD_VL; }
+
+/* The instruction set this file was compiled for (vecmath.h). */
+const char *dd_isa(void) { return DD_ISA; }
+
+int dd_abi_version(void) { return 6; }

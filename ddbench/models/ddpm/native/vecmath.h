@@ -1,6 +1,16 @@
 /* Vector helpers shared by unet.c (sampler) and train.c (training kernels).
  *
- * GCC/Clang vector extensions of 16 floats, lowered to AVX-512, AVX2 or SSE by the compiler.
+ * Two vector types:
+ *   v16 — 16 floats (GCC/Clang vector extension), the unit of the GroupNorm / Mish / elementwise code
+ *         (16-channel blocks, group totals by an in-vector butterfly); the compiler lowers it to one
+ *         AVX-512 register, two AVX2 registers or four SSE / NEON registers;
+ *   vf  — one hardware register of DD_VL floats, the unit of the matrix kernel (unet.c), whose
+ *         register blocking depends on the register file: DD_NREG registers of DD_VL floats.
+ * Selected on the compiler's predefined macros for the ISA the file is compiled for:
+ *   __AVX512F__              DD_VL 16, 32 registers   ("avx512")
+ *   __AVX2__ and __FMA__     DD_VL  8, 16 registers   ("avx2-fma")
+ *   __ARM_NEON (AArch64)     DD_VL  4, 32 registers   ("neon")
+ *   otherwise                DD_VL  4, 16 registers   ("generic": SSE2 on x86-64, any 128-bit SIMD)
  * Mish uses a Cephes-style exp (rel. error ~1e-7): mish(x) = x*n/(n+2), n = e^x (e^x + 2),
  * which equals x*tanh(softplus(x)).
  */
@@ -8,7 +18,7 @@
 #define DD_VECMATH_H
 #include <math.h>
 #include <stdint.h>
-#if defined(__AVX512F__)
+#if defined(__AVX512F__) || (defined(__AVX2__) && defined(__FMA__))
 #include <immintrin.h>
 #endif
 
@@ -16,10 +26,45 @@ typedef float v16 __attribute__((vector_size(64)));
 typedef float v16u __attribute__((vector_size(64), aligned(4)));
 typedef int32_t i16 __attribute__((vector_size(64)));
 
+#if defined(__AVX512F__)
+#define DD_ISA "avx512"
+#define DD_VL 16
+#define DD_NREG 32
+#elif defined(__AVX2__) && defined(__FMA__)
+#define DD_ISA "avx2-fma"
+#define DD_VL 8
+#define DD_NREG 16
+#elif defined(__ARM_NEON) && defined(__aarch64__)
+#define DD_ISA "neon"
+#define DD_VL 4
+#define DD_NREG 32
+#else
+#define DD_ISA "generic"
+#define DD_VL 4
+#define DD_NREG 16
+#endif
+
 #define LD(p) (*(const v16u *)(p))
 #define ST(p, v) (*(v16u *)(p) = (v))
 
 static inline v16 splat(float s) { return (v16){s, s, s, s, s, s, s, s, s, s, s, s, s, s, s, s}; }
+#if DD_VL == 16
+typedef v16 vf;                    /* the AVX-512 kernel is the 16-float one, unchanged */
+#define LDV(p) LD(p)
+#define STV(p, v) ST(p, v)
+#define splatv(s) splat(s)
+#else
+typedef float vf __attribute__((vector_size(4 * DD_VL)));
+typedef float vfu __attribute__((vector_size(4 * DD_VL), aligned(4)));
+#define LDV(p) (*(const vfu *)(p))
+#define STV(p, v) (*(vfu *)(p) = (v))
+static inline vf splatv(float s) { return (vf){0.0f} + s; }
+#endif
+
+/* AVX2: a v16 as two 256-bit halves, for the estimate instructions below */
+#if !defined(__AVX512F__) && defined(__AVX2__) && defined(__FMA__)
+typedef union { v16 v; __m256 h[2]; } v16_halves;
+#endif
 static inline v16 vsel(i16 m, v16 a, v16 b) { return (v16)(((i16)a & m) | ((i16)b & ~m)); }
 static inline v16 vmin(v16 a, v16 b) { return vsel(a < b, a, b); }
 static inline v16 vmax(v16 a, v16 b) { return vsel(a > b, a, b); }
@@ -53,12 +98,17 @@ static inline float smish(float x) {
     return x * n / (n + 2.0f);
 }
 
-/* 1/d to ~1 ulp: the hardware estimate (14 bits) and one Newton step where AVX-512 has it
- * (a division costs ~16 cycles per vector there), else a division. */
+/* 1/d to ~1 ulp: the hardware estimate (14 bits on AVX-512, 12 on AVX2) and one Newton step
+ * (a division costs ~16 cycles per vector on AVX-512, ~10 per half on AVX2), else a division. */
 static inline v16 vrecip(v16 d) {
 #if defined(__AVX512F__)
     v16 r = (v16)_mm512_rcp14_ps((__m512)d);
     return r * (splat(2.0f) - d * r);
+#elif defined(__AVX2__) && defined(__FMA__)
+    v16_halves u = {.v = d};       /* 12-bit estimate; one Newton step leaves ~2 ulp */
+    u.h[0] = _mm256_rcp_ps(u.h[0]);
+    u.h[1] = _mm256_rcp_ps(u.h[1]);
+    return u.v * (splat(2.0f) - d * u.v);
 #else
     return splat(1.0f) / d;
 #endif
@@ -92,6 +142,11 @@ static inline v16 seg_sum(v16 v, int cg) {
 static inline v16 vsqrt(v16 x) {
 #if defined(__AVX512F__)
     return (v16)_mm512_sqrt_ps((__m512)x);
+#elif defined(__AVX2__) && defined(__FMA__)
+    v16_halves u = {.v = x};
+    u.h[0] = _mm256_sqrt_ps(u.h[0]);
+    u.h[1] = _mm256_sqrt_ps(u.h[1]);
+    return u.v;
 #else
     v16 r;
     for (int l = 0; l < 16; l++) r[l] = sqrtf(x[l]);
@@ -99,13 +154,18 @@ static inline v16 vsqrt(v16 x) {
 #endif
 }
 
-/* 1/sqrt(x) for x > 0 to a few ulp: the hardware estimate (14 bits) and one Newton step where
- * AVX-512 has it (a 512-bit sqrt and a division cost ~16 cycles of throughput each there), else
- * the two operations. */
+/* 1/sqrt(x) for x > 0 to a few ulp: the hardware estimate (14 bits on AVX-512, 12 on AVX2) and one
+ * Newton step (a 512-bit sqrt and a division cost ~16 cycles of throughput each there), else the
+ * two operations. */
 static inline v16 vrsqrt(v16 x) {
 #if defined(__AVX512F__)
     v16 r = (v16)_mm512_rsqrt14_ps((__m512)x);
     return r * (splat(1.5f) - splat(0.5f) * x * r * r);
+#elif defined(__AVX2__) && defined(__FMA__)
+    v16_halves u = {.v = x};       /* 12-bit estimate, one Newton step: a few ulp */
+    u.h[0] = _mm256_rsqrt_ps(u.h[0]);
+    u.h[1] = _mm256_rsqrt_ps(u.h[1]);
+    return u.v * (splat(1.5f) - splat(0.5f) * x * u.v * u.v);
 #else
     return splat(1.0f) / vsqrt(x);
 #endif
