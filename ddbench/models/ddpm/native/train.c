@@ -36,12 +36,12 @@ static int g_threads = 1;
 void dd_train_set_threads(int n) { g_threads = n < 1 ? 1 : n; }
 #define PAR_FOR _Pragma("omp parallel for num_threads(g_threads) schedule(static) if(g_threads > 1)")
 
-static inline v16 vmish_grad(v16 z) {
-    v16 e = vexp(vmin(z, splat(20.0f)));
-    v16 n = e * (e + splat(2.0f));
-    v16 rd = vrecip(n + splat(2.0f));
-    v16 sig = e * vrecip(e + splat(1.0f));
-    return n * rd + z * sig * (splat(4.0f) * (n + splat(1.0f)) * rd * rd);
+static inline vf vmish_grad(vf z) {
+    vf e = vexp(vmin(z, splatv(20.0f)));
+    vf n = e * (e + splatv(2.0f));
+    vf rd = vrecip(n + splatv(2.0f));
+    vf sig = e * vrecip(e + splatv(1.0f));
+    return n * rd + z * sig * (splatv(4.0f) * (n + splatv(1.0f)) * rd * rd);
 }
 
 static inline float smish_grad(float z) {
@@ -62,10 +62,10 @@ static void gn_stats(const float *x, int T, int C, int G, float eps, const float
      * row made every add wait on the previous store, ~3x slower at these widths); the order of the
      * additions over t is the same either way */
     int c0 = 0;
-    for (; c0 + 16 <= C; c0 += 16) {
-        v16 s = splat(0.0f);
-        for (int t = 0; t < T; t++) s = s + LD(x + (size_t)t * C + c0);
-        ST(acc + c0, s);
+    for (; c0 + DD_VL <= C; c0 += DD_VL) {
+        vf s = splatv(0.0f);
+        for (int t = 0; t < T; t++) s = s + LDV(x + (size_t)t * C + c0);
+        STV(acc + c0, s);
     }
     for (int c = c0; c < C; c++) {
         float s = 0.0f;
@@ -78,14 +78,14 @@ static void gn_stats(const float *x, int T, int C, int G, float eps, const float
         mean[g] = (float)(s / n);
         for (int c = g * cg; c < (g + 1) * cg; c++) mu_c[c] = mean[g];
     }
-    for (c0 = 0; c0 + 16 <= C; c0 += 16) {
-        const v16 mu = LD(mu_c + c0);
-        v16 s = splat(0.0f);
+    for (c0 = 0; c0 + DD_VL <= C; c0 += DD_VL) {
+        const vf mu = LDV(mu_c + c0);
+        vf s = splatv(0.0f);
         for (int t = 0; t < T; t++) {
-            v16 d = LD(x + (size_t)t * C + c0) - mu;
+            vf d = LDV(x + (size_t)t * C + c0) - mu;
             s = s + d * d;
         }
-        ST(acc + c0, s);
+        STV(acc + c0, s);
     }
     for (int c = c0; c < C; c++) {
         float s = 0.0f;
@@ -111,17 +111,17 @@ static void gn_stats(const float *x, int T, int C, int G, float eps, const float
  * two <= 16, which covers the U-Net's 16 ... 128 channels in 8 groups). One channel block of 16 at a
  * time, its T rows read from L1: group totals by seg_sum (vecmath.h), statistics in float. The scalar version below does per-group double arithmetic and
  * per-channel scalar loops, which cost more than the vector work itself at T = 2 ... 16. */
-/* lanes l of channels c0 .. c0+15: gv[(c0 + l) >> lg] (per-group values spread to their channels) */
-static inline v16 expand_groups(const float *gv, int c0, int lg) {
+/* lanes of channels c0 .. c0+15 (NB16 registers): gv[(c0 + l) >> lg] (per-group values spread to
+ * their channels) */
+static inline void expand_groups(const float *gv, int c0, int lg, vf *out) {
 #if defined(__AVX512F__)
     const __m512i lane = _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0);
     const int ng = 16 >> lg;
     __m512 vals = _mm512_maskz_loadu_ps((__mmask16)((1u << ng) - 1u), gv + (c0 >> lg));
-    return (v16)_mm512_permutexvar_ps(_mm512_srli_epi32(lane, (unsigned)lg), vals);
+    out[0] = (v16)_mm512_permutexvar_ps(_mm512_srli_epi32(lane, (unsigned)lg), vals);
 #else
-    v16 r;
-    for (int l = 0; l < 16; l++) r[l] = gv[(c0 + l) >> lg];
-    return r;
+    for (int u = 0; u < NB16; u++)
+        for (int l = 0; l < DD_VL; l++) out[u][l] = gv[(c0 + DD_VL * u + l) >> lg];
 #endif
 }
 
@@ -130,36 +130,37 @@ static void gn_fwd_sample_vec(const float *xb, int T, int C, int lg, float eps, 
                               float *rstd) {
     const int cg = 1 << lg;
     for (int c0 = 0; c0 < C; c0 += 16) {
-        v16 mu, r, sc, sh;
-        gn_block_stats(xb, (size_t)C, T, c0, cg, eps, gamma, beta, &mu, &r, &sc, &sh);
+        vf mu[NB16], r[NB16], sc[NB16], sh[NB16], a[NB16];
+        gn_block_stats(xb, (size_t)C, T, c0, cg, eps, gamma, beta, mu, r, sc, sh);
         for (int l = 0; l < 16; l += cg) {
-            mean[(c0 + l) >> lg] = mu[l];
-            rstd[(c0 + l) >> lg] = r[l];
+            mean[(c0 + l) >> lg] = mu[l / DD_VL][l % DD_VL];
+            rstd[(c0 + l) >> lg] = r[l / DD_VL][l % DD_VL];
         }
-        const v16 a = add ? LD(add + c0) : splat(0.0f);
-        for (int t = 0; t < T; t++) {
-            const size_t o = (size_t)t * C + c0;
-            v16 h = vmish_fast(LD(xb + o) * sc + sh) + a;
-            if (rb) h = h + LD(rb + o);
-            ST(yb + o, h);
-        }
+        for (int u = 0; u < NB16; u++) a[u] = add ? LDV(add + c0 + DD_VL * u) : splatv(0.0f);
+        for (int t = 0; t < T; t++)
+            for (int u = 0; u < NB16; u++) {
+                const size_t o = (size_t)t * C + c0 + DD_VL * u;
+                vf h = vmish_fast(LDV(xb + o) * sc[u] + sh[u]) + a[u];
+                if (rb) h = h + LDV(rb + o);
+                STV(yb + o, h);
+            }
     }
 }
 
-/* Backward pass 1 over channels c0 .. c0+15 of one sample: dz = dy * mish'(x*sc + sh) -> dx, and the
- * per-channel sums of dz (s1), of dz * xhat with xhat = x*q1 + q2 (s2) and of dy (st), in registers
- * (channel block outer, time inner). */
-static inline void gn_bwd_block_pass1(const float *xb, const float *gb, int T, int C, int c0, v16 sc, v16 sh, v16 q1,
-                                      v16 q2, float *dxb, v16 *s1_out, v16 *s2_out, v16 *st_out) {
-    v16 s1 = splat(0.0f), s2 = splat(0.0f), st = splat(0.0f);
+/* Backward pass 1 over the DD_VL channels c0 .. of one sample: dz = dy * mish'(x*sc + sh) -> dx, and
+ * the per-channel sums of dz (s1), of dz * xhat with xhat = x*q1 + q2 (s2) and of dy (st), in
+ * registers (channel block outer, time inner). */
+static inline void gn_bwd_block_pass1(const float *xb, const float *gb, int T, int C, int c0, vf sc, vf sh, vf q1,
+                                      vf q2, float *dxb, vf *s1_out, vf *s2_out, vf *st_out) {
+    vf s1 = splatv(0.0f), s2 = splatv(0.0f), st = splatv(0.0f);
     for (int t = 0; t < T; t++) {
         const size_t o = (size_t)t * C + c0;
-        v16 xv = LD(xb + o), gv = LD(gb + o);
-        v16 dz = gv * vmish_grad(xv * sc + sh);
+        vf xv = LDV(xb + o), gv = LDV(gb + o);
+        vf dz = gv * vmish_grad(xv * sc + sh);
         st = st + gv;
         s1 = s1 + dz;
         s2 = s2 + dz * (xv * q1 + q2);
-        ST(dxb + o, dz);
+        STV(dxb + o, dz);
     }
     *s1_out = s1;
     *s2_out = s2;
@@ -171,20 +172,34 @@ static void gn_bwd_sample_vec(const float *xb, const float *gb, int T, int C, in
                               const float *beta, const float *mu_g, const float *rs_g, float *dxb, float *pdb,
                               float *pdg, float *dt) {
     const int cg = 1 << lg;
-    const v16 inv_n = splat(1.0f / (float)(T * cg));
+    const vf inv_n = splatv(1.0f / (float)(T * cg));
     for (int c0 = 0; c0 < C; c0 += 16) {
-        const v16 mu = expand_groups(mu_g, c0, lg), r = expand_groups(rs_g, c0, lg), ga = LD(gamma + c0);
-        const v16 sc = r * ga, sh = LD(beta + c0) - mu * sc;
-        v16 s1, s2, st;
-        gn_bwd_block_pass1(xb, gb, T, C, c0, sc, sh, r, -mu * r, dxb, &s1, &s2, &st);
-        ST(pdb + c0, s1);
-        ST(pdg + c0, s2);
-        if (dt) ST(dt + c0, st);
-        const v16 m1 = seg_sum(ga * s1, cg) * inv_n, m2 = seg_sum(ga * s2, cg) * inv_n;
-        const v16 u = -r * m2 * r, w = -r * m1 + r * m2 * r * mu;
-        for (int t = 0; t < T; t++) {
-            const size_t o = (size_t)t * C + c0;
-            ST(dxb + o, LD(dxb + o) * sc + LD(xb + o) * u + w);
+        vf mu[NB16], r[NB16], ga[NB16], sc[NB16], m1[NB16], m2[NB16];
+        expand_groups(mu_g, c0, lg, mu);
+        expand_groups(rs_g, c0, lg, r);
+        for (int u = 0; u < NB16; u++) {
+            const int c = c0 + DD_VL * u;
+            ga[u] = LDV(gamma + c);
+            sc[u] = r[u] * ga[u];
+            const vf sh = LDV(beta + c) - mu[u] * sc[u];
+            vf s1, s2, st;
+            gn_bwd_block_pass1(xb, gb, T, C, c, sc[u], sh, r[u], -mu[u] * r[u], dxb, &s1, &s2, &st);
+            STV(pdb + c, s1);
+            STV(pdg + c, s2);
+            if (dt) STV(dt + c, st);
+            m1[u] = ga[u] * s1;
+            m2[u] = ga[u] * s2;
+        }
+        seg_sum16(m1, cg);
+        seg_sum16(m2, cg);
+        for (int u = 0; u < NB16; u++) {
+            const int c = c0 + DD_VL * u;
+            const vf n1 = m1[u] * inv_n, n2 = m2[u] * inv_n;
+            const vf uu = -r[u] * n2 * r[u], w = -r[u] * n1 + r[u] * n2 * r[u] * mu[u];
+            for (int t = 0; t < T; t++) {
+                const size_t o = (size_t)t * C + c;
+                STV(dxb + o, LDV(dxb + o) * sc[u] + LDV(xb + o) * uu + w);
+            }
         }
     }
 }
@@ -214,10 +229,10 @@ int dd_gn_mish_fwd(const float *x, int B, int T, int C, int G, const float *gamm
             const float *rr = res ? res + ((size_t)b * T + t) * C : NULL;
             float *yr = yb + (size_t)t * C;
             int c = 0;
-            for (; c + 16 <= C; c += 16) {
-                v16 h = vmish_fast(LD(xr + c) * LD(scale + c) + LD(shift + c)) + LD(add + c);
-                if (rr) h = h + LD(rr + c);
-                ST(yr + c, h);
+            for (; c + DD_VL <= C; c += DD_VL) {
+                vf h = vmish_fast(LDV(xr + c) * LDV(scale + c) + LDV(shift + c)) + LDV(add + c);
+                if (rr) h = h + LDV(rr + c);
+                STV(yr + c, h);
             }
             for (; c < C; c++) yr[c] = smish(xr[c] * scale[c] + shift[c]) + add[c] + (rr ? rr[c] : 0.0f);
         }
@@ -259,13 +274,13 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
         /* pass 1: dz, its per-channel sums (for dbeta, dgamma and the group means) and those of dy
          * (dterm); dz -> dx. Channel block outer, time inner: the sums stay in registers. */
         int c0 = 0;
-        for (; c0 + 16 <= C; c0 += 16) {
-            v16 s1, s2, st;
-            gn_bwd_block_pass1(xb, gb, T, C, c0, LD(scale + c0), LD(shift + c0), LD(k1 + c0), LD(k2 + c0), dxb, &s1,
+        for (; c0 + DD_VL <= C; c0 += DD_VL) {
+            vf s1, s2, st;
+            gn_bwd_block_pass1(xb, gb, T, C, c0, LDV(scale + c0), LDV(shift + c0), LDV(k1 + c0), LDV(k2 + c0), dxb, &s1,
                                &s2, &st);
-            ST(a1 + c0, s1);
-            ST(a2 + c0, s2);
-            if (dt) ST(dt + c0, st);
+            STV(a1 + c0, s1);
+            STV(a2 + c0, s2);
+            if (dt) STV(dt + c0, st);
         }
         for (int c = c0; c < C; c++) {
             float s1 = 0.0f, s2 = 0.0f, st = 0.0f;
@@ -301,8 +316,8 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
             const float *xr = xb + (size_t)t * C;
             float *dr = dxb + (size_t)t * C;
             int c = 0;
-            for (; c + 16 <= C; c += 16)
-                ST(dr + c, LD(dr + c) * LD(scale + c) + LD(xr + c) * LD(a1 + c) + LD(a2 + c));
+            for (; c + DD_VL <= C; c += DD_VL)
+                STV(dr + c, LDV(dr + c) * LDV(scale + c) + LDV(xr + c) * LDV(a1 + c) + LDV(a2 + c));
             for (; c < C; c++) dr[c] = dr[c] * scale[c] + xr[c] * a1[c] + a2[c];
         }
     }
@@ -325,13 +340,13 @@ int dd_gn_mish_bwd(const float *x, const float *dy, int B, int T, int C, int G, 
 
 static inline void copy_floats(float *d, const float *s, int n) {
     int i = 0;
-    for (; i + 16 <= n; i += 16) ST(d + i, LD(s + i));
+    for (; i + DD_VL <= n; i += DD_VL) STV(d + i, LDV(s + i));
     for (; i < n; i++) d[i] = s[i];
 }
 
 static inline void zero_floats(float *d, int n) {
     int i = 0;
-    for (; i + 16 <= n; i += 16) ST(d + i, splat(0.0f));
+    for (; i + DD_VL <= n; i += DD_VL) STV(d + i, splatv(0.0f));
     for (; i < n; i++) d[i] = 0.0f;
 }
 
@@ -371,7 +386,7 @@ void dd_col2im(const float *dcols, int B, int T, int C, int k, int s, int p, int
                 float *d = db + (size_t)i * C;
                 const float *g = cr + (size_t)j * C;
                 int c = 0;
-                for (; c + 16 <= C; c += 16) ST(d + c, LD(d + c) + LD(g + c));
+                for (; c + DD_VL <= C; c += DD_VL) STV(d + c, LDV(d + c) + LDV(g + c));
                 for (; c < C; c++) d[c] += g[c];
             }
         }
@@ -395,7 +410,7 @@ void dd_shift_sum(const float *Z, int B, int T, int N, int k, int p, const float
                 if (i < 0 || i >= T) continue;
                 const float *zr = Z + ((size_t)b * T + i) * kn + (size_t)j * N;
                 int o = 0;
-                for (; o + 16 <= N; o += 16) ST(yr + o, LD(yr + o) + LD(zr + o));
+                for (; o + DD_VL <= N; o += DD_VL) STV(yr + o, LDV(yr + o) + LDV(zr + o));
                 for (; o < N; o++) yr[o] += zr[o];
             }
         }
@@ -482,7 +497,7 @@ void dd_toep_unpack(const float *dWt, int N, int C, int k, int T, int p, float *
                 float *a = acc + ((size_t)j * C + c) * N;
                 const float *g = dWt + ((size_t)i * C + c) * tn + (size_t)t * N;
                 int o = 0;
-                for (; o + 16 <= N; o += 16) ST(a + o, LD(a + o) + LD(g + o));
+                for (; o + DD_VL <= N; o += DD_VL) STV(a + o, LDV(a + o) + LDV(g + o));
                 for (; o < N; o++) a[o] += g[o];
             }
         }
@@ -530,22 +545,22 @@ double dd_adam_step(float *theta, const float *g, float *m, float *v, float *ema
     const float cf = (float)c, fb1 = (float)b1, fb2 = (float)b2, ob1 = (float)(1.0 - b1), ob2 = (float)(1.0 - b2);
     const float step = (float)(lr / (1.0 - pow(b1, t))), bc2 = (float)sqrt(1.0 - pow(b2, t)), feps = (float)eps;
     const float fw = (float)w;
-    const v16 vc = splat(cf), vb1 = splat(fb1), vb2 = splat(fb2), vo1 = splat(ob1), vo2 = splat(ob2);
-    const v16 vstep = splat(step), vbc2 = splat(bc2), veps = splat(feps), vw = splat(fw);
+    const vf vc = splatv(cf), vb1 = splatv(fb1), vb2 = splatv(fb2), vo1 = splatv(ob1), vo2 = splatv(ob2);
+    const vf vstep = splatv(step), vbc2 = splatv(bc2), veps = splatv(feps), vw = splatv(fw);
     PAR_FOR
     for (int k = 0; k < ADAM_CHUNKS; k++) {
         const long lo = k * chunk, hi = lo + chunk < n ? lo + chunk : n;
         long i = lo;
-        for (; i + 16 <= hi; i += 16) {
-            v16 gi = LD(g + i) * vc;
-            v16 mi = LD(m + i) * vb1 + gi * vo1;
-            v16 vi = LD(v + i) * vb2 + (gi * gi) * vo2;
-            ST(m + i, mi);
-            ST(v + i, vi);
-            v16 sq = vsqrt(vi);
-            v16 th = LD(theta + i) - vstep * mi / (sq / vbc2 + veps);
-            ST(theta + i, th);
-            if (ema) ST(ema + i, LD(ema + i) + vw * (th - LD(ema + i)));
+        for (; i + DD_VL <= hi; i += DD_VL) {
+            vf gi = LDV(g + i) * vc;
+            vf mi = LDV(m + i) * vb1 + gi * vo1;
+            vf vi = LDV(v + i) * vb2 + (gi * gi) * vo2;
+            STV(m + i, mi);
+            STV(v + i, vi);
+            vf sq = vsqrt(vi);
+            vf th = LDV(theta + i) - vstep * mi / (sq / vbc2 + veps);
+            STV(theta + i, th);
+            if (ema) STV(ema + i, LDV(ema + i) + vw * (th - LDV(ema + i)));
         }
         for (; i < hi; i++) {
             float gi = g[i] * cf;

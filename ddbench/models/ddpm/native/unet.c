@@ -171,18 +171,23 @@ static void op_conv(const int32_t *a, const float *Wb, float *A) {
 static void gn_sample_vec(const float *x, int x_rs, float *y, int y_rs, int T, int C, int cg, const float *gamma,
                           const float *beta, float eps, int mode, const float *tm, const float *res, int res_rs) {
     for (int c0 = 0; c0 < C; c0 += 16) {
-        v16 mu, r, sc, sh;
-        gn_block_stats(x, (size_t)x_rs, T, c0, cg, eps, gamma, beta, &mu, &r, &sc, &sh);
-        v16 m1 = splat(0.0f), m2 = splat(0.0f);
-        if (mode == 1) m2 = LD(tm + c0);
-        else if (mode == 2) { m1 = LD(tm + c0); m2 = LD(tm + C + c0); }
-        for (int t = 0; t < T; t++) {
-            v16 h = vmish_fast(LD(x + (size_t)t * x_rs + c0) * sc + sh);
-            if (mode == 2) h = h * (splat(1.0f) + m1);
-            h = h + m2;
-            if (res) h = h + LD(res + (size_t)t * res_rs + c0);
-            ST(y + (size_t)t * y_rs + c0, h);
+        vf mu[NB16], r[NB16], sc[NB16], sh[NB16], m1[NB16], m2[NB16];
+        gn_block_stats(x, (size_t)x_rs, T, c0, cg, eps, gamma, beta, mu, r, sc, sh);
+        for (int u = 0; u < NB16; u++) {
+            const int c = c0 + DD_VL * u;
+            m1[u] = splatv(0.0f), m2[u] = splatv(0.0f);
+            if (mode == 1) m2[u] = LDV(tm + c);
+            else if (mode == 2) { m1[u] = LDV(tm + c); m2[u] = LDV(tm + C + c); }
         }
+        for (int t = 0; t < T; t++)
+            for (int u = 0; u < NB16; u++) {
+                const int c = c0 + DD_VL * u;
+                vf h = vmish_fast(LDV(x + (size_t)t * x_rs + c) * sc[u] + sh[u]);
+                if (mode == 2) h = h * (splatv(1.0f) + m1[u]);
+                h = h + m2[u];
+                if (res) h = h + LDV(res + (size_t)t * res_rs + c);
+                STV(y + (size_t)t * y_rs + c, h);
+            }
     }
 }
 
@@ -226,12 +231,12 @@ static void op_gn(const int32_t *a, const float *Wb, float *A, const float *term
             float *yr = A + y_off + (size_t)(b * T + t) * y_rs;
             const float *rr = res_off >= 0 ? A + res_off + (size_t)(b * T + t) * res_rs : NULL;
             int c = 0;
-            for (; c + 16 <= C; c += 16) {
-                v16 h = vmish(LD(xr + c) * LD(scale + c) + LD(shift + c));
-                if (mode == 1) h = h + LD(tm + c);
-                else if (mode == 2) h = h * (splat(1.0f) + LD(tm + c)) + LD(tm + C + c);
-                if (rr) h = h + LD(rr + c);
-                ST(yr + c, h);
+            for (; c + DD_VL <= C; c += DD_VL) {
+                vf h = vmish(LDV(xr + c) * LDV(scale + c) + LDV(shift + c));
+                if (mode == 1) h = h + LDV(tm + c);
+                else if (mode == 2) h = h * (splatv(1.0f) + LDV(tm + c)) + LDV(tm + C + c);
+                if (rr) h = h + LDV(rr + c);
+                STV(yr + c, h);
             }
             for (; c < C; c++) {
                 float h = smish(xr[c] * scale[c] + shift[c]);

@@ -1,12 +1,11 @@
 /* Vector helpers shared by unet.c (sampler) and train.c (training kernels).
  *
- * Two vector types:
- *   v16 — 16 floats (GCC/Clang vector extension), the unit of the GroupNorm / Mish / elementwise code
- *         (16-channel blocks, group totals by an in-vector butterfly); the compiler lowers it to one
- *         AVX-512 register, two AVX2 registers or four SSE / NEON registers;
- *   vf  — one hardware register of DD_VL floats, the unit of the matrix kernel (unet.c), whose
- *         register blocking depends on the register file: DD_NREG registers of DD_VL floats.
- * Selected on the compiler's predefined macros for the ISA the file is compiled for:
+ * vf is one hardware vector register of DD_VL floats (GCC/Clang vector extension); every kernel is
+ * written over it, and the matrix kernel's register blocking follows the register file (DD_NREG
+ * registers). A wider vector type than the hardware's (the 64-byte vectors this code used to use
+ * everywhere) has no machine mode on AVX2 / SSE / NEON: GCC keeps it in memory and every operation
+ * loads and stores it. GroupNorm works on blocks of 16 channels (a group has at most 16), NB16 = 16 /
+ * DD_VL registers each. The ISA is selected on the compiler's predefined macros:
  *   __AVX512F__              DD_VL 16, 32 registers   ("avx512")
  *   __AVX2__ and __FMA__     DD_VL  8, 16 registers   ("avx2-fma")
  *   __ARM_NEON (AArch64)     DD_VL  4, 32 registers   ("neon")
@@ -20,11 +19,11 @@
 #include <stdint.h>
 #if defined(__AVX512F__) || (defined(__AVX2__) && defined(__FMA__))
 #include <immintrin.h>
+#elif defined(__ARM_NEON) && defined(__aarch64__)
+#include <arm_neon.h>
+#elif defined(__SSE2__)
+#include <emmintrin.h>
 #endif
-
-typedef float v16 __attribute__((vector_size(64)));
-typedef float v16u __attribute__((vector_size(64), aligned(4)));
-typedef int32_t i16 __attribute__((vector_size(64)));
 
 #if defined(__AVX512F__)
 #define DD_ISA "avx512"
@@ -44,52 +43,57 @@ typedef int32_t i16 __attribute__((vector_size(64)));
 #define DD_NREG 16
 #endif
 
+#if DD_VL == 16                    /* AVX-512: the 16-float code as it was */
+typedef float v16 __attribute__((vector_size(64)));
+typedef float v16u __attribute__((vector_size(64), aligned(4)));
+typedef int32_t i16 __attribute__((vector_size(64)));
 #define LD(p) (*(const v16u *)(p))
 #define ST(p, v) (*(v16u *)(p) = (v))
-
 static inline v16 splat(float s) { return (v16){s, s, s, s, s, s, s, s, s, s, s, s, s, s, s, s}; }
-#if DD_VL == 16
-typedef v16 vf;                    /* the AVX-512 kernel is the 16-float one, unchanged */
+typedef v16 vf;
+typedef i16 vi;
 #define LDV(p) LD(p)
 #define STV(p, v) ST(p, v)
 #define splatv(s) splat(s)
 #else
 typedef float vf __attribute__((vector_size(4 * DD_VL)));
 typedef float vfu __attribute__((vector_size(4 * DD_VL), aligned(4)));
+typedef int32_t vi __attribute__((vector_size(4 * DD_VL)));
 #define LDV(p) (*(const vfu *)(p))
 #define STV(p, v) (*(vfu *)(p) = (v))
-static inline vf splatv(float s) { return (vf){0.0f} + s; }
+#if DD_VL == 8                     /* an initialiser list: "(vf){0} + s" costs a scalar add (-0.0 + 0 = +0) */
+static inline vf splatv(float s) { return (vf){s, s, s, s, s, s, s, s}; }
+#else
+static inline vf splatv(float s) { return (vf){s, s, s, s}; }
 #endif
+#endif
+#define NB16 (16 / DD_VL)          /* registers per 16-channel block */
 
-/* AVX2: a v16 as two 256-bit halves, for the estimate instructions below */
-#if !defined(__AVX512F__) && defined(__AVX2__) && defined(__FMA__)
-typedef union { v16 v; __m256 h[2]; } v16_halves;
-#endif
-static inline v16 vsel(i16 m, v16 a, v16 b) { return (v16)(((i16)a & m) | ((i16)b & ~m)); }
-static inline v16 vmin(v16 a, v16 b) { return vsel(a < b, a, b); }
-static inline v16 vmax(v16 a, v16 b) { return vsel(a > b, a, b); }
+static inline vf vsel(vi m, vf a, vf b) { return (vf)(((vi)a & m) | ((vi)b & ~m)); }
+static inline vf vmin(vf a, vf b) { return vsel(a < b, a, b); }
+static inline vf vmax(vf a, vf b) { return vsel(a > b, a, b); }
 
 /* e^x for x in [-87, 88]: 2^n * p(r), r = x - n ln2 (Cephes expf polynomial). */
-static inline v16 vexp(v16 x) {
-    x = vmax(vmin(x, splat(88.0f)), splat(-87.0f));
-    v16 n = (x * splat(1.44269504088896341f) + splat(12582912.0f)) - splat(12582912.0f);
-    v16 r = x - n * splat(0.693359375f);
-    r = r - n * splat(-2.12194440e-4f);
-    v16 p = splat(1.9875691500e-4f);
-    p = p * r + splat(1.3981999507e-3f);
-    p = p * r + splat(8.3334519073e-3f);
-    p = p * r + splat(4.1665795894e-2f);
-    p = p * r + splat(1.6666665459e-1f);
-    p = p * r + splat(5.0000001201e-1f);
-    p = p * (r * r) + r + splat(1.0f);
-    i16 bits = (__builtin_convertvector(n, i16) + 127) << 23;
-    return p * (v16)bits;
+static inline vf vexp(vf x) {
+    x = vmax(vmin(x, splatv(88.0f)), splatv(-87.0f));
+    vf n = (x * splatv(1.44269504088896341f) + splatv(12582912.0f)) - splatv(12582912.0f);
+    vf r = x - n * splatv(0.693359375f);
+    r = r - n * splatv(-2.12194440e-4f);
+    vf p = splatv(1.9875691500e-4f);
+    p = p * r + splatv(1.3981999507e-3f);
+    p = p * r + splatv(8.3334519073e-3f);
+    p = p * r + splatv(4.1665795894e-2f);
+    p = p * r + splatv(1.6666665459e-1f);
+    p = p * r + splatv(5.0000001201e-1f);
+    p = p * (r * r) + r + splatv(1.0f);
+    vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+    return p * (vf)bits;
 }
 
-static inline v16 vmish(v16 x) {
-    v16 e = vexp(vmin(x, splat(20.0f)));
-    v16 n = e * (e + splat(2.0f));
-    return x * n / (n + splat(2.0f));
+static inline vf vmish(vf x) {
+    vf e = vexp(vmin(x, splatv(20.0f)));
+    vf n = e * (e + splatv(2.0f));
+    return x * n / (n + splatv(2.0f));
 }
 
 static inline float smish(float x) {
@@ -98,31 +102,38 @@ static inline float smish(float x) {
     return x * n / (n + 2.0f);
 }
 
-/* 1/d to ~1 ulp: the hardware estimate (14 bits on AVX-512, 12 on AVX2) and one Newton step
- * (a division costs ~16 cycles per vector on AVX-512, ~10 per half on AVX2), else a division. */
-static inline v16 vrecip(v16 d) {
+/* 1/d to ~1 ulp: the hardware estimate (14 bits on AVX-512, 12 on AVX2 / SSE, 8 on NEON) and Newton
+ * steps (a division costs ~16 cycles per vector on AVX-512), else a division. */
+static inline vf vrecip(vf d) {
 #if defined(__AVX512F__)
     v16 r = (v16)_mm512_rcp14_ps((__m512)d);
     return r * (splat(2.0f) - d * r);
 #elif defined(__AVX2__) && defined(__FMA__)
-    v16_halves u = {.v = d};       /* 12-bit estimate; one Newton step leaves ~2 ulp */
-    u.h[0] = _mm256_rcp_ps(u.h[0]);
-    u.h[1] = _mm256_rcp_ps(u.h[1]);
-    return u.v * (splat(2.0f) - d * u.v);
+    vf r = (vf)_mm256_rcp_ps((__m256)d);
+    return r * (splatv(2.0f) - d * r);
+#elif defined(__ARM_NEON) && defined(__aarch64__)
+    float32x4_t r = vrecpeq_f32((float32x4_t)d);
+    r = vmulq_f32(r, vrecpsq_f32((float32x4_t)d, r));
+    return (vf)vmulq_f32(r, vrecpsq_f32((float32x4_t)d, r));
+#elif defined(__SSE2__) && DD_VL == 4
+    vf r = (vf)_mm_rcp_ps((__m128)d);
+    return r * (splatv(2.0f) - d * r);
 #else
-    return splat(1.0f) / d;
+    return splatv(1.0f) / d;
 #endif
 }
 
-static inline v16 vmish_fast(v16 x) {
-    v16 e = vexp(vmin(x, splat(20.0f)));
-    v16 n = e * (e + splat(2.0f));
-    return x * n * vrecip(n + splat(2.0f));
+static inline vf vmish_fast(vf x) {
+    vf e = vexp(vmin(x, splatv(20.0f)));
+    vf n = e * (e + splatv(2.0f));
+    return x * n * vrecip(n + splatv(2.0f));
 }
 
-/* Totals of aligned groups of cg lanes (cg = 1, 2, 4, 8 or 16), each lane ending with its group's
- * total: an xor butterfly inside the vector. The lanes of one group get the same bits (float addition
- * is commutative), so a GroupNorm's per-channel statistics stay identical within a group. */
+/* Totals of aligned groups of cg lanes (cg = 1, 2, 4, 8 or 16; at most DD_VL here), each lane
+ * ending with its group's total: an xor butterfly inside the vector. The lanes of one group get the
+ * same bits (float addition is commutative), so a GroupNorm's per-channel statistics stay identical
+ * within a group. */
+#if DD_VL == 16
 #if defined(__clang__)
 #define XSHUF(v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q) \
     __builtin_shufflevector(v, v, a, b, c, d, e, f, g, h, i, j, k, l, m, n, o, q)
@@ -138,57 +149,101 @@ static inline v16 seg_sum(v16 v, int cg) {
     if (cg >= 16) v = v + XSHUF(v, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7);
     return v;
 }
+#else
+#if defined(__clang__)
+#define LANE_XOR(v, k) __builtin_shufflevector(v, v, DD_XOR_LANES(k))
+#else
+#define LANE_XOR(v, k) __builtin_shuffle(v, (vi){DD_XOR_LANES(k)})
+#endif
+#if DD_VL == 8
+#define DD_XOR_LANES(k) 0 ^ (k), 1 ^ (k), 2 ^ (k), 3 ^ (k), 4 ^ (k), 5 ^ (k), 6 ^ (k), 7 ^ (k)
+#else
+#define DD_XOR_LANES(k) 0 ^ (k), 1 ^ (k), 2 ^ (k), 3 ^ (k)
+#endif
 
-static inline v16 vsqrt(v16 x) {
+static inline vf seg_sum(vf v, int cg) {
+    if (cg >= 2) v = v + LANE_XOR(v, 1);
+    if (cg >= 4) v = v + LANE_XOR(v, 2);
+#if DD_VL == 8
+    if (cg >= 8) v = v + LANE_XOR(v, 4);
+#endif
+    return v;
+}
+#endif
+
+/* seg_sum over a 16-channel block v[0 .. NB16-1]: inside each register, then across registers for
+ * groups wider than one (pairwise, so that every lane of a group again gets the same bits). */
+static inline void seg_sum16(vf *v, int cg) {
+    for (int u = 0; u < NB16; u++) v[u] = seg_sum(v[u], cg);
+    for (int h = 1; h < NB16 && 2 * h * DD_VL <= cg; h *= 2)
+        for (int u = 0; u < NB16; u += 2 * h) {
+            const vf s = v[u] + v[u + h];
+            for (int i = 0; i < 2 * h; i++) v[u + i] = s;
+        }
+}
+
+static inline vf vsqrt(vf x) {
 #if defined(__AVX512F__)
     return (v16)_mm512_sqrt_ps((__m512)x);
 #elif defined(__AVX2__) && defined(__FMA__)
-    v16_halves u = {.v = x};
-    u.h[0] = _mm256_sqrt_ps(u.h[0]);
-    u.h[1] = _mm256_sqrt_ps(u.h[1]);
-    return u.v;
+    return (vf)_mm256_sqrt_ps((__m256)x);
+#elif defined(__ARM_NEON) && defined(__aarch64__)
+    return (vf)vsqrtq_f32((float32x4_t)x);
+#elif defined(__SSE2__) && DD_VL == 4
+    return (vf)_mm_sqrt_ps((__m128)x);
 #else
-    v16 r;
-    for (int l = 0; l < 16; l++) r[l] = sqrtf(x[l]);
+    vf r;
+    for (int l = 0; l < DD_VL; l++) r[l] = sqrtf(x[l]);
     return r;
 #endif
 }
 
-/* 1/sqrt(x) for x > 0 to a few ulp: the hardware estimate (14 bits on AVX-512, 12 on AVX2) and one
- * Newton step (a 512-bit sqrt and a division cost ~16 cycles of throughput each there), else the
- * two operations. */
-static inline v16 vrsqrt(v16 x) {
+/* 1/sqrt(x) for x > 0 to a few ulp: the hardware estimate (14 bits on AVX-512, 12 on AVX2 / SSE, 8
+ * on NEON) and Newton steps (a 512-bit sqrt and a division cost ~16 cycles of throughput each
+ * there), else the two operations. */
+static inline vf vrsqrt(vf x) {
 #if defined(__AVX512F__)
     v16 r = (v16)_mm512_rsqrt14_ps((__m512)x);
     return r * (splat(1.5f) - splat(0.5f) * x * r * r);
 #elif defined(__AVX2__) && defined(__FMA__)
-    v16_halves u = {.v = x};       /* 12-bit estimate, one Newton step: a few ulp */
-    u.h[0] = _mm256_rsqrt_ps(u.h[0]);
-    u.h[1] = _mm256_rsqrt_ps(u.h[1]);
-    return u.v * (splat(1.5f) - splat(0.5f) * x * u.v * u.v);
+    vf r = (vf)_mm256_rsqrt_ps((__m256)x);
+    return r * (splatv(1.5f) - splatv(0.5f) * x * r * r);
+#elif defined(__ARM_NEON) && defined(__aarch64__)
+    float32x4_t r = vrsqrteq_f32((float32x4_t)x);
+    r = vmulq_f32(r, vrsqrtsq_f32(vmulq_f32((float32x4_t)x, r), r));
+    return (vf)vmulq_f32(r, vrsqrtsq_f32(vmulq_f32((float32x4_t)x, r), r));
+#elif defined(__SSE2__) && DD_VL == 4
+    vf r = (vf)_mm_rsqrt_ps((__m128)x);
+    return r * (splatv(1.5f) - splatv(0.5f) * x * r * r);
 #else
-    return splat(1.0f) / vsqrt(x);
+    return splatv(1.0f) / vsqrt(x);
 #endif
 }
 
-/* GroupNorm statistics of channels c0 .. c0+15 of one sample, rows x + t*rs (t < T), groups of cg
- * channels: mu and r = 1/sqrt(var + eps) per lane (two passes: mean, then squared deviations; biased
- * variance, as torch.nn.GroupNorm), and the affine map z = x*sc + sh with gamma, beta. */
+/* GroupNorm statistics of channels c0 .. c0+15 of one sample (NB16 registers each), rows x + t*rs
+ * (t < T), groups of cg channels: mu and r = 1/sqrt(var + eps) per lane (two passes: mean, then
+ * squared deviations; biased variance, as torch.nn.GroupNorm), and the affine map z = x*sc + sh with
+ * gamma, beta. */
 static inline void gn_block_stats(const float *x, size_t rs, int T, int c0, int cg, float eps, const float *gamma,
-                                  const float *beta, v16 *mu_out, v16 *r_out, v16 *sc, v16 *sh) {
-    const v16 inv_n = splat(1.0f / (float)(T * cg));
-    v16 s = splat(0.0f), q = splat(0.0f);
-    for (int t = 0; t < T; t++) s = s + LD(x + (size_t)t * rs + c0);
-    const v16 mu = seg_sum(s, cg) * inv_n;
-    for (int t = 0; t < T; t++) {
-        v16 d = LD(x + (size_t)t * rs + c0) - mu;
-        q = q + d * d;
+                                  const float *beta, vf *mu, vf *r, vf *sc, vf *sh) {
+    const vf inv_n = splatv(1.0f / (float)(T * cg));
+    vf s[NB16], q[NB16];
+    for (int u = 0; u < NB16; u++) s[u] = q[u] = splatv(0.0f);
+    for (int t = 0; t < T; t++)
+        for (int u = 0; u < NB16; u++) s[u] = s[u] + LDV(x + (size_t)t * rs + c0 + DD_VL * u);
+    seg_sum16(s, cg);
+    for (int u = 0; u < NB16; u++) mu[u] = s[u] * inv_n;
+    for (int t = 0; t < T; t++)
+        for (int u = 0; u < NB16; u++) {
+            vf d = LDV(x + (size_t)t * rs + c0 + DD_VL * u) - mu[u];
+            q[u] = q[u] + d * d;
+        }
+    seg_sum16(q, cg);
+    for (int u = 0; u < NB16; u++) {
+        r[u] = vrsqrt(q[u] * inv_n + splatv(eps));
+        sc[u] = r[u] * LDV(gamma + c0 + DD_VL * u);
+        sh[u] = LDV(beta + c0 + DD_VL * u) - mu[u] * sc[u];
     }
-    const v16 r = vrsqrt(seg_sum(q, cg) * inv_n + splat(eps));
-    *mu_out = mu;
-    *r_out = r;
-    *sc = r * LD(gamma + c0);
-    *sh = LD(beta + c0) - mu * *sc;
 }
 
 /* log2(C/G) when the vector GroupNorm applies, else -1 */
