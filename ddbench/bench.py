@@ -9,6 +9,10 @@
 * ``flight``  — sim-seconds per wall-second of a PID hover flight, and of 60 s DM-AC flights at
   K = 20 with the paper-size network and the default ``cpu``-size one (target ≥ 20× real time on
   one core).
+
+``isa`` (``--isa``) names the instruction-set build of the native kernels
+(:data:`ddbench.nativebuild.ISAS`: native, x86-64-v4, x86-64-v3, x86-64-v2); the output names it,
+the compiler flags and the CPU model.
 """
 
 from __future__ import annotations
@@ -74,7 +78,7 @@ def sim_dt(sim) -> float:
     return float(getattr(sim, "dt", 0.002))
 
 
-def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 3) -> dict[str, Any]:
+def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 3, isa: str = "native") -> dict[str, Any]:
     """Real-time factors (simulated s per wall s) of a PID hover and of 60 s DM-AC hovers at K = 20
     with the paper-size DDPM (``dmac_k20_*``) and with the default ``cpu``-preset size
     (``dmac_cpu_k20_*``, the network ``ddbench train`` builds unless told otherwise); each the
@@ -91,7 +95,7 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 
         from ddbench.eval.matrix import build_controller
 
         for key, preset in (("dmac_k20", "paper"), ("dmac_cpu_k20", "cpu")):
-            model = untrained_paper_ddpm(preset=preset)
+            model = untrained_paper_ddpm(preset=preset, isa=isa)
             runs = [fly(FlightSpec(trajectory="hover", duration=duration, hold=0.0),
                         build_controller("ac", has_model=True), model, [0]) for _ in range(repeats)]
             wall = float(np.median([r.wall_s for r in runs]))
@@ -101,10 +105,14 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 
                                                    round(duration / min(r.wall_s for r in runs), 1)]
             out[f"{key}_model_ms"] = round(float(np.median([r.metrics[0]["model_ms"] for r in runs])), 3)
         out["dmac_model_ms"] = out["dmac_k20_model_ms"]
+        from ddbench.models.ddpm.bench import _isa_info
+        from ddbench.models.ddpm.native import load_library
+
+        out.update(_isa_info(load_library(isa)))
     return out
 
 
-def lockstep_bench(batches=(1, 2, 4, 8, 16, 32, 64), duration: float = 4.0) -> dict[str, Any]:
+def lockstep_bench(batches=(1, 2, 4, 8, 16, 32, 64), duration: float = 4.0, isa: str = "native") -> dict[str, Any]:
     """DM-AC hover flights of B lockstep trials (one model call per control step for all B):
     flights per minute, counted as 60 s flights (B·duration/60 per wall minute), and the gain over
     B = 1 measured in the same run. Paper-size DDPM, K = 20, one thread."""
@@ -112,8 +120,8 @@ def lockstep_bench(batches=(1, 2, 4, 8, 16, 32, 64), duration: float = 4.0) -> d
     from ddbench.eval.matrix import build_controller
 
     _threads1()
-    model = untrained_paper_ddpm()
-    out: dict[str, Any] = {"lockstep_duration_s": duration}
+    model = untrained_paper_ddpm(isa=isa)
+    out: dict[str, Any] = {"lockstep_duration_s": duration, "isa": isa}
     base = None
     for B in batches:
         res = fly(FlightSpec(trajectory="hover", duration=duration, hold=0.0), build_controller("ac", has_model=True),
@@ -149,7 +157,7 @@ def few_step_bench(checkpoint: str, data: str, repeats: int = 10) -> dict[str, A
     return out
 
 
-def untrained_paper_ddpm(horizon: int = 16, preset: str = "paper"):
+def untrained_paper_ddpm(horizon: int = 16, preset: str = "paper", isa: str = "native"):
     """A DDPM of the ``preset``'s size (default the paper's) with identity normalisation: latency is
     what is measured, not accuracy.
 
@@ -159,17 +167,19 @@ def untrained_paper_ddpm(horizon: int = 16, preset: str = "paper"):
     from ddbench.data.dataset import Normaliser
     from ddbench.models.ddpm.model import DDPMResidualModel
 
-    m = DDPMResidualModel(horizon=horizon, preset=preset)
+    m = DDPMResidualModel(horizon=horizon, preset=preset, isa=isa)
     m.norm = Normaliser(np.zeros(12), np.ones(12), np.array([0, 0, 15.0]), np.ones(3))
     return m
 
 
 def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print,
-        model: str | None = None, data: str | None = None) -> dict[str, Any]:
+        model: str | None = None, data: str | None = None, isa: str = "native") -> dict[str, Any]:
     """``all`` runs the four that need no trained model; ``lockstep`` and ``few-step`` (needs
-    ``model`` and ``data``) run when named."""
+    ``model`` and ``data``) run when named. ``isa``: the native kernels' instruction-set build."""
     from ddbench.errors import UserError
+    from ddbench.nativebuild import check_isa
 
+    check_isa(isa)
     parts = ("sampler", "train", "sim", "flight")
     extra = ("lockstep", "few-step")
     if what not in (*parts, *extra, "all"):
@@ -185,17 +195,17 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
         if p == "sampler":
             from ddbench.models.ddpm.bench import sampler_bench
 
-            res.update(sampler_bench(repeats=repeats))
+            res.update(sampler_bench(repeats=repeats, isa=isa))
         elif p == "train":
             from ddbench.models.ddpm.bench import train_bench
 
-            res.update(train_bench())
+            res.update(train_bench(isa=isa))
         elif p == "sim":
             res.update(sim_bench())
         elif p == "flight":
-            res.update(flight_bench())
+            res.update(flight_bench(isa=isa))
         elif p == "lockstep":
-            res.update(lockstep_bench())
+            res.update(lockstep_bench(isa=isa))
         elif p == "few-step":
             res.update(few_step_bench(model, data, repeats=max(3, repeats // 2)))
     return res

@@ -629,12 +629,14 @@ def bench(what: str = typer.Argument("all", help="sampler | train | sim | flight
           repeats: int = typer.Option(20, help="timed repeats (medians reported)"),
           model: Optional[Path] = typer.Option(None, "--model", help="few-step: a trained ddpm checkpoint"),
           data: Optional[Path] = typer.Option(None, "--data", help="few-step: flight logs to evaluate on"),
+          isa: str = typer.Option("native", "--isa", help="instruction-set build of the native kernels: "
+                                  "native | x86-64-v4 | x86-64-v3 | x86-64-v2"),
           as_json: bool = typer.Option(False, "--json")) -> None:
     """Speed figures as ratios against a baseline measured in the same run."""
     from ddbench import bench as bench_mod
 
     res = bench_mod.run(what, repeats=repeats, log=_log, model=str(model) if model else None,
-                        data=str(data) if data else None)
+                        data=str(data) if data else None, isa=isa)
     emit(res, as_json, "\n".join(f"{k}: {v}" for k, v in res.items()))
 
 

@@ -165,6 +165,13 @@ def build(source: Path, stem: str, flags: list[str] | None = None,
     return None, reason
 
 
+def build_info(lib: Built | None) -> dict[str, str]:
+    """What ``bench`` output names: the ISA build, the compiler flags used, the CPU model."""
+    if lib is None:
+        return {"isa": "none (not built)", "cflags": "", "cpu_model": cpu_model()}
+    return {"isa": lib.isa, "cflags": lib.cflags, "cpu_model": cpu_model()}
+
+
 class NativeLibrary:
     """One C source, built and loaded at most once per process and instruction-set build (thread-safe).
 

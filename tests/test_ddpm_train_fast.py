@@ -82,7 +82,7 @@ def test_fit_uses_the_fast_path_and_is_reproducible():
     assert curve[-1]["train_loss"] < 0.8 * curve[0]["train_loss"]   # and it learns
     from ddbench.provenance import provenance
 
-    assert provenance()["native"]["ddpm_training"] == "native"      # and the results record it
+    assert provenance()["native"]["ddpm_training"].startswith("native (native: ")   # and the results record it, with the ISA build
     assert provenance()["native"]["ddpm_training_body"] == "tape"  # the whole-network body (train_tape)
 
 

@@ -38,18 +38,35 @@ def paper_core(horizon: int = 16, seed: int = 0, **kw) -> DiffusionCore:
     return DiffusionCore(12, 3, horizon, dim=16, dim_mults=(1, 2, 4, 8), seed=seed, **kw)
 
 
-def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 20)) -> dict:
+def _isa_info(lib) -> dict:
+    """The ISA build, compiler flags and CPU model of a native library (and the vector path the
+    C source selected for it, ``kernel_isa``, where the library reports one)."""
+    from ddbench.nativebuild import build_info
+
+    info = build_info(lib)
+    if lib is not None and hasattr(lib, "dd_isa"):
+        import ctypes
+
+        lib.dd_isa.restype = ctypes.c_char_p
+        info["kernel_isa"] = lib.dd_isa().decode()
+    return info
+
+
+def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 20), isa: str = "native") -> dict:
     """K = 20 ancestral sample of the paper-size net, fast vs eager at B = 1 and 10, plus few-step
-    DDIM / DPM-Solver++ latencies (fast path, B = 1) and the eager-vs-fast max |Δ| under the same noise."""
+    DDIM / DPM-Solver++ latencies (fast path, B = 1) and the eager-vs-fast max |Δ| under the same
+    noise; the native library built for ``isa`` (:data:`ddbench.nativebuild.ISAS`)."""
     from ddbench.models.ddpm.fast import FastSampler
 
     torch.set_num_threads(1)
-    core = paper_core(horizon)
+    core = paper_core(horizon, isa=isa)
     t0 = time.perf_counter()
     core.fast_sampler()
     script = FastSampler(core, backend="torchscript")
     out: dict = {"n_params": core.n_params, "fast_build_s": time.perf_counter() - t0, "repeats": repeats,
                  "threads": torch.get_num_threads(), "horizon": horizon, "backend": core.fast_sampler().backend}
+    native = core.fast_sampler().native
+    out.update(_isa_info(native.lib if native is not None else None))
     g = torch.Generator().manual_seed(0)
     max_diff = 0.0
     for B in (1, 10):
@@ -112,7 +129,7 @@ def _plain_eager_steps(core: DiffusionCore, c: np.ndarray, x: np.ndarray, steps:
 
 
 def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1, rounds: int = 5,
-                workers: int = 2) -> dict:
+                workers: int = 2, isa: str = "native") -> dict:
     """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256.
 
     Ways of running a step, each timed over ``steps`` steps after one untimed warm-up step (the
@@ -132,8 +149,10 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     so that the machine's drift between rounds cancels. With ``workers`` > 1 also data-parallel
     training (:func:`parallel_train_bench`, reported apart, in its own processes).
     """
+    from ddbench.models.ddpm import train_fast
+
     torch.set_num_threads(threads)
-    core = paper_core(horizon, fast_train=True)
+    core = paper_core(horizon, fast_train=True, isa=isa)
     rng = np.random.default_rng(0)
     c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
     x = rng.normal(size=(batch * 4, horizon, 3)).astype(np.float32)
@@ -177,6 +196,7 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     base = min(out["train_plain_eager_ms"], out["train_plain_eager_2threads_ms"])
     best = min(ms, out["train_2threads_ms"])
     speedup = float(np.median(ratios))
+    out.update({f"train_{k}": v for k, v in _isa_info(train_fast.load_library(isa)).items()})
     out.update({"train_cpu_ms": float(np.median(cpu)), "train_backend": core.train_backend,
                 "train_speedup_vs_plain": base / ms, "train_vs_jax_reference_561ms": 561.0 / ms,
                 "train_best_ms": best, "train_best_speedup_vs_plain": speedup,

@@ -43,8 +43,11 @@ class DDPMResidualModel(ResidualModel):
     stochastic = True
     devices = ("cpu", "cuda")
 
-    def __init__(self, horizon: int = 16, preset: str = "tiny", **config: Any):
+    def __init__(self, horizon: int = 16, preset: str = "tiny", isa: str = "native", **config: Any):
         super().__init__(horizon, preset, **config)
+        #: instruction-set build of the native kernels (ddbench.nativebuild.ISAS); a property of the
+        #: machine, not of the model, so not in the config or the checkpoint
+        self.isa = str(isa)
         self.cfg = resolve(preset, config)
         check_sampler(self.cfg["sampler"])
         c = self.cfg
@@ -62,7 +65,7 @@ class DDPMResidualModel(ResidualModel):
                              clip=c["clip"], dim=c["dim"], dim_mults=c["dim_mults"], film=c["film"],
                              ema_decay=c["ema_decay"], seed=c["seed"], variance=c["variance"],
                              eps_skip=c["eps_skip"], groups=c["groups"], fast=c["fast"],
-                             fast_train=c["fast_train"])
+                             fast_train=c["fast_train"], isa=self.isa)
         return core.to_device(self.device) if self.device != "cpu" else core
 
     def _fit_width(self) -> None:

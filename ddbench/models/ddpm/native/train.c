@@ -573,4 +573,7 @@ double dd_adam_step(float *theta, const float *g, float *m, float *v, float *ema
     return norm;
 }
 
+/* The instruction set this file was compiled for (vecmath.h). */
+const char *dd_isa(void) { return DD_ISA; }
+
 int dd_train_abi_version(void) { return 11; }
