@@ -179,7 +179,7 @@ class DiffusionCore:
         if not self.on_cpu:
             cond_t, x_t = cond_t.to(self.device), x_t.to(self.device)
             val_t = tuple(a.to(self.device) for a in val_t) if val_t is not None else None
-        opt = FlatAdam(self.net.parameters(), lr=lr)         # Adam, clipping and EMA in one pass (.flat)
+        opt = FlatAdam(self.net.parameters(), lr=lr, isa=self.isa)         # Adam, clipping and EMA in one pass (.flat)
         g = torch.Generator().manual_seed(rank_seed(self.seed, 0))
         curve: list[dict] = []
         start = 0

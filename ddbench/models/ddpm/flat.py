@@ -26,11 +26,11 @@ from collections.abc import Iterable
 import torch
 
 
-def _kernels():
-    """The training kernels of :mod:`.train_fast` (its Adam step), or None."""
+def _kernels(isa: str = "native"):
+    """The training kernels of :mod:`.train_fast` (its Adam step) built for ``isa``, or None."""
     from ddbench.models.ddpm import train_fast
 
-    return train_fast.load_library()
+    return train_fast.load_library(isa)
 
 
 def flatten_(params: list[torch.Tensor]) -> torch.Tensor:
@@ -72,8 +72,10 @@ class FlatAdam:
     Use: ``zero_grad()``, ``loss.backward()`` (the gradients accumulate in place into the flat
     gradient buffer), then ``step(max_norm, ema)``."""
 
-    def __init__(self, params: Iterable[torch.nn.Parameter], lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
+    def __init__(self, params: Iterable[torch.nn.Parameter], lr: float, betas=(0.9, 0.999), eps: float = 1e-8,
+                 isa: str = "native"):
         self.params = [p for p in params if p.requires_grad]
+        self.isa = str(isa)                               # the ISA build of the C step (nativebuild.ISAS)
         self.lr, self.betas, self.eps = float(lr), (float(betas[0]), float(betas[1])), float(eps)
         self.flat = flatten_(self.params)
         self.grad = torch.zeros_like(self.flat)
@@ -105,7 +107,7 @@ class FlatAdam:
         if not is_flat(self.params, self.flat):
             raise RuntimeError("FlatAdam: the parameters no longer live in the optimiser's buffer")
         self.step_t += 1                                  # as torch.optim.Adam: t counts from 1
-        lib = _kernels() if self.flat.device.type == "cpu" else None    # C kernels: CPU memory only
+        lib = _kernels(self.isa) if self.flat.device.type == "cpu" else None    # C kernels: CPU memory only
         if lib is not None:
             lib.dd_train_set_threads(torch.get_num_threads())
             e = ema[0].data_ptr() if ema is not None else None

@@ -124,7 +124,7 @@ def _helper(rank: int, world: int, init_file: str, payload: dict, shared: Shared
         state = torch.load(io.BytesIO(payload["state"]), weights_only=False)
         core = state["core"]
         net = core.net.train()
-        opt = FlatAdam(net.parameters(), lr=payload["lr"])       # the optimiser rank 0 runs (bitwise the same)
+        opt = FlatAdam(net.parameters(), lr=payload["lr"], isa=core.isa)       # the optimiser rank 0 runs (bitwise the same)
         if state["opt"] is not None:
             opt.load_state_dict(state["opt"])
         g = torch.Generator().manual_seed(rank_seed(core.seed, rank))

@@ -1,0 +1,101 @@
+"""Every instruction-set build of the native kernels this CPU can execute (native, x86-64-v3 for
+AVX2 + FMA, x86-64-v2 for the generic 128-bit path; x86-64-v4 where the CPU has AVX-512) equals the
+eager network: the sampler's output under the same noise and the training path's gradients, to
+1e-4. Each build is compiled on its own (``nativebuild``), so each carries its own vector width and
+register blocking (vecmath.h), and each must give the same numbers."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import pytest
+import torch
+
+from ddbench.errors import UserError
+from ddbench.models.ddpm import train_fast as TF
+from ddbench.models.ddpm.bench import paper_core
+from ddbench.models.ddpm.unet import TemporalUnet
+from ddbench.nativebuild import ISAS, check_isa, executable_isas
+
+pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CC", "cc")) is None,
+                                reason="no C compiler: no native builds to compare")
+
+BUILDS = executable_isas()
+#: the vector path (vecmath.h) and floats per register each explicit x86-64 level must select
+EXPECTED = {"x86-64-v4": ("avx512", 16), "x86-64-v3": ("avx2-fma", 8), "x86-64-v2": ("generic", 4)}
+
+
+@pytest.fixture(scope="module")
+def paper_cores():
+    torch.set_num_threads(1)
+    return {isa: paper_core(16, isa=isa) for isa in BUILDS}
+
+
+@pytest.mark.parametrize("isa", BUILDS)
+def test_sampler_of_every_isa_build_equals_eager(isa, paper_cores):
+    """K = 20 ancestral DDPM at B = 1 and 10 (B·T = 160 rows: every row-block size of the matrix
+    kernel) and 4-step DPM-Solver++ at B = 3: native == eager under the same noise."""
+    core = paper_cores[isa]
+    fs = core.fast_sampler()
+    assert fs.backend == "native" and fs.isa == isa and fs.native.lib.isa == isa
+    kernel_isa = fs.native.lib.dd_isa().decode()
+    if isa in EXPECTED:
+        assert (kernel_isa, fs.native.vl) == EXPECTED[isa]
+    g = torch.Generator().manual_seed(1)
+    for B, sampler, steps in ((1, "ddpm", None), (10, "ddpm", None), (3, "dpmpp", 4)):
+        c = torch.randn(B, 12, generator=g)
+        noise = core.draw(B, sampler, steps, g)
+        fast = core.sample_tensor(c, noise=noise, sampler=sampler, steps=steps, fast=True)
+        eager = core.sample_tensor(c, noise=noise, sampler=sampler, steps=steps, fast=False)
+        assert float((fast - eager).abs().max()) <= 1e-4, (isa, kernel_isa, B, sampler)
+
+
+def _grads(net, fn, x, k, c):
+    x = x.clone().requires_grad_(True)
+    net.zero_grad(set_to_none=True)
+    y = fn(x, k, c)
+    (y * torch.linspace(-1, 1, y.numel()).view_as(y)).sum().backward()   # a loss that weights every output
+    return y.detach(), x.grad, [p.grad.clone() for p in net.parameters()]
+
+
+@pytest.mark.parametrize("isa", BUILDS)
+@pytest.mark.parametrize("film,groups", [(False, 8), (True, 4)])
+def test_training_gradients_of_every_isa_build_equal_eager(isa, film, groups):
+    """The training forward and every gradient: the additive net (whole-network tape; GroupNorm in
+    16-channel register blocks, groups up to 16 channels wide, across registers below AVX-512) and
+    a FiLM net with 4 groups (per-layer path; 32-channel groups take the general GroupNorm loop)."""
+    torch.manual_seed(0)
+    net = TemporalUnet(3, 12, 16, 16, (1, 2, 4, 8), film=film, groups=groups)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():                      # off the initial γ = 1, β = 0, which hide gradient errors
+        for p in net.parameters():
+            p.add_(0.2 * torch.randn(p.shape, generator=g))
+    B = 6
+    x, k, c = torch.randn(B, 16, 3), torch.randint(0, 20, (B,)), torch.randn(B, 12)
+    y0, dx0, g0 = _grads(net, net, x, k, c)
+    y1, dx1, g1 = _grads(net, lambda *a: TF.forward(net, *a, isa=isa), x, k, c)
+    assert TF._LIB.get(isa).isa == isa
+    assert float((y0 - y1).abs().max()) <= 1e-4
+    assert float((dx0 - dx1).abs().max() / dx0.abs().max()) <= 1e-4
+    for (name, _), a, b in zip(net.named_parameters(), g0, g1):
+        assert float((a - b).abs().max()) <= 1e-4 * max(1.0, float(a.abs().max())), (isa, name)
+
+
+def test_isa_build_is_checked_and_recorded(capsys):
+    """An unknown build or one this CPU cannot execute is a one-line user error (exit 2) before any
+    compilation; a used build is named with its compiler flags in provenance."""
+    from ddbench.cli import main
+    from ddbench.provenance import native_paths
+
+    with pytest.raises(UserError, match="unknown instruction-set build 'avx9'"):
+        check_isa("avx9")
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "sampler", "--isa", "avx9"])
+    assert e.value.code == 2 and "unknown instruction-set build" in capsys.readouterr().err
+    for isa in set(ISAS) - set(BUILDS):                     # e.g. x86-64-v4 on an AVX2 host
+        with pytest.raises(UserError, match=f"isa {isa}: "):
+            check_isa(isa)
+    isa = BUILDS[-1]
+    TF.load_library(isa)
+    assert f"native ({isa}: " in native_paths()["ddpm_training"] and ISAS[isa][0] in native_paths()["ddpm_training"]
