@@ -90,6 +90,18 @@ static const int MR_MAX[3] = {DD_MR1, DD_MR2, DD_MR4};
  * W + n0*Kd (runner.py packs it so, for the width dd_vec_floats() reports). Every panel is read
  * front to back once per row block: at batch 1 the weights stream from memory sequentially.
  * Row blocks of at most MR_MAX rows spread evenly (20 rows -> 5+5+5+5, not 6+6+6+2). */
+static inline void panel_rows(const float *const *rows, float *const *yrows, int M, int Kd, const float *Wp, int ldw,
+                              int n0, int nvi, const float *bias) {
+    int nblk = (M + MR_MAX[nvi] - 1) / MR_MAX[nvi];
+    for (int bi = 0, r0 = 0; bi < nblk; bi++) {
+        int rest = M - r0, mr = (rest + (nblk - bi) - 1) / (nblk - bi);
+        float *yr[8];
+        for (int r = 0; r < mr; r++) yr[r] = yrows[r0 + r] + n0;
+        KERNELS[nvi][mr - 1](rows + r0, Kd, Wp, ldw, bias + n0, yr);
+        r0 += mr;
+    }
+}
+
 static void gemm_rows(const float *const *rows, float *const *yrows, int M, int Kd, const float *W, int N,
                       const float *bias) {
     int n0 = 0;
@@ -99,14 +111,19 @@ static void gemm_rows(const float *const *rows, float *const *yrows, int M, int 
         else if (left >= 2 * DD_VL) { nvi = 1; nv = 2; }
         else if (left >= DD_VL) { nvi = 0; nv = 1; }
         else break;
-        int nblk = (M + MR_MAX[nvi] - 1) / MR_MAX[nvi];
-        for (int bi = 0, r0 = 0; bi < nblk; bi++) {
-            int rest = M - r0, mr = (rest + (nblk - bi) - 1) / (nblk - bi);
-            float *yr[8];
-            for (int r = 0; r < mr; r++) yr[r] = yrows[r0 + r] + n0;
-            KERNELS[nvi][mr - 1](rows + r0, Kd, W + (size_t)n0 * Kd, DD_VL * nv, bias + n0, yr);
-            r0 += mr;
+#if DD_NREG < 32
+        /* 16 registers: a 4-register-wide panel holds only 3 rows of accumulators; for more rows, its
+         * two halves (row stride still the panel's) with 6 rows each: half the row blocks, so each
+         * weight is read from cache half as often (and 12 accumulator chains, not 6 to 9) */
+        if (nvi == 2 && M > MR_MAX[2]) {
+            for (int h = 0; h < 2; h++)
+                panel_rows(rows, yrows, M, Kd, W + (size_t)n0 * Kd + 2 * DD_VL * h, 4 * DD_VL, n0 + 2 * DD_VL * h, 1,
+                           bias);
+            n0 += DD_VL * nv;
+            continue;
         }
+#endif
+        panel_rows(rows, yrows, M, Kd, W + (size_t)n0 * Kd, DD_VL * nv, n0, nvi, bias);
         n0 += DD_VL * nv;
     }
     const float *Wt = W + (size_t)n0 * Kd;     /* scalar tail (e.g. the final 1x1 conv to 3 channels) */

@@ -1,0 +1,136 @@
+"""The native kernels' instruction-set builds against eager PyTorch, in one run, one thread.
+
+For each build this CPU can execute (``native``, ``x86-64-v3`` = AVX2 + FMA, ``x86-64-v2`` = the
+generic 128-bit path; ``x86-64-v4`` where the CPU has AVX-512) and for eager:
+
+* sampler: K = 20 ancestral sample of the paper-size U-Net (horizon 16), B = 1 and B = 10 —
+  median wall ms and median thread-CPU ms over ``repeats`` calls, every configuration called in turn
+  in each repeat (load from other processes hits all alike);
+* flight: a 60 s DM-AC hover with the default ``cpu``-preset network (``bench flight``'s
+  ``dmac_cpu_k20``), real-time factor (simulated s per wall s), median of ``flights``; eager flies
+  ``eager_flight_s`` seconds (it is ~10x slower) and is reported as a factor too;
+* train: paper-preset Adam steps per second at batch 256 (``fit`` on the fast training path with
+  the build's kernels; eager = the plain PyTorch loop), median over ``rounds`` rounds.
+
+Ratios ``*_vs_eager`` are per repeat / round, then the median. Output: JSON on stdout and in ``out``.
+
+Usage: .venv/bin/python benchmarks/bench_isa.py [out.json] [repeats]
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+
+import numpy as np
+import torch
+
+
+def sampler(builds: list[str], repeats: int) -> dict:
+    from ddbench.models.ddpm.bench import paper_core
+
+    cores = {isa: paper_core(16, isa=isa) for isa in builds}
+    eager = paper_core(16)
+    g = torch.Generator().manual_seed(0)
+    out: dict = {}
+    for B in (1, 10):
+        c = torch.randn(B, 12, generator=g)
+        noise = eager.draw(B, "ddpm", None, g)
+        calls = {isa: (lambda core=core: core.sample_tensor(c, noise=noise, fast=True)) for isa, core in cores.items()}
+        calls["eager"] = lambda: eager.sample_tensor(c, noise=noise, fast=False)
+        ref = calls["eager"]()
+        for isa in builds:
+            out[f"sampler_{isa}_b{B}_max_abs_diff"] = float((calls[isa]() - ref).abs().max())
+        wall = {k: [] for k in calls}
+        cpu = {k: [] for k in calls}
+        for _ in range(repeats):
+            for k, f in calls.items():
+                t0, c0 = time.perf_counter(), time.thread_time()
+                f()
+                wall[k].append((time.perf_counter() - t0) * 1e3)
+                cpu[k].append((time.thread_time() - c0) * 1e3)
+        for k in calls:
+            out[f"sampler_{k}_b{B}_ms"] = round(float(np.median(wall[k])), 3)
+            out[f"sampler_{k}_b{B}_cpu_ms"] = round(float(np.median(cpu[k])), 3)
+            if k != "eager":
+                out[f"sampler_{k}_b{B}_speedup_vs_eager"] = round(float(np.median(
+                    np.array(wall["eager"]) / np.array(wall[k]))), 2)
+    for isa, core in cores.items():
+        lib = core.fast_sampler().native.lib
+        out[f"{isa}_kernel_isa"], out[f"{isa}_cflags"] = lib.dd_isa().decode(), lib.cflags
+    return out
+
+
+def flight(builds: list[str], flights: int, eager_s: float) -> dict:
+    from ddbench.bench import untrained_paper_ddpm
+    from ddbench.eval.closed_loop import FlightSpec, fly
+    from ddbench.eval.matrix import build_controller
+
+    models = {isa: untrained_paper_ddpm(preset="cpu", isa=isa) for isa in builds}
+    eager = untrained_paper_ddpm(preset="cpu")
+    eager.core.fast = False
+    rt: dict[str, list[float]] = {k: [] for k in [*builds, "eager"]}
+    for i in range(flights):
+        for k in rt:
+            if k == "eager" and i > 0:
+                continue
+            dur = eager_s if k == "eager" else 60.0
+            res = fly(FlightSpec(trajectory="hover", duration=dur, hold=0.0), build_controller("ac", has_model=True),
+                      eager if k == "eager" else models[k], [0])
+            rt[k].append(dur / res.wall_s)
+    out = {f"flight_{k}_realtime_factor": round(float(np.median(v)), 1) for k, v in rt.items()}
+    out["flight_eager_s"] = eager_s
+    return out
+
+
+def train(builds: list[str], rounds: int, steps: int, batch: int = 256) -> dict:
+    from ddbench.models.ddpm.bench import _plain_eager_steps, paper_core
+
+    rng = np.random.default_rng(0)
+    c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
+    x = rng.normal(size=(batch * 4, 16, 3)).astype(np.float32)
+    cores = {isa: paper_core(16, fast_train=True, isa=isa) for isa in builds}
+    eager = paper_core(16)
+    runs = {isa: (lambda n, core=core: core.fit(c, x, steps=n, batch=batch, lr=2e-4)) for isa, core in cores.items()}
+    runs["eager"] = lambda n: _plain_eager_steps(eager, c, x, n, batch)
+    sps: dict[str, list[float]] = {k: [] for k in runs}
+    for f in runs.values():
+        f(1)                                                       # warm-up (builds the kernels)
+    for _ in range(rounds):
+        for k, f in runs.items():
+            t0 = time.perf_counter()
+            f(steps)
+            sps[k].append(steps / (time.perf_counter() - t0))
+    out = {f"train_{k}_steps_per_s": round(float(np.median(v)), 2) for k, v in sps.items()}
+    for isa in builds:
+        out[f"train_{isa}_speedup_vs_eager"] = round(float(np.median(np.array(sps[isa]) / np.array(sps["eager"]))), 2)
+        out[f"train_{isa}_backend"] = cores[isa].train_backend
+    return out
+
+
+def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 15) -> dict:
+    from ddbench.io import write_json
+    from ddbench.nativebuild import cpu_model, executable_isas
+
+    torch.set_num_threads(1)
+    builds = [b for b in ("native", "x86-64-v4", "x86-64-v3", "x86-64-v2") if b in executable_isas()]
+    t0 = time.perf_counter()
+    with open("/proc/loadavg") as f:
+        load = f.read().split()[:3]
+    res: dict = {"cpu_model": cpu_model(), "machine": platform.machine(), "builds": builds, "threads": 1,
+                 "loadavg_at_start": load, "repeats": repeats}
+    res.update(sampler(builds, repeats))
+    res.update(flight(builds, flights=3, eager_s=10.0))
+    res.update(train(builds, rounds=3, steps=3))
+    res["wall_s"] = round(time.perf_counter() - t0, 1)
+    with open("/proc/loadavg") as f:
+        res["loadavg_at_end"] = f.read().split()[:3]
+    write_json(out_path, res)
+    return res
+
+
+if __name__ == "__main__":
+    a = sys.argv[1:]
+    print(json.dumps(main(a[0] if a else "benchmarks/isa_builds.json", int(a[1]) if len(a) > 1 else 15), indent=2))
