@@ -71,15 +71,17 @@ KERNEL(1, 4) KERNEL(2, 4) KERNEL(3, 4) KERNEL(4, 4) KERNEL(5, 4) KERNEL(6, 4)
 
 typedef void (*kern_fn)(const float *const *, int, const float *, int, const float *, float *const *);
 /* KERNELS[nv index][MR - 1]; rows per block at most MR_MAX[nv index]: MR·NV accumulators + NV
- * weights + 1 broadcast within the register file (32 registers: 24 accumulators at most; 16
- * registers: 12, so 8 x 1, 6 x 2, 3 x 4 — the 32-register blocking spills on 16 registers). */
+ * weights + 1 broadcast within the register file (AVX-512, 32 registers: 24 accumulators at most;
+ * 16 registers: 12, so 8 x 1, 6 x 2, 3 x 4 — the 32-register blocking spills on 16 registers). */
 static const kern_fn KERNELS[3][8] = {
     {kern_1_1, kern_2_1, kern_3_1, kern_4_1, kern_5_1, kern_6_1, kern_7_1, kern_8_1},
     {kern_1_2, kern_2_2, kern_3_2, kern_4_2, kern_5_2, kern_6_2, kern_7_2, kern_8_2},
     {kern_1_4, kern_2_4, kern_3_4, kern_4_4, kern_5_4, kern_6_4, NULL, NULL},
 };
-#if DD_NREG >= 32
+#if DD_NREG >= 32 && DD_VL == 16
 static const int MR_MAX[3] = {8, 8, 6};
+#elif DD_NREG >= 32           /* NEON: the row values are registers too (fmla by element): 5 x 4 */
+static const int MR_MAX[3] = {8, 8, 5};
 #else
 static const int MR_MAX[3] = {DD_MR1, DD_MR2, DD_MR4};
 #endif

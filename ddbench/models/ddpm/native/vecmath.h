@@ -16,6 +16,7 @@
 #ifndef DD_VECMATH_H
 #define DD_VECMATH_H
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 #if defined(__AVX512F__) || (defined(__AVX2__) && defined(__FMA__))
 #include <immintrin.h>

@@ -1,0 +1,80 @@
+"""Compare the code the C kernels compile to for one ISA at two git revisions, function by function.
+
+The AVX-512 figures cannot be measured on a host without AVX-512; what can be shown is that the
+AVX-512 build's machine code is unchanged: compile ``unet.c`` and ``train.c`` (with the headers of
+the same revision) for ``-march`` at both revisions and compare each function's instructions, with
+addresses and jump targets masked.
+
+Usage: python benchmarks/isa_disasm.py OLD_REV [NEW_REV|WORKTREE] [-march=x86-64-v4 ...]   (prints JSON)
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+SRC = "ddbench/models/ddpm/native"
+FILES = ("unet.c", "train.c", "vecmath.h")
+
+
+def _sources(rev: str, into: Path) -> Path:
+    into.mkdir(parents=True)
+    for f in FILES:
+        text = Path(SRC, f).read_text() if rev == "WORKTREE" else subprocess.run(
+            ["git", "show", f"{rev}:{SRC}/{f}"], check=True, capture_output=True, text=True).stdout
+        (into / f).write_text(text)
+    return into
+
+
+def _functions(obj: Path) -> dict[str, list[str]]:
+    dis = subprocess.run(["objdump", "-d", "--no-show-raw-insn", str(obj)], check=True, capture_output=True,
+                         text=True).stdout
+    out: dict[str, list[str]] = {}
+    cur = None
+    for line in dis.splitlines():
+        m = re.match(r"^[0-9a-f]+ <(.+)>:", line)
+        if m:
+            cur = m.group(1)
+            out[cur] = []
+        elif cur and re.match(r"^\s+[0-9a-f]+:", line):
+            ins = line.split(":", 1)[1].split("#")[0].strip()
+            out[cur].append(re.sub(r"<[^>]*>", "", re.sub(r"\b[0-9a-f]{3,}\b", "ADDR", ins)).strip())
+    return out
+
+
+def compare(old: str, new: str, march: str) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        res = {}
+        for src in ("unet.c", "train.c"):
+            funcs = []
+            for rev in (old, new):
+                d = _sources(rev, Path(tmp) / f"{rev}-{src}")
+                obj = d / (src + ".o")
+                subprocess.run(["cc", "-O3", "-std=gnu11", "-fPIC", "-ffp-contract=fast", "-fopenmp", march,
+                                f"-I{d}", "-c", str(d / src), "-o", str(obj)], check=True)
+                funcs.append(_functions(obj))
+            a, b = funcs
+            rows = {}
+            for f in sorted(set(a) | set(b)):
+                x, y = a.get(f, []), b.get(f, [])
+                if x == y:
+                    rows[f] = f"identical ({len(x)} instructions)"
+                    continue
+                ca, cb = (collections.Counter(i.split()[0] for i in v if i) for v in (x, y))
+                delta = {k: cb[k] - ca[k] for k in sorted(set(ca) | set(cb)) if cb[k] != ca[k]}
+                rows[f] = f"{len(x)} -> {len(y)} instructions, mnemonic count changes {delta or 'none (order only)'}"
+            res[src] = rows
+        return res
+
+
+if __name__ == "__main__":
+    args = sys.argv[1:]
+    old = args[0]
+    new = args[1] if len(args) > 1 and not args[1].startswith("-") else "WORKTREE"
+    marches = [a for a in args if a.startswith("-march=")] or ["-march=x86-64-v4", "-march=skylake-avx512"]
+    print(json.dumps({m: compare(old, new, m) for m in marches}, indent=2))
