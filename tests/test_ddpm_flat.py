@@ -56,7 +56,7 @@ def test_flat_adam_equals_torch_adam_with_clipping_and_ema(native, monkeypatch):
     if native and train_fast.load_library() is None:
         pytest.skip("training kernels not built")
     if not native:
-        monkeypatch.setattr(FL, "_kernels", lambda: None)          # torch's fused kernel instead
+        monkeypatch.setattr(FL, "_kernels", lambda isa="native": None)          # torch's fused kernel instead
     a, b = _net(), _net()
     ea, eb = copy.deepcopy(a), copy.deepcopy(b)
     _reference_steps(a, ea, 12)
