@@ -8,7 +8,8 @@ generic 128-bit path; ``x86-64-v4`` where the CPU has AVX-512) and for eager:
   in each repeat (load from other processes hits all alike);
 * flight: a 60 s DM-AC hover with the default ``cpu``-preset network (``bench flight``'s
   ``dmac_cpu_k20``), real-time factor (simulated s per wall s), median of ``flights``; eager flies
-  ``eager_flight_s`` seconds (it is ~10x slower) and is reported as a factor too;
+  ``eager_flight_s`` seconds (it is ~10x slower) and is reported as a factor too (one flight
+  each: a 60 s flight is 1 800 model calls, itself a median-free but long average);
 * train: paper-preset Adam steps per second at batch 256 (``fit`` on the fast training path with
   the build's kernels; eager = the plain PyTorch loop), median over ``rounds`` rounds.
 
@@ -110,7 +111,7 @@ def train(builds: list[str], rounds: int, steps: int, batch: int = 256) -> dict:
     return out
 
 
-def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 15) -> dict:
+def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9) -> dict:
     from ddbench.io import write_json
     from ddbench.nativebuild import cpu_model, executable_isas
 
@@ -122,8 +123,8 @@ def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 15) -> dic
     res: dict = {"cpu_model": cpu_model(), "machine": platform.machine(), "builds": builds, "threads": 1,
                  "loadavg_at_start": load, "repeats": repeats}
     res.update(sampler(builds, repeats))
-    res.update(flight(builds, flights=3, eager_s=10.0))
-    res.update(train(builds, rounds=3, steps=3))
+    res.update(flight(builds, flights=1, eager_s=3.0))
+    res.update(train(builds, rounds=3, steps=2))
     res["wall_s"] = round(time.perf_counter() - t0, 1)
     with open("/proc/loadavg") as f:
         res["loadavg_at_end"] = f.read().split()[:3]
@@ -133,4 +134,4 @@ def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 15) -> dic
 
 if __name__ == "__main__":
     a = sys.argv[1:]
-    print(json.dumps(main(a[0] if a else "benchmarks/isa_builds.json", int(a[1]) if len(a) > 1 else 15), indent=2))
+    print(json.dumps(main(a[0] if a else "benchmarks/isa_builds.json", int(a[1]) if len(a) > 1 else 9), indent=2))
