@@ -58,9 +58,7 @@ def native_paths() -> dict[str, str]:
 
     mod = sys.modules.get("ddbench.sim.native_rotor")
     lib = getattr(mod, "_LIB", None)
-    if lib is None or not lib.tried:
-        return {"sim_rotor": "not used"}
-    return {"sim_rotor": "native" if lib.lib is not None else f"fallback ({lib.reason})"}
+    return {"sim_rotor": lib.describe() if lib is not None else "not used"}
 
 
 def backend_of(model: Any) -> dict[str, Any] | None:

@@ -38,6 +38,8 @@ class Backend:
     requested: str
     parts: Mapping[str, str]
     reasons: Mapping[str, str] = field(default_factory=dict)
+    #: the instruction-set build of the native parts (:data:`ddbench.nativebuild.ISAS`)
+    isa: str = "native"
 
     def runs(self, part: str) -> str:
         return self.parts[part]
@@ -53,8 +55,13 @@ class Backend:
 
     def record(self) -> dict:
         """The provenance entry: requested, what runs, and why any part fell back."""
-        return {"requested": self.requested, "backend": self.name, **{k: v for k, v in self.parts.items()},
-                **({"fallback": dict(self.reasons)} if self.reasons else {})}
+        out = {"requested": self.requested, "backend": self.name, **{k: v for k, v in self.parts.items()},
+               **({"fallback": dict(self.reasons)} if self.reasons else {})}
+        if any(v == "native" for v in self.parts.values()):
+            from ddbench.nativebuild import ISAS, cpu_model
+
+            out.update(isa=self.isa, isa_flags=" ".join(ISAS.get(self.isa, [])), cpu=cpu_model())
+        return out
 
 
 def check_choice(requested: str, where: str = "backend") -> str:
@@ -63,13 +70,14 @@ def check_choice(requested: str, where: str = "backend") -> str:
     return requested
 
 
-def choose(what: str, requested: str, why_not: Mapping[str, Callable[[], str | None]]) -> Backend:
+def choose(what: str, requested: str, why_not: Mapping[str, Callable[[], str | None]],
+           isa: str = "native") -> Backend:
     """Resolve ``requested`` for the parts of ``what`` (e.g. "ddpm"). ``why_not[part]()`` returns None
     when the part can run native, else the reason it cannot (it may build the library to find out;
     it is not called for ``eager``)."""
     check_choice(requested, f"{what}: backend")
     if requested == "eager":
-        return Backend("eager", {p: "eager" for p in why_not})
+        return Backend("eager", {p: "eager" for p in why_not}, isa=isa)
     parts, reasons = {}, {}
     for part, probe in why_not.items():
         reason = probe()
@@ -84,4 +92,4 @@ def choose(what: str, requested: str, why_not: Mapping[str, Callable[[], str | N
         if key not in _warned:
             _warned.add(key)
             warnings.warn(f"{what}: {part} runs eager, not native: {reason}", RuntimeWarning, stacklevel=3)
-    return Backend(requested, parts, reasons)
+    return Backend(requested, parts, reasons, isa=isa)

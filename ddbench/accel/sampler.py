@@ -25,7 +25,7 @@ class NativeSampler:
         self.core = core
         net = core.ema
         self.net = net
-        self.native = NativeUnet(net, load_library())
+        self.native = NativeUnet(net, load_library(core.isa))
         self._plans: dict = {}
         self._need: dict = {}                # (sampler, steps) -> noise tensors it needs
         with torch.inference_mode():

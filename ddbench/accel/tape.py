@@ -47,17 +47,12 @@ from ddbench.accel import train_kernels
 from ddbench.models.ddpm.unet import POLYPHASE, Conv, GNMish, TemporalUnet, UpConv
 
 
-class _Kernels:
-    """The compiled training kernels, loaded on first use (``train_kernels.load``)."""
-
-    def __getattr__(self, name):
-        lib = train_kernels.load()
-        if lib is None:
-            raise RuntimeError(f"training tape: kernels not available ({train_kernels.why_not()})")
-        return getattr(lib, name)
-
-
-_lib = _Kernels()
+def kernels(isa: str = "native"):
+    """The compiled training kernels of the instruction-set build ``isa`` (``train_kernels.load``)."""
+    lib = train_kernels.load(isa)
+    if lib is None:
+        raise RuntimeError(f"training tape: kernels not available ({train_kernels.why_not(isa)})")
+    return lib
 
 
 def _p(t: torch.Tensor) -> int:
@@ -108,8 +103,9 @@ class _Plan:
     network itself: the plans live in a WeakKeyDictionary keyed by the network, so a reference to it
     here would keep every trained network (and its buffers, ≈ 70 MB at batch 256) alive."""
 
-    def __init__(self, net: TemporalUnet, B: int, T: int, cx: int, n_terms: int):
+    def __init__(self, net: TemporalUnet, B: int, T: int, cx: int, n_terms: int, lib):
         self.B = B
+        self.lib = lib                     # the training kernels of the plan's ISA build
         self.ops: list = []
         self.acts: list[_Act] = []
         self._scratch: dict[tuple, torch.Tensor] = {}
@@ -214,7 +210,7 @@ class _Im2colConv:
 
     def pack(self) -> None:
         W = self.conv.weight
-        _lib.dd_wpack(_p(W), self.N, W.shape[1], W.shape[2], self.lo, self.lo + self.k, _p(self.conv.bias),
+        self.plan.lib.dd_wpack(_p(W), self.N, W.shape[1], W.shape[2], self.lo, self.lo + self.k, _p(self.conv.bias),
                          _p(self.wmat), self.kc + 1)
 
     def im2col(self) -> torch.Tensor:
@@ -222,7 +218,7 @@ class _Im2colConv:
         the GEMM reads it; backward computes it again rather than keep one matrix per layer)."""
         B, T, C = self.x.shape
         cols = self.plan.scratch("cols", B * self.To, self.kc + 1)
-        _lib.dd_im2col(_p(self.x.t), B, T, C, self.k, self.s, self.p, self.To, _p(cols), self.kc + 1)
+        self.plan.lib.dd_im2col(_p(self.x.t), B, T, C, self.k, self.s, self.p, self.To, _p(cols), self.kc + 1)
         return cols
 
     def forward(self) -> None:
@@ -235,7 +231,7 @@ class _Im2colConv:
         g = self.y.g.view(B * self.To, self.N)
         if self.x.needs_grad:
             dcols = torch.mm(g, self.wmat[:, :self.kc], out=self.plan.scratch("dcols", B * self.To, self.kc))
-            _lib.dd_col2im(_p(dcols), B, T, C, self.k, self.s, self.p, self.To, _p(self.x.g), self.kc,
+            self.plan.lib.dd_col2im(_p(dcols), B, T, C, self.k, self.s, self.p, self.To, _p(self.x.g), self.kc,
                               int(self.x.written))
             self.x.written = True
         dwm = torch.mm(g.t(), self.im2col(), out=self.plan.scratch("dw", self.N, self.kc + 1))
@@ -243,7 +239,7 @@ class _Im2colConv:
 
     def unpack(self, dwm: torch.Tensor) -> None:
         W, b = self.conv.weight, self.conv.bias
-        _lib.dd_wunpack(_p(dwm), self.N, W.shape[1], W.shape[2], self.lo, self.lo + self.k, _p(_grad_of(W)),
+        self.plan.lib.dd_wunpack(_p(dwm), self.N, W.shape[1], W.shape[2], self.lo, self.lo + self.k, _p(_grad_of(W)),
                            self.kc + 1, _p(_grad_of(b)), 1)
 
 
@@ -298,13 +294,13 @@ class _ConvOut:
         W = self.conv.weight
         self.wall.view(self.k, self.N, C).copy_(W[:, :, self.lo:self.lo + self.k].permute(2, 0, 1))
         torch.mm(self.x.t.view(B * T, C), self.wall.t(), out=self.z)
-        _lib.dd_shift_sum(_p(self.z), B, T, self.N, self.k, self.p, _p(self.conv.bias), _p(self.y.t))
+        self.plan.lib.dd_shift_sum(_p(self.z), B, T, self.N, self.k, self.p, _p(self.conv.bias), _p(self.y.t))
 
     def backward(self) -> None:
         B, T, C = self.x.shape
         N, k = self.N, self.k
         dz = self.plan.scratch("dz", B * T, k * N)
-        _lib.dd_shift_spread(_p(self.y.g), B, T, N, k, self.p, _p(dz))
+        self.plan.lib.dd_shift_spread(_p(self.y.g), B, T, N, k, self.p, _p(dz))
         if self.x.needs_grad:
             self.x.deliver_mm(dz, self.wall)
         dwall = torch.mm(dz.t(), self.x.t.view(B * T, C), out=self.plan.scratch("dw", k * N, C))
@@ -321,7 +317,7 @@ class _Toeplitz:
     also squarer ((256, 256)·(256, 256) at T = 2, C = 128, batch 256)."""
 
     def __init__(self, plan: _Plan, x: _Act, y: _Act, conv: nn.Conv1d):
-        self.x, self.y, self.conv = x, y, conv
+        self.plan, self.x, self.y, self.conv = plan, x, y, conv
         _, T, C = x.shape
         N, _, self.k = conv.weight.shape
         self.N, self.p = N, conv.padding[0]
@@ -332,7 +328,7 @@ class _Toeplitz:
     def forward(self) -> None:
         B, T, C = self.x.shape
         W = self.conv.weight
-        _lib.dd_toep_pack(_p(W), self.N, C, self.k, T, self.p, _p(self.wt))
+        self.plan.lib.dd_toep_pack(_p(W), self.N, C, self.k, T, self.p, _p(self.wt))
         self.bias.copy_(self.conv.bias.expand(T, self.N))
         torch.addmm(self.bias.view(-1), self.x.t.view(B, T * C), self.wt, out=self.y.t.view(B, T * self.N))
 
@@ -342,7 +338,7 @@ class _Toeplitz:
         if self.x.needs_grad:
             self.x.deliver_mm(g, self.wt.t())
         torch.mm(self.x.t.view(B, T * C).t(), g, out=self.dwt)
-        _lib.dd_toep_unpack(_p(self.dwt), self.N, C, self.k, T, self.p, _p(_grad_of(self.conv.weight)))
+        self.plan.lib.dd_toep_unpack(_p(self.dwt), self.N, C, self.k, T, self.p, _p(_grad_of(self.conv.weight)))
         _grad_of(self.conv.bias).add_(g.sum(0).view(T, self.N).sum(0))
 
 
@@ -380,7 +376,7 @@ class _GNMish:
         B, T, C = self.a.shape
         n, pl = self.norm, self.plan
         term = None if self.term is None else _p(pl.terms) + 4 * self.term
-        if _lib.dd_gn_mish_fwd(_p(self.a.t), B, T, C, self.G, _p(n.weight), _p(n.bias), float(n.eps), term,
+        if self.plan.lib.dd_gn_mish_fwd(_p(self.a.t), B, T, C, self.G, _p(n.weight), _p(n.bias), float(n.eps), term,
                                   pl.n_terms, None if self.res is None else _p(self.res.t), _p(self.y.t),
                                   _p(self.mean), _p(self.rstd)):
             raise ValueError(f"GroupNorm: {C} channels in {self.G} groups is not supported")
@@ -392,7 +388,7 @@ class _GNMish:
         if self.term is not None and pl.dterms is not None:
             dterm = _p(pl.dterms) + 4 * self.term
         # a is this operation's input only (a convolution's output), so its gradient is written here
-        _lib.dd_gn_mish_bwd(_p(self.a.t), _p(self.y.g), B, T, C, self.G, _p(n.weight), _p(n.bias),
+        self.plan.lib.dd_gn_mish_bwd(_p(self.a.t), _p(self.y.g), B, T, C, self.G, _p(n.weight), _p(n.bias),
                                _p(self.mean), _p(self.rstd), _p(self.a.g), _p(_grad_of(n.weight)),
                                _p(_grad_of(n.bias)), dterm, pl.n_terms)
         self.a.written = True
@@ -455,23 +451,24 @@ def why_unsupported(net: nn.Module) -> str | None:
     return None
 
 
-def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """``net(x, k, c)`` with the U-Net body on the tape (the embedding MLP in ordinary autograd):
-    x (B, T, C_x) -> (B, T, C_x), differentiable in x, the terms and every parameter."""
-    _lib.dd_train_set_threads(torch.get_num_threads())      # the batch loops use torch's threads
-    return body(net, x, net.emb_terms(net.embedding(k, c)))
+def forward(net: TemporalUnet, x: torch.Tensor, k: torch.Tensor, c: torch.Tensor, isa: str = "native") -> torch.Tensor:
+    """``net(x, k, c)`` with the U-Net body on the tape (the embedding MLP in ordinary autograd), on
+    the kernels of the instruction-set build ``isa``: x (B, T, C_x) -> (B, T, C_x), differentiable
+    in x, the terms and every parameter."""
+    kernels(isa).dd_train_set_threads(torch.get_num_threads())      # the batch loops use torch's threads
+    return body(net, x, net.emb_terms(net.embedding(k, c)), isa)
 
 
-def body(net: TemporalUnet, x: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
+def body(net: TemporalUnet, x: torch.Tensor, terms: torch.Tensor, isa: str = "native") -> torch.Tensor:
     """The U-Net after its embedding: x (B, T, C_x), terms (B, ΣC) the blocks' embedding terms
     concatenated in ``net.res_blocks()`` order -> (B, T, C_x); differentiable in x and terms, and
     the body's parameters get their gradients in ``.grad`` on backward."""
     B, T, cx = x.shape
-    key = (B, T, cx)
+    key = (B, T, cx, isa)
     plans = _PLANS.setdefault(net, {})
     plan = plans.get(key)
     if plan is None or plan.busy:
-        plan = plans[key] = _Plan(net, B, T, cx, terms.shape[1])
+        plan = plans[key] = _Plan(net, B, T, cx, terms.shape[1], kernels(isa))
     plan.busy = True
     try:
         return _Body.apply(x.contiguous(), terms.contiguous(), plan)

@@ -45,11 +45,12 @@ LIBRARY = NativeLibrary(SOURCE, "ddtrain", ["-ffp-contract=fast"], "dd_train_abi
                         optional=["-fopenmp"])
 
 
-def load() -> ctypes.CDLL | None:
-    """The compiled training kernels (built once into the native cache), or None (see :func:`why_not`)."""
-    return LIBRARY.get()
+def load(isa: str = "native") -> ctypes.CDLL | None:
+    """The training kernels compiled for the instruction-set build ``isa`` (:data:`ddbench.nativebuild.ISAS`;
+    built once into the native cache), or None (see :func:`why_not`)."""
+    return LIBRARY.get(isa)
 
 
-def why_not() -> str | None:
-    """Why :func:`load` returned None (None when it loaded or was not tried)."""
-    return LIBRARY.reason
+def why_not(isa: str = "native") -> str | None:
+    """Why :func:`load` returned None for ``isa`` (None when it loaded or was not tried)."""
+    return LIBRARY.reason(isa)

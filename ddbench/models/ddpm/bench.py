@@ -38,17 +38,33 @@ def paper_core(horizon: int = 16, seed: int = 0, **kw) -> DiffusionCore:
     return DiffusionCore(12, 3, horizon, dim=16, dim_mults=(1, 2, 4, 8), seed=seed, **kw)
 
 
-def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 20), backend: str = "auto") -> dict:
+def _isa_info(lib) -> dict:
+    """The ISA build, compiler flags and CPU model of a native library (and the vector path the
+    C source selected for it, ``kernel_isa``, where the library reports one)."""
+    from ddbench.nativebuild import build_info
+
+    info = build_info(lib)
+    if lib is not None and hasattr(lib, "dd_isa"):
+        import ctypes
+
+        lib.dd_isa.restype = ctypes.c_char_p
+        info["kernel_isa"] = lib.dd_isa().decode()
+    return info
+
+
+def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 20), backend: str = "auto",
+                  isa: str = "native") -> dict:
     """K = 20 ancestral sample of the paper-size net, on ``backend`` vs eager at B = 1 and 10, plus
-    few-step DDIM / DPM-Solver++ latencies (``backend``, B = 1) and the max |Δ| to eager under the same noise."""
+    few-step DDIM / DPM-Solver++ latencies (``backend``, B = 1) and the max |Δ| to eager under the same
+    noise; the native library built for ``isa`` (:data:`ddbench.nativebuild.ISAS`)."""
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    core = paper_core(horizon, backend=backend)
-    if core.backend.native("sampler"):
-        core.native_sampler()
+    core = paper_core(horizon, backend=backend, isa=isa)
+    native = core.native_sampler().native if core.backend.native("sampler") else None
     out: dict = {"n_params": core.n_params, "fast_build_s": time.perf_counter() - t0, "repeats": repeats,
                  "threads": torch.get_num_threads(), "horizon": horizon, "backend": core.backend.runs("sampler"),
                  "backend_record": core.backend.record()}
+    out.update(_isa_info(native.lib if native is not None else None))
     g = torch.Generator().manual_seed(0)
     max_diff = 0.0
     for B in (1, 10):
@@ -104,7 +120,7 @@ def _plain_eager_steps(core: DiffusionCore, c: np.ndarray, x: np.ndarray, steps:
 
 
 def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: int = 1, rounds: int = 5,
-                backend: str = "auto") -> dict:
+                backend: str = "auto", isa: str = "native") -> dict:
     """Milliseconds per Adam step (forward, backward, clip, update, EMA) of the paper preset at batch 256.
 
     Ways of running a step, each timed over ``steps`` steps after one untimed warm-up step (the
@@ -123,8 +139,10 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     ``train_best_speedup_vs_plain`` is the median of those ratios (``..._range`` their min and max),
     so that the machine's drift between rounds cancels.
     """
+    from ddbench.accel import train_kernels
+
     torch.set_num_threads(threads)
-    core = paper_core(horizon, backend=backend)
+    core = paper_core(horizon, backend=backend, isa=isa)
     eager = paper_core(horizon, backend="eager")
     rng = np.random.default_rng(0)
     c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
@@ -165,6 +183,8 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     base = min(out["train_plain_eager_ms"], out["train_plain_eager_2threads_ms"])
     best = min(ms, out["train_2threads_ms"])
     speedup = float(np.median(ratios))
+    if core.backend.native("training"):
+        out.update({f"train_{k}": v for k, v in _isa_info(train_kernels.load(isa)).items()})
     out.update({"train_cpu_ms": float(np.median(cpu)), "train_backend": core.backend.runs("training"),
                 "train_backend_record": core.backend.record(),
                 "train_speedup_vs_plain": base / ms, "train_vs_jax_reference_561ms": 561.0 / ms,

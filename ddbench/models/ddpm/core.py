@@ -51,7 +51,7 @@ class DiffusionCore:
                  prediction: str = "epsilon", clip: float | None = 8.0, dim: int = 16,
                  dim_mults: tuple = (1, 2, 4, 8), film: bool = False, ema_decay: float = 0.995, seed: int = 0,
                  variance: str = "beta_tilde", hidden: int = 128, eps_skip: bool = True, groups: int = 8,
-                 backend: str = "auto", device: str = "cpu"):
+                 backend: str = "auto", device: str = "cpu", isa: str = "native"):
         if net not in NETS:
             raise UserError(f"ddpm: net must be one of {', '.join(NETS)} (got '{net}')")
         if not 0.0 <= ema_decay < 1.0:
@@ -83,6 +83,13 @@ class DiffusionCore:
         #: torch device of the networks (:meth:`to_device`); the native kernels run on "cpu" only
         self.device = "cpu"
         self.requested_backend = accel_backend.check_choice(backend, "ddpm: backend")
+        #: instruction-set build of the native sampler and training kernels (ddbench.nativebuild.ISAS),
+        #: a property of the machine, not of the model (not in the checkpoint)
+        self.isa = str(isa)
+        if self.requested_backend != "eager":
+            from ddbench.nativebuild import check_isa
+
+            check_isa(self.isa)
         if device != "cpu":
             self._move(device)
         #: what runs (sampler, training) and why a part runs eager (:mod:`ddbench.accel.backend`)
@@ -96,20 +103,20 @@ class DiffusionCore:
 
         def sampler() -> str | None:
             why = off_cpu() or native_unet.why_unsupported(self.ema)
-            if why is None and native_unet.load_library() is None:
-                why = native_unet.native_disabled_reason()
+            if why is None and native_unet.load_library(self.isa) is None:
+                why = native_unet.native_disabled_reason(self.isa)
             return why
 
         def training() -> str | None:
             why = off_cpu() or tape.why_unsupported(self.net)
-            if why is None and train_kernels.load() is None:
-                why = train_kernels.why_not()
+            if why is None and train_kernels.load(self.isa) is None:
+                why = train_kernels.why_not(self.isa)
             return why
 
         parts = {"sampler": sampler, "training": training}
         if self.net_kind == "mlp" and self.requested_backend == "auto":   # no native path to fall back from
-            return dataclasses.replace(accel_backend.choose("ddpm", "eager", parts), requested="auto")
-        return accel_backend.choose("ddpm", self.requested_backend, parts)
+            return dataclasses.replace(accel_backend.choose("ddpm", "eager", parts, self.isa), requested="auto")
+        return accel_backend.choose("ddpm", self.requested_backend, parts, self.isa)
 
     def to_device(self, device: str) -> DiffusionCore:
         """Move the networks and schedule constants to ``device`` ("cpu" | "cuda"). Off the CPU the
@@ -161,7 +168,7 @@ class DiffusionCore:
         if net is self.net and torch.is_grad_enabled() and self.backend.native("training"):
             from ddbench.accel import tape
 
-            return tape.forward(net, xk, k, c)
+            return tape.forward(net, xk, k, c, isa=self.isa)
         return net(xk, k, c)
 
     def _ema_weight(self) -> float:
@@ -201,7 +208,7 @@ class DiffusionCore:
         if self.backend.native("training"):
             from ddbench.accel import train_kernels
 
-            kernels = train_kernels.load()
+            kernels = train_kernels.load(self.isa)
         opt = FlatAdam(self.net.parameters(), lr=lr, kernels=kernels)   # Adam, clipping and EMA in one pass
         g = torch.Generator().manual_seed(self.seed + 1)
         curve: list[dict] = []

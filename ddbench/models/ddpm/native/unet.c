@@ -1,7 +1,7 @@
-/* Native forward pass and K-step ancestral sampler of the temporal U-Net (see native.py).
+/* Native forward pass and K-step ancestral sampler of the temporal U-Net (see runner.py).
  *
  * One thread, no allocation, no Python between operators: the network is a short *program* of
- * fixed-size instructions built by native.py from the PyTorch weights, executed over one float
+ * fixed-size instructions built by runner.py from the PyTorch weights, executed over one float
  * arena.  Activations are time-major, (B, T, C) with the channels of one (b, t) row contiguous,
  * so that
  *
@@ -12,8 +12,9 @@
  *       (B, T, 2*O) output *is* the (B, 2T, O) result (even outputs then odd outputs per row);
  *   GroupNorm + Mish (+ embedding term | FiLM | residual) is one fused pass.
  *
- * Vectors use GCC/Clang vector extensions (16 floats), lowered to AVX-512, AVX2 or SSE by the
- * compiler: the matrix kernel keeps an (MR rows x NV*16 columns) accumulator block in registers.
+ * Vectors use GCC/Clang vector extensions: the matrix kernel keeps an (MR rows x NV*DD_VL columns)
+ * accumulator block in registers, DD_VL and the blocking chosen for the ISA compiled for
+ * (vecmath.h: AVX-512, AVX2+FMA, NEON, generic 128-bit).
  * Mish and exp: see vecmath.h.
  */
 #include <math.h>
@@ -32,25 +33,36 @@
 
 #include "vecmath.h"
 
+#ifndef DD_MR1                    /* rows per block on 16 registers (see MR_MAX) */
+#define DD_MR1 8
+#endif
+#ifndef DD_MR2
+#define DD_MR2 6
+#endif
+#ifndef DD_MR4
+#define DD_MR4 3
+#endif
+
 /* ---------------------------------------------------------------------------------------------
- * Y[r, 0:16*NV] = bias + sum_q rows[r][q] * W[q, 0:16*NV] for MR rows (W row stride ldw floats). */
+ * Y[r, 0:DD_VL*NV] = bias + sum_q rows[r][q] * W[q, 0:DD_VL*NV] for MR rows (W row stride ldw
+ * floats): an (MR x NV) block of accumulator registers, NV weight registers and one broadcast. */
 #define KERNEL(MR, NV)                                                                              \
     static void kern_##MR##_##NV(const float *const *rows, int Kd, const float *W, int ldw,        \
                                  const float *bias, float *const *yrows) {                         \
-        v16 acc[MR][NV];                                                                            \
+        vf acc[MR][NV];                                                                             \
         for (int r = 0; r < MR; r++)                                                                \
-            for (int v = 0; v < NV; v++) acc[r][v] = LD(bias + 16 * v);                             \
+            for (int v = 0; v < NV; v++) acc[r][v] = LDV(bias + DD_VL * v);                         \
         for (int q = 0; q < Kd; q++) {                                                              \
             const float *w = W + (size_t)q * ldw;                                                   \
-            v16 wv[NV];                                                                             \
-            for (int v = 0; v < NV; v++) wv[v] = LD(w + 16 * v);                                    \
+            vf wv[NV];                                                                              \
+            for (int v = 0; v < NV; v++) wv[v] = LDV(w + DD_VL * v);                                \
             for (int r = 0; r < MR; r++) {                                                          \
-                v16 xv = splat(rows[r][q]);                                                         \
+                vf xv = splatv(rows[r][q]);                                                         \
                 for (int v = 0; v < NV; v++) acc[r][v] += xv * wv[v];                               \
             }                                                                                       \
         }                                                                                           \
         for (int r = 0; r < MR; r++)                                                                \
-            for (int v = 0; v < NV; v++) ST(yrows[r] + 16 * v, acc[r][v]);                          \
+            for (int v = 0; v < NV; v++) STV(yrows[r] + DD_VL * v, acc[r][v]);                      \
     }
 
 KERNEL(1, 1) KERNEL(2, 1) KERNEL(3, 1) KERNEL(4, 1) KERNEL(5, 1) KERNEL(6, 1) KERNEL(7, 1) KERNEL(8, 1)
@@ -58,37 +70,63 @@ KERNEL(1, 2) KERNEL(2, 2) KERNEL(3, 2) KERNEL(4, 2) KERNEL(5, 2) KERNEL(6, 2) KE
 KERNEL(1, 4) KERNEL(2, 4) KERNEL(3, 4) KERNEL(4, 4) KERNEL(5, 4) KERNEL(6, 4)
 
 typedef void (*kern_fn)(const float *const *, int, const float *, int, const float *, float *const *);
-/* KERNELS[nv index][MR - 1]; at most 24 accumulators (of 32 vector registers on AVX-512). */
+/* KERNELS[nv index][MR - 1]; rows per block at most MR_MAX[nv index]: MR·NV accumulators + NV
+ * weights + 1 broadcast within the register file (AVX-512, 32 registers: 24 accumulators at most;
+ * 16 registers: 12, so 8 x 1, 6 x 2, 3 x 4 — the 32-register blocking spills on 16 registers). */
 static const kern_fn KERNELS[3][8] = {
     {kern_1_1, kern_2_1, kern_3_1, kern_4_1, kern_5_1, kern_6_1, kern_7_1, kern_8_1},
     {kern_1_2, kern_2_2, kern_3_2, kern_4_2, kern_5_2, kern_6_2, kern_7_2, kern_8_2},
     {kern_1_4, kern_2_4, kern_3_4, kern_4_4, kern_5_4, kern_6_4, NULL, NULL},
 };
+#if DD_NREG >= 32 && DD_VL == 16
 static const int MR_MAX[3] = {8, 8, 6};
+#elif DD_NREG >= 32           /* NEON: the row values are registers too (fmla by element): 5 x 4 */
+static const int MR_MAX[3] = {8, 8, 5};
+#else
+static const int MR_MAX[3] = {DD_MR1, DD_MR2, DD_MR4};
+#endif
 
 /* Y (M rows, row pointers) = bias + rows · W for a (Kd x N) matrix W stored as column *panels*:
- * widths 64, 64, …, then 32, 16 and a last panel of the < 16 remaining columns, each panel row-major
- * (Kd x width) and the panel of column n0 at W + n0*Kd (native.py packs it so). Every panel is
- * read front to back once per row block: at batch 1 the weights stream from memory sequentially.
+ * widths 4·DD_VL, …, then 2·DD_VL, DD_VL and a last panel of the < DD_VL remaining columns
+ * (AVX-512: 64, 32, 16), each panel row-major (Kd x width) and the panel of column n0 at
+ * W + n0*Kd (runner.py packs it so, for the width dd_vec_floats() reports). Every panel is read
+ * front to back once per row block: at batch 1 the weights stream from memory sequentially.
  * Row blocks of at most MR_MAX rows spread evenly (20 rows -> 5+5+5+5, not 6+6+6+2). */
+static inline void panel_rows(const float *const *rows, float *const *yrows, int M, int Kd, const float *Wp, int ldw,
+                              int n0, int nvi, const float *bias) {
+    int nblk = (M + MR_MAX[nvi] - 1) / MR_MAX[nvi];
+    for (int bi = 0, r0 = 0; bi < nblk; bi++) {
+        int rest = M - r0, mr = (rest + (nblk - bi) - 1) / (nblk - bi);
+        float *yr[8];
+        for (int r = 0; r < mr; r++) yr[r] = yrows[r0 + r] + n0;
+        KERNELS[nvi][mr - 1](rows + r0, Kd, Wp, ldw, bias + n0, yr);
+        r0 += mr;
+    }
+}
+
 static void gemm_rows(const float *const *rows, float *const *yrows, int M, int Kd, const float *W, int N,
                       const float *bias) {
     int n0 = 0;
     while (n0 < N) {
         int left = N - n0, nvi, nv;
-        if (left >= 64) { nvi = 2; nv = 4; }
-        else if (left >= 32) { nvi = 1; nv = 2; }
-        else if (left >= 16) { nvi = 0; nv = 1; }
+        if (left >= 4 * DD_VL) { nvi = 2; nv = 4; }
+        else if (left >= 2 * DD_VL) { nvi = 1; nv = 2; }
+        else if (left >= DD_VL) { nvi = 0; nv = 1; }
         else break;
-        int nblk = (M + MR_MAX[nvi] - 1) / MR_MAX[nvi];
-        for (int bi = 0, r0 = 0; bi < nblk; bi++) {
-            int rest = M - r0, mr = (rest + (nblk - bi) - 1) / (nblk - bi);
-            float *yr[8];
-            for (int r = 0; r < mr; r++) yr[r] = yrows[r0 + r] + n0;
-            KERNELS[nvi][mr - 1](rows + r0, Kd, W + (size_t)n0 * Kd, 16 * nv, bias + n0, yr);
-            r0 += mr;
+#if DD_NREG < 32
+        /* 16 registers: a 4-register-wide panel holds only 3 rows of accumulators; for more rows, its
+         * two halves (row stride still the panel's) with 6 rows each: half the row blocks, so each
+         * weight is read from cache half as often (and 12 accumulator chains, not 6 to 9) */
+        if (nvi == 2 && M > MR_MAX[2]) {
+            for (int h = 0; h < 2; h++)
+                panel_rows(rows, yrows, M, Kd, W + (size_t)n0 * Kd + 2 * DD_VL * h, 4 * DD_VL, n0 + 2 * DD_VL * h, 1,
+                           bias);
+            n0 += DD_VL * nv;
+            continue;
         }
-        n0 += 16 * nv;
+#endif
+        panel_rows(rows, yrows, M, Kd, W + (size_t)n0 * Kd, DD_VL * nv, n0, nvi, bias);
+        n0 += DD_VL * nv;
     }
     const float *Wt = W + (size_t)n0 * Kd;     /* scalar tail (e.g. the final 1x1 conv to 3 channels) */
     const int wt = N - n0;
@@ -107,7 +145,7 @@ static void gemm_rows(const float *const *rows, float *const *yrows, int M, int 
 enum { OP_CONV = 1, OP_GN = 2, OP_COPY = 3 };
 #define INS 16
 #define ROWCHUNK 480              /* rows per matrix call (a multiple of 6 and 8) */
-#define MAXC 1024                 /* GroupNorm channels (native.py checks) */
+#define MAXC 1024                 /* GroupNorm channels (runner.py checks) */
 
 /* CONV: x_off x_rs y_off y_rs B T_in C_in T_out N k s p w_off b_off pad_off */
 static void op_conv(const int32_t *a, const float *Wb, float *A) {
@@ -152,18 +190,23 @@ static void op_conv(const int32_t *a, const float *Wb, float *A) {
 static void gn_sample_vec(const float *x, int x_rs, float *y, int y_rs, int T, int C, int cg, const float *gamma,
                           const float *beta, float eps, int mode, const float *tm, const float *res, int res_rs) {
     for (int c0 = 0; c0 < C; c0 += 16) {
-        v16 mu, r, sc, sh;
-        gn_block_stats(x, (size_t)x_rs, T, c0, cg, eps, gamma, beta, &mu, &r, &sc, &sh);
-        v16 m1 = splat(0.0f), m2 = splat(0.0f);
-        if (mode == 1) m2 = LD(tm + c0);
-        else if (mode == 2) { m1 = LD(tm + c0); m2 = LD(tm + C + c0); }
-        for (int t = 0; t < T; t++) {
-            v16 h = vmish_fast(LD(x + (size_t)t * x_rs + c0) * sc + sh);
-            if (mode == 2) h = h * (splat(1.0f) + m1);
-            h = h + m2;
-            if (res) h = h + LD(res + (size_t)t * res_rs + c0);
-            ST(y + (size_t)t * y_rs + c0, h);
+        vf mu[NB16], r[NB16], sc[NB16], sh[NB16], m1[NB16], m2[NB16];
+        gn_block_stats(x, (size_t)x_rs, T, c0, cg, eps, gamma, beta, mu, r, sc, sh);
+        for (int u = 0; u < NB16; u++) {
+            const int c = c0 + DD_VL * u;
+            m1[u] = splatv(0.0f), m2[u] = splatv(0.0f);
+            if (mode == 1) m2[u] = LDV(tm + c);
+            else if (mode == 2) { m1[u] = LDV(tm + c); m2[u] = LDV(tm + C + c); }
         }
+        for (int t = 0; t < T; t++)
+            for (int u = 0; u < NB16; u++) {
+                const int c = c0 + DD_VL * u;
+                vf h = vmish_fast(LDV(x + (size_t)t * x_rs + c) * sc[u] + sh[u]);
+                if (mode == 2) h = h * (splatv(1.0f) + m1[u]);
+                h = h + m2[u];
+                if (res) h = h + LDV(res + (size_t)t * res_rs + c);
+                STV(y + (size_t)t * y_rs + c, h);
+            }
     }
 }
 
@@ -207,12 +250,12 @@ static void op_gn(const int32_t *a, const float *Wb, float *A, const float *term
             float *yr = A + y_off + (size_t)(b * T + t) * y_rs;
             const float *rr = res_off >= 0 ? A + res_off + (size_t)(b * T + t) * res_rs : NULL;
             int c = 0;
-            for (; c + 16 <= C; c += 16) {
-                v16 h = vmish(LD(xr + c) * LD(scale + c) + LD(shift + c));
-                if (mode == 1) h = h + LD(tm + c);
-                else if (mode == 2) h = h * (splat(1.0f) + LD(tm + c)) + LD(tm + C + c);
-                if (rr) h = h + LD(rr + c);
-                ST(yr + c, h);
+            for (; c + DD_VL <= C; c += DD_VL) {
+                vf h = vmish(LDV(xr + c) * LDV(scale + c) + LDV(shift + c));
+                if (mode == 1) h = h + LDV(tm + c);
+                else if (mode == 2) h = h * (splatv(1.0f) + LDV(tm + c)) + LDV(tm + C + c);
+                if (rr) h = h + LDV(rr + c);
+                STV(yr + c, h);
             }
             for (; c < C; c++) {
                 float h = smish(xr[c] * scale[c] + shift[c]);
@@ -231,7 +274,7 @@ static void op_copy(const int32_t *a, float *A) {
         memcpy(A + a[3] + (size_t)r * a[4], A + a[1] + (size_t)r * a[2], sizeof(float) * a[6]);
 }
 
-/* One network evaluation: input at its arena offset, output at its arena offset (see native.py).
+/* One network evaluation: input at its arena offset, output at its arena offset (see runner.py).
  * terms: the per-(b) embedding terms of this diffusion step, term_rs floats per b. */
 static int run_program(const int32_t *prog, int n_ins, const float *Wb, float *A, const float *terms, int term_rs) {
     for (int i = 0; i < n_ins; i++) {
@@ -334,4 +377,10 @@ int dd_embed_terms(const float *c, int B, int D, const float *W1, const float *b
     return 0;
 }
 
-int dd_abi_version(void) { return 5; }
+/* Floats per vector register of this build: the panel width unit of the packed weights. */
+int dd_vec_floats(void) { return DD_VL; }
+
+/* The instruction set this file was compiled for (vecmath.h). */
+const char *dd_isa(void) { return DD_ISA; }
+
+int dd_abi_version(void) { return 6; }
