@@ -112,7 +112,7 @@ def train(builds: list[str], rounds: int, steps: int, batch: int = 256) -> dict:
 
 def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9) -> dict:
     from ddbench.io import write_json
-    from ddbench.nativebuild import cpu_model, executable_isas
+    from ddbench.accel.build import cpu_model, executable_isas
 
     torch.set_num_threads(1)
     builds = [b for b in ("native", "x86-64-v4", "x86-64-v3", "x86-64-v2") if b in executable_isas()]

@@ -18,15 +18,22 @@ import sys
 import tempfile
 from pathlib import Path
 
-SRC = "ddbench/models/ddpm/native"
+SRC = "ddbench/accel/native"
+#: where the sources lived before they moved into accel/ (a revision before the move is read there)
+OLD_SRC = "ddbench/models/ddpm/native"
 FILES = ("unet.c", "train.c", "vecmath.h")
 
 
 def _sources(rev: str, into: Path) -> Path:
     into.mkdir(parents=True)
     for f in FILES:
-        text = Path(SRC, f).read_text() if rev == "WORKTREE" else subprocess.run(
-            ["git", "show", f"{rev}:{SRC}/{f}"], check=True, capture_output=True, text=True).stdout
+        if rev == "WORKTREE":
+            text = Path(SRC, f).read_text()
+        else:
+            r = subprocess.run(["git", "show", f"{rev}:{SRC}/{f}"], capture_output=True, text=True)
+            if r.returncode != 0:
+                r = subprocess.run(["git", "show", f"{rev}:{OLD_SRC}/{f}"], check=True, capture_output=True, text=True)
+            text = r.stdout
         (into / f).write_text(text)
     return into
 

@@ -11,7 +11,7 @@
   one core).
 
 ``isa`` (``--isa``) names the instruction-set build of the native kernels
-(:data:`ddbench.nativebuild.ISAS`: native, x86-64-v4, x86-64-v3, x86-64-v2); the output names it,
+(:data:`ddbench.accel.build.ISAS`: native, x86-64-v4, x86-64-v3, x86-64-v2); the output names it,
 the compiler flags and the CPU model.
 """
 
@@ -180,9 +180,9 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
         isa: str = "native") -> dict[str, Any]:
     """``all`` runs the four that need no trained model; ``lockstep`` and ``few-step`` (needs
     ``model`` and ``data``) run when named. ``backend``: the DDPM's (:mod:`ddbench.accel.backend`);
-    ``isa``: the instruction-set build of its native kernels (:data:`ddbench.nativebuild.ISAS`)."""
+    ``isa``: the instruction-set build of its native kernels (:data:`ddbench.accel.build.ISAS`)."""
     from ddbench.errors import UserError
-    from ddbench.nativebuild import check_isa
+    from ddbench.accel.build import check_isa
 
     check_isa(isa)
     parts = ("sampler", "train", "sim", "flight")

@@ -120,8 +120,10 @@ def test_backend_is_recorded_in_the_checkpoint_provenance(tmp_path):
     res = train_model("ddpm", data, "tiny", out=tmp_path / "ck", horizon=8, device="cpu",
                       config={"steps": 4, "eval_every": 4, "val_rows": 8})
     prov = json.loads((tmp_path / "ck" / "model.json").read_text())["provenance"]
-    assert prov["backend"] == res["backend"] == {"requested": "auto", "backend": "native", "sampler": "native",
-                                                 "training": "native"}
+    assert prov["backend"] == res["backend"]
+    assert {k: prov["backend"][k] for k in ("requested", "backend", "sampler", "training", "isa")} == {
+        "requested": "auto", "backend": "native", "sampler": "native", "training": "native", "isa": "native"}
+    assert prov["backend"]["isa_flags"] == "-march=native" and prov["backend"]["cpu"]   # the build that ran
     from ddbench.models.base import load_checkpoint
     from ddbench.provenance import backend_of
 

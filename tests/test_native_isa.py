@@ -16,7 +16,7 @@ from ddbench.errors import UserError
 from ddbench.accel import tape, train_kernels
 from ddbench.models.ddpm.bench import paper_core
 from ddbench.models.ddpm.unet import TemporalUnet
-from ddbench.nativebuild import ISAS, check_isa, executable_isas
+from ddbench.accel.build import ISAS, check_isa, executable_isas
 
 pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CC", "cc")) is None,
                                 reason="no C compiler: no native builds to compare")

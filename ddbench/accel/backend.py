@@ -11,7 +11,7 @@ sampler, its training step) is native or eager:
 * ``auto``   — native where it can; each part that falls back says so once per process and reason
   in one warning line (``warnings.warn``, RuntimeWarning) — never silently.
 
-``DDBENCH_NATIVE=0`` (:mod:`ddbench.nativebuild`) makes every library unavailable, i.e. ``auto``
+``DDBENCH_NATIVE=0`` (:mod:`ddbench.accel.build`) makes every library unavailable, i.e. ``auto``
 warns and runs eager, ``native`` is an error. The numbers agree to float rounding either way
 (tested: native samples equal eager ones to 1e-4 under the same noise, tape gradients equal autograd's).
 """
@@ -38,7 +38,7 @@ class Backend:
     requested: str
     parts: Mapping[str, str]
     reasons: Mapping[str, str] = field(default_factory=dict)
-    #: the instruction-set build of the native parts (:data:`ddbench.nativebuild.ISAS`)
+    #: the instruction-set build of the native parts (:data:`ddbench.accel.build.ISAS`)
     isa: str = "native"
 
     def runs(self, part: str) -> str:
@@ -58,7 +58,7 @@ class Backend:
         out = {"requested": self.requested, "backend": self.name, **{k: v for k, v in self.parts.items()},
                **({"fallback": dict(self.reasons)} if self.reasons else {})}
         if any(v == "native" for v in self.parts.values()):
-            from ddbench.nativebuild import ISAS, cpu_model
+            from ddbench.accel.build import ISAS, cpu_model
 
             out.update(isa=self.isa, isa_flags=" ".join(ISAS.get(self.isa, [])), cpu=cpu_model())
         return out

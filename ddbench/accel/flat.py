@@ -71,7 +71,6 @@ class FlatAdam:
                  kernels=None):
         self.kernels = kernels
         self.params = [p for p in params if p.requires_grad]
-        self.isa = str(isa)                               # the ISA build of the C step (nativebuild.ISAS)
         self.lr, self.betas, self.eps = float(lr), (float(betas[0]), float(betas[1])), float(eps)
         self.flat = flatten_(self.params)
         self.grad = torch.zeros_like(self.flat)

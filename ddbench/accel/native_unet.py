@@ -10,7 +10,7 @@ eager network's to float rounding (tested, max |Δ| ≤ 1e-4 under the same nois
 The program is a translation of the network's one definition, ``TemporalUnet.program(T)``
 (:mod:`ddbench.models.ddpm.unet`): each operation there becomes one or two instructions here.
 
-Building: :func:`ddbench.nativebuild.build` compiles the source once per (source, compiler, CPU
+Building: :func:`ddbench.accel.build.build` compiles the source once per (source, compiler, CPU
 flags) into the user cache. Without a working C compiler, or with ``DDBENCH_NATIVE=0``,
 :func:`load_library` returns None with the reason (:func:`native_disabled_reason`), and the
 DDPM's backend (:mod:`.backend`) says so and runs eager, or refuses when ``native`` was requested.
@@ -27,9 +27,9 @@ import torch
 from torch import nn
 
 from ddbench.models.ddpm.unet import POLYPHASE, Cat, Conv, GNMish, TemporalUnet, UpConv
-from ddbench.nativebuild import NativeLibrary
+from ddbench.accel.build import NativeLibrary
 
-SOURCE = Path(__file__).resolve().parents[1] / "models" / "ddpm" / "native" / "unet.c"
+SOURCE = Path(__file__).with_name("native") / "unet.c"
 ABI_VERSION = 6
 INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
@@ -56,7 +56,7 @@ _LIB = NativeLibrary(SOURCE, "ddunet", ["-ffp-contract=fast"], "dd_abi_version",
 
 
 def load_library(isa: str = "native") -> ctypes.CDLL | None:
-    """The sampler library compiled for the instruction-set build ``isa`` (:data:`ddbench.nativebuild.ISAS`;
+    """The sampler library compiled for the instruction-set build ``isa`` (:data:`ddbench.accel.build.ISAS`;
     built on first use), or None with :func:`native_disabled_reason` set."""
     return _LIB.get(isa)
 

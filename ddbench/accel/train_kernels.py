@@ -2,7 +2,7 @@
 col2im, weight packing, shift-sum convolutions, block-Toeplitz packing and the flat Adam step.
 
 Used by the training tape (:mod:`.tape`) and the flat optimiser (:mod:`.flat`) when a DDPM's
-backend is ``native`` (:mod:`.backend`). Built once per machine by :mod:`ddbench.nativebuild`.
+backend is ``native`` (:mod:`.backend`). Built once per machine by :mod:`ddbench.accel.build`.
 """
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ from __future__ import annotations
 import ctypes
 from pathlib import Path
 
-from ddbench.nativebuild import NativeLibrary
+from ddbench.accel.build import NativeLibrary
 
-SOURCE = Path(__file__).resolve().parents[1] / "models" / "ddpm" / "native" / "train.c"
+SOURCE = Path(__file__).with_name("native") / "train.c"
 ABI_VERSION = 11
 MAX_CHANNELS = 4096                   # MAXC in train.c
 
@@ -46,7 +46,7 @@ LIBRARY = NativeLibrary(SOURCE, "ddtrain", ["-ffp-contract=fast"], "dd_train_abi
 
 
 def load(isa: str = "native") -> ctypes.CDLL | None:
-    """The training kernels compiled for the instruction-set build ``isa`` (:data:`ddbench.nativebuild.ISAS`;
+    """The training kernels compiled for the instruction-set build ``isa`` (:data:`ddbench.accel.build.ISAS`;
     built once into the native cache), or None (see :func:`why_not`)."""
     return LIBRARY.get(isa)
 

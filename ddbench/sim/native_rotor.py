@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ddbench.nativebuild import NativeLibrary
+from ddbench.accel.build import NativeLibrary
 from ddbench.sim.bem import BEMStage
 from ddbench.sim.stage import StepState
 

@@ -41,7 +41,7 @@ def paper_core(horizon: int = 16, seed: int = 0, **kw) -> DiffusionCore:
 def _isa_info(lib) -> dict:
     """The ISA build, compiler flags and CPU model of a native library (and the vector path the
     C source selected for it, ``kernel_isa``, where the library reports one)."""
-    from ddbench.nativebuild import build_info
+    from ddbench.accel.build import build_info
 
     info = build_info(lib)
     if lib is not None and hasattr(lib, "dd_isa"):
@@ -56,7 +56,7 @@ def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 2
                   isa: str = "native") -> dict:
     """K = 20 ancestral sample of the paper-size net, on ``backend`` vs eager at B = 1 and 10, plus
     few-step DDIM / DPM-Solver++ latencies (``backend``, B = 1) and the max |Δ| to eager under the same
-    noise; the native library built for ``isa`` (:data:`ddbench.nativebuild.ISAS`)."""
+    noise; the native library built for ``isa`` (:data:`ddbench.accel.build.ISAS`)."""
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     core = paper_core(horizon, backend=backend, isa=isa)

@@ -83,11 +83,11 @@ class DiffusionCore:
         #: torch device of the networks (:meth:`to_device`); the native kernels run on "cpu" only
         self.device = "cpu"
         self.requested_backend = accel_backend.check_choice(backend, "ddpm: backend")
-        #: instruction-set build of the native sampler and training kernels (ddbench.nativebuild.ISAS),
+        #: instruction-set build of the native sampler and training kernels (ddbench.accel.build.ISAS),
         #: a property of the machine, not of the model (not in the checkpoint)
         self.isa = str(isa)
         if self.requested_backend != "eager":
-            from ddbench.nativebuild import check_isa
+            from ddbench.accel.build import check_isa
 
             check_isa(self.isa)
         if device != "cpu":

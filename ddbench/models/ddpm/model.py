@@ -46,7 +46,7 @@ class DDPMResidualModel(ResidualModel):
 
     def __init__(self, horizon: int = 16, preset: str = "tiny", isa: str = "native", **config: Any):
         super().__init__(horizon, preset, **config)
-        #: instruction-set build of the native kernels (ddbench.nativebuild.ISAS); a property of the
+        #: instruction-set build of the native kernels (ddbench.accel.build.ISAS); a property of the
         #: machine, not of the model, so not in the config or the checkpoint
         self.isa = str(isa)
         self.cfg = resolve(preset, config)

@@ -7,9 +7,9 @@ compilers that lack it, and the flags actually used are recorded) into the user 
 not writable), under a name keyed by the source and the headers beside it, the compiler's version,
 the CPU flags and the compiler flags. The ISA build is chosen by the caller (a parameter, e.g.
 ``--isa`` of ``ddbench bench``); the C sources pick their vector width and register blocking from
-the compiler's predefined macros for that ISA (``models/ddpm/native/vecmath.h``). The file is written under a temporary name and renamed, so
+the compiler's predefined macros for that ISA (``accel/native/vecmath.h``). The file is written under a temporary name and renamed, so
 concurrent workers never load half a library. ``DDBENCH_NATIVE=0`` switches every native path off.
-Users: the DDPM sampler (``models/ddpm/native``), its training kernels (``models/ddpm/train_fast``)
+Users: the DDPM sampler (``accel/native_unet``), its training kernels (``accel/train_kernels``)
 and the simulator's rotor pipeline (``sim/native_rotor``).
 """
 

@@ -1,4 +1,4 @@
-/* Training kernels of the temporal U-Net (see ../train_fast.py): the parts of a training step that
+/* Training kernels of the temporal U-Net (see ../tape.py and ../train_kernels.py): the parts of a training step that
  * PyTorch runs as many small, slow operators, each done here in one pass.
  *
  * Layout: activations are time-major (B, T, C), the C channels of one (b, t) row contiguous.
@@ -393,7 +393,7 @@ void dd_col2im(const float *dcols, int B, int T, int C, int k, int s, int p, int
     }
 }
 
-/* Output-side convolution (for C_in > C_out, see _ConvOut in ../train_fast.py): with
+/* Output-side convolution (for C_in > C_out, see _ConvOut in ../tape.py): with
  * Z (B*T, k*N) = x W_all^T, W_all[j*N + o, c] = weight[o, c, j], the stride-1 convolution is
  *   y[b, t, o] = bias[o] + sum_j Z[b, t + j - p, j*N + o]   (rows outside 0..T-1 skipped).
  * dd_shift_sum computes y (B, T, N); dd_shift_spread its adjoint in Z,
@@ -459,7 +459,7 @@ void dd_wunpack(const float *dwmat, int N, int C, int k, int lo, int hi, float *
     }
 }
 
-/* A short stride-1 convolution as one dense product (../train_tape.py, _Toeplitz): for T <= k every
+/* A short stride-1 convolution as one dense product (../tape.py, _Toeplitz): for T <= k every
  * output step sees most taps, so the whole (T*C) -> (T*N) map of one sample is a block-Toeplitz matrix
  *   Wt[i*C + c, t*N + o] = W[o, c, i - t + p]   (0 when i - t + p is outside 0 .. k-1),
  * and y (B, T*N) = x (B, T*C) · Wt + b, with no im2col. dd_toep_pack writes the non-zero blocks (the

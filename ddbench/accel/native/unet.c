@@ -1,7 +1,7 @@
-/* Native forward pass and K-step ancestral sampler of the temporal U-Net (see runner.py).
+/* Native forward pass and K-step ancestral sampler of the temporal U-Net (see ../native_unet.py).
  *
  * One thread, no allocation, no Python between operators: the network is a short *program* of
- * fixed-size instructions built by runner.py from the PyTorch weights, executed over one float
+ * fixed-size instructions built by ../native_unet.py from the PyTorch weights, executed over one float
  * arena.  Activations are time-major, (B, T, C) with the channels of one (b, t) row contiguous,
  * so that
  *
@@ -89,7 +89,7 @@ static const int MR_MAX[3] = {DD_MR1, DD_MR2, DD_MR4};
 /* Y (M rows, row pointers) = bias + rows · W for a (Kd x N) matrix W stored as column *panels*:
  * widths 4·DD_VL, …, then 2·DD_VL, DD_VL and a last panel of the < DD_VL remaining columns
  * (AVX-512: 64, 32, 16), each panel row-major (Kd x width) and the panel of column n0 at
- * W + n0*Kd (runner.py packs it so, for the width dd_vec_floats() reports). Every panel is read
+ * W + n0*Kd (../native_unet.py packs it so, for the width dd_vec_floats() reports). Every panel is read
  * front to back once per row block: at batch 1 the weights stream from memory sequentially.
  * Row blocks of at most MR_MAX rows spread evenly (20 rows -> 5+5+5+5, not 6+6+6+2). */
 static inline void panel_rows(const float *const *rows, float *const *yrows, int M, int Kd, const float *Wp, int ldw,
@@ -145,7 +145,7 @@ static void gemm_rows(const float *const *rows, float *const *yrows, int M, int 
 enum { OP_CONV = 1, OP_GN = 2, OP_COPY = 3 };
 #define INS 16
 #define ROWCHUNK 480              /* rows per matrix call (a multiple of 6 and 8) */
-#define MAXC 1024                 /* GroupNorm channels (runner.py checks) */
+#define MAXC 1024                 /* GroupNorm channels (../native_unet.py checks) */
 
 /* CONV: x_off x_rs y_off y_rs B T_in C_in T_out N k s p w_off b_off pad_off */
 static void op_conv(const int32_t *a, const float *Wb, float *A) {
@@ -274,7 +274,7 @@ static void op_copy(const int32_t *a, float *A) {
         memcpy(A + a[3] + (size_t)r * a[4], A + a[1] + (size_t)r * a[2], sizeof(float) * a[6]);
 }
 
-/* One network evaluation: input at its arena offset, output at its arena offset (see runner.py).
+/* One network evaluation: input at its arena offset, output at its arena offset (see ../native_unet.py).
  * terms: the per-(b) embedding terms of this diffusion step, term_rs floats per b. */
 static int run_program(const int32_t *prog, int n_ins, const float *Wb, float *A, const float *terms, int term_rs) {
     for (int i = 0; i < n_ins; i++) {
