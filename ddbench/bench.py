@@ -192,7 +192,9 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
     if what == "few-step" and not (model and data):
         raise UserError("bench few-step: needs --model CHECKPOINT (a trained ddpm) and --data DIR (flight logs)")
     _threads1()
-    res: dict[str, Any] = {}
+    from ddbench.report.benchmarks import cpu_description
+
+    res: dict[str, Any] = {"machine": {**cpu_description(), "isa_build": isa}}   # the page header (report benchmarks)
     todo = parts if what == "all" else (what,)
     for p in todo:
         if len(todo) > 1:

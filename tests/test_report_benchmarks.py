@@ -11,11 +11,11 @@ from ddbench.report.benchmarks import benchmarks_markdown, cpu_description
 
 def test_page_names_the_machine_and_every_figure():
     bench = {"machine": {"cpu_model": "AMD EPYC", "isa": "AVX2 + FMA (no AVX-512)", "cores": 2},
-             "sampler": {"B1": {"native_ms": 2.5, "eager_ms": 90.0}, "builds": ["native", "x86-64-v3"]},
+             "sampler": {"B1": {"native_ms": 2.5, "eager_ms": 90.0}}, "sampler_builds": ["native", "x86-64-v3"],
              "sim": {"B10_steps_per_s": 1583}}
     md = benchmarks_markdown(bench, "b.json")
     assert "| cpu_model | AMD EPYC |" in md and "| isa | AVX2 + FMA (no AVX-512) |" in md
-    for row in ("| B1.native_ms | 2.5 |", "| B1.eager_ms | 90 |", "| builds | native, x86-64-v3 |",
+    for row in ("| B1.native_ms | 2.5 |", "| B1.eager_ms | 90 |", "| sampler_builds | native, x86-64-v3 |",
                 "| B10_steps_per_s | 1583 |"):
         assert row in md
     assert "## sampler" in md and "## sim" in md

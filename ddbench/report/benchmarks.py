@@ -4,7 +4,7 @@ BENCH.json is what ``ddbench bench all --json`` printed. The page opens with the
 were measured on — CPU model, the vector ISA it offers (AVX-512 / AVX2+FMA / NEON / none of those),
 cores, platform — read from the JSON's own ``machine`` record when it has one, else from this host
 at generation time (and then it says so); then one table per benchmark section, every leaf of the
-JSON as a row, in the JSON's order. Nothing is typed by hand, so a figure on the page is always one
+JSON as a row, in the JSON's order (flat keys grouped by their first word). Nothing is typed by hand, so a figure on the page is always one
 the command printed.
 """
 
@@ -81,11 +81,25 @@ def benchmarks_markdown(bench: dict[str, Any], source: str) -> str:
     if here:
         lines.append("| note | machine read at generation time: the JSON carries no `machine` record |")
     lines.append("")
-    for section, body in bench.items():
-        if section == "machine":
+    # nested records are sections of their own; the flat figures ``bench`` prints are grouped by the
+    # first word of their key (ddpm_…, eager_…, train_…, dmac_…), in the JSON's order
+    groups: dict[str, list[tuple[str, Any]]] = {}
+    nested: set[str] = set()
+    for key, body in bench.items():
+        if key == "machine":
             continue
+        if isinstance(body, dict):
+            nested.add(key)
+            groups.setdefault(key, []).extend(_leaves(body))
+        else:
+            groups.setdefault(str(key).split("_")[0], []).extend(_leaves(body, str(key)))
+    lone = [k for k, rows in groups.items() if len(rows) == 1 and k not in nested]
+    single = [groups.pop(k)[0] for k in lone]                              # lone flat figures: one table
+    if single:
+        groups = {"run": single, **groups}
+    for section, rows in groups.items():
         lines += [f"## {section}", "", "| figure | value |", "|---|---:|"]
-        lines += [f"| {k or section} | {_fmt(v)} |" for k, v in _leaves(body)]
+        lines += [f"| {k or section} | {_fmt(v)} |" for k, v in rows]
         lines.append("")
     return "\n".join(lines)
 
