@@ -41,10 +41,10 @@ esac
 if command -v "${CC:-cc}" > /dev/null; then                 # every C source builds from the installed package
   "$TMP/venv/bin/python" -c '
 import sys
-from ddbench.models.ddpm import train_fast
-from ddbench.models.ddpm.native import runner
+from ddbench.accel import native_unet, train_kernels
 from ddbench.sim import native_rotor
-bad = [(m.__name__, m._LIB.reason) for m in (native_rotor, runner, train_fast) if m._LIB.get() is None]
+libs = {"sim rotor": native_rotor._LIB, "ddpm sampler": native_unet._LIB, "ddpm training": train_kernels.LIBRARY}
+bad = [(name, lib.reason()) for name, lib in libs.items() if lib.get() is None]
 sys.exit(f"wheel-smoke: native builds failed: {bad}" if bad else 0)'
 fi
 "$TMP/venv/bin/ddbench" eval matrix quick --out "$TMP/work/out" --json "$@" > "$TMP/summary.json"
