@@ -1,8 +1,8 @@
 """Resumable pipeline stages: a stage is skipped when its outputs still match its config.
 
-After a stage runs, ``OUT/.stages/<name>.json`` records the SHA-256 of its configuration (any
-JSON-serialisable description of what the stage computes), the SHA-256 of every output file it wrote
-and its wall time. A later run skips the stage iff the config hash is the same and every recorded
+After a stage runs, ``OUT/.stages/<name>.json`` records the hash of its configuration
+(:func:`ddbench.provenance.config_hash` of any JSON-serialisable description of what the stage
+computes), the SHA-256 of every output file it wrote and its wall time. A later run skips the stage iff the config hash is the same and every recorded
 output file still exists with the recorded content; otherwise the stage runs again (its own caches —
 trained models, flown cells — make a rerun of an interrupted stage continue where it stopped). The
 recorded wall time is carried into the run's summary, so a pipeline run in pieces still reports the
@@ -19,13 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from ddbench.io import write_json
+from ddbench.provenance import config_hash
 
 STAMP_DIR = ".stages"
-
-
-def config_hash(config: Any) -> str:
-    """SHA-256 of the canonical JSON of ``config`` (keys sorted; non-JSON values by ``str``)."""
-    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def _file_hash(path: Path) -> str:

@@ -88,7 +88,7 @@ def _table_files(run: Path) -> list[Path]:
 
 def _demote(text: str, levels: int = 2) -> str:
     """Markdown headings pushed down ``levels`` (a file's ``#`` becomes ``###`` inside the section)."""
-    return re.sub(r"^(#+)", lambda m: m.group(1) + "#" * levels, text, flags=re.M)
+    return re.sub(r"^(#+)", lambda m: m.group(1) + "#" * levels, text, flags=re.MULTILINE)
 
 
 def load_claims(results: Path) -> list[dict[str, str]]:
@@ -120,9 +120,9 @@ def results_section(results: str | Path) -> str:
     if not results.is_dir():
         raise DataError(f"{results}: not a results folder")
     name = results.name
-    lines = [f"Generated from `{name}/` by `ddbench report readme {name}`: every figure below is in the "
-             "file named above it. Intervals, tests and verdicts are those `ddbench report tables` computes "
-             "(see the notes under each table).", ""]
+    lines = [(f"Generated from `{name}/` by `ddbench report readme {name}`: every figure below is in the "
+              "file named above it. Intervals, tests and verdicts are those `ddbench report tables` computes "
+              "(see the notes under each table)."), ""]
     for run in _run_dirs(results):
         task = json.loads((run / "task.json").read_text())
         lines += [f"### {task.get('description') or run.name} (`{name}/{run.name}`)", "",
