@@ -6,13 +6,21 @@ experiment             command it runs                      output
 Table I                eval matrix paper-sim                 OUT/paper-sim/tables/*
 Table II               eval matrix paper-adaptation          OUT/paper-adaptation/tables/*
 Fig. 12 horizon        eval matrix hover-horizon             OUT/hover-horizon/horizon.{md,png}
-Table III              data collect + multimodality          OUT/multimodality/{multimodal,nominal}/
+linear head on/off     eval matrix linear-head               OUT/linear-head/tables/*
+ablations              eval matrix ablations                 OUT/ablations/tables/*
+hidden state           eval matrix hidden-state              OUT/hidden-state/tables/*
+agile flight           eval matrix agile                     OUT/agile/tables/*
+equal-budget tuning    tune paper-sim --method M (each M)    OUT/tuned-gains/tune/M/tuned_gains.json
+tuned vs paper gains   eval matrix (paper-sim, both gains)   OUT/tuned-gains/tables/*
+Table III              data collect + multimodality          OUT/multimodality/CONDITION/ (multimodal,
+                                                             nominal, the hidden states)
 Fig. 2 toy             toy --config toy                      OUT/toy/
 toy ablation           toy --config toy-ddpm-only            OUT/toy-ddpm-only/
 =====================  ===================================  ==================================
 
 ``tiny=True`` runs a minutes-long version of the same pipeline (1–2 trials, tiny models, one
-trajectory per block, short hovers) — the CI smoke test that the command works end to end.
+trajectory per block, short hovers; the tasks beyond the paper's keep one block and three methods,
+and tuning spends one flight per method) — the CI smoke test that the command works end to end.
 All models of all tasks are trained first, in one pool of ``workers`` processes (longest first).
 Wall time of each stage is recorded in ``OUT/reproduce.json``. Resumable (:mod:`ddbench.stages`): an
 interrupted run continues where it stopped — trained models and flown cells are cached, and a stage
@@ -29,13 +37,30 @@ from typing import Any, Callable
 from ddbench.io import write_json, write_text
 from ddbench.provenance import provenance
 
-TASKS = ("paper-sim", "paper-adaptation", "hover-horizon")
+#: the paper's tasks, then this benchmark's own; every one with its reference rows and training seeds
+TASKS = ("paper-sim", "paper-adaptation", "hover-horizon", "linear-head", "ablations", "hidden-state", "agile")
+#: tasks whose tiny variant keeps only its first block and a few methods (the paper tasks keep all blocks)
+_EXTRA = ("linear-head", "ablations", "hidden-state", "agile")
+#: the methods tuned with an equal budget on paper-sim's training primitives (results/tuned-gains)
+TUNED = ("PID", "L1", "INDI-AC", "GP-AC", "DNN-AC", "DM-AC")
+#: flights of tuning per method, and training flights per trial (full run; tiny: 1 and 1)
+TUNE_BUDGET, TUNE_FLIGHTS = 120, 6
 #: the toy experiment under equal treatment, and the first wave's DDPM-only settings as its ablation
 TOYS = ("toy", "toy-ddpm-only")
 
 
 def _shrink(cfg):
     """The tiny variant of a task: same structure, minimal size."""
+    if cfg.name in _EXTRA:
+        b = cfg.matrix[0]
+        variants = [m for m, ms in cfg.methods.items() if ms.estimate is not None][:1]   # an in-flight estimate
+        keep = [m for m in (cfg.reference_method, "Oracle-AC", "PID", *variants) if m in cfg.methods and
+                (b.methods is None or m in b.methods)]
+        cfg.matrix = [b]
+        b.methods = keep
+        cfg.methods = {m: cfg.methods[m] for m in keep}          # the other methods' models are not trained
+        b.scenarios, b.winds = b.scenarios[:1], b.winds[:1]
+        cfg.prediction = None
     cfg.trials = 2
     cfg.train_seeds = cfg.train_seeds[:2]       # still two seeds: the seed-level statistics run
     cfg.training.collect = "quick-train"
@@ -46,7 +71,7 @@ def _shrink(cfg):
     for b in cfg.matrix:
         b.trajectories = b.trajectories[:1]
         b.payloads = b.payloads[:1]
-        b.speeds = b.speeds[-1:]
+        b.speeds = b.speeds[:1] if b.a_max is not None else b.speeds[-1:]   # speed-scaled: the slowest is shortest
         b.reuse = b.reuse[:2] if len(b.reuse) > 1 else b.reuse
         if b.duration:
             b.duration = 4.0
@@ -105,12 +130,14 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
         stages.run(name, {"task": cfg.model_dump(mode="json"), "tiny": tiny}, run_task, files(run_dir))
         commands.append(f"ddbench eval matrix {name} --out {run_dir} --workers {workers}"
                         + (" (tiny variant)" if tiny else ""))
+    _tuning(cfgs["paper-sim"], out, stages, tiny, workers, cache, log, files, commands)
     from ddbench.models.reference import REFERENCE_MODELS
 
     # the learned models' samples (references have no distribution to embed; the oracle needs truth)
     tsne_models = [j.out for j in jobs if j.label.endswith("for paper-adaptation")
                    and j.key["type"] not in REFERENCE_MODELS]
-    stages.run("multimodality", {"tiny": tiny, "models": [j.key for j in jobs if j.out in tsne_models]},
+    stages.run("multimodality", {"tiny": tiny, "models": [j.key for j in jobs if j.out in tsne_models],
+                                 "conditions": MULTIMODALITY_CONDITIONS},
                lambda: _multimodality(out / "multimodality", tiny, cache, log, tsne_models),
                files(out / "multimodality"))
     commands.append(f"ddbench data collect --preset multimodal-infinity --out DATA && "
@@ -136,6 +163,64 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
                f"({total:.0f} s of stages on this machine, summed over the runs that made them).\n\n"
                + "\n".join(f"- `{c}`" for c in commands) + "\n")
     return res
+
+
+def _tuned_task(base, tune_dir: Path, tuned=TUNED):
+    """paper-sim's cells flown with the paper's gains and with the gains tuned into ``tune_dir`` for
+    every ``tuned`` method, training seed 0 only (the models the gains were tuned with)."""
+    cfg = base.model_copy(deep=True)
+    cfg.name, cfg.table, cfg.reference_method = "tuned-gains", "generic", "PID"
+    cfg.description = (f"Tuned vs paper gains on paper-sim's cells (equal budget per method, ddbench tune)")
+    cfg.train_seeds = cfg.train_seeds[:1]
+    cfg.prediction = None
+    methods = {}
+    for m in tuned:
+        methods[m] = base.methods[m]
+        methods[f"{m} tuned"] = base.methods[m].model_copy(update={"gains": f"tuned:{tune_dir / _slug(m)}"})
+    cfg.methods = methods
+    used = {ms.model for ms in methods.values() if ms.model}
+    cfg.models = {k: v for k, v in cfg.models.items() if k in used}
+    return cfg
+
+
+def _slug(method: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in method)
+
+
+def _tuning(paper_sim, out: Path, stages, tiny: bool, workers: int, cache, log, files, commands) -> None:
+    """Stage ``tune``: every :data:`TUNED` method's gains tuned with the same flight budget on paper-sim's
+    training primitives (resumable Optuna studies); stage ``tuned-gains``: paper vs tuned gains."""
+    from ddbench.eval.matrix import run_matrix
+    from ddbench.report.tables import make_tables
+    from ddbench.tune import tune
+
+    budget, flights = (1, 1) if tiny else (TUNE_BUDGET, TUNE_FLIGHTS)
+    tuned = ("PID", "DM-AC") if tiny else TUNED
+    tdir = out / "tuned-gains" / "tune"
+    if tiny:   # the tiny variant scores prediction on its own training set: no flight would be left to tune on
+        paper_sim = paper_sim.model_copy(update={"prediction": None})
+
+    def run_tune():
+        for m in tuned:
+            log(f"== tune {m}: {budget} flights")
+            tune(paper_sim, m, budget, tdir / _slug(m), flights=flights, cache=cache, log=log)
+
+    stages.run("tune", {"task": paper_sim.model_dump(mode="json"), "methods": list(tuned), "budget": budget,
+                        "flights": flights}, run_tune, files(tdir))
+    commands += [f"ddbench tune paper-sim --method '{m}' --budget {budget} --flights {flights} "
+                 f"--out {tdir / _slug(m)}" for m in tuned]
+    cfg = _tuned_task(paper_sim, tdir, tuned)
+    run_dir = out / "tuned-gains"
+
+    def run_tuned():
+        run_matrix(cfg, run_dir, workers=workers, resume=True, cache=cache, log=log)
+        for fmt in ("md", "latex", "csv"):
+            make_tables(run_dir, fmt)
+
+    stages.run("tuned-gains", {"task": cfg.model_dump(mode="json"), "tiny": tiny}, run_tuned,
+               lambda: (p for p in run_dir.rglob("*") if p.is_file() and tdir not in p.parents))
+    commands.append(f"ddbench eval matrix TASK --out {run_dir}  (TASK: paper-sim's cells, each tuned method "
+                    f"with gains = \"tuned:{tdir}/M\" beside its paper gains; {run_dir}/task.json)")
 
 
 def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> list:
@@ -169,10 +254,17 @@ def _horizon_outputs(run_dir: Path) -> None:
     horizon_figure(table, run_dir / "horizon.png")
 
 
+#: Table III's conditions (folder name -> collect overrides of the multimodal-infinity preset): the
+#: paper's multimodal scenario, nominal (the control: the conditional test must not reject), and each
+#: hidden state of tasks/hidden-state.toml (the regime wind as a scenario of its own folder)
+MULTIMODALITY_CONDITIONS = {"multimodal": {}, "nominal": {}, "suspended-payload": {}, "rotor-loss": {},
+                            "battery-sag": {}, "hmm-regimes": {"scenarios": ["nominal"], "winds": ["hmm-regimes"]}}
+
+
 def _multimodality(out: Path, tiny: bool, cache, log, tsne_models=()) -> None:
-    """Table III for the multimodal and nominal scenarios, the density figures of two segments
-    (Figs. 4/10/11) and, for the multimodal scenario, the t-SNE of observed H against the samples of
-    the paper-adaptation models (Fig. 5)."""
+    """Table III, marginal and conditional, for each of :data:`MULTIMODALITY_CONDITIONS`, the density
+    figures of two segments (Figs. 4/10/11) and, for the multimodal scenario, the t-SNE of observed H
+    against the samples of the paper-adaptation models (Fig. 5)."""
     from ddbench.analysis.figures import density_figure, segment_model_samples, tsne_figure
     from ddbench.analysis.conditional import DEFAULT_KS
     from ddbench.analysis.multimodality import analyse
@@ -187,8 +279,8 @@ def _multimodality(out: Path, tiny: bool, cache, log, tsne_models=()) -> None:
     if tiny:
         base.update(repeats=4, trajectories=["line-xy"])
         segments = 8
-    for scen in ("multimodal", "nominal"):
-        spec = CollectSpec(**{**base, "scenarios": [scen]})
+    for scen, over in MULTIMODALITY_CONDITIONS.items():
+        spec = CollectSpec(**{**base, "scenarios": [scen], **over})
         data = cache / "data" / f"mm-{scen}-{'tiny' if tiny else 'full'}"
         collect(spec, data)
         flights = load_logs(data)

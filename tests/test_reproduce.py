@@ -21,8 +21,9 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
                         "--json"], capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout)
-    assert res["tiny"] is True and set(res["stages_s"]) == {"training", "paper-sim", "paper-adaptation", "hover-horizon",
-                                                            "multimodality", "toy", "toy-ddpm-only"}
+    assert res["tiny"] is True and set(res["stages_s"]) == {
+        "training", "paper-sim", "paper-adaptation", "hover-horizon", "linear-head", "ablations", "hidden-state",
+        "agile", "tune", "tuned-gains", "multimodality", "toy", "toy-ddpm-only"}
     prov = json.loads((out / "provenance.json").read_text())
     assert {"git_revision", "versions", "seed", "config"} <= set(prov)
     for task, table in (("paper-sim", "table-I"), ("paper-adaptation", "table-II")):
@@ -50,6 +51,19 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     verdicts = json.loads((out / "paper-sim" / "tables" / "verdict.json").read_text())
     assert verdicts and all(v["verdict"] for vs in verdicts.values() for v in vs)
     assert (out / "toy-ddpm-only" / "toy.md").is_file()
+    # this benchmark's own tasks, each with its reference rows and training seeds; the in-flight
+    # estimate variant of the ablations flies on the same trained models as DM-AC
+    for task in ("linear-head", "ablations", "hidden-state", "agile", "tuned-gains"):
+        rec = pd.read_parquet(out / task / "records.parquet")
+        assert len(rec) and rec["status"].isin(["ok", "crashed"]).all(), task
+        assert (out / task / "tables").is_dir() and (out / task / "provenance.json").is_file()
+    abl = pd.read_parquet(out / "ablations" / "records.parquet")
+    assert {"DM-AC", "DM-AC ddim", "Oracle-AC"} <= set(abl["method"])
+    assert set(abl.loc[abl["method"] == "DM-AC ddim", "estimate"]) == {"sampler=ddim"}
+    tuned = pd.read_parquet(out / "tuned-gains" / "records.parquet")
+    assert {"PID", "PID tuned", "DM-AC", "DM-AC tuned"} <= set(tuned["method"])
+    for m in ("PID", "DM_AC"):
+        assert json.loads((out / "tuned-gains" / "tune" / m / "tuned_gains.json").read_text())["gains"]
     r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "compare", str(tmp_path / "nothing")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1

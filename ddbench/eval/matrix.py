@@ -231,6 +231,12 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
             "config_hash": job["config_hash"], "git_revision": job["git_revision"], "versions": job["versions"]}
     try:
         model = load_checkpoint(job["checkpoint"]) if job.get("checkpoint") else None
+        if method.get("estimate") is not None:
+            from ddbench.models.estimate import EstimateSpec, apply_estimate
+
+            est = EstimateSpec.model_validate(method["estimate"])
+            model = apply_estimate(model, est)
+            base["estimate"] = est.label()
         ctrl = build_controller(method["controller"], method.get("gains", "paper"), method.get("params"),
                                 has_model=model is not None)
         spec = FlightSpec(trajectory=cell["trajectory"], speed=cell["speed"], duration=cell.get("duration"),
@@ -352,6 +358,8 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
                   "model_type": (cfg.models[ms.model].type or ms.model) if ms.model else None}
         if ms.latency_ms is not None:                    # only when set: other hashes stay as they were
             method["latency_ms"] = ms.latency_ms
+        if ms.estimate is not None:
+            method["estimate"] = ms.estimate.model_dump(mode="json")
         # the same trial seeds for every training seed: trials pair across seeds and methods
         seeds = trial_seeds(cfg.seed, cfg.name, cell0["cond_id"], cfg.trials)
         fly_seeds = model_train_seeds(ms.model, cfg) if ms.model else [cfg.train_seeds[0]]

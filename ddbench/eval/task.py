@@ -50,6 +50,7 @@ from pydantic import Field, field_validator
 from ddbench.config import StrictModel, read_toml, validate
 from ddbench.errors import ConfigError, UserError
 from ddbench.provenance import config_hash
+from ddbench.models.estimate import EstimateSpec
 
 
 
@@ -104,6 +105,10 @@ class MethodSpec(StrictModel):
     latency_ms: float | Literal["measured"] | None = Field(
         None, description="apply each model estimate only once it would be ready: a fixed compute time "
                           "(ms, >= 0) or \"measured\" (the model call's wall time; ddbench.eval.latency)")
+
+    estimate: EstimateSpec | None = Field(
+        None, description="how the model is queried in flight: the mean / median of several draws, or "
+                          "another sampler (ddbench.models.estimate); the trained model is the same")
 
     @field_validator("latency_ms")
     @classmethod
@@ -240,6 +245,16 @@ def check_names(cfg: TaskConfig, src: str) -> None:
                               "could be late; give latency_ms only with a model")
         if ms.model is not None and ms.model not in cfg.models:
             fail(f"methods.{meth}.model", ms.model, sorted(cfg.models) or ["(no [models] defined)"])
+        if ms.estimate is not None:
+            if ms.model is None:
+                raise ConfigError(f"{src}: methods.{meth}.estimate: the method has no model to query; give "
+                                  "estimate only with a model")
+            typ = cfg.models[ms.model].type or ms.model
+            keys = getattr(registry.models.get(typ), "inference_keys", ())
+            for k in ms.estimate.inference():
+                if k not in keys:
+                    raise ConfigError(f"{src}: methods.{meth}.estimate.{k}: model {typ} has no inference "
+                                      f"setting {k}; it has {', '.join(keys) or 'none'}")
         if ms.gains.startswith("tuned:"):
             from ddbench.tune import method_gains
 

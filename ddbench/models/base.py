@@ -128,6 +128,18 @@ class ResidualModel(ABC):
         """Reseed the model's own random generator (used by ``predict`` of stochastic models)."""
         self._rng = np.random.default_rng(seed)
 
+    #: inference settings a task may change per method without retraining (a method's ``estimate``,
+    #: :mod:`ddbench.models.estimate`); none by default
+    inference_keys: ClassVar[tuple[str, ...]] = ()
+
+    def set_inference(self, **settings: Any) -> None:
+        """Change inference settings named in :attr:`inference_keys`; any other key is a one-line error."""
+        bad = sorted(set(settings) - set(self.inference_keys))
+        if bad:
+            raise UserError(f"model {self.name} has no inference setting {', '.join(bad)}; it has "
+                            f"{', '.join(self.inference_keys) or 'none'}")
+        self.config.update(settings)
+
     @abstractmethod
     def _save_weights(self, directory: Path) -> None: ...
 

@@ -56,6 +56,11 @@ class LinearHead(ResidualModel):
     def seed(self, seed: int) -> None:
         self.inner.seed(seed)
 
+    inference_keys = property(lambda self: self.inner.inference_keys)     # type: ignore[assignment]
+
+    def set_inference(self, **settings) -> None:
+        self.inner.set_inference(**settings)
+
     # ---- the residual data set ----------------------------------------------------------------
     def _shift(self, ctx: Context) -> tuple[np.ndarray, Context]:
         """(L(c) (B, h, 3), the context with its history residuals H − L(c_hist)) for one context."""

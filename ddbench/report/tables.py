@@ -851,4 +851,10 @@ def make_tables(run_dir: str | Path, fmt: str = "md", n_boot: int = 2000, seed: 
     records, _, task = load_run(run_dir)
     paths = write_aggregates(run_dir, records, task, n_boot=n_boot, seed=seed)
     out["aggregates"] = paths["aggregates.md"].read_text()
+    from ddbench.report.ci_levels import write_ci_levels  # seeds-then-trials vs trial-only CI widths
+
+    cl = write_ci_levels(run_dir, records, varying_axes(records) or ["trajectory"], task.get("name", run_dir.name),
+                         n_boot=n_boot, seed=seed)
+    if cl:
+        out["ci-levels"] = cl["ci-levels.md"].read_text()
     return out

@@ -126,6 +126,15 @@ class DDPMResidualModel(ResidualModel):
                          extra={"n_params": self.n_params, "sampler": c["sampler"], "prediction": c["prediction"]})
 
     # ---- inference --------------------------------------------------------------------------
+    inference_keys = ("sampler", "sampler_steps")
+
+    def set_inference(self, **settings) -> None:
+        """Switch sampler (ddpm | ddim | dpmpp) and its step count on a trained model (same weights)."""
+        super().set_inference(**settings)
+        if "sampler" in settings:
+            check_sampler(settings["sampler"])
+        self.cfg.update(settings)
+
     def seed(self, seed: int) -> None:
         super().seed(seed)
         self._gen = torch.Generator().manual_seed(int(seed))
