@@ -45,6 +45,8 @@ _EXTRA = ("linear-head", "ablations", "hidden-state", "agile")
 TUNED = ("PID", "L1", "INDI-AC", "GP-AC", "DNN-AC", "DM-AC")
 #: flights of tuning per method, and training flights per trial (full run; tiny: 1 and 1)
 TUNE_BUDGET, TUNE_FLIGHTS = 120, 6
+#: the one path speed of the tiny variant's blocks (m/s), except speed-scaled ones
+TINY_SPEED = 1.5
 #: the toy experiment under equal treatment, and the first wave's DDPM-only settings as its ablation
 TOYS = ("toy", "toy-ddpm-only")
 
@@ -71,7 +73,9 @@ def _shrink(cfg):
     for b in cfg.matrix:
         b.trajectories = b.trajectories[:1]
         b.payloads = b.payloads[:1]
-        b.speeds = b.speeds[:1] if b.a_max is not None else b.speeds[-1:]   # speed-scaled: the slowest is shortest
+        # one speed: the slowest of a speed-scaled block (the shortest path), else TINY_SPEED, so that a
+        # complex path takes ~9 s instead of ~35 s (a smoke test of the pipeline, not of the physics)
+        b.speeds = b.speeds[:1] if b.a_max is not None else ([TINY_SPEED] if b.speeds[0] is not None else [None])
         b.reuse = b.reuse[:2] if len(b.reuse) > 1 else b.reuse
         if b.duration:
             b.duration = 4.0
