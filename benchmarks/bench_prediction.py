@@ -2,7 +2,7 @@
 before (the model calls of the previous ``evaluate_model``: ``predict`` on 1024-window chunks, ``sample``
 on 1024-window chunks, i.e. up to 16 384 rows per sampler call) against after (``evaluate_model``:
 seeded windows × draws in calls of at most ``BATCH_ROWS`` rows), and after with the eager sampler
-(the same weights, config ``fast = false``), in one run, interleaved, minimum over repeats.
+(the same weights, ``backend = "eager"``), in one run, interleaved, minimum over repeats.
 
 The network is randomly initialised at the ``cpu`` preset's size (the compute per row is that of a
 trained one; the draws are meaningless). The flight is synthetic (30 Hz). The cost is linear in the rows
@@ -10,7 +10,7 @@ trained one; the draws are meaningless). The flight is synthetic (30 Hz). The co
 ``--target-seconds`` extrapolated by the row count (``*_extrapolated_s``), so that the benchmark
 stays short on a shared machine.
 
-Usage: .venv/bin/python benchmarks/bench_prediction.py [--seconds 50] [--repeats 1] [--out FILE.json]
+Usage: .venv/bin/python benchmarks/bench_prediction.py [--seconds 50] [--repeats 1] [--isa x86-64-v3] [--out FILE.json]
 (prints JSON; ``--out`` writes it too).
 """
 
@@ -62,7 +62,8 @@ def host() -> dict:
     return info
 
 
-def run(seconds: float = 50.0, repeats: int = 1, n_samples: int = 16, target_seconds: float = 50.0) -> dict:
+def run(seconds: float = 50.0, repeats: int = 1, n_samples: int = 16, target_seconds: float = 50.0,
+        isa: str = "native") -> dict:
     import torch
 
     from ddbench.bench import untrained_paper_ddpm
@@ -72,8 +73,8 @@ def run(seconds: float = 50.0, repeats: int = 1, n_samples: int = 16, target_sec
     from ddbench.testing.synthetic import synthetic_flight
 
     torch.set_num_threads(1)
-    native = untrained_paper_ddpm(preset="cpu")
-    eager = DDPMResidualModel(horizon=native.horizon, preset="cpu", fast=False)
+    native = untrained_paper_ddpm(preset="cpu", isa=isa)
+    eager = DDPMResidualModel(horizon=native.horizon, preset="cpu", backend="eager")
     eager.core.load_state_dict(native.core.state_dict())
     eager.norm = native.norm
     log = synthetic_flight(np.random.default_rng(0), steps=round(seconds * 30), name="bench")
@@ -96,7 +97,7 @@ def run(seconds: float = 50.0, repeats: int = 1, n_samples: int = 16, target_sec
     scale = rows_of(target_seconds, native.horizon, n_samples) / rows
     out = {"flight_s": seconds, "draws_per_window": n_samples, "stride": 3, "rows": rows,
            "batch_rows": BATCH_ROWS, "net": "cpu preset, random init", "n_params": native.n_params,
-           "K": native.cfg["K"], "sampler_backend": native.core.fast_sampler().backend, "threads": 1,
+           "K": native.cfg["K"], "sampler_backend": native.backend.parts["sampler"], "isa": native.backend.isa, "threads": 1,
            "repeats": repeats, "host": load0, "loadavg_end": list(os.getloadavg()),
            "target_s": TARGET_S, "target_flight_s": target_seconds}
     for k, v in walls.items():
@@ -115,9 +116,10 @@ if __name__ == "__main__":
     ap.add_argument("--target-seconds", type=float, default=50.0, help="flight length the figure is for (s)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--draws", type=int, default=16)
+    ap.add_argument("--isa", default="native", help="native kernels' build: native | x86-64-v4 | x86-64-v3 | x86-64-v2")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args()
-    res = run(a.seconds, a.repeats, a.draws, a.target_seconds)
+    res = run(a.seconds, a.repeats, a.draws, a.target_seconds, a.isa)
     if a.out is not None:
         from ddbench.io import write_json
 

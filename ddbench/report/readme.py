@@ -8,7 +8,7 @@ no figure in it can lack a file:
   revision, the training seeds and trials found in its records, the matrix wall time of
   ``summary.json``), then every table ``report tables`` wrote (``tables/*.md``; the discrimination
   verdict last);
-* the other analyses' markdown (``toy/toy.md``, ``multimodality/*/multimodality.md``, a run folder's
+* the other analyses' markdown (``toy/toy.md``; Table III as one summary table of ``multimodality/*/multimodality.json``; a run folder's
   ``horizon.md``);
 * the wall time of each stage of ``reproduce.json``;
 * the claims of ``RESULTS/claims.toml``: every sentence that says *why* something happens, each with
@@ -91,6 +91,27 @@ def _demote(text: str, levels: int = 2) -> str:
     return re.sub(r"^(#+)", lambda m: m.group(1) + "#" * levels, text, flags=re.MULTILINE)
 
 
+def _multimodality_summary(results: Path, name: str) -> list[str]:
+    """Table III in one table: per condition (``multimodality/*/multimodality.json``) the axes on which
+    the marginal dip test supports multimodality and the k at which the conditional test rejects; the
+    full tables stay in each condition's ``multimodality.md``."""
+    files = sorted(results.glob("multimodality/*/multimodality.json"))
+    if not files:
+        return []
+    out = [f"### Table III — multimodality of H, marginal and conditional (`{name}/multimodality`)", "",
+           "| condition | marginal: axes with multimodality supported | conditional on (ζ_t, u_(t−1)): H_(t+k) rejects at k |",
+           "|---|---|---|"]
+    for f in files:
+        v = json.loads(f.read_text()).get("verdict", {})
+        cond = (v.get("conditional") or {}).get("rejects_at_k")
+        cond_s = "; ".join(f"{a}: {', '.join(map(str, ks)) or 'none'}" for a, ks in cond.items()) if cond else "not run"
+        out.append(f"| `{f.parent.name}` | {', '.join(v.get('supported_axes', [])) or 'none'} | {cond_s} |")
+    out += ["", f"- Hartigan's dip test per path segment, Fisher-combined, alpha = 0.05; the conditional test removes "
+            "a ridge map of the condition cross-fitted on other segments (ddbench/analysis/conditional.py). "
+            f"Full tables, caveats and per-axis figures: `{name}/multimodality/CONDITION/multimodality.md`.", ""]
+    return out
+
+
 def load_claims(results: Path) -> list[dict[str, str]]:
     """The claims of ``RESULTS/claims.toml``, each checked: its file exists and holds its figure."""
     path = results / CLAIMS_FILE
@@ -131,11 +152,10 @@ def results_section(results: str | Path) -> str:
             lines += [f"<!-- {name}/{run.name}/tables/{f.name} -->", _demote(f.read_text().strip()), ""]
         if (run / "horizon.md").is_file():
             lines += [f"<!-- {name}/{run.name}/horizon.md -->", _demote((run / "horizon.md").read_text().strip()), ""]
-    extra = [*sorted(results.glob("toy*/toy.md")), *sorted(results.glob("multimodality/*/multimodality.md"))]
-    for f in extra:
-        if f.is_file():
-            rel = f.relative_to(results)
-            lines += [f"### `{name}/{rel.parent}`", "", f"<!-- {name}/{rel} -->", _demote(f.read_text().strip(), 3), ""]
+    for f in sorted(results.glob("toy*/toy.md")):
+        rel = f.relative_to(results)
+        lines += [f"### `{name}/{rel.parent}`", "", f"<!-- {name}/{rel} -->", _demote(f.read_text().strip(), 3), ""]
+    lines += _multimodality_summary(results, name)
     rep = results / "reproduce.json"
     if rep.is_file():
         r = json.loads(rep.read_text())
