@@ -9,8 +9,9 @@ the package that provides it) retrains the models built from it instead of reusi
 * ``module_hash``: SHA-256 (first 16 hex digits) over the relative paths and bytes of every file
   of the top-level packages the distribution installs (for ddbench's built-ins: ``ddbench`` and
   ``baselines``), or of the component's own top-level package or single module when no distribution
-  is known (``__pycache__`` and compiled files excluded). Cached by the files' (path, size, mtime),
-  so a call costs only the ``stat`` calls.
+  is known (``__pycache__`` and compiled files excluded, and for ``ddbench`` the parts in
+  :data:`NOT_CACHE_INPUTS`). Cached by the files' (path, size, mtime), so a call costs only the
+  ``stat`` calls.
 """
 
 from __future__ import annotations
@@ -26,6 +27,20 @@ from typing import Any
 
 _SKIP_SUFFIXES = (".pyc", ".pyo", ".so", ".pyd", ".dll", ".dylib")
 _HASHES: dict[tuple, str] = {}
+
+#: Parts of the ``ddbench`` package (first path component below its root) that no cached artefact
+#: depends on: reporting, analyses, the built-in task files, the CLI and the pipeline drivers. They are
+#: left out of :func:`module_hash`, so that editing a table renderer or a task file does not retrain
+#: every model and refly every training flight. Everything else — new modules included — is hashed:
+#: a deny-list errs towards retraining, never towards a stale cache.
+NOT_CACHE_INPUTS = {"ddbench": ("report", "analysis", "tasks", "cli.py", "reproduce.py", "stages.py", "bench.py",
+                                "tune.py", "progress.py", "catalog.py")}
+
+
+def cache_input_files(top: str, root: Path, files: list[Path]) -> list[Path]:
+    """The files of top-level package ``top`` (rooted at ``root``) that cached artefacts depend on."""
+    skip = NOT_CACHE_INPUTS.get(top, ())
+    return [f for f in files if not (f.is_relative_to(root) and f.relative_to(root).parts[0] in skip)]
 
 
 @functools.lru_cache(maxsize=1)
@@ -63,6 +78,7 @@ def module_hash(*module_names: str) -> str | None:
         root, files = source_files(top)
         if root is None:
             continue
+        files = cache_input_files(top, root, files)
         rel_files += [(f"{top}/{f.relative_to(root) if f.is_relative_to(root) else f.name}", f) for f in files]
     if not rel_files:
         return None

@@ -46,6 +46,16 @@ def git_revision(cwd: str | os.PathLike | None = None) -> str:
         return "unknown"
 
 
+def code_hash() -> str | None:
+    """Hash of the ddbench source a cached artefact depends on (:func:`ddbench.plugins.module_hash` of
+    ``ddbench`` and ``baselines``, reporting and pipeline drivers left out): the ``code`` of the data
+    and model cache keys. Unlike the git revision it does not change with a commit that touches only
+    tests, docs, results or reports, so a protocol run in pieces across such commits resumes."""
+    from ddbench.plugins import module_hash
+
+    return module_hash("ddbench", "baselines")
+
+
 def machine() -> dict[str, Any]:
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpus": os.cpu_count(), "hostname": platform.node()}

@@ -245,3 +245,22 @@ def test_controller_gets_only_the_keys_it_accepts(tmp_path):
         assert build_controller("stiff", "paper", {"kp": 7.0}, has_model=False).kp.tolist() == [7.0] * 3
         with pytest.raises(UserError, match=r"controller stiff: parameters: unknown key\(s\) 'kd'.*accepts: kp"):
             build_controller("stiff", "paper", {"kd": 1.0})
+
+
+def test_cache_keys_follow_the_code_they_depend_on_not_the_commit(monkeypatch, tmp_path):
+    """A commit that changes only reports, analyses, task files or the CLI keeps every cache key (a
+    protocol run in pieces resumes across it); a change anywhere else in ddbench is hashed."""
+    from ddbench import plugins
+    from ddbench.eval import matrix
+    from ddbench.eval.task import load_task
+
+    root = tmp_path / "ddbench"
+    files = [root / p for p in ("report/tables.py", "analysis/toy.py", "tasks/quick.toml", "cli.py",
+                                "sim/sim.py", "models/ddpm/model.py", "eval/matrix.py", "newmodule.py")]
+    kept = {f.relative_to(root).as_posix() for f in plugins.cache_input_files("ddbench", root, files)}
+    assert kept == {"sim/sim.py", "models/ddpm/model.py", "eval/matrix.py", "newmodule.py"}
+    assert plugins.cache_input_files("baselines", root, files) == files       # a plugin: every file
+    cfg = load_task("quick")
+    k1 = matrix.model_key("ddpm", cfg, tmp_path, 0)
+    monkeypatch.setattr(matrix, "git_revision", lambda: "another-commit")
+    assert matrix.model_key("ddpm", cfg, tmp_path, 0) == k1 and k1["code"]

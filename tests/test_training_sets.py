@@ -30,6 +30,8 @@ PINNED_B78A968 = {"gp": "gp-cpu-f7998718c52c296b", "sn-dnn": "sn-dnn-cpu-a72c270
 @pytest.fixture
 def _pinned(monkeypatch):
     monkeypatch.setattr(matrix, "git_revision", lambda: "b78a9686b2c839f3a89d58f53b1fc4f46d21f9bc")
+    # the keys' "code" was the git revision at b78a968, the source hash since (the same field)
+    monkeypatch.setattr(matrix, "code_hash", lambda: "b78a9686b2c839f3a89d58f53b1fc4f46d21f9bc")
     monkeypatch.setattr(matrix, "package_versions", lambda: {"ddbench": "0.1.0"})
     monkeypatch.setattr(registry.models, "info", lambda name: {
         "module": f"pinned:{name}", "distribution": "ddbench", "version": "0.1.0", "module_hash": "0" * 16})
@@ -169,6 +171,7 @@ def _dry_run(monkeypatch, task) -> dict[str, tuple[str, str]]:
     from ddbench.eval import executors
 
     monkeypatch.setattr(matrix, "git_revision", lambda: "rev")
+    monkeypatch.setattr(matrix, "code_hash", lambda: "rev")
     monkeypatch.setattr(matrix, "package_versions", lambda: {"ddbench": "0.1.0"})
     monkeypatch.setattr(registry.models, "info", lambda name: {"module": name})
     monkeypatch.setattr(matrix, "ensure_data", lambda collect, dataset, cache, log: Path(f"/data/{collect}"))

@@ -33,7 +33,7 @@ from ddbench.errors import UserError
 from ddbench.eval.store import ResultStore
 from ddbench.eval.task import TaskConfig, cells, load_task, method_training_label, training_spec
 from ddbench.io import write_json
-from ddbench.provenance import config_hash, git_revision, package_versions, provenance
+from ddbench.provenance import code_hash, config_hash, git_revision, package_versions, provenance
 from ddbench.tune import method_gains
 
 Log = Callable[[str], None]
@@ -61,7 +61,7 @@ def ensure_data(collect: str | None, dataset: str | None, cache: Path, log: Log)
         return p
     spec = load_spec(preset=collect) if collect in PRESETS else load_spec(spec=collect)
     key = config_hash({"spec": spec.model_dump(mode="json"), "version": package_versions().get("ddbench"),
-                       "code": git_revision()})
+                       "code": code_hash()})
     out = cache / "data" / f"{collect if collect in PRESETS else 'spec'}-{key}"
     t0 = time.perf_counter()
     res = run_collect(spec, out)
@@ -99,7 +99,7 @@ def model_key(mname: str, cfg: TaskConfig, data_dir: Path, train_seed: int = 0) 
     return {"type": ms.type or mname, "preset": ms.preset, "config": ms.config, "seed": ms.seed + int(train_seed),
             "horizon": ms.horizon or tspec.horizon, "context": tspec.context,
             **({"linear_head": True} if ms.linear_head else {}),
-            "data": str(data_dir), "version": package_versions().get("ddbench"), "code": git_revision(),
+            "data": str(data_dir), "version": package_versions().get("ddbench"), "code": code_hash(),
             # the model's own distribution, version and source hash: a changed plugin retrains
             "component": registry.models.info(ms.type or mname)}
 
