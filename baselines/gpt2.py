@@ -234,25 +234,28 @@ class GPTResidualModel(ResidualModel):
                      "rollout": c.rollout}
         return rep
 
-    def predict(self, ctx: Context) -> np.ndarray:
+    def predict(self, ctx: Context, steps: int | None = None) -> np.ndarray:
+        """(B, n, 3) in N: the first n = ``steps`` (default ``horizon``) steps of the rollout — the
+        rollout is causal, so step k is the same whatever n (the closed loop asks for ``reuse``)."""
         import torch
 
         self.check_context(ctx)
+        n = self.horizon if steps is None else max(1, min(int(steps), self.horizon))
         wc, wh, real = self._windows(ctx.cond, ctx.hist_cond, ctx.hist_H, ctx.hist_mask)
-        out = np.empty((ctx.batch, self.horizon, H_DIM))
+        out = np.empty((ctx.batch, n, H_DIM))
         with torch.inference_mode():
             dev = self.device
             c, h, m = (torch.from_numpy(a).to(dev) for a in (wc, wh, real))
-            steps = self.horizon if self.cfg.rollout == "autoregressive" else 1
+            passes = n if self.cfg.rollout == "autoregressive" else 1
             ones = torch.ones(len(m), 1, dtype=torch.bool, device=dev)
-            for k in range(steps):
+            for k in range(passes):
                 y = self.net(c, h, m)[:, -1]
                 out[:, k] = y.cpu().numpy()
-                if k < steps - 1:       # slide: write Ĥ as the H token, hold the last condition
+                if k < passes - 1:      # slide: write Ĥ as the H token, hold the last condition
                     c = torch.cat([c[:, 1:], c[:, -1:]], 1)
                     h = torch.cat([h[:, 1:], y[:, None]], 1)
                     m = torch.cat([m[:, 1:], ones], 1)
-            if steps == 1:
+            if passes == 1:
                 out[:] = out[:, :1]
         return self.norm.H_inv(out)
 

@@ -39,6 +39,7 @@ from ddbench.data.flightlog import FlightLog
 from ddbench.data.residual import true_residual
 from ddbench.errors import UserError
 from ddbench.accel.gcpause import young_collections_only
+from ddbench.models.base import predicts_leading_steps
 from ddbench.types import COND_DIM, H_DIM, Context, make_cond
 
 #: |Ĥ| above this many vehicle weights is treated as absurd (fault)
@@ -80,8 +81,12 @@ class ModelGuard:
     flight (issue: faults).
     """
 
-    def __init__(self, model, batch: int, limit_n: float, context: int = 20):
+    def __init__(self, model, batch: int, limit_n: float, context: int = 20, steps: int | None = None):
         self.model = model
+        #: the leading horizon steps a plan is used for (``reuse``): a model whose ``predict`` takes
+        #: ``steps=`` (:func:`ddbench.models.base.predicts_leading_steps`) computes only those — the
+        #: GPT's autoregressive rollout then runs ``reuse`` passes, not ``horizon``
+        self.steps = steps if steps is not None and predicts_leading_steps(model) else None
         self.batch = batch
         self.limit = limit_n
         self.C = context
@@ -111,7 +116,8 @@ class ModelGuard:
                       h_true=np.array(h_true, dtype=float) if self.needs_truth and h_true is not None else None)
         t0 = time.perf_counter()
         try:
-            out = np.asarray(self.model.predict(ctx), dtype=float)
+            out = np.asarray(self.model.predict(ctx) if self.steps is None else
+                             self.model.predict(ctx, steps=self.steps), dtype=float)
             ok_shape = out.ndim == 3 and out.shape[0] == self.batch and out.shape[2] == 3
         except Exception:  # a model never crashes the process
             out, ok_shape = None, False
@@ -183,7 +189,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         if hasattr(model, "seed"):
             model.seed(int(np.random.SeedSequence(seeds).generate_state(1)[0]))
         weight = (vehicle.mass + float(payload_arr.max()) + sum(d for _, d in spec.payload_events if d > 0)) * GRAVITY
-        guard = ModelGuard(model, B, ABSURD_WEIGHTS * weight)
+        guard = ModelGuard(model, B, ABSURD_WEIGHTS * weight, steps=spec.reuse)
     lat = None
     if guard is not None and latency_ms is not None:
         from ddbench.eval.latency import LatencyQueue

@@ -41,6 +41,18 @@ class FitReport:
         return asdict(self)
 
 
+def predicts_leading_steps(model) -> bool:
+    """Whether ``model.predict`` takes ``steps=k``: the caller needs only the first k horizon steps, and
+    the model may return (B, k', 3) with k ≤ k' ≤ horizon, equal to the first k' steps of its full
+    prediction (the closed loop asks for ``reuse`` steps). Models without it are called as ``predict(ctx)``."""
+    import inspect
+
+    try:
+        return "steps" in inspect.signature(model.predict).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 class ResidualModel(ABC):
     """Base class of every residual model. Subclasses set ``name`` (equal to the name it is
     registered under) and implement the abstract methods; ``fit`` must set ``self.norm`` (usually
@@ -50,7 +62,9 @@ class ResidualModel(ABC):
     Guide with a complete example: ``docs/writing-a-model.md``.
 
     * ``predict(ctx)`` -> (B, horizon, 3): a point estimate (stochastic models: one sample drawn with
-      the model's own generator, seeded by :meth:`seed`; GP/DNN: the mean).
+      the model's own generator, seeded by :meth:`seed`; GP/DNN: the mean). A model whose rollout
+      costs per step may accept ``predict(ctx, steps=k)`` and compute only the leading k steps
+      (:func:`predicts_leading_steps`; the GPT does).
     * ``sample(ctx, n, rng)`` -> (B, n, horizon, 3): n draws (deterministic models repeat the mean).
     * ``sample_seeded(ctx, n, seeds)`` -> (B, n, horizon, 3): row i's n draws from its own seed, the
       same whatever the batch (``eval prediction`` batches windows through it; the default loops).

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ddbench.io import write_json
-from ddbench.models.base import FitReport, ResidualModel
+from ddbench.models.base import FitReport, ResidualModel, predicts_leading_steps
 from ddbench.models.reference import RidgeModel
 from ddbench.types import Context
 
@@ -95,9 +95,14 @@ class LinearHead(ResidualModel):
             report.val_rmse = float(np.sqrt(np.mean(np.sum((pred - data.val.target[:, 0]) ** 2, axis=1))))
         return report
 
-    def predict(self, ctx: Context) -> np.ndarray:
+    def predict(self, ctx: Context, steps: int | None = None) -> np.ndarray:
+        """L(c) + inner(c'); ``steps``: only the leading steps are needed (passed on to an inner model
+        that can compute fewer, :func:`~ddbench.models.base.predicts_leading_steps`)."""
         lin, c = self._shift(ctx)
-        return lin + self.inner.predict(c)
+        if steps is None or not predicts_leading_steps(self.inner):
+            return lin + self.inner.predict(c)
+        out = self.inner.predict(c, steps=steps)
+        return lin[:, :out.shape[1]] + out
 
     def sample(self, ctx: Context, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
         lin, c = self._shift(ctx)
