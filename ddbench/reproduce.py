@@ -174,7 +174,7 @@ def _tuned_task(base, tune_dir: Path, tuned=TUNED):
     every ``tuned`` method, training seed 0 only (the models the gains were tuned with)."""
     cfg = base.model_copy(deep=True)
     cfg.name, cfg.table, cfg.reference_method = "tuned-gains", "generic", "PID"
-    cfg.description = (f"Tuned vs paper gains on paper-sim's cells (equal budget per method, ddbench tune)")
+    cfg.description = "Tuned vs paper gains on paper-sim's cells (equal budget per method, ddbench tune)"
     cfg.train_seeds = cfg.train_seeds[:1]
     cfg.prediction = None
     methods = {}

@@ -16,8 +16,8 @@ Written by ``report tables`` as ``tables/ci-levels.{md,json}`` for runs with ≥
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -61,9 +61,9 @@ def render_markdown(df: pd.DataFrame, name: str, metric: str, n_boot: int, seed:
     for r in df.itertuples(index=False):
         lines.append(f"| {r.column} | {r.method} | {r.n_seeds} | {r.n_flights} | {r.mean:.4f} | "
                      f"{r.width_seeds:.4f} | {r.width_trials:.4f} | {r.ratio:.2f} |")
-    lines += ["", f"- Both: expanded-percentile bootstrap of the mean, {n_boot} resamples, seed {seed}, over the "
-              "completed flights of each learned-model row. Trial-only pools every seed's flights as one "
-              "model's (ddbench/report/ci_levels.py).",
+    lines += ["", (f"- Both: expanded-percentile bootstrap of the mean, {n_boot} resamples, seed {seed}, over the "
+                   "completed flights of each learned-model row. Trial-only pools every seed's flights as one "
+                   "model's (ddbench/report/ci_levels.py)."),
               f"- Median ratio over the rows: {float(np.nanmedian(df['ratio'])):.2f}.", ""]
     return "\n".join(lines)
 
