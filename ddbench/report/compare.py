@@ -251,8 +251,9 @@ def compare_results(results: str | Path) -> str:
     results = Path(results)
     ref = paper_reference()
     parts = ["## Our reproduction beside the paper", "",
-             "Cells: our mean over trials with the 95% percentile-bootstrap CI of the mean; the paper's "
-             "published value. Orderings: see `ddbench/report/compare.py`.", ""]
+             "Cells: ours as in the run's table CSV (with training seeds: the mean of the per-seed trial means "
+             "and its 95% two-level bootstrap CI, seeds then trials; without: the mean over trials and its 95% "
+             "bootstrap CI); the paper's published value. Orderings: see `ddbench/report/compare.py`.", ""]
     parts += compare_table1(results, ref)
     parts += compare_table2(results, ref)
     parts += compare_table3(results, ref)

@@ -66,8 +66,12 @@ def _records_line(run: Path) -> str:
                      else "1 trained model per method (no `train_seed` column: first-wave protocol)")
         if "trial" in df:
             parts.append(f"{df['trial'].nunique()} trials per cell")
-    summ = run / "summary.json"
-    if summ.is_file():
+    log, summ = run / "run-log.json", run / "summary.json"
+    if log.is_file():   # a run made in several invocations: summary.json holds the last one only
+        lg = json.loads(log.read_text())
+        parts.append(f"made in {len(lg.get('invocations', []))} invocations on {lg.get('workers', '?')} workers "
+                     f"with {lg.get('training_wall_s_total', 0):.0f} s of single-core training (`run-log.json`)")
+    elif summ.is_file():
         s = json.loads(summ.read_text())
         if "wall_s" in s:
             parts.append(f"matrix wall time {s['wall_s']} s on {s.get('workers', '?')} workers")
