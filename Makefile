@@ -19,7 +19,7 @@ demo: $(STAMP)
 	$(BIN)/ddbench eval matrix quick --out runs/quick
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow" tests
+	$(BIN)/python -m pytest -n 2 -m "not slow" tests   # 2 workers (pytest-xdist): the 2 cores CI has
 	bash .ci/wheel-smoke.sh --trials 1 --train-seeds 1   # the wheel, installed into a throwaway venv, run outside the checkout
 
 test-all: $(STAMP)

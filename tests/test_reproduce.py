@@ -12,8 +12,10 @@ import subprocess
 import sys
 
 import pandas as pd
+import pytest
 
 
+@pytest.mark.heavy   # minutes: scheduled first under pytest -n 2 (tests/conftest.py)
 def test_reproduce_tiny_writes_every_result_file(tmp_path):
     out = tmp_path / "results"
     env = {**os.environ, "DDBENCH_CACHE": str(tmp_path / "cache")}
