@@ -19,12 +19,27 @@ import ctypes
 import hashlib
 import os
 import platform
+import re
 import subprocess
 import tempfile
 import threading
 from pathlib import Path
 
 FLAGS = ["-O3", "-std=gnu11", "-fPIC", "-shared"]
+
+
+def header_int(name: str, header: str = "vecmath.h") -> int:
+    """The integer a ``#define NAME value`` line of ``native/HEADER`` gives: the C sources' constants
+    that Python checks against have their one definition there."""
+    text = (Path(__file__).with_name("native") / header).read_text()
+    m = re.search(rf"^#define {re.escape(name)} (\d+)\b", text, re.MULTILINE)
+    if m is None:
+        raise RuntimeError(f"native/{header}: no '#define {name} <integer>'")
+    return int(m.group(1))
+
+
+#: the widest GroupNorm (channels) the sampler (unet.c) and the training kernels (train.c) take
+GN_MAX_CHANNELS = header_int("DD_GN_MAX_CHANNELS")
 
 #: instruction-set builds: name -> the compiler flags that select it. ``native`` is this CPU's
 #: (-march=native); the x86-64 levels are the psABI microarchitecture levels: v4 AVX-512, v3

@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from ddbench.models.ddpm.unet import POLYPHASE, Cat, Conv, GNMish, TemporalUnet, UpConv
-from ddbench.accel.build import NativeLibrary
+from ddbench.accel.build import GN_MAX_CHANNELS, NativeLibrary
+from ddbench.models.ddpm.unet import POLYPHASE, Conv, GNMish, TemporalUnet, UpConv
 
 SOURCE = Path(__file__).with_name("native") / "unet.c"
 ABI_VERSION = 6
@@ -37,7 +37,6 @@ OP_CONV, OP_GN, OP_COPY = 1, 2, 3
 TOEPLITZ_MIN_BATCH = 4
 #: ... where its T·T blocks are at most this many times the im2col taps it replaces (T = 2: 4 vs 3)
 TOEPLITZ_MAX_GROWTH = 1.5
-MAX_GN_CHANNELS = 1024                 # MAXC in unet.c
 
 
 def _setup(lib: ctypes.CDLL) -> None:
@@ -110,8 +109,8 @@ def why_unsupported(net) -> str | None:
     if not isinstance(net, TemporalUnet):
         return f"{type(net).__name__} has no native program (the temporal U-Net has)"
     widest = max(m.num_channels for m in net.modules() if isinstance(m, nn.GroupNorm))
-    if widest > MAX_GN_CHANNELS:
-        return f"GroupNorm over {widest} channels (the C program takes at most {MAX_GN_CHANNELS})"
+    if widest > GN_MAX_CHANNELS:
+        return f"GroupNorm over {widest} channels (the C program takes at most {GN_MAX_CHANNELS})"
     return None
 
 

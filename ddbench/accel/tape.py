@@ -44,6 +44,7 @@ import torch
 from torch import nn
 
 from ddbench.accel import train_kernels
+from ddbench.accel.build import GN_MAX_CHANNELS
 from ddbench.models.ddpm.unet import POLYPHASE, Conv, GNMish, TemporalUnet, UpConv
 
 
@@ -202,7 +203,7 @@ class _Im2colConv:
     def __init__(self, plan: _Plan, x: _Act, y: _Act, conv, k: int, s: int, p: int, lo: int, N: int):
         """Taps lo … lo+k-1 of ``conv`` with padding p (lo = -1: the weights are packed by ``pack``)."""
         self.plan, self.x, self.y, self.conv = plan, x, y, conv
-        _, T, C = x.shape
+        C = x.shape[2]
         self.k, self.s, self.p, self.lo, self.N = k, s, p, lo, N
         self.To = y.shape[1] * y.shape[2] // N
         self.kc = k * C
@@ -438,7 +439,7 @@ _PLANS: weakref.WeakKeyDictionary[nn.Module, dict] = weakref.WeakKeyDictionary()
 
 def why_unsupported(net: nn.Module) -> str | None:
     """Why the tape cannot train ``net`` (None when it can): it covers the additive-conditioning
-    TemporalUnet whose parameters all train, with GroupNorms of at most ``MAX_CHANNELS`` channels."""
+    TemporalUnet whose parameters all train, with GroupNorms of at most ``GN_MAX_CHANNELS`` channels."""
     if not isinstance(net, TemporalUnet):
         return f"{type(net).__name__} has no training tape (the temporal U-Net has)"
     if any(blk.film for blk in net.res_blocks()):
@@ -446,8 +447,8 @@ def why_unsupported(net: nn.Module) -> str | None:
     if not all(p.requires_grad for n, p in net.named_parameters() if not n.startswith("embedding.")):
         return "frozen parameters in the U-Net body"
     widest = max(m.num_channels for m in net.modules() if isinstance(m, nn.GroupNorm))
-    if widest > train_kernels.MAX_CHANNELS:
-        return f"GroupNorm over {widest} channels (the kernels take at most {train_kernels.MAX_CHANNELS})"
+    if widest > GN_MAX_CHANNELS:
+        return f"GroupNorm over {widest} channels (the kernels take at most {GN_MAX_CHANNELS})"
     return None
 
 

@@ -14,7 +14,6 @@ from ddbench.accel.build import NativeLibrary
 
 SOURCE = Path(__file__).with_name("native") / "train.c"
 ABI_VERSION = 11
-MAX_CHANNELS = 4096                   # MAXC in train.c
 
 
 def _setup(lib: ctypes.CDLL) -> None:

@@ -35,6 +35,7 @@ class LinearHead(ResidualModel):
 
     def __init__(self, inner: ResidualModel):
         self.inner = inner
+        self._inner_leading = predicts_leading_steps(inner)   # once: inspect.signature is ~20 µs a query
         self.head = RidgeModel(horizon=inner.horizon)
         self.horizon, self.preset, self.config = inner.horizon, inner.preset, inner.config
         self._rng = np.random.default_rng(0)
@@ -99,7 +100,7 @@ class LinearHead(ResidualModel):
         """L(c) + inner(c'); ``steps``: only the leading steps are needed (passed on to an inner model
         that can compute fewer, :func:`~ddbench.models.base.predicts_leading_steps`)."""
         lin, c = self._shift(ctx)
-        if steps is None or not predicts_leading_steps(self.inner):
+        if steps is None or not self._inner_leading:
             return lin + self.inner.predict(c)
         out = self.inner.predict(c, steps=steps)
         return lin[:, :out.shape[1]] + out

@@ -27,7 +27,7 @@
 #include <immintrin.h>
 #endif
 
-#define MAXC 4096
+#define MAXC DD_GN_MAX_CHANNELS     /* vecmath.h; ../train_kernels.py checks it */
 
 /* Threads for the batch loops below (OpenMP, when compiled with it; the runtime is the one PyTorch
  * loaded, so these threads are its threads). Every result is independent of the thread count:

@@ -145,7 +145,7 @@ static void gemm_rows(const float *const *rows, float *const *yrows, int M, int 
 enum { OP_CONV = 1, OP_GN = 2, OP_COPY = 3 };
 #define INS 16
 #define ROWCHUNK 480              /* rows per matrix call (a multiple of 6 and 8) */
-#define MAXC 1024                 /* GroupNorm channels (../native_unet.py checks) */
+#define MAXC DD_GN_MAX_CHANNELS     /* vecmath.h; ../native_unet.py checks it */
 
 /* CONV: x_off x_rs y_off y_rs B T_in C_in T_out N k s p w_off b_off pad_off */
 static void op_conv(const int32_t *a, const float *Wb, float *A) {

@@ -26,6 +26,10 @@
 #include <emmintrin.h>
 #endif
 
+/* The widest GroupNorm (channels) the sampler and the training kernels take: their per-channel
+ * scratch is on the stack. Its one definition: ../build.py reads it from here (GN_MAX_CHANNELS). */
+#define DD_GN_MAX_CHANNELS 1024
+
 #if defined(__AVX512F__)
 #define DD_ISA "avx512"
 #define DD_VL 16
