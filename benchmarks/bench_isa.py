@@ -10,6 +10,9 @@ generic 128-bit path; ``x86-64-v4`` where the CPU has AVX-512) and for eager:
   ``dmac_cpu_k20``), real-time factor (simulated s per wall s), median of ``flights``; eager flies
   ``eager_flight_s`` seconds (it is ~10x slower) and is reported as a factor too (one flight
   each: a 60 s flight is 1 800 model calls, itself a median-free but long average);
+* sim: the simulator's physics steps per second at B = 1 and 10 with each build of the rotor
+  pipeline (``QuadSim(rotor_isa=...)``; the flights above use the native one) and with the numpy
+  stages, median over 3 rounds;
 * train: paper-preset Adam steps per second at batch 256 (``fit`` on the fast training path with
   the build's kernels; eager = the plain PyTorch loop), median over ``rounds`` rounds.
 
@@ -39,8 +42,9 @@ def sampler(builds: list[str], repeats: int) -> dict:
     for B in (1, 10):
         c = torch.randn(B, 12, generator=g)
         noise = eager.draw(B, "ddpm", None, g)
-        calls = {isa: (lambda core=core: core.sample_tensor(c, noise=noise)) for isa, core in cores.items()}
-        calls["eager"] = lambda: eager.sample_tensor(c, noise=noise)
+        calls = {isa: (lambda core=core, c=c, noise=noise: core.sample_tensor(c, noise=noise))
+                 for isa, core in cores.items()}
+        calls["eager"] = lambda c=c, noise=noise: eager.sample_tensor(c, noise=noise)
         ref = calls["eager"]()
         for isa in builds:
             out[f"sampler_{isa}_b{B}_max_abs_diff"] = float((calls[isa]() - ref).abs().max())
@@ -73,15 +77,35 @@ def flight(builds: list[str], flights: int, eager_s: float) -> dict:
     eager = untrained_paper_ddpm(preset="cpu", backend="eager")
     rt: dict[str, list[float]] = {k: [] for k in [*builds, "eager"]}
     for i in range(flights):
-        for k in rt:
+        for k, walls in rt.items():
             if k == "eager" and i > 0:
                 continue
             dur = eager_s if k == "eager" else 60.0
             res = fly(FlightSpec(trajectory="hover", duration=dur, hold=0.0), build_controller("ac", has_model=True),
                       eager if k == "eager" else models[k], [0])
-            rt[k].append(dur / res.wall_s)
+            walls.append(dur / res.wall_s)
     out = {f"flight_{k}_realtime_factor": round(float(np.median(v)), 1) for k, v in rt.items()}
     out["flight_eager_s"] = eager_s
+    return out
+
+
+def sim(builds: list[str], rounds: int, seconds: float = 2.0) -> dict:
+    """Physics steps per second of the simulator (whole outer periods inside MuJoCo) at B = 1 and 10
+    with each build of the rotor pipeline (``QuadSim(rotor_isa=...)``) and with the numpy stages;
+    every configuration in turn in each round, medians; ``*_vs_numpy`` per round, then the median."""
+    from ddbench.bench import sim_steps_per_s
+
+    configs = [(k, B) for k in [*builds, "numpy"] for B in (1, 10)]
+    rates: dict[tuple, list[float]] = {c: [] for c in configs}
+    for _ in range(rounds):
+        for k, B in configs:
+            opts = {"native_rotor": False} if k == "numpy" else {"rotor_isa": k}
+            rates[(k, B)].append(sim_steps_per_s(B, seconds, **opts)[0])
+    out = {f"sim_{k}_b{B}_physics_steps_per_s": round(float(np.median(v))) for (k, B), v in rates.items()}
+    for k in builds:
+        for B in (1, 10):
+            out[f"sim_{k}_b{B}_vs_numpy"] = round(float(np.median(np.array(rates[(k, B)])
+                                                                   / np.array(rates[("numpy", B)]))), 2)
     return out
 
 
@@ -111,8 +135,8 @@ def train(builds: list[str], rounds: int, steps: int, batch: int = 256) -> dict:
 
 
 def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9) -> dict:
-    from ddbench.io import write_json
     from ddbench.accel.build import cpu_model, executable_isas
+    from ddbench.io import write_json
 
     torch.set_num_threads(1)
     builds = [b for b in ("native", "x86-64-v4", "x86-64-v3", "x86-64-v2") if b in executable_isas()]
@@ -123,6 +147,7 @@ def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9) -> dict
                  "loadavg_at_start": load, "repeats": repeats}
     res.update(sampler(builds, repeats))
     res.update(flight(builds, flights=1, eager_s=3.0))
+    res.update(sim(builds, rounds=3))
     res.update(train(builds, rounds=3, steps=2))
     res["wall_s"] = round(time.perf_counter() - t0, 1)
     with open("/proc/loadavg") as f:

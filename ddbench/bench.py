@@ -38,27 +38,14 @@ def sim_bench(seconds: float = 2.0, rounds: int = 3) -> dict[str, Any]:
     ``rounds`` rounds that visit every configuration in turn (``seconds`` of simulated flight each):
     timing each configuration once, in a fixed order, charged the process's first-use costs to
     whichever came first."""
-    from ddbench.sim.sim import QuadSim
-    from ddbench.sim.vehicle import load_vehicle
-
-    veh = load_vehicle("iris")
     out: dict[str, Any] = {}
     walls: dict[tuple, list[float]] = {}      # physics steps per second, per round
     configs = [(native, period, tag, B) for native, period, tag in
                ((True, True, ""), (True, False, "_stepwise"), (False, False, "_numpy")) for B in (1, 10)]
     for _ in range(rounds):
         for native, period, tag, B in configs:
-            sim = QuadSim(veh, B, scenario="nominal", wind="dryden-light", seeds=list(range(B)), native_rotor=native,
-                          native_period=period)
-            u = np.tile([0.0, 0.0, veh.mass * 9.81], (B, 1))
-            n = int(seconds / sim.dt_outer)
-            sim.step_force(u, 0.0)
-            t0 = time.perf_counter()
-            for _ in range(n):
-                sim.step_force(u, 0.0)
-                sim.observe()
-            wall = time.perf_counter() - t0
-            walls.setdefault((tag, B), []).append(n * sim.dt_outer / sim_dt(sim) / wall)
+            rate, sim = sim_steps_per_s(B, seconds, native_rotor=native, native_period=period)
+            walls.setdefault((tag, B), []).append(rate)
             if native and period:
                 out["rotor_backend"], out["period_backend"] = sim.rotor_backend, sim.period_backend
                 out["implementation"] = {k: sim.implementation[k] for k in ("rotor", "aero", "period")}
@@ -73,6 +60,25 @@ def sim_bench(seconds: float = 2.0, rounds: int = 3) -> dict[str, Any]:
         out[f"period_vs_stepwise_b{B}"] = round(out[f"physics_steps_per_s_b{B}"]
                                                 / out[f"physics_steps_per_s_b{B}_stepwise"], 2)
     return out
+
+
+def sim_steps_per_s(batch: int, seconds: float, **sim_options) -> tuple[float, Any]:
+    """Physics steps per wall second of a hovering ``batch``-trial QuadSim (Iris, Dryden light wind,
+    sensors read every outer tick) over ``seconds`` of simulated flight, and the simulator;
+    ``sim_options`` go to QuadSim (``native_rotor``, ``native_period``, ``rotor_isa``)."""
+    from ddbench.sim.sim import QuadSim
+    from ddbench.sim.vehicle import load_vehicle
+
+    veh = load_vehicle("iris")
+    sim = QuadSim(veh, batch, scenario="nominal", wind="dryden-light", seeds=list(range(batch)), **sim_options)
+    u = np.tile([0.0, 0.0, veh.mass * 9.81], (batch, 1))
+    n = int(seconds / sim.dt_outer)
+    sim.step_force(u, 0.0)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        sim.step_force(u, 0.0)
+        sim.observe()
+    return n * sim.dt_outer / sim_dt(sim) / (time.perf_counter() - t0), sim
 
 
 def sim_dt(sim) -> float:
@@ -181,8 +187,8 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
     """``all`` runs the four that need no trained model; ``lockstep`` and ``few-step`` (needs
     ``model`` and ``data``) run when named. ``backend``: the DDPM's (:mod:`ddbench.accel.backend`);
     ``isa``: the instruction-set build of its native kernels (:data:`ddbench.accel.build.ISAS`)."""
-    from ddbench.errors import UserError
     from ddbench.accel.build import check_isa
+    from ddbench.errors import UserError
 
     check_isa(isa)
     parts = ("sampler", "train", "sim", "flight")

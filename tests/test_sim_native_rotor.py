@@ -10,6 +10,8 @@ import shutil
 import numpy as np
 import pytest
 
+from ddbench.accel.build import executable_isas
+from ddbench.errors import UserError
 from ddbench.sim import native_rotor
 from ddbench.sim.aero import AeroStage
 from ddbench.sim.bem import BEMStage
@@ -136,3 +138,29 @@ def test_native_rotor_falls_back_without_a_compiler(tmp_path, monkeypatch):
     assert sim.rotor_backend == "numpy" and "no C compiler" in native_rotor.why_not()
     sim.step_force(np.array([[0.0, 0.0, VEH.mass * 9.81]]))
     assert np.all(np.isfinite(sim.truth().p))
+
+
+@pytest.mark.parametrize("isa", [b for b in executable_isas() if b != "native"])
+def test_every_isa_build_of_the_rotor_pipeline_flies_the_native_flight(isa):
+    """Each instruction-set build this CPU can execute (x86-64-v3, x86-64-v2, …) of rotor.c flies the
+    native build's flight (it is compiled with -ffp-contract=off: no build fuses what another rounds),
+    and the build is chosen at construction and recorded."""
+    def fly(build):
+        sim = QuadSim(VEH, 3, scenario="nominal", wind="dryden-light", seeds=[0, 1, 2], rotor_isa=build)
+        assert sim.rotor_backend == "native" and sim.implementation["rotor_isa"] == build
+        rng = np.random.default_rng(1)
+        out = []
+        for k in range(60):
+            u = np.tile([0.0, 0.0, VEH.mass * 9.81], (3, 1)) + rng.normal(0, 1.0, (3, 3))
+            sim.step_force(u, 0.2 * np.sin(k / 10))
+            tr = sim.truth()
+            out.append(np.concatenate([tr.p, tr.q, sim.f_aero, sim.f_thrust], axis=1))
+        return np.array(out)
+
+    a, b = fly("native"), fly(isa)
+    assert np.abs(a - b).max() <= 1e-12 * max(1.0, np.abs(a).max())
+
+
+def test_an_unknown_rotor_isa_is_a_user_error():
+    with pytest.raises(UserError, match="rotor_isa must be one of"):
+        QuadSim(VEH, 1, rotor_isa="avx9000")

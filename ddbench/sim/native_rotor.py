@@ -103,14 +103,15 @@ _LIB = NativeLibrary(SOURCE, "ddrotor", ["-ffp-contract=off"], "dd_rotor_abi_ver
 _PERIOD_LOCK = threading.Lock()         # mjcb_control is one process-wide pointer
 
 
-def load_library() -> ctypes.CDLL | None:
-    """The compiled rotor pipeline (built once into the native cache), or None (see :func:`why_not`)."""
-    return _LIB.get()
+def load_library(isa: str = "native") -> ctypes.CDLL | None:
+    """The rotor pipeline compiled for the instruction-set build ``isa`` (:data:`ddbench.accel.build.ISAS`;
+    built once into the native cache), or None (see :func:`why_not`)."""
+    return _LIB.get(isa)
 
 
-def why_not() -> str | None:
-    """Why :func:`load_library` returned None (None when it loaded or was not tried)."""
-    return _LIB.reason()
+def why_not(isa: str = "native") -> str | None:
+    """Why :func:`load_library` returned None for ``isa`` (None when it loaded or was not tried)."""
+    return _LIB.reason(isa)
 
 
 def _c(a) -> np.ndarray:

@@ -48,6 +48,7 @@ class StepPlan:
     def implementation(self) -> dict:
         """What runs, as recorded in a flight's provenance."""
         return {"rotor": "c" if self.rotor is not None else "numpy", "aero": self.aero,
+                "rotor_isa": getattr(self.rotor.lib, "isa", None) if self.rotor is not None else None,
                 "period": "c" if self.period else "python", "rotor_reason": self.rotor_reason,
                 "period_reason": self.period_reason, "stages": dict(self.paths)}
 
@@ -69,8 +70,9 @@ def _find_pipeline(stages: list[Stage]) -> tuple[int | None, str | None]:
 
 def build_plan(stages: list[Stage], st: StepState, *, native_rotor: bool, native_period: bool,
                blocked_period: str | None, previous: StepPlan | None = None, warn: bool = True,
-               stacklevel: int = 2) -> StepPlan:
-    """The plan for ``stages``; ``blocked_period``: a reason the model rules the C period out (a cable).
+               stacklevel: int = 2, isa: str = "native") -> StepPlan:
+    """The plan for ``stages``; ``isa``: the instruction-set build of the C pipeline
+    (:data:`ddbench.accel.build.ISAS`); ``blocked_period``: a reason the model rules the C period out (a cable).
     ``previous``: the plan replaced, whose C pipeline is kept if it drives the same stage objects.
     ``warn``: a one-line warning when the C pipeline is lost to a replaced or inserted stage."""
     from ddbench.sim import native_rotor as nr
@@ -87,8 +89,8 @@ def build_plan(stages: list[Stage], st: StepState, *, native_rotor: bool, native
             reason = f"{st.n_rotors} rotors (the C pipeline takes at most {nr.MAX_ROTORS})"
         elif previous is not None and previous.rotor is not None and previous.rotor.matches(*trio):
             rotor = previous.rotor
-        elif (lib := nr.load_library()) is None:
-            reason = f"no C rotor library: {nr.why_not()}"
+        elif (lib := nr.load_library(isa)) is None:
+            reason = f"no C rotor library: {nr.why_not(isa)}"
         else:
             rotor = nr.NativeRotor(lib, *trio, st)
     if native_rotor and rotor is None and warn:

@@ -73,7 +73,7 @@ class QuadSim:
                  seeds: Sequence[int] | None = None, p0=(0.0, 0.0, 0.8), yaw0: float = 0.0,
                  dt: float = 0.002, outer_hz: float = 30.0,
                  payload_events: Sequence[tuple[float, float]] = (), native_rotor: bool = True,
-                 native_period: bool = True):
+                 native_period: bool = True, rotor_isa: str = "native"):
         if not isinstance(vehicle, Vehicle):
             raise UserError(f"QuadSim: vehicle must be a Vehicle (load_vehicle), got {type(vehicle).__name__}")
         if int(batch) < 1:
@@ -82,6 +82,11 @@ class QuadSim:
             raise UserError(f"QuadSim: dt must be in (0, 0.01] s, got {dt}")
         if not (0 < outer_hz <= 1.0 / dt):
             raise UserError(f"QuadSim: outer_hz must be in (0, 1/dt], got {outer_hz}")
+        from ddbench.accel.build import ISAS
+
+        if rotor_isa not in ISAS:
+            raise UserError(f"QuadSim: rotor_isa must be one of {', '.join(ISAS)}, got {rotor_isa!r}")
+        self._rotor_isa = rotor_isa
         B = self.batch = int(batch)
         self.vehicle = vehicle
         self.dt = float(dt)
@@ -454,7 +459,7 @@ class QuadSim:
         MuJoCo's wrench rows and the period sums."""
         self._plan = build_plan(self.stages, self.state, native_rotor=self._native_rotor,
                                 native_period=self._native_period, blocked_period=self._blocked_period,
-                                previous=self._plan, warn=warn, stacklevel=stacklevel)
+                                previous=self._plan, warn=warn, stacklevel=stacklevel, isa=self._rotor_isa)
         if self._plan.rotor is not None:
             self._plan.rotor.target(*self._xfrc_body, *self._sums)
 
