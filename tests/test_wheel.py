@@ -23,9 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _resources() -> dict[str, list[Path]]:
     """module -> the files it loads (a folder stands for the files in it)."""
+    from ddbench.accel import build, native_unet, train_kernels
     from ddbench.data import importers
     from ddbench.eval import task
-    from ddbench.accel import native_unet, train_kernels
     from ddbench.report import compare
     from ddbench.sim import native_rotor, scenario, vehicle
     from ddbench.trajectories import library
@@ -45,6 +45,7 @@ def _resources() -> dict[str, list[Path]]:
         "ddbench/sim/native_rotor.py": with_headers(native_rotor.SOURCE),
         "ddbench/accel/native_unet.py": with_headers(native_unet.SOURCE),
         "ddbench/accel/train_kernels.py": with_headers(train_kernels.SOURCE),
+        "ddbench/accel/build.py": [build.VECMATH],     # GN_MAX_CHANNELS is read from it
         "ddbench/trajectories/library.py": files(library._data_path("complex-a").parent),
         # the catalog lists vehicles and scenarios from the same folders as vehicle.py/scenario.py
         "ddbench/catalog.py": files(vehicle.VEHICLE_DIR) + files(scenario.SCENARIO_DIR),

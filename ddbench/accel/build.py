@@ -28,13 +28,16 @@ from pathlib import Path
 FLAGS = ["-O3", "-std=gnu11", "-fPIC", "-shared"]
 
 
-def header_int(name: str, header: str = "vecmath.h") -> int:
-    """The integer a ``#define NAME value`` line of ``native/HEADER`` gives: the C sources' constants
-    that Python checks against have their one definition there."""
-    text = (Path(__file__).with_name("native") / header).read_text()
-    m = re.search(rf"^#define {re.escape(name)} (\d+)\b", text, re.MULTILINE)
+#: the header shared by the sampler (unet.c) and the training kernels (train.c)
+VECMATH = Path(__file__).with_name("native") / "vecmath.h"
+
+
+def header_int(name: str, header: Path = VECMATH) -> int:
+    """The integer a ``#define NAME value`` line of ``header`` gives: the C sources' constants that
+    Python checks against have their one definition there."""
+    m = re.search(rf"^#define {re.escape(name)} (\d+)\b", header.read_text(), re.MULTILINE)
     if m is None:
-        raise RuntimeError(f"native/{header}: no '#define {name} <integer>'")
+        raise RuntimeError(f"{header}: no '#define {name} <integer>'")
     return int(m.group(1))
 
 
