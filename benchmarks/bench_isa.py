@@ -18,7 +18,7 @@ generic 128-bit path; ``x86-64-v4`` where the CPU has AVX-512) and for eager:
 
 Ratios ``*_vs_eager`` are per repeat / round, then the median. Output: JSON on stdout and in ``out``.
 
-Usage: .venv/bin/python benchmarks/bench_isa.py [out.json] [repeats]
+Usage: .venv/bin/python benchmarks/bench_isa.py [out.json] [repeats] [sections, e.g. sim,train]
 """
 
 from __future__ import annotations
@@ -134,7 +134,10 @@ def train(builds: list[str], rounds: int, steps: int, batch: int = 256) -> dict:
     return out
 
 
-def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9) -> dict:
+SECTIONS = ("sampler", "flight", "sim", "train")
+
+
+def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9, sections: tuple[str, ...] = SECTIONS) -> dict:
     from ddbench.accel.build import cpu_model, executable_isas
     from ddbench.io import write_json
 
@@ -145,10 +148,11 @@ def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9) -> dict
         load = f.read().split()[:3]
     res: dict = {"cpu_model": cpu_model(), "machine": platform.machine(), "builds": builds, "threads": 1,
                  "loadavg_at_start": load, "repeats": repeats}
-    res.update(sampler(builds, repeats))
-    res.update(flight(builds, flights=1, eager_s=3.0))
-    res.update(sim(builds, rounds=3))
-    res.update(train(builds, rounds=3, steps=2))
+    runs = {"sampler": lambda: sampler(builds, repeats), "flight": lambda: flight(builds, flights=1, eager_s=3.0),
+            "sim": lambda: sim(builds, rounds=3), "train": lambda: train(builds, rounds=3, steps=2)}
+    res["sections"] = list(sections)
+    for name in sections:
+        res.update(runs[name]())
     res["wall_s"] = round(time.perf_counter() - t0, 1)
     with open("/proc/loadavg") as f:
         res["loadavg_at_end"] = f.read().split()[:3]
@@ -158,4 +162,5 @@ def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9) -> dict
 
 if __name__ == "__main__":
     a = sys.argv[1:]
-    print(json.dumps(main(a[0] if a else "benchmarks/isa_builds.json", int(a[1]) if len(a) > 1 else 9), indent=2))
+    print(json.dumps(main(a[0] if a else "benchmarks/isa_builds.json", int(a[1]) if len(a) > 1 else 9,
+                          tuple(a[2].split(",")) if len(a) > 2 else SECTIONS), indent=2))
