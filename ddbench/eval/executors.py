@@ -1,4 +1,4 @@
-"""Executors run cell jobs: in-process (1 worker), a local process pool, or Ray.
+"""Executors run cell and prediction jobs: in-process (1 worker), a local process pool, or Ray.
 
 Each worker sets ``torch.set_num_threads(1)`` (oversubscribed threads were measured 13× slower on
 2 cores). Jobs are plain dicts and results plain lists of record dicts, so every executor returns
@@ -22,8 +22,12 @@ def _init_worker(threads: int = 1) -> None:
 
 
 def _run(job: dict[str, Any]) -> tuple[str, list[dict[str, Any]]]:
-    from ddbench.eval.matrix import run_cell
+    """A cell job (its trials' records) or a prediction job (``kind = "prediction"``: one trained
+    model's prediction rows), with its id."""
+    from ddbench.eval.matrix import run_cell, score_prediction
 
+    if job.get("kind") == "prediction":
+        return job["id"], score_prediction(job)
     return job["cell"]["cell_id"], run_cell(job)
 
 

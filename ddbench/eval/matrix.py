@@ -5,9 +5,10 @@ Stages (each cached or resumable, so an interrupted run loses at most the cells 
 1. training data: ``data collect`` into ``CACHE/data/<spec hash>`` (per-flight resumable);
 2. models: trained once per (model, preset, config, seed, horizon, training set), cached by that
    content hash in ``CACHE/models/<hash>``; data and model keys include the ddbench version and
-   git revision, so a code change never reuses a stale model (or a resumed run, its records);
-3. prediction evaluation on PID-flown held-out flights (optional, Table I left half) ->
-   ``RUN/prediction.parquet``;
+   the hash of the source they depend on (:func:`ddbench.provenance.code_hash`), so a code change
+   never reuses a stale model (or a resumed run, its records);
+3. prediction evaluation on PID-flown held-out flights (optional, Table I left half), one executor
+   job per trained model (:func:`score_prediction`) -> ``RUN/prediction.parquet``;
 4. cells (condition × method), each running all its trials in lockstep (one model call per control
    step serves every trial) on the chosen executor; each finished cell is stored atomically in
    ``RUN/records/<cell>.parquet``; ``--resume`` skips cells whose config hash is stored.
@@ -293,13 +294,29 @@ def _per_train_seed(job: dict[str, Any], recs: list[dict[str, Any]]) -> list[dic
 
 
 # ---- the whole task ----------------------------------------------------------------------------
+def score_prediction(job: dict[str, Any]) -> list[dict[str, Any]]:
+    """The prediction rows of one trained model on the held-out flights (``job``: checkpoint, test_dir,
+    n_samples, seed, the row's labels and the training seeds it stands for): an executor job like a
+    cell, so a task's models are scored in parallel. The scores depend on the model and the flights
+    only (``evaluate_model`` seeds each flight's draws), not on which worker runs the job."""
+    from ddbench.data.flightlog import load_logs
+    from ddbench.eval.prediction import evaluate_model
+    from ddbench.models.base import load_checkpoint
+
+    model = load_checkpoint(job["checkpoint"])
+    shared = len(job["stands_for"]) > 1
+    rows = []
+    for r in evaluate_model(model, load_logs(job["test_dir"]), n_samples=job["n_samples"], seed=job["seed"]):
+        row = {"model": model.name, **job["row"], **r}
+        rows += [{**row, "train_seed": s, "train_seed_shared": shared} for s in job["stands_for"]]
+    return rows
+
+
 def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str = "local", workers: int = 2,
                resume: bool = False, address: str | None = None, cache: str | Path | None = None,
                log: Log = lambda s: None, progress_factory=None, debug: bool = False,
                lockstep: bool = True) -> dict[str, Any]:
     from ddbench.eval.executors import executor as make_executor
-    from ddbench.eval.prediction import evaluate_model
-    from ddbench.data.flightlog import load_logs
 
     cfg = task if isinstance(task, TaskConfig) else load_task(task)
     lockstep = lockstep and cfg.lockstep
@@ -325,26 +342,24 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
     if cfg.prediction is not None and ckpts:
         pred_path = out / "prediction.parquet"
         if not (resume and pred_path.is_file()):
-            from ddbench.models.base import load_checkpoint
-
             test_dir = ensure_data(cfg.prediction.collect, cfg.prediction.dataset, cache, log)
-            logs = load_logs(test_dir)
-            rows = []
+            pjobs = []
             for (mname, ts), ck in ckpts.items():
-                model = load_checkpoint(ck)
                 meths = [k for k, ms in cfg.methods.items() if ms.model == mname]
-                for r in evaluate_model(model, logs, n_samples=cfg.prediction.n_samples, seed=cfg.seed):
-                    row = {"model": model.name, "model_key": mname, "method": meths[0],
-                           "training_set": method_training_label(cfg, meths[0]), **r}
-                    # a deterministic model stands for every training seed (as in the records)
-                    stands_for = cfg.train_seeds if len(model_train_seeds(mname, cfg)) == 1 else [ts]
-                    for s in stands_for:
-                        rows.append({**row, "train_seed": int(s), "train_seed_shared": len(stands_for) > 1})
+                # a deterministic model stands for every training seed (as in the records)
+                stands_for = cfg.train_seeds if len(model_train_seeds(mname, cfg)) == 1 else [ts]
+                pjobs.append({"kind": "prediction", "id": f"prediction:{mname}:{ts}", "checkpoint": str(ck),
+                              "test_dir": str(test_dir), "n_samples": cfg.prediction.n_samples, "seed": cfg.seed,
+                              "row": {"model_key": mname, "method": meths[0],
+                                      "training_set": method_training_label(cfg, meths[0])},
+                              "stands_for": [int(s) for s in stands_for]})
+            scored = dict(make_executor(executor, workers, address)(pjobs))   # one job per trained model
+            rows = [r for j in pjobs for r in scored[j["id"]]]                # in the models' order
             from ddbench.io import atomic_path
 
             with atomic_path(pred_path) as tmp:
                 pd.DataFrame(rows).to_parquet(tmp, index=False)
-            log(f"prediction evaluation on {len(logs)} held-out flights -> {pred_path}")
+            log(f"prediction evaluation of {len(pjobs)} trained models on the held-out flights -> {pred_path}")
 
     rev, versions = git_revision(), package_versions()
     import json
