@@ -83,11 +83,22 @@ def _records_line(run: Path) -> str:
     return "; ".join(parts)
 
 
+#: tables a run's README section links to instead of copying (the crash table, the per-flight model
+#: latency, the CI-width comparison, the prediction by horizon step): they stay in ``tables/``
+LINKED_TABLES = ("crash-rate.md", "ete.md", "ci-levels.md", "prediction-horizon.md")
+
+
 def _table_files(run: Path) -> list[Path]:
-    """``tables/*.md`` of a run, the verdict last."""
-    md = sorted(p for p in (run / "tables").glob("*.md") if p.name != "verdict.md")
+    """``tables/*.md`` of a run that README copies (not :data:`LINKED_TABLES`), the verdict last."""
+    md = sorted(p for p in (run / "tables").glob("*.md") if p.name not in ("verdict.md", *LINKED_TABLES))
     verdict = run / "tables" / "verdict.md"
     return md + ([verdict] if verdict.is_file() else [])
+
+
+def _linked_tables(run: Path, name: str) -> str | None:
+    """One line linking a run's :data:`LINKED_TABLES` that exist."""
+    links = [f"[{f[:-3]}]({name}/{run.name}/tables/{f})" for f in LINKED_TABLES if (run / "tables" / f).is_file()]
+    return "Also in `tables/`: " + ", ".join(links) + "." if links else None
 
 
 def _demote(text: str, levels: int = 2) -> str:
@@ -154,6 +165,8 @@ def results_section(results: str | Path) -> str:
                   _records_line(run), ""]
         for f in _table_files(run):
             lines += [f"<!-- {name}/{run.name}/tables/{f.name} -->", _demote(f.read_text().strip()), ""]
+        if (also := _linked_tables(run, name)) is not None:
+            lines += [also, ""]
         if (run / "horizon.md").is_file():
             lines += [f"<!-- {name}/{run.name}/horizon.md -->", _demote((run / "horizon.md").read_text().strip()), ""]
     for f in sorted(results.glob("toy*/toy.md")):
