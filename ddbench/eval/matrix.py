@@ -19,6 +19,7 @@ every method sees the same seeds in the same condition, so comparisons are paire
 
 from __future__ import annotations
 
+import os
 import time
 import traceback
 import zlib
@@ -294,6 +295,41 @@ def _per_train_seed(job: dict[str, Any], recs: list[dict[str, Any]]) -> list[dic
 
 
 # ---- the whole task ----------------------------------------------------------------------------
+def _utc_now() -> str:
+    import datetime as dt
+
+    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+
+
+def _record_invocation(out: Path, entry: dict[str, Any]) -> list[dict[str, Any]]:
+    """Append (or, with the same ``start`` and ``pid``, update) this invocation in ``RUN/invocations.json``: a run
+    made in pieces (``--resume``) keeps every piece's wall time, where ``summary.json`` holds the
+    last one only. An invocation that was killed keeps ``end = null``."""
+    import json
+
+    path = out / "invocations.json"
+    runs = json.loads(path.read_text()) if path.is_file() else []
+    runs = [r for r in runs if (r.get("start"), r.get("pid")) != (entry["start"], entry["pid"])] + [entry]
+    write_json(path, runs)
+    return runs
+
+
+def _record_training(out: Path, jobs_t: list[TrainJob]) -> None:
+    """``RUN/training.json``: each trained model's training wall time and validation RMSE, read from
+    its cache entry's ``fit.json`` (the time it took when it was trained, in whichever invocation)."""
+    import json
+
+    rows = []
+    for j in jobs_t:
+        fit = j.out / "fit.json"
+        if fit.is_file():
+            f = json.loads(fit.read_text())
+            rows.append({"model": j.model, "train_seed": j.train_seed, "cache_entry": f"models/{j.out.name}",
+                         "training_wall_s": round(float(f.get("wall_s", 0.0)), 1), "val_rmse_n": f.get("val_rmse")})
+    total = round(sum(r["training_wall_s"] for r in rows), 1)
+    write_json(out / "training.json", {"training_wall_s_total": total, "trainings": rows})
+
+
 def score_prediction(job: dict[str, Any]) -> list[dict[str, Any]]:
     """The prediction rows of one trained model on the held-out flights (``job``: checkpoint, test_dir,
     n_samples, seed, the row's labels and the training seeds it stands for): an executor job like a
@@ -327,6 +363,9 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
     cache = Path(cache) if cache is not None else default_cache()
     t0 = time.perf_counter()
     write_json(out / "task.json", cfg.model_dump(mode="json"))
+    invocation = {"start": _utc_now(), "pid": os.getpid(), "end": None, "git_revision": git_revision(),
+                  "code": code_hash(), "executor": executor, "workers": workers}
+    _record_invocation(out, invocation)
     components = {"models": {m: registry.models.info(cfg.models[m].type or m) for m in used_models(cfg)},
                   "controllers": {c: registry.controllers.info(c) for c in sorted({ms.controller for ms in
                                                                                   cfg.methods.values()})}}
@@ -337,6 +376,8 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
     data_dirs = training_data_dirs(cfg, cache, log) if data_dir is not None else {}
     jobs_t = train_jobs(cfg, data_dir, cache, data_dirs) if data_dir is not None else []
     train_missing(jobs_t, log, workers=workers if executor == "local" else 1)
+    if jobs_t:
+        _record_training(out, jobs_t)
     ckpts = {(j.model, j.train_seed): j.out for j in jobs_t}
 
     if cfg.prediction is not None and ckpts:
@@ -414,4 +455,6 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
                "failed": int((df["status"] == "failed").sum()) if len(df) else 0,
                "crashed": int(df["crashed"].sum()) if len(df) else 0}
     write_json(out / "summary.json", summary)
+    _record_invocation(out, {**invocation, "end": _utc_now(), "wall_s": round(wall, 2), "cell_jobs_run": len(jobs),
+                             "cell_jobs_skipped": skipped})
     return summary

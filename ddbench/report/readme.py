@@ -66,8 +66,17 @@ def _records_line(run: Path) -> str:
                      else "1 trained model per method (no `train_seed` column: first-wave protocol)")
         if "trial" in df:
             parts.append(f"{df['trial'].nunique()} trials per cell")
-    log, summ = run / "run-log.json", run / "summary.json"
-    if log.is_file():   # a run made in several invocations: summary.json holds the last one only
+    inv, trn, log, summ = run / "invocations.json", run / "training.json", run / "run-log.json", run / "summary.json"
+    if inv.is_file():   # every invocation of eval matrix on this run folder (summary.json: the last one)
+        runs = json.loads(inv.read_text())
+        done = [r for r in runs if r.get("wall_s") is not None]
+        part = (f"made in {len(runs)} invocation{'s' if len(runs) != 1 else ''} on "
+                f"{runs[-1].get('workers', '?') if runs else '?'} workers, {sum(r['wall_s'] for r in done):.0f} s "
+                f"of wall time in the {len(done)} that finished")
+        if trn.is_file():
+            part += f", {json.loads(trn.read_text()).get('training_wall_s_total', 0):.0f} s of single-core training"
+        parts.append(part + " (`invocations.json`, `training.json`)")
+    elif log.is_file():   # hand-assembled for runs made before invocations.json existed
         lg = json.loads(log.read_text())
         parts.append(f"made in {len(lg.get('invocations', []))} invocations on {lg.get('workers', '?')} workers "
                      f"with {lg.get('training_wall_s_total', 0):.0f} s of single-core training (`run-log.json`)")
