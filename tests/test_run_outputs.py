@@ -1,20 +1,24 @@
-"""A run made in pieces keeps the wall time of every piece (``invocations.json``) and the training
-cost of its models (``training.json``), and README's records line reports them."""
+"""What `eval matrix` writes beside the records: the prediction table, scored as one executor job per
+trained model, does not depend on how many workers scored it (each flight's draws are seeded); a run
+made in pieces keeps the wall time of every piece (``invocations.json``) and the training cost of its
+models (``training.json``), and README's records line reports them."""
 
 from __future__ import annotations
 
 import json
+
+import pandas as pd
 
 from ddbench.eval.matrix import run_matrix
 from ddbench.eval.task import load_task
 from ddbench.report.readme import _records_line
 
 TASK = """
-name = "run-records"
+name = "prediction-jobs"
 table = "generic"
-reference_method = "Ridge-AC"
+reference_method = "GP-AC"
 trials = 1
-seed = 1
+seed = 2
 train_seeds = 2
 save_flights = 0
 
@@ -31,10 +35,28 @@ preset = "tiny"
 "Ridge-AC" = { controller = "ac", model = "ridge" }
 "PID" = { controller = "pid" }
 
+[prediction]
+collect = "quick-train"
+
 [[matrix]]
 trajectories = ["hover"]
 duration = 1.0
 """
+
+
+def test_prediction_scores_equal_with_one_or_two_workers(tmp_path):
+    path = tmp_path / "task.toml"
+    path.write_text(TASK)
+    cfg = load_task(path)
+    frames = []
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        run_matrix(cfg, out, workers=workers)
+        frames.append(pd.read_parquet(out / "prediction.parquet"))
+    a, b = frames
+    assert set(a["model_key"]) == {"gp", "ridge"} and set(a["train_seed"]) == {0, 1}
+    assert a["train_seed_shared"].any() and not a.loc[a["model_key"] == "gp", "train_seed_shared"].any()
+    pd.testing.assert_frame_equal(a, b)
 
 
 def test_every_invocation_and_each_training_is_recorded(tmp_path):
