@@ -66,7 +66,7 @@ def _records_line(run: Path) -> str:
                      else "1 trained model per method (no `train_seed` column: first-wave protocol)")
         if "trial" in df:
             parts.append(f"{df['trial'].nunique()} trials per cell")
-    inv, trn, log, summ = run / "invocations.json", run / "training.json", run / "run-log.json", run / "summary.json"
+    inv, trn, summ = run / "invocations.json", run / "training.json", run / "summary.json"
     if inv.is_file():   # every invocation of eval matrix on this run folder (summary.json: the last one)
         runs = json.loads(inv.read_text())
         done = [r for r in runs if r.get("wall_s") is not None]
@@ -76,10 +76,6 @@ def _records_line(run: Path) -> str:
         if trn.is_file():
             part += f", {json.loads(trn.read_text()).get('training_wall_s_total', 0):.0f} s of single-core training"
         parts.append(part + " (`invocations.json`, `training.json`)")
-    elif log.is_file():   # hand-assembled for runs made before invocations.json existed
-        lg = json.loads(log.read_text())
-        parts.append(f"made in {len(lg.get('invocations', []))} invocations on {lg.get('workers', '?')} workers "
-                     f"with {lg.get('training_wall_s_total', 0):.0f} s of single-core training (`run-log.json`)")
     elif summ.is_file():
         s = json.loads(summ.read_text())
         if "wall_s" in s:
