@@ -4,8 +4,9 @@ For each build this CPU can execute (``native``, ``x86-64-v3`` = AVX2 + FMA, ``x
 generic 128-bit path; ``x86-64-v4`` where the CPU has AVX-512) and for eager:
 
 * sampler: K = 20 ancestral sample of the paper-size U-Net (horizon 16), B = 1 and B = 10 —
-  median wall ms and median thread-CPU ms over ``repeats`` calls, every configuration called in turn
-  in each repeat (load from other processes hits all alike);
+  median wall ms and median thread-CPU ms over ``repeats`` repeats, every configuration in turn in
+  each repeat (load from other processes hits all alike), each as a warm block of consecutive calls
+  (``ddbench.models.ddpm.bench.timed_calls``, ``SAMPLER_BLOCK``);
 * flight: a 60 s DM-AC hover with the default ``cpu``-preset network (``bench flight``'s
   ``dmac_cpu_k20``), real-time factor (simulated s per wall s), median of ``flights``; eager flies
   ``eager_flight_s`` seconds (it is ~10x slower) and is reported as a factor too (one flight
@@ -33,7 +34,7 @@ import torch
 
 
 def sampler(builds: list[str], repeats: int) -> dict:
-    from ddbench.models.ddpm.bench import paper_core
+    from ddbench.models.ddpm.bench import SAMPLER_BLOCK, paper_core, timed_calls
 
     cores = {isa: paper_core(16, isa=isa, backend="native") for isa in builds}
     eager = paper_core(16, backend="eager")
@@ -48,20 +49,13 @@ def sampler(builds: list[str], repeats: int) -> dict:
         ref = calls["eager"]()
         for isa in builds:
             out[f"sampler_{isa}_b{B}_max_abs_diff"] = float((calls[isa]() - ref).abs().max())
-        wall = {k: [] for k in calls}
-        cpu = {k: [] for k in calls}
-        for _ in range(repeats):
-            for k, f in calls.items():
-                t0, c0 = time.perf_counter(), time.thread_time()
-                f()
-                wall[k].append((time.perf_counter() - t0) * 1e3)
-                cpu[k].append((time.thread_time() - c0) * 1e3)
+        r = timed_calls(calls, repeats, block=SAMPLER_BLOCK)
         for k in calls:
-            out[f"sampler_{k}_b{B}_ms"] = round(float(np.median(wall[k])), 3)
-            out[f"sampler_{k}_b{B}_cpu_ms"] = round(float(np.median(cpu[k])), 3)
+            out[f"sampler_{k}_b{B}_ms"] = round(float(np.median(r[k]["wall"])), 3)
+            out[f"sampler_{k}_b{B}_cpu_ms"] = round(float(np.median(r[k]["cpu"])), 3)
             if k != "eager":
-                out[f"sampler_{k}_b{B}_speedup_vs_eager"] = round(float(np.median(
-                    np.array(wall["eager"]) / np.array(wall[k]))), 2)
+                out[f"sampler_{k}_b{B}_speedup_vs_eager"] = round(float(np.median(r["eager"]["wall"] / r[k]["wall"])), 2)
+    out["sampler_timed_block"] = SAMPLER_BLOCK
     for isa, core in cores.items():
         lib = core.native_sampler().native.lib
         out[f"{isa}_kernel_isa"], out[f"{isa}_cflags"] = lib.dd_isa().decode(), lib.cflags

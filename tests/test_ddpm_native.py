@@ -105,6 +105,24 @@ def test_native_large_lockstep_batch_equals_eager():
     assert float((fast - eager).abs().max()) <= 1e-4
 
 
+def test_native_sampler_runs_a_large_batch_in_cache_sized_chunks():
+    """A batch beyond rows_per_call is sampled in chunks whose arena stays within ARENA_BUDGET_BYTES;
+    its rows equal those of one whole-batch call under the same noise (rows are independent)."""
+    core = _perturbed(paper_core(backend="native"))
+    fs = core.native_sampler()
+    native = fs.native
+    rows = native.rows_per_call(16)
+    assert 1 < rows and native.program(rows, 16)[1].numel() * 4 <= R.ARENA_BUDGET_BYTES
+    B = 2 * rows + 3
+    c = torch.randn(B, 12, generator=torch.Generator().manual_seed(5))
+    noise = core.draw(B, "ddpm", None, torch.Generator().manual_seed(6))
+    terms = native.embed_terms(c, fs._cond_mlp, fs.e_t)
+    args = (terms, noise, fs._plan("ddpm", None), core.pred.mode, core.pred.clip)
+    chunked, whole = native.sample_plan(*args), native.sample_plan(*args, rows_per_call=B)
+    assert float((chunked - whole).abs().max()) <= 1e-6
+    assert float((core.sample_tensor(c, noise=noise) - chunked).abs().max()) == 0.0     # the default path chunks
+
+
 @pytest.mark.parametrize("B", [1, 4, 10])
 def test_native_short_convolutions_as_dense_toeplitz_products(B):
     """From TOEPLITZ_MIN_BATCH on, the T = 2 level's convolutions run as one (T·C) -> (T·N) product

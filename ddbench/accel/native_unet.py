@@ -37,6 +37,10 @@ OP_CONV, OP_GN, OP_COPY = 1, 2, 3
 TOEPLITZ_MIN_BATCH = 4
 #: ... where its T·T blocks are at most this many times the im2col taps it replaces (T = 2: 4 vs 3)
 TOEPLITZ_MAX_GROWTH = 1.5
+#: arena bytes per C sampler call (NativeUnet.rows_per_call): a batch is sampled in chunks of rows that keep
+#: the arena (every activation of the net) near the caches. Per row, K = 20, x86-64-v3, one thread
+#: (benchmarks/bench_sampler_rows.py, benchmarks/sampler-rows.json): fastest at 16-32 rows per call.
+ARENA_BUDGET_BYTES = 2 << 20
 
 
 def _setup(lib: ctypes.CDLL) -> None:
@@ -141,6 +145,7 @@ class NativeUnet:
         self._norm_w: dict[int, tuple[int, int, int]] = {}
         self.weights = None
         self._programs: dict[tuple[int, int], tuple] = {}
+        self._rows_per_call: dict[int, int] = {}
         self._call_lock = threading.Lock()        # one arena per batch size: one call at a time
         self._prepare_weights()
 
@@ -341,25 +346,41 @@ class NativeUnet:
         return (torch.tensor([r[0] for r in plan], dtype=torch.int32), coef, bool((coef[:-1, 4] != 0).any()))
 
     def sample_plan(self, terms_all: torch.Tensor, noise: torch.Tensor, plan: tuple[torch.Tensor, torch.Tensor, bool],
-                    pred_mode: int, clip: float | None) -> torch.Tensor:
-        """A whole sampler in one call (ancestral, DDIM or DPM-Solver++ by its plan). terms_all
-        (K, B, term_rs); noise (n, B, T, C) (n = 1 unless the plan adds noise); ``plan`` from
-        :meth:`plan_tensors`."""
+                    pred_mode: int, clip: float | None, rows_per_call: int | None = None) -> torch.Tensor:
+        """A whole sampler (ancestral, DDIM or DPM-Solver++ by its plan) in one C call per chunk of at
+        most ``rows_per_call`` rows (default :meth:`rows_per_call`). terms_all (K, B, term_rs); noise
+        (n, B, T, C) (n = 1 unless the plan adds noise); ``plan`` from :meth:`plan_tensors`."""
         _, B, T, C = noise.shape
-        prog, arena, x_in, y_off = self.program(B, T)
-        noise = noise.contiguous()
         terms_all = terms_all.contiguous()
         ts, coef, noisy = plan
         if noisy and noise.shape[0] < ts.shape[0]:
             raise RuntimeError(f"native sampler: the plan adds noise at {ts.shape[0] - 1} steps, "
                                f"got {noise.shape[0]} noise tensors")
         out = torch.empty(B, T, C, dtype=torch.float32)
-        scratch = torch.empty(B * T * C, dtype=torch.float32)
-        with self._call_lock:
-            rc = self.lib.dd_sample_plan(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(), arena.data_ptr(),
-                                         x_in, y_off, B * T * C, terms_all.data_ptr(), B * self.term_rs,
-                                         self.term_rs, ts.shape[0], ts.data_ptr(), coef.data_ptr(), pred_mode,
-                                         float(clip or 0.0), noise.data_ptr(), scratch.data_ptr(), out.data_ptr())
-        if rc:
-            raise RuntimeError(f"native U-Net sampler failed (code {rc})")
+        n_chunks = -(-B // max(1, rows_per_call or self.rows_per_call(T)))
+        for i in range(n_chunks):                    # rows are independent; chunk sizes spread evenly
+            r0, b = i * B // n_chunks, (i + 1) * B // n_chunks - i * B // n_chunks
+            prog, arena, x_in, y_off = self.program(b, T)
+            nz = noise[:, r0:r0 + b].contiguous()
+            scratch = torch.empty(b * T * C, dtype=torch.float32)
+            with self._call_lock:
+                # terms of rows r0 … r0+b-1 of step k: terms_all[k, r0:r0+b], k-stride B·term_rs
+                rc = self.lib.dd_sample_plan(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(),
+                                             arena.data_ptr(), x_in, y_off, b * T * C,
+                                             terms_all.data_ptr() + 4 * r0 * self.term_rs, B * self.term_rs,
+                                             self.term_rs, ts.shape[0], ts.data_ptr(), coef.data_ptr(), pred_mode,
+                                             float(clip or 0.0), nz.data_ptr(), scratch.data_ptr(),
+                                             out.data_ptr() + 4 * r0 * T * C)
+            if rc:
+                raise RuntimeError(f"native U-Net sampler failed (code {rc})")
         return out
+
+    def rows_per_call(self, T: int) -> int:
+        """Rows (samples) per C sampler call: ``ARENA_BUDGET_BYTES`` over one row's arena (at least
+        one; a larger batch's arena per row is smaller, so a chunk stays within the budget). The arena
+        holds every activation of the net (no buffer reuse), ≈ 95 KiB per row for the ``cpu`` net at
+        T = 16: a call of 1 024 rows would work in ≈ 95 MiB, far beyond the caches."""
+        if T not in self._rows_per_call:
+            per_row = self.program(1, T)[1].numel() * 4
+            self._rows_per_call[T] = max(1, ARENA_BUDGET_BYTES // per_row)
+        return self._rows_per_call[T]

@@ -1,7 +1,8 @@
 """Latency and training-speed measurements of the DDPM model (ratios against eager in the same run).
 
-All timings: one thread (``torch.set_num_threads(1)``), medians over ``repeats`` calls, eager and
-fast calls interleaved so that load from other processes hits both alike. Milliseconds; keys ending
+All timings: one thread (``torch.set_num_threads(1)``), medians over ``repeats`` repeats, eager and
+fast calls interleaved repeat by repeat so that load from other processes hits both alike
+(:func:`timed_calls`; the sampler's in warm blocks, :data:`SAMPLER_BLOCK`). Milliseconds; keys ending
 in ``_cpu_ms`` are the calling thread's CPU time (what a call costs on an idle core).
 """
 
@@ -16,21 +17,44 @@ import torch
 from ddbench.models.ddpm.core import DiffusionCore
 
 
-def _median_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2,
-               clock: str = "wall") -> dict[str, float]:
-    """Median ms per call; ``clock="cpu"`` uses this thread's CPU time (robust to a loaded machine:
-    time the thread spends descheduled is not counted)."""
-    now = time.perf_counter if clock == "wall" else time.thread_time
+def timed_calls(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2,
+                block: int = 1) -> dict[str, dict[str, np.ndarray]]:
+    """Per function, (repeats,) arrays ``wall`` and ``cpu`` (this thread's CPU time) in ms: in each
+    repeat every function in turn is called once untimed (its caches warm again after the others
+    ran) and then ``block`` times timed, and the repeat's figure is the median of those ``block``.
+    With ``block = 1`` there is no untimed call: each timed call follows the previous function's
+    (a small native call right after an eager one then runs with its weights evicted)."""
+    if block < 1:
+        raise ValueError("timed_calls: block must be >= 1")
     for f in fns.values():
         for _ in range(warmup):
             f()
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
+    out = {k: {"wall": np.empty(repeats), "cpu": np.empty(repeats)} for k in fns}
+    for r in range(repeats):
         for k, f in fns.items():
-            t0 = now()
-            f()
-            times[k].append(now() - t0)
-    return {k: float(np.median(v) * 1e3) for k, v in times.items()}
+            if block > 1:
+                f()
+            wall, cpu = [], []
+            for _ in range(block):
+                t0, c0 = time.perf_counter(), time.thread_time()
+                f()
+                wall.append(time.perf_counter() - t0)
+                cpu.append(time.thread_time() - c0)
+            out[k]["wall"][r], out[k]["cpu"][r] = 1e3 * np.median(wall), 1e3 * np.median(cpu)
+    return out
+
+
+def _median_ms(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2,
+               clock: str = "wall", block: int = 1) -> dict[str, float]:
+    """Median ms per call over :func:`timed_calls`; ``clock="cpu"`` uses this thread's CPU time
+    (robust to a loaded machine: time the thread spends descheduled is not counted)."""
+    res = timed_calls(fns, repeats, warmup, block)
+    return {k: float(np.median(v[clock])) for k, v in res.items()}
+
+
+#: timed calls per repeat of a sampler configuration (after one untimed call): consecutive calls, as a
+#: flight or a prediction run makes them, not a native call right after an eager one evicted its weights
+SAMPLER_BLOCK = 3
 
 
 def paper_core(horizon: int = 16, seed: int = 0, **kw) -> DiffusionCore:
@@ -78,13 +102,11 @@ def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 2
             return core.sample_tensor(c, noise=noise, backend="eager")
 
         max_diff = max(max_diff, float((fast() - eager()).abs().max()))
-        r = _median_ms({"fast": fast, "eager": eager}, repeats)
-        out[f"ddpm_k20_b{B}_ms"] = r["fast"]
-        out[f"eager_k20_b{B}_ms"] = r["eager"]
-        out[f"speedup_b{B}"] = r["eager"] / r["fast"]
-        r = _median_ms({"fast": fast, "eager": eager}, repeats, clock="cpu")
-        out[f"ddpm_k20_b{B}_cpu_ms"] = r["fast"]
-        out[f"eager_k20_b{B}_cpu_ms"] = r["eager"]
+        r = timed_calls({"fast": fast, "eager": eager}, repeats, block=SAMPLER_BLOCK)
+        for key, name in (("fast", "ddpm"), ("eager", "eager")):
+            out[f"{name}_k20_b{B}_ms"] = float(np.median(r[key]["wall"]))
+            out[f"{name}_k20_b{B}_cpu_ms"] = float(np.median(r[key]["cpu"]))
+        out[f"speedup_b{B}"] = float(np.median(r["eager"]["wall"] / r["fast"]["wall"]))
     out["max_abs_diff"] = max_diff
     out["target_b1_ms"], out["target_b10_ms"] = 3.0, 12.0
     out["meets_b1"], out["meets_b10"] = out["ddpm_k20_b1_ms"] <= 3.0, out["ddpm_k20_b10_ms"] <= 12.0
@@ -95,7 +117,8 @@ def sampler_bench(repeats: int = 20, horizon: int = 16, few_steps=(1, 2, 4, 8, 2
             noise = core.draw(1, sampler, s, g)
             fns[f"{sampler}_s{s}_b1_ms"] = (lambda sm=sampler, st=s, nz=noise:
                                            core.sample_tensor(c, noise=nz, sampler=sm, steps=st))
-    out.update(_median_ms(fns, repeats))
+    out.update(_median_ms(fns, repeats, block=SAMPLER_BLOCK))
+    out["timed_block"] = SAMPLER_BLOCK
     return out
 
 

@@ -1,0 +1,67 @@
+"""Per-row cost of the native K = 20 ancestral sampler against the rows it gets per C call, one thread.
+
+A batch of ``rows`` samples (1 024 by default, the size `eval prediction` asks for) is drawn with the
+C sampler called on chunks of 8 ... 1 024 rows (``NativeUnet.sample_plan(rows_per_call=...)``) and
+with the default chunking (``rows_per_call`` from ``ARENA_BUDGET_BYTES``), for the ``cpu`` and
+``paper`` nets (random init: the arithmetic of a trained one), every variant timed in turn in each
+repeat (``timed_calls``: load from other processes hits all alike). Per variant: ms per row (median
+over repeats, thread CPU time) and its ratio to one call of all rows in the same run. The arena
+size of one call is given beside it.
+
+Usage: .venv/bin/python benchmarks/bench_sampler_rows.py [out.json] [repeats] [isa]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import torch
+
+CHUNKS = (8, 16, 32, 64, 128, 256, 1024)
+
+
+def run(rows: int = 1024, repeats: int = 3, isa: str = "x86-64-v3") -> dict:
+    from ddbench.accel import native_unet as R
+    from ddbench.bench import untrained_paper_ddpm
+    from ddbench.models.ddpm.bench import _isa_info, timed_calls
+    from ddbench.report.benchmarks import cpu_description
+
+    torch.set_num_threads(1)
+    out: dict = {"rows": rows, "repeats": repeats, "K": 20, "threads": 1, "clock": "thread CPU",
+                 "arena_budget_bytes": R.ARENA_BUDGET_BYTES}
+    for preset in ("cpu", "paper"):
+        model = untrained_paper_ddpm(preset=preset, isa=isa)
+        core, fs = model.core, model.core.native_sampler()
+        native = fs.native
+        g = torch.Generator().manual_seed(0)
+        c = torch.randn(rows, 12, generator=g)
+        noise = core.draw(rows, "ddpm", None, g)
+        terms = native.embed_terms(c, fs._cond_mlp, fs.e_t)
+        args = (terms, noise, fs._plan("ddpm", None), core.pred.mode, core.pred.clip)
+        default = native.rows_per_call(model.horizon)
+        calls = {f"chunk_{n}": (lambda n=n: native.sample_plan(*args, rows_per_call=n)) for n in CHUNKS}
+        calls["default"] = lambda: native.sample_plan(*args)
+        res = timed_calls(calls, repeats, warmup=1)
+        whole = res[f"chunk_{rows}"]["cpu"] if rows in CHUNKS else None
+        for k, v in res.items():
+            out[f"{preset}_{k}_ms_per_row"] = round(float(np.median(v["cpu"])) / rows, 4)
+            if whole is not None:
+                out[f"{preset}_{k}_vs_one_call"] = round(float(np.median(v["cpu"] / whole)), 3)
+        for n in CHUNKS:
+            out[f"{preset}_chunk_{n}_arena_kib"] = round(native.program(min(n, rows), model.horizon)[1].numel() * 4 / 1024)
+        out[f"{preset}_default_rows_per_call"] = default
+        out.update({f"{preset}_{k}": v for k, v in _isa_info(native.lib).items() if k in ("isa", "kernel_isa", "cflags")})
+    out["machine"] = cpu_description()
+    return out
+
+
+if __name__ == "__main__":
+    a = sys.argv[1:]
+    res = run(repeats=int(a[1]) if len(a) > 1 else 3, isa=a[2] if len(a) > 2 else "x86-64-v3")
+    if a:
+        from ddbench.io import write_json
+
+        write_json(a[0], res)
+    print(json.dumps(res, indent=2))
