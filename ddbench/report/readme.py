@@ -184,7 +184,10 @@ def results_section(results: str | Path) -> str:
         stages = r.get("stages_s", {})
         if stages:
             lines += [f"### Wall time of `make reproduce` (`{name}/reproduce.json`)", "",
-                      "| stage | wall time (s) |", "|---|---:|"]
+                      f"The last whole `make reproduce`: git {str(r.get('git_revision', '?'))[:10]}, "
+                      f"{str(r.get('created', '?'))[:10]}. A section whose records line names another revision "
+                      "was rerun on its own since; its cost is in that line (`invocations.json`, `training.json`).",
+                      "", "| stage | wall time (s) |", "|---|---:|"]
             lines += [f"| {k} | {v} |" for k, v in stages.items()]
             if "wall_s" in r:
                 lines.append(f"| all | {r['wall_s']} |")
