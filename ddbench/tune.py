@@ -248,6 +248,10 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
 
     ckpt = _checkpoint(cfg, method, Path(cache) if cache is not None else default_cache(), log)
     model = load_checkpoint(ckpt) if ckpt is not None else None
+    if model is not None and ms.estimate is not None:        # queried as the matrix flies the method
+        from ddbench.models.estimate import apply_estimate
+
+        model = apply_estimate(model, ms.estimate)
     preset, method_params = method_gains(ms.gains, ms.controller, ms.params, f"methods.{method}.gains")
     base = build_controller(ms.controller, preset, method_params, has_model=model is not None)
     center = {key: _configured(base, key) for key in keys}
@@ -258,7 +262,8 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
     out.mkdir(parents=True, exist_ok=True)
     settings = {"task": cfg.name, "method": method, "controller": ms.controller, "preset": preset,
                 "params": method_params, "center": center_j, "flights": [f["name"] for f in fl], "seed": int(seed),
-                "factor_range": list(FACTOR_RANGE), "checkpoint": str(ckpt) if ckpt else None}
+                "factor_range": list(FACTOR_RANGE), "checkpoint": str(ckpt) if ckpt else None,
+                **({"estimate": ms.estimate.label()} if ms.estimate is not None else {})}
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     storage = JournalStorage(JournalFileBackend(str(out / STUDY_FILE)))
     sampler = optuna.samplers.TPESampler(seed=int(seed), n_startup_trials=min(10, max(2, n_total // 3)))

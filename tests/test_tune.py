@@ -121,3 +121,23 @@ def test_tune_bad_requests_are_one_line_exit_2(tmp_path, monkeypatch, capsys, ar
     assert ex.value.code == 2 and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1 and word in err, err
     assert not (tmp_path / "o" / "tuned_gains.json").exists()
+
+
+def test_tune_flies_the_model_as_the_method_queries_it(tmp_path, monkeypatch):
+    """A method's ``estimate`` (here the mean of 4 draws) applies while tuning as in the matrix."""
+    from ddbench import tune as T
+    from ddbench.models.estimate import DrawStatistic
+
+    class Fake:
+        name, horizon = "fake", 1
+
+    seen = []
+    monkeypatch.setattr(T, "_checkpoint", lambda *a: tmp_path / "ckpt")
+    monkeypatch.setattr("ddbench.models.base.load_checkpoint", lambda path: Fake())
+    monkeypatch.setattr(T, "evaluate", lambda fl, spec, ctrl, preset, gains, model: (
+        seen.append(model) or {"value": 1.0, "flights": len(fl), "crashed": 0}))
+    extra = """"AC-mean" = { controller = "ac", model = "gp", estimate = { draws = 4, statistic = "mean" } }
+[models.gp]"""
+    res = tune(write_task(tmp_path, extra=extra), "AC-mean", 2, tmp_path / "study", seed=0)
+    assert res["trials"] == 2 and len(seen) == 2
+    assert all(isinstance(m, DrawStatistic) and m.draws == 4 and isinstance(m.model, Fake) for m in seen)
