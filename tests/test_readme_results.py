@@ -68,3 +68,17 @@ def test_splice_needs_both_markers_and_keeps_the_rest():
     assert splice(f"a\n{BEGIN}\nold\n{END}\nb\n", "new\n") == f"a\n{BEGIN}\nnew\n{END}\nb\n"
     with pytest.raises(DataError, match="expected one"):
         splice("no markers here", "x")
+
+
+def test_a_table_too_wide_for_readme_is_pointed_to_not_copied():
+    """A table with more than MAX_README_COLUMNS columns (one per cell of a large task) becomes a line
+    naming its file; narrower tables and the text around them are kept as they are."""
+    from ddbench.report.readme import MAX_README_COLUMNS, _narrow
+
+    wide = "| m | " + " | ".join(f"c{i}" for i in range(MAX_README_COLUMNS)) + " |"
+    text = "\n".join(["**title**", "", "| a | b |", "|---|---|", "| 1 | 2 |", "", "note", wide,
+                      "|---|" + "---|" * MAX_README_COLUMNS, "after"])
+    out = _narrow(text, "results/t/tables/x.md").splitlines()
+    assert out[:7] == ["**title**", "", "| a | b |", "|---|---|", "| 1 | 2 |", "", "note"]
+    assert out[7:] == [f"*(a table of {MAX_README_COLUMNS + 1} columns, one per cell: in `results/t/tables/x.md`)*",
+                       "after"]

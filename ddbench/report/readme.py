@@ -106,6 +106,33 @@ def _linked_tables(run: Path, name: str) -> str | None:
     return "Also in `tables/`: " + ", ".join(links) + "." if links else None
 
 
+#: a table with more columns than this is not copied into README (a line points to its file instead):
+#: a task with many cells (hidden-state's 20, agile's 34) would put one column per cell on one line
+MAX_README_COLUMNS = 12
+
+
+def _narrow(text: str, where: str) -> str:
+    """``text`` with every markdown table wider than :data:`MAX_README_COLUMNS` replaced by a line that
+    points to ``where`` (the file it stays in)."""
+    out, block = [], []
+
+    def flush():
+        if block:
+            cols = block[0].strip().strip("|").count("|") + 1
+            out.extend([f"*(a table of {cols} columns, one per cell: in `{where}`)*"] if cols > MAX_README_COLUMNS
+                       else block)
+            block.clear()
+
+    for line in text.splitlines():
+        if line.startswith("|"):
+            block.append(line)
+        else:
+            flush()
+            out.append(line)
+    flush()
+    return "\n".join(out)
+
+
 def _demote(text: str, levels: int = 2) -> str:
     """Markdown headings pushed down ``levels`` (a file's ``#`` becomes ``###`` inside the section)."""
     return re.sub(r"^(#+)", lambda m: m.group(1) + "#" * levels, text, flags=re.MULTILINE)
@@ -169,7 +196,8 @@ def results_section(results: str | Path) -> str:
         lines += [f"### {task.get('description') or run.name} (`{name}/{run.name}`)", "",
                   _records_line(run), ""]
         for f in _table_files(run):
-            lines += [f"<!-- {name}/{run.name}/tables/{f.name} -->", _demote(f.read_text().strip()), ""]
+            rel = f"{name}/{run.name}/tables/{f.name}"
+            lines += [f"<!-- {rel} -->", _narrow(_demote(f.read_text().strip()), rel), ""]
         if (also := _linked_tables(run, name)) is not None:
             lines += [also, ""]
         if (run / "horizon.md").is_file():
