@@ -82,3 +82,19 @@ def test_a_table_too_wide_for_readme_is_pointed_to_not_copied():
     assert out[:7] == ["**title**", "", "| a | b |", "|---|---|", "| 1 | 2 |", "", "note"]
     assert out[7:] == [f"*(a table of {MAX_README_COLUMNS + 1} columns, one per cell: in `results/t/tables/x.md`)*",
                        "after"]
+
+
+def test_a_verdict_table_with_a_row_per_cell_is_counted_not_copied():
+    """A verdict table taller than MAX_README_ROWS (one row per cell of a large task) becomes one line
+    that still says how many columns discriminate; a short one is copied whole."""
+    from ddbench.report.readme import MAX_README_ROWS, _narrow
+
+    head = ["| column | verdict | why |", "|---|---|---|"]
+    rows = [f"| c{i} | **{'discriminates' if i < 2 else 'does not discriminate'}** | x |"
+            for i in range(MAX_README_ROWS + 1)]
+    out = _narrow("\n".join(["t", *head, *rows, "after"]), "results/t/tables/verdict.md").splitlines()
+    n = MAX_README_ROWS + 1
+    assert out == ["t", f"*(verdicts of {n} columns: {n - 2} does not discriminate, 2 discriminates; "
+                        "one row per column in `results/t/tables/verdict.md`)*", "after"]
+    short = "\n".join([*head, *rows[:MAX_README_ROWS]])
+    assert _narrow(short, "x") == short

@@ -109,18 +109,39 @@ def _linked_tables(run: Path, name: str) -> str | None:
 #: a table with more columns than this is not copied into README (a line points to its file instead):
 #: a task with many cells (hidden-state's 20, agile's 34) would put one column per cell on one line
 MAX_README_COLUMNS = 12
+#: nor is a table with more body rows than this (a verdict table has one row per cell); a verdict
+#: table's line counts its verdicts, so README still says how many columns discriminate
+MAX_README_ROWS = 12
+
+
+def _table_line(block: list[str], where: str) -> list[str]:
+    """``block`` (a markdown table's lines) as README copies it: itself, or one line naming ``where``
+    when it is wider than :data:`MAX_README_COLUMNS` or taller than :data:`MAX_README_ROWS`."""
+    header = [c.strip() for c in block[0].strip().strip("|").split("|")]
+    rows = [[c.strip() for c in r.strip().strip("|").split("|")] for r in block[2:]]
+    if len(header) > MAX_README_COLUMNS:
+        return [f"*(a table of {len(header)} columns, one per cell: in `{where}`)*"]
+    if len(rows) <= MAX_README_ROWS:
+        return block
+    if "verdict" in header:
+        i = header.index("verdict")
+        counts: dict[str, int] = {}
+        for r in rows:
+            v = r[i].strip("*") if i < len(r) else ""
+            counts[v] = counts.get(v, 0) + 1
+        said = ", ".join(f"{n} {v}" for v, n in sorted(counts.items(), key=lambda kv: -kv[1]))
+        return [f"*(verdicts of {len(rows)} columns: {said}; one row per column in `{where}`)*"]
+    return [f"*(a table of {len(rows)} rows, one per cell: in `{where}`)*"]
 
 
 def _narrow(text: str, where: str) -> str:
-    """``text`` with every markdown table wider than :data:`MAX_README_COLUMNS` replaced by a line that
-    points to ``where`` (the file it stays in)."""
+    """``text`` with every markdown table too large for README (:func:`_table_line`) replaced by a line
+    that points to ``where`` (the file it stays in)."""
     out, block = [], []
 
     def flush():
         if block:
-            cols = block[0].strip().strip("|").count("|") + 1
-            out.extend([f"*(a table of {cols} columns, one per cell: in `{where}`)*"] if cols > MAX_README_COLUMNS
-                       else block)
+            out.extend(_table_line(block, where))
             block.clear()
 
     for line in text.splitlines():
