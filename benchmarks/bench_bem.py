@@ -1,7 +1,8 @@
 """Physics steps/s with the blade-element momentum rotors (``iris-bem``) against today's default
-(``iris``: linear rotor laws in the native C pipeline), same run, B = 1 and B = 10 (prints JSON).
+(``iris``: linear rotor laws in the native C pipeline), same run, B = 1 and B = 10 (prints JSON, and
+writes it to ``--out`` with the machine).
 
-    .venv/bin/python benchmarks/bench_bem.py [--seconds 3] [--repeats 3]
+    .venv/bin/python benchmarks/bench_bem.py [--seconds 3] [--repeats 3] [--out benchmarks/bem.json]
 
 Same workload as ``bench_sim.py``'s physics rate (all stages: Dryden wind, impulses, delay, battery
 sag, noise: one Python iteration per physics step), and the nominal scenario in light Dryden wind
@@ -26,6 +27,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="simulated seconds per measurement")
     ap.add_argument("--repeats", type=int, default=3, help="best of N, alternating the variants")
+    ap.add_argument("--out", type=Path, default=None, help="also write the JSON here (with the machine)")
     args = ap.parse_args()
     nominal = {"scenario": "nominal", "wind": "dryden-light"}
     variants = {"default": {"native": True, "vehicle": "iris"}, "numpy_linear": {"native": False, "vehicle": "iris"},
@@ -46,6 +48,14 @@ def main() -> None:
         out[f"bem_over_numpy_linear_b{B}"] = rate["bem"] / rate["numpy_linear"]
         out[f"bem_c_over_bem_numpy_b{B}"] = rate["bem"] / rate["bem_numpy"]
         out[f"bem_over_default_period_b{B}"] = rate["bem_period"] / rate["default_period"]
+    from ddbench.report.benchmarks import cpu_description
+
+    out["machine"] = cpu_description()
+    out["command"] = "python benchmarks/bench_bem.py " + " ".join(sys.argv[1:])
+    if args.out is not None:
+        from ddbench.io import write_json
+
+        write_json(args.out, out)
     print(json.dumps(out, indent=2))
 
 
