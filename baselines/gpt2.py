@@ -215,9 +215,13 @@ class GPTResidualModel(ResidualModel):
         c = self.cfg
         val = val_subset(data.val, seed=c.seed)
 
+        def first_step(ctx):
+            # validation scores the first horizon step only: one forward pass, not ``horizon``
+            return self.predict(ctx, steps=1)
+
         def val_fn():
             net.eval()
-            r = first_step_rmse(self.predict(val.context()), val.target)
+            r = first_step_rmse(first_step(val.context()), val.target)
             net.train()
             return r
 
@@ -229,7 +233,7 @@ class GPTResidualModel(ResidualModel):
                          checkpoint_every=max(1, c.steps // 20), resume=resume)
         net.eval()
         if len(data.val):
-            rep.val_rmse = first_step_rmse(predict_in_chunks(self.predict, data.val, 1024), data.val.target)
+            rep.val_rmse = first_step_rmse(predict_in_chunks(first_step, data.val, 1024), data.val.target)
         rep.extra = {"n_params": int(sum(p.numel() for p in net.parameters())), "context": c.context,
                      "rollout": c.rollout}
         return rep

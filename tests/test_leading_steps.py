@@ -72,3 +72,27 @@ def test_a_flight_asks_for_reuse_steps_and_flies_the_same(gpt):
     assert calls and set(calls) == {1}                       # reuse = 1: one rollout pass per query
     for la, lb in zip(a.logs, b.logs):
         assert np.allclose(la.df.filter(like="p").to_numpy(), lb.df.filter(like="p").to_numpy(), atol=1e-9)
+
+
+def test_training_validates_on_the_first_step_only_with_the_same_rmse():
+    """fit's validation RMSE is of the first horizon step; it asks for that step alone (one forward
+    pass per window instead of ``horizon``) and gets the RMSE the full rollout gives."""
+    from ddbench.models.torch_util import first_step_rmse
+
+    data = synthetic_dataset(n_flights=2, steps=120, horizon=8, seed=3)
+    m = GPTResidualModel(horizon=8, preset="tiny", steps=30)
+    asked = []
+    real = GPTResidualModel.predict
+
+    def spy(self, ctx, steps=None):
+        asked.append(steps)
+        return real(self, ctx, steps=steps)
+
+    GPTResidualModel.predict = spy
+    try:
+        rep = m.fit(data)
+    finally:
+        GPTResidualModel.predict = real
+    assert asked and set(asked) == {1}
+    full = m.predict(data.val.context())
+    assert rep.val_rmse == pytest.approx(first_step_rmse(full, data.val.target), rel=1e-6)
