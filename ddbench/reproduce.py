@@ -252,8 +252,10 @@ def _horizon_outputs(run_dir: Path) -> None:
 
     from ddbench.analysis.horizon import horizon_figure, horizon_markdown, horizon_table
 
+    from ddbench.report.tables import read_task
+
     rec = pd.read_parquet(run_dir / "records.parquet")
-    table = horizon_table(rec)
+    table = horizon_table(rec, method=str(read_task(run_dir).get("reference_method", "DM-AC")))
     write_text(run_dir / "horizon.md", horizon_markdown(table))
     horizon_figure(table, run_dir / "horizon.png")
 

@@ -156,3 +156,18 @@ def test_compare_maps_the_feasible_cells_to_the_paper_columns_not_the_stress_cel
     assert _table2_column(row("Payload = 0.4 kg", "v = 0.5 m/s")) == "0.4 kg, 0.5 m/s"
     assert _table2_column(row("Payload = 0.8 kg, multimodal", "v = 0.35 m/s")) is None
     assert _paper_method("DM-AC in-dist", ["L1", "DM-AC"]) == "DM-AC" and _paper_method("PID", ["DM-AC"]) == "PID"
+
+
+def test_cells_that_differ_only_in_vehicle_stay_two_columns_and_two_cells(tmp_path):
+    """The matrix records ``vehicle`` only when it is not the Iris (ablations' iris-fast-motors block
+    beside the Iris one): the tables and the aggregates keep the two cells apart, the Iris one named."""
+    base = records({"PID": 1.0, "DM-AC": 0.8}, trials=4).drop(columns=["training_set"])
+    base = base[base.trajectory == "hover"]
+    fast = base.assign(vehicle="iris-fast-motors", rmse_m=base.rmse_m * 0.5)
+    rec = pd.concat([base.assign(vehicle=None), fast], ignore_index=True)
+    out = make_tables(write_run(tmp_path, rec, {"name": "demo", "table": "generic", "reference_method": "DM-AC"}),
+                      "md", n_boot=N_BOOT)
+    header = out["tracking"].splitlines()[2]
+    assert "vehicle iris" in header and "vehicle iris-fast-motors" in header
+    agg = json.loads((tmp_path / "tables" / "aggregates.json").read_text())
+    assert len(agg["blocks"][0]["cells"]) == 2

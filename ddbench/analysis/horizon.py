@@ -26,8 +26,12 @@ from ddbench.errors import UserError
 REQUIRED = ("n_reuse", "trial", "rmse_m", "crashed", "ete", "model_ms")
 
 
-def horizon_table(records: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
-    """One row per n_reuse (ascending); see the module docstring for the columns."""
+def horizon_table(records: pd.DataFrame, confidence: float = 0.95, method: str | None = None) -> pd.DataFrame:
+    """One row per n_reuse (ascending); see the module docstring for the columns. ``method``: the
+    study's row only (a run with reference rows flies those at reuse 1 too; without a ``method``
+    column every record is the study's)."""
+    if method is not None and "method" in records.columns:
+        records = records[records["method"] == method]
     missing = [c for c in REQUIRED if c not in records.columns]
     if missing:
         raise UserError(f"horizon records: missing columns {', '.join(missing)} "

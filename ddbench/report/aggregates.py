@@ -52,9 +52,9 @@ import pandas as pd
 from scipy import stats
 
 from ddbench.report.protocol import _improves, cell_rng, iqm, performance_profile
+from ddbench.report.tables import AXES as CELL_AXES
 
 YARDSTICK = "PID"
-CELL_AXES = ("trajectory", "payload", "speed", "wind", "scenario", "n_reuse")
 NORMALISATION = ("flight tracking RMSE / mean tracking RMSE of the PID flights in the same cell "
                  "(1 = PID, lower is better); a crashed flight scores +inf")
 

@@ -234,7 +234,11 @@ def compare_horizon(results: Path, ref: dict[str, Any]) -> list[str]:
         return out + ["No horizon results found.", ""]
     from ddbench.analysis.horizon import horizon_table
 
-    t = horizon_table(pd.read_parquet(p)).set_index("n_reuse")
+    from ddbench.report.tables import read_task
+
+    method = str(read_task(p.parent).get("reference_method", "DM-AC"))
+    t = horizon_table(pd.read_parquet(p), method=method).set_index("n_reuse")
+    out += [f"Ours: the `{method}` rows of `hover-horizon/records.parquet`, every training seed's trials pooled.", ""]
     refh = dict(zip(ref["horizon"]["n"], ref["horizon"]["crash_rate"]))
     out += ["| n | RMS error (m), ours | crash rate, ours [95% CI] | crash rate, paper | ETE, ours |",
             "|---:|---:|---:|---:|---:|"]

@@ -33,7 +33,11 @@ import pandas as pd
 from ddbench.errors import DataError, UserError
 from ddbench.io import write_text
 
-AXES = ("trajectory", "payload", "speed", "wind", "scenario", "n_reuse")
+#: the axes a cell of a task matrix varies on (one definition: the tables' columns, the tests' pairing
+#: and the aggregates' cells all read it); ``vehicle`` is written only when it is not the default
+#: Iris, and :func:`load_run` fills it in, so two blocks that differ only in vehicle stay two cells
+AXES = ("trajectory", "payload", "speed", "wind", "scenario", "vehicle", "n_reuse")
+DEFAULT_VEHICLE = "iris"
 RECORD_COLUMNS = ("method", "trajectory", "payload", "speed", "wind", "trial", "rmse_m",
                   "crashed", "status")
 PREDICTION_COLUMNS = ("method", "trajectory", "flight", "pred_rmse_n")
@@ -161,6 +165,8 @@ def axis_label(axis: str, value) -> str:
         return f"wind {value}"
     if axis == "n_reuse":
         return f"reuse {_fmt_num(value)}"
+    if axis == "vehicle":
+        return f"vehicle {value}"
     return str(value)
 
 
@@ -711,6 +717,8 @@ def load_run(run_dir: str | Path) -> tuple[pd.DataFrame, pd.DataFrame | None, di
     if not rec_path.is_file():
         raise DataError(f"{run_dir}: no records.parquet (expected the output of a task-matrix run)")
     records = _read_parquet(rec_path, RECORD_COLUMNS)
+    if "vehicle" in records.columns:           # the matrix records a vehicle only when it is not the Iris
+        records["vehicle"] = records["vehicle"].fillna(DEFAULT_VEHICLE)
     pred_path = run_dir / "prediction.parquet"
     pred = _read_parquet(pred_path, PREDICTION_COLUMNS) if pred_path.is_file() else None
     return records, pred, read_task(run_dir)
