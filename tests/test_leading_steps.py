@@ -96,3 +96,13 @@ def test_training_validates_on_the_first_step_only_with_the_same_rmse():
     assert asked and set(asked) == {1}
     full = m.predict(data.val.context())
     assert rep.val_rmse == pytest.approx(first_step_rmse(full, data.val.target), rel=1e-6)
+    # wrapped in the linear head, the whole model's validation asks for the first step too
+    lh, asked[:] = LinearHead(GPTResidualModel(horizon=8, preset="tiny", steps=30)), []
+    GPTResidualModel.predict = spy
+    try:
+        rep = lh.fit(data)
+    finally:
+        GPTResidualModel.predict = real
+    assert asked and set(asked) == {1}
+    err = lh.predict(data.val.context())[:, 0] - data.val.target[:, 0]
+    assert rep.val_rmse == pytest.approx(float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))), rel=1e-6)
