@@ -74,15 +74,9 @@ def test_a_flight_asks_for_reuse_steps_and_flies_the_same(gpt):
         assert np.allclose(la.df.filter(like="p").to_numpy(), lb.df.filter(like="p").to_numpy(), atol=1e-9)
 
 
-def test_training_validates_on_the_first_step_only_with_the_same_rmse():
-    """fit's validation RMSE is of the first horizon step; it asks for that step alone (one forward
-    pass per window instead of ``horizon``) and gets the RMSE the full rollout gives."""
-    from ddbench.models.torch_util import first_step_rmse
-
-    data = synthetic_dataset(n_flights=2, steps=120, horizon=8, seed=3)
-    m = GPTResidualModel(horizon=8, preset="tiny", steps=30)
-    asked = []
-    real = GPTResidualModel.predict
+def _fit_asking(model, data) -> tuple[object, list]:
+    """``model.fit(data)`` and the ``steps`` of every GPT predict call it made."""
+    asked, real = [], GPTResidualModel.predict
 
     def spy(self, ctx, steps=None):
         asked.append(steps)
@@ -90,19 +84,25 @@ def test_training_validates_on_the_first_step_only_with_the_same_rmse():
 
     GPTResidualModel.predict = spy
     try:
-        rep = m.fit(data)
+        return model.fit(data), asked
     finally:
         GPTResidualModel.predict = real
+
+
+def test_training_validates_on_the_first_step_only_with_the_same_rmse():
+    """fit's validation RMSE is of the first horizon step; it asks for that step alone (one forward
+    pass per window instead of ``horizon``) and gets the RMSE the full rollout gives."""
+    from ddbench.models.torch_util import first_step_rmse
+
+    data = synthetic_dataset(n_flights=2, steps=120, horizon=8, seed=3)
+    m = GPTResidualModel(horizon=8, preset="tiny", steps=30)
+    rep, asked = _fit_asking(m, data)
     assert asked and set(asked) == {1}
     full = m.predict(data.val.context())
     assert rep.val_rmse == pytest.approx(first_step_rmse(full, data.val.target), rel=1e-6)
     # wrapped in the linear head, the whole model's validation asks for the first step too
-    lh, asked[:] = LinearHead(GPTResidualModel(horizon=8, preset="tiny", steps=30)), []
-    GPTResidualModel.predict = spy
-    try:
-        rep = lh.fit(data)
-    finally:
-        GPTResidualModel.predict = real
+    lh = LinearHead(GPTResidualModel(horizon=8, preset="tiny", steps=30))
+    rep, asked = _fit_asking(lh, data)
     assert asked and set(asked) == {1}
     err = lh.predict(data.val.context())[:, 0] - data.val.target[:, 0]
     assert rep.val_rmse == pytest.approx(float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))), rel=1e-6)
