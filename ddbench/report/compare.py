@@ -233,7 +233,6 @@ def compare_horizon(results: Path, ref: dict[str, Any]) -> list[str]:
     if not p.is_file():
         return out + ["No horizon results found.", ""]
     from ddbench.analysis.horizon import horizon_table
-
     from ddbench.report.tables import read_task
 
     method = str(read_task(p.parent).get("reference_method", "DM-AC"))
