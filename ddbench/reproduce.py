@@ -248,14 +248,9 @@ def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> list:
 
 
 def _horizon_outputs(run_dir: Path) -> None:
-    import pandas as pd
+    from ddbench.analysis.horizon import horizon_figure, horizon_markdown, run_horizon_table
 
-    from ddbench.analysis.horizon import horizon_figure, horizon_markdown, horizon_table
-
-    from ddbench.report.tables import read_task
-
-    rec = pd.read_parquet(run_dir / "records.parquet")
-    table = horizon_table(rec, method=str(read_task(run_dir).get("reference_method", "DM-AC")))
+    table, _ = run_horizon_table(run_dir)
     write_text(run_dir / "horizon.md", horizon_markdown(table))
     horizon_figure(table, run_dir / "horizon.png")
 

@@ -159,7 +159,7 @@ def test_compare_maps_the_feasible_cells_to_the_paper_columns_not_the_stress_cel
 
 
 def test_cells_that_differ_only_in_vehicle_stay_two_columns_and_two_cells(tmp_path):
-    """The matrix records ``vehicle`` only when it is not the Iris (ablations' iris-fast-motors block
+    """Records written before every record named its vehicle carry ``vehicle`` only when it is not the Iris (ablations' iris-fast-motors block
     beside the Iris one): the tables and the aggregates keep the two cells apart, the Iris one named."""
     base = records({"PID": 1.0, "DM-AC": 0.8}, trials=4).drop(columns=["training_set"])
     base = base[base.trajectory == "hover"]

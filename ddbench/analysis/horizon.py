@@ -58,6 +58,16 @@ def horizon_table(records: pd.DataFrame, confidence: float = 0.95, method: str |
     return pd.DataFrame(rows)
 
 
+def run_horizon_table(run_dir: str | Path) -> tuple[pd.DataFrame, str]:
+    """:func:`horizon_table` of a run folder's ``records.parquet``, for the method its ``task.json``
+    names as reference (the study's row; default DM-AC), and that method."""
+    from ddbench.report.tables import read_task
+
+    run_dir = Path(run_dir)
+    method = str(read_task(run_dir).get("reference_method", "DM-AC"))
+    return horizon_table(pd.read_parquet(run_dir / "records.parquet"), method=method), method
+
+
 def horizon_markdown(table: pd.DataFrame) -> str:
     lines = ["| n | trials | RMS error [m] (95 % CI, flights not crashed) | crash rate | ETE | model [ms] |",
              "|---|---|---|---|---|---|"]

@@ -252,8 +252,7 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
             pf = spec_feasibility(spec)
             base.update(a_max=spec.a_max, path_scale=pf["path_scale"], peak_acc=pf["peak_acc"],
                         peak_tilt_deg=pf["peak_tilt_deg"])
-        if spec.vehicle != "iris":
-            base["vehicle"] = spec.vehicle
+        base["vehicle"] = spec.vehicle
         meta = {"task": job["task"], "method": cell["method"], "cell_id": cell["cell_id"]}
         lat = method.get("latency_ms")
         if lat is not None:

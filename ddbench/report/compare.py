@@ -232,11 +232,10 @@ def compare_horizon(results: Path, ref: dict[str, Any]) -> list[str]:
     out = ["### Fig. 12 — predictions used per diffusion sample (hover 60 s)", ""]
     if not p.is_file():
         return out + ["No horizon results found.", ""]
-    from ddbench.analysis.horizon import horizon_table
-    from ddbench.report.tables import read_task
+    from ddbench.analysis.horizon import run_horizon_table
 
-    method = str(read_task(p.parent).get("reference_method", "DM-AC"))
-    t = horizon_table(pd.read_parquet(p), method=method).set_index("n_reuse")
+    t, method = run_horizon_table(p.parent)
+    t = t.set_index("n_reuse")
     out += [f"Ours: the `{method}` rows of `hover-horizon/records.parquet`, every training seed's trials pooled.", ""]
     refh = dict(zip(ref["horizon"]["n"], ref["horizon"]["crash_rate"]))
     out += ["| n | RMS error (m), ours | crash rate, ours [95% CI] | crash rate, paper | ETE, ours |",

@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import re
 import tomllib
+from collections import Counter
 from pathlib import Path
 
 from ddbench.errors import DataError
@@ -125,11 +126,8 @@ def _table_line(block: list[str], where: str) -> list[str]:
         return block
     if "verdict" in header:
         i = header.index("verdict")
-        counts: dict[str, int] = {}
-        for r in rows:
-            v = r[i].strip("*") if i < len(r) else ""
-            counts[v] = counts.get(v, 0) + 1
-        said = ", ".join(f"{n} {v}" for v, n in sorted(counts.items(), key=lambda kv: -kv[1]))
+        counts = Counter(r[i].strip("*") if i < len(r) else "" for r in rows)
+        said = ", ".join(f"{n} {v}" for v, n in counts.most_common())
         return [f"*(verdicts of {len(rows)} columns: {said}; one row per column in `{where}`)*"]
     return [f"*(a table of {len(rows)} rows, one per cell: in `{where}`)*"]
 

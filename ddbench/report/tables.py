@@ -34,9 +34,10 @@ from ddbench.errors import DataError, UserError
 from ddbench.io import write_text
 
 #: the axes a cell of a task matrix varies on (one definition: the tables' columns, the tests' pairing
-#: and the aggregates' cells all read it); ``vehicle`` is written only when it is not the default
-#: Iris, and :func:`load_run` fills it in, so two blocks that differ only in vehicle stay two cells
+#: and the aggregates' cells all read it)
 AXES = ("trajectory", "payload", "speed", "wind", "scenario", "vehicle", "n_reuse")
+#: the vehicle of a record that names none: records written before 2026-12-23 carry ``vehicle`` only
+#: when it was not the Iris (results/agile, results/ablations); :func:`load_run` fills it in
 DEFAULT_VEHICLE = "iris"
 RECORD_COLUMNS = ("method", "trajectory", "payload", "speed", "wind", "trial", "rmse_m",
                   "crashed", "status")
@@ -717,7 +718,7 @@ def load_run(run_dir: str | Path) -> tuple[pd.DataFrame, pd.DataFrame | None, di
     if not rec_path.is_file():
         raise DataError(f"{run_dir}: no records.parquet (expected the output of a task-matrix run)")
     records = _read_parquet(rec_path, RECORD_COLUMNS)
-    if "vehicle" in records.columns:           # the matrix records a vehicle only when it is not the Iris
+    if "vehicle" in records.columns:           # older records name a vehicle only when it is not the Iris
         records["vehicle"] = records["vehicle"].fillna(DEFAULT_VEHICLE)
     pred_path = run_dir / "prediction.parquet"
     pred = _read_parquet(pred_path, PREDICTION_COLUMNS) if pred_path.is_file() else None
