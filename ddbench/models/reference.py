@@ -36,6 +36,7 @@ import numpy as np
 from ddbench import GRAVITY
 from ddbench.errors import DataError, UserError
 from ddbench.models.base import FitReport, ResidualModel
+from ddbench.models.torch_util import first_step_rmse
 from ddbench.types import Context
 
 #: Candidate ridge penalties (standardised features and targets, sklearn's ``alpha`` convention).
@@ -92,9 +93,7 @@ class _MassReference(ParameterFree):
         self.m_bar = training_m_bar(data)
         self.config["m_bar"] = self.m_bar
         if len(data.val):
-            ctx = data.val.context()
-            report.val_rmse = float(np.sqrt(np.mean(np.sum((self.predict(ctx)[:, 0] - data.val.target[:, 0]) ** 2,
-                                                           axis=1))))
+            report.val_rmse = first_step_rmse(self.predict(data.val.context()), data.val.target)
         return report
 
     def _hold(self, h: np.ndarray) -> np.ndarray:
@@ -239,8 +238,7 @@ class RidgeModel(ResidualModel):
         report = FitReport(self.name, self.preset, steps=1, train_loss=float(np.mean((X @ self.W + self.b - Y) ** 2)),
                            extra={"alpha": self.alpha, "cv_mse": dict(zip(map(str, RIDGE_ALPHAS), cv))})
         if len(data.val):
-            pred = self.predict(data.val.context())[:, 0]
-            report.val_rmse = float(np.sqrt(np.mean(np.sum((pred - data.val.target[:, 0]) ** 2, axis=1))))
+            report.val_rmse = first_step_rmse(self.predict(data.val.context()), data.val.target)
         return report
 
     def predict(self, ctx: Context) -> np.ndarray:

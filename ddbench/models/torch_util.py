@@ -41,10 +41,12 @@ def checkpoint_norm(norm):
 
 
 def first_step_rmse(pred: np.ndarray, target: np.ndarray) -> float:
-    """RMSE (N) of the first horizon step: sqrt(mean over windows and axes of (Ĥ_t − H_t)²)."""
+    """RMSE (N) of the first horizon step: sqrt(mean over windows of ‖Ĥ_t − H_t‖²), the force-vector
+    norm over the three axes — the definition of ``eval prediction``'s ``pred_rmse_n``, so a model's
+    validation score and its prediction table agree. ``pred`` and ``target`` are (windows, horizon, 3)."""
     if len(target) == 0:
         return float("nan")
-    return float(np.sqrt(np.mean((pred[:, 0] - target[:, 0]) ** 2)))
+    return float(np.sqrt(np.mean(np.sum((pred[:, 0] - target[:, 0]) ** 2, axis=-1))))
 
 
 def predict_in_chunks(fn: Callable[[Any], np.ndarray], split, chunk: int = 4096) -> np.ndarray:

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from ddbench.errors import DataError, UserError
+from ddbench.models.torch_util import first_step_rmse
 
 HORIZON = 16
 #: built-in reference predictors, not meant to beat zero (the ``learns`` default is False for them):
@@ -81,10 +82,6 @@ class ContractReport:
 
 class _Skip(Exception):
     pass
-
-
-def _rmse_first(pred: np.ndarray, target: np.ndarray) -> float:
-    return float(np.sqrt(np.mean((pred[:, 0] - target[:, 0]) ** 2)))
 
 
 def _weight_files(directory: Path) -> list[Path]:
@@ -214,9 +211,9 @@ def check_model(model: str | type, *, horizon: int = HORIZON, preset: str = "tin
         if not learns:
             raise _Skip("reference predictor (learns=False)")
         val = data.val
-        err = _rmse_first(state["fitted"].predict(context_of(val)), val.target)
-        zero = _rmse_first(np.zeros_like(val.target), val.target)
-        mean = _rmse_first(np.broadcast_to(data.train.target[:, 0].mean(axis=0), val.target.shape), val.target)
+        err = first_step_rmse(state["fitted"].predict(context_of(val)), val.target)
+        zero = first_step_rmse(np.zeros_like(val.target), val.target)
+        mean = first_step_rmse(np.broadcast_to(data.train.target[:, 0].mean(axis=0), val.target.shape), val.target)
         for ref, ref_err in (("zero", zero), ("train mean", mean)):
             assert err < 0.9 * ref_err, f"first-step RMSE {err:.3f} N not below 0.9 x {ref} {ref_err:.3f} N"
 

@@ -32,6 +32,7 @@ from ddbench.models.ddpm.core import DiffusionCore
 from ddbench.models.ddpm.presets import resolve
 from ddbench.models.ddpm.samplers import check_sampler
 from ddbench.models.ddpm.schedule import trailing_timesteps
+from ddbench.models.torch_util import first_step_rmse
 from ddbench.types import COND_DIM, H_DIM, Context
 
 WEIGHTS = "ddpm_weights.pt"
@@ -111,7 +112,7 @@ class DDPMResidualModel(ResidualModel):
                 vcn = self.norm.cond(vc)
                 Hn = core.sample(vcn, generator=g, sampler=c["sampler"], steps=c["sampler_steps"])
                 H = self.norm.H_inv(Hn[:, 0])
-                return {"val_rmse": float(np.sqrt(np.mean(np.sum((H - vt) ** 2, axis=-1))))}
+                return {"val_rmse": first_step_rmse(H[:, None], vt[:, None])}
 
         ck_every = checkpoint_every if checkpoint_every is not None else c["checkpoint_every"]
         ck_path = Path(checkpoint_dir) / "ddpm_train_state.pt" if checkpoint_dir is not None else None
