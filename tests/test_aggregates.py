@@ -171,3 +171,42 @@ def test_cells_that_differ_only_in_vehicle_stay_two_columns_and_two_cells(tmp_pa
     assert "vehicle iris" in header and "vehicle iris-fast-motors" in header
     agg = json.loads((tmp_path / "tables" / "aggregates.json").read_text())
     assert len(agg["blocks"][0]["cells"]) == 2
+
+
+def test_seeds_are_drawn_once_for_all_cells_so_a_shared_seed_effect_is_covered():
+    """One trained model per seed flies every cell, so a seed's effect is common to the cells. The
+    pooled IQM's interval must resample seeds jointly across cells: over 200 synthetic blocks (12
+    cells, 6 seeds, 4 trials; seed effect σ = 1 shared by all cells, trial noise σ = 0.5, true IQM 0)
+    it covers ≈ 0.9 (a bootstrap over 6 clusters under-covers a little); drawing seeds per cell
+    averages the shared effect away and covers less than 0.6."""
+    from scipy import stats
+
+    from ddbench.report.aggregates import Runs, _resample_cells
+
+    rng = np.random.default_rng(1)
+    seeds = np.repeat(np.arange(6), 4)
+    joint = per_cell = 0
+    for _ in range(200):
+        eff = rng.normal(0, 1.0, 6)[seeds]
+        cols = {str(c): Runs(eff + rng.normal(0, 0.5, seeds.size), seeds) for c in range(12)}
+        for name, boot in (("joint", list(_resample_cells(cols, 400, rng).values())),
+                           ("cell", [_resample_cells({c: r}, 400, rng)[c] for c, r in cols.items()])):
+            lo, hi = np.quantile(stats.trim_mean(np.concatenate(boot, axis=1), 0.25, axis=1), [0.025, 0.975])
+            if name == "joint":
+                joint += lo <= 0 <= hi
+            else:
+                per_cell += lo <= 0 <= hi
+    assert joint / 200 >= 0.8 and per_cell / 200 < 0.6
+
+
+def test_a_cell_missing_a_seed_still_resamples_from_its_own_seeds():
+    from ddbench.report.aggregates import Runs, _resample_cells
+
+    full = Runs(np.array([0.0, 0.0, 1.0, 1.0, 2.0, 2.0]), np.array([0, 0, 1, 1, 2, 2]))
+    part = Runs(np.array([10.0, 10.0, 12.0, 12.0]), np.array([0, 0, 2, 2]))       # seed 1's model failed here
+    out = _resample_cells({"a": full, "b": part}, 300, np.random.default_rng(0))
+    assert out["a"].shape == (300, 6) and out["b"].shape == (300, 4)
+    assert set(np.unique(out["b"])) <= {10.0, 12.0}
+    # where "b" has the drawn seed it uses the same draw as "a": seed 0 in a's slot 0 -> 10 in b's slot 0
+    same = out["a"][:, 0] == 0.0
+    assert np.all(out["b"][same, 0] == 10.0)

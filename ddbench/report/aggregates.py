@@ -30,10 +30,11 @@ rate). Failed flights (status failed) and infeasible draws (max T/W < 1.05) are 
 * P(X better than Y): per cell the Mann–Whitney probability that a random flight of X has a lower
   score than one of Y (ties ½), averaged over the cells both have; against the block's reference
   method (0.5 = no difference);
-* 95 % CIs: stratified bootstrap percentile intervals — cells are never resampled; within each
-  cell, training seeds are drawn with replacement, then as many trials as the slot holds from the
-  drawn seed (the two-level scheme of the tables, so trials of one trained model are not counted
-  as independent methods' runs); X and Y resampled independently. Rows flown once for every seed
+* 95 % CIs: stratified bootstrap percentile intervals — cells are never resampled; training seeds
+  are drawn with replacement once per replicate for the whole block (one trained model flies every
+  cell, so its seed is a cluster across cells), then within each cell as many trials as the slot
+  holds from the drawn seed (the two-level scheme of the tables, so trials of one trained model are
+  not counted as independent methods' runs); X and Y resampled independently. Rows flown once for every seed
   (``train_seed_shared``) contribute one copy, resampled over trials;
 * performance profile F(τ) = fraction of flights with z ≤ τ, averaged over cells (log τ axis).
 
@@ -77,6 +78,7 @@ class MethodAggregate:
     n_cells: int
     n_flights: int
     n_crashed: int
+    n_seeds: int = 0         # training seeds resampled as the cluster level (0: one level — no training, or one seed)
 
 
 @dataclass
@@ -145,20 +147,40 @@ def flight_scores(records: pd.DataFrame, *, yardstick: str = YARDSTICK, metric: 
     return out, kept, dropped
 
 
-def _resample(r: Runs, n_boot: int, rng: np.random.Generator) -> np.ndarray:
-    """(n_boot, n) resampled scores of one cell: seeds with replacement, then, for each seed slot,
-    as many trials as it holds drawn from the drawn seed (plain resampling with one level)."""
-    x, n = r.values, r.values.size
-    if r.seeds is None or np.unique(r.seeds).size < 2:
-        return x[rng.integers(0, n, (n_boot, n))]
-    _, codes = np.unique(r.seeds, return_inverse=True)
-    counts = np.bincount(codes)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    pick = rng.integers(0, counts.size, (n_boot, counts.size))            # drawn seed of each slot
-    parts = [starts[pick[:, k]][:, None] + np.floor(rng.random((n_boot, counts[k])) *
-                                                    counts[pick[:, k]][:, None]).astype(np.int64)
-             for k in range(counts.size)]
-    return x[np.concatenate(parts, axis=1)]
+def _resample_cells(cols: dict[str, Runs], n_boot: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """{cell: (n_boot, n) resampled scores} of one method over all its cells.
+
+    Training seeds are the clusters: seed s's model flies every cell, so its effect on the scores
+    can be shared across cells. Each replicate therefore draws the seed of every slot **once for the
+    whole block** (with replacement from the union of the method's seeds) and uses that draw in every
+    cell; within a cell each slot then takes as many trials as it holds from the drawn seed's trials
+    there. Drawing seeds per cell instead would average a shared seed effect down by the number of
+    cells and give intervals too narrow (``tests/test_aggregates.py`` measures both). A cell that
+    lacks the drawn seed (a failed or excluded model's flights) draws one of its own seeds for that
+    slot; a row with one level (flown once for every seed, or one seed) resamples its trials."""
+    two = {c: r for c, r in cols.items() if r.seeds is not None and np.unique(r.seeds).size >= 2}
+    union = np.unique(np.concatenate([r.seeds for r in two.values()])) if two else np.zeros(0)
+    pick = rng.integers(0, union.size, (n_boot, union.size)) if union.size else None   # drawn seed per slot
+    out = {}
+    for c, r in cols.items():
+        x, n = r.values, r.values.size
+        if c not in two:
+            out[c] = x[rng.integers(0, n, (n_boot, n))]
+            continue
+        seeds, codes = np.unique(r.seeds, return_inverse=True)
+        counts = np.bincount(codes)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        local = np.full(union.size, -1)
+        local[np.searchsorted(union, seeds)] = np.arange(seeds.size)
+        parts = []
+        for k, s in enumerate(seeds):
+            drawn = local[pick[:, np.searchsorted(union, s)]]
+            lacking = drawn < 0
+            drawn[lacking] = rng.integers(0, seeds.size, int(lacking.sum()))
+            parts.append(starts[drawn][:, None] + np.floor(rng.random((n_boot, counts[k])) *
+                                                           counts[drawn][:, None]).astype(np.int64))
+        out[c] = x[np.concatenate(parts, axis=1)]
+    return out
 
 
 def _ci(boot: np.ndarray, value: float, level: float = 0.95) -> tuple[float, float]:
@@ -186,7 +208,7 @@ def aggregate_block(records: pd.DataFrame, reference: str, *, label: str = "", y
     for m in sorted(scores):
         cols = scores[m]
         rng = cell_rng(seed, "aggregate", label, m)
-        boot = np.concatenate([_resample(r, n_boot, rng) for r in cols.values()], axis=1)
+        boot = np.concatenate(list(_resample_cells(cols, n_boot, rng).values()), axis=1)
         pooled = np.concatenate([r.values for r in cols.values()])
         val = iqm(pooled)
         q = stats.trim_mean(boot, 0.25, axis=1)
@@ -196,11 +218,14 @@ def aggregate_block(records: pd.DataFrame, reference: str, *, label: str = "", y
             if both:
                 poi = float(np.mean([_improves(cols[c].values, scores[reference][c].values, "lower") for c in both]))
                 rr = cell_rng(seed, "poi", label, m, reference)
-                bp = np.mean([_improves(_resample(cols[c], n_boot, rr), _resample(scores[reference][c], n_boot, rr),
-                                        "lower") for c in both], axis=0)
+                xs = _resample_cells({c: cols[c] for c in both}, n_boot, rr)
+                ys = _resample_cells({c: scores[reference][c] for c in both}, n_boot, rr)
+                bp = np.mean([_improves(xs[c], ys[c], "lower") for c in both], axis=0)
                 poi_ci = _ci(bp, poi)
+        seeds = [r.seeds for r in cols.values() if r.seeds is not None and np.unique(r.seeds).size >= 2]
         out.methods.append(MethodAggregate(m, val, _ci(q, val), poi, poi_ci, len(cols), int(pooled.size),
-                                           int(np.isinf(pooled).sum())))
+                                           int(np.isinf(pooled).sum()),
+                                           int(np.unique(np.concatenate(seeds)).size) if seeds else 0))
     fin = [r.values[np.isfinite(r.values) & (r.values > 0)] for cols in scores.values() for r in cols.values()]
     fin = np.concatenate(fin) if fin else np.zeros(0)
     lo, hi = (min(0.5, float(fin.min())), max(2.0, float(fin.max()))) if fin.size else (0.5, 2.0)
@@ -231,7 +256,8 @@ def to_dict(blocks: list[BlockAggregate], n_boot: int, seed: int) -> dict:
          "dropped_cells": b.dropped, "note": b.note,
          "methods": [{"method": m.method, "iqm": _num(m.iqm), "iqm_ci": [_num(v) for v in m.iqm_ci],
                       "poi_vs_reference": _num(m.poi), "poi_ci": [_num(v) for v in m.poi_ci],
-                      "n_cells": m.n_cells, "n_flights": m.n_flights, "n_crashed": m.n_crashed}
+                      "n_cells": m.n_cells, "n_flights": m.n_flights, "n_crashed": m.n_crashed,
+                      "n_seeds": m.n_seeds}
                      for m in b.methods]} for b in blocks]}
 
 
@@ -245,21 +271,26 @@ def render_markdown(blocks: list[BlockAggregate], task_name: str, n_boot: int, s
         if b.note and not b.methods:
             lines += [f"- {b.note}", ""]
             continue
-        lines += [f"| Method | IQM of score [95% CI] | P(better than {b.reference}) [95% CI] | cells | flights | crashed |",
-                  "|---|---:|---:|---:|---:|---:|"]
+        lines += [(f"| Method | IQM of score [95% CI] | P(better than {b.reference}) [95% CI] | cells | seeds | "
+                   "flights | crashed |"), "|---|---:|---:|---:|---:|---:|---:|"]
         by = {m.method: m for m in b.methods}
         for name in order_methods(by, b.reference):
             m = by[name]
             poi = "—" if np.isnan(m.poi) else f"{_txt(m.poi, 2)} [{_txt(m.poi_ci[0], 2)}, {_txt(m.poi_ci[1], 2)}]"
             lines.append(f"| {name} | {_txt(m.iqm)} [{_txt(m.iqm_ci[0])}, {_txt(m.iqm_ci[1])}] | {poi} | "
-                         f"{m.n_cells} | {m.n_flights} | {m.n_crashed} |")
+                         f"{m.n_cells} | {m.n_seeds or '—'} | {m.n_flights} | {m.n_crashed} |")
         left = f"; left out (no completed {b.yardstick} flight): {', '.join(b.dropped)}" if b.dropped else ""
         lines += ["", f"- Score: {NORMALISATION}. Aggregated over {len(b.cells)} cells{left}.",
                   ("- IQM: mean of the middle 50 % of a method's flight scores over all cells (∞: more than a "
                    "quarter crashed). P(better): per cell the probability that a random flight of the row "
                    "scores lower than one of the reference (ties ½), averaged over cells; 0.5 = no difference."),
-                  (f"- 95% CIs: stratified bootstrap (cells fixed; training seeds, then trials within a seed, "
-                   f"resampled in each cell), {n_boot} resamples, seed {seed}." + (f" {b.note}." if b.note else "")),
+                  (f"- 95% CIs: stratified bootstrap (cells fixed; training seeds drawn once per resample for "
+                   f"all cells, then trials within a seed in each cell), {n_boot} resamples, seed {seed}." + (f" {b.note}." if b.note else "")),
+                  ("- seeds: training seeds, the cluster level of the bootstrap (—: one level, a row that learns "
+                   "nothing is flown once for every seed)." + (
+                       f" With {few} seeds the seed level is resampled from {few} clusters only and its "
+                       "interval is likely too narrow; read it as the trial-level spread of those models."
+                       if (few := min((m.n_seeds for m in b.methods if m.n_seeds), default=5)) < 5 else "")),
                   ""]
     return "\n".join(lines)
 
