@@ -137,10 +137,11 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     _tuning(cfgs["paper-sim"], out, stages, tiny, workers, cache, log, files, commands)
     from ddbench.models.reference import REFERENCE_MODELS
 
-    # the learned models' samples (references have no distribution to embed; the oracle needs truth)
-    tsne_models = [j.out for j in jobs if j.label.endswith("for paper-adaptation")
-                   and j.key["type"] not in REFERENCE_MODELS]
-    stages.run("multimodality", {"tiny": tiny, "models": [j.key for j in jobs if j.out in tsne_models],
+    # the learned models' samples (references have no distribution to embed; the oracle needs truth):
+    # training seed 0 of each, named as the task names them (`ddpm`, `ddpm-indist`, ...)
+    tsne_models = {j.model: j.out for j in jobs if j.label.endswith("for paper-adaptation")
+                   and j.key["type"] not in REFERENCE_MODELS and j.train_seed == 0}
+    stages.run("multimodality", {"tiny": tiny, "models": [j.key for j in jobs if j.out in tsne_models.values()],
                                  "conditions": MULTIMODALITY_CONDITIONS},
                lambda: _multimodality(out / "multimodality", tiny, cache, log, tsne_models),
                files(out / "multimodality"))
@@ -262,10 +263,10 @@ MULTIMODALITY_CONDITIONS = {"multimodal": {}, "nominal": {}, "suspended-payload"
                             "battery-sag": {}, "hmm-regimes": {"scenarios": ["nominal"], "winds": ["hmm-regimes"]}}
 
 
-def _multimodality(out: Path, tiny: bool, cache, log, tsne_models=()) -> None:
+def _multimodality(out: Path, tiny: bool, cache, log, tsne_models: dict[str, Path] | None = None) -> None:
     """Table III, marginal and conditional, for each of :data:`MULTIMODALITY_CONDITIONS`, the density
     figures of two segments (Figs. 4/10/11) and, for the multimodal scenario, the t-SNE of observed H
-    against the samples of the paper-adaptation models (Fig. 5)."""
+    against the samples of the paper-adaptation models ``tsne_models`` ({name: checkpoint}; Fig. 5)."""
     from ddbench.analysis.figures import density_figure, segment_model_samples, tsne_figure
     from ddbench.analysis.conditional import DEFAULT_KS
     from ddbench.analysis.multimodality import analyse
@@ -295,10 +296,7 @@ def _multimodality(out: Path, tiny: bool, cache, log, tsne_models=()) -> None:
         for sgm in (segments // 4, segments // 2):
             density_figure(flights, sgm, segments, d / f"density-seg{sgm}.png")
         if scen == "multimodal" and tsne_models:
-            models = {}
-            for ck in tsne_models:
-                m = load_checkpoint(ck)
-                models[m.name if m.name not in models else f"{m.name}:{Path(ck).name}"] = m
+            models = {name: load_checkpoint(ck) for name, ck in tsne_models.items()}
             observed, samples = segment_model_samples(flights, models, segments // 2, segments, 0)
             tsne_figure(observed, samples, d / f"tsne-seg{segments // 2}.png", seed=0)
         log(f"multimodality ({scen}): {res.verdict.get('overall', '')}")
