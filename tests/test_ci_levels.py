@@ -34,3 +34,13 @@ def test_seed_spread_widens_the_two_level_interval_only():
 def test_single_seed_runs_have_no_rows():
     df = _records(0.005, np.random.default_rng(1))
     assert ci_levels(df[df["train_seed"] == 0], ["trajectory"], n_boot=200).empty
+
+
+def test_a_column_axis_with_missing_values_keys_as_nan():
+    """paper-adaptation's hover cell has no speed (NaN) beside the double-infinity cells: the column
+    keys read "nan" for it (pandas 3's astype(str) kept NaN missing and the join raised)."""
+    rng = np.random.default_rng(2)
+    a = _records(0.005, rng).assign(speed=0.35, payload=0.4)
+    b = _records(0.005, rng).assign(trajectory="hover", speed=np.nan, payload=0.4)
+    df = ci_levels(pd.concat([a, b], ignore_index=True), ["trajectory", "speed", "payload"], n_boot=200)
+    assert sorted(df["column"]) == ["complex-a|0.35|0.4", "hover|nan|0.4"]

@@ -52,7 +52,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ddbench.report.protocol import _improves, cell_rng, iqm, performance_profile
+from ddbench.report.protocol import _improves, cell_rng, column_keys, iqm, performance_profile
 from ddbench.report.tables import AXES as CELL_AXES
 
 YARDSTICK = "PID"
@@ -94,9 +94,7 @@ class BlockAggregate:
 
 
 def _cell_keys(df: pd.DataFrame) -> pd.Series:
-    axes = [a for a in CELL_AXES if a in df.columns]
-    keys = ["|".join(map(str, t)) for t in zip(*(df[a].tolist() for a in axes))] if axes else ["all"] * len(df)
-    return pd.Series(keys, index=df.index)
+    return pd.Series(column_keys(df, [a for a in CELL_AXES if a in df.columns]), index=df.index)
 
 
 def _flags(df: pd.DataFrame) -> tuple[pd.Series, pd.Series]:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ddbench.report.protocol import cell_rng, hierarchical_ci
+from ddbench.report.protocol import cell_rng, column_keys, hierarchical_ci
 
 COLUMNS = ("column", "method", "n_seeds", "n_flights", "mean", "width_seeds", "width_trials", "ratio")
 
@@ -38,7 +38,7 @@ def ci_levels(records: pd.DataFrame, columns: Sequence[str], *, metric: str = "r
     df = df[np.isfinite(df["_v"])]
     if df.empty:
         return pd.DataFrame(columns=COLUMNS)
-    df["_col"] = df[list(columns)].astype(str).agg("|".join, axis=1)
+    df["_col"] = column_keys(df, columns)
     rows = []
     for (col, method), g in df.sort_values(["_col", "method", "train_seed", "trial"]).groupby(["_col", "method"]):
         if g["train_seed"].nunique() < 2:

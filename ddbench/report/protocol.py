@@ -372,6 +372,15 @@ AGGREGATE_COLUMNS = ("method", "iqm", "iqm_ci_low", "iqm_ci_high", "poi", "poi_c
                      "poi_ci_high", "n_columns", "n_runs", "levels")
 
 
+def column_keys(records: pd.DataFrame, columns: Sequence[str]) -> list[str]:
+    """One "v1|v2|…" key per record from the values of ``columns`` (a table column or a cell), with
+    ``str`` of every value, so a missing value reads "nan" (a hover cell has no speed). Not
+    ``DataFrame.astype(str)``: from pandas 3 it keeps missing values missing, and joining fails."""
+    if not columns:
+        return ["all"] * len(records)
+    return ["|".join(map(str, t)) for t in zip(*(records[c].tolist() for c in columns))]
+
+
 def _prepare(records: pd.DataFrame, columns: Sequence[str], metric: str, seed_col: str | None,
              trial_col: str, source: str) -> pd.DataFrame:
     need = ["method", metric, trial_col, "status", *columns] + ([seed_col] if seed_col else [])
@@ -382,7 +391,7 @@ def _prepare(records: pd.DataFrame, columns: Sequence[str], metric: str, seed_co
     if not columns:
         raise UserError("columns: expected at least one records column that defines a table column")
     df = records.assign(_method=records["method"].astype(str),
-                        _col=records[list(columns)].astype(str).agg("|".join, axis=1),
+                        _col=column_keys(records, columns),
                         _seed=records[seed_col].to_numpy() if seed_col else 0,
                         _trial=records[trial_col].to_numpy(),
                         _v=pd.to_numeric(records[metric], errors="coerce").astype(float))
