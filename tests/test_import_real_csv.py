@@ -134,7 +134,8 @@ def test_trained_on_the_imported_flight_with_v_q_motor_all_of_it_in_training(sim
     assert code == 2 and "features" in err and len(err.strip().splitlines()) == 1, err
     # the held-out end of the flight: the network beats predicting the training mean there
     ds = SequenceDataset.from_logs(logs, horizon=4, context=20, features=FeatureSpec(("v", "q", "motor")))
-    base = np.sqrt(np.mean((ds.val.target[:, 0] - ds.train.target[:, 0].mean(0)) ** 2))
+    # (val_rmse_n is the norm over the three axes, as eval prediction's pred_rmse_n: the same here)
+    base = np.sqrt(np.mean(np.sum((ds.val.target[:, 0] - ds.train.target[:, 0].mean(0)) ** 2, axis=1)))
     assert res["val_rmse_n"] < base, (res["val_rmse_n"], base)
 
 

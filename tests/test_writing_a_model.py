@@ -73,7 +73,7 @@ def test_documented_model_and_controller_work(plugin, tmp_path):
     res = train_model("my-ridge", None, out=tmp_path / "ck", dataset=data, config={"alpha": 0.1})
     model = load_checkpoint(res["checkpoint"])
     assert type(model).__module__ == "my_models.ridge" and model.alpha == 0.1
-    zero_rmse = float(np.sqrt(np.mean(data.val.target[:, 0] ** 2)))
+    zero_rmse = float(np.sqrt(np.mean(np.sum(data.val.target[:, 0] ** 2, axis=1))))   # val_rmse_n's norm RMSE
     assert res["val_rmse_n"] < 0.5 * zero_rmse        # the linear residual is learnt
     # the controller, built as a task method builds it, holds a hover without a model
     ctrl = build_controller("pd-comp", params={"kp": 6.0}, has_model=False)
