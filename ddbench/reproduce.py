@@ -45,6 +45,8 @@ _EXTRA = ("linear-head", "ablations", "hidden-state", "agile")
 TUNED = ("PID", "L1", "INDI-AC", "GP-AC", "DNN-AC", "DM-AC")
 #: flights of tuning per method, and training flights per trial (full run; tiny: 1 and 1)
 TUNE_BUDGET, TUNE_FLIGHTS = 120, 6
+#: reference rows flown at the paper's gains beside the tuned pairs (the verdict's headroom and ridge)
+TUNED_REFERENCES = ("Nominal-AC", "Ridge-AC", "Oracle-AC")
 #: the one path speed of the tiny variant's blocks (m/s), except speed-scaled ones
 TINY_SPEED = 1.5
 #: the toy experiment under equal treatment, and the first wave's DDPM-only settings as its ablation
@@ -172,7 +174,8 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
 
 def _tuned_task(base, tune_dir: Path, tuned=TUNED):
     """paper-sim's cells flown with the paper's gains and with the gains tuned into ``tune_dir`` for
-    every ``tuned`` method, training seed 0 only (the models the gains were tuned with)."""
+    every ``tuned`` method, training seed 0 only (the models the gains were tuned with), beside the
+    :data:`TUNED_REFERENCES` rows at the paper's gains."""
     cfg = base.model_copy(deep=True)
     cfg.name, cfg.table, cfg.reference_method = "tuned-gains", "generic", "PID"
     cfg.description = "Tuned vs paper gains on paper-sim's cells (equal budget per method, ddbench tune)"
@@ -182,6 +185,7 @@ def _tuned_task(base, tune_dir: Path, tuned=TUNED):
     for m in tuned:
         methods[m] = base.methods[m]
         methods[f"{m} tuned"] = base.methods[m].model_copy(update={"gains": f"tuned:{tune_dir / _slug(m)}"})
+    methods.update({m: base.methods[m] for m in TUNED_REFERENCES if m in base.methods and m not in methods})
     cfg.methods = methods
     used = {ms.model for ms in methods.values() if ms.model}
     cfg.models = {k: v for k, v in cfg.models.items() if k in used}

@@ -64,6 +64,7 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     assert set(abl.loc[abl["method"] == "DM-AC ddim", "estimate"]) == {"sampler=ddim"}
     tuned = pd.read_parquet(out / "tuned-gains" / "records.parquet")
     assert {"PID", "PID tuned", "DM-AC", "DM-AC tuned"} <= set(tuned["method"])
+    assert {"Nominal-AC", "Ridge-AC", "Oracle-AC"} <= set(tuned["method"])     # its verdict's references
     for m in ("PID", "DM_AC"):
         assert json.loads((out / "tuned-gains" / "tune" / m / "tuned_gains.json").read_text())["gains"]
     r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "compare", str(tmp_path / "nothing")],
