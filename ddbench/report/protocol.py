@@ -23,7 +23,11 @@ model, so they are not independent replicates of the *method*; the statistics he
   statistical precipice"): :func:`iqm` (interquartile mean), :func:`stratified_ci` (stratified
   bootstrap: runs resampled within each column independently, numpy-vectorised),
   :func:`probability_of_improvement`, :func:`performance_profile` and its figure.
-* :func:`protocol_summary` / :func:`aggregate_summary` — the above from a records DataFrame.
+* :func:`protocol_summary` / :func:`aggregate_summary` — the above from a records DataFrame. The
+  report does not call them: ``report tables`` builds its cells in :mod:`ddbench.report.tables` and
+  its aggregates in :mod:`ddbench.report.aggregates`, which draws a training seed once for all
+  columns (one model flies every column); :func:`aggregate_summary` resamples each column's runs
+  independently, so with training seeds its intervals are narrower than the report's.
 
 With a single training seed every function degrades to the trial bootstrap (the trials are the
 top-level units) and says so: ``levels == 1``. Non-finite values are dropped first; degenerate
