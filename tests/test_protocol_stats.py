@@ -105,7 +105,7 @@ def test_bad_arguments_are_one_line_user_errors():
     with pytest.raises(UserError, match="seeds"):
         P.hierarchical_ci([1.0, 2.0], [0], n_boot=500)
     with pytest.raises(UserError, match="better"):
-        P.probability_of_improvement({"a": [1.0]}, {"a": [2.0]}, better="smaller")
+        P.improvement_probability(np.array([1.0]), np.array([2.0]), better="smaller")
 
 
 # ---- Holm ---------------------------------------------------------------------------------------
@@ -137,115 +137,34 @@ def test_iqm_is_the_25_percent_trimmed_mean_of_all_runs():
     assert P.iqm(cols) == pytest.approx(stats.trim_mean(x, 0.25))
 
 
-def test_stratified_iqm_ci_covers_the_true_iqm():
-    """Four columns with means 1 ± 0.5, 1 ± 1, ten runs each: the mixture is symmetric about 1, so
-    its interquartile mean is 1."""
-    rng = np.random.default_rng(3)
-    mus = {"a": 0.5, "b": 1.5, "c": 0.0, "d": 2.0}
-    R, hits = 200, 0
-    for _ in range(R):
-        runs = {k: rng.normal(m, 0.3, 10) for k, m in mus.items()}
-        ci = P.stratified_ci("iqm", runs, n_boot=1000, rng=rng)
-        assert ci.n_columns == 4 and ci.n_runs == 40
-        assert ci.ci_low <= ci.value <= ci.ci_high
-        hits += ci.ci_low <= 1.0 <= ci.ci_high
-    assert 0.88 <= hits / R <= 1.0, hits / R
-
-
-def test_probability_of_improvement():
+def test_improvement_probability_is_mann_whitney_with_ties_half():
     rng = np.random.default_rng(0)
-    y = {c: rng.normal(1.0, 0.1, 5) for c in "abc"}
-    x = {c: v - 1.0 for c, v in y.items()}          # every run of x has a lower error
-    assert P.probability_of_improvement(x, y, better="lower") == 1.0
-    assert P.probability_of_improvement(x, y, better="higher") == 0.0
-    assert P.probability_of_improvement(y, y, better="lower") == 0.5
-    ci = P.stratified_ci("poi", x, y, better="lower", n_boot=500)
-    assert (ci.value, ci.ci_low, ci.ci_high) == (1.0, 1.0, 1.0)
-    ci = P.stratified_ci("poi", y, y, better="lower", n_boot=500)
-    assert ci.value == 0.5 and ci.ci_low < 0.5 < ci.ci_high
-    # per column it is Mann–Whitney U / (n m) with ties ½, averaged over columns
-    a = {"c1": [1.0, 2.0, 2.0, 5.0], "c2": [0.0, 1.0]}
-    b = {"c1": [2.0, 3.0, 0.5], "c2": [1.0, 1.0, 4.0]}
-    u = [stats.mannwhitneyu(a[k], b[k]).statistic / (len(a[k]) * len(b[k])) for k in a]
-    assert P.probability_of_improvement(a, b, better="higher") == pytest.approx(np.mean(u))
-    assert P.probability_of_improvement(a, b, better="lower") == pytest.approx(1 - np.mean(u))
+    y = rng.normal(1.0, 0.1, 5)
+    assert P.improvement_probability(y - 1.0, y, better="lower") == 1.0    # every run has a lower error
+    assert P.improvement_probability(y - 1.0, y, better="higher") == 0.0
+    assert P.improvement_probability(y, y, better="lower") == 0.5
+    a, b = np.array([1.0, 2.0, 2.0, 5.0]), np.array([2.0, 3.0, 0.5])
+    u = stats.mannwhitneyu(a, b).statistic / (a.size * b.size)
+    assert P.improvement_probability(a, b, better="higher") == pytest.approx(u)
+    assert P.improvement_probability(a, b, better="lower") == pytest.approx(1 - u)
+    assert P.improvement_probability(np.array([np.inf]), np.array([9.0]), better="lower") == 0.0  # a crash ranks last
+    boot = np.stack([a, a + 10.0])                      # leading axes: bootstrap replicates
+    np.testing.assert_allclose(P.improvement_probability(boot, b, better="lower"), [1 - u, 0.0])
 
 
 def test_performance_profile_is_a_cdf_and_the_figure_is_written(tmp_path):
     rng = np.random.default_rng(1)
     mats = {"A": {c: rng.lognormal(0, 0.3, 5) for c in "xyz"},
             "B": {c: rng.lognormal(0.2, 0.3, 5) for c in "xyz"}}
-    df = P.performance_profiles(mats)
-    for _, g in df.groupby("method"):
-        f = g.sort_values("tau")["fraction"].to_numpy()
+    taus = np.linspace(0.0, max(v.max() for cols in mats.values() for v in cols.values()), 101)
+    for cols in mats.values():
+        f = P.performance_profile(cols, taus)
         assert np.all(np.diff(f) >= 0) and f[-1] == 1.0 and f[0] == 0.0
     assert P.performance_profile({"x": [0.5, 1.0, 2.0]}, [1.0])[0] == pytest.approx(2 / 3)
+    df = pd.concat([pd.DataFrame({"method": m, "tau": taus, "fraction": P.performance_profile(cols, taus)})
+                    for m, cols in mats.items()])
     out = P.performance_profile_figure(df, tmp_path / "profile.png", title="t")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in tmp_path.iterdir()] == ["profile.png"]
     with pytest.raises(DataError):
         P.performance_profile_figure(df.drop(columns="tau"), tmp_path / "bad.png")
-
-
-# ---- from records -------------------------------------------------------------------------------
-def records(rng, n_seeds=5, n_trials=6):
-    """Three methods on two columns; REF and SAME share a distribution, WORSE is +20 %."""
-    rows = []
-    for col, base in (("complex_a", 0.05), ("complex_b", 0.10)):
-        for s in range(n_seeds):
-            for t in range(n_trials):
-                shared = base * (1 + rng.normal(0, 0.05))
-                for m, f in (("REF", 1.0), ("SAME", 1.0), ("WORSE", 1.2)):
-                    v = shared * f * (1 + rng.normal(0, 0.03)) * (1 + 0.05 * rng.normal())
-                    rows.append({"method": m, "trajectory": col, "train_seed": s, "trial": t,
-                                 "rmse_m": v, "status": "ok"})
-    return pd.DataFrame(rows)
-
-
-def test_protocol_summary_rows_tests_and_exclusions():
-    df = records(np.random.default_rng(4))
-    crash = (df["method"] == "WORSE") & (df["trial"] == 0) & (df["train_seed"] == 0)
-    df.loc[crash, "status"] = "crashed"
-    df.loc[crash, "rmse_m"] = 9.0                  # a truncated-flight RMSE must not enter the mean
-    out = P.protocol_summary(df, ["trajectory"], reference="REF", n_boot=2000)
-    assert list(out.columns) == list(P.SUMMARY_COLUMNS) and len(out) == 6
-    assert (out["n_seeds"] == 5).all() and (out["levels"] == 2).all()
-    w = out[out["method"] == "WORSE"].set_index("column")
-    assert (w["excluded"] == 1).all() and (w["n_trials"] == 29).all() and (w["n_pairs"] == 29).all()
-    assert (w["mean"] < 0.2).all()
-    assert (w["p_holm"] < 0.01).all() and (w["diff_ci_low"] > 0).all()
-    same = out[out["method"] == "SAME"]
-    assert (same["p_holm"] > 0.05).all()
-    ref = out[out["method"] == "REF"]
-    assert ref["p"].isna().all() and ref["p_holm"].isna().all()
-    np.testing.assert_allclose(out["p_holm"], P.holm(out["p"]))
-    assert (out["ci_low"] <= out["mean"]).all() and (out["mean"] <= out["ci_high"]).all()
-    again = P.protocol_summary(df.sample(frac=1.0, random_state=0), ["trajectory"],
-                               reference="REF", n_boot=2000)
-    pd.testing.assert_frame_equal(out, again)       # row order of the records does not matter
-
-
-def test_protocol_summary_single_seed_and_bad_records():
-    df = records(np.random.default_rng(5), n_seeds=1, n_trials=8).drop(columns="train_seed")
-    out = P.protocol_summary(df, ["trajectory"], reference="REF", seed_col=None, n_boot=1000)
-    assert (out["levels"] == 1).all() and (out["n_seeds"] == 1).all()
-    with pytest.raises(DataError, match="train_seed"):
-        P.protocol_summary(df, ["trajectory"], reference="REF", n_boot=1000)
-    dup = pd.concat([df, df.iloc[:1]])
-    with pytest.raises(DataError, match="more than one record"):
-        P.protocol_summary(dup, ["trajectory"], reference="REF", seed_col=None, n_boot=1000)
-
-
-def test_aggregate_summary_iqm_poi_and_profiles_from_records():
-    df = records(np.random.default_rng(6))
-    agg = P.aggregate_summary(df, ["trajectory"], reference="REF", n_boot=1000).set_index("method")
-    assert agg.loc["REF", "iqm"] == pytest.approx(1.0, abs=0.03)      # normalised by itself
-    assert agg.loc["WORSE", "iqm"] == pytest.approx(1.2, abs=0.05)
-    assert agg.loc["WORSE", "poi"] < 0.1 and agg.loc["WORSE", "poi_ci_high"] < 0.5
-    assert agg.loc["SAME", "poi_ci_low"] < 0.5 < agg.loc["SAME", "poi_ci_high"]
-    assert np.isnan(agg.loc["REF", "poi"]) and (agg["n_columns"] == 2).all()
-    assert (agg["n_runs"] == 10).all() and (agg["levels"] == 2).all()
-    mats, _levels = P.run_scores(df, ["trajectory"], reference="REF")
-    prof = P.performance_profiles(mats)
-    at1 = prof[np.isclose(prof["tau"], prof["tau"].iloc[(prof["tau"] - 1.0).abs().argmin()])]
-    assert at1.set_index("method").loc["WORSE", "fraction"] < 0.2

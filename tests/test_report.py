@@ -85,6 +85,17 @@ def test_ci_contains_mean_and_shrinks_with_more_trials():
     assert w[1] < w[0]
 
 
+def test_cells_do_not_depend_on_the_order_of_the_records():
+    rec = synth_records()
+    a = tracking_table(rec, n_boot=N_BOOT)
+    b = tracking_table(rec.sample(frac=1.0, random_state=3), n_boot=N_BOOT)
+    assert a.cells.keys() == b.cells.keys()
+    for k, c in a.cells.items():
+        d = b.cells[k]
+        np.testing.assert_array_equal([c.mean, c.ci_low, c.ci_high, c.p, c.p_holm],
+                                      [d.mean, d.ci_low, d.ci_high, d.p, d.p_holm])
+
+
 def test_wilcoxon_small_for_clearly_better_large_for_identical():
     rec = synth_records()
     twin = rec[rec.method == "DM-AC"].assign(method="TWIN")   # exactly DM-AC's values

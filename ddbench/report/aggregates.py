@@ -52,7 +52,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ddbench.report.protocol import _improves, cell_rng, column_keys, iqm, performance_profile
+from ddbench.report.protocol import cell_rng, column_keys, improvement_probability, iqm, performance_profile
 from ddbench.report.tables import AXES as CELL_AXES
 
 YARDSTICK = "PID"
@@ -214,11 +214,12 @@ def aggregate_block(records: pd.DataFrame, reference: str, *, label: str = "", y
         if m != reference and reference in scores:
             both = [c for c in cols if c in scores[reference] and cols[c].values.size and scores[reference][c].values.size]
             if both:
-                poi = float(np.mean([_improves(cols[c].values, scores[reference][c].values, "lower") for c in both]))
+                poi = float(np.mean([improvement_probability(cols[c].values, scores[reference][c].values, "lower")
+                                     for c in both]))
                 rr = cell_rng(seed, "poi", label, m, reference)
                 xs = _resample_cells({c: cols[c] for c in both}, n_boot, rr)
                 ys = _resample_cells({c: scores[reference][c] for c in both}, n_boot, rr)
-                bp = np.mean([_improves(xs[c], ys[c], "lower") for c in both], axis=0)
+                bp = np.mean([improvement_probability(xs[c], ys[c], "lower") for c in both], axis=0)
                 poi_ci = _ci(bp, poi)
         seeds = [r.seeds for r in cols.values() if r.seeds is not None and np.unique(r.seeds).size >= 2]
         out.methods.append(MethodAggregate(m, val, _ci(q, val), poi, poi_ci, len(cols), int(pooled.size),

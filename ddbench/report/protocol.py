@@ -20,14 +20,10 @@ model, so they are not independent replicates of the *method*; the statistics he
   on the same (seed, trial), with a two-sided p-value for H0: E[d] = 0 (see its docstring).
 * :func:`holm` — Holm–Bonferroni step-down adjusted p-values.
 * rliable-style aggregates over a table's columns (Agarwal et al. 2021, "Deep RL at the edge of the
-  statistical precipice"): :func:`iqm` (interquartile mean), :func:`stratified_ci` (stratified
-  bootstrap: runs resampled within each column independently, numpy-vectorised),
-  :func:`probability_of_improvement`, :func:`performance_profile` and its figure.
-* :func:`protocol_summary` / :func:`aggregate_summary` — the above from a records DataFrame. The
-  report does not call them: ``report tables`` builds its cells in :mod:`ddbench.report.tables` and
-  its aggregates in :mod:`ddbench.report.aggregates`, which draws a training seed once for all
-  columns (one model flies every column); :func:`aggregate_summary` resamples each column's runs
-  independently, so with training seeds its intervals are narrower than the report's.
+  statistical precipice"): :func:`iqm` (interquartile mean), :func:`improvement_probability` and
+  :func:`performance_profile` with its figure. Their bootstrap, which draws a training seed once for
+  all columns (one trained model flies every column), is :mod:`ddbench.report.aggregates`; the
+  tables' cells are :mod:`ddbench.report.tables`. These are the only definitions of each.
 
 With a single training seed every function degrades to the trial bootstrap (the trials are the
 top-level units) and says so: ``levels == 1``. Non-finite values are dropped first; degenerate
@@ -267,90 +263,16 @@ def iqm(scores: ScoreMatrix | np.ndarray) -> float:
     return float(stats.trim_mean(x, 0.25)) if x.size else float("nan")
 
 
-def _improves(x, y, better: str):
-    """P(X better than Y) on the last axis pair: mean of 1[x ≻ y] + ½·1[x = y] over all (i, j)."""
+def improvement_probability(x, y, better: str):
+    """P(X better than Y), rliable's per-column probability of improvement: the Mann–Whitney
+    U/(n·m) that a random run of X beats a random run of Y, ties ½ — the mean of
+    1[x_i ≻ y_j] + ½·1[x_i = y_j] over all (i, j) of the last axis pair (leading axes broadcast, e.g.
+    bootstrap replicates). ``better``: "lower" (errors; +inf, a crash, then ranks last) or "higher"."""
+    if better not in ("lower", "higher"):
+        raise UserError(f"better = {better!r}: expected 'lower' (errors) or 'higher' (scores)")
     xi, yj = x[..., :, None], y[..., None, :]
     win = (xi < yj) if better == "lower" else (xi > yj)
     return win.mean(axis=(-2, -1)) + 0.5 * (xi == yj).mean(axis=(-2, -1))
-
-
-def _check_better(better: str | None) -> None:
-    if better not in ("lower", "higher"):
-        raise UserError(f"better = {better!r}: expected 'lower' (errors) or 'higher' (scores)")
-
-
-def probability_of_improvement(x: ScoreMatrix, y: ScoreMatrix, *, better: str) -> float:
-    """P(X > Y) of rliable: per column, the Mann–Whitney U/(n·m) that a random run of X is better
-    than a random run of Y (ties ½), averaged over the columns both have.
-
-    ``better="lower"`` (errors: improvement = lower error) or ``"higher"`` (scores). 0.5 = no
-    difference, 1 = every run of X beats every run of Y in every column.
-    """
-    _check_better(better)
-    keys = [k for k in x if k in y]
-    vals = []
-    for k in keys:
-        a, b = _clean({0: x[k]})[0], _clean({0: y[k]})[0]
-        if a.size and b.size:
-            vals.append(float(_improves(a, b, better)))
-    return float(np.mean(vals)) if vals else float("nan")
-
-
-@dataclass(frozen=True)
-class AggregateCI:
-    """A point estimate and its stratified-bootstrap percentile CI; n_columns, n_runs used."""
-
-    value: float
-    ci_low: float
-    ci_high: float
-    n_columns: int
-    n_runs: int
-
-
-def _resample(cols: list[np.ndarray], n_boot: int, rng: np.random.Generator) -> list[np.ndarray]:
-    """Each column's runs drawn with replacement, independently per column: (n_boot, n_c) each."""
-    return [c[rng.integers(0, c.size, (n_boot, c.size))] for c in cols]
-
-
-def stratified_ci(statistic: str, x: ScoreMatrix, y: ScoreMatrix | None = None, *,
-                  better: str | None = None, n_boot: int = 2000, level: float = 0.95,
-                  rng: Rng = 0) -> AggregateCI:
-    """Stratified bootstrap percentile CI of ``"iqm"`` (of x) or ``"poi"`` (P(x better than y);
-    ``better`` = "lower" or "higher" is then required, as in :func:`probability_of_improvement`).
-
-    Runs are resampled with replacement *within each column independently* (and independently for
-    x and y), never across columns (rliable ``StratifiedBootstrap``); the CI is
-    [q_{α/2}, q_{1−α/2}] of the ``n_boot`` replicates. A column with one run stays that run.
-    """
-    _check(n_boot, level)
-    nan = float("nan")
-    gen = np.random.default_rng(rng)
-    if statistic == "iqm":
-        cols = [c for c in _clean(x) if c.size]
-        if not cols:
-            return AggregateCI(nan, nan, nan, 0, 0)
-        value = iqm(np.concatenate(cols))
-        boot = stats.trim_mean(np.concatenate(_resample(cols, int(n_boot), gen), axis=1), 0.25,
-                               axis=1)
-        k, n_runs = len(cols), int(sum(c.size for c in cols))
-    elif statistic == "poi":
-        if y is None:
-            raise UserError("stratified_ci('poi'): a reference score matrix y is needed")
-        _check_better(better)
-        pairs = [(a, b) for a, b in ((_clean({0: x[kk]})[0], _clean({0: y[kk]})[0])
-                                     for kk in x if kk in y) if a.size and b.size]
-        if not pairs:
-            return AggregateCI(nan, nan, nan, 0, 0)
-        value = float(np.mean([_improves(a, b, better) for a, b in pairs]))
-        xs = _resample([a for a, _ in pairs], int(n_boot), gen)
-        ys = _resample([b for _, b in pairs], int(n_boot), gen)
-        boot = np.mean([_improves(a, b, better) for a, b in zip(xs, ys)], axis=0)
-        k, n_runs = len(pairs), int(sum(a.size for a, _ in pairs))
-    else:
-        raise UserError(f"statistic = {statistic!r}: expected 'iqm' or 'poi'")
-    a = 1.0 - float(level)
-    lo, hi = np.quantile(boot, [a / 2, 1.0 - a / 2])
-    return AggregateCI(value, min(float(lo), value), max(float(hi), value), k, n_runs)
 
 
 def performance_profile(scores: ScoreMatrix, taus) -> np.ndarray:
@@ -367,13 +289,8 @@ def performance_profile(scores: ScoreMatrix, taus) -> np.ndarray:
     return np.mean([(c[:, None] <= t[None, :]).mean(axis=0) for c in cols], axis=0)
 
 
-# ---- from records -------------------------------------------------------------------------------
+# ---- table columns and profile figures ----------------------------------------------------------
 PROFILE_COLUMNS = ("method", "tau", "fraction")
-SUMMARY_COLUMNS = ("column", "method", "mean", "ci_low", "ci_high", "n_seeds", "n_trials", "levels",
-                   "total", "excluded", "diff", "diff_ci_low", "diff_ci_high", "p", "p_holm",
-                   "n_pairs")
-AGGREGATE_COLUMNS = ("method", "iqm", "iqm_ci_low", "iqm_ci_high", "poi", "poi_ci_low",
-                     "poi_ci_high", "n_columns", "n_runs", "levels")
 
 
 def column_keys(records: pd.DataFrame, columns: Sequence[str]) -> list[str]:
@@ -385,154 +302,10 @@ def column_keys(records: pd.DataFrame, columns: Sequence[str]) -> list[str]:
     return ["|".join(map(str, t)) for t in zip(*(records[c].tolist() for c in columns))]
 
 
-def _prepare(records: pd.DataFrame, columns: Sequence[str], metric: str, seed_col: str | None,
-             trial_col: str, source: str) -> pd.DataFrame:
-    need = ["method", metric, trial_col, "status", *columns] + ([seed_col] if seed_col else [])
-    missing = [c for c in need if c not in records.columns]
-    if missing:
-        raise DataError(f"{source}: missing column{'s' if len(missing) > 1 else ''} "
-                        f"{', '.join(missing)} (has: {', '.join(map(str, records.columns[:20]))})")
-    if not columns:
-        raise UserError("columns: expected at least one records column that defines a table column")
-    df = records.assign(_method=records["method"].astype(str),
-                        _col=column_keys(records, columns),
-                        _seed=records[seed_col].to_numpy() if seed_col else 0,
-                        _trial=records[trial_col].to_numpy(),
-                        _v=pd.to_numeric(records[metric], errors="coerce").astype(float))
-    dup = df.duplicated(["_method", "_col", "_seed", "_trial"])
-    if dup.any():
-        r = df[dup].iloc[0]
-        raise DataError(f"{source}: method {r['_method']} column {r['_col']} has more than one "
-                        f"record for (train seed {r['_seed']}, trial {r['_trial']}); expected one "
-                        f"per (method, column, {seed_col or 'seed'}, {trial_col})")
-    # a canonical order, so that the resamples do not depend on the order of the records
-    return df.sort_values(["_col", "_method", "_seed", "_trial"], kind="stable")
-
-
-def protocol_summary(records: pd.DataFrame, columns: Sequence[str], *, metric: str = "rmse_m",
-                     reference: str | None = "DM-AC", seed_col: str | None = "train_seed",
-                     trial_col: str = "trial", completed: Sequence[str] = ("ok",),
-                     n_boot: int = 10_000, level: float = 0.95, seed: int = 0,
-                     source: str = "records") -> pd.DataFrame:
-    """One row per (table column, method): μ̂ ± hierarchical CI and the test against ``reference``.
-
-    ``columns``: the records columns whose value combination is a table column (e.g.
-    ``["trajectory"]`` or ``["payload", "speed", "wind"]``); the row's ``column`` is their values
-    joined by ``|``. Only records whose ``status`` is in ``completed`` (default: completed flights,
-    ``"ok"``) with a finite ``metric`` enter the statistics; ``total``/``excluded`` count the rest
-    (crashed, failed, infeasible). ``seed_col=None`` declares single-seed records (levels 1).
-
-    ``diff``/``diff_ci_*``/``p``: :func:`paired_hierarchical` of (method − reference), paired on
-    (seed, trial) where both completed; ``n_pairs`` pairs. ``p_holm``: :func:`holm` over every
-    non-NaN ``p`` of the whole table (all columns and methods). Reference rows have NaN there.
-    Every cell has its own generator :func:`cell_rng` (seed, method, column).
-    """
-    _check(n_boot, level)
-    df = _prepare(records, columns, metric, seed_col, trial_col, source)
-    use = df["status"].astype(str).isin(list(completed)) & np.isfinite(df["_v"])
-    rows = []
-    for (col, method), g in df.groupby(["_col", "_method"], sort=True):
-        ok = g[use.loc[g.index]]
-        ci = hierarchical_ci(ok["_v"], ok["_seed"], n_boot=n_boot, level=level,
-                             rng=cell_rng(seed, method, col))
-        row = {"column": col, "method": method, "mean": ci.mean, "ci_low": ci.ci_low,
-               "ci_high": ci.ci_high, "n_seeds": ci.n_seeds, "n_trials": ci.n_trials,
-               "levels": ci.levels, "total": len(g), "excluded": len(g) - ci.n_trials,
-               "diff": np.nan, "diff_ci_low": np.nan, "diff_ci_high": np.nan, "p": np.nan,
-               "n_pairs": 0}
-        if reference is not None and method != reference:
-            ref = df[use & (df["_col"] == col) & (df["_method"] == reference)]
-            pair = ok[["_seed", "_trial", "_v"]].merge(ref[["_seed", "_trial", "_v"]],
-                                                       on=["_seed", "_trial"], suffixes=("", "_r"))
-            pair = pair.sort_values(["_seed", "_trial"], kind="stable")
-            if len(pair):
-                t = paired_hierarchical(pair["_v"], pair["_v_r"], pair["_seed"], n_boot=n_boot,
-                                        level=level, rng=cell_rng(seed, method, reference, col))
-                row.update(diff=t.mean_diff, diff_ci_low=t.ci_low, diff_ci_high=t.ci_high, p=t.p,
-                           n_pairs=t.n_pairs)
-        rows.append(row)
-    out = pd.DataFrame(rows, columns=[c for c in SUMMARY_COLUMNS if c != "p_holm"])
-    out.insert(out.columns.get_loc("p") + 1, "p_holm", holm(out["p"].to_numpy(dtype=float)))
-    return out
-
-
-def run_scores(records: pd.DataFrame, columns: Sequence[str], *, metric: str = "rmse_m",
-               reference: str | None = "DM-AC", seed_col: str | None = "train_seed",
-               trial_col: str = "trial", completed: Sequence[str] = ("ok",),
-               normalise: bool = True, source: str = "records") -> tuple[dict[str, dict], int]:
-    """Score matrices {method: {column: run scores}} and the level of a run (2 seeds, 1 trials).
-
-    A *run* is one trained model: its score is the mean of its completed trials in that column.
-    With a single training seed in the whole table the runs are the trials (levels 1). With
-    ``normalise`` each score is divided by the reference method's mean run score in the same
-    column (1 = the reference's level; for errors < 1 is better), so columns of different scale can
-    be pooled (IQM, profiles); probability of improvement does not depend on it.
-    """
-    df = _prepare(records, columns, metric, seed_col, trial_col, source)
-    df = df[df["status"].astype(str).isin(list(completed)) & np.isfinite(df["_v"])]
-    levels = 2 if df["_seed"].nunique() >= 2 else 1
-    unit = "_seed" if levels == 2 else "_trial"
-    runs = df.groupby(["_method", "_col", unit])["_v"].mean()
-    out: dict[str, dict] = {}
-    for (m, c), s in runs.groupby(level=[0, 1]):
-        out.setdefault(str(m), {})[str(c)] = s.to_numpy(dtype=float)
-    if normalise:
-        if reference is None or reference not in out:
-            raise UserError(f"normalise by reference {reference!r}: not among the methods "
-                            f"({', '.join(sorted(out))})")
-        scale = {c: float(np.mean(v)) for c, v in out[reference].items()}
-        bad = [c for c, v in scale.items() if not v > 0.0]
-        if bad:
-            raise DataError(f"{source}: reference {reference} has a mean {metric} ≤ 0 in column "
-                            f"{bad[0]}; cannot normalise by it")
-        out = {m: {c: v / scale[c] for c, v in cols.items() if c in scale} for m, cols in out.items()}
-    return out, levels
-
-
-def aggregate_summary(records: pd.DataFrame, columns: Sequence[str], *, metric: str = "rmse_m",
-                      reference: str = "DM-AC", better: str = "lower",
-                      seed_col: str | None = "train_seed", trial_col: str = "trial",
-                      completed: Sequence[str] = ("ok",), n_boot: int = 2000, level: float = 0.95,
-                      seed: int = 0, source: str = "records") -> pd.DataFrame:
-    """One row per method: IQM of the reference-normalised run scores over all columns with its
-    stratified CI, and P(method better than ``reference``) with its stratified CI (NaN for the
-    reference itself). ``better`` states the direction ("lower" for errors)."""
-    _check_better(better)
-    mats, levels = run_scores(records, columns, metric=metric, reference=reference,
-                              seed_col=seed_col, trial_col=trial_col, completed=completed,
-                              source=source)
-    rows = []
-    for m in sorted(mats):
-        q = stratified_ci("iqm", mats[m], n_boot=n_boot, level=level, rng=cell_rng(seed, m, "iqm"))
-        row = {"method": m, "iqm": q.value, "iqm_ci_low": q.ci_low, "iqm_ci_high": q.ci_high,
-               "poi": np.nan, "poi_ci_low": np.nan, "poi_ci_high": np.nan,
-               "n_columns": q.n_columns, "n_runs": q.n_runs, "levels": levels}
-        if m != reference:
-            p = stratified_ci("poi", mats[m], mats[reference], better=better, n_boot=n_boot,
-                              level=level, rng=cell_rng(seed, m, reference, "poi"))
-            row.update(poi=p.value, poi_ci_low=p.ci_low, poi_ci_high=p.ci_high)
-        rows.append(row)
-    return pd.DataFrame(rows, columns=list(AGGREGATE_COLUMNS))
-
-
-def performance_profiles(mats: Mapping[str, ScoreMatrix], taus=None, n_tau: int = 201) -> pd.DataFrame:
-    """Long table (method, tau, fraction) of :func:`performance_profile` per method.
-
-    ``taus`` default: ``n_tau`` points from 0 to the largest score of any method (so every
-    profile reaches 1)."""
-    if taus is None:
-        top = max((float(np.max(np.asarray(v, float)[np.isfinite(v)])) for cols in mats.values()
-                   for v in cols.values() if np.isfinite(v).any()), default=1.0)
-        taus = np.linspace(0.0, top, int(n_tau))
-    taus = np.asarray(taus, dtype=float)
-    parts = [pd.DataFrame({"method": m, "tau": taus, "fraction": performance_profile(cols, taus)})
-             for m, cols in mats.items()]
-    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=list(PROFILE_COLUMNS))
-
-
 def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str = "",
                                xlabel: str = "τ (error / reference mean error)", logx: bool = False) -> Path:
-    """Step plot F(τ) per method from :func:`performance_profiles` output; PNG written atomically
+    """Step plot F(τ) per method from a long table (method, tau, fraction) of :func:`performance_profile`
+    values (``ddbench.report.aggregates.aggregate_block`` builds it); PNG written atomically
     (matplotlib ``Figure``, no pyplot state, i.e. the Agg canvas). ``logx``: τ on a log axis (ratios
     spanning decades; τ ≤ 0 is then not drawn)."""
     missing = [c for c in PROFILE_COLUMNS if c not in df.columns]

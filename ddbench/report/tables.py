@@ -259,6 +259,10 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
     seeded = "train_seed" in df.columns and pd.to_numeric(df["train_seed"], errors="coerce").notna().any()
     if seeded:
         df = df.assign(train_seed=pd.to_numeric(df["train_seed"], errors="coerce").fillna(-1).astype(int))
+    # a canonical order: the bootstrap draws trials by position, and a run writes its records in the
+    # order its cells finished, which varies with the workers
+    df = df.sort_values(["_row", "_col", *(c for c in ("train_seed", "trial", "seed") if c in df.columns)],
+                        kind="stable")
     pair_on = [p for i, p in enumerate(pair_on) if p in df.columns and
                (i == 0 or (df.groupby("_col")[p].nunique() > 1).any())]
     if seeded and pair_on:
