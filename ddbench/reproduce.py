@@ -41,12 +41,13 @@ from ddbench.provenance import provenance
 TASKS = ("paper-sim", "paper-adaptation", "hover-horizon", "linear-head", "ablations", "hidden-state", "agile")
 #: tasks whose tiny variant keeps only its first block and a few methods (the paper tasks keep all blocks)
 _EXTRA = ("linear-head", "ablations", "hidden-state", "agile")
+#: reference rows of the tuned-gains table (the verdict's headroom and ridge): always flown at the paper's
+#: gains; in the full run tuned as well, so that tuned learned rows meet tuned references (equal treatment)
+TUNED_REFERENCES = ("Nominal-AC", "Ridge-AC", "Oracle-AC")
 #: the methods tuned with an equal budget on paper-sim's training primitives (results/tuned-gains)
-TUNED = ("PID", "L1", "INDI-AC", "GP-AC", "DNN-AC", "DM-AC")
+TUNED = ("PID", "L1", "INDI-AC", "GP-AC", "DNN-AC", "DM-AC", *TUNED_REFERENCES)
 #: flights of tuning per method, and training flights per trial (full run; tiny: 1 and 1)
 TUNE_BUDGET, TUNE_FLIGHTS = 120, 6
-#: reference rows flown at the paper's gains beside the tuned pairs (the verdict's headroom and ridge)
-TUNED_REFERENCES = ("Nominal-AC", "Ridge-AC", "Oracle-AC")
 #: the one path speed of the tiny variant's blocks (m/s), except speed-scaled ones
 TINY_SPEED = 1.5
 #: the toy experiment under equal treatment, and the first wave's DDPM-only settings as its ablation

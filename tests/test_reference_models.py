@@ -175,6 +175,16 @@ def test_verdict_does_not_discriminate_when_ridge_ties_the_learned_model():
     assert v.verdict == DOES_NOT and "ridge" in v.reason and v.best_learned in ("DM-AC", "GP-AC")
 
 
+def test_verdict_tests_against_the_strongest_variant_of_a_reference():
+    """A reference flown twice (paper and tuned gains): the learned row must beat the better one."""
+    df = _records({**BASE, "INDI-AC": ("indi", 0.060), "Ridge-AC": ("ridge", 0.050), "Ridge-AC tuned": ("ridge", 0.030),
+                   "DM-AC tuned": ("ddpm", 0.030)})
+    (v,) = table_verdicts(tracking_table(df))
+    assert v.verdict == DOES_NOT and "ridge" in v.reason and v.best_learned == "DM-AC tuned"
+    (v,) = table_verdicts(tracking_table(df[df["method"] != "Ridge-AC tuned"]))
+    assert v.verdict == DISCRIMINATES
+
+
 def test_verdict_headroom_is_unbounded_when_the_nominal_row_always_crashes():
     df = _records({**BASE, "INDI-AC": ("indi", 0.060), "Ridge-AC": ("ridge", 0.050), "DM-AC": ("ddpm", 0.030)})
     df.loc[df.method == "Nominal-AC", ["crashed", "status"]] = [True, "crashed"]

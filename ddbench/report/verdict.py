@@ -4,7 +4,9 @@ For a column whose metric is an error (lower is better), with rows classified by
 (:func:`role`):
 
 * headroom  h = x̄_nominal − x̄_oracle: how much a model could improve on "knows nothing" (the row
-  flying the ``nominal`` model, else ``zero``) up to "knows the true residual" (``oracle``);
+  flying the ``nominal`` model, else ``zero``) up to "knows the true residual" (``oracle``); a role
+  flown in several variants (e.g. at the paper's and at tuned gains) is represented by its strongest
+  row, the lowest mean, here and for the references below, so the verdict is the conservative one;
 * position of each row r, (x̄_nominal − x̄_r) / h: 0 = no better than no model, 1 = as good as the oracle;
 * the best learned row (lowest mean among rows whose model is not a reference) is tested against the
   ``indi`` and ``ridge`` rows with the table's paired test (:func:`ddbench.report.tables.paired_test`:
@@ -73,13 +75,15 @@ class ColumnVerdict:
         return asdict(self)
 
 
-def _pick(rows: list[str], roles: dict[str, str], want: str, prefer_model: str | None = None,
-          models: dict[str, str] | None = None) -> str | None:
+def _pick(rows: list[str], roles: dict[str, str], want: str, mean: dict[str, float],
+          prefer_model: str | None = None, models: dict[str, str] | None = None) -> str | None:
+    """The row that stands for reference role ``want``: its strongest variant (lowest mean), so that a
+    table flying a reference twice (e.g. at the paper's and at tuned gains) is judged conservatively."""
     cand = [r for r in rows if roles.get(r) == want]
     if prefer_model and models:
         pref = [r for r in cand if models.get(r) == prefer_model]
         cand = pref or cand
-    return cand[0] if cand else None
+    return min(cand, key=lambda r: mean[r]) if cand else None
 
 
 def table_verdicts(table) -> list[ColumnVerdict]:
@@ -97,7 +101,7 @@ def table_verdicts(table) -> list[ColumnVerdict]:
         label = f"{col.group}: {col.label}" if col.group else col.label
         present = [r for r in table.rows if (c := table.cells.get((r, col.key))) and c.n > 0 and np.isfinite(c.mean)]
         mean = {r: table.cells[(r, col.key)].mean for r in present}
-        nominal = _pick(present, roles, "nominal", "nominal", table.models)
+        nominal = _pick(present, roles, "nominal", mean, "nominal", table.models)
         # a nominal-model row that completed no flight (it crashed in every trial) is worse than any
         # completed flight: the headroom is unbounded
         crashed_nominal = None
@@ -105,7 +109,7 @@ def table_verdicts(table) -> list[ColumnVerdict]:
             cands = [r for r in table.rows if roles.get(r) == "nominal" and (c := table.cells.get((r, col.key)))
                      and c.n == 0 and c.crashed > 0]
             crashed_nominal = cands[0] if cands else None
-        oracle = _pick(present, roles, "oracle")
+        oracle = _pick(present, roles, "oracle", mean)
         v = ColumnVerdict(label, col.metric, NO_VERDICT, "", nominal=nominal or crashed_nominal, oracle=oracle)
         key_of[label] = col.key
         out.append(v)
@@ -125,7 +129,7 @@ def table_verdicts(table) -> list[ColumnVerdict]:
         learned = [r for r in present if roles[r] == "learned"]
         v.best_learned = min(learned, key=lambda r: mean[r]) if learned else None
         for ref in ("indi", "ridge"):
-            r_ref = _pick(present, roles, ref)
+            r_ref = _pick(present, roles, ref, mean)
             if v.best_learned is None or r_ref is None:
                 continue
             a, b = table.paired.get((v.best_learned, col.key)), table.paired.get((r_ref, col.key))

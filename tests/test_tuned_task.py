@@ -1,0 +1,25 @@
+"""The tuned-gains task treats references as the learned rows: tuned with the same budget where the
+learned rows are, and always flown at the paper's gains too (reproduce's ``_tuned_task``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ddbench.eval.task import load_task
+from ddbench.reproduce import TUNED, TUNED_REFERENCES, _slug, _tuned_task
+
+
+def test_full_run_tunes_the_references_with_the_learned_rows():
+    cfg = _tuned_task(load_task("paper-sim"), Path("tune"))
+    for m in TUNED:
+        assert m in cfg.methods and cfg.methods[m].gains == "paper"
+        assert cfg.methods[f"{m} tuned"].gains == f"tuned:{Path('tune') / _slug(m)}"
+    for m in TUNED_REFERENCES:
+        assert f"{m} tuned" in cfg.methods
+    assert cfg.train_seeds == [0] and cfg.reference_method == "PID"
+
+
+def test_tiny_run_keeps_the_references_at_the_paper_gains():
+    cfg = _tuned_task(load_task("paper-sim"), Path("tune"), ("PID", "DM-AC"))
+    assert set(cfg.methods) == {"PID", "PID tuned", "DM-AC", "DM-AC tuned", *TUNED_REFERENCES}
+    assert all(cfg.methods[m].gains == "paper" for m in TUNED_REFERENCES)
