@@ -203,4 +203,9 @@ def render_verdicts_markdown(table, verdicts: list[ColumnVerdict]) -> str:
               f"both the indi and the ridge rows with Holm-corrected p < {ALPHA:g} (paired two-level "
               f"bootstrap over training seeds and trials; one Holm family per table), with at least two "
               f"training seeds.")]
+    roles = [role(table.models.get(r)) for r in table.rows]
+    several = [x for x in ("nominal", "oracle", "indi", "ridge") if roles.count(x) > 1]
+    if several:
+        lines.append(f"- Flown in several variants here: {', '.join(several)}. Each role counts as its lowest-mean "
+                     "row in the column (the strongest reference, so the verdict is the conservative one).")
     return "\n".join(lines) + "\n"
