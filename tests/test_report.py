@@ -315,6 +315,16 @@ def test_figures_are_written_and_non_empty(tmp_path):
     assert not [p for p in (tmp_path / "figures").iterdir() if p.name.startswith(".")]
 
 
+def test_capped_flight_plots_cover_every_method_before_a_second_seed(tmp_path):
+    write_run(tmp_path, synth_records(4), "generic")
+    (tmp_path / "flights").mkdir()
+    for s in range(3):
+        _flight("DM-AC", "complex_a", 0.01).save(tmp_path / "flights" / f"DM-AC-c1-s{s}_t0.parquet")
+    _flight("GP-AC", "complex_a", 0.05).save(tmp_path / "flights" / "GP-AC-c1-s0_t0.parquet")
+    names = {f.name for f in make_figures(tmp_path, max_flights=2) if f.name.startswith("flight-")}
+    assert names == {"flight-DM-AC-c1-s0_t0.png", "flight-GP-AC-c1-s0_t0.png"}
+
+
 def test_figures_with_nothing_to_plot(tmp_path):
     with pytest.raises(DataError, match="nothing to plot"):
         make_figures(tmp_path)

@@ -121,12 +121,21 @@ def error_overlay(logs: list[tuple[str, FlightLog]], path: str | Path, title: st
     return save_figure(fig, path)
 
 
+def _replicate_order(f: Path) -> tuple:
+    """Sort key of a saved flight ``METHOD-CELL-s{train seed}_t{trial}``: every method's and cell's first
+    replicate (training seed 0, trial 0) before any second one, so that a capped set of flight plots
+    covers the methods instead of one method's seeds."""
+    m = re.search(r"-s(\d+)_t(\d+)$", f.stem)
+    return (int(m[1]), int(m[2]), f.stem) if m else (0, 0, f.stem)
+
+
 def make_figures(run_dir: str | Path, out_dir: str | Path | None = None,
                  max_flights: int = 40) -> list[Path]:
     """Write the figures of ``run_dir`` into ``out_dir`` (default ``run_dir/figures``).
 
     Bar charts need ``records.parquet``; tracking and error plots need ``run_dir/flights/*.parquet``
-    (at most ``max_flights`` per-flight plots). Raises DataError when there is nothing to plot.
+    (at most ``max_flights`` per-flight plots, first replicates first: :func:`_replicate_order`).
+    Raises DataError when there is nothing to plot.
     """
     run_dir = Path(run_dir)
     out = Path(out_dir) if out_dir is not None else run_dir / "figures"
@@ -138,10 +147,11 @@ def make_figures(run_dir: str | Path, out_dir: str | Path | None = None,
     files = sorted(f for f in flight_dir.rglob("*.parquet") if not f.name.startswith(".")) \
         if flight_dir.is_dir() else []
     by_traj: dict[str, list[tuple[str, FlightLog]]] = defaultdict(list)
-    for i, f in enumerate(files):
+    plotted = set(sorted(files, key=_replicate_order)[:max_flights])
+    for f in files:
         log = FlightLog.load(f)
         label = _label(log, f.stem)
-        if i < max_flights:
+        if f in plotted:
             written.append(tracking_plot(log, out / f"flight-{_safe(f.stem)}.png",
                                          title=f"{f.stem}: {label}"))
         by_traj[str(log.meta.get("trajectory", "all"))].append((label, log))
