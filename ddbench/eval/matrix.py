@@ -20,6 +20,7 @@ every method sees the same seeds in the same condition, so comparisons are paire
 from __future__ import annotations
 
 import os
+import re
 import time
 import traceback
 import zlib
@@ -149,6 +150,24 @@ def train_jobs(cfg: TaskConfig, data_dir: Path, cache: Path, data_dirs: dict[str
                                  d, model_dir(m, cfg, d, cache, s), model=m, train_seed=s))
     return jobs
 
+
+
+def seed_cell_id(cell_id: str, train_seed: int) -> str:
+    """The id of a cell's flights with one training seed's model: ``{cell_id}-s{seed}``."""
+    return f"{cell_id}-s{train_seed}"
+
+
+def flight_stem(cell_id: str, trial: int) -> str:
+    """File stem of a saved flight: ``{cell_id}_t{trial}``, the cell id a :func:`seed_cell_id` when
+    the cell is flown once per training seed (:func:`flight_replicate` reads both back)."""
+    return f"{cell_id}_t{trial}"
+
+
+def flight_replicate(stem: str) -> tuple[int, int]:
+    """(training seed, trial) of a :func:`flight_stem`; seed 0 for a cell flown once for every seed,
+    (0, 0) for a name of another form."""
+    m = re.search(r"(?:-s(\d+))?_t(\d+)$", stem)
+    return (int(m[1] or 0), int(m[2])) if m else (0, 0)
 
 @dataclass(frozen=True)
 class TrainJob:
@@ -280,7 +299,7 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
         recs.append({**base, "trial": i, "seed": seed, "status": status, "message": "", **m,
                      "max_tw": feas[i]["max_tw"], "feasible": feas[i]["feasible"]})
         if i < job.get("save_flights", 0):
-            log.save(flights_dir / f"{cell['cell_id']}_t{i}.parquet")
+            log.save(flights_dir / f"{flight_stem(cell['cell_id'], i)}.parquet")
     return _per_train_seed(job, recs)
 
 
@@ -421,7 +440,7 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
         for ts in fly_seeds:
             cell = dict(cell0)
             if len(fly_seeds) > 1:
-                cell["cell_id"] = f"{cell0['cell_id']}-s{ts}"
+                cell["cell_id"] = seed_cell_id(cell0["cell_id"], ts)
             record_seeds = [ts] if len(fly_seeds) > 1 else list(cfg.train_seeds)
             ck = ckpts.get((ms.model, ts)) if ms.model else None
             h = config_hash({"cell": cell, "method": method,

@@ -122,11 +122,12 @@ def error_overlay(logs: list[tuple[str, FlightLog]], path: str | Path, title: st
 
 
 def _replicate_order(f: Path) -> tuple:
-    """Sort key of a saved flight ``METHOD-CELL-s{train seed}_t{trial}``: every method's and cell's first
-    replicate (training seed 0, trial 0) before any second one, so that a capped set of flight plots
-    covers the methods instead of one method's seeds."""
-    m = re.search(r"-s(\d+)_t(\d+)$", f.stem)
-    return (int(m[1]), int(m[2]), f.stem) if m else (0, 0, f.stem)
+    """Sort key of a saved flight: every method's and cell's first replicate (training seed 0, trial 0)
+    before any second one, so that a capped set of flight plots covers the methods instead of one
+    method's seeds."""
+    from ddbench.eval.matrix import flight_replicate
+
+    return (*flight_replicate(f.stem), f.stem)
 
 
 def make_figures(run_dir: str | Path, out_dir: str | Path | None = None,
