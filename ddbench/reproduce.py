@@ -50,6 +50,10 @@ TUNED = ("PID", "L1", "INDI-AC", "GP-AC", "DNN-AC", "DM-AC", *TUNED_REFERENCES)
 TUNE_BUDGET, TUNE_FLIGHTS = 120, 6
 #: the one path speed of the tiny variant's blocks (m/s), except speed-scaled ones
 TINY_SPEED = 1.5
+#: the formats every task's tables are written in
+TABLE_FORMATS = ("md", "latex", "csv")
+#: per-flight tracking plots of a tiny task (the full run plots make_figures' default, first replicates first)
+TINY_FLIGHT_PLOTS = 4
 #: the toy experiment under equal treatment, and the first wave's DDPM-only settings as its ablation
 TOYS = ("toy", "toy-ddpm-only")
 
@@ -100,7 +104,7 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
               log: Callable[[str], None] = print, cache: str | Path | None = None) -> dict[str, Any]:
     from ddbench.eval.matrix import run_matrix
     from ddbench.eval.task import load_task
-    from ddbench.report.tables import make_tables
+    from ddbench.report.tables import build_tables, make_tables
 
     from ddbench.stages import Stages
 
@@ -123,12 +127,12 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
         def run_task(cfg=cfg, run_dir=run_dir, name=name):
             log(f"== {name}: {cfg.description}")
             run_matrix(cfg, run_dir, workers=workers, resume=resume, cache=cache, log=log)
-            for fmt in ("md", "latex", "csv"):
-                make_tables(run_dir, fmt)
+            tables = build_tables(run_dir)
+            make_tables(run_dir, TABLE_FORMATS, tables=tables)
             try:
                 from ddbench.report.figures import make_figures
 
-                make_figures(run_dir)
+                make_figures(run_dir, tables=tables, **({"max_flights": TINY_FLIGHT_PLOTS} if tiny else {}))
             except Exception as err:  # figures are a convenience; the tables are the result
                 log(f"figures for {name} skipped: {err}")
             if name == "hover-horizon":
@@ -224,8 +228,7 @@ def _tuning(paper_sim, out: Path, stages, tiny: bool, workers: int, cache, log, 
 
     def run_tuned():
         run_matrix(cfg, run_dir, workers=workers, resume=True, cache=cache, log=log)
-        for fmt in ("md", "latex", "csv"):
-            make_tables(run_dir, fmt)
+        make_tables(run_dir, TABLE_FORMATS)
 
     stages.run("tuned-gains", {"task": cfg.model_dump(mode="json"), "tiny": tiny}, run_tuned,
                lambda: (p for p in run_dir.rglob("*") if p.is_file() and tdir not in p.parents))
@@ -312,8 +315,8 @@ def _toy_config(name: str, tiny: bool):
     from ddbench.eval.task import builtin_tasks
 
     cfg = toy.load_toy_config(builtin_tasks(matrix_only=False)[name])
-    if tiny:  # one seed, two initial conditions, short training
-        cfg = cfg.model_copy(update={"seeds": [0], "x0": [-1.0, 1.0]})
+    if tiny:  # one seed, two initial conditions, short training, 2 s of closed loop (its last second scored)
+        cfg = cfg.model_copy(update={"seeds": [0], "x0": [-1.0, 1.0], "sim_s": 2.0})
         cfg.dnn.steps = 200
         cfg.ddpm.steps = 300
     return cfg

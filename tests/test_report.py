@@ -272,6 +272,26 @@ def test_prediction_table_coverage_best_is_closest_to_target():
     assert [r for r in t.rows if t.cells[(r, t.columns[0].key)].best] == ["DM-AC"]
 
 
+def test_several_formats_at_once_write_what_one_call_each_writes(tmp_path):
+    """reproduce renders md, latex and csv from one computation of the tables; the files are the
+    ones three separate calls write."""
+    rec = synth_records()
+    (tmp_path / "one").mkdir()
+    (tmp_path / "each").mkdir()
+    one, each = write_run(tmp_path / "one", rec), write_run(tmp_path / "each", rec)
+    first = make_tables(one, ("latex", "md", "csv"), n_boot=N_BOOT)
+    for fmt in ("md", "latex", "csv"):
+        out = make_tables(each, fmt, n_boot=N_BOOT)
+    assert first["tracking"] == make_tables(each, "latex", n_boot=N_BOOT)["tracking"]   # the first format's text
+    files = sorted(p.relative_to(one) for p in (one / "tables").iterdir())
+    assert files == sorted(p.relative_to(each) for p in (each / "tables").iterdir()) and len(files) >= 5
+    for f in files:
+        assert (one / f).read_bytes() == (each / f).read_bytes(), f
+    assert out
+    with pytest.raises(UserError, match="format"):
+        make_tables(one, ("md", "html"), n_boot=N_BOOT)
+
+
 def test_bad_inputs_give_one_line_errors(tmp_path):
     with pytest.raises(DataError, match="records.parquet") as e:
         make_tables(tmp_path)

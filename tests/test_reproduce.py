@@ -74,14 +74,17 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     assert "ddbench reproduce paper" in commands and "ddbench eval matrix paper-sim " in commands
 
     # resume: a rerun skips every stage whose outputs match its config; a stage whose output was lost
-    # (here the toy table) runs again, alone, and the stage wall times are carried over
+    # (here linear-head's tracking table) runs again, alone — its matrix resumes with every cell done —
+    # writes the same table, and the stage wall times are carried over
     table_i = (out / "paper-sim" / "tables" / "table-I.md").read_bytes()
-    (out / "toy" / "toy.md").unlink()
+    lost = out / "linear-head" / "tables" / "tracking.md"
+    lost_text = lost.read_bytes()
+    lost.unlink()
     r = subprocess.run([sys.executable, "-m", "ddbench.cli", "reproduce", "paper", "--tiny", "--out", str(out),
                         "--json"], capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     res2 = json.loads(r.stdout)
-    assert set(res2["skipped"]) == set(res["stages_s"]) - {"training", "toy"}
-    assert (out / "toy" / "toy.md").is_file() and (out / "paper-sim" / "tables" / "table-I.md").read_bytes() == table_i
+    assert set(res2["skipped"]) == set(res["stages_s"]) - {"training", "linear-head"}
+    assert lost.read_bytes() == lost_text and (out / "paper-sim" / "tables" / "table-I.md").read_bytes() == table_i
     for k in ("paper-sim", "paper-adaptation", "multimodality"):
         assert res2["stages_s"][k] == res["stages_s"][k]

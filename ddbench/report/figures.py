@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import re
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -131,18 +132,19 @@ def _replicate_order(f: Path) -> tuple:
 
 
 def make_figures(run_dir: str | Path, out_dir: str | Path | None = None,
-                 max_flights: int = 40) -> list[Path]:
+                 max_flights: int = 40, tables: Sequence[TableData] | None = None) -> list[Path]:
     """Write the figures of ``run_dir`` into ``out_dir`` (default ``run_dir/figures``).
 
     Bar charts need ``records.parquet``; tracking and error plots need ``run_dir/flights/*.parquet``
     (at most ``max_flights`` per-flight plots, first replicates first: :func:`_replicate_order`).
+    ``tables``: the run's :func:`~ddbench.report.tables.build_tables`, when the caller has them.
     Raises DataError when there is nothing to plot.
     """
     run_dir = Path(run_dir)
     out = Path(out_dir) if out_dir is not None else run_dir / "figures"
     written: list[Path] = []
     if (run_dir / "records.parquet").is_file():
-        for t in build_tables(run_dir):
+        for t in build_tables(run_dir) if tables is None else tables:
             written.append(bar_chart(t, out / f"bars-{_safe(t.name)}.png"))
     flight_dir = run_dir / "flights"
     files = sorted(f for f in flight_dir.rglob("*.parquet") if not f.name.startswith(".")) \

@@ -833,24 +833,32 @@ def build_tables(run_dir: str | Path, n_boot: int = 2000, seed: int = 0) -> list
     return out
 
 
-def make_tables(run_dir: str | Path, fmt: str = "md", n_boot: int = 2000, seed: int = 0) -> dict[str, str]:
-    """Render every table of ``run_dir`` in ``fmt`` (md | latex | csv) and write each atomically to
+def make_tables(run_dir: str | Path, fmt: str | Sequence[str] = "md", n_boot: int = 2000,
+                seed: int = 0, tables: Sequence[TableData] | None = None) -> dict[str, str]:
+    """Render every table of ``run_dir`` in ``fmt`` (md | latex | csv, or several of them: the tables,
+    verdicts and aggregates are then computed once and rendered in each) and write each atomically to
     ``run_dir/tables/<name>.<md|tex|csv>``, plus the discrimination verdicts of every table
     (:mod:`ddbench.report.verdict`) as ``tables/verdict.md`` and ``tables/verdict.json``, and the
     aggregates over the cells (:mod:`ddbench.report.aggregates`: ``tables/aggregates.{md,json}``,
-    ``figures/profile-*.png``). Returns ``{name: text}`` with the verdict section under ``"verdict"``
-    and the aggregates under ``"aggregates"``."""
+    ``figures/profile-*.png``). Returns ``{name: text}`` of the first format, with the verdict section
+    under ``"verdict"`` and the aggregates under ``"aggregates"``. ``tables``: the run's
+    :func:`build_tables` with the same ``n_boot`` and ``seed``, when the caller has them already."""
     from ddbench.io import write_json
     from ddbench.report.aggregates import write_aggregates  # rliable-style aggregates over the cells
     from ddbench.report.verdict import render_verdicts_markdown, table_verdicts
 
-    if fmt not in FORMATS:
-        raise UserError(f"report format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    fmts = [fmt] if isinstance(fmt, str) else list(fmt)
+    if not fmts:
+        raise UserError(f"report formats: expected one or more of {', '.join(FORMATS)}")
+    for f in fmts:
+        if f not in FORMATS:
+            raise UserError(f"report format {f!r}: expected one of {', '.join(FORMATS)}")
     run_dir = Path(run_dir)
     out, sections, verdicts = {}, [], {}
-    for t in build_tables(run_dir, n_boot=n_boot, seed=seed):
-        text = render(t, fmt)
-        write_text(run_dir / "tables" / f"{t.name}{FORMATS[fmt]}", text)
+    for t in build_tables(run_dir, n_boot=n_boot, seed=seed) if tables is None else tables:
+        for f in reversed(fmts):                    # the first format's text is the one returned
+            text = render(t, f)
+            write_text(run_dir / "tables" / f"{t.name}{FORMATS[f]}", text)
         out[t.name] = text
         vs = table_verdicts(t)
         if vs:
