@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ddbench.report.protocol import cell_rng, column_keys, hierarchical_ci
+from ddbench.report.protocol import cell_rng, column_keys, hierarchical_ci, markdown_key
 
 COLUMNS = ("column", "method", "n_seeds", "n_flights", "mean", "width_seeds", "width_trials", "ratio")
 
@@ -59,7 +59,7 @@ def render_markdown(df: pd.DataFrame, name: str, metric: str, n_boot: int, seed:
     lines += ["| column | method | seeds | flights | mean | width, seeds then trials | width, trial-only | ratio |",
               "|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in df.itertuples(index=False):
-        lines.append(f"| {r.column} | {r.method} | {r.n_seeds} | {r.n_flights} | {r.mean:.4f} | "
+        lines.append(f"| {markdown_key(r.column)} | {r.method} | {r.n_seeds} | {r.n_flights} | {r.mean:.4f} | "
                      f"{r.width_seeds:.4f} | {r.width_trials:.4f} | {r.ratio:.2f} |")
     lines += ["", (f"- Both: expanded-percentile bootstrap of the mean, {n_boot} resamples, seed {seed}, over the "
                    "completed flights of each learned-model row. Trial-only pools every seed's flights as one "

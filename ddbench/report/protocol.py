@@ -302,6 +302,11 @@ def column_keys(records: pd.DataFrame, columns: Sequence[str]) -> list[str]:
     return ["|".join(map(str, t)) for t in zip(*(records[c].tolist() for c in columns))]
 
 
+def markdown_key(key: str) -> str:
+    """A :func:`column_keys` key as a markdown table cell: its "|" would end the cell, so " · " joins."""
+    return str(key).replace("|", " · ")
+
+
 def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str = "",
                                xlabel: str = "τ (error / reference mean error)", logx: bool = False) -> Path:
     """Step plot F(τ) per method from a long table (method, tau, fraction) of :func:`performance_profile`

@@ -840,7 +840,8 @@ def make_tables(run_dir: str | Path, fmt: str | Sequence[str] = "md", n_boot: in
     ``run_dir/tables/<name>.<md|tex|csv>``, plus the discrimination verdicts of every table
     (:mod:`ddbench.report.verdict`) as ``tables/verdict.md`` and ``tables/verdict.json``, and the
     aggregates over the cells (:mod:`ddbench.report.aggregates`: ``tables/aggregates.{md,json}``,
-    ``figures/profile-*.png``). Returns ``{name: text}`` of the first format, with the verdict section
+    ``figures/profile-*.png``), and for runs with training seeds ``tables/ci-levels.*`` and
+    ``tables/seed-spread.*`` (:mod:`ddbench.report.seed_spread`). Returns ``{name: text}`` of the first format, with the verdict section
     under ``"verdict"`` and the aggregates under ``"aggregates"``. ``tables``: the run's
     :func:`build_tables` with the same ``n_boot`` and ``seed``, when the caller has them already."""
     from ddbench.io import write_json
@@ -878,4 +879,9 @@ def make_tables(run_dir: str | Path, fmt: str | Sequence[str] = "md", n_boot: in
                          n_boot=n_boot, seed=seed)
     if cl:
         out["ci-levels"] = cl["ci-levels.md"].read_text()
+    from ddbench.report.seed_spread import write_seed_spread
+
+    ss = write_seed_spread(run_dir, records, varying_axes(records) or ["trajectory"], task.get("name", run_dir.name))
+    if ss:
+        out["seed-spread"] = ss["seed-spread.md"].read_text()
     return out

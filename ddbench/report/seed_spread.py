@@ -1,0 +1,98 @@
+"""How far retraining moves a learned row, and whether its in-flight prediction error moves with it.
+
+For every learned-model row (``train_seed_shared`` false) flown with ≥ 2 training seeds, each cell's
+completed flights are averaged per seed (trial mean), for the tracking error ``rmse_m`` (m) and the
+in-flight prediction error ``pred_rmse_n`` = sqrt(mean_t ‖Ĥ_t − H_t‖²) (N, the residual the controller
+was fed against the one it met). Per method:
+
+* ``cell``: the cell (``axis=value, …``) where retraining moves tracking most, ``spread`` = its highest seed mean over
+  its lowest; ``track_lo`` / ``track_hi`` those two seed means (m), ``pred_lo`` / ``pred_hi`` the
+  in-flight prediction errors of the same two seeds (N);
+* ``rho``: Spearman's rank correlation, over (seed, cell) pairs, of the two errors taken relative to
+  their cell's median over seeds (log ratio), so that hard and easy cells do not make the correlation.
+  ρ near 1 says a seed that tracks worse also predicts worse in flight; it is an association over
+  seeds, not a cause.
+
+Written by ``report tables`` as ``tables/seed-spread.{md,json}`` for runs with such a row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.stats import spearmanr
+
+from ddbench.report.protocol import column_keys
+
+COLUMNS = ("method", "n_seeds", "n_cells", "cell", "spread", "track_lo", "track_hi", "pred_lo", "pred_hi", "rho",
+           "n_pairs")
+
+
+def seed_spread(records: pd.DataFrame, columns: Sequence[str]) -> pd.DataFrame:
+    """One row per learned method with ≥ 2 training seeds in some cell (see the module docstring)."""
+    need = {"train_seed", "rmse_m", "pred_rmse_n", "status", "method"}
+    if records.empty or not need <= set(records.columns):
+        return pd.DataFrame(columns=COLUMNS)
+    shared = records.get("train_seed_shared", pd.Series(False, index=records.index)).fillna(False).astype(bool)
+    df = records[~shared & (records["status"].astype(str) == "ok")].copy()
+    df["_track"] = pd.to_numeric(df["rmse_m"], errors="coerce")
+    df["_pred"] = pd.to_numeric(df["pred_rmse_n"], errors="coerce")
+    df = df[np.isfinite(df["_track"]) & np.isfinite(df["_pred"]) & df["train_seed"].notna()]
+    if df.empty:
+        return pd.DataFrame(columns=COLUMNS)
+    df["_col"] = column_keys(df, columns)
+    df["_label"] = [", ".join(f"{c}={v}" for c, v in zip(columns, t))
+                    for t in zip(*(df[c].tolist() for c in columns))] if columns else "all"
+    means = df.groupby(["method", "_col", "_label", "train_seed"])[["_track", "_pred"]].mean().reset_index()
+    rows = []
+    for method, g in means.groupby("method", sort=True):
+        cells = [c for _, c in g.groupby("_col") if len(c) >= 2]
+        if not cells:
+            continue
+        rel = pd.concat([np.log(c[["_track", "_pred"]] / c[["_track", "_pred"]].median()) for c in cells])
+        pooled = pd.concat(cells)
+        rho = (float(spearmanr(rel["_track"], rel["_pred"]).statistic)
+               if len(rel) >= 3 and rel["_track"].nunique() > 1 and rel["_pred"].nunique() > 1 else np.nan)
+        widest = max(cells, key=lambda c: c["_track"].max() / c["_track"].min())
+        lo, hi = widest.loc[widest["_track"].idxmin()], widest.loc[widest["_track"].idxmax()]
+        rows.append({"method": method, "n_seeds": int(pooled["train_seed"].nunique()), "n_cells": len(cells),
+                     "cell": str(widest["_label"].iloc[0]), "spread": float(hi["_track"] / lo["_track"]),
+                     "track_lo": float(lo["_track"]), "track_hi": float(hi["_track"]),
+                     "pred_lo": float(lo["_pred"]), "pred_hi": float(hi["_pred"]), "rho": rho, "n_pairs": len(rel)})
+    return pd.DataFrame(rows, columns=COLUMNS)
+
+
+def render_markdown(df: pd.DataFrame, name: str) -> str:
+    lines = [f"**{name}: how far retraining moves each learned row (seed means of each cell)**", ""]
+    if df.empty:
+        return "\n".join(lines + [("- no learned-model row with two or more training seeds and an in-flight "
+                                   "prediction error"), ""])
+    lines += [("| method | seeds | cells | widest cell | spread | tracking (m), best–worst seed | "
+               "in-flight prediction (N), same seeds | ρ(tracking, prediction) | pairs |"),
+              "|---|---:|---:|---|---:|---:|---:|---:|---:|"]
+    for r in df.itertuples(index=False):
+        rho = "—" if not np.isfinite(r.rho) else f"{r.rho:.2f}"
+        lines.append(f"| {r.method} | {r.n_seeds} | {r.n_cells} | {r.cell} | {r.spread:.2f}× | "
+                     f"{r.track_lo:.4f}–{r.track_hi:.4f} | {r.pred_lo:.3f}–{r.pred_hi:.3f} | {rho} | {r.n_pairs} |")
+    lines += ["", ("- Spread: the worst over the best seed mean of tracking in the cell where retraining moves it "
+                   "most. ρ: Spearman over every (seed, cell) pair of both errors relative to their cell's median "
+                   "over seeds — an association across retrainings, not a cause (ddbench/report/seed_spread.py)."),
+              ""]
+    return "\n".join(lines)
+
+
+def write_seed_spread(run_dir: str | Path, records: pd.DataFrame, columns: Sequence[str],
+                      name: str) -> dict[str, Path] | None:
+    """``tables/seed-spread.md`` / ``.json`` (atomic) when the run has a learned row with ≥ 2 seeds."""
+    from ddbench.io import write_json, write_text
+
+    df = seed_spread(records, columns)
+    if df.empty:
+        return None
+    run_dir = Path(run_dir)
+    return {"seed-spread.md": write_text(run_dir / "tables" / "seed-spread.md", render_markdown(df, name)),
+            "seed-spread.json": write_json(run_dir / "tables" / "seed-spread.json",
+                                           {"rows": df.replace({np.nan: None}).to_dict(orient="records")})}
