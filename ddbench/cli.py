@@ -534,12 +534,16 @@ def report_tables(directory: Path = typer.Argument(...), fmt: str = typer.Option
 
 @report_app.command("figures")
 def report_figures(directory: Path = typer.Argument(...), out: Optional[Path] = typer.Option(None),
+                   max_flights: int = typer.Option(40, "--max-flights",
+                                                   help="per-flight tracking plots at most (first replicates first)"),
                    as_json: bool = typer.Option(False, "--json")) -> None:
     """Tracking plots, error over time and per-cell bars (PNG)."""
     from ddbench.report.figures import make_figures
 
+    if max_flights < 0:
+        raise UserError(f"--max-flights: expected a count >= 0 (got {max_flights})")
     _out_dir(out)
-    files = make_figures(directory, out)
+    files = make_figures(directory, out, max_flights=max_flights)
     emit({"files": [str(f) for f in files]}, as_json, "\n".join(f"wrote {f}" for f in files))
 
 

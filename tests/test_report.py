@@ -3,6 +3,7 @@
 import io
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -348,3 +349,19 @@ def test_capped_flight_plots_cover_every_method_before_a_second_seed(tmp_path):
 def test_figures_with_nothing_to_plot(tmp_path):
     with pytest.raises(DataError, match="nothing to plot"):
         make_figures(tmp_path)
+
+
+def test_report_figures_max_flights_flag_caps_the_flight_plots(tmp_path):
+    import subprocess
+    import sys
+
+    write_run(tmp_path, synth_records(4), "generic")
+    (tmp_path / "flights").mkdir()
+    for s in range(3):
+        _flight("DM-AC", "complex_a", 0.01).save(tmp_path / "flights" / f"DM-AC-c1-s{s}_t0.parquet")
+    cmd = [sys.executable, "-m", "ddbench.cli", "report", "figures", str(tmp_path), "--json"]
+    r = subprocess.run([*cmd, "--max-flights", "1"], capture_output=True, text=True, check=False)
+    assert r.returncode == 0, r.stderr
+    assert sum(Path(f).name.startswith("flight-") for f in json.loads(r.stdout)["files"]) == 1
+    r = subprocess.run([*cmd, "--max-flights", "-1"], capture_output=True, text=True, check=False)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--max-flights" in r.stderr
