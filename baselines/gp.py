@@ -40,6 +40,8 @@ class GPConfig(StrictModel):
     prune_bins: int = 40
     prune_fraction: float = 1e-3       # drop histogram bins holding fewer than this fraction
     kmeans_pool: int = 20000           # KMeans runs on at most this many (random) windows
+    #: lower bound of the white-noise variance σ_n² (standardised targets): at 1e-6 the fit may interpolate
+    noise_floor: float = Field(1e-6, gt=0.0, lt=1.0)
     seed: int = 0
 
 
@@ -79,12 +81,12 @@ def select_points(X: np.ndarray, n: int, rng: np.random.Generator, pool: int) ->
     return np.array(sorted(out))
 
 
-def make_gp(restarts: int, seed: int, width: int = 12):
+def make_gp(restarts: int, seed: int, width: int = 12, noise_floor: float = 1e-6):
     from sklearn.gaussian_process import GaussianProcessRegressor
     from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
     kernel = (ConstantKernel(0.5, (1e-3, 1e2)) * RBF(length_scale=np.ones(width), length_scale_bounds=(1e-2, 1e3))
-              + WhiteKernel(1e-2, (1e-6, 1.0)))
+              + WhiteKernel(max(1e-2, noise_floor), (noise_floor, 1.0)))
     return GaussianProcessRegressor(kernel=kernel, normalize_y=False, n_restarts_optimizer=restarts,
                                     random_state=seed)
 
@@ -117,7 +119,7 @@ class GPResidualModel(ResidualModel):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             for i in range(H_DIM):
-                self.gps.append(make_gp(self.cfg.restarts, self.cfg.seed + i, X.shape[1])
+                self.gps.append(make_gp(self.cfg.restarts, self.cfg.seed + i, X.shape[1], self.cfg.noise_floor)
                                 .fit(Xs, Ys[:, i] - self.y_mean[i]))
 
     def fit(self, data, progress=None) -> FitReport:

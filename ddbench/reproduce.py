@@ -38,9 +38,10 @@ from ddbench.io import write_json, write_text
 from ddbench.provenance import provenance
 
 #: the paper's tasks, then this benchmark's own; every one with its reference rows and training seeds
-TASKS = ("paper-sim", "paper-adaptation", "hover-horizon", "linear-head", "ablations", "hidden-state", "agile")
+TASKS = ("paper-sim", "paper-adaptation", "hover-horizon", "linear-head", "ablations", "gp-stability", "hidden-state",
+         "agile")
 #: tasks whose tiny variant keeps only its first block and a few methods (the paper tasks keep all blocks)
-_EXTRA = ("linear-head", "ablations", "hidden-state", "agile")
+_EXTRA = ("linear-head", "ablations", "gp-stability", "hidden-state", "agile")
 #: reference rows of the tuned-gains table (the verdict's headroom and ridge): always flown at the paper's
 #: gains; in the full run tuned as well, so that tuned learned rows meet tuned references (equal treatment)
 TUNED_REFERENCES = ("Nominal-AC", "Ridge-AC", "Oracle-AC")

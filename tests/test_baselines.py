@@ -136,6 +136,17 @@ def test_gp_samples_follow_predictive_gaussian(gp, smooth):
     np.testing.assert_allclose(s.var(1), var, rtol=0.1)
 
 
+def test_gp_noise_floor_bounds_the_fitted_noise_variance(smooth):
+    """``noise_floor`` (the gp-stability task's variant) is the lower bound of the fitted white-noise
+    variance of every axis; the default 1e-6 lets a fit interpolate."""
+    m = GPResidualModel(horizon=16, preset="tiny", noise_floor=0.05)
+    m.fit(smooth)
+    noise = [g.kernel_.k2.noise_level for g in m.gps]
+    assert min(noise) >= 0.05 - 1e-12 and len(noise) == 3
+    with pytest.raises(UserError, match="noise_floor"):
+        GPResidualModel(horizon=16, preset="tiny", noise_floor=0.0)
+
+
 def test_gp_auto_points_picks_best_validation_size(smooth):
     m = GPResidualModel(horizon=16, preset="tiny", points="auto", auto_points=[10, 40])
     rep = m.fit(smooth)

@@ -24,8 +24,8 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout)
     assert res["tiny"] is True and set(res["stages_s"]) == {
-        "training", "paper-sim", "paper-adaptation", "hover-horizon", "linear-head", "ablations", "hidden-state",
-        "agile", "tune", "tuned-gains", "multimodality", "toy", "toy-ddpm-only"}
+        "training", "paper-sim", "paper-adaptation", "hover-horizon", "linear-head", "ablations", "gp-stability",
+        "hidden-state", "agile", "tune", "tuned-gains", "multimodality", "toy", "toy-ddpm-only"}
     prov = json.loads((out / "provenance.json").read_text())
     assert {"git_revision", "versions", "seed", "config"} <= set(prov)
     for task, table in (("paper-sim", "table-I"), ("paper-adaptation", "table-II")):
@@ -55,7 +55,7 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     assert (out / "toy-ddpm-only" / "toy.md").is_file()
     # this benchmark's own tasks, each with its reference rows and training seeds; the in-flight
     # estimate variant of the ablations flies on the same trained models as DM-AC
-    for task in ("linear-head", "ablations", "hidden-state", "agile", "tuned-gains"):
+    for task in ("linear-head", "ablations", "gp-stability", "hidden-state", "agile", "tuned-gains"):
         rec = pd.read_parquet(out / task / "records.parquet")
         assert len(rec) and rec["status"].isin(["ok", "crashed"]).all(), task
         assert (out / task / "tables").is_dir() and (out / task / "provenance.json").is_file()
