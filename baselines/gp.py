@@ -42,6 +42,9 @@ class GPConfig(StrictModel):
     kmeans_pool: int = 20000           # KMeans runs on at most this many (random) windows
     #: lower bound of the white-noise variance σ_n² (standardised targets): at 1e-6 the fit may interpolate
     noise_floor: float = Field(1e-6, gt=0.0, lt=1.0)
+    #: seed of the training-point draw (pool, KMeans, a member per cluster); None: ``seed``. Fixed, the
+    #: training seeds differ only in the optimiser's restarts (the gp-stability task)
+    points_seed: int | None = None
     seed: int = 0
 
 
@@ -110,7 +113,7 @@ class GPResidualModel(ResidualModel):
 
         from sklearn.exceptions import ConvergenceWarning
 
-        rng = np.random.default_rng(self.cfg.seed)
+        rng = np.random.default_rng(self.cfg.seed if self.cfg.points_seed is None else self.cfg.points_seed)
         idx = select_points(X, n, rng, self.cfg.kmeans_pool)
         Xs, Ys = X[idx], Y[idx]
         self.X_train = Xs

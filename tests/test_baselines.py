@@ -147,6 +147,16 @@ def test_gp_noise_floor_bounds_the_fitted_noise_variance(smooth):
         GPResidualModel(horizon=16, preset="tiny", noise_floor=0.0)
 
 
+def test_gp_points_seed_fixes_the_training_points_across_seeds(smooth):
+    """``points_seed`` draws the same training points whatever ``seed`` (gp-stability's fixed-points row)."""
+    a = GPResidualModel(horizon=16, preset="tiny", seed=1, points_seed=0)
+    b = GPResidualModel(horizon=16, preset="tiny", seed=2, points_seed=0)
+    c = GPResidualModel(horizon=16, preset="tiny", seed=2)
+    for m in (a, b, c):
+        m.fit(smooth)
+    assert np.array_equal(a.X_train, b.X_train) and not np.array_equal(b.X_train, c.X_train)
+
+
 def test_gp_auto_points_picks_best_validation_size(smooth):
     m = GPResidualModel(horizon=16, preset="tiny", points="auto", auto_points=[10, 40])
     rep = m.fit(smooth)
