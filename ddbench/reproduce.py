@@ -51,8 +51,6 @@ TUNED = ("PID", "L1", "INDI-AC", "GP-AC", "DNN-AC", "DM-AC", *TUNED_REFERENCES)
 TUNE_BUDGET, TUNE_FLIGHTS = 120, 6
 #: the one path speed of the tiny variant's blocks (m/s), except speed-scaled ones
 TINY_SPEED = 1.5
-#: the formats every task's tables are written in
-TABLE_FORMATS = ("md", "latex", "csv")
 #: per-flight tracking plots of a tiny task (the full run plots make_figures' default, first replicates first)
 TINY_FLIGHT_PLOTS = 4
 #: the toy experiment under equal treatment, and the first wave's DDPM-only settings as its ablation
@@ -105,7 +103,7 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
               log: Callable[[str], None] = print, cache: str | Path | None = None) -> dict[str, Any]:
     from ddbench.eval.matrix import run_matrix
     from ddbench.eval.task import load_task
-    from ddbench.report.tables import build_tables, make_tables
+    from ddbench.report.tables import FORMATS, build_tables, make_tables
 
     from ddbench.stages import Stages
 
@@ -129,7 +127,7 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
             log(f"== {name}: {cfg.description}")
             run_matrix(cfg, run_dir, workers=workers, resume=resume, cache=cache, log=log)
             tables = build_tables(run_dir)
-            make_tables(run_dir, TABLE_FORMATS, tables=tables)
+            make_tables(run_dir, tuple(FORMATS), tables=tables)     # every format, one computation
             try:
                 from ddbench.report.figures import make_figures
 
@@ -206,7 +204,7 @@ def _tuning(paper_sim, out: Path, stages, tiny: bool, workers: int, cache, log, 
     """Stage ``tune``: every :data:`TUNED` method's gains tuned with the same flight budget on paper-sim's
     training primitives (resumable Optuna studies); stage ``tuned-gains``: paper vs tuned gains."""
     from ddbench.eval.matrix import run_matrix
-    from ddbench.report.tables import make_tables
+    from ddbench.report.tables import FORMATS, make_tables
     from ddbench.tune import tune
 
     budget, flights = (1, 1) if tiny else (TUNE_BUDGET, TUNE_FLIGHTS)
@@ -229,7 +227,7 @@ def _tuning(paper_sim, out: Path, stages, tiny: bool, workers: int, cache, log, 
 
     def run_tuned():
         run_matrix(cfg, run_dir, workers=workers, resume=True, cache=cache, log=log)
-        make_tables(run_dir, TABLE_FORMATS)
+        make_tables(run_dir, tuple(FORMATS))
 
     stages.run("tuned-gains", {"task": cfg.model_dump(mode="json"), "tiny": tiny}, run_tuned,
                lambda: (p for p in run_dir.rglob("*") if p.is_file() and tdir not in p.parents))
