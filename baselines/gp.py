@@ -5,14 +5,16 @@ Three independent GPs, one per output axis i ∈ {x, y, z}, on the 12-D standard
 
     k(x, x') = σ_f² · exp(−½ Σ_d ((x_d − x'_d) / l_d)²) + σ_n² δ(x, x')      (ARD RBF + white)
 
-(scikit-learn ``ConstantKernel × RBF(length_scale = ones(12)) + WhiteKernel``, hyper-parameters by
-L-BFGS-B on the log marginal likelihood). Predictive mean μ = k_s K⁻¹(y − ȳ) + ȳ (ȳ subtracted by
+(scikit-learn ``ConstantKernel × RBF(length_scale = ones(12)) + WhiteKernel``, σ_n² ≥ ``noise_floor``,
+hyper-parameters by L-BFGS-B on the log marginal likelihood, from the initial values and
+``restarts`` random starts). Predictive mean μ = k_s K⁻¹(y − ȳ) + ȳ (ȳ subtracted by
 hand), variance σ² = k(x, x) − k_s K⁻¹ k_sᵀ (includes σ_n²). Only H_t is modelled: the horizon is
 H_t repeated (a GP per horizon step would just re-learn the same smooth map).
 
 Training points are a sparse subset, not inducing points: pruning first (per feature, drop samples in
 40-bin histogram bins that hold < 0.1 % of the data), then KMeans with ``points`` clusters on the
-standardised features and one random member of each cluster. ``points="auto"`` fits each size in
+standardised features and one random member of each cluster, drawn from ``points_seed`` (default:
+the model's ``seed``). ``points="auto"`` fits each size in
 ``auto_points`` and keeps the one with the lowest validation RMSE (first step, N).
 """
 

@@ -841,9 +841,10 @@ def make_tables(run_dir: str | Path, fmt: str | Sequence[str] = "md", n_boot: in
     (:mod:`ddbench.report.verdict`) as ``tables/verdict.md`` and ``tables/verdict.json``, and the
     aggregates over the cells (:mod:`ddbench.report.aggregates`: ``tables/aggregates.{md,json}``,
     ``figures/profile-*.png``), and for runs with training seeds ``tables/ci-levels.*`` and
-    ``tables/seed-spread.*`` (:mod:`ddbench.report.seed_spread`). Returns ``{name: text}`` of the first format, with the verdict section
-    under ``"verdict"`` and the aggregates under ``"aggregates"``. ``tables``: the run's
-    :func:`build_tables` with the same ``n_boot`` and ``seed``, when the caller has them already."""
+    ``tables/seed-spread.*`` (:mod:`ddbench.report.seed_spread`). Returns ``{name: text}`` of the
+    first format, with the verdict section under ``"verdict"`` and the aggregates under
+    ``"aggregates"``. ``tables``: the run's :func:`build_tables` with the same ``n_boot`` and
+    ``seed``, when the caller has them already."""
     from ddbench.io import write_json
     from ddbench.report.aggregates import write_aggregates  # rliable-style aggregates over the cells
     from ddbench.report.verdict import render_verdicts_markdown, table_verdicts
