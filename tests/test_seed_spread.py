@@ -55,3 +55,22 @@ def test_markdown_rows_keep_their_cells_when_a_key_joins_several_axes():
         assert len(table) >= 3 and len({line.count("|") for line in table}) == 1, text
     assert "complex-a · motors-80" in text and "trajectory=complex-a, scenario=motors-80" in render_markdown(
         seed_spread(rec, ["trajectory", "scenario"]), "t")
+
+
+def test_seeds_are_compared_on_the_trials_every_seed_completed():
+    """paper-adaptation's 0.8 kg cell: the same trial (vehicle draw) ends at ~0.4 m for one seed and
+    crashes for another; averaging each seed's completed flights would read that as a 10× seed effect."""
+    rows = []
+    for s in range(3):
+        for t in range(4):
+            bad = t == 3                                  # a trial every seed flies badly
+            crashed = bad and s > 0                       # … which seeds 1 and 2 crash, seed 0 survives
+            rows.append({"method": "DM-AC", "trajectory": "double-infinity", "train_seed": s, "trial": t,
+                         "train_seed_shared": False, "status": "crashed" if crashed else "ok",
+                         "rmse_m": 0.4 if bad else 0.04 + 0.001 * s, "pred_rmse_n": 0.8 if bad else 0.2,
+                         "feasible": True})
+    r = seed_spread(pd.DataFrame(rows), ["trajectory"]).iloc[0]
+    assert r.n_trials == 3 and r.spread < 1.1           # trial 3 left out for every seed
+    rec = pd.DataFrame(rows)
+    rec.loc[rec["trial"] == 0, "feasible"] = False        # an infeasible draw is not a completed trial
+    assert seed_spread(rec, ["trajectory"]).iloc[0].n_trials == 2

@@ -1,11 +1,16 @@
 """How far retraining moves a learned row, and whether its in-flight prediction error moves with it.
 
 For every learned-model row (``train_seed_shared`` false) flown with ≥ 2 training seeds, each cell's
-completed flights are averaged per seed (trial mean), for the tracking error ``rmse_m`` (m) and the
+flights are compared seed against seed on the same trials: the trials (a trial is the same drawn vehicle
+and noise for every seed) that every seed of the row completed — feasible, not crashed, not failed —
+are averaged per seed (trial mean). Otherwise a trial that one seed survives at 0.4 m and another
+crashes (and so drops out of its mean) would read as a difference between the seeds. Both errors are
+averaged: the tracking error ``rmse_m`` (m) and the
 in-flight prediction error ``pred_rmse_n`` = sqrt(mean_t ‖Ĥ_t − H_t‖²) (N, the residual the controller
 was fed against the one it met). Per method:
 
-* ``cell``: the cell (``axis=value, …``) where retraining moves tracking most, ``spread`` = its highest seed mean over
+* ``cell``: the cell (``axis=value, …``) where retraining moves tracking most (``n_trials``: the
+  trials every seed completed there), ``spread`` = its highest seed mean over
   its lowest; ``track_lo`` / ``track_hi`` those two seed means (m), ``pred_lo`` / ``pred_hi`` the
   in-flight prediction errors of the same two seeds (N);
 * ``rho``: Spearman's rank correlation, over (seed, cell) pairs, of the two errors taken relative to
@@ -27,8 +32,8 @@ from scipy.stats import spearmanr
 
 from ddbench.report.protocol import column_keys
 
-COLUMNS = ("method", "n_seeds", "n_cells", "cell", "spread", "track_lo", "track_hi", "pred_lo", "pred_hi", "rho",
-           "n_pairs")
+COLUMNS = ("method", "n_seeds", "n_cells", "cell", "n_trials", "spread", "track_lo", "track_hi", "pred_lo",
+           "pred_hi", "rho", "n_pairs")
 
 
 def seed_spread(records: pd.DataFrame, columns: Sequence[str]) -> pd.DataFrame:
@@ -37,16 +42,27 @@ def seed_spread(records: pd.DataFrame, columns: Sequence[str]) -> pd.DataFrame:
     if records.empty or not need <= set(records.columns):
         return pd.DataFrame(columns=COLUMNS)
     shared = records.get("train_seed_shared", pd.Series(False, index=records.index)).fillna(False).astype(bool)
-    df = records[~shared & (records["status"].astype(str) == "ok")].copy()
+    df = records[~shared & records["train_seed"].notna()].copy()
     df["_track"] = pd.to_numeric(df["rmse_m"], errors="coerce")
     df["_pred"] = pd.to_numeric(df["pred_rmse_n"], errors="coerce")
-    df = df[np.isfinite(df["_track"]) & np.isfinite(df["_pred"]) & df["train_seed"].notna()]
-    if df.empty:
+    feasible = df["feasible"].map(lambda v: not (v is False or v == 0 or str(v).lower() == "false")) \
+        if "feasible" in df else pd.Series(True, index=df.index)
+    df["_done"] = ((df["status"].astype(str) == "ok") & feasible.astype(bool) & np.isfinite(df["_track"])
+                   & np.isfinite(df["_pred"]))
+    if not df["_done"].any():
         return pd.DataFrame(columns=COLUMNS)
     df["_col"] = column_keys(df, columns)
+    # the trials every seed of the row completed in the cell (a trial missing for a seed counts as not done)
+    n_seeds = df.groupby(["method", "_col"])["train_seed"].transform("nunique")
+    done = df[df["_done"]]
+    k = done.groupby(["method", "_col", "trial"])["train_seed"].transform("nunique")
+    df = done[k.to_numpy() == n_seeds.loc[done.index].to_numpy()].copy()
+    if df.empty:
+        return pd.DataFrame(columns=COLUMNS)
     df["_label"] = [", ".join(f"{c}={v}" for c, v in zip(columns, t))
                     for t in zip(*(df[c].tolist() for c in columns))] if columns else "all"
-    means = df.groupby(["method", "_col", "_label", "train_seed"])[["_track", "_pred"]].mean().reset_index()
+    grouped = df.groupby(["method", "_col", "_label", "train_seed"])
+    means = grouped[["_track", "_pred"]].mean().join(grouped["trial"].nunique().rename("_trials")).reset_index()
     rows = []
     for method, g in means.groupby("method", sort=True):
         cells = [c for _, c in g.groupby("_col") if len(c) >= 2]
@@ -59,7 +75,8 @@ def seed_spread(records: pd.DataFrame, columns: Sequence[str]) -> pd.DataFrame:
         widest = max(cells, key=lambda c: c["_track"].max() / c["_track"].min())
         lo, hi = widest.loc[widest["_track"].idxmin()], widest.loc[widest["_track"].idxmax()]
         rows.append({"method": method, "n_seeds": int(pooled["train_seed"].nunique()), "n_cells": len(cells),
-                     "cell": str(widest["_label"].iloc[0]), "spread": float(hi["_track"] / lo["_track"]),
+                     "cell": str(widest["_label"].iloc[0]), "n_trials": int(widest["_trials"].iloc[0]),
+                     "spread": float(hi["_track"] / lo["_track"]),
                      "track_lo": float(lo["_track"]), "track_hi": float(hi["_track"]),
                      "pred_lo": float(lo["_pred"]), "pred_hi": float(hi["_pred"]), "rho": rho, "n_pairs": len(rel)})
     return pd.DataFrame(rows, columns=COLUMNS)
@@ -70,16 +87,18 @@ def render_markdown(df: pd.DataFrame, name: str) -> str:
     if df.empty:
         return "\n".join(lines + [("- no learned-model row with two or more training seeds and an in-flight "
                                    "prediction error"), ""])
-    lines += [("| method | seeds | cells | widest cell | spread | tracking (m), best–worst seed | "
+    lines += [("| method | seeds | cells | widest cell | trials | spread | tracking (m), best–worst seed | "
                "in-flight prediction (N), same seeds | ρ(tracking, prediction) | pairs |"),
-              "|---|---:|---:|---|---:|---:|---:|---:|---:|"]
+              "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in df.itertuples(index=False):
         rho = "—" if not np.isfinite(r.rho) else f"{r.rho:.2f}"
-        lines.append(f"| {r.method} | {r.n_seeds} | {r.n_cells} | {r.cell} | {r.spread:.2f}× | "
+        lines.append(f"| {r.method} | {r.n_seeds} | {r.n_cells} | {r.cell} | {r.n_trials} | {r.spread:.2f}× | "
                      f"{r.track_lo:.4f}–{r.track_hi:.4f} | {r.pred_lo:.3f}–{r.pred_hi:.3f} | {rho} | {r.n_pairs} |")
-    lines += ["", ("- Spread: the worst over the best seed mean of tracking in the cell where retraining moves it "
-                   "most. ρ: Spearman over every (seed, cell) pair of both errors relative to their cell's median "
-                   "over seeds — an association across retrainings, not a cause (ddbench/report/seed_spread.py)."),
+    lines += ["", ("- Seeds are compared on the trials every seed completed (same vehicle draw and noise; feasible, "
+                   "not crashed). Spread: the worst over the best seed mean of tracking in the cell where "
+                   "retraining moves it most. ρ: Spearman over every (seed, cell) pair of both errors relative "
+                   "to their cell's median over seeds — an association across retrainings, not a cause "
+                   "(ddbench/report/seed_spread.py)."),
               ""]
     return "\n".join(lines)
 
