@@ -46,7 +46,7 @@ class GPConfig(StrictModel):
     noise_floor: float = Field(1e-6, gt=0.0, lt=1.0)
     #: seed of the training-point draw (pool, KMeans, a member per cluster); None: ``seed``. Fixed, the
     #: training seeds differ only in the optimiser's restarts (the gp-stability task)
-    points_seed: int | None = None
+    points_seed: int | None = Field(None, ge=0)
     seed: int = 0
 
 

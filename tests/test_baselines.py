@@ -155,6 +155,8 @@ def test_gp_points_seed_fixes_the_training_points_across_seeds(smooth):
     for m in (a, b, c):
         m.fit(smooth)
     assert np.array_equal(a.X_train, b.X_train) and not np.array_equal(b.X_train, c.X_train)
+    with pytest.raises(UserError, match="points_seed"):
+        GPResidualModel(horizon=16, preset="tiny", points_seed=-1)
 
 
 def test_gp_auto_points_picks_best_validation_size(smooth):

@@ -52,7 +52,15 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ddbench.report.protocol import cell_rng, column_keys, improvement_probability, iqm, performance_profile
+from ddbench.report.protocol import (
+    cell_rng,
+    column_keys,
+    improvement_probability,
+    infeasible_mask,
+    iqm,
+    performance_profile,
+    seed_shared_mask,
+)
 from ddbench.report.tables import AXES as CELL_AXES
 
 YARDSTICK = "PID"
@@ -100,8 +108,7 @@ def _cell_keys(df: pd.DataFrame) -> pd.Series:
 def _flags(df: pd.DataFrame) -> tuple[pd.Series, pd.Series]:
     """(excluded: failed or infeasible, crashed) masks."""
     failed = df["status"].astype(str) == "failed" if "status" in df else pd.Series(False, index=df.index)
-    infeasible = (df["feasible"].map(lambda v: v is False or v == 0 or str(v).lower() == "false")
-                  if "feasible" in df else pd.Series(False, index=df.index))
+    infeasible = infeasible_mask(df)
     crashed = df["crashed"].fillna(False).astype(bool) if "crashed" in df else pd.Series(False, index=df.index)
     if "status" in df:
         crashed |= df["status"].astype(str) == "crashed"
@@ -112,7 +119,7 @@ def _one_copy(g: pd.DataFrame) -> tuple[pd.DataFrame, bool]:
     """A method's records with one level of seeds: a row flown once for every training seed keeps one copy."""
     if "train_seed" not in g.columns:
         return g, False
-    shared = "train_seed_shared" in g.columns and bool(g["train_seed_shared"].fillna(False).astype(bool).all())
+    shared = "train_seed_shared" in g.columns and bool(seed_shared_mask(g).all())
     if shared or pd.to_numeric(g["train_seed"], errors="coerce").nunique() <= 1:
         return g[g["train_seed"] == g["train_seed"].min()], False
     return g, True

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ddbench.report.protocol import cell_rng, column_keys, hierarchical_ci, markdown_key
+from ddbench.report.protocol import cell_rng, column_keys, hierarchical_ci, markdown_key, seed_shared_mask
 
 COLUMNS = ("column", "method", "n_seeds", "n_flights", "mean", "width_seeds", "width_trials", "ratio")
 
@@ -32,8 +32,7 @@ def ci_levels(records: pd.DataFrame, columns: Sequence[str], *, metric: str = "r
     """One row per (table column, learned method): CI width with seeds as a level and trial-only."""
     if "train_seed" not in records.columns or records.empty:
         return pd.DataFrame(columns=COLUMNS)
-    shared = records.get("train_seed_shared", pd.Series(False, index=records.index)).fillna(False).astype(bool)
-    df = records[~shared & (records["status"].astype(str) == "ok")].copy()
+    df = records[~seed_shared_mask(records) & (records["status"].astype(str) == "ok")].copy()
     df["_v"] = pd.to_numeric(df[metric], errors="coerce")
     df = df[np.isfinite(df["_v"])]
     if df.empty:

@@ -302,6 +302,20 @@ def column_keys(records: pd.DataFrame, columns: Sequence[str]) -> list[str]:
     return ["|".join(map(str, t)) for t in zip(*(records[c].tolist() for c in columns))]
 
 
+def infeasible_mask(records: pd.DataFrame) -> pd.Series:
+    """True where a record's drawn vehicle cannot hover (``feasible`` false, 0 or "false"; max T/W <
+    1.05): such a trial is counted, never averaged. All False without a ``feasible`` column."""
+    if "feasible" not in records:
+        return pd.Series(False, index=records.index)
+    return records["feasible"].map(lambda v: v is False or v == 0 or str(v).lower() == "false").astype(bool)
+
+
+def seed_shared_mask(records: pd.DataFrame) -> pd.Series:
+    """True where a record stands for every training seed (``train_seed_shared``: a row that learns
+    nothing is flown once); all False without that column."""
+    return records.get("train_seed_shared", pd.Series(False, index=records.index)).fillna(False).astype(bool)
+
+
 def markdown_key(key: str) -> str:
     """A :func:`column_keys` key as a markdown table cell: its "|" would end the cell, so " · " joins."""
     return str(key).replace("|", " · ")

@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import spearmanr
 
-from ddbench.report.protocol import column_keys
+from ddbench.report.protocol import infeasible_mask, seed_shared_mask
 
 COLUMNS = ("method", "n_seeds", "n_cells", "cell", "n_trials", "spread", "track_lo", "track_hi", "pred_lo",
            "pred_hi", "rho", "n_pairs")
@@ -41,17 +41,15 @@ def seed_spread(records: pd.DataFrame, columns: Sequence[str]) -> pd.DataFrame:
     need = {"train_seed", "rmse_m", "pred_rmse_n", "status", "method"}
     if records.empty or not need <= set(records.columns):
         return pd.DataFrame(columns=COLUMNS)
-    shared = records.get("train_seed_shared", pd.Series(False, index=records.index)).fillna(False).astype(bool)
-    df = records[~shared & records["train_seed"].notna()].copy()
+    df = records[~seed_shared_mask(records) & records["train_seed"].notna()].copy()
     df["_track"] = pd.to_numeric(df["rmse_m"], errors="coerce")
     df["_pred"] = pd.to_numeric(df["pred_rmse_n"], errors="coerce")
-    feasible = df["feasible"].map(lambda v: not (v is False or v == 0 or str(v).lower() == "false")) \
-        if "feasible" in df else pd.Series(True, index=df.index)
-    df["_done"] = ((df["status"].astype(str) == "ok") & feasible.astype(bool) & np.isfinite(df["_track"])
+    df["_done"] = ((df["status"].astype(str) == "ok") & ~infeasible_mask(df) & np.isfinite(df["_track"])
                    & np.isfinite(df["_pred"]))
     if not df["_done"].any():
         return pd.DataFrame(columns=COLUMNS)
-    df["_col"] = column_keys(df, columns)
+    df["_col"] = [", ".join(f"{c}={v}" for c, v in zip(columns, t))          # the cell, as the table names it
+                  for t in zip(*(df[c].tolist() for c in columns))] if columns else "all"
     # the trials every seed of the row completed in the cell (a trial missing for a seed counts as not done)
     n_seeds = df.groupby(["method", "_col"])["train_seed"].transform("nunique")
     done = df[df["_done"]]
@@ -59,9 +57,7 @@ def seed_spread(records: pd.DataFrame, columns: Sequence[str]) -> pd.DataFrame:
     df = done[k.to_numpy() == n_seeds.loc[done.index].to_numpy()].copy()
     if df.empty:
         return pd.DataFrame(columns=COLUMNS)
-    df["_label"] = [", ".join(f"{c}={v}" for c, v in zip(columns, t))
-                    for t in zip(*(df[c].tolist() for c in columns))] if columns else "all"
-    grouped = df.groupby(["method", "_col", "_label", "train_seed"])
+    grouped = df.groupby(["method", "_col", "train_seed"])
     means = grouped[["_track", "_pred"]].mean().join(grouped["trial"].nunique().rename("_trials")).reset_index()
     rows = []
     for method, g in means.groupby("method", sort=True):
@@ -75,7 +71,7 @@ def seed_spread(records: pd.DataFrame, columns: Sequence[str]) -> pd.DataFrame:
         widest = max(cells, key=lambda c: c["_track"].max() / c["_track"].min())
         lo, hi = widest.loc[widest["_track"].idxmin()], widest.loc[widest["_track"].idxmax()]
         rows.append({"method": method, "n_seeds": int(pooled["train_seed"].nunique()), "n_cells": len(cells),
-                     "cell": str(widest["_label"].iloc[0]), "n_trials": int(widest["_trials"].iloc[0]),
+                     "cell": str(widest["_col"].iloc[0]), "n_trials": int(widest["_trials"].iloc[0]),
                      "spread": float(hi["_track"] / lo["_track"]),
                      "track_lo": float(lo["_track"]), "track_hi": float(hi["_track"]),
                      "pred_lo": float(lo["_pred"]), "pred_hi": float(hi["_pred"]), "rho": rho, "n_pairs": len(rel)})

@@ -240,7 +240,7 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
     ``feasible == False`` (the drawn vehicle cannot hover), and — with ``exclude_crashed`` (tracking
     tables: the RMSE is over completed flights) — crashed trials.
     """
-    from ddbench.report.protocol import cell_rng, hierarchical_ci, holm
+    from ddbench.report.protocol import cell_rng, hierarchical_ci, holm, infeasible_mask, seed_shared_mask
 
     df = df.assign(_col=colkey.to_numpy())
     row_names = order_methods(df[rows].astype(str).unique(), reference)
@@ -251,9 +251,7 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
         crashed_mask |= df["crashed"].fillna(False).astype(bool)
     if "status" in df:
         crashed_mask |= df["status"].astype(str) == "crashed"
-    infeasible = pd.Series(False, index=df.index)
-    if "feasible" in df:
-        infeasible = df["feasible"].map(lambda v: v is False or v == 0 or str(v).lower() == "false")
+    infeasible = infeasible_mask(df)
     df = df.assign(_failed=failed_mask.to_numpy(), _crashed=crashed_mask.to_numpy(),
                    _infeasible=infeasible.to_numpy() & ~failed_mask.to_numpy())
     seeded = "train_seed" in df.columns and pd.to_numeric(df["train_seed"], errors="coerce").notna().any()
@@ -272,8 +270,7 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
     # not independent seeds, so their intervals are over the trials of one copy
     shared = set()
     if seeded and "train_seed_shared" in df.columns:
-        flags = df["train_seed_shared"].fillna(False).astype(bool)
-        shared = {r for r, g in flags.groupby(df["_row"]) if g.all()}
+        shared = {r for r, g in seed_shared_mask(df).groupby(df["_row"]) if g.all()}
 
     cells: dict[tuple[str, str], Cell] = {}
     paired: dict[tuple[str, str], pd.Series] = {}
@@ -858,10 +855,10 @@ def make_tables(run_dir: str | Path, fmt: str | Sequence[str] = "md", n_boot: in
     run_dir = Path(run_dir)
     out, sections, verdicts = {}, [], {}
     for t in build_tables(run_dir, n_boot=n_boot, seed=seed) if tables is None else tables:
-        for f in reversed(fmts):                    # the first format's text is the one returned
-            text = render(t, f)
+        texts = {f: render(t, f) for f in fmts}
+        for f, text in texts.items():
             write_text(run_dir / "tables" / f"{t.name}{FORMATS[f]}", text)
-        out[t.name] = text
+        out[t.name] = texts[fmts[0]]
         vs = table_verdicts(t)
         if vs:
             verdicts[t.name] = [v.to_dict() for v in vs]
