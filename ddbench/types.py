@@ -34,6 +34,10 @@ class State:
         """Rotation matrices R (B, 3, 3), body -> world."""
         return quat_to_rot(self.q)
 
+    def body_z(self) -> np.ndarray:
+        """(B, 3) the body z axis in the world frame: ``rotation()[:, :, 2]``, alone."""
+        return body_z(self.q)
+
 
 @dataclass
 class RefSample:
@@ -94,22 +98,47 @@ def make_cond(p: np.ndarray, v: np.ndarray, a: np.ndarray, u_prev: np.ndarray) -
     return np.concatenate([p, v, a, u_prev], axis=-1)
 
 
+def row_norm(x: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """Euclidean norm over the last axis, sqrt(sum_i x_i^2): ``numpy.linalg.norm(x, axis=-1)``'s own
+    arithmetic (the same products summed in the same order, so equal to the bit) without its argument
+    handling, which costs as much as the arithmetic on the (B, 3) rows of a control step."""
+    return np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=keepdims))
+
+
+def _unit_components(q: np.ndarray) -> tuple[np.ndarray, ...]:
+    q = np.asarray(q, dtype=float)
+    q = q / row_norm(q, keepdims=True)
+    return q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+
+
+def _fill_z_column(out: np.ndarray, w, x, y, z) -> None:
+    """out[..., i] = R_i2 of the unit quaternion (w, x, y, z): the body z axis in the world."""
+    out[..., 0] = 2 * (x * z + w * y)
+    out[..., 1] = 2 * (y * z - w * x)
+    out[..., 2] = 1 - 2 * (x * x + y * y)
+
+
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
     """(…, 4) unit quaternions (w, x, y, z) -> (…, 3, 3) rotation matrices."""
-    q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3))
+    w, x, y, z = _unit_components(q)
+    R = np.empty(w.shape + (3, 3))
     R[..., 0, 0] = 1 - 2 * (y * y + z * z)
     R[..., 0, 1] = 2 * (x * y - w * z)
-    R[..., 0, 2] = 2 * (x * z + w * y)
     R[..., 1, 0] = 2 * (x * y + w * z)
     R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - w * x)
     R[..., 2, 0] = 2 * (x * z - w * y)
     R[..., 2, 1] = 2 * (y * z + w * x)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    _fill_z_column(R[..., :, 2], w, x, y, z)
     return R
+
+
+def body_z(q: np.ndarray) -> np.ndarray:
+    """(…, 4) unit quaternions -> (…, 3) the third column of :func:`quat_to_rot` (the body z axis in the
+    world, along which the rotors push), computed alone: the same arithmetic, a third of the work."""
+    w, x, y, z = _unit_components(q)
+    out = np.empty(w.shape + (3,))
+    _fill_z_column(out, w, x, y, z)
+    return out
 
 
 def rot_to_quat(R: np.ndarray) -> np.ndarray:

@@ -35,7 +35,7 @@ from ddbench import GRAVITY
 from ddbench.control.base import Controller
 from ddbench.control.gains import SlidingGains, sliding_gains
 from ddbench.errors import UserError
-from ddbench.types import RefSample, State
+from ddbench.types import RefSample, State, row_norm
 
 E3 = np.array([0.0, 0.0, 1.0])
 
@@ -61,7 +61,7 @@ def clip_norm(u: np.ndarray, u_max: float | None) -> np.ndarray:
     """Scale rows of u (B, 3) down to ‖u‖ ≤ u_max."""
     if u_max is None:
         return u
-    n = np.linalg.norm(u, axis=1, keepdims=True)
+    n = row_norm(u, keepdims=True)
     return u * np.minimum(1.0, u_max / np.maximum(n, 1e-12))
 
 
@@ -116,7 +116,7 @@ class SlidingController(Controller):
         return clip_norm(u, self.g.u_max)
 
     def diagnostics(self) -> dict[str, np.ndarray]:
-        return {"s_norm": np.linalg.norm(self._s, axis=1)} if self._batch else {}
+        return {"s_norm": row_norm(self._s)} if self._batch else {}
 
     # ---- robust term --------------------------------------------------------------------------
     def _reset_robust(self) -> None:
@@ -131,7 +131,7 @@ class SlidingController(Controller):
             if self.g.switch == "smooth":
                 return s / np.sqrt(s * s + self.g.varpi)
             return np.clip(s / self.g.boundary, -1.0, 1.0)
-        n = np.linalg.norm(s, axis=1, keepdims=True)
+        n = row_norm(s, keepdims=True)
         if self.g.switch == "smooth":
             return s / np.sqrt(n * n + self.g.varpi)
         return s / np.maximum(n, self.g.boundary)
@@ -169,7 +169,7 @@ class AdaptiveController(SlidingController):
         self._started = False
 
     def _adapt(self, s: np.ndarray) -> None:
-        drive = np.abs(s) if self.g.per_axis else np.linalg.norm(s, axis=1)
+        drive = np.abs(s) if self.g.per_axis else row_norm(s)
         h = self.dt if self.g.adapt_dt_max is None else min(self.dt, self.g.adapt_dt_max)
         nu = self.g.nu
         if self.g.integrator == "exact":
@@ -194,7 +194,7 @@ class AdaptiveController(SlidingController):
         if not self._batch:
             return d
         if self.g.per_axis:
-            d["sigma_hat"] = np.linalg.norm(self.sigma_hat, axis=1)
+            d["sigma_hat"] = row_norm(self.sigma_hat)
             for i, ax in enumerate("xyz"):
                 d[f"sigma_hat_{ax}"] = self.sigma_hat[:, i].copy()
         else:

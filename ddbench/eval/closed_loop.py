@@ -211,12 +211,13 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     h_true = true_residual(np.array(sim.mass, dtype=float), np.zeros((B, 3)), np.zeros((B, 3)), m_bar)
     plan_idx = 0
     plan = None
+    ref_next = None
     diag_rows: dict[str, list[np.ndarray]] = {}
     with young_collections_only() as gc_tick:      # no full collections mid-flight (see ddbench.accel.gcpause)
         for k in range(n_steps):
             gc_tick()
             t = sim.t
-            ref = traj.at(t).broadcast(B)
+            ref = (traj.at(t) if ref_next is None else ref_next).broadcast(B)
             cond = make_cond(est.p, est.v, est.a, u_prev)
             fault = np.zeros(B, dtype=bool)
             ms = np.nan
@@ -239,7 +240,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
                 F[bad] = F_prev[bad]
                 fault |= bad
             thrust, q_des = force_to_attitude(F, ref.yaw, vehicle.max_thrust)   # ref.yaw is (B,) here
-            u = est.rotation()[:, :, 2] * thrust[:, None]      # u = R [0, 0, T], R measured
+            u = est.body_z() * thrust[:, None]                 # u = R [0, 0, T], R measured
             alive = ~sim.crashed.copy()
             rows["t"].append(np.full(B, t)); rows["p"].append(est.p); rows["v"].append(est.v); rows["a"].append(est.a)
             rows["q"].append(est.q); rows["omega"].append(est.omega); rows["u"].append(u); rows["u_prev"].append(u_prev)
@@ -259,7 +260,8 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
             rows["mass"].append(np.array(sim.mass, dtype=float))
             if guard is not None and guard.needs_truth:      # the oracle's input for the next query
                 h_true = u - m_bar * tr.a
-            sim.check_crash(traj.at(sim.t).p)             # (3,) or (B, 3); check_crash broadcasts
+            ref_next = traj.at(sim.t)                   # also the next step's reference (the same t)
+            sim.check_crash(ref_next.p)                 # (3,) or (B, 3); check_crash broadcasts
             est = sim.observe()
             if guard is not None:
                 guard.push_history(cond, u - m_bar * est.a)

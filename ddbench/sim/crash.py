@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ddbench.types import row_norm
+
 MAX_DISTANCE = 1.5           # m from the reference
 MAX_TILT = np.radians(80.0)  # rad, angle between body z and world z
 GROUND_Z = 0.02              # m
@@ -11,7 +13,7 @@ GROUND_Z = 0.02              # m
 
 def too_far(p: np.ndarray, ref_p: np.ndarray, max_distance: float = MAX_DISTANCE) -> np.ndarray:
     """(B,) ||p - p_ref|| > max_distance."""
-    return np.linalg.norm(p - ref_p, axis=-1) > max_distance
+    return row_norm(p - ref_p) > max_distance
 
 
 def tilted(R: np.ndarray, max_tilt: float = MAX_TILT) -> np.ndarray:

@@ -62,6 +62,9 @@ STATE_INPUTS = ("q", "omega", "v", "p", "R")
 ROTOR_STATE = ("integ", "w_prev", "rotor_omega", "inflow", "inflow_ok")
 OUTPUTS = ("omega_cmd", "force_thrust", "force_aero", "torque", "rotor_thrust", "rotor_torque")
 WRENCH = ("xfrc_force", "xfrc_torque", "sum_thrust", "sum_other")
+#: the StepState arrays a call reads: the state, and with the per-step inputs
+_STATE = ("q", "omega", "v", "p", "R", "rotor_omega")
+_STATE_AND_INPUTS = (*_STATE, "cmd_q", "cmd_thrust", "wind", "thrust_scale")
 
 
 class IO(ctypes.Structure):
@@ -170,6 +173,9 @@ class NativeRotor:
         self._bind("eta", self._eta0)
         self._P, self._io = ctypes.byref(P), ctypes.byref(io)
         self._ids = np.arange(B, dtype=np.int32)
+        self._ids_ptr = self._ids.ctypes.data
+        #: per-step input buffers of :meth:`period`, (capacity, B, …) each, grown on demand
+        self._period_buffers: dict[str, np.ndarray] = {}
 
     def matches(self, inner, motors, aero) -> bool:
         return self.stages == (inner, motors, aero)
@@ -186,10 +192,12 @@ class NativeRotor:
         f.base, f.stride, f.step = a.ctypes.data, a.strides[0] // 8, step
         self._bound[name] = (src, a)
 
-    def _bind_state(self, st: StepState) -> None:
+    def _bind_state(self, st: StepState, inputs: bool = True) -> None:
+        """Point the call at the step state's arrays (re-binding only those replaced since the last
+        call); ``inputs=False`` leaves the per-step inputs to the caller (:meth:`period`)."""
         bound = self._bound
         inner = self.stages[0]
-        for k in ("q", "omega", "v", "p", "R", "cmd_q", "cmd_thrust", "wind", "thrust_scale", "rotor_omega"):
+        for k in (_STATE_AND_INPUTS if inputs else _STATE):
             a = getattr(st, k)
             if bound.get(k, (None,))[0] is not a:
                 self._bind(k, a)
@@ -240,13 +248,21 @@ class NativeRotor:
         callback installed. Requires the model's userdata[0] to hold each trial's index."""
         import mujoco
 
-        self._bind_state(st)
-        for k in STEP_INPUTS:
-            a = _c(getattr(inputs, k))
-            self._bind(k, a[0], a.strides[0] // 8 if a.shape[0] > 1 else 0)
-            self._bound[k] = (None, a)                   # a temporary: re-bound at the next call
+        self._bind_state(st, inputs=False)
+        io, bound, bufs = self.io, self._bound, self._period_buffers
+        for k in STEP_INPUTS:                # copied into buffers bound once (a pointer costs more than a copy)
+            a = getattr(inputs, k)
+            m = a.shape[0]
+            buf = bufs.get(k)
+            if buf is None or buf.shape[1:] != a.shape[1:] or buf.shape[0] < m:
+                buf = bufs[k] = np.empty((max(m, 32),) + a.shape[1:])
+            buf[:m] = a
+            if bound.get(k, (None,))[0] is not buf:
+                self._bind(k, buf[0])
+                bound[k] = (buf, buf)
+            getattr(io, k).step = buf.strides[0] // 8 if m > 1 else 0
         ts = inputs.thrust_scale[0]
-        self.io.ts_per_rotor = int(ts.ndim > 1 and ts.shape[1] > 1)
+        io.ts_per_rotor = int(ts.ndim > 1 and ts.shape[1] > 1)
         lib = self.lib
         with _PERIOD_LOCK:
             if mujoco.get_mjcb_control() is not None:
@@ -259,7 +275,7 @@ class NativeRotor:
                 mj.step(nstep=nsub, stage=stage)
             finally:
                 mujoco.set_mjcb_control(None)
-                rc = lib.dd_rotor_period_end(self._ids.ctypes.data, self.B)
+                rc = lib.dd_rotor_period_end(self._ids_ptr, self.B)
         for k in STEP_INPUTS:
             getattr(self.io, k).step = 0
         if rc:

@@ -30,7 +30,7 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product (..., 4) (w, x, y, z)."""
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out = np.empty(a.shape if a.shape == b.shape else np.broadcast_shapes(a.shape, b.shape))
     out[..., 0] = aw * bw - (ax * bx + ay * by + az * bz)
     out[..., 1] = aw * bx + bw * ax + (ay * bz - az * by)        # w_a v_b + w_b v_a + v_a × v_b
     out[..., 2] = aw * by + bw * ay + (az * bx - ax * bz)
@@ -54,6 +54,7 @@ class Sensors:
                         max(noise.accel**2, _VAR_FLOOR)][: self.nz])
         kf.P = np.diag([kf.R[0, 0], kf.R[1, 1], 10.0])
         self.kf = kf
+        self._FT, self._HT = kf.F.T, kf.H.T            # views, as the products always took them
         self._K = None          # steady-state gain once P has converged
         self.x = None  # (B, 3 axes, 3 states)
 
@@ -62,8 +63,10 @@ class Sensors:
         n = self.buf.next() * self.sig
         p = truth.p + n[:, 0:3]
         v = truth.v + n[:, 3:6]
-        zs = [p, v, truth.a + n[:, 12:15]][: self.nz]
-        z = np.stack(zs, axis=-1)                           # (B, 3, nz)
+        z = np.empty((self.batch, 3, self.nz))               # (B, 3 axes, nz)
+        z[..., 0], z[..., 1] = p, v
+        if self.nz == 3:
+            z[..., 2] = truth.a + n[:, 12:15]
         kf = self.kf
         if self.x is None:
             self.x = z.copy() if self.nz == 3 else np.concatenate([z, np.zeros(z.shape[:-1] + (1,))], axis=-1)
@@ -75,8 +78,8 @@ class Sensors:
                 if np.allclose(kf.K, K_old, rtol=1e-12, atol=1e-15):
                     self._K = kf.K.copy()                   # Riccati recursion converged
             K = kf.K if self._K is None else self._K
-            self.x = self.x @ kf.F.T
-            self.x = self.x + (z - self.x @ kf.H.T) @ K.T
+            self.x = self.x @ self._FT
+            self.x = self.x + (z - self.x @ self._HT) @ K.T
         q = truth.q
         if self.noise.attitude > 0:
             dq = np.empty((self.batch, 4))

@@ -315,8 +315,7 @@ class QuadSim:
             self.period_fallbacks[why] = self.period_fallbacks.get(why, 0) + 1
             return 0
         st, rotor = self.state, self._plan.rotor
-        kinds = {type(x): x for x in self._plan.before}
-        wind, scale, delay = kinds.get(WindStage), kinds.get(ThrustScaleStage), kinds.get(CommandDelayStage)
+        wind, scale, delay = self._period_stages
         times = (self._n_phys + np.arange(nsub)) * self.dt
         T, Q = delay.sequence(nsub, st) if delay is not None else (st.cmd_thrust[None], st.cmd_q[None])
         inputs = PeriodInputs(cmd_q=Q, cmd_thrust=T, wind=wind.sequence(times, st) if wind is not None else st.wind[None],
@@ -404,7 +403,9 @@ class QuadSim:
 
     def check_crash(self, ref_p: np.ndarray) -> np.ndarray:
         """Mark live trials farther than 1.5 m from ref_p (B, 3) as crashed now; returns ``crashed``."""
-        ref_p = np.broadcast_to(np.asarray(ref_p, dtype=float), (self.batch, 3))
+        ref_p = np.asarray(ref_p, dtype=float)
+        if ref_p.shape != (self.batch, 3):
+            ref_p = np.broadcast_to(ref_p, (self.batch, 3))
         self._mark(crash.too_far(self.state.p, ref_p), "distance")
         return self.crashed
 
@@ -462,10 +463,14 @@ class QuadSim:
                                 previous=self._plan, warn=warn, stacklevel=stacklevel, isa=self._rotor_isa)
         if self._plan.rotor is not None:
             self._plan.rotor.target(*self._xfrc_body, *self._sums)
+        kinds = {type(x): x for x in self._plan.before}
+        #: the stages whose ``sequence`` feeds a C period (None where the plan has none)
+        self._period_stages = (kinds.get(WindStage), kinds.get(ThrustScaleStage), kinds.get(CommandDelayStage))
 
     def _substeps(self, t_end: float) -> tuple[int, float]:
         """(number of physics steps before t_end, time of the last one), as the step loop counts."""
-        k = self._n_phys
+        # start at most a step short of the answer (k dt <= t_end - dt there), then count as the loop counts
+        k = max(self._n_phys, int(t_end / self.dt) - 1)
         while k * self.dt < t_end - 1e-9 * self.dt:
             k += 1
         return k - self._n_phys, (k - 1) * self.dt
@@ -497,7 +502,10 @@ class QuadSim:
             self.crash_reason[new] = reason
 
     def _check_physical(self) -> None:
+        """Mark the trials that tilted, hit the ground or diverged this period (the first reason wins)."""
         st = self.state
-        self._mark(crash.tilted(st.R), "tilt")
-        self._mark(crash.ground_impact(st.p, st.v), "ground")
-        self._mark(~np.all(np.isfinite(st.p), axis=1), "diverged")
+        hits = (crash.tilted(st.R), crash.ground_impact(st.p, st.v), ~np.isfinite(st.p).all(axis=1))
+        if not (hits[0] | hits[1] | hits[2]).any():        # the usual period: nothing to mark
+            return
+        for hit, reason in zip(hits, ("tilt", "ground", "diverged")):
+            self._mark(hit, reason)
