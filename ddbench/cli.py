@@ -508,11 +508,14 @@ def tune(task: str = typer.Argument(..., help="task TOML (or a built-in name)"),
          seed: int = typer.Option(0, help="TPE sampler seed"),
          flights: Optional[int] = typer.Option(None, help="fly a fixed spread subset of this many training flights per trial"),
          cache: Optional[Path] = typer.Option(None, help="cache for training data and models (as eval matrix)"),
+         train_seed: Optional[int] = typer.Option(None, help="fly the model of this training seed (default the "
+                                                  "task's first); name each seed's folder in a task with "
+                                                  "gains = \"tuned:DIR/seed-{train_seed}\""),
          as_json: bool = typer.Option(False, "--json")) -> None:
     """Tune a method's controller gains with Optuna on the task's training trajectories (never its test ones)."""
     from ddbench.tune import tune as run_tune
 
-    res = run_tune(task, method, budget, out, seed=seed, flights=flights, cache=cache, log=_log)
+    res = run_tune(task, method, budget, out, seed=seed, flights=flights, cache=cache, log=_log, train_seed=train_seed)
     human = (f"{res['method']} ({res['controller']}): mean training RMSE {res['best_value']:.4f} m "
              f"(configured gains {res['baseline_value']}) after {res['trials']} trials, "
              f"{res['flights_flown']} flights -> {Path(out) / 'tuned_gains.json'}")

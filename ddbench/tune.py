@@ -23,7 +23,9 @@ error. ``DIR/tuned_gains.json`` holds the best gains as controller keyword argum
 
 Methods with a model fly the task's model: the training data and the checkpoint come from the task
 matrix's cache (``ensure_data``, ``train_jobs``, ``train_missing`` of :mod:`ddbench.eval.matrix`), so the
-model tuned with is the very one ``eval matrix`` flies (trained first if missing).
+model tuned with is the very one ``eval matrix`` flies (trained first if missing): that of training seed
+``--train-seed`` (default the task's first). A task that flies several training seeds gives each seed's
+model its own gains with ``gains = "tuned:DIR/seed-{train_seed}"`` (:func:`method_gains`).
 """
 
 from __future__ import annotations
@@ -164,18 +166,32 @@ def evaluate(flights: list[dict[str, Any]], spec, controller: str, preset: str, 
 
 
 TUNED_PREFIX = "tuned:"
+#: in a ``tuned:PATH``, the training seed of the model flown: each seed's model flies the gains tuned with it
+TRAIN_SEED_FIELD = "{train_seed}"
 
 
-def method_gains(gains: str, controller: str, params: dict[str, Any], where: str) -> tuple[str, dict[str, Any]]:
+def method_gains(gains: str, controller: str, params: dict[str, Any], where: str,
+                 train_seed: int | None = None) -> tuple[str, dict[str, Any]]:
     """(gain preset, controller keyword arguments) of a task method. ``gains = "tuned:PATH"`` (PATH a
     ``tuned_gains.json`` or the ``--out`` folder holding one) flies the tuned gains: the file's preset and
     params, the method's own params, then the tuned gains; a method param that names a tuned gain is an
-    error. Any other value is a preset name, with the method's params."""
+    error. Any other value is a preset name, with the method's params.
+
+    ``train_seed``: the training seed of the model the gains are flown with (None: no model). PATH may
+    hold ``{train_seed}`` (e.g. ``tuned:tune/DM_AC/seed-{train_seed}``, each folder written by
+    ``ddbench tune --train-seed N``), so that every seed's model flies the gains tuned with it; gains
+    tuned with one seed's model (the file records it) flown with another seed's model are an error."""
     if not gains.startswith(TUNED_PREFIX):
         return gains, dict(params)
     import json
 
-    path = Path(gains[len(TUNED_PREFIX):])
+    spec = gains[len(TUNED_PREFIX):]
+    if TRAIN_SEED_FIELD in spec:
+        if train_seed is None:
+            raise UserError(f"{where}: {gains}: {TRAIN_SEED_FIELD} names the training seed of the method's "
+                            "model, and this method flies none")
+        spec = spec.replace(TRAIN_SEED_FIELD, str(int(train_seed)))
+    path = Path(spec)
     if path.is_dir():
         path = path / RESULT_FILE
     try:
@@ -185,13 +201,36 @@ def method_gains(gains: str, controller: str, params: dict[str, Any], where: str
         raise UserError(f"{where}: {path}: expected a tuned_gains.json written by `ddbench tune` ({err})") from None
     if tctrl != controller:
         raise UserError(f"{where}: {path} holds gains of controller '{tctrl}', not '{controller}'")
+    tuned_seed = tuned.get("train_seed")
+    if tuned_seed is not None and train_seed is not None and int(tuned_seed) != int(train_seed):
+        raise UserError(f"{where}: {path} was tuned with training seed {tuned_seed}'s model, not seed "
+                        f"{train_seed}'s; tune each seed (`ddbench tune --train-seed N`) and name the folders "
+                        f"with {TRAIN_SEED_FIELD}")
     clash = sorted(set(params) & set(tgains))
     if clash:
         raise UserError(f"{where}: params {', '.join(clash)} conflict with the tuned gains of {path}")
     return preset, {**tparams, **params, **tgains}
 
 
-def _checkpoint(cfg, method: str, cache: Path, log: Log) -> Path | None:
+def tuning_train_seed(cfg, method: str, train_seed: int | None) -> int | None:
+    """The training seed whose model ``method`` is tuned with: ``train_seed``, by default the task's first;
+    None for a method without a model. A seed the task does not train is an error."""
+    from ddbench.eval.matrix import model_train_seeds
+
+    ms = cfg.methods[method]
+    if ms.model is None:
+        if train_seed is not None:
+            raise UserError(f"--train-seed: method {method} has no model (its gains do not depend on one)")
+        return None
+    seeds = model_train_seeds(ms.model, cfg)
+    ts = seeds[0] if train_seed is None else int(train_seed)
+    if ts not in seeds:
+        raise UserError(f"--train-seed: task '{cfg.name}' trains model {ms.model} with training seeds "
+                        f"{', '.join(map(str, seeds))}, not {ts}")
+    return ts
+
+
+def _checkpoint(cfg, method: str, cache: Path, log: Log, train_seed: int | None) -> Path | None:
     from ddbench.eval.matrix import ensure_data, train_jobs, train_missing
 
     ms = cfg.methods[method]
@@ -202,17 +241,15 @@ def _checkpoint(cfg, method: str, cache: Path, log: Log) -> Path | None:
     tspec = training_spec(cfg, ms.model)                  # [training], or the model's [training_sets] entry
     data_dir = ensure_data(tspec.collect, tspec.dataset, cache, log)
     sets = {cfg.models[ms.model].training: data_dir} if cfg.models[ms.model].training else None
-    # the model trained with the task's first training seed (tuning flies one model per method)
-    jobs = [j for j in train_jobs(cfg, data_dir, cache, sets, models=[ms.model])
-            if j.train_seed == cfg.train_seeds[0]]
+    jobs = [j for j in train_jobs(cfg, data_dir, cache, sets, models=[ms.model]) if j.train_seed == train_seed]
     train_missing(jobs, log)
     return jobs[0].out
 
 
 def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flights: int | None = None,
-         cache: str | Path | None = None, log: Log = lambda s: None) -> dict[str, Any]:
-    """Tune ``method``'s controller gains of ``task`` with ``budget`` flights; writes DIR/tuned_gains.json
-    and returns its content."""
+         cache: str | Path | None = None, log: Log = lambda s: None, train_seed: int | None = None) -> dict[str, Any]:
+    """Tune ``method``'s controller gains of ``task`` with ``budget`` flights, flying the model of training
+    seed ``train_seed`` (default: the task's first); writes DIR/tuned_gains.json and returns its content."""
     import optuna
     from optuna.storages import JournalStorage
     from optuna.storages.journal import JournalFileBackend
@@ -246,7 +283,8 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
     c = cfg.training.collect
     spec = load_spec(preset=c) if c in PRESETS else load_spec(spec=c)
 
-    ckpt = _checkpoint(cfg, method, Path(cache) if cache is not None else default_cache(), log)
+    ts = tuning_train_seed(cfg, method, train_seed)
+    ckpt = _checkpoint(cfg, method, Path(cache) if cache is not None else default_cache(), log, ts)
     model = load_checkpoint(ckpt) if ckpt is not None else None
     if model is not None and ms.estimate is not None:        # queried as the matrix flies the method
         from ddbench.models.estimate import apply_estimate
@@ -262,7 +300,7 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
     out.mkdir(parents=True, exist_ok=True)
     settings = {"task": cfg.name, "method": method, "controller": ms.controller, "preset": preset,
                 "params": method_params, "center": center_j, "flights": [f["name"] for f in fl], "seed": int(seed),
-                "factor_range": list(FACTOR_RANGE), "checkpoint": str(ckpt) if ckpt else None,
+                "factor_range": list(FACTOR_RANGE), "checkpoint": str(ckpt) if ckpt else None, "train_seed": ts,
                 **({"estimate": ms.estimate.label()} if ms.estimate is not None else {})}
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     storage = JournalStorage(JournalFileBackend(str(out / STUDY_FILE)))
@@ -311,7 +349,7 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
         "budget": budget, "flights_per_trial": k, "trials": len(complete), "flights_flown": flown,
         "seed": int(seed), "sampler": "optuna TPESampler", "optuna": optuna.__version__,
         "training_flights": [f["name"] for f in fl], "dropped_test_trajectory_flights": dropped,
-        "checkpoint": str(ckpt) if ckpt else None, "study": str(out / STUDY_FILE),
+        "checkpoint": str(ckpt) if ckpt else None, "train_seed": ts, "study": str(out / STUDY_FILE),
         "wall_s": round(time.perf_counter() - t0, 2),
         "provenance": provenance(cfg, int(seed), command="tune"),
     }

@@ -108,6 +108,7 @@ class Gainless(Controller):
     (["--method", "PID", "--budget", "0"], "--budget"),
     (["--method", "FIXED", "--budget", "8"], "no tunable gains"),
     (["--method", "NOPE", "--budget", "8"], "no method 'NOPE'"),
+    (["--method", "PID", "--budget", "8", "--train-seed", "1"], "has no model"),
 ])
 def test_tune_bad_requests_are_one_line_exit_2(tmp_path, monkeypatch, capsys, args, word):
     registry.controllers.register("gainless", Gainless)
@@ -141,3 +142,43 @@ def test_tune_flies_the_model_as_the_method_queries_it(tmp_path, monkeypatch):
     res = tune(write_task(tmp_path, extra=extra), "AC-mean", 2, tmp_path / "study", seed=0)
     assert res["trials"] == 2 and len(seen) == 2
     assert all(isinstance(m, DrawStatistic) and m.draws == 4 and isinstance(m.model, Fake) for m in seen)
+    assert res["train_seed"] == 0                            # the task's first training seed by default
+
+
+def test_each_training_seed_flies_the_gains_tuned_with_its_model(tmp_path, monkeypatch):
+    """``tune --train-seed N`` tunes with seed N's model and records it; ``tuned:DIR/seed-{train_seed}``
+    gives every seed's model its own gains, and a seed's model flown with another seed's gains is an error."""
+    from ddbench import tune as T
+    from ddbench.errors import UserError
+    from ddbench.eval.task import load_task
+    from ddbench.tune import method_gains
+
+    asked = []
+    monkeypatch.setattr(T, "_checkpoint", lambda cfg, m, cache, log, ts: asked.append(ts) or tmp_path / "ckpt")
+    monkeypatch.setattr("ddbench.models.base.load_checkpoint", lambda path: object())
+    monkeypatch.setattr(T, "evaluate", lambda fl, spec, ctrl, preset, gains, model: {
+        "value": 1.0 / gains["Lambda"][0], "flights": len(fl), "crashed": 0})
+    extra = '"AC" = { controller = "ac", model = "gp" }\n[models.gp]'
+    task = write_task(tmp_path, extra=extra)
+    task.write_text(task.read_text().replace("trials = 1", "trials = 1\ntrain_seeds = 2"))
+    for ts in (0, 1):
+        assert tune(task, "AC", 3, tmp_path / f"seed-{ts}", seed=ts, train_seed=ts)["train_seed"] == ts
+    assert asked == [0, 1]
+    with pytest.raises(UserError, match="--train-seed: .* training seeds 0, 1, not 2"):
+        tune(task, "AC", 3, tmp_path / "seed-2", train_seed=2)
+    per_seed = f"tuned:{tmp_path}/seed-{{train_seed}}"
+    g = [method_gains(per_seed, "ac", {}, "w", train_seed=ts)[1]["Lambda"] for ts in (0, 1)]
+    saved = [json.loads((tmp_path / f"seed-{ts}" / "tuned_gains.json").read_text())["gains"]["Lambda"]
+             for ts in (0, 1)]
+    assert g == saved and g[0] != g[1]                       # two studies (TPE seeds 0, 1): two gain sets
+    with pytest.raises(UserError, match="tuned with training seed 0's model, not seed 1's"):
+        method_gains(f"tuned:{tmp_path}/seed-0", "ac", {}, "w", train_seed=1)
+    with pytest.raises(UserError, match="flies none"):
+        method_gains(per_seed, "pid", {}, "w", train_seed=None)
+    tuned = f'"AC tuned" = {{ controller = "ac", model = "gp", gains = "{per_seed}" }}'
+    both = write_task(tmp_path, extra=extra.replace("\n", f"\n{tuned}\n", 1))
+    both.write_text(both.read_text().replace("trials = 1", "trials = 1\ntrain_seeds = 2"))
+    assert load_task(both).methods["AC tuned"].gains == per_seed
+    both.write_text(both.read_text().replace("train_seeds = 2", "train_seeds = 3"))
+    with pytest.raises(UserError, match=r"methods\.AC tuned\.gains: .*seed-2: expected a tuned_gains"):
+        load_task(both)

@@ -427,17 +427,19 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
     jobs, skipped, all_ids = [], 0, []
     for cell0 in cells(cfg):
         ms = cfg.methods[cell0["method"]]
-        preset, params = method_gains(ms.gains, ms.controller, ms.params, f"methods.{cell0['method']}.gains")
-        method = {"controller": ms.controller, "gains": preset, "params": params,
-                  "model_type": (cfg.models[ms.model].type or ms.model) if ms.model else None}
-        if ms.latency_ms is not None:                    # only when set: other hashes stay as they were
-            method["latency_ms"] = ms.latency_ms
-        if ms.estimate is not None:
-            method["estimate"] = ms.estimate.model_dump(mode="json")
         # the same trial seeds for every training seed: trials pair across seeds and methods
         seeds = trial_seeds(cfg.seed, cfg.name, cell0["cond_id"], cfg.trials)
         fly_seeds = model_train_seeds(ms.model, cfg) if ms.model else [cfg.train_seeds[0]]
         for ts in fly_seeds:
+            # tuned gains may differ per training seed (tune.method_gains: "tuned:DIR/seed-{train_seed}")
+            preset, params = method_gains(ms.gains, ms.controller, ms.params, f"methods.{cell0['method']}.gains",
+                                          train_seed=ts if ms.model else None)
+            method = {"controller": ms.controller, "gains": preset, "params": params,
+                      "model_type": (cfg.models[ms.model].type or ms.model) if ms.model else None}
+            if ms.latency_ms is not None:                # only when set: other hashes stay as they were
+                method["latency_ms"] = ms.latency_ms
+            if ms.estimate is not None:
+                method["estimate"] = ms.estimate.model_dump(mode="json")
             cell = dict(cell0)
             if len(fly_seeds) > 1:
                 cell["cell_id"] = seed_cell_id(cell0["cell_id"], ts)
