@@ -176,19 +176,29 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     return res
 
 
+def _tuned_seeds(cfg, method: str) -> list[int] | None:
+    """The training seeds whose models ``method``'s gains are tuned with one study each, or None when one
+    study serves the method (no model, or one model for every seed)."""
+    from ddbench.eval.matrix import model_train_seeds
+
+    ms = cfg.methods[method]
+    seeds = model_train_seeds(ms.model, cfg) if ms.model else []
+    return seeds if len(seeds) > 1 else None
+
+
 def _tuned_task(base, tune_dir: Path, tuned=TUNED):
     """paper-sim's cells flown with the paper's gains and with the gains tuned into ``tune_dir`` for
-    every ``tuned`` method, training seed 0 only (the models the gains were tuned with), beside the
-    :data:`TUNED_REFERENCES` rows at the paper's gains."""
+    every ``tuned`` method, every training seed's model with the gains tuned with it
+    (``tune_dir/M/seed-N``), beside the :data:`TUNED_REFERENCES` rows at the paper's gains."""
     cfg = base.model_copy(deep=True)
     cfg.name, cfg.table, cfg.reference_method = "tuned-gains", "generic", "PID"
     cfg.description = "Tuned vs paper gains on paper-sim's cells (equal budget per method, ddbench tune)"
-    cfg.train_seeds = cfg.train_seeds[:1]
     cfg.prediction = None
     methods = {}
     for m in tuned:
         methods[m] = base.methods[m]
-        methods[f"{m} tuned"] = base.methods[m].model_copy(update={"gains": f"tuned:{tune_dir / _slug(m)}"})
+        gains = f"tuned:{tune_dir / _slug(m)}" + ("/seed-{train_seed}" if _tuned_seeds(base, m) else "")
+        methods[f"{m} tuned"] = base.methods[m].model_copy(update={"gains": gains})
     methods.update({m: base.methods[m] for m in TUNED_REFERENCES if m in base.methods and m not in methods})
     cfg.methods = methods
     used = {ms.model for ms in methods.values() if ms.model}
@@ -213,15 +223,20 @@ def _tuning(paper_sim, out: Path, stages, tiny: bool, workers: int, cache, log, 
     if tiny:   # the tiny variant scores prediction on its own training set: no flight would be left to tune on
         paper_sim = paper_sim.model_copy(update={"prediction": None})
 
+    # one study per flown model: each training seed's model of a learned method gets its own, with
+    # the training seed as the study's TPE seed; a method without a seed-dependent model gets one
+    studies = [(m, ts, tdir / _slug(m) / (f"seed-{ts}" if ts is not None else ""))
+               for m in tuned for ts in (_tuned_seeds(paper_sim, m) or [None])]
+
     def run_tune():
-        for m in tuned:
-            log(f"== tune {m}: {budget} flights")
-            tune(paper_sim, m, budget, tdir / _slug(m), flights=flights, cache=cache, log=log)
+        for m, ts, sub in studies:
+            log(f"== tune {m}{'' if ts is None else f' (training seed {ts})'}: {budget} flights")
+            tune(paper_sim, m, budget, sub, seed=ts or 0, flights=flights, cache=cache, log=log, train_seed=ts)
 
     stages.run("tune", {"task": paper_sim.model_dump(mode="json"), "methods": list(tuned), "budget": budget,
-                        "flights": flights}, run_tune, files(tdir))
+                        "flights": flights, "per_seed": True}, run_tune, files(tdir))
     commands += [f"ddbench tune paper-sim --method '{m}' --budget {budget} --flights {flights} "
-                 f"--out {tdir / _slug(m)}" for m in tuned]
+                 + ("" if ts is None else f"--seed {ts} --train-seed {ts} ") + f"--out {sub}" for m, ts, sub in studies]
     cfg = _tuned_task(paper_sim, tdir, tuned)
     run_dir = out / "tuned-gains"
 

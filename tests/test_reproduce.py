@@ -65,8 +65,11 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     tuned = pd.read_parquet(out / "tuned-gains" / "records.parquet")
     assert {"PID", "PID tuned", "DM-AC", "DM-AC tuned"} <= set(tuned["method"])
     assert {"Nominal-AC", "Ridge-AC", "Oracle-AC"} <= set(tuned["method"])     # its verdict's references
-    for m in ("PID", "DM_AC"):
-        assert json.loads((out / "tuned-gains" / "tune" / m / "tuned_gains.json").read_text())["gains"]
+    assert json.loads((out / "tuned-gains" / "tune" / "PID" / "tuned_gains.json").read_text())["gains"]
+    for ts in (0, 1):          # every training seed's model flies the gains of its own study
+        saved = json.loads((out / "tuned-gains" / "tune" / "DM_AC" / f"seed-{ts}" / "tuned_gains.json").read_text())
+        assert saved["gains"] and saved["train_seed"] == ts
+    assert set(tuned.loc[tuned["method"] == "DM-AC tuned", "train_seed"]) == {0, 1}
     r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "compare", str(tmp_path / "nothing")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
