@@ -11,12 +11,14 @@ from ddbench.reproduce import TUNED, TUNED_REFERENCES, _slug, _tuned_task
 
 def test_full_run_tunes_the_references_with_the_learned_rows():
     cfg = _tuned_task(load_task("paper-sim"), Path("tune"))
+    learned = {"GP-AC", "DNN-AC", "DM-AC"}         # one study per training seed's model
     for m in TUNED:
         assert m in cfg.methods and cfg.methods[m].gains == "paper"
-        assert cfg.methods[f"{m} tuned"].gains == f"tuned:{Path('tune') / _slug(m)}"
+        per_seed = "/seed-{train_seed}" if m in learned else ""
+        assert cfg.methods[f"{m} tuned"].gains == f"tuned:{Path('tune') / _slug(m)}{per_seed}"
     for m in TUNED_REFERENCES:
         assert f"{m} tuned" in cfg.methods
-    assert cfg.train_seeds == [0] and cfg.reference_method == "PID"
+    assert cfg.train_seeds == [0, 1, 2, 3, 4] and cfg.reference_method == "PID"
 
 
 def test_tiny_run_keeps_the_references_at_the_paper_gains():
