@@ -177,18 +177,14 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
 
 
 def _tuned_seeds(cfg, method: str) -> list[int] | None:
-    """The training seeds whose models ``method``'s gains are tuned with one study each, or None when one
-    study serves the method (no model, or one model for every seed)."""
-    from ddbench.eval.matrix import model_train_seeds
-
-    ms = cfg.methods[method]
-    seeds = model_train_seeds(ms.model, cfg) if ms.model else []
-    return seeds if len(seeds) > 1 else None
+    """The training seeds ``method``'s gains are tuned for, one study each (every method, learned or not:
+    a study is as noisy as retraining, so each replicate gets its own), or None with a single seed."""
+    return list(cfg.train_seeds) if len(cfg.train_seeds) > 1 else None
 
 
 def _tuned_task(base, tune_dir: Path, tuned=TUNED):
     """paper-sim's cells flown with the paper's gains and with the gains tuned into ``tune_dir`` for
-    every ``tuned`` method, every training seed's model with the gains tuned with it
+    every ``tuned`` method, at every training seed with the gains of that seed's study
     (``tune_dir/M/seed-N``), beside the :data:`TUNED_REFERENCES` rows at the paper's gains."""
     cfg = base.model_copy(deep=True)
     cfg.name, cfg.table, cfg.reference_method = "tuned-gains", "generic", "PID"
@@ -223,8 +219,8 @@ def _tuning(paper_sim, out: Path, stages, tiny: bool, workers: int, cache, log, 
     if tiny:   # the tiny variant scores prediction on its own training set: no flight would be left to tune on
         paper_sim = paper_sim.model_copy(update={"prediction": None})
 
-    # one study per flown model: each training seed's model of a learned method gets its own, with
-    # the training seed as the study's TPE seed; a method without a seed-dependent model gets one
+    # one study per training seed and method (the training seed is the study's TPE seed): a learned
+    # method's seed-N model is tuned with, a method without a seed-dependent model is replicated
     studies = [(m, ts, tdir / _slug(m) / (f"seed-{ts}" if ts is not None else ""))
                for m in tuned for ts in (_tuned_seeds(paper_sim, m) or [None])]
 

@@ -188,8 +188,7 @@ def method_gains(gains: str, controller: str, params: dict[str, Any], where: str
     spec = gains[len(TUNED_PREFIX):]
     if TRAIN_SEED_FIELD in spec:
         if train_seed is None:
-            raise UserError(f"{where}: {gains}: {TRAIN_SEED_FIELD} names the training seed of the method's "
-                            "model, and this method flies none")
+            raise UserError(f"{where}: {gains}: {TRAIN_SEED_FIELD} needs the training seed the gains are flown at")
         spec = spec.replace(TRAIN_SEED_FIELD, str(int(train_seed)))
     path = Path(spec)
     if path.is_dir():
@@ -203,9 +202,8 @@ def method_gains(gains: str, controller: str, params: dict[str, Any], where: str
         raise UserError(f"{where}: {path} holds gains of controller '{tctrl}', not '{controller}'")
     tuned_seed = tuned.get("train_seed")
     if tuned_seed is not None and train_seed is not None and int(tuned_seed) != int(train_seed):
-        raise UserError(f"{where}: {path} was tuned with training seed {tuned_seed}'s model, not seed "
-                        f"{train_seed}'s; tune each seed (`ddbench tune --train-seed N`) and name the folders "
-                        f"with {TRAIN_SEED_FIELD}")
+        raise UserError(f"{where}: {path} was tuned for training seed {tuned_seed}, not seed {train_seed}; "
+                        f"tune each seed (`ddbench tune --train-seed N`) and name the folders with {TRAIN_SEED_FIELD}")
     clash = sorted(set(params) & set(tgains))
     if clash:
         raise UserError(f"{where}: params {', '.join(clash)} conflict with the tuned gains of {path}")
@@ -213,25 +211,21 @@ def method_gains(gains: str, controller: str, params: dict[str, Any], where: str
 
 
 def tuning_train_seed(cfg, method: str, train_seed: int | None) -> int | None:
-    """The training seed whose model ``method`` is tuned with: ``train_seed``, by default the task's first;
-    None for a method without a model. A seed the task does not train is an error."""
-    from ddbench.eval.matrix import model_train_seeds
-
+    """The training seed a study is for: ``train_seed`` (one of the task's), by default the task's first
+    for a method with a model and None for one without. It picks the model tuned with (that seed's, or
+    the one model of a deterministic fit) and labels the study as that seed's replicate, flown with
+    ``gains = "tuned:DIR/seed-{train_seed}"``."""
     ms = cfg.methods[method]
-    if ms.model is None:
-        if train_seed is not None:
-            raise UserError(f"--train-seed: method {method} has no model (its gains do not depend on one)")
-        return None
-    seeds = model_train_seeds(ms.model, cfg)
-    ts = seeds[0] if train_seed is None else int(train_seed)
-    if ts not in seeds:
-        raise UserError(f"--train-seed: task '{cfg.name}' trains model {ms.model} with training seeds "
-                        f"{', '.join(map(str, seeds))}, not {ts}")
-    return ts
+    if train_seed is None:
+        return cfg.train_seeds[0] if ms.model is not None else None
+    if int(train_seed) not in cfg.train_seeds:
+        raise UserError(f"--train-seed: task '{cfg.name}' flies training seeds "
+                        f"{', '.join(map(str, cfg.train_seeds))}, not {train_seed}")
+    return int(train_seed)
 
 
 def _checkpoint(cfg, method: str, cache: Path, log: Log, train_seed: int | None) -> Path | None:
-    from ddbench.eval.matrix import ensure_data, train_jobs, train_missing
+    from ddbench.eval.matrix import ensure_data, model_seed, train_jobs, train_missing
 
     ms = cfg.methods[method]
     if ms.model is None:
@@ -241,7 +235,8 @@ def _checkpoint(cfg, method: str, cache: Path, log: Log, train_seed: int | None)
     tspec = training_spec(cfg, ms.model)                  # [training], or the model's [training_sets] entry
     data_dir = ensure_data(tspec.collect, tspec.dataset, cache, log)
     sets = {cfg.models[ms.model].training: data_dir} if cfg.models[ms.model].training else None
-    jobs = [j for j in train_jobs(cfg, data_dir, cache, sets, models=[ms.model]) if j.train_seed == train_seed]
+    mseed = model_seed(ms.model, cfg, train_seed)
+    jobs = [j for j in train_jobs(cfg, data_dir, cache, sets, models=[ms.model]) if j.train_seed == mseed]
     train_missing(jobs, log)
     return jobs[0].out
 

@@ -108,7 +108,7 @@ class Gainless(Controller):
     (["--method", "PID", "--budget", "0"], "--budget"),
     (["--method", "FIXED", "--budget", "8"], "no tunable gains"),
     (["--method", "NOPE", "--budget", "8"], "no method 'NOPE'"),
-    (["--method", "PID", "--budget", "8", "--train-seed", "1"], "has no model"),
+    (["--method", "PID", "--budget", "8", "--train-seed", "1"], "flies training seeds 0, not 1"),
 ])
 def test_tune_bad_requests_are_one_line_exit_2(tmp_path, monkeypatch, capsys, args, word):
     registry.controllers.register("gainless", Gainless)
@@ -147,7 +147,8 @@ def test_tune_flies_the_model_as_the_method_queries_it(tmp_path, monkeypatch):
 
 def test_each_training_seed_flies_the_gains_tuned_with_its_model(tmp_path, monkeypatch):
     """``tune --train-seed N`` tunes with seed N's model and records it; ``tuned:DIR/seed-{train_seed}``
-    gives every seed's model its own gains, and a seed's model flown with another seed's gains is an error."""
+    gives every seed's model its own gains, and a seed's model flown with another seed's gains is an error.
+    A method without a seed-dependent model tuned per seed is flown once per seed, one study each."""
     from ddbench import tune as T
     from ddbench.errors import UserError
     from ddbench.eval.task import load_task
@@ -171,10 +172,10 @@ def test_each_training_seed_flies_the_gains_tuned_with_its_model(tmp_path, monke
     saved = [json.loads((tmp_path / f"seed-{ts}" / "tuned_gains.json").read_text())["gains"]["Lambda"]
              for ts in (0, 1)]
     assert g == saved and g[0] != g[1]                       # two studies (TPE seeds 0, 1): two gain sets
-    with pytest.raises(UserError, match="tuned with training seed 0's model, not seed 1's"):
+    with pytest.raises(UserError, match="tuned for training seed 0, not seed 1"):
         method_gains(f"tuned:{tmp_path}/seed-0", "ac", {}, "w", train_seed=1)
-    with pytest.raises(UserError, match="flies none"):
-        method_gains(per_seed, "pid", {}, "w", train_seed=None)
+    with pytest.raises(UserError, match="needs the training seed"):
+        method_gains(per_seed, "ac", {}, "w", train_seed=None)
     tuned = f'"AC tuned" = {{ controller = "ac", model = "gp", gains = "{per_seed}" }}'
     both = write_task(tmp_path, extra=extra.replace("\n", f"\n{tuned}\n", 1))
     both.write_text(both.read_text().replace("trials = 1", "trials = 1\ntrain_seeds = 2"))
@@ -182,3 +183,16 @@ def test_each_training_seed_flies_the_gains_tuned_with_its_model(tmp_path, monke
     both.write_text(both.read_text().replace("train_seeds = 2", "train_seeds = 3"))
     with pytest.raises(UserError, match=r"methods\.AC tuned\.gains: .*seed-2: expected a tuned_gains"):
         load_task(both)
+
+
+def test_per_seed_gains_replicate_a_method_without_a_seed_dependent_model():
+    from ddbench.eval.matrix import method_fly_seeds, model_seed
+    from ddbench.eval.task import load_task
+
+    cfg = load_task("paper-sim")                                    # 5 training seeds
+    pid, ridge = cfg.methods["PID"], cfg.methods["Ridge-AC"]
+    per_seed = {"gains": "tuned:tune/X/seed-{train_seed}"}
+    assert method_fly_seeds(pid, cfg) == [0] and method_fly_seeds(ridge, cfg) == [0]
+    assert method_fly_seeds(pid.model_copy(update=per_seed), cfg) == [0, 1, 2, 3, 4]
+    assert method_fly_seeds(ridge.model_copy(update=per_seed), cfg) == [0, 1, 2, 3, 4]
+    assert model_seed("ridge", cfg, 3) == 0 and model_seed("ddpm", cfg, 3) == 3    # one ridge fit serves all

@@ -135,6 +135,24 @@ def model_train_seeds(mname: str, cfg: TaskConfig) -> list[int]:
     return list(cfg.train_seeds) if getattr(cls, "seed_dependent", True) else [cfg.train_seeds[0]]
 
 
+def method_fly_seeds(ms, cfg: TaskConfig) -> list[int]:
+    """The training seeds a method is flown with, once each: every seed for a seed-dependent model or
+    for gains tuned per seed (``tuned:…{train_seed}…``, one study per replicate: :mod:`ddbench.tune`),
+    else only the first (its records then stand for every seed)."""
+    from ddbench.tune import TRAIN_SEED_FIELD
+
+    if TRAIN_SEED_FIELD in ms.gains:
+        return list(cfg.train_seeds)
+    return model_train_seeds(ms.model, cfg) if ms.model else [cfg.train_seeds[0]]
+
+
+def model_seed(mname: str, cfg: TaskConfig, train_seed: int) -> int:
+    """The training seed of the model flown for replicate ``train_seed``: itself for a seed-dependent
+    model, the first seed for a deterministic one (one model serves every replicate)."""
+    seeds = model_train_seeds(mname, cfg)
+    return train_seed if train_seed in seeds else seeds[0]
+
+
 def train_jobs(cfg: TaskConfig, data_dir: Path, cache: Path, data_dirs: dict[str, Path] | None = None,
                models: list[str] | None = None) -> list[TrainJob]:
     """One TrainJob per (used model, training seed) of ``cfg`` (label = the model's name in the task,
@@ -429,11 +447,12 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
         ms = cfg.methods[cell0["method"]]
         # the same trial seeds for every training seed: trials pair across seeds and methods
         seeds = trial_seeds(cfg.seed, cfg.name, cell0["cond_id"], cfg.trials)
-        fly_seeds = model_train_seeds(ms.model, cfg) if ms.model else [cfg.train_seeds[0]]
+        fly_seeds = method_fly_seeds(ms, cfg)
         for ts in fly_seeds:
             # tuned gains may differ per training seed (tune.method_gains: "tuned:DIR/seed-{train_seed}")
             preset, params = method_gains(ms.gains, ms.controller, ms.params, f"methods.{cell0['method']}.gains",
-                                          train_seed=ts if ms.model else None)
+                                          train_seed=ts)
+            mseed = model_seed(ms.model, cfg, ts) if ms.model else None
             method = {"controller": ms.controller, "gains": preset, "params": params,
                       "model_type": (cfg.models[ms.model].type or ms.model) if ms.model else None}
             if ms.latency_ms is not None:                # only when set: other hashes stay as they were
@@ -444,10 +463,10 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
             if len(fly_seeds) > 1:
                 cell["cell_id"] = seed_cell_id(cell0["cell_id"], ts)
             record_seeds = [ts] if len(fly_seeds) > 1 else list(cfg.train_seeds)
-            ck = ckpts.get((ms.model, ts)) if ms.model else None
+            ck = ckpts.get((ms.model, mseed)) if ms.model else None
             h = config_hash({"cell": cell, "method": method,
                              "model": model_key(ms.model, cfg, model_data_dir(ms.model, cfg, data_dir, data_dirs),
-                                                ts) if ms.model else None,
+                                                mseed) if ms.model else None,
                              "seeds": seeds, "record_seeds": record_seeds, "task": cfg.name,
                              **({} if lockstep else {"lockstep": False})})
             all_ids.append(cell["cell_id"])

@@ -256,11 +256,11 @@ def check_names(cfg: TaskConfig, src: str) -> None:
                     raise ConfigError(f"{src}: methods.{meth}.estimate.{k}: model {typ} has no inference "
                                       f"setting {k}; it has {', '.join(keys) or 'none'}")
         if ms.gains.startswith("tuned:"):
-            from ddbench.eval.matrix import model_train_seeds
+            from ddbench.eval.matrix import method_fly_seeds
             from ddbench.tune import method_gains
 
             # every training seed the method flies must find its gains (one file, or one per seed)
-            for ts in (model_train_seeds(ms.model, cfg) if ms.model else [None]):
+            for ts in method_fly_seeds(ms, cfg):
                 method_gains(ms.gains, ms.controller, ms.params, f"{src}: methods.{meth}.gains", train_seed=ts)
         elif ms.gains not in ("paper", "reference-code"):
             fail(f"methods.{meth}.gains", ms.gains, ["paper", "reference-code", "tuned:PATH"])
