@@ -1,5 +1,5 @@
-"""The tuned-gains task treats references as the learned rows: tuned with the same budget where the
-learned rows are, and always flown at the paper's gains too (reproduce's ``_tuned_task``)."""
+"""The tuned-gains task treats references as the learned rows: tuned with the same budget, one study per
+training seed, and always flown at the paper's gains too (reproduce's ``_tuned_task``)."""
 
 from __future__ import annotations
 
@@ -11,11 +11,9 @@ from ddbench.reproduce import TUNED, TUNED_REFERENCES, _slug, _tuned_task
 
 def test_full_run_tunes_the_references_with_the_learned_rows():
     cfg = _tuned_task(load_task("paper-sim"), Path("tune"))
-    learned = {"GP-AC", "DNN-AC", "DM-AC"}         # one study per training seed's model
-    for m in TUNED:
+    for m in TUNED:                                 # one study per method and training seed
         assert m in cfg.methods and cfg.methods[m].gains == "paper"
-        per_seed = "/seed-{train_seed}" if m in learned else ""
-        assert cfg.methods[f"{m} tuned"].gains == f"tuned:{Path('tune') / _slug(m)}{per_seed}"
+        assert cfg.methods[f"{m} tuned"].gains == f"tuned:{Path('tune') / _slug(m)}/seed-{{train_seed}}"
     for m in TUNED_REFERENCES:
         assert f"{m} tuned" in cfg.methods
     assert cfg.train_seeds == [0, 1, 2, 3, 4] and cfg.reference_method == "PID"
