@@ -65,11 +65,12 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     tuned = pd.read_parquet(out / "tuned-gains" / "records.parquet")
     assert {"PID", "PID tuned", "DM-AC", "DM-AC tuned"} <= set(tuned["method"])
     assert {"Nominal-AC", "Ridge-AC", "Oracle-AC"} <= set(tuned["method"])     # its verdict's references
-    assert json.loads((out / "tuned-gains" / "tune" / "PID" / "tuned_gains.json").read_text())["gains"]
-    for ts in (0, 1):          # every training seed's model flies the gains of its own study
-        saved = json.loads((out / "tuned-gains" / "tune" / "DM_AC" / f"seed-{ts}" / "tuned_gains.json").read_text())
+    for m, ts in [(m, ts) for m in ("PID", "DM_AC") for ts in (0, 1)]:    # one study per method and seed
+        saved = json.loads((out / "tuned-gains" / "tune" / m / f"seed-{ts}" / "tuned_gains.json").read_text())
         assert saved["gains"] and saved["train_seed"] == ts
-    assert set(tuned.loc[tuned["method"] == "DM-AC tuned", "train_seed"]) == {0, 1}
+    for m in ("PID tuned", "DM-AC tuned"):                 # each seed flown with its own study's gains
+        assert set(tuned.loc[tuned["method"] == m, "train_seed"]) == {0, 1}
+        assert not tuned.loc[tuned["method"] == m, "train_seed_shared"].any()
     r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "compare", str(tmp_path / "nothing")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
