@@ -17,6 +17,7 @@ from ddbench.accel import tape, train_kernels
 from ddbench.models.ddpm.bench import paper_core
 from ddbench.models.ddpm.unet import TemporalUnet
 from ddbench.accel.build import ISAS, check_isa, executable_isas
+from ddbench.accel.native_unet import panel_widths
 
 pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CC", "cc")) is None,
                                 reason="no C compiler: no native builds to compare")
@@ -49,6 +50,27 @@ def test_sampler_of_every_isa_build_equals_eager(isa, paper_cores):
         fast = core.sample_tensor(c, noise=noise, sampler=sampler, steps=steps)
         eager = core.sample_tensor(c, noise=noise, sampler=sampler, steps=steps, backend="eager")
         assert float((fast - eager).abs().max()) <= 1e-4, (isa, kernel_isa, B, sampler)
+
+
+@pytest.mark.parametrize("isa", BUILDS)
+def test_weight_layout_of_every_isa_build(isa, paper_cores):
+    """The sampler's column panels come from the library itself (``dd_panel_widths``, the layout's
+    one definition): they cover every column once in whole vector registers but a last, narrower
+    panel; with 16 registers a product into 4 rows or more gets 3-register panels (4 x 3 blocks of
+    12 accumulators) and one into 3 rows 4-register panels. The weight buffer starts on a cache line
+    (no vector load straddles two), also after a second program appends its matrices."""
+    nat = paper_cores[isa].native_sampler().native
+    vl = nat.vl
+    for N in range(1, 300, 7):
+        for M in (1, 2, 3, 4, 5, 8, 16, 160):
+            w = panel_widths(nat.lib, N, M)
+            assert sum(w) == N and all(x > 0 and x % vl == 0 for x in w[:-1]), (N, M, w)
+            assert w[-1] % vl == 0 or w[-1] < vl, (N, M, w)
+    if isa in ("x86-64-v3", "x86-64-v2"):                     # 16 registers
+        assert panel_widths(nat.lib, 8 * vl, 4) == [3 * vl, 3 * vl, 2 * vl]
+        assert panel_widths(nat.lib, 8 * vl, 3) == [4 * vl, 4 * vl]
+    nat.program(7, 16)
+    assert nat.weights.data_ptr() % 64 == 0
 
 
 def _grads(net, fn, x, k, c):

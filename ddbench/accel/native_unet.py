@@ -30,7 +30,7 @@ from ddbench.accel.build import GN_MAX_CHANNELS, NativeLibrary
 from ddbench.models.ddpm.unet import POLYPHASE, Conv, GNMish, TemporalUnet, UpConv
 
 SOURCE = Path(__file__).with_name("native") / "unet.c"
-ABI_VERSION = 6
+ABI_VERSION = 7
 INS = 16
 OP_CONV, OP_GN, OP_COPY = 1, 2, 3
 #: the dense block-Toeplitz form of a short convolution (NativeUnet._conv_toeplitz) from this batch size
@@ -52,6 +52,8 @@ def _setup(lib: ctypes.CDLL) -> None:
     lib.dd_embed_terms.argtypes = [P, I, I, P, P, I, P, P, I, P, I, P, P, I, P]
     lib.dd_embed_terms.restype = I
     lib.dd_vec_floats.restype = I
+    lib.dd_panel_widths.argtypes = [I, I, P]
+    lib.dd_panel_widths.restype = I
     lib.dd_isa.restype = ctypes.c_char_p
 
 
@@ -69,25 +71,39 @@ def native_disabled_reason(isa: str = "native") -> str | None:
     return _LIB.reason(isa)
 
 
-def panel_widths(N: int, vl: int = 16) -> list[int]:
-    """Column-panel widths of an N-column matrix, as gemm_rows in unet.c walks them for a build of
-    ``vl`` floats per vector register (``dd_vec_floats``): 4·vl, …, 2·vl, vl, then the rest."""
-    out, n0 = [], 0
-    while N - n0 >= vl:
-        w = 4 * vl if N - n0 >= 4 * vl else (2 * vl if N - n0 >= 2 * vl else vl)
-        out.append(w)
-        n0 += w
-    return out + ([N - n0] if N > n0 else [])
+def panel_widths(lib: ctypes.CDLL, N: int, M: int) -> list[int]:
+    """Column-panel widths (floats) of an N-column matrix multiplied into M rows, as ``gemm_rows``
+    in unet.c walks them for the library's ISA build (``dd_panel_widths``: the layout's one
+    definition, which depends on the register file and, with 16 registers, on M)."""
+    out = np.zeros(max(1, N), dtype=np.int32)
+    n = lib.dd_panel_widths(N, M, out.ctypes.data)
+    if n < 0:
+        raise ValueError(f"native U-Net: a {N}-column matrix needs more column panels than unet.c takes")
+    return out[:n].tolist()
 
 
-def pack_panels(wmat: torch.Tensor, vl: int = 16) -> np.ndarray:
+def pack_panels(wmat: torch.Tensor, widths: list[int]) -> np.ndarray:
     """(Kd, N) -> the panel-major float32 layout of unet.c: each panel (Kd, width) row-major, in order."""
     a = wmat.numpy().astype(np.float32)
     parts, n0 = [], 0
-    for w in panel_widths(a.shape[1], vl):
+    for w in widths:
         parts.append(np.ascontiguousarray(a[:, n0:n0 + w]).ravel())
         n0 += w
+    assert n0 == a.shape[1]
     return np.concatenate(parts)
+
+
+def aligned_concatenate(parts: list[np.ndarray], align: int = 64) -> np.ndarray:
+    """``np.concatenate(parts)`` (float32) starting on an ``align``-byte boundary. numpy aligns to
+    16 bytes only; every chunk of the weight buffer is padded to 64 bytes (``NativeUnet._put``), so
+    with the base aligned no vector load of a panel straddles two cache lines (a 16-byte offset made
+    the AVX2 sampler ≈ 5–10 % slower, docs/speed-notes.md)."""
+    n = sum(p.size for p in parts)
+    buf = np.empty(n + align // 4, dtype=np.float32)
+    start = (-buf.ctypes.data % align) // 4
+    out = buf[start:start + n]
+    np.concatenate(parts, out=out)
+    return out
 
 
 class _Program:
@@ -172,13 +188,15 @@ class NativeUnet:
             wmat, bias = w.permute(2, 1, 0).reshape(k * C, O), conv.bias.detach()
         self._conv_w[id(conv)] = (wmat.float(), self._put(bias.numpy()))
 
-    def _conv_weights(self, conv: nn.Module, j_lo: int, j_hi: int) -> int:
-        """Weight-buffer offset of ``conv``'s matrix restricted to taps j_lo … j_hi (rows j·C + c)."""
-        key = (id(conv), j_lo, j_hi)
+    def _conv_weights(self, conv: nn.Module, j_lo: int, j_hi: int, rows: int) -> int:
+        """Weight-buffer offset of ``conv``'s matrix restricted to taps j_lo … j_hi (rows j·C + c),
+        packed in the panels of a product into ``rows`` rows (:func:`panel_widths`)."""
+        wmat = self._conv_w[id(conv)][0]
+        widths = tuple(panel_widths(self.lib, wmat.shape[1], rows))
+        key = (id(conv), j_lo, j_hi, widths)
         if key not in self._taps:
-            wmat = self._conv_w[id(conv)][0]
             C = wmat.shape[0] // self._kernel(conv)
-            self._taps[key] = self._put(pack_panels(wmat[j_lo * C:(j_hi + 1) * C], self.vl))
+            self._taps[key] = self._put(pack_panels(wmat[j_lo * C:(j_hi + 1) * C], list(widths)))
         return self._taps[key]
 
     @staticmethod
@@ -200,7 +218,7 @@ class NativeUnet:
         """Concatenate the weight chunks (after a program added its tap-restricted matrices)."""
         if self._chunks:
             parts = ([self.weights.numpy()] if self.weights is not None else []) + self._chunks
-            self.weights = torch.from_numpy(np.concatenate(parts))
+            self.weights = torch.from_numpy(aligned_concatenate(parts))
             self._chunks = []
 
     # ---- programs -----------------------------------------------------------------------------
@@ -221,7 +239,7 @@ class NativeUnet:
         k, pad = j_hi - j_lo + 1, pad - j_lo
         y = p.alloc(B * To * N)
         scratch = p.alloc(B * (T + 2 * pad) * C) if (pad or x_rs != C) else 0
-        w_off, b_off = self._conv_weights(conv, j_lo, j_hi), self._conv_w[id(conv)][1]
+        w_off, b_off = self._conv_weights(conv, j_lo, j_hi, B * To), self._conv_w[id(conv)][1]
         p.emit(OP_CONV, x_off, x_rs, y, N, B, T, C, To, N, k, s, pad, w_off, b_off, scratch)
         if isinstance(op, UpConv):
             return (y, N // 2, 2 * To, N // 2)               # (B, T, 2O) is (B, 2T, O)
@@ -236,7 +254,8 @@ class NativeUnet:
         bound the time (TOEPLITZ_MIN_BATCH; measured in ``ddbench bench sampler``)."""
         x_off, _, T, C = x
         N, k = conv.out_channels, conv.kernel_size[0]
-        key = (id(conv), "toeplitz", T)
+        widths = tuple(panel_widths(self.lib, T * N, B))
+        key = (id(conv), "toeplitz", T, widths)
         if key not in self._taps:
             wmat = self._conv_w[id(conv)][0]                       # (k·C, N), rows j·C + c
             wt = torch.zeros(T * C, T * N)
@@ -246,7 +265,7 @@ class NativeUnet:
                     if 0 <= j < k:
                         wt[i * C:(i + 1) * C, t * N:(t + 1) * N] = wmat[j * C:(j + 1) * C]
             bias = conv.bias.detach().float().numpy()
-            self._taps[key] = (self._put(pack_panels(wt, self.vl)), self._put(np.tile(bias, T)))
+            self._taps[key] = (self._put(pack_panels(wt, list(widths))), self._put(np.tile(bias, T)))
         w_off, b_off = self._taps[key]
         y = p.alloc(B * T * N)
         p.emit(OP_CONV, x_off, T * C, y, T * N, B, 1, T * C, 1, T * N, 1, 1, 0, w_off, b_off, 0)
@@ -284,13 +303,15 @@ class NativeUnet:
                 a[op.y] = (cat, C, h[2], C)
         h = a[prog.out]
         assert h[1] == x_dim and h[2] == T
+        x0_prev = p.alloc(B * T * x_dim)              # the sampler's x̂0 of the previous step
         self._finish_weights()
         ins = torch.tensor(p.ins, dtype=torch.int32).contiguous()
         arena = torch.zeros(p.size, dtype=torch.float32)
-        return ins, arena, x_in, h[0]
+        return ins, arena, x_in, h[0], x0_prev
 
     def program(self, B: int, T: int) -> tuple:
-        """(instructions, arena, input offset, output offset) for batch B and horizon T (built once;
+        """(instructions, arena, input offset, output offset, sampler scratch offset) for batch B and
+        horizon T (built once;
         building may append tap-restricted matrices to the weights, so it runs under the call lock)."""
         key = (B, T)
         if key not in self._programs:
@@ -325,7 +346,7 @@ class NativeUnet:
     def forward(self, x: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
         """x (B, T, C) float32, terms (B, term_rs) -> network output (B, T, C)."""
         B, T, C = x.shape
-        prog, arena, x_in, y_off = self.program(B, T)
+        prog, arena, x_in, y_off, _ = self.program(B, T)
         n = B * T * C
         terms = terms.contiguous()
         with self._call_lock:
@@ -360,16 +381,15 @@ class NativeUnet:
         n_chunks = -(-B // max(1, rows_per_call or self.rows_per_call(T)))
         for i in range(n_chunks):                    # rows are independent; chunk sizes spread evenly
             r0, b = i * B // n_chunks, (i + 1) * B // n_chunks - i * B // n_chunks
-            prog, arena, x_in, y_off = self.program(b, T)
-            nz = noise[:, r0:r0 + b].contiguous()
-            scratch = torch.empty(b * T * C, dtype=torch.float32)
+            prog, arena, x_in, y_off, x0_prev = self.program(b, T)
+            nz = noise.contiguous() if n_chunks == 1 else noise[:, r0:r0 + b].contiguous()
             with self._call_lock:
                 # terms of rows r0 … r0+b-1 of step k: terms_all[k, r0:r0+b], k-stride B·term_rs
                 rc = self.lib.dd_sample_plan(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(),
                                              arena.data_ptr(), x_in, y_off, b * T * C,
                                              terms_all.data_ptr() + 4 * r0 * self.term_rs, B * self.term_rs,
                                              self.term_rs, ts.shape[0], ts.data_ptr(), coef.data_ptr(), pred_mode,
-                                             float(clip or 0.0), nz.data_ptr(), scratch.data_ptr(),
+                                             float(clip or 0.0), nz.data_ptr(), arena.data_ptr() + 4 * x0_prev,
                                              out.data_ptr() + 4 * r0 * T * C)
             if rc:
                 raise RuntimeError(f"native U-Net sampler failed (code {rc})")

@@ -35,12 +35,13 @@ class NativeSampler:
 
     def _plan(self, sampler: str, steps: int | None) -> tuple:
         """The sampler's per-step constants for ``steps`` (cached: fixed per model)."""
-        core = self.core
-        key = (sampler, steps)
-        if key not in self._plans:
+        plan = self._plans.get((sampler, steps))
+        if plan is None:
+            core = self.core
             ts = S.trailing_timesteps(core.K, steps or core.K)
-            self._plans[key] = self.native.plan_tensors(S.plan(sampler, core.sched, core.pred, ts, core.variance))
-        return self._plans[key]
+            plan = self._plans[(sampler, steps)] = self.native.plan_tensors(
+                S.plan(sampler, core.sched, core.pred, ts, core.variance))
+        return plan
 
     def _embeddings(self, c: torch.Tensor) -> torch.Tensor:
         """(K, B, E): the combined embedding e(k, c) for every diffusion step k and row of c."""

@@ -129,7 +129,9 @@ class ModelGuard:
             fault = np.ones(self.batch, dtype=bool)
             out = np.full((self.batch, horizon, 3), np.nan)
         else:
-            fault = ~np.all(np.isfinite(out), axis=(1, 2)) | (np.abs(out).max(axis=(1, 2), initial=0) > self.limit)
+            # one reduction: a NaN makes the maximum NaN and an infinity exceeds the limit, so "not
+            # (max |Ĥ| <= limit)" is "non-finite or absurd"
+            fault = ~(np.abs(out).max(axis=(1, 2), initial=0) <= self.limit)
         if self.plan is None:
             self.plan = np.zeros((self.batch, out.shape[1], 3))
         good = ~fault

@@ -33,16 +33,6 @@
 
 #include "vecmath.h"
 
-#ifndef DD_MR1                    /* rows per block on 16 registers (see MR_MAX) */
-#define DD_MR1 8
-#endif
-#ifndef DD_MR2
-#define DD_MR2 6
-#endif
-#ifndef DD_MR4
-#define DD_MR4 3
-#endif
-
 /* ---------------------------------------------------------------------------------------------
  * Y[r, 0:DD_VL*NV] = bias + sum_q rows[r][q] * W[q, 0:DD_VL*NV] for MR rows (W row stride ldw
  * floats): an (MR x NV) block of accumulator registers, NV weight registers and one broadcast. */
@@ -55,7 +45,10 @@
         for (int q = 0; q < Kd; q++) {                                                              \
             const float *w = W + (size_t)q * ldw;                                                   \
             vf wv[NV];                                                                              \
-            for (int v = 0; v < NV; v++) wv[v] = LDV(w + DD_VL * v);                                \
+            for (int v = 0; v < NV; v++) {                                                          \
+                wv[v] = LDV(w + DD_VL * v);                                                         \
+                if (MR > 1) DD_IN_REGISTER(wv[v]);      /* one load for MR rows, not one per row */  \
+            }                                                                                       \
             for (int r = 0; r < MR; r++) {                                                          \
                 vf xv = splatv(rows[r][q]);                                                         \
                 for (int v = 0; v < NV; v++) acc[r][v] += xv * wv[v];                               \
@@ -67,66 +60,87 @@
 
 KERNEL(1, 1) KERNEL(2, 1) KERNEL(3, 1) KERNEL(4, 1) KERNEL(5, 1) KERNEL(6, 1) KERNEL(7, 1) KERNEL(8, 1)
 KERNEL(1, 2) KERNEL(2, 2) KERNEL(3, 2) KERNEL(4, 2) KERNEL(5, 2) KERNEL(6, 2) KERNEL(7, 2) KERNEL(8, 2)
+KERNEL(1, 3) KERNEL(2, 3) KERNEL(3, 3) KERNEL(4, 3) KERNEL(5, 3) KERNEL(6, 3)
 KERNEL(1, 4) KERNEL(2, 4) KERNEL(3, 4) KERNEL(4, 4) KERNEL(5, 4) KERNEL(6, 4)
 
 typedef void (*kern_fn)(const float *const *, int, const float *, int, const float *, float *const *);
-/* KERNELS[nv index][MR - 1]; rows per block at most MR_MAX[nv index]: MR·NV accumulators + NV
- * weights + 1 broadcast within the register file (AVX-512, 32 registers: 24 accumulators at most;
- * 16 registers: 12, so 8 x 1, 6 x 2, 3 x 4 — the 32-register blocking spills on 16 registers). */
-static const kern_fn KERNELS[3][8] = {
+/* KERNELS[NV - 1][MR - 1]; rows per block at most MR_MAX[NV - 1]: MR·NV accumulators + NV weights
+ * + 1 broadcast within the register file (32 registers: 24 accumulators at most; 16 registers: 12,
+ * so 8 x 1, 6 x 2, 4 x 3, 3 x 4 — the 32-register blocking spills on 16 registers). */
+static const kern_fn KERNELS[4][8] = {
     {kern_1_1, kern_2_1, kern_3_1, kern_4_1, kern_5_1, kern_6_1, kern_7_1, kern_8_1},
     {kern_1_2, kern_2_2, kern_3_2, kern_4_2, kern_5_2, kern_6_2, kern_7_2, kern_8_2},
+    {kern_1_3, kern_2_3, kern_3_3, kern_4_3, kern_5_3, kern_6_3, NULL, NULL},
     {kern_1_4, kern_2_4, kern_3_4, kern_4_4, kern_5_4, kern_6_4, NULL, NULL},
 };
 #if DD_NREG >= 32 && DD_VL == 16
-static const int MR_MAX[3] = {8, 8, 6};
+static const int MR_MAX[4] = {8, 8, 6, 6};
 #elif DD_NREG >= 32           /* NEON: the row values are registers too (fmla by element): 5 x 4 */
-static const int MR_MAX[3] = {8, 8, 5};
+static const int MR_MAX[4] = {8, 8, 6, 5};
 #else
-static const int MR_MAX[3] = {DD_MR1, DD_MR2, DD_MR4};
+static const int MR_MAX[4] = {8, 6, 4, 3};
 #endif
+#define MAX_PANELS 512
 
-/* Y (M rows, row pointers) = bias + rows · W for a (Kd x N) matrix W stored as column *panels*:
- * widths 4·DD_VL, …, then 2·DD_VL, DD_VL and a last panel of the < DD_VL remaining columns
- * (AVX-512: 64, 32, 16), each panel row-major (Kd x width) and the panel of column n0 at
- * W + n0*Kd (../native_unet.py packs it so, for the width dd_vec_floats() reports). Every panel is read
- * front to back once per row block: at batch 1 the weights stream from memory sequentially.
- * Row blocks of at most MR_MAX rows spread evenly (20 rows -> 5+5+5+5, not 6+6+6+2). */
-static inline void panel_rows(const float *const *rows, float *const *yrows, int M, int Kd, const float *Wp, int ldw,
-                              int n0, int nvi, const float *bias) {
-    int nblk = (M + MR_MAX[nvi] - 1) / MR_MAX[nvi];
-    for (int bi = 0, r0 = 0; bi < nblk; bi++) {
-        int rest = M - r0, mr = (rest + (nblk - bi) - 1) / (nblk - bi);
-        float *yr[8];
-        for (int r = 0; r < mr; r++) yr[r] = yrows[r0 + r] + n0;
-        KERNELS[nvi][mr - 1](rows + r0, Kd, Wp, ldw, bias + n0, yr);
-        r0 += mr;
+/* The column panels of an N-column matrix multiplied into M rows, in vectors of DD_VL columns,
+ * into nv[] (and the count; a last panel of the N % DD_VL remaining columns is not counted).
+ * 32 registers: panels of 4 vectors, then 2 and 1 (AVX-512: 64, 32, 16 columns), 6 rows x 4.
+ * 16 registers with at most 3 rows: the same, 3 rows x 4 = 12 accumulators. 16 registers with
+ * more rows: panels of 3 vectors (2 where 3 does not divide: 8 -> 3 3 2, 4 -> 2 2), 4-row blocks of
+ * 12 accumulators — a 4-vector panel would hold 3 rows only and re-read each weight once per 3 rows
+ * (measured in docs/speed-notes.md: 4 x 3 blocks ≈ 15 % faster than 4 x 2 at batch 1).
+ * The one definition of the layout: ../native_unet.py packs the weights by dd_panel_widths. */
+static int panel_plan(int N, int M, int *nv) {
+    int left = N / DD_VL, n = 0;
+#if DD_NREG < 32
+    if (M > MR_MAX[3]) {
+        while (left > 0 && n < MAX_PANELS) {
+            int w = (left == 1) ? 1 : ((left == 2 || left == 4) ? 2 : 3);
+            nv[n++] = w;
+            left -= w;
+        }
+        return n;
     }
+#else
+    (void)M;
+#endif
+    while (left > 0 && n < MAX_PANELS) {
+        int w = left >= 4 ? 4 : (left >= 2 ? 2 : 1);
+        nv[n++] = w;
+        left -= w;
+    }
+    return n;
 }
 
+/* Column-panel widths in floats for an N-column matrix multiplied into M rows (panel_plan, then the
+ * scalar tail if N % DD_VL); returns their count, -1 if N needs more than MAX_PANELS panels. */
+int dd_panel_widths(int N, int M, int32_t *out) {
+    int nv[MAX_PANELS], n = panel_plan(N, M, nv), cols = 0;
+    for (int i = 0; i < n; i++) { out[i] = DD_VL * nv[i]; cols += out[i]; }
+    if (cols + DD_VL <= N) return -1;
+    if (cols < N) out[n++] = N - cols;
+    return n;
+}
+
+/* Y (M rows, row pointers) = bias + rows · W for a (Kd x N) matrix W stored as column *panels*
+ * (panel_plan for plan_rows rows), each panel row-major (Kd x width), the panel of column n0 at
+ * W + n0*Kd, and a last panel of the < DD_VL remaining columns. Every panel is read front to back
+ * once per row block: at batch 1 the weights stream from memory sequentially. Row blocks of at
+ * most MR_MAX rows spread evenly (20 rows -> 5+5+5+5, not 6+6+6+2). */
 static void gemm_rows(const float *const *rows, float *const *yrows, int M, int Kd, const float *W, int N,
-                      const float *bias) {
-    int n0 = 0;
-    while (n0 < N) {
-        int left = N - n0, nvi, nv;
-        if (left >= 4 * DD_VL) { nvi = 2; nv = 4; }
-        else if (left >= 2 * DD_VL) { nvi = 1; nv = 2; }
-        else if (left >= DD_VL) { nvi = 0; nv = 1; }
-        else break;
-#if DD_NREG < 32
-        /* 16 registers: a 4-register-wide panel holds only 3 rows of accumulators; for more rows, its
-         * two halves (row stride still the panel's) with 6 rows each: half the row blocks, so each
-         * weight is read from cache half as often (and 12 accumulator chains, not 6 to 9) */
-        if (nvi == 2 && M > MR_MAX[2]) {
-            for (int h = 0; h < 2; h++)
-                panel_rows(rows, yrows, M, Kd, W + (size_t)n0 * Kd + 2 * DD_VL * h, 4 * DD_VL, n0 + 2 * DD_VL * h, 1,
-                           bias);
-            n0 += DD_VL * nv;
-            continue;
+                      const float *bias, int plan_rows) {
+    int nv[MAX_PANELS], n_panels = panel_plan(N, plan_rows, nv), n0 = 0;
+    for (int p = 0; p < n_panels; p++) {
+        const int v = nv[p], nblk = (M + MR_MAX[v - 1] - 1) / MR_MAX[v - 1];
+        const float *Wp = W + (size_t)n0 * Kd;
+        for (int bi = 0, r0 = 0; bi < nblk; bi++) {
+            int rest = M - r0, mr = (rest + (nblk - bi) - 1) / (nblk - bi);
+            float *yr[8];
+            for (int r = 0; r < mr; r++) yr[r] = yrows[r0 + r] + n0;
+            KERNELS[v - 1][mr - 1](rows + r0, Kd, Wp, DD_VL * v, bias + n0, yr);
+            r0 += mr;
         }
-#endif
-        panel_rows(rows, yrows, M, Kd, W + (size_t)n0 * Kd, DD_VL * nv, n0, nvi, bias);
-        n0 += DD_VL * nv;
+        n0 += DD_VL * v;
     }
     const float *Wt = W + (size_t)n0 * Kd;     /* scalar tail (e.g. the final 1x1 conv to 3 channels) */
     const int wt = N - n0;
@@ -178,7 +192,7 @@ static void op_conv(const int32_t *a, const float *Wb, float *A) {
             rows[i] = P + ((size_t)b * Tp + (size_t)t * s) * prs;
             yrows[i] = A + y_off + (size_t)r * y_rs;
         }
-        gemm_rows(rows, yrows, M, k * C, W, N, bias);
+        gemm_rows(rows, yrows, M, k * C, W, N, bias, total);
     }
 }
 
@@ -383,4 +397,4 @@ int dd_vec_floats(void) { return DD_VL; }
 /* The instruction set this file was compiled for (vecmath.h). */
 const char *dd_isa(void) { return DD_ISA; }
 
-int dd_abi_version(void) { return 6; }
+int dd_abi_version(void) { return 7; }

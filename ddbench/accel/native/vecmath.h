@@ -74,9 +74,35 @@ static inline vf splatv(float s) { return (vf){s, s, s, s}; }
 #endif
 #define NB16 (16 / DD_VL)          /* registers per 16-channel block */
 
+/* Keep v in a vector register from here on (an empty asm that takes and gives it in one). The
+ * matrix kernel loads each weight vector once and multiplies it into MR rows; GCC's tuning for AMD
+ * Zen (-march=native there is -mtune=znver*) instead folds the load into every FMA as a memory
+ * operand, MR loads per weight vector: on Zen 3 that made the native build of the sampler slower
+ * than the x86-64-v3 one (docs/speed-notes.md). */
+#if defined(__x86_64__) || defined(__i386__)
+#define DD_IN_REGISTER(v) __asm__("" : "+v"(v))
+#elif defined(__aarch64__)
+#define DD_IN_REGISTER(v) __asm__("" : "+w"(v))
+#else
+#define DD_IN_REGISTER(v) ((void)0)
+#endif
+
 static inline vf vsel(vi m, vf a, vf b) { return (vf)(((vi)a & m) | ((vi)b & ~m)); }
+/* a < b ? a : b and a > b ? a : b, lane by lane (b where either is NaN): one instruction where the
+ * ISA has it (x86 minps / maxps have exactly these semantics), else a compare and a select. */
+#if defined(__AVX512F__)
+static inline vf vmin(vf a, vf b) { return (vf)_mm512_min_ps((__m512)a, (__m512)b); }
+static inline vf vmax(vf a, vf b) { return (vf)_mm512_max_ps((__m512)a, (__m512)b); }
+#elif defined(__AVX2__) && defined(__FMA__)
+static inline vf vmin(vf a, vf b) { return (vf)_mm256_min_ps((__m256)a, (__m256)b); }
+static inline vf vmax(vf a, vf b) { return (vf)_mm256_max_ps((__m256)a, (__m256)b); }
+#elif defined(__SSE2__) && DD_VL == 4
+static inline vf vmin(vf a, vf b) { return (vf)_mm_min_ps((__m128)a, (__m128)b); }
+static inline vf vmax(vf a, vf b) { return (vf)_mm_max_ps((__m128)a, (__m128)b); }
+#else
 static inline vf vmin(vf a, vf b) { return vsel(a < b, a, b); }
 static inline vf vmax(vf a, vf b) { return vsel(a > b, a, b); }
+#endif
 
 /* e^x for x in [-87, 88]: 2^n * p(r), r = x - n ln2 (Cephes expf polynomial). */
 static inline vf vexp(vf x) {
