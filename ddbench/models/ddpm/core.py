@@ -299,9 +299,9 @@ class DiffusionCore:
         noise = self.draw(c.shape[0], sampler, steps, generator) if noise is None else noise
         if backend not in (None, "eager"):
             raise UserError(f"ddpm: sample_tensor(backend=...) takes None or 'eager' (got {backend!r})")
+        if backend is None and self.backend.native("sampler"):
+            return self.native_sampler()(c, noise, sampler, steps)        # in its own inference mode
         with torch.inference_mode():
-            if backend is None and self.backend.native("sampler"):
-                return self.native_sampler()(c, noise, sampler, steps)
             if not self.on_cpu:
                 c, noise = c.to(self.device), noise.to(self.device)
             B = c.shape[0]
