@@ -176,8 +176,8 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     return res
 
 
-def _tuned_seeds(cfg, method: str) -> list[int] | None:
-    """The training seeds ``method``'s gains are tuned for, one study each (every method, learned or not:
+def _tuned_seeds(cfg) -> list[int] | None:
+    """The training seeds a method's gains are tuned for, one study each (every method, learned or not:
     a study is as noisy as retraining, so each replicate gets its own), or None with a single seed."""
     return list(cfg.train_seeds) if len(cfg.train_seeds) > 1 else None
 
@@ -193,7 +193,7 @@ def _tuned_task(base, tune_dir: Path, tuned=TUNED):
     methods = {}
     for m in tuned:
         methods[m] = base.methods[m]
-        gains = f"tuned:{tune_dir / _slug(m)}" + ("/seed-{train_seed}" if _tuned_seeds(base, m) else "")
+        gains = f"tuned:{tune_dir / _slug(m)}" + ("/seed-{train_seed}" if _tuned_seeds(base) else "")
         methods[f"{m} tuned"] = base.methods[m].model_copy(update={"gains": gains})
     methods.update({m: base.methods[m] for m in TUNED_REFERENCES if m in base.methods and m not in methods})
     cfg.methods = methods
@@ -222,7 +222,7 @@ def _tuning(paper_sim, out: Path, stages, tiny: bool, workers: int, cache, log, 
     # one study per training seed and method (the training seed is the study's TPE seed): a learned
     # method's seed-N model is tuned with, a method without a seed-dependent model is replicated
     studies = [(m, ts, tdir / _slug(m) / (f"seed-{ts}" if ts is not None else ""))
-               for m in tuned for ts in (_tuned_seeds(paper_sim, m) or [None])]
+               for m in tuned for ts in (_tuned_seeds(paper_sim) or [None])]
 
     def run_tune():
         for m, ts, sub in studies:

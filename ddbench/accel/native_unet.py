@@ -75,11 +75,8 @@ def panel_widths(lib: ctypes.CDLL, N: int, M: int) -> list[int]:
     """Column-panel widths (floats) of an N-column matrix multiplied into M rows, as ``gemm_rows``
     in unet.c walks them for the library's ISA build (``dd_panel_widths``: the layout's one
     definition, which depends on the register file and, with 16 registers, on M)."""
-    out = np.zeros(max(1, N), dtype=np.int32)
-    n = lib.dd_panel_widths(N, M, out.ctypes.data)
-    if n < 0:
-        raise ValueError(f"native U-Net: a {N}-column matrix needs more column panels than unet.c takes")
-    return out[:n].tolist()
+    out = np.zeros(N // int(lib.dd_vec_floats()) + 1, dtype=np.int32)
+    return out[:lib.dd_panel_widths(N, M, out.ctypes.data)].tolist()
 
 
 def pack_panels(wmat: torch.Tensor, widths: list[int]) -> np.ndarray:
@@ -382,7 +379,7 @@ class NativeUnet:
         for i in range(n_chunks):                    # rows are independent; chunk sizes spread evenly
             r0, b = i * B // n_chunks, (i + 1) * B // n_chunks - i * B // n_chunks
             prog, arena, x_in, y_off, x0_prev = self.program(b, T)
-            nz = noise.contiguous() if n_chunks == 1 else noise[:, r0:r0 + b].contiguous()
+            nz = noise[:, r0:r0 + b].contiguous()
             with self._call_lock:
                 # terms of rows r0 … r0+b-1 of step k: terms_all[k, r0:r0+b], k-stride B·term_rs
                 rc = self.lib.dd_sample_plan(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(),

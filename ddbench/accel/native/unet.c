@@ -80,58 +80,48 @@ static const int MR_MAX[4] = {8, 8, 6, 5};
 #else
 static const int MR_MAX[4] = {8, 6, 4, 3};
 #endif
-#define MAX_PANELS 512
 
-/* The column panels of an N-column matrix multiplied into M rows, in vectors of DD_VL columns,
- * into nv[] (and the count; a last panel of the N % DD_VL remaining columns is not counted).
+/* Vectors (of DD_VL columns) in the next column panel of a matrix multiplied into M rows, when
+ * `left` >= 1 vectors of columns remain; a last panel of the N % DD_VL remaining columns follows.
  * 32 registers: panels of 4 vectors, then 2 and 1 (AVX-512: 64, 32, 16 columns), 6 rows x 4.
  * 16 registers with at most 3 rows: the same, 3 rows x 4 = 12 accumulators. 16 registers with
  * more rows: panels of 3 vectors (2 where 3 does not divide: 8 -> 3 3 2, 4 -> 2 2), 4-row blocks of
  * 12 accumulators — a 4-vector panel would hold 3 rows only and re-read each weight once per 3 rows
  * (measured in docs/speed-notes.md: 4 x 3 blocks ≈ 15 % faster than 4 x 2 at batch 1).
  * The one definition of the layout: ../native_unet.py packs the weights by dd_panel_widths. */
-static int panel_plan(int N, int M, int *nv) {
-    int left = N / DD_VL, n = 0;
+static inline int panel_vectors(int left, int M) {
 #if DD_NREG < 32
-    if (M > MR_MAX[3]) {
-        while (left > 0 && n < MAX_PANELS) {
-            int w = (left == 1) ? 1 : ((left == 2 || left == 4) ? 2 : 3);
-            nv[n++] = w;
-            left -= w;
-        }
-        return n;
-    }
+    if (M > MR_MAX[3]) return left == 1 ? 1 : ((left == 2 || left == 4) ? 2 : 3);
 #else
     (void)M;
 #endif
-    while (left > 0 && n < MAX_PANELS) {
-        int w = left >= 4 ? 4 : (left >= 2 ? 2 : 1);
-        nv[n++] = w;
-        left -= w;
-    }
-    return n;
+    return left >= 4 ? 4 : (left >= 2 ? 2 : 1);
 }
 
-/* Column-panel widths in floats for an N-column matrix multiplied into M rows (panel_plan, then the
- * scalar tail if N % DD_VL); returns their count, -1 if N needs more than MAX_PANELS panels. */
+/* Column-panel widths in floats for an N-column matrix multiplied into M rows (panel_vectors, then
+ * the scalar tail if N % DD_VL) into out (room for N / DD_VL + 1); returns their count. */
 int dd_panel_widths(int N, int M, int32_t *out) {
-    int nv[MAX_PANELS], n = panel_plan(N, M, nv), cols = 0;
-    for (int i = 0; i < n; i++) { out[i] = DD_VL * nv[i]; cols += out[i]; }
-    if (cols + DD_VL <= N) return -1;
-    if (cols < N) out[n++] = N - cols;
+    int n = 0, left = N / DD_VL;
+    while (left > 0) {
+        const int v = panel_vectors(left, M);
+        out[n++] = DD_VL * v;
+        left -= v;
+    }
+    if (N % DD_VL) out[n++] = N % DD_VL;
     return n;
 }
 
 /* Y (M rows, row pointers) = bias + rows · W for a (Kd x N) matrix W stored as column *panels*
- * (panel_plan for plan_rows rows), each panel row-major (Kd x width), the panel of column n0 at
+ * (panel_vectors for plan_rows rows), each panel row-major (Kd x width), the panel of column n0 at
  * W + n0*Kd, and a last panel of the < DD_VL remaining columns. Every panel is read front to back
  * once per row block: at batch 1 the weights stream from memory sequentially. Row blocks of at
  * most MR_MAX rows spread evenly (20 rows -> 5+5+5+5, not 6+6+6+2). */
 static void gemm_rows(const float *const *rows, float *const *yrows, int M, int Kd, const float *W, int N,
                       const float *bias, int plan_rows) {
-    int nv[MAX_PANELS], n_panels = panel_plan(N, plan_rows, nv), n0 = 0;
-    for (int p = 0; p < n_panels; p++) {
-        const int v = nv[p], nblk = (M + MR_MAX[v - 1] - 1) / MR_MAX[v - 1];
+    int n0 = 0;
+    while (N - n0 >= DD_VL) {
+        const int v = panel_vectors((N - n0) / DD_VL, plan_rows);
+        const int nblk = (M + MR_MAX[v - 1] - 1) / MR_MAX[v - 1];
         const float *Wp = W + (size_t)n0 * Kd;
         for (int bi = 0, r0 = 0; bi < nblk; bi++) {
             int rest = M - r0, mr = (rest + (nblk - bi) - 1) / (nblk - bi);
