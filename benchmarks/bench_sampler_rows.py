@@ -1,7 +1,7 @@
 """Per-row cost of the native K = 20 ancestral sampler against the rows it gets per C call, one thread.
 
 A batch of ``rows`` samples (1 024 by default, the size `eval prediction` asks for) is drawn with the
-C sampler called on chunks of 8 ... 1 024 rows (``NativeUnet.sample_plan(rows_per_call=...)``) and
+C sampler called on chunks of 8 ... 1 024 rows (``NativeUnet.sample(rows_per_call=...)``) and
 with the default chunking (``rows_per_call`` from ``ARENA_BUDGET_BYTES``), for the ``cpu`` and
 ``paper`` nets (random init: the arithmetic of a trained one), every variant timed in turn in each
 repeat (``timed_calls``: load from other processes hits all alike). Per variant: ms per row (median
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import sys
+from functools import partial
 
 import numpy as np
 import torch
@@ -38,11 +39,11 @@ def run(rows: int = 1024, repeats: int = 3, isa: str = "x86-64-v3") -> dict:
         g = torch.Generator().manual_seed(0)
         c = torch.randn(rows, 12, generator=g)
         noise = core.draw(rows, "ddpm", None, g)
-        terms = native.embed_terms(c, fs._cond_mlp, fs.e_t)
-        args = (terms, noise, fs._plan("ddpm", None), core.pred.mode, core.pred.clip)
+        args = (noise.numpy(), fs._plan("ddpm", None), core.pred.mode, core.pred.clip)
+        kw = {"c": c.numpy(), "emb": fs._emb}
         default = native.rows_per_call(model.horizon)
-        calls = {f"chunk_{n}": (lambda n=n: native.sample_plan(*args, rows_per_call=n)) for n in CHUNKS}
-        calls["default"] = lambda: native.sample_plan(*args)
+        calls = {f"chunk_{n}": partial(native.sample, *args, **kw, rows_per_call=n) for n in CHUNKS}
+        calls["default"] = partial(native.sample, *args, **kw)
         res = timed_calls(calls, repeats, warmup=1)
         whole = res[f"chunk_{rows}"]["cpu"] if rows in CHUNKS else None
         for k, v in res.items():

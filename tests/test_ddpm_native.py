@@ -90,7 +90,7 @@ def test_native_embedding_terms_equal_the_torch_layers():
     with torch.no_grad():
         e = core.ema.embedding(torch.arange(20).repeat_interleave(5), c.repeat(20, 1)).view(20, 5, -1)
         want = torch.stack([torch.cat([blk.emb(e[k]) for blk in core.ema.res_blocks()], 1) for k in range(20)])
-    got = fs.native.embed_terms(c, fs._cond_mlp, fs.e_t)
+    got = torch.from_numpy(fs.native.embed_terms(c.numpy(), fs._emb))
     assert got.shape == want.shape
     assert float((got - want).abs().max()) <= 1e-5 * max(1.0, float(want.abs().max()))
 
@@ -105,6 +105,19 @@ def test_native_large_lockstep_batch_equals_eager():
     assert float((fast - eager).abs().max()) <= 1e-4
 
 
+def test_sample_array_draws_the_noise_and_samples_of_sample_tensor():
+    """The numpy query path (DiffusionCore.sample_array: noise drawn into a buffer kept between calls,
+    the C sampler on numpy arrays) gives the samples of sample_tensor bit for bit, call after call
+    from one generator, also when the batch size changes between calls."""
+    core = _perturbed(paper_core(backend="native"))
+    ga, gt = torch.Generator().manual_seed(11), torch.Generator().manual_seed(11)
+    for B in (1, 1, 3, 1):
+        c = torch.randn(B, 12, generator=torch.Generator().manual_seed(B))
+        got = core.sample_array(c.numpy().astype(np.float64), generator=ga)
+        want = core.sample_tensor(c, generator=gt)
+        assert got.dtype == np.float32 and np.array_equal(got, want.numpy())
+
+
 def test_native_sampler_runs_a_large_batch_in_cache_sized_chunks():
     """A batch beyond rows_per_call is sampled in chunks whose arena stays within ARENA_BUDGET_BYTES;
     its rows equal those of one whole-batch call under the same noise (rows are independent)."""
@@ -116,11 +129,13 @@ def test_native_sampler_runs_a_large_batch_in_cache_sized_chunks():
     B = 2 * rows + 3
     c = torch.randn(B, 12, generator=torch.Generator().manual_seed(5))
     noise = core.draw(B, "ddpm", None, torch.Generator().manual_seed(6))
-    terms = native.embed_terms(c, fs._cond_mlp, fs.e_t)
-    args = (terms, noise, fs._plan("ddpm", None), core.pred.mode, core.pred.clip)
-    chunked, whole = native.sample_plan(*args), native.sample_plan(*args, rows_per_call=B)
-    assert float((chunked - whole).abs().max()) <= 1e-6
-    assert float((core.sample_tensor(c, noise=noise) - chunked).abs().max()) == 0.0     # the default path chunks
+    args = (noise.numpy(), fs._plan("ddpm", None), core.pred.mode, core.pred.clip)
+    chunked = native.sample(*args, c=c.numpy(), emb=fs._emb)
+    whole = native.sample(*args, c=c.numpy(), emb=fs._emb, rows_per_call=B)
+    given = native.sample(*args, terms_all=native.embed_terms(c.numpy(), fs._emb), rows_per_call=rows - 1)
+    assert np.abs(chunked - whole).max() <= 1e-6
+    assert np.array_equal(given, chunked)            # the terms per chunk or given whole: the same numbers
+    assert np.array_equal(core.sample_tensor(c, noise=noise).numpy(), chunked)     # the default path chunks
 
 
 @pytest.mark.parametrize("B", [1, 4, 10])

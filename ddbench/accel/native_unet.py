@@ -21,6 +21,7 @@ from __future__ import annotations
 import ctypes
 import threading
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -131,6 +132,45 @@ def why_unsupported(net) -> str | None:
     return None
 
 
+class SamplerPlan(NamedTuple):
+    """A sampler plan as the C call takes it (:meth:`NativeUnet.sampler_plan`): the network's timestep
+    at each step, the step's coefficients (n, 6), whether any step adds noise, and their addresses."""
+    ts: np.ndarray
+    coef: np.ndarray
+    noisy: bool
+    ts_ptr: int
+    coef_ptr: int
+
+
+class _Embedding:
+    """The constant arguments of ``dd_embed_terms`` after the conditions (kept alive here)."""
+
+    def __init__(self, cond_mlp, e_t: torch.Tensor, pt: torch.Tensor, pb: torch.Tensor, term_rs: int):
+        (w1, b1), (w2, b2) = cond_mlp
+        self._keep = (w1, b1, w2, b2, e_t, pt, pb)
+        self.K, E = e_t.shape
+        self.args = (w1.data_ptr(), b1.data_ptr(), w1.shape[0], w2.data_ptr(), b2.data_ptr(), E, e_t.data_ptr(),
+                     self.K, pt.data_ptr(), pb.data_ptr(), term_rs)
+
+
+class _Chunk:
+    """Everything one C sampler call of ``b`` rows touches, made once: the program and arena of batch b,
+    the call's input copies (conditions (b, D), terms (K, b, term_rs), noise (n, b, T, C)), its output
+    (b, T, C), and their addresses."""
+
+    def __init__(self, program: tuple, b: int, T: int, C: int, n_noise: int, K: int, D: int, term_rs: int):
+        prog, arena, self.x_in, self.y_off, x0_prev = program
+        self._keep = (prog, arena)
+        self.prog, self.n_ins, self.arena = prog.data_ptr(), prog.shape[0], arena.data_ptr()
+        self.x0_ptr = self.arena + 4 * x0_prev
+        self.c = np.zeros((b, D), dtype=np.float32)
+        self.terms = np.zeros((K, b, term_rs), dtype=np.float32)
+        self.noise = np.zeros((n_noise, b, T, C), dtype=np.float32)
+        self.out = np.zeros((b, T, C), dtype=np.float32)
+        self.c_ptr, self.terms_ptr, self.noise_ptr, self.out_ptr = (
+            a.ctypes.data for a in (self.c, self.terms, self.noise, self.out))
+
+
 class NativeUnet:
     """A :class:`~ddbench.models.ddpm.unet.TemporalUnet`'s weights and programs for the C library.
 
@@ -157,7 +197,9 @@ class NativeUnet:
         self._taps: dict[tuple, object] = {}
         self._norm_w: dict[int, tuple[int, int, int]] = {}
         self.weights = None
+        self._w_ptr = 0                              # the weight buffer's address (it moves when a program adds weights)
         self._programs: dict[tuple[int, int], tuple] = {}
+        self._chunks_by_size: dict[tuple, _Chunk] = {}
         self._rows_per_call: dict[int, int] = {}
         self._call_lock = threading.Lock()        # one arena per batch size: one call at a time
         self._prepare_weights()
@@ -216,6 +258,7 @@ class NativeUnet:
         if self._chunks:
             parts = ([self.weights.numpy()] if self.weights is not None else []) + self._chunks
             self.weights = torch.from_numpy(aligned_concatenate(parts))
+            self._w_ptr = self.weights.data_ptr()
             self._chunks = []
 
     # ---- programs -----------------------------------------------------------------------------
@@ -318,23 +361,29 @@ class NativeUnet:
         return self._programs[key]
 
     # ---- calls --------------------------------------------------------------------------------
-    def embed_terms(self, c: torch.Tensor, cond_mlp, e_t: torch.Tensor) -> torch.Tensor:
-        """(K, B, term_rs) terms of every step for conditions c (B, D): the additive embedding
-        e_t[k] + MLP(c) and every block's projection of its Mish, in one C call (``dd_embed_terms``;
-        the same function as :meth:`terms` of the combined embeddings, to float rounding)."""
-        (w1, b1), (w2, b2) = cond_mlp
+    # The calls take and return numpy arrays, and a call's buffers and addresses are made once per
+    # chunk size (_Chunk): with the caches cold between control steps, each torch call on this path
+    # cost 15–30 µs and each ndarray ``.ctypes.data`` ≈ 3 µs, against a ≈ 0.85 ms `cpu`-net sample
+    # (docs/speed-notes.md, session 12).
+    def embedding(self, cond_mlp, e_t: torch.Tensor) -> _Embedding:
+        """The constants of ``dd_embed_terms`` for the condition MLP ``cond_mlp`` ((W1, b1), (W2, b2),
+        torch's Linear layout) and the time embeddings ``e_t`` (K, E) of every diffusion step."""
         if self._pt is None:
             self._pt = self.proj_w.t().contiguous()
-        c = c.contiguous()
-        B, D = c.shape
-        K, E = e_t.shape
-        out = torch.empty(K, B, self.term_rs)
-        rc = self.lib.dd_embed_terms(c.data_ptr(), B, D, w1.data_ptr(), b1.data_ptr(), w1.shape[0], w2.data_ptr(),
-                                     b2.data_ptr(), E, e_t.data_ptr(), K, self._pt.data_ptr(), self.proj_b.data_ptr(),
-                                     self.term_rs, out.data_ptr())
-        if rc:
-            raise RuntimeError(f"native embedding terms failed (code {rc})")
+        return _Embedding(cond_mlp, e_t, self._pt, self.proj_b, self.term_rs)
+
+    def embed_terms(self, c: np.ndarray, emb: _Embedding) -> np.ndarray:
+        """(K, B, term_rs) float32 terms of every step for conditions c (B, D): the additive embedding
+        e_t[k] + MLP(c) and every block's projection of its Mish, in one C call (``dd_embed_terms``;
+        the same function as :meth:`terms` of the combined embeddings, to float rounding)."""
+        c = np.ascontiguousarray(c, dtype=np.float32)
+        out = np.empty((emb.K, c.shape[0], self.term_rs), dtype=np.float32)
+        self._embed(c.ctypes.data, c.shape[0], c.shape[1], emb, out.ctypes.data)
         return out
+
+    def _embed(self, c_ptr: int, B: int, D: int, emb: _Embedding, out_ptr: int) -> None:
+        if self.lib.dd_embed_terms(c_ptr, B, D, *emb.args, out_ptr):
+            raise RuntimeError("native embedding terms failed (a hidden layer wider than 1024)")
 
     def terms(self, e: torch.Tensor) -> torch.Tensor:
         """(…, E) embeddings -> (…, term_rs): every block's P·Mish(e) + b in one matmul."""
@@ -348,7 +397,7 @@ class NativeUnet:
         terms = terms.contiguous()
         with self._call_lock:
             arena[x_in:x_in + n] = x.reshape(-1)
-            rc = self.lib.dd_forward(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(), arena.data_ptr(),
+            rc = self.lib.dd_forward(prog.data_ptr(), prog.shape[0], self._w_ptr, arena.data_ptr(),
                                      terms.data_ptr(), self.term_rs)
             y = arena[y_off:y_off + n].clone().view(B, T, C)
         if rc:
@@ -356,41 +405,57 @@ class NativeUnet:
         return y
 
     @staticmethod
-    def plan_tensors(plan: list[tuple]) -> tuple[torch.Tensor, torch.Tensor, bool]:
-        """plan[i] = (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ[, cp]) (``samplers.*_plan``) -> (ts, coef (n, 6),
-        whether any step adds noise)."""
+    def sampler_plan(plan: list[tuple]) -> SamplerPlan:
+        """plan[i] = (t, sqrt ᾱ_t, sqrt(1-ᾱ_t), c0, ck, σ[, cp]) (``samplers.*_plan``) -> the C call's
+        timesteps and coefficients (n, 6)."""
         rows = [tuple(r[1:]) + (0.0,) * (7 - len(r)) for r in plan]
-        coef = torch.tensor(rows, dtype=torch.float32).contiguous()
-        return (torch.tensor([r[0] for r in plan], dtype=torch.int32), coef, bool((coef[:-1, 4] != 0).any()))
+        coef = np.array(rows, dtype=np.float32).reshape(len(plan), 6)
+        ts = np.array([r[0] for r in plan], dtype=np.int32)
+        return SamplerPlan(ts, coef, bool((coef[:-1, 4] != 0).any()), ts.ctypes.data, coef.ctypes.data)
 
-    def sample_plan(self, terms_all: torch.Tensor, noise: torch.Tensor, plan: tuple[torch.Tensor, torch.Tensor, bool],
-                    pred_mode: int, clip: float | None, rows_per_call: int | None = None) -> torch.Tensor:
-        """A whole sampler (ancestral, DDIM or DPM-Solver++ by its plan) in one C call per chunk of at
-        most ``rows_per_call`` rows (default :meth:`rows_per_call`). terms_all (K, B, term_rs); noise
-        (n, B, T, C) (n = 1 unless the plan adds noise); ``plan`` from :meth:`plan_tensors`."""
-        _, B, T, C = noise.shape
-        terms_all = terms_all.contiguous()
-        ts, coef, noisy = plan
-        if noisy and noise.shape[0] < ts.shape[0]:
-            raise RuntimeError(f"native sampler: the plan adds noise at {ts.shape[0] - 1} steps, "
-                               f"got {noise.shape[0]} noise tensors")
-        out = torch.empty(B, T, C, dtype=torch.float32)
+    def sample(self, noise: np.ndarray, plan: SamplerPlan, pred_mode: int, clip: float | None, *,
+               c: np.ndarray | None = None, emb: _Embedding | None = None, terms_all: np.ndarray | None = None,
+               rows_per_call: int | None = None) -> np.ndarray:
+        """(B, T, C) float32: a whole sampler (ancestral, DDIM or DPM-Solver++ by its ``plan``) in one C
+        call per chunk of at most ``rows_per_call`` rows (default :meth:`rows_per_call`). ``noise``
+        (n, B, T, C) (n = 1 unless the plan adds noise). The terms of every step: from the conditions
+        ``c`` (B, D) with the additive embedding ``emb`` (:meth:`embedding`), one ``dd_embed_terms`` call
+        per chunk, or given whole as ``terms_all`` (K, B, term_rs) (FiLM, :meth:`terms`)."""
+        if (terms_all is None) == (c is None or emb is None):
+            raise ValueError("native sampler: give the conditions c with their embedding, or terms_all")
+        n, B, T, C = noise.shape
+        if plan.noisy and n < plan.ts.shape[0]:
+            raise RuntimeError(f"native sampler: the plan adds noise at {plan.ts.shape[0] - 1} steps, "
+                               f"got {n} noise tensors")
+        K = emb.K if terms_all is None else terms_all.shape[0]
+        out = np.empty((B, T, C), dtype=np.float32)
         n_chunks = -(-B // max(1, rows_per_call or self.rows_per_call(T)))
         for i in range(n_chunks):                    # rows are independent; chunk sizes spread evenly
             r0, b = i * B // n_chunks, (i + 1) * B // n_chunks - i * B // n_chunks
-            prog, arena, x_in, y_off, x0_prev = self.program(b, T)
-            nz = noise[:, r0:r0 + b].contiguous()
+            ch = self._chunk(b, T, C, n, K, 0 if c is None else c.shape[1])
             with self._call_lock:
-                # terms of rows r0 … r0+b-1 of step k: terms_all[k, r0:r0+b], k-stride B·term_rs
-                rc = self.lib.dd_sample_plan(prog.data_ptr(), prog.shape[0], self.weights.data_ptr(),
-                                             arena.data_ptr(), x_in, y_off, b * T * C,
-                                             terms_all.data_ptr() + 4 * r0 * self.term_rs, B * self.term_rs,
-                                             self.term_rs, ts.shape[0], ts.data_ptr(), coef.data_ptr(), pred_mode,
-                                             float(clip or 0.0), nz.data_ptr(), arena.data_ptr() + 4 * x0_prev,
-                                             out.data_ptr() + 4 * r0 * T * C)
+                ch.noise[...] = noise[:, r0:r0 + b]
+                if terms_all is None:
+                    ch.c[...] = c[r0:r0 + b]
+                    self._embed(ch.c_ptr, b, ch.c.shape[1], emb, ch.terms_ptr)
+                else:
+                    ch.terms[...] = terms_all[:, r0:r0 + b]
+                # step k's terms of the chunk's rows: ch.terms[k], k-stride b·term_rs
+                rc = self.lib.dd_sample_plan(ch.prog, ch.n_ins, self._w_ptr, ch.arena, ch.x_in, ch.y_off, b * T * C,
+                                             ch.terms_ptr, b * self.term_rs, self.term_rs, plan.ts.shape[0],
+                                             plan.ts_ptr, plan.coef_ptr, pred_mode, float(clip or 0.0), ch.noise_ptr,
+                                             ch.x0_ptr, ch.out_ptr)
+                out[r0:r0 + b] = ch.out
             if rc:
                 raise RuntimeError(f"native U-Net sampler failed (code {rc})")
         return out
+
+    def _chunk(self, b: int, T: int, C: int, n_noise: int, K: int, D: int) -> _Chunk:
+        key = (b, T, n_noise, K, D)
+        ch = self._chunks_by_size.get(key)
+        if ch is None:
+            ch = self._chunks_by_size[key] = _Chunk(self.program(b, T), b, T, C, n_noise, K, D, self.term_rs)
+        return ch
 
     def rows_per_call(self, T: int) -> int:
         """Rows (samples) per C sampler call: ``ARENA_BUDGET_BYTES`` over one row's arena (at least

@@ -3,7 +3,9 @@
 Everything that does not depend on x_k is computed once per call instead of K times: the time
 embedding e_t(k) of all K steps (at construction: it depends on the weights only), the condition
 embedding e_c(c), and every residual block's projection P·Mish(e_t(k) ⊕ e_c) for all K steps
-(``NativeUnet.embed_terms``, one C call, for additive conditioning; one stacked matmul for FiLM).
+(``dd_embed_terms``, one C call per chunk of rows, for additive conditioning; one stacked matmul for
+FiLM). :meth:`NativeSampler.sample` works on numpy arrays: on the additive path its only torch call
+is the noise draw, into a buffer it keeps (``DiffusionCore.sample_array``, the closed loop's query).
 The sampler's arithmetic is the plan of linear steps of :mod:`ddbench.models.ddpm.samplers` — the
 same plan the eager sampler runs — so the two agree to float rounding (tested: max |Δ| ≤ 1e-4 in
 normalised units under the same noise). Built from the EMA weights, again after each weight change.
@@ -11,15 +13,19 @@ normalised units under the same noise). Built from the EMA weights, again after 
 
 from __future__ import annotations
 
+import threading
+
+import numpy as np
 import torch
 
-from ddbench.accel.native_unet import NativeUnet, load_library
+from ddbench.accel.native_unet import NativeUnet, SamplerPlan, load_library
 from ddbench.errors import UserError
 from ddbench.models.ddpm import samplers as S
 
 
 class NativeSampler:
-    """Callable (c, noise, sampler, steps) -> x̂0 for the EMA network of a DiffusionCore."""
+    """:meth:`sample` (numpy) and its tensor form, the call (c, noise, sampler, steps) -> x̂0, for the
+    EMA network of a DiffusionCore."""
 
     def __init__(self, core):
         self.core = core
@@ -32,14 +38,17 @@ class NativeSampler:
             self.e_t = net.embedding.time(torch.arange(core.K))          # (K, E_t)
         lin1, _, lin2 = net.embedding.cond                              # Linear, Mish, Linear (unet.mlp2)
         self._cond_mlp = tuple((m.weight.detach().contiguous(), m.bias.detach().contiguous()) for m in (lin1, lin2))
+        self._emb = self.native.embedding(self._cond_mlp, self.e_t)
+        self._noise: tuple[torch.Tensor, np.ndarray] | None = None     # the last drawn noise's buffer
+        self._noise_lock = threading.Lock()
 
-    def _plan(self, sampler: str, steps: int | None) -> tuple:
+    def _plan(self, sampler: str, steps: int | None) -> SamplerPlan:
         """The sampler's per-step constants for ``steps`` (cached: fixed per model)."""
         plan = self._plans.get((sampler, steps))
         if plan is None:
             core = self.core
             ts = S.trailing_timesteps(core.K, steps or core.K)
-            plan = self._plans[(sampler, steps)] = self.native.plan_tensors(
+            plan = self._plans[(sampler, steps)] = self.native.sampler_plan(
                 S.plan(sampler, core.sched, core.pred, ts, core.variance))
         return plan
 
@@ -50,17 +59,36 @@ class NativeSampler:
         e_c = emb.cond(c)
         return emb.combine(self.e_t[:, None].expand(K, B, -1), e_c[None].expand(K, B, -1))
 
+    def sample(self, c: np.ndarray, sampler: str, steps: int | None, *, noise: np.ndarray | None = None,
+               generator: torch.Generator | None = None) -> np.ndarray:
+        """(B, T, C) float32 samples (normalised units) for conditions c (B, D), numpy in and out, under
+        ``noise`` (n, B, T, C) — or, without it, noise drawn from ``generator`` into a buffer kept for
+        the next call (as :meth:`DiffusionCore.draw` draws it). On the additive-embedding path the draw
+        is the only torch call (:mod:`ddbench.accel.native_unet`)."""
+        core = self.core
+        need = self._need.get((sampler, steps))
+        if need is None:                                           # n_noise checks the name
+            need = self._need[(sampler, steps)] = S.n_noise(sampler, core.K, steps)
+        if noise is None:
+            with self._noise_lock:
+                shape = (need, c.shape[0], core.horizon, core.x_dim)
+                if self._noise is None or self._noise[1].shape != shape:
+                    buf = torch.empty(shape, dtype=torch.float32)
+                    self._noise = (buf, buf.numpy())
+                S.draw_noise(need, shape[1:], generator, out=self._noise[0])
+                return self._sample(c, self._noise[1], sampler, steps)
+        if noise.shape[0] < need:
+            raise UserError(f"ddpm: sampler '{sampler}' needs {need} noise tensors, got {noise.shape[0]}")
+        return self._sample(c, noise, sampler, steps)
+
+    def _sample(self, c: np.ndarray, noise: np.ndarray, sampler: str, steps: int | None) -> np.ndarray:
+        core, plan = self.core, self._plan(sampler, steps)
+        if self.net.embedding.film:
+            with torch.inference_mode():
+                terms_all = self.native.terms(self._embeddings(torch.from_numpy(np.asarray(c, np.float32))))
+            return self.native.sample(noise, plan, core.pred.mode, core.pred.clip, terms_all=terms_all.numpy())
+        return self.native.sample(noise, plan, core.pred.mode, core.pred.clip, c=c, emb=self._emb)
+
     def __call__(self, c: torch.Tensor, noise: torch.Tensor, sampler: str, steps: int | None) -> torch.Tensor:
-        with torch.inference_mode():
-            core = self.core
-            if self.net.embedding.film:
-                terms_all = self.native.terms(self._embeddings(c))        # (K, B, n_terms)
-            else:                                                          # the same in one C call
-                terms_all = self.native.embed_terms(c, self._cond_mlp, self.e_t)
-            need = self._need.get((sampler, steps))
-            if need is None:                                           # n_noise checks the name
-                need = self._need[(sampler, steps)] = S.n_noise(sampler, core.K, steps)
-            if noise.shape[0] < need:
-                raise UserError(f"ddpm: sampler '{sampler}' needs {need} noise tensors, got {noise.shape[0]}")
-            return self.native.sample_plan(terms_all, noise, self._plan(sampler, steps), core.pred.mode,
-                                           core.pred.clip)
+        """:meth:`sample` on CPU tensors."""
+        return torch.from_numpy(self.sample(c.detach().numpy(), sampler, steps, noise=noise.detach().numpy()))

@@ -134,11 +134,10 @@ class ModelGuard:
             fault = ~(np.abs(out).max(axis=(1, 2), initial=0) <= self.limit)
         if self.plan is None:
             self.plan = np.zeros((self.batch, out.shape[1], 3))
-        good = ~fault
         if out.shape[1] != self.plan.shape[1]:
             out = out[:, : self.plan.shape[1]] if out.shape[1] > self.plan.shape[1] else np.pad(
                 out, ((0, 0), (0, self.plan.shape[1] - out.shape[1]), (0, 0)), mode="edge")
-        self.plan[good] = out[good]
+        np.copyto(self.plan, out, where=~fault[:, None, None])         # a faulted trial keeps its last plan
         return self.plan, fault, ms
 
 
@@ -237,7 +236,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
                     h_hat, age = lat.applied(k)
                     rows_age.append(np.full(B, age))
             F = np.asarray(controller.command(t, est, ref, h_hat), dtype=float)
-            bad = ~np.all(np.isfinite(F), axis=1)
+            bad = ~np.isfinite(F).all(axis=1)
             if bad.any():  # a controller fed garbage keeps the previous command
                 F[bad] = F_prev[bad]
                 fault |= bad

@@ -300,7 +300,7 @@ class DiffusionCore:
         if backend not in (None, "eager"):
             raise UserError(f"ddpm: sample_tensor(backend=...) takes None or 'eager' (got {backend!r})")
         if backend is None and self.backend.native("sampler"):
-            return self.native_sampler()(c, noise, sampler, steps)        # in its own inference mode
+            return self.native_sampler()(c, noise, sampler, steps)
         with torch.inference_mode():
             if not self.on_cpu:
                 c, noise = c.to(self.device), noise.to(self.device)
@@ -308,6 +308,18 @@ class DiffusionCore:
             ks = [torch.full((B,), k, dtype=torch.long, device=c.device) for k in range(self.K)]
             net = lambda x, k: self.ema(x, ks[k], c)
             return S.sample(net, self.sched, self.pred, noise, sampler, steps, self.variance).cpu()
+
+    def sample_array(self, c: np.ndarray, *, generator=None, sampler="ddpm", steps=None,
+                     noise: torch.Tensor | None = None) -> np.ndarray:
+        """:meth:`sample_tensor` with numpy conditions (B, cond_dim) in (rounded to float32) and float32
+        samples out. On the native sampler the only torch call is the noise draw: a flight makes one
+        query per control step, and there each torch call costs tens of µs with the caches cold
+        (docs/speed-notes.md)."""
+        if self.backend.native("sampler"):
+            return self.native_sampler().sample(c, sampler, steps, generator=generator,
+                                                noise=None if noise is None else noise.numpy())
+        return self.sample_tensor(torch.from_numpy(np.asarray(c, dtype=np.float32)), generator=generator,
+                                  sampler=sampler, steps=steps, noise=noise).numpy()
 
     def native_sampler(self):
         """The native sampler of the current EMA weights (built on first use after a weight change)."""

@@ -174,11 +174,10 @@ class DDPMResidualModel(ResidualModel):
     def _sample_N(self, cond: np.ndarray, g: torch.Generator | None, sampler: str | None = None,
                   steps: int | None = None, noise: torch.Tensor | None = None) -> np.ndarray:
         cn = self.norm.cond(cond)
-        self.n_out_of_range += int(np.count_nonzero(np.any(np.abs(cn) > self.OOR_SIGMA, axis=1)))
-        c = torch.from_numpy(cn.astype(np.float32))
+        self.n_out_of_range += int(np.count_nonzero((np.abs(cn) > self.OOR_SIGMA).any(axis=1)))
         s = self.cfg["sampler"] if sampler is None else sampler
         k = self.cfg["sampler_steps"] if sampler is None else steps
-        xn = self.core.sample_tensor(c, generator=g, sampler=s, steps=k, noise=noise).numpy().astype(np.float64)
+        xn = self.core.sample_array(cn, generator=g, sampler=s, steps=k, noise=noise).astype(np.float64)
         return self.norm.H_inv(xn)
 
     # ---- persistence ------------------------------------------------------------------------

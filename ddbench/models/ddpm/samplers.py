@@ -51,9 +51,11 @@ def check_sampler(sampler: str) -> None:
         raise UserError(f"ddpm: unknown sampler '{sampler}'; expected one of {', '.join(SAMPLERS)}")
 
 
-def draw_noise(n: int, shape: tuple, generator: torch.Generator | None) -> torch.Tensor:
-    """(n, *shape) standard normal noise from ``generator`` (float32)."""
-    return torch.randn((n, *shape), generator=generator, dtype=torch.float32)
+def draw_noise(n: int, shape: tuple, generator: torch.Generator | None, out: torch.Tensor | None = None) -> torch.Tensor:
+    """(n, *shape) standard normal noise from ``generator`` (float32), written into ``out`` when given
+    (a float32 tensor of that shape: the same numbers, without a new tensor)."""
+    out = torch.empty((n, *shape), dtype=torch.float32) if out is None else out
+    return out.normal_(generator=generator)
 
 
 class Predictor:
