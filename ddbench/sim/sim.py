@@ -402,11 +402,13 @@ class QuadSim:
         return self._truth_state(self._a_true)
 
     def check_crash(self, ref_p: np.ndarray) -> np.ndarray:
-        """Mark live trials farther than 1.5 m from ref_p (B, 3) as crashed now; returns ``crashed``."""
+        """Mark live trials farther than 1.5 m from ref_p, (B, 3) or one (3,) for all, as crashed now;
+        returns ``crashed``."""
         ref_p = np.asarray(ref_p, dtype=float)
-        if ref_p.shape != (self.batch, 3):
-            ref_p = np.broadcast_to(ref_p, (self.batch, 3))
-        self._mark(crash.too_far(self.state.p, ref_p), "distance")
+        if ref_p.shape not in ((3,), (self.batch, 3)):
+            raise UserError(f"QuadSim.check_crash: ref_p must have shape (3,) or ({self.batch}, 3), "
+                            f"got {ref_p.shape}")
+        self._mark(crash.too_far(self.state.p, ref_p), "distance")      # p - ref_p broadcasts a (3,) one
         return self.crashed
 
     @property
