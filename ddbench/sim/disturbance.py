@@ -30,7 +30,9 @@ class WindStage(Stage):
         if m.constant_in_time:
             w = m.velocity(float(times[-1]), st.p)
             st.wind = w
-            return np.ascontiguousarray(np.broadcast_to(w, st.p.shape), dtype=float)[None]
+            if w.shape != st.p.shape:
+                w = np.broadcast_to(w, st.p.shape)
+            return np.ascontiguousarray(w, dtype=float)[None]
         out = np.empty((len(times),) + st.p.shape)
         for i, t in enumerate(times):
             out[i] = w = m.velocity(float(t), st.p)
