@@ -149,11 +149,17 @@ class _Embedding:
         (w1, b1), (w2, b2) = cond_mlp
         self._keep = (w1, b1, w2, b2, e_t, pt, pb)
         self.K, E = e_t.shape
+        self.D = w1.shape[1]                        # the condition's width
         self.args = (w1.data_ptr(), b1.data_ptr(), w1.shape[0], w2.data_ptr(), b2.data_ptr(), E, e_t.data_ptr(),
                      self.K, pt.data_ptr(), pb.data_ptr(), term_rs)
 
 
-class _Chunk:
+def _check_width(c: np.ndarray, emb: _Embedding) -> None:
+    if c.ndim != 2 or c.shape[1] != emb.D:
+        raise ValueError(f"native sampler: conditions must have shape (B, {emb.D}), got {c.shape}")
+
+
+class _CallBuffers:
     """Everything one C sampler call of ``b`` rows touches, made once: the program and arena of batch b,
     the call's input copies (conditions (b, D), terms (K, b, term_rs), noise (n, b, T, C)), its output
     (b, T, C), and their addresses."""
@@ -199,7 +205,7 @@ class NativeUnet:
         self.weights = None
         self._w_ptr = 0                              # the weight buffer's address (it moves when a program adds weights)
         self._programs: dict[tuple[int, int], tuple] = {}
-        self._chunks_by_size: dict[tuple, _Chunk] = {}
+        self._call_buffers: dict[tuple, _CallBuffers] = {}
         self._rows_per_call: dict[int, int] = {}
         self._call_lock = threading.Lock()        # one arena per batch size: one call at a time
         self._prepare_weights()
@@ -362,7 +368,7 @@ class NativeUnet:
 
     # ---- calls --------------------------------------------------------------------------------
     # The calls take and return numpy arrays, and a call's buffers and addresses are made once per
-    # chunk size (_Chunk): with the caches cold between control steps, each torch call on this path
+    # chunk size (_CallBuffers): with the caches cold between control steps, each torch call on this path
     # cost 15–30 µs and each ndarray ``.ctypes.data`` ≈ 3 µs, against a ≈ 0.85 ms `cpu`-net sample
     # (docs/speed-notes.md, session 12).
     def embedding(self, cond_mlp, e_t: torch.Tensor) -> _Embedding:
@@ -377,6 +383,7 @@ class NativeUnet:
         e_t[k] + MLP(c) and every block's projection of its Mish, in one C call (``dd_embed_terms``;
         the same function as :meth:`terms` of the combined embeddings, to float rounding)."""
         c = np.ascontiguousarray(c, dtype=np.float32)
+        _check_width(c, emb)
         out = np.empty((emb.K, c.shape[0], self.term_rs), dtype=np.float32)
         self._embed(c.ctypes.data, c.shape[0], c.shape[1], emb, out.ctypes.data)
         return out
@@ -423,6 +430,8 @@ class NativeUnet:
         per chunk, or given whole as ``terms_all`` (K, B, term_rs) (FiLM, :meth:`terms`)."""
         if (terms_all is None) == (c is None or emb is None):
             raise ValueError("native sampler: give the conditions c with their embedding, or terms_all")
+        if c is not None:
+            _check_width(c, emb)
         n, B, T, C = noise.shape
         if plan.noisy and n < plan.ts.shape[0]:
             raise RuntimeError(f"native sampler: the plan adds noise at {plan.ts.shape[0] - 1} steps, "
@@ -432,7 +441,7 @@ class NativeUnet:
         n_chunks = -(-B // max(1, rows_per_call or self.rows_per_call(T)))
         for i in range(n_chunks):                    # rows are independent; chunk sizes spread evenly
             r0, b = i * B // n_chunks, (i + 1) * B // n_chunks - i * B // n_chunks
-            ch = self._chunk(b, T, C, n, K, 0 if c is None else c.shape[1])
+            ch = self._buffers(b, T, C, n, K, 0 if c is None else emb.D)
             with self._call_lock:
                 ch.noise[...] = noise[:, r0:r0 + b]
                 if terms_all is None:
@@ -450,11 +459,11 @@ class NativeUnet:
                 raise RuntimeError(f"native U-Net sampler failed (code {rc})")
         return out
 
-    def _chunk(self, b: int, T: int, C: int, n_noise: int, K: int, D: int) -> _Chunk:
+    def _buffers(self, b: int, T: int, C: int, n_noise: int, K: int, D: int) -> _CallBuffers:
         key = (b, T, n_noise, K, D)
-        ch = self._chunks_by_size.get(key)
+        ch = self._call_buffers.get(key)
         if ch is None:
-            ch = self._chunks_by_size[key] = _Chunk(self.program(b, T), b, T, C, n_noise, K, D, self.term_rs)
+            ch = self._call_buffers[key] = _CallBuffers(self.program(b, T), b, T, C, n_noise, K, D, self.term_rs)
         return ch
 
     def rows_per_call(self, T: int) -> int:
