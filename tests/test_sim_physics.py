@@ -5,6 +5,7 @@ import pytest
 
 from ddbench import GRAVITY
 from ddbench.control.attitude import force_to_attitude
+from ddbench.errors import UserError
 from ddbench.sim.aero import AeroStage, ground_effect_ratio
 from ddbench.sim.sim import QuadSim
 from ddbench.sim.stage import Stage, StepState
@@ -165,6 +166,8 @@ def test_crashed_trial_freezes_while_others_fly():
     assert sim.truth().p[1, 2] > 0.29
     far = sim.check_crash(np.array([[0, 0, 0.3], [5.0, 0, 0.3]]))
     assert far.tolist() == [True, True] and sim.crash_time[1] == pytest.approx(sim.t)
+    with pytest.raises(UserError, match=r"ref_p must have shape \(3,\) or \(2, 3\), got \(3, 3\)"):
+        sim.check_crash(np.zeros((3, 3)))
 
 
 def test_payload_pickup_changes_mujoco_mass_mid_flight():
