@@ -105,17 +105,22 @@ def test_native_large_lockstep_batch_equals_eager():
     assert float((fast - eager).abs().max()) <= 1e-4
 
 
-def test_sample_array_draws_the_noise_and_samples_of_sample_tensor():
-    """The numpy query path (DiffusionCore.sample_array: noise drawn into a buffer kept between calls,
-    the C sampler on numpy arrays) gives the samples of sample_tensor bit for bit, call after call
-    from one generator, also when the batch size changes between calls."""
+def test_sample_array_draws_the_noise_and_samples_of_sample_tensor(monkeypatch):
+    """The numpy query path (DiffusionCore.sample_array: noise drawn into a buffer kept between calls
+    up to KEEP_NOISE_BYTES, the C sampler on numpy arrays) gives the samples of sample_tensor bit for
+    bit, call after call from one generator, also when the batch size changes between calls and
+    when a batch's noise is too large to keep."""
+    from ddbench.accel import sampler as NS
+
     core = _perturbed(paper_core(backend="native"))
+    monkeypatch.setattr(NS, "KEEP_NOISE_BYTES", 4 * 21 * 2 * 16 * 3)       # B <= 2 kept, B = 3 not
     ga, gt = torch.Generator().manual_seed(11), torch.Generator().manual_seed(11)
-    for B in (1, 1, 3, 1):
+    for B in (1, 1, 3, 1, 2):
         c = torch.randn(B, 12, generator=torch.Generator().manual_seed(B))
         got = core.sample_array(c.numpy().astype(np.float64), generator=ga)
         want = core.sample_tensor(c, generator=gt)
         assert got.dtype == np.float32 and np.array_equal(got, want.numpy())
+        assert (core.native_sampler()._noise is None) == (B > 2)
 
 
 def test_native_sampler_runs_a_large_batch_in_cache_sized_chunks():

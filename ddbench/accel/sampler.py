@@ -22,6 +22,9 @@ from ddbench.accel.native_unet import NativeUnet, SamplerPlan, load_library
 from ddbench.errors import UserError
 from ddbench.models.ddpm import samplers as S
 
+#: the largest noise buffer NativeSampler.sample keeps between calls (larger batches draw into a new one)
+KEEP_NOISE_BYTES = 1 << 20
+
 
 class NativeSampler:
     """:meth:`sample` (numpy) and its tensor form, the call (c, noise, sampler, steps) -> x̂0, for the
@@ -62,21 +65,25 @@ class NativeSampler:
     def sample(self, c: np.ndarray, sampler: str, steps: int | None, *, noise: np.ndarray | None = None,
                generator: torch.Generator | None = None) -> np.ndarray:
         """(B, T, C) float32 samples (normalised units) for conditions c (B, D), numpy in and out, under
-        ``noise`` (n, B, T, C) — or, without it, noise drawn from ``generator`` into a buffer kept for
-        the next call (as :meth:`DiffusionCore.draw` draws it). On the additive-embedding path the draw
-        is the only torch call (:mod:`ddbench.accel.native_unet`)."""
+        ``noise`` (n, B, T, C) — or, without it, noise drawn from ``generator`` (as
+        :meth:`DiffusionCore.draw` draws it) into a buffer kept for the next call of the same shape
+        (up to ``KEEP_NOISE_BYTES``). On the additive-embedding path the draw is the only torch call
+        (:mod:`ddbench.accel.native_unet`)."""
         core = self.core
         need = self._need.get((sampler, steps))
         if need is None:                                           # n_noise checks the name
             need = self._need[(sampler, steps)] = S.n_noise(sampler, core.K, steps)
         if noise is None:
+            shape = (need, c.shape[0], core.horizon, core.x_dim)
             with self._noise_lock:
-                shape = (need, c.shape[0], core.horizon, core.x_dim)
-                if self._noise is None or self._noise[1].shape != shape:
-                    buf = torch.empty(shape, dtype=torch.float32)
-                    self._noise = (buf, buf.numpy())
-                S.draw_noise(need, shape[1:], generator, out=self._noise[0])
-                return self._sample(c, self._noise[1], sampler, steps)
+                buf = self._noise
+                if buf is None or buf[1].shape != shape:
+                    t = torch.empty(shape, dtype=torch.float32)
+                    buf = (t, t.numpy())
+                    # kept for the next call of this shape up to KEEP_NOISE_BYTES (a flight's query: 4 KiB)
+                    self._noise = buf if 4 * t.numel() <= KEEP_NOISE_BYTES else None
+                S.draw_noise(need, shape[1:], generator, out=buf[0])
+                return self._sample(c, buf[1], sampler, steps)
         if noise.shape[0] < need:
             raise UserError(f"ddpm: sampler '{sampler}' needs {need} noise tensors, got {noise.shape[0]}")
         return self._sample(c, noise, sampler, steps)
