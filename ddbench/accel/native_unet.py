@@ -368,9 +368,9 @@ class NativeUnet:
 
     # ---- calls --------------------------------------------------------------------------------
     # The calls take and return numpy arrays, and a call's buffers and addresses are made once per
-    # chunk size (_CallBuffers): with the caches cold between control steps, each torch call on this path
-    # cost 15–30 µs and each ndarray ``.ctypes.data`` ≈ 3 µs, against a ≈ 0.85 ms `cpu`-net sample
-    # (docs/speed-notes.md, session 12).
+    # chunk size (_CallBuffers): inside a flight each torch call on this path cost 17–35 µs
+    # (benchmarks/flight-calls.json) and each ndarray ``.ctypes.data`` ≈ 3 µs, against a ≈ 0.85 ms
+    # `cpu`-net sample (docs/speed-notes.md, session 12).
     def embedding(self, cond_mlp, e_t: torch.Tensor) -> _Embedding:
         """The constants of ``dd_embed_terms`` for the condition MLP ``cond_mlp`` ((W1, b1), (W2, b2),
         torch's Linear layout) and the time embeddings ``e_t`` (K, E) of every diffusion step."""
