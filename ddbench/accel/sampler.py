@@ -40,8 +40,8 @@ class NativeSampler:
         with torch.inference_mode():
             self.e_t = net.embedding.time(torch.arange(core.K))          # (K, E_t)
         lin1, _, lin2 = net.embedding.cond                              # Linear, Mish, Linear (unet.mlp2)
-        self._cond_mlp = tuple((m.weight.detach().contiguous(), m.bias.detach().contiguous()) for m in (lin1, lin2))
-        self._emb = self.native.embedding(self._cond_mlp, self.e_t)
+        cond_mlp = tuple((m.weight.detach().contiguous(), m.bias.detach().contiguous()) for m in (lin1, lin2))
+        self._emb = self.native.embedding(cond_mlp, self.e_t)
         self._noise: tuple[torch.Tensor, np.ndarray] | None = None     # the last drawn noise's buffer
         self._noise_lock = threading.Lock()
 
