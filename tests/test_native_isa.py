@@ -6,8 +6,11 @@ register blocking (vecmath.h), and each must give the same numbers."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import platform
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -23,8 +26,11 @@ pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CC", "cc")) is None
                                 reason="no C compiler: no native builds to compare")
 
 BUILDS = executable_isas()
-#: the vector path (vecmath.h) and floats per register each explicit x86-64 level must select
+#: the vector path (vecmath.h) and floats per register each explicit x86-64 level must select; on
+#: AArch64 the native build is NEON
 EXPECTED = {"x86-64-v4": ("avx512", 16), "x86-64-v3": ("avx2-fma", 8), "x86-64-v2": ("generic", 4)}
+if platform.machine().lower() in ("aarch64", "arm64"):
+    EXPECTED["native"] = ("neon", 4)
 
 
 @pytest.fixture(scope="module")
@@ -56,9 +62,10 @@ def test_sampler_of_every_isa_build_equals_eager(isa, paper_cores):
 def test_weight_layout_of_every_isa_build(isa, paper_cores):
     """The sampler's column panels come from the library itself (``dd_panel_widths``, the layout's
     one definition): they cover every column once in whole vector registers but a last, narrower
-    panel; with 16 registers a product into 4 rows or more gets 3-register panels (4 x 3 blocks of
-    12 accumulators) and one into 3 rows 4-register panels. The weight buffer starts on a cache line
-    (no vector load straddles two), also after a second program appends its matrices."""
+    panel; with 16 registers a product into 3 rows or more gets 3-register panels (4 x 3 blocks of
+    12 accumulators) and one into 2 rows 4-register panels (2 x 4: 3 x 4 needs 17 registers); with 32
+    registers (AVX-512, NEON) every product gets 4-register panels. The weight buffer starts on a cache
+    line (no vector load straddles two), also after a second program appends its matrices."""
     nat = paper_cores[isa].native_sampler().native
     vl = nat.vl
     for N in range(1, 300, 7):
@@ -66,9 +73,13 @@ def test_weight_layout_of_every_isa_build(isa, paper_cores):
             w = panel_widths(nat.lib, N, M)
             assert sum(w) == N and all(x > 0 and x % vl == 0 for x in w[:-1]), (N, M, w)
             assert w[-1] % vl == 0 or w[-1] < vl, (N, M, w)
-    if isa in ("x86-64-v3", "x86-64-v2"):                     # 16 registers
+    kernel_isa = nat.lib.dd_isa().decode()
+    if kernel_isa in ("avx2-fma", "generic"):                 # 16 registers
         assert panel_widths(nat.lib, 8 * vl, 4) == [3 * vl, 3 * vl, 2 * vl]
-        assert panel_widths(nat.lib, 8 * vl, 3) == [4 * vl, 4 * vl]
+        assert panel_widths(nat.lib, 8 * vl, 3) == [3 * vl, 3 * vl, 2 * vl]
+        assert panel_widths(nat.lib, 8 * vl, 2) == [4 * vl, 4 * vl]
+    else:                                                     # 32 registers
+        assert panel_widths(nat.lib, 8 * vl, 160) == [4 * vl, 4 * vl]
     nat.program(7, 16)
     assert nat.weights.data_ptr() % 64 == 0
 
@@ -121,3 +132,29 @@ def test_isa_build_is_checked_and_recorded(capsys):
     rec = paper_core(16, isa=isa, backend="native").backend.record()
     assert rec["isa"] == isa and rec["isa_flags"] == " ".join(ISAS[isa]) and rec["cpu"]
     assert f"native ({isa}: " in train_kernels.LIBRARY.describe()
+
+
+def _kernel_registers():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "kernel_registers.py"
+    spec = importlib.util.spec_from_file_location("kernel_registers", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"), reason="x86-64 levels: an x86-64 compiler")
+def test_matrix_kernels_keep_their_blocks_in_registers_on_every_x86_level():
+    """Compiled, not run (x86-64-v4 too, on a host without AVX-512): in every matrix kernel a build
+    uses (rows up to its MR_MAX), the inner loop makes MR·NV multiply(-add)s per step and never
+    addresses the stack — the accumulator block, weights and broadcast fit the register file. The
+    check sees a spill: a kernel too large for 16 registers (6 x 4) addresses the stack there."""
+    kr = _kernel_registers()
+    cc = os.environ.get("CC", "cc")
+    for isa in ("x86-64-v4", "x86-64-v3", "x86-64-v2"):
+        res = kr.check(cc, ISAS[isa])
+        bad = {k: v for k, v in res["kernels"].items() if v["used"] and not v["in_registers"]}
+        assert res["ok"] and not bad, (isa, bad)
+        assert res["kernels"]["1x4"]["muladds"] == 4 and res["kernels"]["6x2"]["muladds"] == 12, isa
+    for isa in ("x86-64-v3", "x86-64-v2"):
+        big = kr.check(cc, ISAS[isa])["kernels"]["6x4"]
+        assert not big["used"] and big["stack_refs"] > 0, (isa, big)

@@ -58,7 +58,9 @@ def _setup(lib: ctypes.CDLL) -> None:
     lib.dd_isa.restype = ctypes.c_char_p
 
 
-_LIB = NativeLibrary(SOURCE, "ddunet", ["-ffp-contract=fast"], "dd_abi_version", ABI_VERSION, _setup)
+#: compiler flags of the library beside -O3 and the ISA build's (benchmarks/kernel_registers.py compiles with them too)
+CFLAGS = ["-ffp-contract=fast"]
+_LIB = NativeLibrary(SOURCE, "ddunet", CFLAGS, "dd_abi_version", ABI_VERSION, _setup)
 
 
 def load_library(isa: str = "native") -> ctypes.CDLL | None:

@@ -65,8 +65,9 @@ KERNEL(1, 4) KERNEL(2, 4) KERNEL(3, 4) KERNEL(4, 4) KERNEL(5, 4) KERNEL(6, 4)
 
 typedef void (*kern_fn)(const float *const *, int, const float *, int, const float *, float *const *);
 /* KERNELS[NV - 1][MR - 1]; rows per block at most MR_MAX[NV - 1]: MR·NV accumulators + NV weights
- * + 1 broadcast within the register file (32 registers: 24 accumulators at most; 16 registers: 12,
- * so 8 x 1, 6 x 2, 4 x 3, 3 x 4 — the 32-register blocking spills on 16 registers). */
+ * + 1 broadcast (+ 1 product without FMA) within the register file (32 registers: 24 accumulators at
+ * most; 16 registers: 8 x 1, 6 x 2, 4 x 3, 2 x 4 with FMA — 3 x 4 needs 17 — and 3 x 3 without).
+ * benchmarks/kernel_registers.py checks the compiled loops: no used kernel touches the stack. */
 static const kern_fn KERNELS[4][8] = {
     {kern_1_1, kern_2_1, kern_3_1, kern_4_1, kern_5_1, kern_6_1, kern_7_1, kern_8_1},
     {kern_1_2, kern_2_2, kern_3_2, kern_4_2, kern_5_2, kern_6_2, kern_7_2, kern_8_2},
@@ -77,17 +78,19 @@ static const kern_fn KERNELS[4][8] = {
 static const int MR_MAX[4] = {8, 8, 6, 6};
 #elif DD_NREG >= 32           /* NEON: the row values are registers too (fmla by element): 5 x 4 */
 static const int MR_MAX[4] = {8, 8, 6, 5};
+#elif DD_FMA
+static const int MR_MAX[4] = {8, 6, 4, 2};
 #else
-static const int MR_MAX[4] = {8, 6, 4, 3};
+static const int MR_MAX[4] = {8, 6, 3, 2};
 #endif
 
 /* Vectors (of DD_VL columns) in the next column panel of a matrix multiplied into M rows, when
  * `left` >= 1 vectors of columns remain; a last panel of the N % DD_VL remaining columns follows.
  * 32 registers: panels of 4 vectors, then 2 and 1 (AVX-512: 64, 32, 16 columns), 6 rows x 4.
- * 16 registers with at most 3 rows: the same, 3 rows x 4 = 12 accumulators. 16 registers with
- * more rows: panels of 3 vectors (2 where 3 does not divide: 8 -> 3 3 2, 4 -> 2 2), 4-row blocks of
- * 12 accumulators — a 4-vector panel would hold 3 rows only and re-read each weight once per 3 rows
- * (measured in docs/speed-notes.md: 4 x 3 blocks ≈ 15 % faster than 4 x 2 at batch 1).
+ * 16 registers with at most 2 rows: the same, 2 rows x 4. 16 registers with more rows: panels of
+ * 3 vectors (2 where 3 does not divide: 8 -> 3 3 2, 4 -> 2 2), blocks of 4 rows x 3 (12 accumulators;
+ * 3 x 3 without FMA) — a 4-vector panel would hold 2 rows only and re-read each weight once per 2
+ * rows (measured in docs/speed-notes.md: 4 x 3 blocks ≈ 15 % faster than 4 x 2 at batch 1).
  * The one definition of the layout: ../native_unet.py packs the weights by dd_panel_widths. */
 static inline int panel_vectors(int left, int M) {
 #if DD_NREG < 32

@@ -6,10 +6,11 @@
  * everywhere) has no machine mode on AVX2 / SSE / NEON: GCC keeps it in memory and every operation
  * loads and stores it. GroupNorm works on blocks of 16 channels (a group has at most 16), NB16 = 16 /
  * DD_VL registers each. The ISA is selected on the compiler's predefined macros:
- *   __AVX512F__              DD_VL 16, 32 registers   ("avx512")
- *   __AVX2__ and __FMA__     DD_VL  8, 16 registers   ("avx2-fma")
- *   __ARM_NEON (AArch64)     DD_VL  4, 32 registers   ("neon")
- *   otherwise                DD_VL  4, 16 registers   ("generic": SSE2 on x86-64, any 128-bit SIMD)
+ *   __AVX512F__              DD_VL 16, 32 registers, FMA      ("avx512")
+ *   __AVX2__ and __FMA__     DD_VL  8, 16 registers, FMA      ("avx2-fma")
+ *   __ARM_NEON (AArch64)     DD_VL  4, 32 registers, FMA      ("neon")
+ *   otherwise                DD_VL  4, 16 registers, no FMA   ("generic": SSE2 on x86-64, any 128-bit SIMD)
+ * Without FMA a multiply-add is a multiply into a register and an add (DD_FMA 0): one register more.
  * Mish uses a Cephes-style exp (rel. error ~1e-7): mish(x) = x*n/(n+2), n = e^x (e^x + 2),
  * which equals x*tanh(softplus(x)).
  */
@@ -34,18 +35,22 @@
 #define DD_ISA "avx512"
 #define DD_VL 16
 #define DD_NREG 32
+#define DD_FMA 1
 #elif defined(__AVX2__) && defined(__FMA__)
 #define DD_ISA "avx2-fma"
 #define DD_VL 8
 #define DD_NREG 16
+#define DD_FMA 1
 #elif defined(__ARM_NEON) && defined(__aarch64__)
 #define DD_ISA "neon"
 #define DD_VL 4
 #define DD_NREG 32
+#define DD_FMA 1
 #else
 #define DD_ISA "generic"
 #define DD_VL 4
 #define DD_NREG 16
+#define DD_FMA 0
 #endif
 
 #if DD_VL == 16                    /* AVX-512: the 16-float code as it was */
