@@ -84,6 +84,10 @@ def prepare(work: Path) -> None:
         _run([*pip, "--no-deps", *PURE])
 
 
+def _host_torch() -> str:
+    return _run([sys.executable, "-c", "import torch; print(torch.__version__)"]).stdout.strip()
+
+
 def emulated_env(work: Path, cpu: str) -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=f"{work / 'site'}:{ROOT}", QEMU_CPU=cpu, MUJOCO_GL="disable",
                 CC=CROSS_CC, DDBENCH_NATIVE_CACHE=str(work / "native-cache"), DDBENCH_CACHE=str(work / "cache"))
@@ -91,6 +95,45 @@ def emulated_env(work: Path, cpu: str) -> dict[str, str]:
 
 def python(work: Path) -> list[str]:
     return ["qemu-aarch64", "-L", str(work / "root"), str(work / "root/usr/bin/python3.11")]
+
+
+#: trains the net of tests/test_ddpm_backend.py::test_native_and_eager_training_give_the_same_curve on both
+#: backends and saves the weights (argv[1], .npz), so that the two platforms' weights can be compared
+WEIGHTS_PROBE = r"""
+import sys, numpy as np, torch
+sys.path.insert(0, "tests")
+torch.set_num_threads(1)
+from test_ddpm_backend import _data
+from ddbench.models.ddpm.core import DiffusionCore
+c, x = _data()
+out = {}
+for b in ("native", "eager"):
+    core = DiffusionCore(12, 3, 8, dim=16, dim_mults=(1, 2), seed=1, backend=b)
+    core.fit(c, x, steps=30, batch=32, lr=1e-3, eval_every=5)
+    out.update({f"{b}/{n}": p.detach().numpy().copy() for n, p in core.net.named_parameters()})
+np.savez(sys.argv[1], **out)
+"""
+
+
+def weight_differences(work: Path, env: dict[str, str], py: list[str]) -> dict[str, float]:
+    """Max |Δ| over the weights after 30 Adam steps (lr 1e-3) between backends and platforms: this host
+    (its own Python and torch) and the emulated AArch64."""
+    import numpy as np
+
+    host, arm = work / "weights-host.npz", work / "weights-aarch64.npz"
+    _run([sys.executable, "-c", WEIGHTS_PROBE, str(host)], cwd=ROOT)
+    _run([*py, "-c", WEIGHTS_PROBE, str(arm)], env=env, cwd=ROOT)
+    h, a = np.load(host), np.load(arm)
+    names = sorted({k.split("/", 1)[1] for k in h.files})
+
+    def d(x, kx, y, ky):
+        return float(max(np.abs(x[f"{kx}/{n}"] - y[f"{ky}/{n}"]).max() for n in names))
+
+    return {"host native vs host eager": d(h, "native", h, "eager"),
+            "aarch64 native vs aarch64 eager": d(a, "native", a, "eager"),
+            "aarch64 native vs host eager": d(a, "native", h, "eager"),
+            "aarch64 native vs host native": d(a, "native", h, "native"),
+            "aarch64 eager vs host eager": d(a, "eager", h, "eager")}
 
 
 def main() -> None:
@@ -115,7 +158,8 @@ def main() -> None:
     junit = args.work / "junit.xml"
     t0 = time.perf_counter()
     r = subprocess.run([*py, "-m", "pytest", "-p", "no:cacheprovider", "-o", "addopts=", "-q", "-rs",
-                        f"--junitxml={junit}", *args.tests], env=env, cwd=ROOT, capture_output=True, text=True)
+                        f"--junitxml={junit}", *args.tests], env=env, cwd=ROOT, capture_output=True, text=True,
+                       check=False)
     wall = time.perf_counter() - t0
     cases = {}
     for tc in ET.parse(junit).getroot().iter("testcase"):
@@ -127,13 +171,14 @@ def main() -> None:
                 outcome += f": {(el.get('message') or '').splitlines()[0][:200]}" if el.get("message") else ""
         cases[f"{tc.get('classname')}::{tc.get('name')}"] = outcome
     counts = {k: sum(v.split(":")[0] == k for v in cases.values()) for k in ("passed", "failed", "error", "skipped")}
-    git = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    git = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=False).stdout.strip()
     qemu = _run(["qemu-aarch64", "--version"]).stdout.splitlines()[0]
     res = {"what": "native-kernel tests on AArch64 (NEON build) under QEMU user-mode emulation; not a timing",
            "git_revision": git, "host": f"{platform.machine()} {platform.node()}", "qemu": qemu,
            "qemu_cpu": args.cpu, "cross_compiler": _run([CROSS_CC, "--version"]).stdout.splitlines()[0],
-           "emulated": info, "pytest_exit": r.returncode, "wall_s": round(wall, 1), "counts": counts,
-           "tests": cases}
+           "emulated": info, "host_torch": _host_torch(), "pytest_exit": r.returncode, "wall_s": round(wall, 1),
+           "counts": counts, "tests": cases,
+           "training_weights_max_abs_diff": weight_differences(args.work, env, py)}
     text = json.dumps(res, indent=1) + "\n"
     if args.out:
         tmp = args.out.with_name(args.out.name + ".tmp")

@@ -52,7 +52,7 @@ print(json.dumps(out))
 def _child(tree: Path, isa: str) -> dict[str, float]:
     env = dict(os.environ, PYTHONPATH=str(tree))
     r = subprocess.run([sys.executable, "-c", CHILD, isa, json.dumps(CONFIGS)], env=env, cwd=tree,
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, check=False)
     if r.returncode:
         sys.exit(f"bench_sampler_ab: {tree} ({isa}) failed:\n{r.stderr[-2000:]}")
     return json.loads(r.stdout.strip().splitlines()[-1])
@@ -71,7 +71,8 @@ def main() -> None:
         for isa in args.isa:
             for name in ("base", "new") if r % 2 == 0 else ("new", "base"):
                 raw[isa][name].append(_child(trees[name], isa))
-    revs = {k: subprocess.run(["git", "rev-parse", "HEAD"], cwd=t, capture_output=True, text=True).stdout.strip()
+    revs = {k: subprocess.run(["git", "rev-parse", "HEAD"], cwd=t, capture_output=True, text=True,
+                              check=False).stdout.strip()
             for k, t in trees.items()}
     summary = {}
     for isa, d in raw.items():
@@ -80,7 +81,7 @@ def main() -> None:
             summary[f"{isa} {key}"] = {"base_ms": round(b, 3), "new_ms": round(n, 3), "new/base": round(n / b, 3)}
     res = {"revisions": revs, "new_has_uncommitted_changes": bool(subprocess.run(
                ["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
-               text=True).stdout.strip()),
+               text=True, check=False).stdout.strip()),
            "rounds": args.rounds, "clock": "thread CPU time, median of 40 calls per process",
            "summary": summary, "raw_ms": raw}
     text = json.dumps(res, indent=1) + "\n"

@@ -37,8 +37,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ddbench.accel.build import FLAGS, ISAS  # noqa: E402
-from ddbench.accel.native_unet import CFLAGS, SOURCE as UNET  # noqa: E402
+from ddbench.accel.build import FLAGS, ISAS
+from ddbench.accel.native_unet import CFLAGS
+from ddbench.accel.native_unet import SOURCE as UNET
+
 #: the cross compiler for the AArch64 (NEON) build, and its flags (armv8-a: NEON is baseline)
 AARCH64_CC = "aarch64-linux-gnu-gcc"
 
@@ -130,7 +132,7 @@ def main() -> None:
     res = {}
     for name, (cc, flags) in targets().items():
         try:
-            version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()[0]
+            version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout.splitlines()[0]
             res[name] = {"compiler_version": version, **check(cc, flags)}
         except (OSError, subprocess.CalledProcessError, RuntimeError) as e:
             res[name] = {"error": str(e)}

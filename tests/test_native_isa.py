@@ -15,12 +15,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from ddbench.errors import UserError
 from ddbench.accel import tape, train_kernels
-from ddbench.models.ddpm.bench import paper_core
-from ddbench.models.ddpm.unet import TemporalUnet
 from ddbench.accel.build import ISAS, check_isa, executable_isas
 from ddbench.accel.native_unet import panel_widths
+from ddbench.errors import UserError
+from ddbench.models.ddpm.bench import paper_core
+from ddbench.models.ddpm.unet import TemporalUnet
 
 pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CC", "cc")) is None,
                                 reason="no C compiler: no native builds to compare")
