@@ -88,8 +88,24 @@ def _host_torch() -> str:
     return _run([sys.executable, "-c", "import torch; print(torch.__version__)"]).stdout.strip()
 
 
+def package_metadata(work: Path) -> Path:
+    """This checkout's installed-package metadata (the wheel's ``.dist-info``, with the entry points that
+    register the built-in models and controllers), beside the checkout on the emulated path."""
+    import zipfile
+
+    wheel_dir, meta = work / "wheel", work / "meta"
+    shutil.rmtree(wheel_dir, ignore_errors=True)
+    shutil.rmtree(meta, ignore_errors=True)
+    _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(wheel_dir),
+          str(ROOT)])
+    with zipfile.ZipFile(next(wheel_dir.glob("ddbench-*.whl"))) as z:
+        z.extractall(meta, [n for n in z.namelist() if ".dist-info/" in n])
+    return meta
+
+
 def emulated_env(work: Path, cpu: str) -> dict[str, str]:
-    return dict(os.environ, PYTHONPATH=f"{work / 'site'}:{ROOT}", QEMU_CPU=cpu, MUJOCO_GL="disable",
+    path = f"{ROOT}:{package_metadata(work)}:{work / 'site'}"
+    return dict(os.environ, PYTHONPATH=path, QEMU_CPU=cpu, MUJOCO_GL="disable",
                 CC=CROSS_CC, DDBENCH_NATIVE_CACHE=str(work / "native-cache"), DDBENCH_CACHE=str(work / "cache"))
 
 

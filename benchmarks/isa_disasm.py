@@ -6,12 +6,16 @@ the same revision) for ``-march`` at both revisions and compare each function's 
 addresses and jump targets masked.
 
 Usage: python benchmarks/isa_disasm.py OLD_REV [NEW_REV|WORKTREE] [-march=x86-64-v4 ...]   (prints JSON)
+
+Another target's compiler and disassembler from ``$CC`` and ``$OBJDUMP``, e.g. AArch64 (NEON):
+``CC=aarch64-linux-gnu-gcc OBJDUMP=aarch64-linux-gnu-objdump ... -march=armv8-a``.
 """
 
 from __future__ import annotations
 
 import collections
 import json
+import os
 import re
 import subprocess
 import sys
@@ -39,7 +43,7 @@ def _sources(rev: str, into: Path) -> Path:
 
 
 def _functions(obj: Path) -> dict[str, list[str]]:
-    dis = subprocess.run(["objdump", "-d", "--no-show-raw-insn", str(obj)], check=True, capture_output=True,
+    dis = subprocess.run([os.environ.get("OBJDUMP", "objdump"), "-d", "--no-show-raw-insn", str(obj)], check=True, capture_output=True,
                          text=True).stdout
     out: dict[str, list[str]] = {}
     cur = None
@@ -62,7 +66,7 @@ def compare(old: str, new: str, march: str) -> dict:
             for rev in (old, new):
                 d = _sources(rev, Path(tmp) / f"{rev}-{src}")
                 obj = d / (src + ".o")
-                subprocess.run(["cc", "-O3", "-std=gnu11", "-fPIC", "-ffp-contract=fast", "-fopenmp", march,
+                subprocess.run([os.environ.get("CC", "cc"), "-O3", "-std=gnu11", "-fPIC", "-ffp-contract=fast", "-fopenmp", march,
                                 f"-I{d}", "-c", str(d / src), "-o", str(obj)], check=True)
                 funcs.append(_functions(obj))
             a, b = funcs
