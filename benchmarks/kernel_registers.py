@@ -41,7 +41,7 @@ from ddbench.accel.build import FLAGS, ISAS
 from ddbench.accel.native_unet import CFLAGS
 from ddbench.accel.native_unet import SOURCE as UNET
 
-#: the cross compiler for the AArch64 (NEON) build, and its flags (armv8-a: NEON is baseline)
+#: the cross compiler for the AArch64 (NEON) build, run with no -march (armv8-a: NEON is baseline)
 AARCH64_CC = "aarch64-linux-gnu-gcc"
 
 _MULADD = re.compile(r"^(v?fmadd\d*ps|v?fmla|vmulps|mulps|fmul)\b")      # x86 FMA / SSE mul; AArch64 fmla
