@@ -155,6 +155,6 @@ def test_matrix_kernels_keep_their_blocks_in_registers_on_every_x86_level():
         bad = {k: v for k, v in res["kernels"].items() if v["used"] and not v["in_registers"]}
         assert res["ok"] and not bad, (isa, bad)
         assert res["kernels"]["1x4"]["muladds"] == 4 and res["kernels"]["6x2"]["muladds"] == 12, isa
-    for isa in ("x86-64-v3", "x86-64-v2"):
-        big = kr.check(cc, ISAS[isa])["kernels"]["6x4"]
-        assert not big["used"] and big["stack_refs"] > 0, (isa, big)
+        if isa != "x86-64-v4":                                # 16 registers
+            big = res["kernels"]["6x4"]
+            assert not big["used"] and big["stack_refs"] > 0, (isa, big)
