@@ -134,6 +134,7 @@ SECTIONS = ("sampler", "flight", "sim", "train")
 def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9, sections: tuple[str, ...] = SECTIONS) -> dict:
     from ddbench.accel.build import cpu_model, executable_isas
     from ddbench.io import write_json
+    from ddbench.provenance import provenance
 
     torch.set_num_threads(1)
     builds = [b for b in ("native", "x86-64-v4", "x86-64-v3", "x86-64-v2") if b in executable_isas()]
@@ -150,6 +151,7 @@ def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9, section
     res["wall_s"] = round(time.perf_counter() - t0, 1)
     with open("/proc/loadavg") as f:
         res["loadavg_at_end"] = f.read().split()[:3]
+    res["provenance"] = provenance({"script": "benchmarks/bench_isa.py", "repeats": repeats, "sections": list(sections)})
     write_json(out_path, res)
     return res
 

@@ -136,12 +136,16 @@ def main() -> None:
             res[name] = {"compiler_version": version, **check(cc, flags)}
         except (OSError, subprocess.CalledProcessError, RuntimeError) as e:
             res[name] = {"error": str(e)}
+    from ddbench.provenance import git_revision
+
+    res = {"git_revision": git_revision(ROOT), **res}
     text = json.dumps(res, indent=1) + "\n"
     if args.out:
         tmp = args.out.with_name(args.out.name + ".tmp")
         tmp.write_text(text)
         os.replace(tmp, args.out)
-    summary = {k: (v.get("ok"), v.get("mr_max")) if "ok" in v else v["error"] for k, v in res.items()}
+    summary = {k: (v.get("ok"), v.get("mr_max")) if "ok" in v else v["error"] for k, v in res.items()
+               if isinstance(v, dict)}
     print(json.dumps(summary))
 
 
