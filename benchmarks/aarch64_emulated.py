@@ -23,8 +23,8 @@ Notes on what runs:
 - ``CC=aarch64-linux-gnu-gcc``: the library builder (``accel/build.py``) runs the cross compiler
   natively from the emulated Python; ``-march=native`` is rejected by it and the build retries
   without, as on any compiler that lacks it (``armv8-a``: NEON is baseline).
-- ``QEMU_CPU`` (default ``neoverse-n1``, AWS Graviton 2): under QEMU's default ``max`` CPU, eager
-  PyTorch (oneDNN) stopped with an illegal instruction in a convolution.
+- ``QEMU_CPU`` (default ``neoverse-n1``, AWS Graviton 2): with QEMU's default CPU model (no QEMU_CPU), eager
+  PyTorch stopped with an illegal instruction in a convolution.
 """
 
 from __future__ import annotations
@@ -131,9 +131,9 @@ np.savez(sys.argv[1], **out)
 """
 
 
-def weight_differences(work: Path, env: dict[str, str], py: list[str]) -> dict[str, float]:
-    """Max |Δ| over the weights after 30 Adam steps (lr 1e-3) between backends and platforms: this host
-    (its own Python and torch) and the emulated AArch64."""
+def weight_differences(work: Path, env: dict[str, str], py: list[str]) -> dict[str, dict]:
+    """Max |Δ| over the weights after 30 Adam steps (lr 1e-3), and the parameter it is in, between
+    backends and platforms: this host (its own Python and torch) and the emulated AArch64."""
     import numpy as np
 
     host, arm = work / "weights-host.npz", work / "weights-aarch64.npz"
@@ -143,7 +143,8 @@ def weight_differences(work: Path, env: dict[str, str], py: list[str]) -> dict[s
     names = sorted({k.split("/", 1)[1] for k in h.files})
 
     def d(x, kx, y, ky):
-        return float(max(np.abs(x[f"{kx}/{n}"] - y[f"{ky}/{n}"]).max() for n in names))
+        diff, name = max((float(np.abs(x[f"{kx}/{n}"] - y[f"{ky}/{n}"]).max()), n) for n in names)
+        return {"max_abs_diff": diff, "parameter": name}
 
     return {"host native vs host eager": d(h, "native", h, "eager"),
             "aarch64 native vs aarch64 eager": d(a, "native", a, "eager"),
@@ -194,7 +195,7 @@ def main() -> None:
            "qemu_cpu": args.cpu, "cross_compiler": _run([CROSS_CC, "--version"]).stdout.splitlines()[0],
            "emulated": info, "host_torch": _host_torch(), "pytest_exit": r.returncode, "wall_s": round(wall, 1),
            "counts": counts, "tests": cases,
-           "training_weights_max_abs_diff": weight_differences(args.work, env, py)}
+           "training_weights": weight_differences(args.work, env, py)}
     text = json.dumps(res, indent=1) + "\n"
     if args.out:
         tmp = args.out.with_name(args.out.name + ".tmp")
