@@ -103,9 +103,9 @@ def package_metadata(work: Path) -> Path:
     return meta
 
 
-def emulated_env(work: Path, cpu: str) -> dict[str, str]:
-    path = f"{ROOT}:{package_metadata(work)}:{work / 'site'}"
-    return dict(os.environ, PYTHONPATH=path, QEMU_CPU=cpu, MUJOCO_GL="disable",
+def emulated_env(work: Path, meta: Path, cpu: str) -> dict[str, str]:
+    """The emulated Python's environment: this checkout, its metadata (``meta``) and the wheels on the path."""
+    return dict(os.environ, PYTHONPATH=f"{ROOT}:{meta}:{work / 'site'}", QEMU_CPU=cpu, MUJOCO_GL="disable",
                 CC=CROSS_CC, DDBENCH_NATIVE_CACHE=str(work / "native-cache"), DDBENCH_CACHE=str(work / "cache"))
 
 
@@ -114,18 +114,15 @@ def python(work: Path) -> list[str]:
 
 
 #: trains the net of tests/test_ddpm_backend.py::test_native_and_eager_training_give_the_same_curve on both
-#: backends and saves the weights (argv[1], .npz), so that the two platforms' weights can be compared
+#: backends (its ``trained_on_both_backends``) and saves the weights (argv[1], .npz), so that the two
+#: platforms' weights can be compared
 WEIGHTS_PROBE = r"""
 import sys, numpy as np, torch
 sys.path.insert(0, "tests")
 torch.set_num_threads(1)
-from test_ddpm_backend import _data
-from ddbench.models.ddpm.core import DiffusionCore
-c, x = _data()
+from test_ddpm_backend import trained_on_both_backends
 out = {}
-for b in ("native", "eager"):
-    core = DiffusionCore(12, 3, 8, dim=16, dim_mults=(1, 2), seed=1, backend=b)
-    core.fit(c, x, steps=30, batch=32, lr=1e-3, eval_every=5)
+for b, (core, _) in zip(("native", "eager"), trained_on_both_backends()):
     out.update({f"{b}/{n}": p.detach().numpy().copy() for n, p in core.net.named_parameters()})
 np.savez(sys.argv[1], **out)
 """
@@ -165,7 +162,7 @@ def main() -> None:
         sys.exit(f"aarch64_emulated: missing {', '.join(missing)} (apt-get install gcc-aarch64-linux-gnu "
                  "qemu-user, after dpkg --add-architecture arm64 && apt-get update)")
     prepare(args.work)
-    env, py = emulated_env(args.work, args.cpu), python(args.work)
+    env, py = emulated_env(args.work, package_metadata(args.work), args.cpu), python(args.work)
     probe = ("import platform, sys, torch, numpy, ctypes; from ddbench.accel.native_unet import load_library; "
              "lib = load_library(); print(__import__('json').dumps({'machine': platform.machine(), "
              "'python': sys.version.split()[0], 'torch': torch.__version__, 'numpy': numpy.__version__, "

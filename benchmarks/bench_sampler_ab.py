@@ -2,7 +2,8 @@
 
 This host's timing varies by more than a kernel change moves it, so each round runs one process per
 checkout and ISA build, the order alternating between rounds; each process times 40 calls (this
-thread's CPU time, after 3 untimed ones) of three configurations:
+thread's CPU time, after 3 untimed ones: ``ddbench.models.ddpm.bench.timed_calls``) of three
+configurations:
 
 * ``H16_B1``, ``H16_B10``: the paper-size net (horizon 16) at batch 1 and 10 — the rows of its
   matrix products are B·T with T = 16, 8, 4, 2;
@@ -28,23 +29,17 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ((16, 1), (16, 10), (8, 3))
 
 CHILD = r"""
-import json, sys, time
+import json, sys
 import numpy as np, torch
 torch.set_num_threads(1)
-from ddbench.models.ddpm.bench import paper_core
+from ddbench.models.ddpm.bench import paper_core, timed_calls
 out = {}
 for H, B in json.loads(sys.argv[2]):
     core = paper_core(H, isa=sys.argv[1], backend="native")
     g = torch.Generator().manual_seed(0)
     c, noise = torch.randn(B, 12, generator=g), core.draw(B, "ddpm", None, g)
-    for _ in range(3):
-        core.sample_tensor(c, noise=noise)
-    ts = []
-    for _ in range(40):
-        t0 = time.thread_time()
-        core.sample_tensor(c, noise=noise)
-        ts.append(time.thread_time() - t0)
-    out[f"H{H}_B{B}"] = 1e3 * float(np.median(ts))
+    r = timed_calls({"f": lambda: core.sample_tensor(c, noise=noise)}, repeats=40, warmup=3)
+    out[f"H{H}_B{B}"] = float(np.median(r["f"]["cpu"]))
 print(json.dumps(out))
 """
 

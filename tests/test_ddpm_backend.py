@@ -93,12 +93,18 @@ def test_native_and_eager_models_draw_the_same_samples():
     assert float(np.abs(draws[0] - draws[1]).max()) <= 1e-4
 
 
-@native_only
-def test_native_and_eager_training_give_the_same_curve():
+def trained_on_both_backends():
+    """The same small net trained 30 Adam steps (lr 1e-3) natively and eagerly: [(core, curve)] for
+    native, eager (also run on emulated AArch64 by benchmarks/aarch64_emulated.py)."""
     c, x = _data()
     cores = [DiffusionCore(12, 3, 8, dim=16, dim_mults=(1, 2), seed=1, backend=b) for b in ("native", "eager")]
+    return [(core, core.fit(c, x, steps=30, batch=32, lr=1e-3, eval_every=5)) for core in cores]
+
+
+@native_only
+def test_native_and_eager_training_give_the_same_curve():
+    cores, curves = zip(*trained_on_both_backends())
     assert cores[0].backend.runs("training") == "native" and cores[1].backend.runs("training") == "eager"
-    curves = [core.fit(c, x, steps=30, batch=32, lr=1e-3, eval_every=5) for core in cores]
     la, lb = (np.array([r["train_loss"] for r in cv]) for cv in curves)
     assert len(la) == 6 and la[-1] < la[0]                       # it learns ...
     np.testing.assert_allclose(la, lb, rtol=1e-4)                # ... the same way on both backends
