@@ -159,8 +159,8 @@ def main() -> None:
     args = ap.parse_args()
     missing = [t for t in ("qemu-aarch64", CROSS_CC, "apt-get", "dpkg") if shutil.which(t) is None]
     if missing:
-        sys.exit(f"aarch64_emulated: missing {', '.join(missing)} (apt-get install gcc-aarch64-linux-gnu "
-                 "qemu-user, after dpkg --add-architecture arm64 && apt-get update)")
+        ap.error(f"missing {', '.join(missing)} (apt-get install gcc-aarch64-linux-gnu qemu-user, after "
+                 "dpkg --add-architecture arm64 && apt-get update)")
     prepare(args.work)
     env, py = emulated_env(args.work, package_metadata(args.work), args.cpu), python(args.work)
     probe = ("import platform, sys, torch, numpy, ctypes; from ddbench.accel.native_unet import load_library; "

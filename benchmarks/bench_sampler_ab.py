@@ -60,6 +60,8 @@ def main() -> None:
     ap.add_argument("--isa", nargs="+", default=["x86-64-v3"])
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
+    if not (args.base / "ddbench" / "accel").is_dir():
+        ap.error(f"--base {args.base}: not a ddbench checkout (no ddbench/accel/ there)")
     trees = {"base": args.base.resolve(), "new": ROOT}
     raw = {isa: {"base": [], "new": []} for isa in args.isa}
     for r in range(args.rounds):
