@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
-
 import typer
 from rich.console import Console
 
@@ -120,7 +119,32 @@ def _out_dir(path: Optional[Path], *, file: bool = False) -> None:
         return
     if file and path.is_dir():
         raise UserError(f"--out {path}: is a folder, expected a file name")
-    ensure_dir(path.parent if file else path, "--out" if not file else f"--out {path}: folder")
+    target = path.parent if file else path
+    new = [q for q in [target, *target.parents] if not q.exists()]   # removed again if the command fails empty
+    ensure_dir(target, "--out" if not file else f"--out {path}: folder")
+    _STATE.setdefault("created", []).extend(new)
+
+
+def _remove_empty_outs() -> None:
+    """Remove the ``--out`` folders this command created when it failed before writing into them (a
+    folder holding only a released run lock counts as empty), deepest first."""
+    from ddbench.io import LOCK_NAME
+
+    for q in sorted(set(_STATE.get("created") or []), key=lambda q: len(q.parts), reverse=True):
+        try:
+            if q.is_dir() and [c.name for c in q.iterdir()] == [LOCK_NAME]:
+                (q / LOCK_NAME).unlink()
+            q.rmdir()                       # only if empty
+        except OSError:
+            pass
+    _STATE["created"] = []
+
+
+def _file_arg(path: Path, what: str) -> Path:
+    """An argument that must be a file: a folder there is one line saying so (not "no such file")."""
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder; expected {what}")
+    return path
 
 
 data_app = typer.Typer(help="Collect, import and inspect flight logs.", no_args_is_help=True)
@@ -170,7 +194,7 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         wind: str = typer.Option("none"), scenario: str = typer.Option("nominal"),
         vehicle: str = typer.Option("iris", help="iris or a vehicle TOML"),
         seed: int = typer.Option(0), trials: int = typer.Option(1, min=1, help="lockstep trials (seed, seed+1, …)"),
-        gains: str = typer.Option("paper", help="controller gain preset"),
+        gains: str = typer.Option("spec", help="controller gain preset: spec (from the vehicle's [position_loop]) | paper | reference-code"),
         reuse: int = typer.Option(1, min=1, help="predictions used from one model sample"),
         payload_step: Optional[str] = typer.Option(None, help="TIME:KG mid-flight payload change, e.g. 10:0.4"),
         out: Optional[Path] = typer.Option(None, help="folder for the flight log(s) and plot"),
@@ -178,14 +202,22 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         backend: Optional[str] = typer.Option(None, help=BACKEND_HELP),
         as_json: bool = typer.Option(False, "--json")) -> None:
     """Fly one condition and report RMS tracking error, max error, crash, model time and ETE."""
-    from ddbench.eval.closed_loop import FlightSpec, fly as run_fly
+    from ddbench.eval.closed_loop import fly as run_fly
     from ddbench.eval.matrix import build_controller
+    from ddbench.eval.validate import check_fly
     from ddbench.models.base import load_checkpoint
-    from ddbench.sim.vehicle import load_vehicle
-    from pydantic import ValidationError
 
-    from ddbench.config import format_validation_error
-
+    events = []
+    if payload_step:
+        try:
+            ts, kg = payload_step.split(":")
+            events = [(float(ts), float(kg))]
+        except ValueError:
+            raise UserError(f"--payload-step: expected TIME:KG, e.g. 10:0.4 (got {payload_step!r})") from None
+    # the task loader's validation (ddbench.eval.validate): one line naming the option, before any work
+    spec = check_fly({"trajectory": trajectory, "speed": speed, "duration": duration, "payload": payload,
+                      "wind": wind, "scenario": scenario, "vehicle": vehicle, "payload_events": events,
+                      "reuse": reuse}, controller=controller, gains=gains, has_model=checkpoint is not None)
     if model is not None and checkpoint is None:
         from ddbench import registry
 
@@ -206,19 +238,6 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         from ddbench.device import resolve_device
 
         resolve_device(device, ("cpu", "cuda"))   # a bad --device is an error even without a model
-    events = []
-    if payload_step:
-        try:
-            ts, kg = payload_step.split(":")
-            events = [(float(ts), float(kg))]
-        except ValueError:
-            raise UserError(f"--payload-step: expected TIME:KG, e.g. 10:0.4 (got {payload_step!r})") from None
-    load_vehicle(vehicle)
-    try:
-        spec = FlightSpec(trajectory=trajectory, speed=speed, duration=duration, payload=payload, wind=wind,
-                          scenario=scenario, vehicle=vehicle, payload_events=events, reuse=reuse)
-    except ValidationError as err:
-        raise UserError(format_validation_error(err, "fly options")) from None
     ctrl = build_controller(controller, gains, has_model=mdl is not None)
     _out_dir(out)
     with _progress() as prog:                      # over simulated seconds
@@ -228,10 +247,9 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         prog.update(task, completed=prog.tasks[0].total or 0)
     files = []
     if out is not None:
-        from ddbench.report.flight_plot import flight_plot
-
         from ddbench.io import write_json
         from ddbench.provenance import backend_of, provenance
+        from ddbench.report.flight_plot import flight_plot
 
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "provenance.json", provenance(
@@ -270,6 +288,9 @@ def data_collect(spec: Optional[Path] = typer.Option(None, help="collect spec TO
     from ddbench.data.collect import collect, load_spec, plan
 
     cs = load_spec(spec, preset)
+    from ddbench.eval.validate import check_collect
+
+    check_collect(str(spec) if spec is not None else preset, "--spec" if spec is not None else "--preset")
     _out_dir(out)
     n = len(plan(cs))
     with _progress() as prog:
@@ -295,6 +316,8 @@ def data_import(file: Path = typer.Argument(..., help="ULog, CSV or Parquet flig
                 out: Path = typer.Option(...), as_json: bool = typer.Option(False, "--json")) -> None:
     """Import a real flight log into the flight-log format (same as simulated flights)."""
     from ddbench.data.importers import import_to_dir
+
+    _file_arg(file, f"a {fmt} flight log file")
 
     kw = {"airborne_only": False} if whole_log else {}
     _out_dir(out)
@@ -452,6 +475,72 @@ def eval_prediction(models: list[Path] = typer.Option(..., "--models", help="che
     emit({"models": summ}, as_json, "\n".join(lines))
 
 
+def _floats(text: str, what: str) -> list[float]:
+    """A comma-separated list of numbers (an empty string: an empty list); one-line error otherwise."""
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UserError(f"{what}: expected comma-separated numbers (got {text!r})") from None
+
+
+@eval_app.command("ladder")
+def eval_ladder(out: Path = typer.Option(..., help="folder for ladder.csv, ladder.json and ladder.png"),
+                controllers: str = typer.Option("ac,smc,rc", help="controllers that use a model, comma-separated"),
+                trajectories: str = typer.Option("complex-a,complex-c", help="paths, comma-separated"),
+                speed: float = typer.Option(0.4, help="mean speed, m/s"),
+                trials: int = typer.Option(5, help="trials (seeds) per path and rung, the same for every rung"),
+                seed: int = typer.Option(0),
+                noise: str = typer.Option("0,0.05,0.1,0.2,0.5", help="oracle noise σ levels, N"),
+                delays: str = typer.Option("1,3", help="oracle delays, outer periods"),
+                shrink: str = typer.Option("0.5,0", help="oracle shrink factors (0: the nominal model)"),
+                oracle: str = typer.Option("oracle", help="oracle | oracle-delayed: the ladder's top rung"),
+                lead: str = typer.Option("measured", help="attitude-lag feed-forward: measured or seconds"),
+                scenario: str = typer.Option("nominal"),
+                baselines: str = typer.Option("pid,l1", help="controllers without a model flown on the same cells"),
+                as_json: bool = typer.Option(False, "--json")) -> None:
+    """Model-sensitivity ladder: fly each controller with the same-step oracle degraded by known amounts
+    and test whether tracking worsens monotonically with prediction error (Kendall τ, slope)."""
+    from ddbench.eval.ladder import (
+        baseline_summary,
+        fly_ladder,
+        ladder_figure,
+        ladder_markdown,
+        ladder_rungs,
+        summarise,
+    )
+    from ddbench.io import write_json, write_text
+    from ddbench.provenance import provenance
+
+    rungs = ladder_rungs(_floats(noise, "--noise"), _floats(delays, "--delays"), _floats(shrink, "--shrink"))
+    lead_s: Any = lead if lead == "measured" else (_floats(lead, "--lead") or [None])[0]
+    if lead_s is None:
+        raise UserError("--lead: expected 'measured' or a number of seconds")
+    ctrls = [c for c in controllers.split(",") if c.strip()]
+    paths = [t for t in trajectories.split(",") if t.strip()]
+    if not ctrls or not paths:
+        raise UserError("--controllers and --trajectories must each name at least one")
+    base = [b for b in baselines.split(",") if b.strip()]
+    from ddbench.eval.validate import check_fly
+
+    for path in paths:                  # the shared validation of every flight, before anything is written
+        for ctrl in ctrls + base:
+            check_fly({"trajectory": path, "speed": speed, "scenario": scenario}, controller=ctrl,
+                      has_model=ctrl in ctrls)
+    _out_dir(out)
+    df = fly_ladder(ctrls, paths, rungs, speed=speed, trials=trials, seed=seed, oracle=oracle, lead_s=lead_s,
+                    scenario=scenario, baselines=base, progress=_line)
+    summ, refs = summarise(df, seed), baseline_summary(df)
+    config = {"controllers": ctrls, "trajectories": paths, "speed": speed, "trials": trials, "oracle": oracle,
+              "rungs": [{"label": r.label, **r.config} for r in rungs], "lead": lead_s, "scenario": scenario,
+              "baselines": base}
+    write_text(out / "ladder.csv", df.to_csv(index=False))
+    write_json(out / "ladder.json", {"controllers": summ, "baselines": refs, "provenance": provenance(config, seed)})
+    ladder_figure(summ, out / "ladder.png")
+    text = ladder_markdown(summ, refs)
+    write_text(out / "ladder.md", text)
+    emit({"controllers": summ, "baselines": refs, "out": str(out)}, as_json, text.rstrip("\n"))
+
+
 @eval_app.command("matrix")
 def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in name: quick, paper-sim, …)"),
                 out: Optional[Path] = typer.Option(None, help="results folder (default runs/TASK)"),
@@ -481,6 +570,15 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
             m.preset = models_preset
     out = out or Path("runs") / cfg.name
     _out_dir(out)
+
+    def note() -> str:      # Ctrl-C: what is stored and the command that resumes it
+        n = len(list((out / "records").glob("*.parquet")))
+        cmd = _resume_command(_STATE.get("argv") or sys.argv[1:], out)
+        if not n:
+            return f"no cell was stored yet (collected data and trained models stay in the cache); run again: {cmd}"
+        return f"{n} cells stored in {out / 'records'}; resume with: {cmd}"
+
+    _STATE["interrupt_note"] = note
     with _progress() as prog:
         holder = {}
 
@@ -523,14 +621,37 @@ def tune(task: str = typer.Argument(..., help="task TOML (or a built-in name)"),
 
 
 # ---- report ------------------------------------------------------------------------------------
+def _check_finished_run(directory: Path) -> None:
+    """A run folder without ``records.parquet`` whose ``records/`` holds cells is an interrupted run:
+    say how many cells are stored and the command that finishes it."""
+    if not directory.is_dir() or (directory / "records.parquet").is_file():
+        return
+    n = len([p for p in (directory / "records").glob("*.parquet") if not p.name.startswith(".")])
+    if n:
+        from ddbench.eval.task import builtin_tasks
+
+        name = None
+        try:
+            name = json.loads((directory / "task.json").read_text()).get("name")
+        except (OSError, ValueError):
+            pass
+        task, which = (name, "") if name in builtin_tasks() else ("TASK", f" (TASK: the task file of {name!r})"
+                                                                  if name else " (TASK: its task file)")
+        raise UserError(f"{directory}: an unfinished run ({n} cells stored in {directory / 'records'}, no "
+                        f"records.parquet yet); finish it with: ddbench eval matrix {task} --out {directory} "
+                        f"--resume{which}")
+
+
 @report_app.command("tables")
 def report_tables(directory: Path = typer.Argument(...), fmt: str = typer.Option("md", "--format", help="md | latex | csv"),
                   as_json: bool = typer.Option(False, "--json")) -> None:
-    """Paper-shaped tables: mean ± 95% bootstrap CI, best in bold, Wilcoxon vs the reference, crashes."""
+    """Paper-shaped tables: mean ± 95% two-level bootstrap CI, best in bold, paired test vs the reference
+    (Holm-corrected), crashes."""
     from ddbench.report.tables import make_tables
 
     if fmt not in ("md", "latex", "csv"):
         raise UserError(f"--format: expected md, latex or csv (got {fmt!r})")
+    _check_finished_run(directory)
     tables = make_tables(directory, fmt)
     emit({"tables": tables}, as_json, "\n\n".join(tables.values()))
 
@@ -548,6 +669,19 @@ def report_figures(directory: Path = typer.Argument(...), out: Optional[Path] = 
     _out_dir(out)
     files = make_figures(directory, out, max_flights=max_flights)
     emit({"files": [str(f) for f in files]}, as_json, "\n".join(f"wrote {f}" for f in files))
+
+
+@report_app.command("html")
+def report_html(directory: Path = typer.Argument(..., help="run folder (output of `eval matrix`)"),
+                out: Optional[Path] = typer.Option(None, "-o", "--out", help="HTML file (default DIRECTORY/report.html)"),
+                as_json: bool = typer.Option(False, "--json")) -> None:
+    """One self-contained HTML page: sortable tables with verdicts, a drill-down per cell, provenance."""
+    from ddbench.report.html import write_html
+
+    _out_dir(out, file=True)
+    path = write_html(directory, out)
+    size = path.stat().st_size
+    emit({"out": str(path), "bytes": size}, as_json, f"wrote {path} ({size / 1e6:.2f} MB)")
 
 
 @report_app.command("compare")
@@ -587,6 +721,7 @@ def report_readme(results: Path = typer.Argument(Path("results"), help="results 
     """README's Results section, generated from RESULTS between its two markers (ddbench/report/readme.py)."""
     from ddbench.report.readme import write_readme
 
+    _file_arg(readme, "the README file holding the results markers")
     same = write_readme(results, readme, check=check)
     if check and not same:
         emit({"up_to_date": False}, as_json, f"{readme}: Results section differs from `ddbench report readme {results}`")
@@ -713,11 +848,28 @@ def reproduce_paper(out: Path = typer.Option(Path("results"), help="results fold
 
 
 def main(argv: Optional[list[str]] = None) -> None:
-    """Console-script entry: map UserError to one line + exit 2 (traceback with --debug)."""
+    """Console-script entry (:func:`_main`); a command that fails leaves no empty ``--out`` folder behind."""
+    try:
+        _main(argv)
+    except SystemExit as e:
+        if e.code not in (0, None):
+            _remove_empty_outs()
+        raise
+    except BaseException:
+        _remove_empty_outs()
+        raise
+
+
+def _main(argv: Optional[list[str]] = None) -> None:
+    """Map UserError to one line + its exit code (2 for bad input; ddbench.errors lists them; traceback
+    with --debug)."""
     argv = _expand_multi(list(sys.argv[1:] if argv is None else argv))
     debug = "--debug" in argv
+    _STATE["argv"], _STATE["interrupt_note"], _STATE["created"] = argv, None, []
     try:
         rc = app(args=argv, standalone_mode=False)
+        if rc == 130:                    # click turns Ctrl-C into a returned 130 (standalone_mode=False)
+            raise KeyboardInterrupt
         if isinstance(rc, int) and rc:   # typer.Exit(code) inside a command (standalone_mode=False returns it)
             sys.exit(rc)
     except UserError as err:
@@ -726,19 +878,56 @@ def main(argv: Optional[list[str]] = None) -> None:
         err_console.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(err.exit_code)
     except (typer.Abort, KeyboardInterrupt):
-        err_console.print("aborted")
+        err_console.print(f"interrupted: {_interrupted_note(argv)}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(130)
     except typer.Exit as e:
         sys.exit(e.exit_code)
     except Exception as err:  # click (vendored by typer) usage errors: one line, exit 2
         if debug:
             raise
+        from ddbench.io import disk_full, is_disk_full
+
+        if is_disk_full(err):     # a write outside ddbench.io.atomic_path (which raises DiskFullError itself)
+            e = disk_full(getattr(err, "filename", None) or ".", err)
+            err_console.print(f"error: {e}", markup=False, highlight=False, soft_wrap=True)
+            sys.exit(e.exit_code)
         if hasattr(err, "format_message") and hasattr(err, "exit_code"):
             ctx = getattr(err, "ctx", None)
             where = f"{ctx.command_path}: " if ctx is not None else ""
             err_console.print(f"error: {where}{err.format_message()}", markup=False, highlight=False, soft_wrap=True)
             sys.exit(2)
         raise
+
+
+def _interrupted_note(argv: list[str]) -> str:
+    """What an interrupted command kept and how to go on: one line (a command may leave its own in
+    ``_STATE["interrupt_note"]``, a callable; eval matrix counts its stored cells)."""
+    import shlex
+
+    note = _STATE.get("interrupt_note")
+    if callable(note):
+        try:
+            return note()
+        except Exception:  # never let the note hide the interrupt
+            pass
+    args = [a for a in argv if a != "--debug"]
+    if args[:1] == ["train"]:
+        cmd = shlex.join(["ddbench", *args, *([] if "--resume" in args else ["--resume"])])
+        return f"the last training checkpoint is kept; continue with: {cmd}"
+    if args[:2] == ["data", "collect"]:
+        return f"the flights written so far are kept; continue with: {shlex.join(['ddbench', *args])}"
+    return "files are written whole or not at all, so nothing half-written was kept; run the command again"
+
+
+def _resume_command(argv: list[str], out: Path) -> str:
+    import shlex
+
+    args = [a for a in argv if a != "--debug"]
+    if "--out" not in args and not any(a.startswith("--out=") for a in args):
+        args += ["--out", str(out)]
+    if "--resume" not in args:
+        args.append("--resume")
+    return shlex.join(["ddbench", *args])
 
 
 #: options that take several values after one flag (``--models A B C``)

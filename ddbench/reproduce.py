@@ -103,8 +103,8 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
               log: Callable[[str], None] = print, cache: str | Path | None = None) -> dict[str, Any]:
     from ddbench.eval.matrix import run_matrix
     from ddbench.eval.task import load_task
+    from ddbench.report.html import write_html
     from ddbench.report.tables import FORMATS, build_tables, make_tables
-
     from ddbench.stages import Stages
 
     out = Path(out)
@@ -136,6 +136,7 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
                 log(f"figures for {name} skipped: {err}")
             if name == "hover-horizon":
                 _horizon_outputs(run_dir)
+            write_html(run_dir)            # RUN/report.html, the task's one-page report (not committed: .gitignore)
 
         stages.run(name, {"task": cfg.model_dump(mode="json"), "tiny": tiny}, run_task, files(run_dir))
         commands.append(f"ddbench eval matrix {name} --out {run_dir} --workers {workers}"
@@ -252,8 +253,14 @@ def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> list:
     Returns the TrainJobs (label "MODEL for TASK", checkpoint folder ``out``)."""
     from dataclasses import replace
 
-    from ddbench.eval.matrix import (default_cache, ensure_data, train_jobs, train_missing, training_data_dirs,
-                                     used_models)
+    from ddbench.eval.matrix import (
+        default_cache,
+        ensure_data,
+        train_jobs,
+        train_missing,
+        training_data_dirs,
+        used_models,
+    )
 
     cache = Path(cache) if cache is not None else default_cache()
     jobs = []
@@ -285,13 +292,13 @@ def _multimodality(out: Path, tiny: bool, cache, log, tsne_models: dict[str, Pat
     """Table III, marginal and conditional, for each of :data:`MULTIMODALITY_CONDITIONS`, the density
     figures of two segments (Figs. 4/10/11) and, for the multimodal scenario, the t-SNE of observed H
     against the samples of the paper-adaptation models ``tsne_models`` ({name: checkpoint}; Fig. 5)."""
-    from ddbench.analysis.figures import density_figure, segment_model_samples, tsne_figure
     from ddbench.analysis.conditional import DEFAULT_KS
+    from ddbench.analysis.figures import density_figure, segment_model_samples, tsne_figure
     from ddbench.analysis.multimodality import analyse
-    from ddbench.models.base import load_checkpoint
-    from ddbench.data.collect import CollectSpec, PRESETS, collect
+    from ddbench.data.collect import PRESETS, CollectSpec, collect
     from ddbench.data.flightlog import load_logs
     from ddbench.eval.matrix import default_cache
+    from ddbench.models.base import load_checkpoint
 
     cache = Path(cache) if cache is not None else default_cache()
     base = dict(PRESETS["multimodal-infinity"])

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from ddbench.errors import UserError
+from ddbench.sim.vehicle import load_vehicle
 
 #: a crashed flight's contribution to the objective, m (a flight is crashed beyond 1.5 m of error)
 CRASH_PENALTY_M = 10.0
@@ -86,8 +87,11 @@ class Param:
 
 
 def _configured(ctrl, key: str) -> np.ndarray | float:
-    src = ctrl.g if hasattr(ctrl, "g") else ctrl
-    v = getattr(src, key)
+    """The gain ``key`` the controller flies: its resolved attribute (``reset`` derives the ``spec``
+    preset's gains from the vehicle), else its validated gain set's."""
+    v = getattr(ctrl, key, None)
+    if v is None:
+        v = getattr(ctrl.g, key)
     return float(v) if np.ndim(v) == 0 else np.asarray(v, dtype=float).copy()
 
 
@@ -287,6 +291,7 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
         model = apply_estimate(model, ms.estimate)
     preset, method_params = method_gains(ms.gains, ms.controller, ms.params, f"methods.{method}.gains")
     base = build_controller(ms.controller, preset, method_params, has_model=model is not None)
+    base.reset(1, load_vehicle(spec.vehicle), 1.0)     # resolves the spec preset's gains (dt does not enter them)
     center = {key: _configured(base, key) for key in keys}
     center_j = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in center.items()}
     params = search_params(center)

@@ -68,8 +68,10 @@ class Context:
     hist_cond: (B, C, 12) the C previous conds, oldest first (zero-padded), may be C = 0
     hist_H:    (B, C, 3)  the measured residuals H at those previous steps
     hist_mask: (B, C) bool, True where the history entry is real (False = padding)
-    h_true:    (B, 3) or None — the simulator's true residual H* (N) of the latest period, given only
-               to models that declare ``requires_truth`` (the ``oracle`` upper bound); None elsewhere
+    h_true:    (B, 3) or None — the simulator's true residual (N), given only to models that declare
+               ``requires_truth`` (the oracles): in closed loop H_now (``truth_timing = "same-step"``) or
+               the latest completed period's (``"delayed"``); scoring a log (B, horizon, 3) ``H_oracle``
+    m_bar:     the flight's nominal mass m̄ (kg) of H = u − m̄ p̈, or None (then a reference uses its own)
     """
 
     cond: np.ndarray
@@ -77,6 +79,7 @@ class Context:
     hist_H: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, H_DIM)))
     hist_mask: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
     h_true: np.ndarray | None = None
+    m_bar: float | None = None
 
     def __post_init__(self):
         self.cond = np.asarray(self.cond, dtype=float)

@@ -15,10 +15,12 @@ from ddbench import GRAVITY
 from ddbench.control.geometric import GeometricController
 from ddbench.control.sliding import AdaptiveController, RobustController, SlidingModeController
 from ddbench.errors import UserError
+from ddbench.sim.vehicle import PositionLoopSpec
 from ddbench.types import RefSample, State
 
 G_V = np.array([0.0, 0.0, -GRAVITY])
-VEH = SimpleNamespace(mass=1.545, inertia=np.array([0.029125, 0.029125, 0.055225]), max_thrust_total=28.28)
+VEH = SimpleNamespace(mass=1.545, inertia=np.array([0.029125, 0.029125, 0.055225]), max_thrust_total=28.28,
+                      max_thrust=28.28, position_loop=PositionLoopSpec())
 DT = 1.0 / 30.0
 
 
@@ -73,7 +75,7 @@ def fly(ctrl, plant: PointMass, T: float, ref_fn, sigma=None, model="oracle", ma
     """
     sigma = np.zeros(3) if sigma is None else sigma
     ctrl.reset(plant.p.shape[0], VEH, DT)
-    m_bar = ctrl.g.m_bar
+    m_bar = ctrl.m_bar            # the vehicle's mass unless the gain m_bar is set
     ts, errs, sig = [], [], []
     H_prev = np.zeros_like(plant.p)
     for k in range(round(T / DT)):
@@ -116,16 +118,16 @@ def test_smc_is_affine_in_h_hat_with_unit_gain():
 def test_constant_model_error_stays_inside_theorem_bound(ctrl_cls):
     sigma = np.array([1.0, 0.5, -0.5])
     sigma *= 2.0 / np.linalg.norm(sigma)                     # σ_m = 2 N
-    ctrl = ctrl_cls()
-    bound = 2.0 / (ctrl.Lambda.min() * ctrl.Phi.min())
+    ctrl = ctrl_cls("paper")             # unequal axes: with the spec's equal ones SMC sits on the bound itself
     t, e, _ = fly(ctrl, PointMass(), 25.0, circle_ref, sigma=sigma)
+    bound = 2.0 / (ctrl.Lambda.min() * ctrl.Phi.min())
     steady = np.linalg.norm(e[t > 18], axis=1)
     assert steady.max() < bound
     if ctrl_cls is SlidingModeController:
         # closed loop m̄ṡ + Λs = σ: e → Φ⁻¹Λ⁻¹σ exactly
         np.testing.assert_allclose(e[-1], sigma / (ctrl.Lambda * ctrl.Phi), rtol=0.03, atol=2e-3)
     else:
-        smc_t, smc_e, _ = fly(SlidingModeController(), PointMass(), 25.0, circle_ref, sigma=sigma)
+        smc_t, smc_e, _ = fly(SlidingModeController("paper"), PointMass(), 25.0, circle_ref, sigma=sigma)
         assert steady.mean() < np.linalg.norm(smc_e[smc_t > 18], axis=1).mean()
 
 
@@ -203,22 +205,26 @@ def test_l1_estimates_constant_force_and_lowers_hover_error():
     est30, err_l1 = run_l1(L1AdaptiveController(), DT, T)
     np.testing.assert_allclose(est30[-1], 3.0, rtol=0.01)
     assert np.all(np.diff(est30[: int(1.0 / DT)]) > -1e-9)
-    _, err_geo = run_l1(GeometricController(), DT, T)
-    np.testing.assert_allclose(err_geo[-1], 3.0 / (VEH.mass * 6.0), rtol=0.03)   # f / (m k_p)
+    geo = GeometricController()
+    _, err_geo = run_l1(geo, DT, T)
+    np.testing.assert_allclose(err_geo[-1], 3.0 / (VEH.mass * geo.kp[0]), rtol=0.03)   # f / (m k_p)
     assert err_l1[-1] < err_geo[-1] / 4
 
 
 def test_gain_presets_exact_values():
     p = AdaptiveController("paper").g
-    assert (p.Phi, p.Lambda, p.m_bar, p.sigma0, p.nu, p.varpi) == ((1.5, 1.5, 1.2), (2, 2, 4), 1.0, 0.1, 2.0, 0.1)
+    assert (p.Phi, p.Lambda, p.m_bar, p.sigma0, p.nu, p.varpi) == ((1.5, 1.5, 1.2), (2, 2, 4), None, 0.1, 2.0, 0.1)
+    ctrl = AdaptiveController("paper")
+    ctrl.reset(1, VEH, DT)
+    assert ctrl.m_bar == VEH.mass                 # m̄ is the vehicle's mass (mass-mismatch is a scenario)
     assert p.switch == "smooth" and not p.per_axis and p.u_max is None and not p.gravity_feedforward
     r = AdaptiveController("reference-code").g
     assert (r.Lambda, r.Phi, r.nu, r.sigma0, r.sigma_floor) == ((2, 2, 8), (1.5, 1.5, 1.5), 1.0, 0.1, 1e-4)
     assert (r.switch, r.boundary, r.per_axis, r.adapt_dt_max, r.u_max) == ("sat", 0.1, True, 0.01, 16.0)
-    g = GeometricController().g
+    g = GeometricController("paper").g
     np.testing.assert_allclose(np.array(g.kp) * 3.0, [18, 18, 27.6])     # L1Quad SITL forces for 3 kg
     np.testing.assert_allclose(np.array(g.kv) * 3.0, [4, 4, 6])
-    l1 = L1AdaptiveController().g
+    l1 = L1AdaptiveController("paper").g
     assert (l1.a_v, l1.omega_c) == (-5.0, 10.0)
     o = SlidingModeController(Lambda=[1, 2, 3], Phi=0.5, m_bar=1.545).g
     assert (o.Lambda, o.Phi, o.m_bar) == ((1, 2, 3), (0.5, 0.5, 0.5), 1.545)

@@ -44,7 +44,7 @@ def test_scenario_draws_are_the_simulators_and_infeasible_trials_cannot_hold_hov
     assert np.all((tw[bad] > 0.95) & (tw[bad] < 1.0))       # the 0.98-0.997 of VALIDITY §3
     # flown by a controller that knows the total mass: the flagged trials hit the ground, the others
     # hold the hover point within 2 cm
-    res = fly(spec, GeometricController(mass=IRIS.mass + 0.8), None, seeds)
+    res = fly(spec, GeometricController("paper", mass=IRIS.mass + 0.8), None, seeds)   # L1Quad's stiff gains
     crashed = np.array([m["crashed"] for m in res.metrics])
     err = np.array([np.abs(lg.vec("true_p")[:, 2] - lg.vec("ref_p")[:, 2]).max() for lg in res.logs])
     assert np.array_equal(crashed, bad)

@@ -18,7 +18,7 @@ torch.set_num_threads(1)
 HORIZON = 4
 #: the slow trainers run with fewer steps here; the oracle needs the simulator's truth
 FAST = {"ddpm": {"steps": 60}, "gpt": {"steps": 40}}
-NAMES = [n for n in registry.models.names() if n != "oracle"]
+NAMES = [n for n in registry.models.names() if n not in ("oracle", "oracle-delayed")]
 
 
 @pytest.fixture(scope="module")

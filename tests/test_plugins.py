@@ -23,6 +23,7 @@ from fake_plugins import entry_points, write_module
 from ddbench import registry
 from ddbench.cli import main
 from ddbench.errors import ConfigError, UserError
+from ddbench.sim.vehicle import load_vehicle
 from ddbench.testing import synthetic_dataset
 
 torch.set_num_threads(1)
@@ -242,7 +243,9 @@ def test_controller_gets_only_the_keys_it_accepts(tmp_path):
                 super().__init__(kp=(kp, kp, kp))
         ''')
     with entry_points(registry.controllers, stiff=f"{mod}:Stiff"):
-        assert build_controller("stiff", "paper", {"kp": 7.0}, has_model=False).kp.tolist() == [7.0] * 3
+        stiff = build_controller("stiff", "paper", {"kp": 7.0}, has_model=False)
+        stiff.reset(1, load_vehicle("iris"), 0.03)             # gains resolve against the vehicle
+        assert stiff.kp.tolist() == [7.0] * 3
         with pytest.raises(UserError, match=r"controller stiff: parameters: unknown key\(s\) 'kd'.*accepts: kp"):
             build_controller("stiff", "paper", {"kd": 1.0})
 

@@ -11,7 +11,6 @@ from scipy import stats
 
 from ddbench.errors import DataError, UserError
 from ddbench.report import protocol as P
-from ddbench.report.stats import bootstrap_mean_ci
 
 S, T = 5, 10
 SEEDS = np.repeat(np.arange(S), T)
@@ -38,11 +37,11 @@ def test_hierarchical_ci_covers_95_percent_where_trial_only_bootstrap_does_not()
         mat, counts = P._groups(x, SEEDS)             # the same resampler, plain percentile
         lo, hi = np.quantile(P.two_level_boot(mat, counts, B, rng), [0.025, 0.975])
         hit_plain += lo <= 0.0 <= hi
-        t = bootstrap_mean_ci(x, n_boot=B, seed=rng)  # the trial-only CI of the current tables
+        t = P.hierarchical_ci(x, None, n_boot=B, rng=rng)   # trials taken as independent: the wrong model
         hit_trial += t.ci_low <= 0.0 <= t.ci_high
         widths_t.append(t.ci_high - t.ci_low)
     cov_h, cov_plain, cov_trial = hit_h / R, hit_plain / R, hit_trial / R
-    assert 0.90 <= cov_h <= 0.99, cov_h
+    assert 0.92 <= cov_h <= 0.98, cov_h
     assert cov_trial < 0.85, cov_trial
     assert cov_plain < cov_h, (cov_plain, cov_h)      # why the expanded percentile is used
     assert np.median(widths_h) > 1.5 * np.median(widths_t)
@@ -56,12 +55,14 @@ def test_single_seed_degrades_to_the_trial_bootstrap_and_says_so():
     assert one == none
     assert one.levels == 1 and one.n_seeds == 1 and one.n_units == 40
     assert one.mean == pytest.approx(x.mean())
-    # the trial bootstrap (scipy percentile) at the expanded level gives the same interval
+    # the trial bootstrap (scipy's percentile bootstrap) at the expanded level gives the same interval
     lvl = 1.0 - 2.0 * P.expanded_tail(0.95, 40)
-    ref = bootstrap_mean_ci(x, n_boot=20000, seed=0, level=lvl)
-    half = (ref.ci_high - ref.ci_low) / 2
-    assert one.ci_low == pytest.approx(ref.ci_low, abs=0.05 * half)
-    assert one.ci_high == pytest.approx(ref.ci_high, abs=0.05 * half)
+    ref = stats.bootstrap((x,), np.mean, n_resamples=20000, confidence_level=lvl, method="percentile",
+                          random_state=0).confidence_interval
+    ref_lo, ref_hi = ref.low, ref.high
+    half = (ref_hi - ref_lo) / 2
+    assert one.ci_low == pytest.approx(ref_lo, abs=0.05 * half)
+    assert one.ci_high == pytest.approx(ref_hi, abs=0.05 * half)
     # and a paired test with one seed is flagged the same way
     assert P.paired_hierarchical(x, x + 0.01, np.zeros(40), n_boot=500).levels == 1
 

@@ -89,8 +89,8 @@ def test_oracle_residual_is_the_command_minus_nominal_mass_times_true_accelerati
     # equals the realised thrust minus m̄ p̈_true within 1e-6 N in still air
     H_star = lg.vec("f_thrust") - lg.m_bar * lg.vec("true_a")
     assert np.max(np.abs(lg.vec("H_true") - H_star)) < 1e-6
-    # in the loop the oracle is given the latest completed period's value
-    np.testing.assert_allclose(lg.vec("h_hat")[1:], lg.vec("H_oracle")[:-1], rtol=0, atol=1e-9)
+    # in the loop the (same-step) oracle is given the residual at the state the controller sees
+    np.testing.assert_allclose(lg.vec("h_hat"), lg.vec("H_now"), rtol=0, atol=1e-9)
     # and the AC law fed the true residual holds the hover
     assert float(np.sqrt(np.mean(np.sum((lg.vec("true_p") - lg.vec("ref_p"))[30:] ** 2, axis=1)))) < 0.02
 
@@ -133,7 +133,8 @@ def test_eval_prediction_adds_reference_rows_and_horizon_steps(pid_flight, tmp_p
     for row in models.values():
         assert {"rmse_h1", "rmse_h4", "rmse_h8", "es_h4", "cov90_h8"} <= set(row) and "rmse_h16" not in row
         assert row["rmse_h1"] == pytest.approx(row["pred_rmse_n"])
-    assert models["reference:nominal"]["pred_rmse_n"] > 5 * models["reference:indi"]["pred_rmse_n"]
+    # persistence (indi) knows the drag of the last period; no model knows none of it
+    assert models["reference:nominal"]["pred_rmse_n"] > models["reference:indi"]["pred_rmse_n"]
     res = r.invoke(app, ["eval", "prediction", "--models", str(tmp_path / "ridge"), "--data", str(logs),
                          "--samples", "2", "--json", "--no-references"])
     assert list(json.loads(res.stdout)["models"]) == [str(tmp_path / "ridge")]
@@ -150,59 +151,46 @@ def _records(means: dict[str, tuple[str, float]], trials: int = 10, noise: float
         for s in range(train_seeds):
             offset = rng.normal(0, noise / 4) if model not in ("", "nominal", "indi", "ridge", "oracle") else 0.0
             for t in range(trials):
-                rows.append({"method": method, "model": model, "trajectory": "complex-a", "payload": 0.0,
+                rows.append({"method": method, "model": model, "controller": "pid" if not model else "ac",
+                             "trajectory": "complex-a", "payload": 0.0,
                              "speed": 0.4, "wind": "none", "trial": t, "train_seed": s, "status": "ok",
                              "crashed": False, "rmse_m": mu + offset + shared[t] + rng.normal(0, noise / 4)})
     return pd.DataFrame(rows)
 
 
-BASE = {"Nominal-AC": ("nominal", 0.90), "PID": ("", 0.010), "Oracle-AC": ("oracle", 0.020)}
+#: the oracle best, PID the best non-learning row, the learned rows between
+GOOD = {"Nominal-AC": ("nominal", 0.090), "PID": ("", 0.050), "Oracle-AC": ("oracle", 0.020),
+        "INDI-AC": ("indi", 0.060), "Ridge-AC": ("ridge", 0.040), "DM-AC": ("ddpm", 0.030)}
 
 
-def test_verdict_discriminates_when_a_learned_model_beats_both_references():
-    df = _records({**BASE, "INDI-AC": ("indi", 0.060), "Ridge-AC": ("ridge", 0.050), "DM-AC": ("ddpm", 0.030)})
-    (v,) = table_verdicts(tracking_table(df))
-    assert v.verdict == DISCRIMINATES and v.best_learned == "DM-AC"
-    assert v.p_vs_indi < 0.05 and v.p_vs_ridge < 0.05
+def test_verdict_discriminates_when_the_oracle_is_best_and_its_gap_exceeds_the_ci():
+    (v,) = table_verdicts(tracking_table(_records(GOOD)))
+    assert v.verdict == DISCRIMINATES, v.reason
+    assert v.nominal == "PID" and v.headroom == pytest.approx(0.030, abs=0.003) and not v.flagged
+    assert v.best_learned == "DM-AC" and v.p_vs_indi < 0.05 and v.p_vs_ridge < 0.05
     assert v.positions["Nominal-AC"] == 0 and v.positions["Oracle-AC"] == pytest.approx(1)
-    assert 0 < v.positions["INDI-AC"] < v.positions["DM-AC"] < 1
 
 
-def test_verdict_does_not_discriminate_when_ridge_ties_the_learned_model():
-    df = _records({**BASE, "INDI-AC": ("indi", 0.060), "Ridge-AC": ("ridge", 0.030), "DM-AC": ("ddpm", 0.030),
-                   "GP-AC": ("gp", 0.031)})
-    (v,) = table_verdicts(tracking_table(df))
-    assert v.verdict == DOES_NOT and "ridge" in v.reason and v.best_learned in ("DM-AC", "GP-AC")
+def test_verdict_does_not_discriminate_when_a_controller_without_a_model_beats_the_oracle():
+    """Today's failure: PID tracks better than the oracle-fed AC, so the column cannot measure models."""
+    (v,) = table_verdicts(tracking_table(_records({**GOOD, "PID": ("", 0.010)})))
+    assert v.verdict == DOES_NOT and "not the best entry" in v.reason and "PID" in v.reason
 
 
-def test_verdict_tests_against_the_strongest_variant_of_a_reference():
-    """A reference flown twice (paper and tuned gains): the learned row must beat the better one."""
-    df = _records({**BASE, "INDI-AC": ("indi", 0.060), "Ridge-AC": ("ridge", 0.050), "Ridge-AC tuned": ("ridge", 0.030),
-                   "DM-AC tuned": ("ddpm", 0.030)})
-    (v,) = table_verdicts(tracking_table(df))
-    assert v.verdict == DOES_NOT and "ridge" in v.reason and v.best_learned == "DM-AC tuned"
-    (v,) = table_verdicts(tracking_table(df[df["method"] != "Ridge-AC tuned"]))
-    assert v.verdict == DISCRIMINATES
+def test_verdict_flags_a_learned_model_that_beats_the_oracle():
+    (v,) = table_verdicts(tracking_table(_records({**GOOD, "DM-AC": ("ddpm", 0.012)})))
+    assert v.verdict == DOES_NOT and v.flagged and "FLAGGED" in v.reason and "DM-AC" in v.reason
 
 
-def test_verdict_headroom_is_unbounded_when_the_nominal_row_always_crashes():
-    df = _records({**BASE, "INDI-AC": ("indi", 0.060), "Ridge-AC": ("ridge", 0.050), "DM-AC": ("ddpm", 0.030)})
-    df.loc[df.method == "Nominal-AC", ["crashed", "status"]] = [True, "crashed"]
-    (v,) = table_verdicts(tracking_table(df))
-    assert v.verdict == DISCRIMINATES and np.isinf(v.headroom) and "unbounded" in v.reason
+def test_verdict_skips_columns_of_controllers_the_ladder_flagged():
+    (v,) = table_verdicts(tracking_table(_records(GOOD)), {"ac"})
+    assert v.verdict == DOES_NOT and "model-insensitive" in v.reason
 
 
-def test_verdict_needs_more_than_one_training_seed():
-    df = _records({**BASE, "INDI-AC": ("indi", 0.060), "Ridge-AC": ("ridge", 0.050), "DM-AC": ("ddpm", 0.030)},
-                  train_seeds=1)
-    (v,) = table_verdicts(tracking_table(df))
-    assert v.verdict == DOES_NOT and "one training seed" in v.reason
-
-
-def test_verdict_small_headroom_and_missing_bounds():
+def test_verdict_small_gap_and_missing_bounds():
     df = _records({"Nominal-AC": ("nominal", 0.031), "Oracle-AC": ("oracle", 0.030), "INDI-AC": ("indi", 0.06),
-                   "Ridge-AC": ("ridge", 0.05), "DM-AC": ("ddpm", 0.01)}, noise=0.004)
+                   "Ridge-AC": ("ridge", 0.05), "DM-AC": ("ddpm", 0.0305)}, noise=0.004)
     (v,) = table_verdicts(tracking_table(df))
-    assert v.verdict == DOES_NOT and "headroom" in v.reason
+    assert v.verdict == DOES_NOT and "does not exceed" in v.reason
     (v,) = table_verdicts(tracking_table(df[df["method"] != "Oracle-AC"]))
     assert v.verdict == NO_VERDICT and "oracle" in v.reason

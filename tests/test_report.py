@@ -1,4 +1,4 @@
-"""ddbench.report: tables with bootstrap CIs and Wilcoxon tests, Markdown/LaTeX/CSV, figures."""
+"""ddbench.report: tables with two-level bootstrap CIs and paired tests, Markdown/LaTeX/CSV, figures."""
 
 import io
 import json
@@ -12,13 +12,12 @@ import pytest
 from ddbench.data.flightlog import FlightLog
 from ddbench.errors import DataError, UserError
 from ddbench.report import (
-    bootstrap_mean_ci,
     make_figures,
     make_tables,
-    paired_wilcoxon,
     render,
     tracking_table,
 )
+from ddbench.report.protocol import hierarchical_ci
 from ddbench.report.tables import adaptation_table, crash_table, prediction_table
 
 TRAJ = ["complex_a", "complex_b", "complex_c", "complex_d"]
@@ -72,13 +71,13 @@ def test_bold_marks_the_true_best_per_column():
 def test_ci_contains_mean_and_shrinks_with_more_trials():
     rng = np.random.default_rng(1)
     small, large = rng.normal(0.05, 0.01, 10), rng.normal(0.05, 0.01, 400)
-    a, b = bootstrap_mean_ci(small, N_BOOT, seed=0), bootstrap_mean_ci(large, N_BOOT, seed=0)
+    a, b = hierarchical_ci(small, None, n_boot=N_BOOT, rng=0), hierarchical_ci(large, None, n_boot=N_BOOT, rng=0)
     for ci in (a, b):
         assert ci.ci_low <= ci.mean <= ci.ci_high
     assert (b.ci_high - b.ci_low) < 0.5 * (a.ci_high - a.ci_low)
     assert b.ci_low < 0.05 < b.ci_high
     # seeded: same seed, same interval
-    assert bootstrap_mean_ci(small, N_BOOT, seed=0) == a
+    assert hierarchical_ci(small, None, n_boot=N_BOOT, rng=0) == a
     t10 = tracking_table(synth_records(10), n_boot=N_BOOT)
     t80 = tracking_table(synth_records(80), n_boot=N_BOOT)
     key = t10.columns[0].key
@@ -97,7 +96,7 @@ def test_cells_do_not_depend_on_the_order_of_the_records():
                                       [d.mean, d.ci_low, d.ci_high, d.p, d.p_holm])
 
 
-def test_wilcoxon_small_for_clearly_better_large_for_identical():
+def test_paired_test_small_for_clearly_better_large_for_identical():
     rec = synth_records()
     twin = rec[rec.method == "DM-AC"].assign(method="TWIN")   # exactly DM-AC's values
     t = tracking_table(pd.concat([rec, twin]), n_boot=N_BOOT)
@@ -107,15 +106,6 @@ def test_wilcoxon_small_for_clearly_better_large_for_identical():
     assert t.cells[("GP-AC", col)].n_pairs == 10
     assert t.cells[("TWIN", col)].p == 1.0                    # all differences zero: no raise
     assert np.isnan(t.cells[("DM-AC", col)].p)                # no test against itself
-    # symmetric differences: no evidence either way
-    x = pd.Series(np.arange(10, dtype=float))
-    y = x + np.array([0.1, -0.1] * 5)
-    assert paired_wilcoxon(x, y).p > 0.5
-    # tied |d| and zero differences: a finite p from the normal approximation, no exception
-    tied = paired_wilcoxon(pd.Series([1.0, 1, 1, 2, 2, 3, 0.5, 0.5]), pd.Series([0.0, 0, 0, 0, 0, 0, 0, 0.5]))
-    assert 0.0 < tied.p < 0.05 and tied.n_pairs == 8
-    # pairing is by index (trial): unmatched trials are not paired
-    assert paired_wilcoxon(x.iloc[:3], y.iloc[5:]).n_pairs == 0
 
 
 def test_single_trial_nan_and_missing_cells():
@@ -255,7 +245,7 @@ def test_generic_horizon_study_reuse_columns_and_ete_table(tmp_path):
                          "crashed": False, "status": "ok"})
     out = make_tables(write_run(tmp_path, pd.DataFrame(rows), "generic"), "md")
     assert set(out) == {"tracking", "ete", "crash-rate", "verdict", "aggregates"}
-    assert "no verdict" in out["verdict"] and "headroom unknown" in out["verdict"]   # no nominal/oracle rows
+    assert "no verdict" in out["verdict"] and "gap unknown" in out["verdict"]   # no oracle row
     header = out["tracking"].splitlines()[2]
     assert header.split(" | ")[1:] == ["reuse 1", "reuse 4", "reuse 16 |"]
     assert "2/5 crashed" in out["tracking"]

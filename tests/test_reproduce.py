@@ -37,6 +37,8 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
         assert (rec["rmse_m"].notna() | rec["crashed"]).all()  # a crash has no RMSE, it counts in the crash rate
         assert (d / "provenance.json").is_file() and list((d / "figures").glob("*.png"))
     assert "DM-AC" in (out / "paper-sim" / "tables" / "table-I.md").read_text()
+    for task in ("paper-sim", "paper-adaptation", "hover-horizon"):      # one HTML report per task
+        assert "<table" in (out / task / "report.html").read_text()
     assert (out / "hover-horizon" / "horizon.md").is_file() and (out / "hover-horizon" / "horizon.png").is_file()
     for scen in ("multimodal", "nominal"):
         assert json.loads((out / "multimodality" / scen / "multimodality.json").read_text())

@@ -33,7 +33,8 @@ def fly_hover(sim, seconds):
 def test_pid_hover_with_sensor_noise_rms_below_2cm():
     sim = QuadSim(load_vehicle(), 1, scenario="nominal", seeds=[7])
     p, _ = fly_hover(sim, 30.0)
-    rms = np.sqrt(np.mean(np.sum((p[:, 0] - P_HOVER) ** 2, axis=-1)))
+    held = p[round(5.0 * sim.outer_hz):, 0]                # after the climb from the ground to 0.8 m
+    rms = np.sqrt(np.mean(np.sum((held - P_HOVER) ** 2, axis=-1)))
     assert rms < 0.02
     assert not sim.crashed.any()
 

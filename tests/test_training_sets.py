@@ -21,10 +21,12 @@ from ddbench.eval.task import load_task, method_training_label
 #: model_dir(...).name of paper-adaptation's models at commit b78a968 (before training sets), with the
 #: revision, versions and component info fixed as in ``_pinned`` — a model trained by a run of that
 #: commit keeps its cache folder
-PINNED_B78A968 = {"gp": "gp-cpu-f7998718c52c296b", "sn-dnn": "sn-dnn-cpu-a72c27083a8cada8",
-                  "gpt": "gpt-cpu-89ac0d24388b65ee", "ddpm": "ddpm-cpu-b0412e1609e2677a",
-                  "nominal": "nominal-tiny-0a0382c70fb7c19b", "indi": "indi-tiny-34dbffb212f2d294",
-                  "ridge": "ridge-tiny-467ab4766f6d09a8", "oracle": "oracle-tiny-d6dd76cabb0a0db4"}
+#: re-pinned at issue 39: the key's "data" is the training flights' content digest (ddbench.io.data_digest;
+#: for this absent stand-in folder, its name's), no longer their path — a copied cache is reused
+PINNED_B78A968 = {"gp": "gp-cpu-5de5570bf2895706", "sn-dnn": "sn-dnn-cpu-8a4a59705fcaf5d1",
+                  "gpt": "gpt-cpu-23455e66432fdb58", "ddpm": "ddpm-cpu-42650763bd7a927e",
+                  "nominal": "nominal-tiny-20e5eae40000f1e5", "indi": "indi-tiny-b0ab31743c92547d",
+                  "ridge": "ridge-tiny-4702de17a0b06f9b", "oracle": "oracle-tiny-b7430ad944124893"}
 
 
 @pytest.fixture
@@ -161,9 +163,11 @@ def test_bad_training_config_is_one_line_exit_2(tmp_path, capsys, edit, words):
     assert not (tmp_path / "o" / "records.parquet").exists()
 
 
-#: sha256[:16] of the sorted (cell_id, config hash) pairs of paper-adaptation's 182 cells at b78a968,
-#: computed with the fakes of ``_dry_run`` — a resumed run of that commit keeps its stored cells
-PINNED_CELLS_B78A968 = ("0644bdb327d00900", 182)
+#: sha256[:16] of the sorted (cell_id, config hash) pairs of paper-adaptation's 182 cells, computed with
+#: the fakes of ``_dry_run`` — a resumed run keeps its stored cells. Re-pinned on purpose after b78a968
+#: ("0644bdb327d00900"): the default gain preset became ``spec`` (issue 36) and model keys hash the
+#: training data's contents instead of its path (issue 39), so cells flown before are flown again.
+PINNED_CELLS = ("cb61d4511dc11c79", 182)
 
 
 def _dry_run(monkeypatch, task) -> dict[str, tuple[str, str]]:
@@ -205,6 +209,6 @@ def test_cells_of_the_shifted_set_keep_their_config_hash(monkeypatch):
     seen = _dry_run(monkeypatch, cfg)
     old = {c: h for c, (m, h) in seen.items() if method_training_label(cfg, m) != "in-dist"}
     digest = hashlib.sha256(json.dumps(sorted(old.items())).encode()).hexdigest()[:16]
-    assert (digest, len(old)) == PINNED_CELLS_B78A968
+    assert (digest, len(old)) == PINNED_CELLS
     # the in-dist rows are new cells: 4 learned models x 5 seeds + ridge once, in each of the 7 conditions
     assert len(seen) - len(old) == (4 * 5 + 1) * 7

@@ -7,8 +7,10 @@ model time / time between successive model queries, dimensionless), ``model_ms``
 Per n_reuse:
 
 * ``rmse_m_mean`` over the trials that did **not** crash (a crashed flight's RMS error measures the
-  crash, not the tracking), with a 95 % Student-t interval ``rmse_m_ci_lo/hi`` and half-width
-  ``rmse_m_pm`` = t_{0.975, k-1} s / sqrt(k) over the k flights that stayed up;
+  crash, not the tracking), with the 95 % interval ``rmse_m_ci_lo/hi`` of the one statistics module
+  (:func:`ddbench.report.protocol.hierarchical_ci`: the two-level bootstrap over training seeds, then
+  flights, when the records carry ``train_seed``; flights share a trained model, so a Student-t
+  interval over flights was too narrow) and ``rmse_m_pm`` its half-width (the larger side);
 * ``crash_rate`` = crashes / trials, with a 95 % Wilson interval ``crash_ci_lo/hi`` (scipy binomtest);
 * ``ete_mean`` and ``model_ms_mean`` over all trials.
 """
@@ -22,6 +24,10 @@ import pandas as pd
 from scipy import stats
 
 from ddbench.errors import UserError
+from ddbench.report.protocol import hierarchical_ci
+
+#: bootstrap resamples per horizon row
+N_BOOT = 4000
 
 REQUIRED = ("n_reuse", "trial", "rmse_m", "crashed", "ete", "model_ms")
 
@@ -44,14 +50,14 @@ def horizon_table(records: pd.DataFrame, confidence: float = 0.95, method: str |
         ok = g.loc[~crashed, "rmse_m"].astype(float).to_numpy()
         ok = ok[np.isfinite(ok)]
         k = len(ok)
-        mean = float(np.mean(ok)) if k else float("nan")
-        if k >= 2:
-            pm = float(stats.t.ppf(0.5 + confidence / 2, k - 1) * np.std(ok, ddof=1) / np.sqrt(k))
-        else:
-            pm = float("nan")
+        seeds = g.loc[~crashed, "train_seed"].to_numpy() if "train_seed" in g.columns else None
+        vals = g.loc[~crashed, "rmse_m"].astype(float).to_numpy()
+        h = hierarchical_ci(vals, seeds, n_boot=N_BOOT, level=confidence, rng=int(n))
+        mean, lo, hi = h.mean, h.ci_low, h.ci_high
+        pm = max(mean - lo, hi - mean) if np.isfinite(lo) else float("nan")
         ci = stats.binomtest(int(crashed.sum()), len(crashed)).proportion_ci(confidence, method="wilson")
         rows.append({"n_reuse": int(n), "trials": len(g), "flights_ok": k, "rmse_m_mean": mean, "rmse_m_pm": pm,
-                         "rmse_m_ci_lo": mean - pm, "rmse_m_ci_hi": mean + pm,
+                         "rmse_m_ci_lo": lo, "rmse_m_ci_hi": hi,
                          "crash_rate": float(crashed.mean()), "crash_ci_lo": float(ci.low), "crash_ci_hi": float(ci.high),
                          "ete_mean": float(g["ete"].astype(float).mean()),
                          "model_ms_mean": float(g["model_ms"].astype(float).mean())})

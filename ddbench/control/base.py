@@ -18,7 +18,7 @@ class Controller(ABC):
     #: whether the controller consumes a residual estimate Ĥ
     uses_model: ClassVar[bool] = False
 
-    def __init__(self, preset: str = "paper", **gains: Any):
+    def __init__(self, preset: str = "spec", **gains: Any):
         self.preset = preset
         self.gains = dict(gains)
 

@@ -1,18 +1,26 @@
 """Gain presets for the position controllers, validated with pydantic (unknown keys are errors).
 
+Every controller's default preset is ``spec``: its gains derive, at ``reset``, from the vehicle's
+closed-loop specification (``[position_loop]``: bandwidth and damping per axis, per kg), so that every
+controller regulates the same error dynamics (:mod:`ddbench.control.spec`). A gain given explicitly
+(a keyword override) always wins over the derived one.
+
 Sliding family (paper §II-D, Appendix B–C; REFERENCE §5.1):
 
-* ``paper``: Φ = diag(1.5, 1.5, 1.2) s⁻¹, Λ = diag(2, 2, 4) N·s/m, m̄ = 1 kg, σ̂(0) = 0.1 N, ν = 2 s⁻¹,
+* ``paper``: Φ = diag(1.5, 1.5, 1.2) s⁻¹, Λ = diag(2, 2, 4) N·s/m, σ̂(0) = 0.1 N, ν = 2 s⁻¹,
   smooth switch s/√(‖s‖² + ϖ) with ϖ = 0.1 (m/s)², scalar σ̂, exact (zero-order-hold) σ̂ integration.
+  m̄ is the vehicle's mass in every preset (the paper's m̄ = 1 kg on the 1.545 kg Iris is the named
+  scenario ``mass-mismatch``, :mod:`ddbench.sim.scenario`, so that every controller is told the same mass).
+* ``spec``: the same law, Φ and Λ from the vehicle's specification; everything else as ``paper``.
 * ``reference-code``: the public DroneDiffusion code — Λ = (2, 2, 8), Φ = 1.5 on every axis, ν = 1,
   σ̂(0) = 0.1 with floor 1e-4, a per-axis adaptive gain with boundary-layer switch sat(s/0.1), forward-Euler
   adaptation with its step capped at 0.01 s, and ‖u‖ ≤ 16 N (the code's ‖a_des‖ ≤ 16 with m̄ = 1).
 
-Geometric baseline (L1 off; REFERENCE §5.2): L1Quad's SITL gains are forces for a 3 kg vehicle
-(k_p = 18, 18, 27.6 N/m; k_v = 4, 4, 6 N·s/m); ddbench's law is u = m_v(−k_p e − k_v ė + p̈_d) − m_v g_v,
-so the per-kilogram gains are k_p = (6, 6, 9.2) s⁻², k_v = (4/3, 4/3, 2) s⁻¹.
+Geometric baseline (L1 off; REFERENCE §5.2): ``paper`` / ``l1quad-sitl`` are L1Quad's SITL gains, forces
+for a 3 kg vehicle (k_p = 18, 18, 27.6 N/m; k_v = 4, 4, 6 N·s/m); ddbench's law is
+u = m_v(−k_p e − k_v ė + p̈_d) − m_v g_v, so the per-kilogram gains are k_p = (6, 6, 9.2) s⁻², k_v = (4/3, 4/3, 2) s⁻¹.
 
-L1 (REFERENCE §5.2–5.3): A_v = −5 s⁻¹, ω_c = 10 rad/s (L1Quad SITL thrust channel).
+L1 (REFERENCE §5.2–5.3): A_v = −5 s⁻¹, ω_c = 10 rad/s (L1Quad SITL thrust channel) in every preset.
 """
 
 from __future__ import annotations
@@ -50,9 +58,9 @@ class _Vec3Model(StrictModel):
 class SlidingGains(_Vec3Model):
     """Gains of u = −Λs + m̄(p̈_d − Φė) + Ĥ − k·switch(s) (AC: k = σ̂, RC: k = σ_m, SMC: k = 0)."""
 
-    Lambda: Vec3 = (2.0, 2.0, 4.0)          # N·s/m, diagonal of Λ
-    Phi: Vec3 = (1.5, 1.5, 1.2)             # 1/s, diagonal of Φ
-    m_bar: float = Field(1.0, gt=0)         # kg, nominal mass m̄
+    Lambda: Vec3 | None = None              # N·s/m, diagonal of Λ (None: from the vehicle's spec)
+    Phi: Vec3 | None = None                 # 1/s, diagonal of Φ (None: from the vehicle's spec)
+    m_bar: float | None = Field(None, gt=0)  # kg, nominal mass m̄ (None: the vehicle's mass)
     nu: float = Field(2.0, gt=0)            # 1/s, σ̂ leakage ν
     sigma0: float = Field(0.1, ge=0)        # N, σ̂(0)
     varpi: float = Field(0.1, gt=0)         # (m/s)², smoothing ϖ of s/√(‖s‖² + ϖ)
@@ -69,21 +77,21 @@ class SlidingGains(_Vec3Model):
 
     @field_validator("Lambda", "Phi", mode="before")
     @classmethod
-    def _pos(cls, v: Any) -> Vec3:
-        return cls._positive3(v)
+    def _pos(cls, v: Any) -> Vec3 | None:
+        return None if v is None else cls._positive3(v)
 
 
 class GeometricGains(_Vec3Model):
-    """Per-kilogram gains of u = m_v(−k_p e − k_v ė + p̈_d) − m_v g_v."""
+    """Per-kilogram gains of u = m_v(−k_p e − k_v ė + p̈_d) − m_v g_v (None: from the vehicle's spec)."""
 
-    kp: Vec3 = (6.0, 6.0, 9.2)              # 1/s²
-    kv: Vec3 = (4.0 / 3.0, 4.0 / 3.0, 2.0)  # 1/s
+    kp: Vec3 | None = None                  # 1/s²
+    kv: Vec3 | None = None                  # 1/s
     mass: float | None = Field(None, gt=0)  # kg; None: the vehicle's nominal mass
 
     @field_validator("kp", "kv", mode="before")
     @classmethod
-    def _pos(cls, v: Any) -> Vec3:
-        return cls._positive3(v)
+    def _pos(cls, v: Any) -> Vec3 | None:
+        return None if v is None else cls._positive3(v)
 
 
 class L1Gains(GeometricGains):
@@ -94,7 +102,8 @@ class L1Gains(GeometricGains):
 
 
 SLIDING_PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
+    "spec": {},
+    "paper": {"Lambda": (2.0, 2.0, 4.0), "Phi": (1.5, 1.5, 1.2)},
     "reference-code": {
         "Lambda": (2.0, 2.0, 8.0),
         "Phi": (1.5, 1.5, 1.5),
@@ -109,8 +118,11 @@ SLIDING_PRESETS: dict[str, dict[str, Any]] = {
         "u_max": 16.0,
     },
 }
-GEOMETRIC_PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "l1quad-sitl": {}}
-L1_PRESETS: dict[str, dict[str, Any]] = {"paper": {}, "l1quad-sitl": {}}
+_L1QUAD = {"kp": (6.0, 6.0, 9.2), "kv": (4.0 / 3.0, 4.0 / 3.0, 2.0)}
+GEOMETRIC_PRESETS: dict[str, dict[str, Any]] = {"spec": {}, "paper": _L1QUAD, "l1quad-sitl": _L1QUAD}
+L1_PRESETS: dict[str, dict[str, Any]] = {"spec": {}, "paper": _L1QUAD, "l1quad-sitl": _L1QUAD}
+#: the gain preset every controller flies unless told otherwise
+DEFAULT_PRESET = "spec"
 
 
 def _resolve(model, presets: dict[str, dict[str, Any]], preset: str, overrides: dict[str, Any], who: str):
@@ -124,14 +136,14 @@ def _resolve(model, presets: dict[str, dict[str, Any]], preset: str, overrides: 
     return validate(model, {**presets[preset], **overrides}, f"{who} gains (preset '{preset}')")
 
 
-def sliding_gains(preset: str = "paper", who: str = "controller", **overrides: Any) -> SlidingGains:
+def sliding_gains(preset: str = DEFAULT_PRESET, who: str = "controller", **overrides: Any) -> SlidingGains:
     """Preset values updated by keyword overrides; UserError on an unknown preset/key or a bad value."""
     return _resolve(SlidingGains, SLIDING_PRESETS, preset, overrides, who)
 
 
-def geometric_gains(preset: str = "paper", who: str = "geometric", **overrides: Any) -> GeometricGains:
+def geometric_gains(preset: str = DEFAULT_PRESET, who: str = "geometric", **overrides: Any) -> GeometricGains:
     return _resolve(GeometricGains, GEOMETRIC_PRESETS, preset, overrides, who)
 
 
-def l1_gains(preset: str = "paper", who: str = "l1", **overrides: Any) -> L1Gains:
+def l1_gains(preset: str = DEFAULT_PRESET, who: str = "l1", **overrides: Any) -> L1Gains:
     return _resolve(L1Gains, L1_PRESETS, preset, overrides, who)

@@ -4,8 +4,9 @@ World-frame force command (N), ENU with g_v = [0, 0, −g]:
 
     u = m_v (−k_p e_p − k_v ė_p + p̈_d) − m_v g_v,      e_p = p − p_d,  ė_p = ṗ − ṗ_d
 
-k_p (s⁻²) and k_v (s⁻¹) are per kilogram: L1Quad's SITL force gains (18, 18, 27.6 N/m; 4, 4, 6 N·s/m
-for a 3 kg vehicle) divided by its mass, so they scale with the vehicle (REFERENCE §5.2). m_v is the
+k_p (s⁻²) and k_v (s⁻¹) are per kilogram: by default (preset ``spec``) ω² and 2ζω of the vehicle's
+closed-loop specification (:mod:`ddbench.control.spec`); preset ``paper``: L1Quad's SITL force gains
+(18, 18, 27.6 N/m; 4, 4, 6 N·s/m for a 3 kg vehicle) divided by its mass (REFERENCE §5.2). m_v is the
 vehicle's nominal mass unless the gain ``mass`` overrides it. The model estimate h_hat is ignored.
 """
 
@@ -17,8 +18,9 @@ import numpy as np
 
 from ddbench import GRAVITY
 from ddbench.control.base import Controller
-from ddbench.control.gains import GeometricGains, geometric_gains
+from ddbench.control.gains import DEFAULT_PRESET, GeometricGains, geometric_gains
 from ddbench.control.sliding import broadcast_ref
+from ddbench.control.spec import pd_per_kg
 from ddbench.errors import UserError
 from ddbench.types import RefSample, State
 
@@ -31,11 +33,12 @@ class GeometricController(Controller):
     name: ClassVar[str] = "geometric"
     uses_model: ClassVar[bool] = False
 
-    def __init__(self, preset: str = "paper", **gains: Any):
+    def __init__(self, preset: str = DEFAULT_PRESET, **gains: Any):
         super().__init__(preset, **gains)
         self.g: GeometricGains = self._gains(preset, gains)
-        self.kp = np.asarray(self.g.kp)
-        self.kv = np.asarray(self.g.kv)
+        #: per-kg k_p (1/s²), k_v (1/s): the preset's, or from the vehicle's spec at :meth:`reset`
+        self.kp = None if self.g.kp is None else np.asarray(self.g.kp)
+        self.kv = None if self.g.kv is None else np.asarray(self.g.kv)
         self._batch: int | None = None
 
     def _gains(self, preset: str, gains: dict[str, Any]) -> GeometricGains:
@@ -50,6 +53,9 @@ class GeometricController(Controller):
         if mass is None or not mass > 0:
             raise UserError(f"controller '{self.name}': vehicle.mass must be > 0 kg, got {mass}")
         self._batch, self.dt, self.mass = int(batch), float(dt), float(mass)
+        kp, kv = pd_per_kg(vehicle.position_loop)
+        self.kp = kp if self.g.kp is None else np.asarray(self.g.kp)
+        self.kv = kv if self.g.kv is None else np.asarray(self.g.kv)
 
     def baseline(self, est: State, ref: RefSample) -> np.ndarray:
         """The geometric force command (B, 3) in N."""

@@ -33,7 +33,8 @@ import numpy as np
 
 from ddbench import GRAVITY
 from ddbench.control.base import Controller
-from ddbench.control.gains import SlidingGains, sliding_gains
+from ddbench.control.gains import DEFAULT_PRESET, SlidingGains, sliding_gains
+from ddbench.control.spec import sliding_per_kg
 from ddbench.errors import UserError
 from ddbench.types import RefSample, State, row_norm
 
@@ -71,17 +72,19 @@ class SlidingController(Controller):
     name: ClassVar[str] = "sliding"
     uses_model: ClassVar[bool] = True
 
-    def __init__(self, preset: str = "paper", **gains: Any):
+    def __init__(self, preset: str = DEFAULT_PRESET, **gains: Any):
         super().__init__(preset, **gains)
         self.g: SlidingGains = sliding_gains(preset, who=f"controller '{self.name}'", **gains)
-        self.Lambda = np.asarray(self.g.Lambda)
-        self.Phi = np.asarray(self.g.Phi)
+        #: Λ (N·s/m) and Φ (1/s) per axis: the preset's, or from the vehicle's spec at :meth:`reset`
+        self.Lambda = None if self.g.Lambda is None else np.asarray(self.g.Lambda)
+        self.Phi = None if self.g.Phi is None else np.asarray(self.g.Phi)
         self._batch: int | None = None
 
     @property
-    def m_bar(self) -> float:
-        """Nominal mass m̄ (kg) of the law; the runner uses it to log H = u − m̄ p̈."""
-        return self.g.m_bar
+    def m_bar(self) -> float | None:
+        """Nominal mass m̄ (kg) of the law: the gain ``m_bar`` when set, else the mass of the (nominal)
+        vehicle given to :meth:`reset` (None before it); the runner logs H = u − m̄ p̈ with it."""
+        return self.g.m_bar if self.g.m_bar is not None else getattr(self, "vehicle_mass", None)
 
     # ---- contract -----------------------------------------------------------------------------
     def reset(self, batch: int, vehicle, dt: float) -> None:
@@ -91,7 +94,10 @@ class SlidingController(Controller):
             raise UserError(f"controller '{self.name}': dt must be a positive period in s, got {dt}")
         self._batch = int(batch)
         self.dt = float(dt)
-        self.vehicle_mass = float(getattr(vehicle, "mass", self.g.m_bar))
+        self.vehicle_mass = float(vehicle.mass)
+        phi, lam = sliding_per_kg(vehicle.position_loop)
+        self.Phi = phi if self.g.Phi is None else np.asarray(self.g.Phi)
+        self.Lambda = self.m_bar * lam if self.g.Lambda is None else np.asarray(self.g.Lambda)
         self._s = np.zeros((self._batch, 3))
         self._reset_robust()
 
@@ -106,7 +112,7 @@ class SlidingController(Controller):
         de = est.v - ref.v
         s = de + self.Phi * e
         self._s = s
-        u = -self.Lambda * s + self.g.m_bar * (ref.a - self.Phi * de)
+        u = -self.Lambda * s + self.m_bar * (ref.a - self.Phi * de)
         if h_hat is None:
             if self.g.gravity_feedforward:
                 u = u + self.vehicle_mass * GRAVITY * E3

@@ -32,7 +32,10 @@ Importers follow the same convention (:func:`ddbench.data.residual.residual`).
 Optional truth columns (simulation only): ``true_p``, ``true_v``, ``true_a``, ``f_aero`` (true
 aerodynamic + disturbance force, world, N), ``mass`` (true mass, kg), ``H_true``
 (= (m - m_bar) true_a - m g_v - f_aero = f_thrust - m_bar true_a: the residual of the realised thrust),
-``H_oracle`` (= u - m_bar true_a: paper eq. 3 with the true acceleration, what the ``oracle`` reads).
+``H_oracle`` (= u - m_bar true_a: paper eq. 3 with the true acceleration over the period, what the
+``oracle`` reads scoring a log and ``oracle-delayed`` reads one period late in flight), ``H_now`` (the
+residual at the state the controller saw when it chose u_t, from the latest physics step's forces,
+:func:`ddbench.data.residual.same_step_residual`: what the same-step ``oracle`` reads in flight).
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ from ddbench.io import atomic_path
 AXES = ("x", "y", "z")
 VECTORS = ("p", "v", "a", "omega", "u", "u_prev", "H", "ref_p", "ref_v", "ref_a")
 QUAT = ("q_w", "q_x", "q_y", "q_z")
-OPTIONAL_VECTORS = ("true_p", "true_v", "true_a", "f_aero", "H_true", "H_oracle")
+OPTIONAL_VECTORS = ("true_p", "true_v", "true_a", "f_aero", "H_true", "H_oracle", "H_now")
 SCHEMA_VERSION = 1
 META_KEY = b"ddbench"
 

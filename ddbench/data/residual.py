@@ -45,6 +45,26 @@ def true_residual(mass: np.ndarray, true_a: np.ndarray, f_aero: np.ndarray, m_ba
     return (m - float(m_bar)) * np.asarray(true_a, dtype=float) - m * g_v - np.asarray(f_aero, dtype=float)
 
 
+def same_step_residual(u_last: np.ndarray, f_thrust: np.ndarray, f_other: np.ndarray, mass: np.ndarray,
+                       m_bar: float) -> np.ndarray:
+    """The residual at the state the controller sees now (N, world), from the simulator's forces:
+
+        p̈_now = (f_thrust + f_other)/m + g_v,     H_now = u_last − m̄·p̈_now
+
+    f_thrust, f_other (B, 3): the thrust and every other force of the latest physics step
+    (:meth:`ddbench.sim.sim.QuadSim.forces_now`), m (B,) the true mass incl. payload, u_last (B, 3) the
+    command those forces realise (R [0, 0, T] of the previous period). With m̄ = m this is
+    m·g·ẑ − f_other + (u_last − f_thrust): weight, aerodynamics and the thrust not realised. It is what
+    the same-step ``oracle`` reads (:mod:`ddbench.models.reference`) and the log column ``H_now``.
+    """
+    from ddbench import GRAVITY
+
+    m = np.asarray(mass, dtype=float)[..., None]
+    a_now = (np.asarray(f_thrust, dtype=float) + np.asarray(f_other, dtype=float)) / m
+    a_now[..., 2] -= GRAVITY
+    return np.asarray(u_last, dtype=float) - float(m_bar) * a_now
+
+
 def next_step(a: np.ndarray) -> np.ndarray:
     """a_next: row t holds a[t+1]; the last row repeats a[T-1]. Shape preserved.
 

@@ -6,8 +6,15 @@ Per outer step k (30 Hz), for all B trials at once (paper Algorithm 1):
 2. the model is queried once for the whole batch with ``cond = (p, v, a, u_{k-1})`` (receding horizon:
    every step; with ``reuse = n`` one sample serves n consecutive steps, the paper's horizon study);
 3. a guard rejects non-finite or absurd Ĥ per trial (keeps the last good value, logs a fault);
-4. ``F = controller.command(t, est, ref, Ĥ_k)`` (desired world force) -> collective thrust T and
-   attitude (Mellinger & Kumar, :func:`ddbench.control.attitude.force_to_attitude`) -> ``sim.step``.
+4. ``F = controller.command(t, est, ref⁺, Ĥ_k)`` (desired world force; ref⁺ is ref with a_ref(t + τ),
+   the attitude-lag feed-forward of :func:`lead_reference`, the same for every controller) -> collective
+   thrust T and attitude (Mellinger & Kumar, :func:`ddbench.control.attitude.force_to_attitude`) -> ``sim.step``.
+
+Every controller is reset with the *nominal* vehicle (:func:`nominal_vehicle`: the true one unless the
+scenario names a ``nominal_mass``), and m̄ of the logged residual is its mass (:func:`flight_m_bar`).
+A model that reads the simulator's truth (the oracles) gets H_now, the residual at the state the
+controller sees (:func:`ddbench.data.residual.same_step_residual`), or the last period's for
+``oracle-delayed``.
 
 The thrust force that enters the residual is the paper's ``u = R f_u = R [0, 0, T]`` with R the
 vehicle's (measured) attitude when the command is issued — not the desired force F, whose direction
@@ -27,18 +34,21 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from functools import lru_cache
+from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from ddbench import GRAVITY
+from ddbench.accel.gcpause import young_collections_only
 from ddbench.config import StrictModel
 from ddbench.control.base import Controller
+from ddbench.control.lag import direction_lag
+from ddbench.control.pid import PIDController
 from ddbench.data.flightlog import FlightLog
-from ddbench.data.residual import true_residual
+from ddbench.data.residual import same_step_residual, true_residual
 from ddbench.errors import UserError
-from ddbench.accel.gcpause import young_collections_only
 from ddbench.models.base import predicts_leading_steps
 from ddbench.types import COND_DIM, H_DIM, Context, make_cond
 
@@ -64,6 +74,17 @@ class FlightSpec(StrictModel):
                                                         "(ddbench.trajectories.ScaledTrajectory)")
     a_max: float | None = Field(None, gt=0, description="scale the path so that its peak acceleration is "
                                                         "<= a_max, m/s^2 (ddbench.trajectories.path_scale)")
+    lead_s: float | Literal["measured"] = Field(
+        "measured", description="attitude-lag feed-forward: every controller is given the reference "
+                                "acceleration a_ref(t + lead_s), s (0 <= lead_s <= 1); \"measured\": the "
+                                "vehicle's attitude-loop delay (ddbench.control.lag)")
+
+    @field_validator("lead_s")
+    @classmethod
+    def _lead(cls, v):
+        if isinstance(v, float) and not 0.0 <= v <= 1.0:
+            raise ValueError("lead_s must be between 0 and 1 s, or \"measured\"")
+        return v
 
 
 @dataclass
@@ -81,7 +102,8 @@ class ModelGuard:
     flight (issue: faults).
     """
 
-    def __init__(self, model, batch: int, limit_n: float, context: int = 20, steps: int | None = None):
+    def __init__(self, model, batch: int, limit_n: float, context: int = 20, steps: int | None = None,
+                 m_bar: float | None = None):
         self.model = model
         #: the leading horizon steps a plan is used for (``reuse``): a model whose ``predict`` takes
         #: ``steps=`` (:func:`ddbench.models.base.predicts_leading_steps`) computes only those — the
@@ -96,6 +118,13 @@ class ModelGuard:
         self.plan: np.ndarray | None = None
         #: the model reads the simulator's truth (the ``oracle`` reference): pass it Context.h_true
         self.needs_truth = bool(getattr(model, "requires_truth", False))
+        #: which truth such a model reads: "same-step" (H_now) or "delayed" (the last period's)
+        self.truth_timing = str(getattr(model, "truth_timing", "same-step"))
+        if self.needs_truth and self.truth_timing not in ("same-step", "delayed"):
+            raise UserError(f"model {getattr(model, 'name', '?')}: truth_timing must be 'same-step' or "
+                            f"'delayed' (got {self.truth_timing!r})")
+        #: the flight's nominal mass m̄ (kg), handed to the model in every Context
+        self.m_bar = m_bar
         self.calls = 0
         self.total_s = 0.0
 
@@ -110,10 +139,13 @@ class ModelGuard:
         self.hist_mask[:, -1] = True
 
     def query(self, cond: np.ndarray, h_true: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
-        """Returns (plan (B, horizon, 3), fault (B,) bool, wall ms). ``h_true`` (B, 3): the residual of the
-        latest period with the true acceleration, handed only to models that declare ``requires_truth``."""
+        """Returns (plan (B, horizon, 3), fault (B,) bool, wall ms). ``h_true`` (B, 3): the true residual
+        of the model's ``truth_timing`` (H_now or the last period's, chosen by :func:`fly`), handed only to
+        models that declare
+        ``requires_truth``."""
         ctx = Context(cond, self.hist_cond.copy(), self.hist_H.copy(), self.hist_mask.copy(),
-                      h_true=np.array(h_true, dtype=float) if self.needs_truth and h_true is not None else None)
+                      h_true=np.array(h_true, dtype=float) if self.needs_truth and h_true is not None else None,
+                      m_bar=self.m_bar)
         t0 = time.perf_counter()
         try:
             out = np.asarray(self.model.predict(ctx) if self.steps is None else
@@ -139,6 +171,52 @@ class ModelGuard:
                 out, ((0, 0), (0, self.plan.shape[1] - out.shape[1]), (0, 0)), mode="edge")
         np.copyto(self.plan, out, where=~fault[:, None, None])         # a faulted trial keeps its last plan
         return self.plan, fault, ms
+
+
+def lead_reference(ref, traj, t: float, lead_s: float, batch: int):
+    """``ref`` with its acceleration taken ``lead_s`` seconds ahead, a_ref(t + lead_s) (the attitude-lag
+    feed-forward: the thrust direction reaches a command only after the attitude loop's delay, so the
+    position law asks now for the acceleration the path needs then); ``ref`` itself when lead_s = 0."""
+    if lead_s == 0.0:
+        return ref
+    ahead = traj.at(t + lead_s).broadcast(batch)
+    return type(ref)(ref.p, ref.v, ahead.a, ref.jerk, ref.snap, ref.yaw)
+
+
+def flight_lead(spec: FlightSpec) -> float:
+    """The feed-forward lead (s) of a flight: ``spec.lead_s``, or the vehicle's measured attitude-loop
+    delay (:func:`measured_attitude_lag`) when it is "measured"."""
+    return measured_attitude_lag(spec.vehicle) if spec.lead_s == "measured" else float(spec.lead_s)
+
+
+#: The attitude-lag measurement's flight (:mod:`ddbench.control.lag`): a training primitive (never a test
+#: path), mean speed (m/s), seed, and PID at its fixed ``paper`` gains (so that τ does not depend on the
+#: gain specification that is chosen from τ).
+LAG_PATH, LAG_SPEED, LAG_SEED, LAG_GAINS = "kite-xy", 0.4, 0, "paper"
+
+
+@lru_cache(maxsize=None)
+def measured_attitude_lag(vehicle: str = "iris") -> float:
+    """τ (s) of ``vehicle`` (name or file): a PID flight without feed-forward and the cross-correlation
+    delay of its realised behind its commanded thrust direction (:func:`ddbench.control.lag.direction_lag`)."""
+    log = fly(FlightSpec(trajectory=LAG_PATH, speed=LAG_SPEED, vehicle=vehicle, lead_s=0.0),
+              PIDController(LAG_GAINS), None, [LAG_SEED]).logs[0]
+    return direction_lag(log.vec("u_cmd"), log.vec("u"), float(np.median(np.diff(log.t))))
+
+
+def nominal_vehicle(vehicle, scenario):
+    """The vehicle the controllers are told about: ``vehicle`` itself, or a copy with the scenario's
+    ``nominal_mass`` (kg) when it names one (``mass-mismatch``); the simulator flies the true one."""
+    if scenario.nominal_mass is None:
+        return vehicle
+    return vehicle.model_copy(update={"mass": float(scenario.nominal_mass)})
+
+
+def flight_m_bar(controller: Controller, nominal) -> float:
+    """The flight's nominal mass m̄ (kg) of H = u − m̄ p̈: the controller's own ``m_bar`` (a gain override)
+    when it has one, else the nominal vehicle's mass."""
+    m = getattr(controller, "m_bar", None)
+    return float(nominal.mass if m is None else m)
 
 
 def check_flyable(model) -> None:
@@ -183,14 +261,16 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
                   p0=np.asarray(ref0.p, dtype=float), yaw0=float(np.asarray(ref0.yaw)),
                   payload_events=[tuple(e) for e in spec.payload_events])
     dt = sim.dt_outer
-    controller.reset(B, vehicle, dt)
-    m_bar = float(getattr(controller, "m_bar", 1.0))  # nominal mass of the residual (paper: 1.0)
+    lead_s = flight_lead(spec)
+    nominal = nominal_vehicle(vehicle, sim.scenario)
+    controller.reset(B, nominal, dt)
+    m_bar = flight_m_bar(controller, nominal)
     guard = None
     if model is not None:
         if hasattr(model, "seed"):
             model.seed(int(np.random.SeedSequence(seeds).generate_state(1)[0]))
         weight = (vehicle.mass + float(payload_arr.max()) + sum(d for _, d in spec.payload_events if d > 0)) * GRAVITY
-        guard = ModelGuard(model, B, ABSURD_WEIGHTS * weight, steps=spec.reuse)
+        guard = ModelGuard(model, B, ABSURD_WEIGHTS * weight, steps=spec.reuse, m_bar=m_bar)
     lat = None
     if guard is not None and latency_ms is not None:
         from ddbench.eval.latency import LatencyQueue
@@ -203,17 +283,22 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
 
     rows: dict[str, list[np.ndarray]] = {k: [] for k in (
         "t", "p", "v", "a", "q", "omega", "u", "u_cmd", "u_prev", "ref_p", "ref_v", "ref_a", "fault", "model_ms",
-        "h_hat", "true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "alive")}
+        "h_hat", "true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "alive", "H_now")}
     u_prev = np.zeros((B, 3))
     F_prev = np.tile([0.0, 0.0, vehicle.mass * GRAVITY], (B, 1))
     est = sim.observe()
-    # the oracle's residual of the latest period, H = u − m̄·p̈_true (paper eq. 3 with the true
+    # the delayed oracle's residual of the latest period, H = u − m̄·p̈_true (paper eq. 3 with the true
     # acceleration); before the first period the vehicle rests on a hover command: H = m·g·ẑ
     h_true = true_residual(np.array(sim.mass, dtype=float), np.zeros((B, 3)), np.zeros((B, 3)), m_bar)
+    u_last = None                  # the command the current forces realise (None: no command issued yet)
     plan_idx = 0
     plan = None
     ref_next = None
     diag_rows: dict[str, list[np.ndarray]] = {}
+    # H_now (the same-step truth) is computed only where it is logged or a same-step oracle reads it
+    need_now = record_truth or (guard is not None and guard.needs_truth and guard.truth_timing == "same-step")
+    if not need_now:
+        del rows["H_now"]
     with young_collections_only() as gc_tick:      # no full collections mid-flight (see ddbench.accel.gcpause)
         for k in range(n_steps):
             gc_tick()
@@ -223,9 +308,13 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
             fault = np.zeros(B, dtype=bool)
             ms = np.nan
             h_hat = None
+            h_now = None
+            if need_now:
+                f_thrust, f_other = sim.forces_now()
+                h_now = same_step_residual(f_thrust if u_last is None else u_last, f_thrust, f_other, sim.mass, m_bar)
             if guard is not None:
                 if plan is None or plan_idx >= min(spec.reuse, plan.shape[1]):
-                    plan, fault, ms = guard.query(cond, h_true)
+                    plan, fault, ms = guard.query(cond, h_now if guard.truth_timing == "same-step" else h_true)
                     plan_idx = 0
                     if lat is not None:
                         q_ready = k + lat.steps_for(ms)
@@ -235,7 +324,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
                     lat.push(k, h_hat, max(k, q_ready))
                     h_hat, age = lat.applied(k)
                     rows_age.append(np.full(B, age))
-            F = np.asarray(controller.command(t, est, ref, h_hat), dtype=float)
+            F = np.asarray(controller.command(t, est, lead_reference(ref, traj, t, lead_s, B), h_hat), dtype=float)
             bad = ~np.isfinite(F).all(axis=1)
             if bad.any():  # a controller fed garbage keeps the previous command
                 F[bad] = F_prev[bad]
@@ -250,6 +339,8 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
             rows["fault"].append(fault.astype(np.int8)); rows["model_ms"].append(np.full(B, ms))
             rows["h_hat"].append(h_hat if h_hat is not None else np.full((B, 3), np.nan))
             rows["alive"].append(alive)
+            if need_now:
+                rows["H_now"].append(h_now)
             for key, val in controller.diagnostics().items():
                 row = np.empty(B)
                 row[...] = val                                   # a (B,) copy of a scalar or (B,) value
@@ -266,7 +357,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
             est = sim.observe()
             if guard is not None:
                 guard.push_history(cond, u - m_bar * est.a)
-            u_prev = u
+            u_prev = u_last = u
             F_prev = F
             if progress is not None and k % 30 == 0:
                 progress(t, total_t)
@@ -283,7 +374,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     base_meta = {"m_bar": m_bar, "vehicle": spec.vehicle, "trajectory": spec.trajectory,
                  "speed": spec.speed, "payload": spec.payload, "wind": spec.wind, "scenario": spec.scenario,
                  "controller": controller.name, "model": getattr(model, "name", "") if model is not None else "",
-                 "reuse": spec.reuse, "dt_outer": dt, "sim": sim.implementation,
+                 "reuse": spec.reuse, "dt_outer": dt, "sim": sim.implementation, "lead_s": lead_s,
                  **({"latency_ms": latency_ms} if lat is not None else {}), **(meta or {})}
     for b in range(B):
         n = int(arr["alive"][:, b].sum()) if sim.crashed[b] else len(arr["t"])
@@ -297,7 +388,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         if lat is not None:
             cols["latency_steps"] = np.stack(rows_age)[sl, b]
         if record_truth:
-            for name in ("true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "H_true", "H_oracle"):
+            for name in ("true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "H_true", "H_oracle", "H_now"):
                 cols[name] = arr[name][sl, b]
         crashed = bool(sim.crashed[b])
         meta_b = {**base_meta, "seed": seeds[b], "trial": b, "crashed": crashed, "payload": float(payload_arr[b]),

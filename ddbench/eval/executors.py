@@ -14,7 +14,54 @@ from typing import Any, Callable, Iterable, Iterator
 from ddbench.errors import UserError
 
 
-def _init_worker(threads: int = 1) -> None:
+def die_with_parent(parent: int | None = None) -> bool:
+    """Have the kernel SIGKILL this process when its parent dies (Linux ``prctl(PR_SET_PDEATHSIG,
+    SIGKILL)`` through ctypes), so a ``kill -9`` of ``eval matrix --workers N`` leaves no worker behind.
+
+    Chosen over a parent-PID watchdog thread: the kernel delivers it at once, even to a worker stuck in
+    native code (MuJoCo, a torch kernel), and it costs nothing while the parent lives. No watchdog is
+    kept as a fallback, so on other systems this is a no-op (returns False). ``parent``: the PID the
+    worker was started by; if it died before the call (the worker was re-parented), exit now. The
+    signal follows the parent *thread* that spawned the worker: the pools here are driven from the
+    caller's thread, which lives as long as the pool."""
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+    import signal
+
+    PR_SET_PDEATHSIG = 1
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+            return False
+    except (OSError, AttributeError):
+        return False
+    if parent is not None and os.getppid() != parent:      # the parent died before prctl: follow it
+        os._exit(1)
+    return True
+
+
+def stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel a pool's pending jobs and terminate its workers now (their jobs in flight are lost; a
+    cell is never stored half, a training resumes from its last checkpoint). The workers ignore SIGINT
+    (:func:`_init_worker`), so on Ctrl-C this is what stops them instead of waiting for their jobs."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())    # shutdown() drops the table
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+
+
+def _init_worker(threads: int = 1, parent: int | None = None) -> None:
+    """A pool worker's set-up (``parent``: the PID of the process that starts the pool, given only to
+    spawned workers: they die with it); called with ``parent=None`` when work runs in this process."""
+    if parent is not None:
+        import signal
+
+        die_with_parent(parent)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle (it stops us)
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     import torch
 
@@ -40,10 +87,15 @@ def run_local(jobs: list[dict[str, Any]], workers: int) -> Iterator[tuple[str, l
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # fork after torch has started threads can deadlock
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(1, os.getpid())) as pool:
         futs = [pool.submit(_run, j) for j in jobs]
-        for f in as_completed(futs):
-            yield f.result()
+        try:
+            for f in as_completed(futs):
+                yield f.result()
+        except BaseException:       # a failed write, Ctrl-C, a closed generator: start no further job
+            stop_pool(pool)
+            raise
 
 
 def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None

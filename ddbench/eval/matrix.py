@@ -3,8 +3,9 @@
 Stages (each cached or resumable, so an interrupted run loses at most the cells in flight):
 
 1. training data: ``data collect`` into ``CACHE/data/<spec hash>`` (per-flight resumable);
-2. models: trained once per (model, preset, config, seed, horizon, training set), cached by that
-   content hash in ``CACHE/models/<hash>``; data and model keys include the ddbench version and
+2. models: trained once per (model, preset, config, seed, horizon, training flights' content digest),
+   cached by that content hash in ``CACHE/models/<hash>`` (no path in it: a copied or moved cache is
+   reused, :func:`ddbench.io.data_digest`); data and model keys include the ddbench version and
    the hash of the source they depend on (:func:`ddbench.provenance.code_hash`), so a code change
    never reuses a stale model (or a resumed run, its records);
 3. prediction evaluation on PID-flown held-out flights (optional, Table I left half), one executor
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import os
 import re
+import sys
 import time
 import traceback
 import zlib
@@ -35,7 +37,7 @@ from ddbench import registry
 from ddbench.errors import UserError
 from ddbench.eval.store import ResultStore
 from ddbench.eval.task import TaskConfig, cells, load_task, method_training_label, training_spec
-from ddbench.io import write_json
+from ddbench.io import data_digest, write_json
 from ddbench.provenance import code_hash, config_hash, git_revision, package_versions, provenance
 from ddbench.tune import method_gains
 
@@ -55,7 +57,8 @@ def default_cache() -> Path:
 
 # ---- stage 1 & 2 -------------------------------------------------------------------------------
 def ensure_data(collect: str | None, dataset: str | None, cache: Path, log: Log) -> Path:
-    from ddbench.data.collect import PRESETS, collect as run_collect, load_spec
+    from ddbench.data.collect import PRESETS, load_spec
+    from ddbench.data.collect import collect as run_collect
 
     if dataset is not None:
         p = Path(dataset)
@@ -93,7 +96,8 @@ def model_data_dir(mname: str, cfg: TaskConfig, data_dir: Path, data_dirs: dict[
 
 def model_key(mname: str, cfg: TaskConfig, data_dir: Path, train_seed: int = 0) -> dict[str, Any]:
     """The cache key of model ``mname`` trained with training seed ``train_seed`` (its seed is the
-    model's own ``seed`` + ``train_seed``) on the flights in ``data_dir``. Horizon and context come from
+    model's own ``seed`` + ``train_seed``) on the flights in ``data_dir`` (keyed by their content,
+    :func:`ddbench.io.data_digest`, not by the folder's path). Horizon and context come from
     its training set (``[training]`` unless ``models.X.training`` names one); the set's name and label
     are not in the key (the folder is), so a model without ``training`` keeps the key it always had
     (tests/test_training_sets.py pins it)."""
@@ -102,7 +106,8 @@ def model_key(mname: str, cfg: TaskConfig, data_dir: Path, train_seed: int = 0) 
     return {"type": ms.type or mname, "preset": ms.preset, "config": ms.config, "seed": ms.seed + int(train_seed),
             "horizon": ms.horizon or tspec.horizon, "context": tspec.context,
             **({"linear_head": True} if ms.linear_head else {}),
-            "data": str(data_dir), "version": package_versions().get("ddbench"), "code": code_hash(),
+            # the flights' content, not their folder: a cache copied to another path is reused
+            "data": data_digest(data_dir), "version": package_versions().get("ddbench"), "code": code_hash(),
             # the model's own distribution, version and source hash: a changed plugin retrains
             "component": registry.models.info(ms.type or mname)}
 
@@ -115,11 +120,23 @@ def model_dir(mname: str, cfg: TaskConfig, data_dir: Path, cache: Path, train_se
 def _train_cached(key: dict[str, Any], data_dir: str, out: str, threads: int = 1) -> dict[str, Any]:
     """Train one model into its cache folder; ``resume=True`` continues an interrupted training
     (the folder is keyed by the whole config, so its train-state belongs to this very model)."""
+    import json
+    import sys
+
+    from ddbench.io import dir_lock
     from ddbench.train import train_model
 
     t0 = time.perf_counter()
-    res = train_model(key["type"], data_dir, key["preset"], out=out, seed=key["seed"], horizon=key["horizon"],
-                      config=key["config"], resume=True, threads=threads, linear_head=key.get("linear_head", False))
+    # one trainer per cache entry: another run training the same model is waited for, then reused
+    with dir_lock(out, "model cache entry", wait=True, log=lambda m: print(m, file=sys.stderr)):
+        if (Path(out) / "model.json").is_file():
+            fit = Path(out) / "fit.json"
+            f = json.loads(fit.read_text()) if fit.is_file() else {}
+            return {"val_rmse_n": float(f.get("val_rmse", float("nan"))), "wall_s": time.perf_counter() - t0,
+                    "checkpoint": str(out), "reused": True}
+        res = train_model(key["type"], data_dir, key["preset"], out=out, seed=key["seed"], horizon=key["horizon"],
+                          config=key["config"], resume=True, threads=threads,
+                          linear_head=key.get("linear_head", False))
     return {**res, "wall_s": time.perf_counter() - t0}
 
 
@@ -217,6 +234,9 @@ def train_missing(jobs: list[TrainJob], log: Log, workers: int = 1) -> None:
         return
 
     def done(j: TrainJob, res: dict[str, Any]) -> None:
+        if res.get("reused"):
+            log(f"reused {j.label} ({j.key['preset']}): trained meanwhile by another run into {j.out}")
+            return
         log(f"trained {j.label} ({j.key['preset']}) in {res['wall_s']:.1f} s: val RMSE {res['val_rmse_n']:.3f} N")
 
     if workers <= 1 or len(todo) == 1:
@@ -229,18 +249,22 @@ def train_missing(jobs: list[TrainJob], log: Log, workers: int = 1) -> None:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from ddbench.eval.executors import _init_worker
+    from ddbench.eval.executors import _init_worker, stop_pool
 
     slow_first = sorted(todo, key=_est_minutes, reverse=True)
     with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=mp.get_context("spawn"),
-                             initializer=_init_worker) as pool:
+                             initializer=_init_worker, initargs=(1, os.getpid())) as pool:
         futs = {pool.submit(_train_cached, j.key, str(j.data_dir), str(j.out)): j for j in slow_first}
-        for f in as_completed(futs):
-            done(futs[f], f.result())
+        try:
+            for f in as_completed(futs):
+                done(futs[f], f.result())
+        except BaseException:      # Ctrl-C or a failure: stop the other trainings now (they resume later)
+            stop_pool(pool)
+            raise
 
 
 # ---- stage 4: one cell -------------------------------------------------------------------------
-def build_controller(controller: str, gains: str = "paper", params: dict[str, Any] | None = None,
+def build_controller(controller: str, gains: str = "spec", params: dict[str, Any] | None = None,
                      has_model: bool = False):
     from ddbench.signature import construct
 
@@ -276,7 +300,7 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
             est = EstimateSpec.model_validate(method["estimate"])
             model = apply_estimate(model, est)
             base["estimate"] = est.label()
-        ctrl = build_controller(method["controller"], method.get("gains", "paper"), method.get("params"),
+        ctrl = build_controller(method["controller"], method.get("gains", "spec"), method.get("params"),
                                 has_model=model is not None)
         spec = FlightSpec(trajectory=cell["trajectory"], speed=cell["speed"], duration=cell.get("duration"),
                           payload=cell["payload"], wind=cell["wind"], scenario=cell["scenario"],
@@ -384,10 +408,24 @@ def score_prediction(job: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
-def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str = "local", workers: int = 2,
-               resume: bool = False, address: str | None = None, cache: str | Path | None = None,
-               log: Log = lambda s: None, progress_factory=None, debug: bool = False,
-               lockstep: bool = True) -> dict[str, Any]:
+def run_matrix(task: str | Path | TaskConfig, out: str | Path, **kw: Any) -> dict[str, Any]:
+    """Run a task matrix into ``out`` (:func:`_run_matrix`) holding the lock on ``out``
+    (:meth:`ResultStore.locked`): a second run into the same folder exits 2 naming this one's PID; with
+    ``resume`` it waits for the holder instead, then resumes, reusing the holder's finished cells and
+    (through the cache) its models."""
+    import contextlib
+
+    locked = getattr(ResultStore, "locked", None)       # a stand-in store (a test's dry run) has no lock
+    resume = bool(kw.get("resume", False))
+    log = kw.get("log") or (lambda m: print(m, file=sys.stderr))
+    with locked(out, wait=resume, log=log) if locked is not None else contextlib.nullcontext():
+        return _run_matrix(task, out, **kw)
+
+
+def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str = "local", workers: int = 2,
+                resume: bool = False, address: str | None = None, cache: str | Path | None = None,
+                log: Log = lambda s: None, progress_factory=None, debug: bool = False,
+                lockstep: bool = True) -> dict[str, Any]:
     from ddbench.eval.executors import executor as make_executor
 
     cfg = task if isinstance(task, TaskConfig) else load_task(task)
@@ -496,4 +534,10 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str 
     write_json(out / "summary.json", summary)
     _record_invocation(out, {**invocation, "end": _utc_now(), "wall_s": round(wall, 2), "cell_jobs_run": len(jobs),
                              "cell_jobs_skipped": skipped})
+    if summary["records"] and summary["failed"] == summary["records"]:   # exit 3, not a table of NaNs
+        from ddbench.errors import RunFailedError
+
+        first = str(df.loc[df["status"] == "failed", "message"].iloc[0])
+        raise RunFailedError(f"{out}: every flight failed ({summary['failed']} of {summary['records']} records, "
+                             f"kept in {out / 'records.parquet'}); the first: {first}")
     return summary

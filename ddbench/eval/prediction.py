@@ -176,8 +176,9 @@ def evaluate_model(model: ResidualModel, logs: Sequence[FlightLog], *, n_samples
             continue
         truth = _truth(model, log, w.step)
 
-        def ctx(idx, w=w, truth=truth):
+        def ctx(idx, w=w, truth=truth, m_bar=log.m_bar):
             c = w.context(idx)
+            c.m_bar = m_bar                 # the log's nominal mass: the references' m̄ (its labels')
             if truth is not None:
                 c.h_true = truth[idx]
             return c

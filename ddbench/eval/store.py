@@ -8,7 +8,7 @@ from typing import Any
 
 import pandas as pd
 
-from ddbench.io import atomic_path
+from ddbench.io import write_bytes
 
 
 class ResultStore:
@@ -16,6 +16,16 @@ class ResultStore:
         self.dir = Path(run_dir)
         self.cells_dir = self.dir / "records"
         self.cells_dir.mkdir(parents=True, exist_ok=True)
+
+    @staticmethod
+    def locked(run_dir: str | Path, wait: bool = False, log=None):
+        """The run's exclusive lock on ``run_dir`` for a ``with`` block (:func:`ddbench.io.dir_lock`:
+        flock on ``RUN/.ddbench.lock``; busy -> one-line exit 2 naming the holder's PID, or with ``wait``
+        (a ``--resume``) a logged line and a wait for the holder, whose finished cells are then reused;
+        a killed holder's lock is released by the kernel and taken over)."""
+        from ddbench.io import dir_lock
+
+        return dir_lock(run_dir, "--out", wait=wait, log=log)
 
     def _path(self, cell_id: str) -> Path:
         return self.cells_dir / f"{cell_id}.parquet"
@@ -38,8 +48,7 @@ class ResultStore:
 
     def write_cell(self, cell_id: str, records: list[dict[str, Any]]) -> Path:
         path = self._path(cell_id)
-        with atomic_path(path) as tmp:
-            pd.DataFrame(records).to_parquet(tmp, index=False)
+        write_bytes(path, _parquet_bytes(pd.DataFrame(records)))   # its size known: a full disk names it
         return path
 
     def load(self, cell_ids: list[str] | None = None) -> pd.DataFrame:
@@ -52,6 +61,13 @@ class ResultStore:
         df = self.load(cell_ids)
         if len(df):
             df = df.sort_values(["cell_id", "trial"]).reset_index(drop=True)
-        with atomic_path(self.dir / "records.parquet") as tmp:
-            df.to_parquet(tmp, index=False)
+        write_bytes(self.dir / "records.parquet", _parquet_bytes(df))
         return df
+
+
+def _parquet_bytes(df: pd.DataFrame) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    df.to_parquet(buf, index=False)
+    return buf.getvalue()

@@ -49,9 +49,8 @@ from pydantic import Field, field_validator
 
 from ddbench.config import StrictModel, read_toml, validate
 from ddbench.errors import ConfigError, UserError
-from ddbench.provenance import config_hash
 from ddbench.models.estimate import EstimateSpec
-
+from ddbench.provenance import config_hash
 
 
 def builtin_tasks_dir() -> Path:
@@ -100,7 +99,7 @@ class ModelSpec(StrictModel):
 class MethodSpec(StrictModel):
     controller: str
     model: str | None = None
-    gains: str = "paper"
+    gains: str = "spec"                  # gain preset (ddbench.control.gains): spec | paper | …
     params: dict[str, Any] = Field(default_factory=dict, description="controller keyword overrides")
     latency_ms: float | Literal["measured"] | None = Field(
         None, description="apply each model estimate only once it would be ready: a fixed compute time "
@@ -203,6 +202,9 @@ def load_task(task: str | Path) -> TaskConfig:
         if spec is not None:
             _resolve_paths(spec, path.parent)
     check_names(cfg, str(path))
+    from ddbench.eval.validate import check_task
+
+    check_task(cfg, str(path))          # every condition as a FlightSpec: one line, before any work
     return cfg
 
 
@@ -219,8 +221,8 @@ def check_names(cfg: TaskConfig, src: str) -> None:
     """Cross-field checks: every method/model/trajectory/wind/scenario name exists."""
     from ddbench import registry
     from ddbench.catalog import scenario_names
-    from ddbench.trajectories import names as trajectory_names
     from ddbench.sim.wind import wind_names
+    from ddbench.trajectories import names as trajectory_names
 
     def fail(key: str, value: Any, allowed: list[str]):
         raise ConfigError(f"{src}: {key}: unknown value {value!r}; allowed: {', '.join(map(str, allowed))}")
@@ -262,8 +264,11 @@ def check_names(cfg: TaskConfig, src: str) -> None:
             # every training seed the method flies must find its gains (one file, or one per seed)
             for ts in method_fly_seeds(ms, cfg):
                 method_gains(ms.gains, ms.controller, ms.params, f"{src}: methods.{meth}.gains", train_seed=ts)
-        elif ms.gains not in ("paper", "reference-code"):
-            fail(f"methods.{meth}.gains", ms.gains, ["paper", "reference-code", "tuned:PATH"])
+        else:
+            from ddbench.eval.validate import GAIN_PRESETS
+
+            if ms.gains not in GAIN_PRESETS:
+                fail(f"methods.{meth}.gains", ms.gains, [*GAIN_PRESETS, "tuned:PATH"])
     if cfg.table != "generic" and cfg.reference_method not in cfg.methods:
         fail("reference_method", cfg.reference_method, sorted(cfg.methods))
     trajs = set(trajectory_names())

@@ -238,7 +238,7 @@ class ResidualModel(ABC):
 def context_rows(ctx: Context, rows) -> Context:
     """The rows ``rows`` (a slice or index array) of every batched field of ``ctx``."""
     return Context(ctx.cond[rows], ctx.hist_cond[rows], ctx.hist_H[rows], ctx.hist_mask[rows],
-                   None if ctx.h_true is None else np.asarray(ctx.h_true)[rows])
+                   None if ctx.h_true is None else np.asarray(ctx.h_true)[rows], ctx.m_bar)
 
 
 def construct(cls: type, name: str, *, horizon: int | None = None, preset: str | None = None,

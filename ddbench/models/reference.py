@@ -16,14 +16,23 @@ world ENU; paper eq. 3). m̄ (kg) is the nominal mass the training logs' residua
   On the first row of each flight u_{−1} = 0 means "no previous command", not "zero thrust": the map
   reads it as the training mean (normalised 0), in fit and predict alike (:meth:`RidgeModel.design`);
   otherwise one 16 N outlier per flight would tilt the map and its first prediction would extrapolate.
-* ``oracle``   (simulation only) the residual with the simulator's true acceleration,
-  H = u − m̄·p̈_true (paper eq. 3 without the estimator's noise and lag; the log column ``H_oracle``). It
-  reads ``Context.h_true``: scoring a log, ``H_oracle`` over the window's horizon (it knows the coming
-  command: a bound, not a model); in closed loop the latest completed period's value (one outer
-  period, 33 ms, old) held over the horizon — the persistence estimate with perfect sensing. It cannot
-  anticipate what changes within a period. Contexts without truth (imported logs) are refused.
-  (``H_true`` in a log is the force-term residual f_thrust − m̄·p̈_true, which misses u − f_thrust:
-  the thrust a weak motor does not deliver.)
+* ``oracle``   (simulation only) the residual the simulator applies *now*, at the state the controller
+  sees: H_now = u_{k−1} − m̄·p̈_now with p̈_now = (f_thrust + f_other)/m + g_v from the latest physics
+  step's true forces, the true mass m (payload included) and the thrust the last command actually
+  produced (:func:`ddbench.data.residual.same_step_residual`; log column ``H_now``). It reads
+  ``Context.h_true``: scoring a log, ``H_oracle`` = u − m̄·p̈_true over the window's horizon (it knows
+  the coming command: a bound, not a model). Contexts without truth (imported logs) are refused.
+* ``oracle-delayed`` the same bound one outer period late: in closed loop the latest *completed*
+  period's u − m̄·p̈_true (its mean acceleration), held over the horizon — the persistence estimate with
+  perfect sensing (the ``oracle`` of earlier versions). Offline it reads ``H_oracle`` like ``oracle``.
+
+Both oracles take degradations for the model-sensitivity ladder (:mod:`ddbench.eval.ladder`,
+closed loop): ``noise_n`` σ (N, white Gaussian per axis and query, from the flight's seeded stream),
+``delay`` (outer periods of age, closed loop only) and ``shrink`` s, Ĥ = m̄·g·ẑ + s·(H − m̄·g·ẑ):
+s = 0 is ``nominal``, s = 1 the oracle. m̄: the flight's nominal mass (``Context.m_bar``, set by the
+closed-loop runner and by ``eval prediction`` from the logs), else the training logs' ``m_bar``.
+(``H_true`` in a log is the force-term residual f_thrust − m̄·p̈_true, which misses u − f_thrust:
+the thrust a weak motor does not deliver.)
 """
 
 from __future__ import annotations
@@ -42,7 +51,7 @@ from ddbench.types import Context
 #: Candidate ridge penalties (standardised features and targets, sklearn's ``alpha`` convention).
 RIDGE_ALPHAS = tuple(float(a) for a in np.logspace(-3, 5, 17))
 #: Model names that are references, not learned models (reports use this to tell them apart).
-REFERENCE_MODELS = frozenset({"nominal", "indi", "ridge", "oracle", "zero", "mean"})
+REFERENCE_MODELS = frozenset({"nominal", "indi", "ridge", "oracle", "oracle-delayed", "zero", "mean"})
 
 
 def training_m_bar(data) -> float:
@@ -78,7 +87,8 @@ class ParameterFree(ResidualModel):
 
 
 class _MassReference(ParameterFree):
-    """Shared part of the physics references: m̄ read at fit (or given)."""
+    """Shared part of the physics references: m̄ given, else read from the training logs at fit (a given
+    m̄ is never overwritten); at predict the flight's own m̄ (``Context.m_bar``) wins when it is set."""
 
     def __init__(self, horizon: int = 16, preset: str = "tiny", m_bar: float | None = None, **config: Any):
         super().__init__(horizon=horizon, preset=preset, **config)
@@ -88,13 +98,21 @@ class _MassReference(ParameterFree):
         if self.m_bar is not None:
             self.config["m_bar"] = self.m_bar
 
+    def _fit_mass(self, data) -> None:
+        if self.m_bar is None:
+            self.m_bar = training_m_bar(data)
+            self.config["m_bar"] = self.m_bar
+
     def fit(self, data, progress=None) -> FitReport:
         report = super().fit(data, progress)
-        self.m_bar = training_m_bar(data)
-        self.config["m_bar"] = self.m_bar
+        self._fit_mass(data)
         if len(data.val):
             report.val_rmse = first_step_rmse(self.predict(data.val.context()), data.val.target)
         return report
+
+    def nominal_mass(self, ctx: Context) -> float:
+        """m̄ (kg) for this query: the flight's (``ctx.m_bar``) when given, else the model's."""
+        return float(ctx.m_bar) if ctx.m_bar is not None else self.m_bar
 
     def _hold(self, h: np.ndarray) -> np.ndarray:
         return np.repeat(np.asarray(h, dtype=float)[:, None], self.horizon, axis=1)
@@ -108,7 +126,7 @@ class NominalModel(_MassReference):
     def predict(self, ctx: Context) -> np.ndarray:
         self.check_context(ctx)
         out = np.zeros((ctx.batch, self.horizon, 3))
-        out[..., 2] = self.m_bar * GRAVITY
+        out[..., 2] = self.nominal_mass(ctx) * GRAVITY
         return out
 
 
@@ -127,32 +145,73 @@ class IndiModel(_MassReference):
     def predict(self, ctx: Context) -> np.ndarray:
         self.check_context(ctx)
         c = ctx.cond
-        return self._hold(c[:, 9:12] - self.m_bar * c[:, 6:9])
+        return self._hold(c[:, 9:12] - self.nominal_mass(ctx) * c[:, 6:9])
 
 
 class OracleModel(_MassReference):
-    """Ĥ = u − m̄·p̈_true from the simulator's truth (``Context.h_true``, N); simulation only."""
+    """Ĥ = H_now, the simulator's residual at the state the controller sees (``Context.h_true``, N),
+    optionally degraded (``noise_n``, ``delay``, ``shrink``); simulation only."""
 
     name = "oracle"
     #: the closed-loop runner and ``eval prediction`` supply ``Context.h_true`` to such models
     requires_truth: ClassVar[bool] = True
+    #: which truth the closed-loop runner hands over: "same-step" (H_now) or "delayed" (last period's)
+    truth_timing: ClassVar[str] = "same-step"
+
+    def __init__(self, horizon: int = 16, preset: str = "tiny", m_bar: float | None = None,
+                 noise_n: float = 0.0, delay: int = 0, shrink: float = 1.0, **config: Any):
+        super().__init__(horizon=horizon, preset=preset, m_bar=m_bar, **config)
+        for key, val, ok, want in (("noise_n", noise_n, lambda v: v >= 0, "a standard deviation >= 0 N"),
+                                   ("delay", delay, lambda v: v >= 0 and float(v).is_integer(),
+                                    "a whole number of outer periods >= 0"),
+                                   ("shrink", shrink, lambda v: v >= 0, "a factor >= 0")):
+            if not (np.isfinite(val) and ok(val)):
+                raise UserError(f"{self.name}: {key} must be {want} (got {val})")
+        self.noise_n, self.delay, self.shrink = float(noise_n), int(delay), float(shrink)
+        self.config.update(noise_n=self.noise_n, delay=self.delay, shrink=self.shrink)
+        self._queue: list[np.ndarray] = []
 
     def fit(self, data, progress=None) -> FitReport:
         """Nothing to learn; windows carry no truth, so there is no validation score (NaN)."""
         report = ParameterFree.fit(self, data, progress)
-        self.m_bar = training_m_bar(data)
-        self.config["m_bar"] = self.m_bar
+        self._fit_mass(data)
         return report
+
+    def seed(self, seed: int) -> None:
+        """A new flight: the noise stream restarts from ``seed`` and the delay line empties."""
+        super().seed(seed)
+        self._queue = []
+
+    def _delayed(self, h: np.ndarray) -> np.ndarray:
+        """The truth ``delay`` queries old (the oldest available during the first ``delay`` queries)."""
+        if self.delay == 0:
+            return h
+        if self._queue and self._queue[-1].shape != h.shape:
+            self._queue = []
+        self._queue.append(h.copy())
+        del self._queue[:-(self.delay + 1)]
+        return self._queue[0]
 
     def predict(self, ctx: Context) -> np.ndarray:
         self.check_context(ctx)
         if ctx.h_true is None:
-            raise DataError("oracle: needs the simulator's true residual (H_oracle), which only simulated "
-                            "flights have; it is a reference bound, not usable on imported logs")
+            raise DataError(f"{self.name}: needs the simulator's true residual (H_oracle), which only "
+                            "simulated flights have; it is a reference bound, not usable on imported logs")
         h = np.asarray(ctx.h_true, dtype=float)
-        if h.ndim == 3:                       # a log's truth over the whole horizon
-            return h[:, :self.horizon]
-        return self._hold(h)                  # closed loop: the latest period's truth, held
+        out = h[:, :self.horizon].copy() if h.ndim == 3 else self._hold(self._delayed(h))
+        if self.shrink != 1.0:
+            hover = np.array([0.0, 0.0, self.nominal_mass(ctx) * GRAVITY])
+            out = hover + self.shrink * (out - hover)
+        if self.noise_n > 0:
+            out = out + self.noise_n * self._rng.standard_normal(out.shape)
+        return out
+
+
+class DelayedOracleModel(OracleModel):
+    """The oracle one outer period late: the latest completed period's u − m̄·p̈_true, held (N)."""
+
+    name = "oracle-delayed"
+    truth_timing: ClassVar[str] = "delayed"
 
 
 def ridge_solve(X: np.ndarray, Y: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray]:

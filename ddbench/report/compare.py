@@ -7,7 +7,8 @@ writes Markdown: for every cell *ours (95% CI) | paper*, then the orderings the 
 whether ours reproduce them.
 
 An ordering "holds" when our means are in the paper's order; it holds *significantly* when, in
-addition, the paired Wilcoxon test against DM-AC (already in the CSV) gives p < 0.05. Kendall's τ
+addition, the table's paired two-level bootstrap test against DM-AC (Holm-adjusted, ``p_holm`` in the
+CSV) gives p < 0.05. Kendall's τ
 compares the whole ranking of the methods in a column (1: same order, −1: reversed).
 """
 
@@ -88,7 +89,7 @@ def _orderings(ref: dict[str, Any], ours: dict[tuple[str, str], pd.Series], refe
         txt = f"- **{col}**: paper best {p_best}, ours best {o_best}"
         if p_best == o_best == reference_method:
             others = [m for m in common if m != reference_method]
-            ps = [ours[(m, col)].get("p_holm", ours[(m, col)].get("p_wilcoxon", np.nan)) for m in others]
+            ps = [ours[(m, col)].get("p_holm", np.nan) for m in others]
             sig = all(np.isfinite(p) and p < ALPHA for p in ps)
             txt += " — **holds**" + (" (p < 0.05 against every other method)" if sig else
                                      " (not significant against all: p = " +

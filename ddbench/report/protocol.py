@@ -18,6 +18,8 @@ model, so they are not independent replicates of the *method*; the statistics he
   trial noise twice, so with small seed σ the interval is conservative (≈ 99 % at seed σ = 0).
 * :func:`paired_hierarchical` — the same for the paired difference d = x − y of two methods flown
   on the same (seed, trial), with a two-sided p-value for H0: E[d] = 0 (see its docstring).
+* :func:`unit_bootstrap_ci` — the same expanded-percentile interval for a statistic that is not a mean
+  (the model-sensitivity ladder's Kendall τ), resampling independent units (paired flights).
 * :func:`holm` — Holm–Bonferroni step-down adjusted p-values.
 * rliable-style aggregates over a table's columns (Agarwal et al. 2021, "Deep RL at the edge of the
   statistical precipice"): :func:`iqm` (interquartile mean), :func:`improvement_probability` and
@@ -214,6 +216,28 @@ def paired_hierarchical(x, y, seeds, *, n_boot: int = 10_000, level: float = 0.9
         else:
             p = 1.0 if ci.mean == 0.0 else 0.0
     return PairedHierarchical(ci.mean, ci.ci_low, ci.ci_high, p, ci.n_seeds, ci.n_trials, ci.levels)
+
+
+def unit_bootstrap_ci(units: np.ndarray, statistic, *, n_boot: int = 1000, level: float = 0.95,
+                      rng: Rng = 0) -> tuple[float, float]:
+    """Expanded-percentile CI of ``statistic(units[idx])`` over ``n_boot`` resamples of the rows of
+    ``units`` (independent top-level units, e.g. paired flights: every column of a row travels with it),
+    with the tail of :func:`expanded_tail` for n = len(units). Non-finite replicates are dropped; fewer
+    than two units or no finite replicate: (NaN, NaN). Used for statistics that are not means (the
+    ladder's Kendall τ), so that every interval of a report comes from this module."""
+    _check(n_boot, level)
+    units = np.asarray(units)
+    n = len(units)
+    if n < 2:
+        return float("nan"), float("nan")
+    gen = np.random.default_rng(rng)
+    boots = np.array([statistic(units[gen.integers(0, n, n)]) for _ in range(int(n_boot))], dtype=float)
+    boots = boots[np.isfinite(boots)]
+    if not len(boots):
+        return float("nan"), float("nan")
+    tail = expanded_tail(level, n)
+    lo, hi = np.quantile(boots, [tail, 1.0 - tail])
+    return float(lo), float(hi)
 
 
 # ---- multiple comparisons -----------------------------------------------------------------------

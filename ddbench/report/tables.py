@@ -1,4 +1,4 @@
-"""Paper-shaped result tables: mean ± 95 % bootstrap CI per cell, best in bold, paired Wilcoxon p.
+"""Paper-shaped result tables: mean ± 95 % two-level bootstrap CI per cell, best in bold, paired test p.
 
 Input is a task-matrix run directory (``records.parquet``, optional ``prediction.parquet``,
 ``task.json``). The table shape follows ``task.json["table"]``:
@@ -11,9 +11,11 @@ Input is a task-matrix run directory (``records.parquet``, optional ``prediction
   :mod:`ddbench.report.blocks`).
 * ``"generic"``: rows = methods, columns = every combination of the axes that vary.
 
-Cell statistics (see :mod:`ddbench.report.stats`): mean over trials, percentile-bootstrap CI of the
-mean, crash / failure counts, and the two-sided paired Wilcoxon signed-rank p-value of the row
-against the reference method (DM-AC) in the same column, paired by trial.
+Cell statistics (all from :mod:`ddbench.report.protocol`, the one statistics module): the mean over
+training seeds of the per-seed trial means with its two-level (seeds, then trials) expanded-percentile
+bootstrap CI, crash / failure counts, and the two-sided paired two-level bootstrap p-value of the row
+against the reference method in the same column (paired by training seed and trial), Holm-corrected
+over the table.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ RECORD_COLUMNS = ("method", "trajectory", "payload", "speed", "wind", "trial", "
 PREDICTION_COLUMNS = ("method", "trajectory", "flight", "pred_rmse_n")
 METHOD_ORDER = ("Nominal-AC", "PID", "L1", "INDI-AC", "Ridge-AC", "GP-AC", "DNN-AC", "GPT-AC", "DM-AC")
 #: upper-bound rows, listed after every other row (the reference method included)
-LAST_ROWS = ("Oracle-AC",)
+LAST_ROWS = ("Oracle-delayed-AC", "Oracle-AC")
 FORMATS = {"md": ".md", "latex": ".tex", "csv": ".csv"}
 TABLE_KINDS = ("I", "II", "generic")
 NO_WIND = {"", "none", "calm", "no", "off", "zero", "nan", "0", "0.0"}
@@ -113,6 +115,8 @@ class TableData:
     paired: dict[tuple[str, str], pd.Series] = field(default_factory=dict, repr=False)
     #: row -> the model type it flies ("" for a controller without a model), when the data say so
     models: dict[str, str] = field(default_factory=dict)
+    #: row -> the controller it flies, when the data say so (the ladder's model-insensitive flags)
+    controllers: dict[str, str] = field(default_factory=dict)
     #: the pairing keys start with ``train_seed`` (records of several training seeds)
     seeded: bool = False
     n_boot: int = 2000
@@ -121,6 +125,9 @@ class TableData:
     interval: bool = False
     #: rows flown once for every training seed (their intervals and tests are over trials)
     shared: set[str] = field(default_factory=set)
+    #: (row, column.key) -> the sorted ``cell_id`` values of the records behind the cell (empty when the
+    #: data have no ``cell_id``, e.g. prediction rows): how a report finds the cell's saved flights
+    cell_ids: dict[tuple[str, str], list[str]] = field(default_factory=dict, repr=False)
 
     def cell(self, row: str, column: str) -> Cell | None:
         """Cell by row name and column key or label (first match)."""
@@ -275,6 +282,7 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
     cells: dict[tuple[str, str], Cell] = {}
     paired: dict[tuple[str, str], pd.Series] = {}
     groups = {k: g for k, g in df.groupby(["_row", "_col"], sort=False)}
+    cell_ids = {k: sorted(g["cell_id"].astype(str).unique()) for k, g in groups.items()} if "cell_id" in df else {}
     for col in columns:
         for r in row_names:
             sub = groups.get((r, col.key))
@@ -320,13 +328,14 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
     if reference is not None and not ref_present:
         notes.append(f"Reference method {reference} is not in the data: no paired tests.")
     used_rows = [r for r in row_names if any((r, c.key) in cells for c in columns)]
-    models = {}
-    if "model" in df.columns:
-        for r, g in df.groupby("_row"):
-            models[str(r)] = str(g["model"].fillna("").astype(str).iloc[0])
+    models, controllers = {}, {}
+    for key, into in (("model", models), ("controller", controllers)):
+        if key in df.columns:
+            for r, g in df.groupby("_row"):
+                into[str(r)] = str(g[key].fillna("").astype(str).iloc[0])
     return TableData(name=name, title=title, rows=used_rows, columns=columns, cells=cells,
                      reference=reference if ref_present else None, footnotes=notes, paired=paired,
-                     models=models, seeded=seeded, n_boot=n_boot, seed=seed, shared=shared)
+                     models=models, controllers=controllers, seeded=seeded, n_boot=n_boot, seed=seed, shared=shared, cell_ids=cell_ids)
 
 
 def _score(mean: float, better) -> float:
@@ -427,7 +436,9 @@ def crash_table(table: TableData, *, name: str = "crash-rate", title: str | None
         cells[(r, key)] = Cell(c.crashed / n if n else float("nan"), lo, hi, n, total=c.total,
                                failed=c.failed, infeasible=c.infeasible, n_seeds=c.n_seeds)
     return TableData(name=name, title=title or f"{table.title}: crash rate", rows=list(table.rows), columns=cols,
-                     cells=cells, reference=None, models=dict(table.models), interval=True,
+                     cells=cells, reference=None, models=dict(table.models),
+                     controllers=dict(table.controllers), interval=True,
+                     cell_ids=dict(table.cell_ids),
                      footnotes=["Cell: crashed / flown trials (feasible, not failed) [95% Wilson interval]."])
 
 
@@ -491,15 +502,18 @@ def adaptation_table(records: pd.DataFrame, metric: str = "rmse_m", reference: s
 
 def hstack(tables: Sequence[TableData], groups: Sequence[str], *, name: str, title: str) -> TableData:
     """Put tables side by side; each table's columns go under its ``groups`` header."""
-    columns, cells, notes, paired, models = [], {}, [], {}, {}
+    columns, cells, notes, paired, models, cell_ids, controllers = [], {}, [], {}, {}, {}, {}
     for i, (t, g) in enumerate(zip(tables, groups)):
         models.update(t.models)
+        controllers.update(t.controllers)
         for c in t.columns:
             key = f"{i}:{c.key}"
             columns.append(replace(c, key=key, group=f"{g}: {c.group}" if c.group else g))
             for r in t.rows:
                 if (r, c.key) in t.cells:
                     cells[(r, key)] = t.cells[(r, c.key)]
+                if (r, c.key) in t.cell_ids:
+                    cell_ids[(r, key)] = t.cell_ids[(r, c.key)]
                 if (r, c.key) in t.paired:
                     paired[(r, key)] = t.paired[(r, c.key)]
         shared = [n for n in t.footnotes if all(n in o.footnotes for o in tables)]
@@ -509,8 +523,10 @@ def hstack(tables: Sequence[TableData], groups: Sequence[str], *, name: str, tit
     rows = order_methods({r for t in tables for r in t.rows}, refs[0] if refs else None)
     return TableData(name=name, title=title, rows=rows, columns=columns, cells=cells,
                      reference=refs[0] if refs else None, footnotes=notes, paired=paired, models=models,
+                     controllers=controllers,
                      seeded=any(t.seeded for t in tables), n_boot=tables[0].n_boot if tables else 2000,
-                     seed=tables[0].seed if tables else 0, shared=set().union(*(t.shared for t in tables)))
+                     seed=tables[0].seed if tables else 0, shared=set().union(*(t.shared for t in tables)),
+                     cell_ids=cell_ids)
 
 
 # ---- rendering ----------------------------------------------------------------------------------
@@ -564,6 +580,15 @@ def _cell_parts(cell: Cell | None, d: int, latex: bool, interval: bool = False) 
     return main, extras
 
 
+def format_cells(table: TableData, latex: bool = False) -> dict[tuple[str, str], tuple[str, list[str]]]:
+    """(row, column.key) -> (main text, flags) of every row × column of ``table``: the mean ± CI (or "—")
+    with the column's decimals, and the flags shown in brackets (n=1, p, seeds, crashed, …). The one
+    formatting of a cell that the Markdown, LaTeX and HTML renderers share."""
+    dec = {c.key: _decimals(table, c) for c in table.columns}
+    return {(r, c.key): _cell_parts(table.cells.get((r, c.key)), dec[c.key], latex=latex, interval=table.interval)
+            for r in table.rows for c in table.columns}
+
+
 def _md_escape(s: str) -> str:
     return str(s).replace("|", "\\|")
 
@@ -587,12 +612,12 @@ def render_markdown(table: TableData) -> str:
     lines = [f"**{_md_escape(table.title)}**", "",
              "| " + " | ".join(header) + " |",
              "|" + "---|" + "---:|" * len(cols)]
-    dec = {c.key: _decimals(table, c) for c in cols}
+    text = format_cells(table)
     for r in table.rows:
         out = [_md_escape(r)]
         for c in cols:
             cell = table.cells.get((r, c.key))
-            main, extras = _cell_parts(cell, dec[c.key], latex=False, interval=table.interval)
+            main, extras = text[(r, c.key)]
             txt = f"**{main}**" if cell is not None and cell.best else main
             out.append(txt + (f" ({'; '.join(extras)})" if extras else ""))
         lines.append("| " + " | ".join(out) + " |")
@@ -627,12 +652,12 @@ def render_latex(table: TableData) -> str:
     lines.append(" & ".join([latex_escape(table.row_header)] + [latex_escape(c.label) for c in cols])
                  + r" \\")
     lines.append(r"\midrule")
-    dec = {c.key: _decimals(table, c) for c in cols}
+    text = format_cells(table, latex=True)
     for r in table.rows:
         out = [latex_escape(r)]
         for c in cols:
             cell = table.cells.get((r, c.key))
-            main, extras = _cell_parts(cell, dec[c.key], latex=True, interval=table.interval)
+            main, extras = text[(r, c.key)]
             txt = rf"\textbf{{{main}}}" if cell is not None and cell.best else main
             if extras:
                 txt += rf" {{\scriptsize ({'; '.join(extras)})}}"
@@ -842,6 +867,7 @@ def make_tables(run_dir: str | Path, fmt: str | Sequence[str] = "md", n_boot: in
     first format, with the verdict section under ``"verdict"`` and the aggregates under
     ``"aggregates"``. ``tables``: the run's :func:`build_tables` with the same ``n_boot`` and
     ``seed``, when the caller has them already."""
+    from ddbench.eval.ladder import insensitive_controllers
     from ddbench.io import write_json
     from ddbench.report.aggregates import write_aggregates  # rliable-style aggregates over the cells
     from ddbench.report.verdict import render_verdicts_markdown, table_verdicts
@@ -859,7 +885,7 @@ def make_tables(run_dir: str | Path, fmt: str | Sequence[str] = "md", n_boot: in
         for f, text in texts.items():
             write_text(run_dir / "tables" / f"{t.name}{FORMATS[f]}", text)
         out[t.name] = texts[fmts[0]]
-        vs = table_verdicts(t)
+        vs = table_verdicts(t, insensitive_controllers(run_dir))
         if vs:
             verdicts[t.name] = [v.to_dict() for v in vs]
             sections.append(render_verdicts_markdown(t, vs))

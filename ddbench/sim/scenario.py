@@ -131,6 +131,10 @@ class Scenario(StrictModel):
     rotor_loss: RotorLossSpec | None = None
     battery: BatterySpec | None = None
     cable_payload: CablePayloadSpec | None = None
+    #: kg: the mass every controller and the residual H = u − m̄ p̈ are told (m̄), when it is not the
+    #: vehicle's own (None). Only the ``mass-mismatch`` scenario sets it: the paper's m̄ = 1 kg on the
+    #: 1.545 kg Iris. The simulated vehicle and the oracle keep the true mass.
+    nominal_mass: PositiveFloat | None = None
 
 
 def scenario_names() -> list[str]:

@@ -105,7 +105,9 @@ class QuadSim:
         scale0 = self.motor_efficiency * self.density_scale
 
         # ---- wind --------------------------------------------------------------------------
-        wm = make_wind(wind if wind is not None else sc.wind)
+        # the flight's wind replaces the scenario's; None and "none" (the default of a task cell and of
+        # `fly`) fly the scenario's own wind (still air when it names none): one rule for every caller
+        wm = make_wind(sc.wind if wind is None or (isinstance(wind, str) and wind == "none") else wind)
         if sc.gust_regimes is not None:
             gr = sc.gust_regimes
             wm = SumWind([wm, MarkovWind([make_wind(r, f"scenario {sc.name}: gust_regimes.regimes.{i}")
@@ -400,6 +402,23 @@ class QuadSim:
     def truth(self) -> State:
         """True p, v, q, omega; a = mean true acceleration over the last outer period."""
         return self._truth_state(self._a_true)
+
+    def forces_now(self) -> tuple[np.ndarray, np.ndarray]:
+        """(f_thrust, f_other), each (B, 3) world N: the rotor thrust force and every other force on the
+        vehicle (rotor and body drag, impulses) of the latest physics step, i.e. at the state an outer
+        controller sees now (one physics step, ``dt``, old), not averaged over the period like
+        ``f_thrust``/``f_aero``. A cable payload's pull is only known per period (momentum balance), so its
+        latest period mean is added to f_other. Crashed trials: zeros."""
+        st = self.state
+        f_thrust = np.array(st.force_thrust, dtype=float)
+        f_other = np.array(st.force_aero, dtype=float)
+        if self._plan.with_ext:
+            f_other += st.force_ext
+        if self.cable_mass:
+            f_other += self.f_cable
+        f_thrust[self.crashed] = 0.0
+        f_other[self.crashed] = 0.0
+        return f_thrust, f_other
 
     def check_crash(self, ref_p: np.ndarray) -> np.ndarray:
         """Mark live trials farther than 1.5 m from ref_p, (B, 3) or one (3,) for all, as crashed now;

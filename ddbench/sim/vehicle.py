@@ -87,6 +87,25 @@ class BladeGeometry(StrictModel):
         return self
 
 
+class PositionLoopSpec(StrictModel):
+    """The closed-loop specification every position controller's gains derive from
+    (:mod:`ddbench.control.spec`): per axis (x, y, z) the bandwidth ω (rad/s) and damping ζ of the
+    error dynamics ë + 2ζω ė + ω² e = 0 per kilogram, and the PID's integral pole at r·ω."""
+
+    #: rad/s; the vehicle files choose it by a 45° phase margin at their measured attitude-loop delay
+    bandwidth: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (1.6, 1.6, 1.6)
+    #: ζ ≥ 1: the sliding law's s = ė + Φe with m̄ṡ = −Λs has real poles only
+    damping: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    integral_ratio: float = Field(0.25, gt=0, lt=1)         # r: PID's integral pole at r·ω
+
+    @model_validator(mode="after")
+    def _damped(self) -> "PositionLoopSpec":
+        if min(self.damping) < 1.0:
+            raise ValueError(f"position_loop.damping must be >= 1 on every axis (got {list(self.damping)}): the "
+                             "sliding controllers' poles -Phi and -Lambda/m are real")
+        return self
+
+
 class Vehicle(StrictModel):
     name: str
     mass: PositiveFloat                                   # kg
@@ -107,6 +126,7 @@ class Vehicle(StrictModel):
     bem: BladeGeometry | None = None
     rotors: list[Rotor] = Field(min_length=3)
     inner_loop: InnerLoopGains = Field(default_factory=InnerLoopGains)
+    position_loop: PositionLoopSpec = Field(default_factory=PositionLoopSpec)
     #: added payload (kg), included in ``mass``; informational
     payload_kg: float = Field(default=0.0, ge=0)
 
