@@ -195,6 +195,8 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         vehicle: str = typer.Option("iris", help="iris or a vehicle TOML"),
         seed: int = typer.Option(0), trials: int = typer.Option(1, min=1, help="lockstep trials (seed, seed+1, …)"),
         gains: str = typer.Option("spec", help="controller gain preset: spec (from the vehicle's [position_loop]) | paper | reference-code"),
+        gain: list[str] = typer.Option([], "--gain", help="NAME=VALUE: a controller keyword over the preset, "
+                                       "e.g. --gain kp=[4,4,6] --gain ki_max=20 (repeatable; a TOML value)"),
         reuse: int = typer.Option(1, min=1, help="predictions used from one model sample"),
         payload_step: Optional[str] = typer.Option(None, help="TIME:KG mid-flight payload change, e.g. 10:0.4"),
         out: Optional[Path] = typer.Option(None, help="folder for the flight log(s) and plot"),
@@ -217,7 +219,8 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
     # the task loader's validation (ddbench.eval.validate): one line naming the option, before any work
     spec = check_fly({"trajectory": trajectory, "speed": speed, "duration": duration, "payload": payload,
                       "wind": wind, "scenario": scenario, "vehicle": vehicle, "payload_events": events,
-                      "reuse": reuse}, controller=controller, gains=gains, has_model=checkpoint is not None)
+                      "reuse": reuse}, controller=controller, gains=gains, has_model=checkpoint is not None,
+                     params=parse_gains(gain))
     if model is not None and checkpoint is None:
         from ddbench import registry
 
@@ -238,7 +241,7 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         from ddbench.device import resolve_device
 
         resolve_device(device, ("cpu", "cuda"))   # a bad --device is an error even without a model
-    ctrl = build_controller(controller, gains, has_model=mdl is not None)
+    ctrl = build_controller(controller, gains, parse_gains(gain), has_model=mdl is not None)
     _out_dir(out)
     with _progress() as prog:                      # over simulated seconds
         task = prog.add_task("flight (sim s)", total=spec.duration or None)
@@ -278,7 +281,29 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
     emit(obj, as_json, human)
 
 
+def parse_gains(items: list[str]) -> dict[str, Any]:
+    """``--gain NAME=VALUE`` options as controller keywords; VALUE is a TOML value (number, list, string)."""
+    import tomllib
+
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name.isidentifier():
+            raise UserError(f"--gain {item!r}: expected NAME=VALUE, e.g. --gain kp=[4,4,6]")
+        try:
+            out[name] = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[name] = text.strip()           # a bare word: the controller's own validation judges it
+    return out
+
+
 # ---- data --------------------------------------------------------------------------------------
+SMOOTHER_HELP = ("how the acceleration a is obtained: logged (the log's own columns; default when it has them) | "
+                 "kalman-rts (Kalman/RTS smoother on velocity; default otherwise) | savgol (Savitzky-Golay "
+                 "derivative of velocity) | gradient (central differences); recorded in the flights' metadata")
+
+
 @data_app.command("collect")
 def data_collect(spec: Optional[Path] = typer.Option(None, help="collect spec TOML"),
                  preset: Optional[str] = typer.Option(None, help="paper-train | paper-test | quick-train | …"),
@@ -308,22 +333,103 @@ def data_import(file: Path = typer.Argument(..., help="ULog, CSV or Parquet flig
                 vehicle: Optional[str] = typer.Option(None, help="vehicle name or TOML (its mass converts thrust "
                                                       "and is m̄'s default; ULog default iris)"),
                 mass: Optional[float] = typer.Option(None, help="vehicle mass, kg (overrides mapping and vehicle)"),
-                rate: float = typer.Option(30.0, help="resample rate, Hz"),
+                rate: Optional[float] = typer.Option(None, help="resample rate, Hz (default: the log's own rate, "
+                                                     "1 / median dt of its time stamps)"),
                 m_bar: Optional[float] = typer.Option(None, help="nominal mass m̄, kg (default: the vehicle mass)"),
                 hover_thrust: Optional[float] = typer.Option(None, help="normalised hover thrust (csv, kind normalised)"),
                 align: Optional[str] = typer.Option(None, help="next: H_t = u_t - m̄ a_(t+1) (default) | same: u_t - m̄ a_t"),
+                smoother: Optional[str] = typer.Option(None, help=SMOOTHER_HELP),
+                target_column: Optional[str] = typer.Option(None, help=(
+                    "csv/parquet: a logged force (N, world) as the target H instead of u - m̄ a: a vector "
+                    "column NAME (NAME_x/_y/_z, NAME.x/.y/.z, NAME[0..2] or \"[fx, fy, fz]\" cells) or X,Y,Z")),
+                target_kind: str = typer.Option("external", help=(
+                    "external: the column is the external force f on the vehicle, H = m̄ g ẑ - f | "
+                    "residual: the column is H itself")),
+                thrust_model: Optional[Path] = typer.Option(None, help="thrust model JSON from `ddbench data identify` "
+                                                            "(T = sum f(motor command), replaces the mapping's/ULog's)"),
                 whole_log: bool = typer.Option(False, help="ULog: keep ground time too (default: airborne runs only)"),
                 out: Path = typer.Option(...), as_json: bool = typer.Option(False, "--json")) -> None:
-    """Import a real flight log into the flight-log format (same as simulated flights)."""
-    from ddbench.data.importers import import_to_dir
+    """Import a real flight log into the flight-log format (same as simulated flights).
+
+    The resample rate, the acceleration smoother, the thrust conversion and the target used are printed
+    and recorded in each flight's metadata (rate_source, smoother, thrust_source, H_source)."""
+    from ddbench.data.importers import import_log, save_logs
 
     _file_arg(file, f"a {fmt} flight log file")
 
     kw = {"airborne_only": False} if whole_log else {}
     _out_dir(out)
-    paths = import_to_dir(file, fmt, out, vehicle=vehicle, mapping=mapping, rate_hz=rate, m_bar=m_bar, mass=mass,
-                          hover_thrust=hover_thrust, align=align, **kw)
-    emit({"files": [str(p) for p in paths]}, as_json, "\n".join(f"wrote {p}" for p in paths))
+    logs = import_log(file, fmt, vehicle=vehicle, mapping=mapping, rate_hz=rate, m_bar=m_bar, mass=mass,
+                      hover_thrust=hover_thrust, align=align, smoother=smoother, target_column=target_column,
+                      target_kind=target_kind, thrust_model=thrust_model, **kw)
+    paths = save_logs(logs, file, out)
+    keys = ("rate_hz", "rate_source", "smoother", "smoother_source", "a_source", "thrust_source", "H_source",
+            "target_vs_derived_rmse_n")
+    flights = [{"file": str(p), **{k: lg.meta.get(k) for k in keys}} for p, lg in zip(paths, logs)]
+    lines = []
+    for f in flights:
+        lines.append(f"wrote {f['file']}: {f['rate_hz']:.6g} Hz ({f['rate_source']}), smoother {f['smoother']} "
+                     f"({f['smoother_source']}), thrust {f['thrust_source']}, target {f['H_source']}")
+        if f["target_vs_derived_rmse_n"]:
+            d = f["target_vs_derived_rmse_n"]
+            lines.append(f"  logged target vs derived u - m̄ a: RMS difference x {d['x']:.3f}, y {d['y']:.3f}, "
+                         f"z {d['z']:.3f} N")
+    emit({"files": [str(p) for p in paths], "flights": flights}, as_json, "\n".join(lines))
+
+
+@data_app.command("identify")
+def data_identify(logs: list[Path] = typer.Argument(..., help="flight logs: raw logs with --format (imported "
+                                                    "in memory), else imported flight-log Parquet files or folders"),
+                  fmt: Optional[str] = typer.Option(None, "--format", help="ulog | csv | parquet (raw logs)"),
+                  mapping: Optional[Path] = typer.Option(None, help="column-mapping TOML (csv/parquet)"),
+                  vehicle: Optional[str] = typer.Option(None, help="vehicle name or TOML (its mass)"),
+                  mass: Optional[float] = typer.Option(None, help="vehicle mass, kg (default: the import's)"),
+                  rate: Optional[float] = typer.Option(None, help="resample rate, Hz (default: the log's own)"),
+                  smoother: Optional[str] = typer.Option(None, help=SMOOTHER_HELP),
+                  fit: str = typer.Option("poly", "--fit", help="poly: T = sum_i f(s_i), f a polynomial of "
+                                          "--degree | kf: T = k_f sum_i s_i^2"),
+                  degree: int = typer.Option(2, help="polynomial degree (poly)"),
+                  min_height: Optional[float] = typer.Option(None, help="use rows at least this many m above the "
+                                                             "flight's lowest point (against ground contact)"),
+                  trim: float = typer.Option(0.0, help="drop this many s at each end of every flight"),
+                  out: Optional[Path] = typer.Option(None, help="write the thrust model JSON here (for "
+                                                     "`data import --thrust-model`)"),
+                  as_json: bool = typer.Option(False, "--json")) -> None:
+    """Identify the thrust model T(motor commands) by least squares, T_meas = m · b3·(a + g z), and
+    report its fit error (RMSE N, R²) beside the thrust the import used."""
+    from ddbench.data.importers.thrust_id import identify
+
+    flights = []
+    if fmt is not None:
+        from ddbench.data.importers import import_log
+
+        for f in logs:
+            _file_arg(f, f"a {fmt} flight log file")
+            flights += import_log(f, fmt, vehicle=vehicle, mapping=mapping, rate_hz=rate, mass=mass,
+                                  smoother=smoother)
+    else:
+        from ddbench.data.flightlog import FlightLog, load_logs
+
+        if mapping is not None or vehicle is not None or rate is not None or smoother is not None:
+            raise UserError("--mapping/--vehicle/--rate/--smoother apply to raw logs: give --format too")
+        for f in logs:
+            if f.is_dir():
+                flights += load_logs(f)
+            elif f.suffix == ".parquet":
+                flights.append(FlightLog.load(f))
+            else:
+                raise UserError(f"{f}: not an imported flight log (.parquet or a folder); for a raw log give "
+                                f"--format ulog|csv|parquet")
+    _out_dir(out, file=True)
+    model = identify(flights, fit, degree, mass=mass, min_height=min_height, trim_s=trim)
+    if out is not None:
+        model.save(out)
+    r, imp = model.fit, model.fit["imported_thrust"]
+    human = (f"{model.equation()}\nfit over {r['samples']} samples of {r['flights']} flight(s): RMSE {r['rmse_n']:.4f} N, "
+             f"R² {r['r2']:.4f} (measured thrust {r['thrust_mean_n']:.3f} ± {r['thrust_std_n']:.3f} N)\n"
+             f"thrust the import used: RMSE {imp['rmse_n']:.4f} N, R² {imp['r2']:.4f}, bias {imp['bias_n']:+.4f} N"
+             + (f"\nwrote {out}" if out is not None else ""))
+    emit({**model.to_dict(), "equation": model.equation(), "out": str(out) if out else None}, as_json, human)
 
 
 @data_app.command("show")
@@ -448,8 +554,9 @@ def eval_prediction(models: list[Path] = typer.Option(..., "--models", help="che
                                                               "(default: the first checkpoint's training data)"),
                     device: Optional[str] = typer.Option(None, help="cpu | cuda | auto (default auto: a GPU when torch sees one)"),
                     as_json: bool = typer.Option(False, "--json")) -> None:
-    """Prediction RMSE (N), energy score, CRPS, 90% coverage and MMD of each model on held-out flights,
-    beside the nominal / indi / ridge references, and RMSE per horizon step (1, 4, 8, 16, 64)."""
+    """Prediction RMSE (N; 3-D norm and per axis x/y/z), energy score, CRPS, 90% coverage and MMD of each
+    model on held-out flights, beside the nominal / indi / ridge references, and RMSE per horizon step
+    (1, 4, 8, 16, 64). The model column reads ckpt:<folder> for a checkpoint, the name for a reference."""
     from ddbench.eval.prediction import HORIZON_STEPS, evaluate, summary
 
     _out_dir(out, file=True)
@@ -461,15 +568,18 @@ def eval_prediction(models: list[Path] = typer.Option(..., "--models", help="che
         write_text(out, df.to_csv(index=False))
     summ = summary(df)
     steps = [k for k in HORIZON_STEPS if any(f"rmse_h{k}" in r for r in summ.values())]
-    lines = ["| model | RMSE (N) | zero | ES | CRPS x/y/z | cov90 | MMD | " + " | ".join(f"RMSE@{k}" for k in steps) + " |",
-             "|---|---|---|---|---|---|---|" + "---|" * len(steps)]
+    lines = ["| model | RMSE (N) | RMSE x/y/z | zero | ES | CRPS x/y/z | cov90 | MMD | "
+             + " | ".join(f"RMSE@{k}" for k in steps) + " |",
+             "|---|---|---|---|---|---|---|---|" + "---|" * len(steps)]
 
     def f(v, d=4):
         return f"{v:.{d}f}" if v is not None and np.isfinite(v) else "—"
 
     for ck, r in summ.items():
         label = r["model"] + (" (reference)" if ck.startswith("reference:") else "")
-        lines.append(f"| {label} | {f(r['pred_rmse_n'])} | {f(r['zero_rmse_n'])} | "
+        lines.append(f"| {label} | {f(r['pred_rmse_n'])} | "
+                     f"{f(r.get('pred_rmse_x'), 3)}/{f(r.get('pred_rmse_y'), 3)}/{f(r.get('pred_rmse_z'), 3)} | "
+                     f"{f(r['zero_rmse_n'])} | "
                      f"{f(r['energy_score'])} | {f(r['crps_x'], 3)}/{f(r['crps_y'], 3)}/{f(r['crps_z'], 3)} | "
                      f"{f(r['coverage90'], 2)} | {f(r['mmd'])} | " + " | ".join(f(r.get(f"rmse_h{k}")) for k in steps) + " |")
     emit({"models": summ}, as_json, "\n".join(lines))
@@ -553,6 +663,8 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
                                                                         "with 0..N-1"),
                 lockstep: bool = typer.Option(True, help="fly the trials of a cell in lockstep (one model call per step)"),
                 models_preset: Optional[str] = typer.Option(None, help="override every model's preset (paper | cpu | tiny)"),
+                threads: int = typer.Option(1, "--threads", min=1, help="torch threads of each worker (workers × "
+                                            "threads should not exceed the cores)"),
                 as_json: bool = typer.Option(False, "--json")) -> None:
     """Run a task matrix (cells × trials) and print its table."""
     from ddbench.eval.matrix import run_matrix
@@ -587,7 +699,8 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
             return lambda cell_id: prog.advance(holder["t"])
 
         summ = run_matrix(cfg, out, executor=executor, workers=workers, resume=resume, address=address,
-                          cache=cache, log=_log, progress_factory=factory, debug=_STATE["debug"], lockstep=lockstep)
+                          cache=cache, log=_log, progress_factory=factory, debug=_STATE["debug"], lockstep=lockstep,
+                          threads=threads)
     from ddbench.report.tables import make_tables
 
     tables = make_tables(out, "md")
@@ -791,6 +904,39 @@ def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repe
     if fmt == "csv":
         text = res.per_segment.to_csv(index=False)
     emit(obj, as_json, text)
+
+
+@app.command()
+def calibrate(targets: Path = typer.Argument(..., help="force-statistics TOML (e.g. "
+                                             "ddbench/tasks/calibration/wind-tunnel.toml, or its name)"),
+              out: Path = typer.Option(..., help="folder for calibration.json and calibration.png"),
+              workers: int = typer.Option(1, min=1, help="processes flying the calibration flights"),
+              as_json: bool = typer.Option(False, "--json")) -> None:
+    """Fit a task's vehicle drag, still-air offset and fan turbulence to real force statistics (never to a
+    tracking result), verify on fresh seeds, and write calibration.json + a figure of simulated vs target."""
+    import tempfile
+
+    from ddbench.eval import calibrate as cal
+    from ddbench.eval.task import builtin_tasks_dir
+
+    if not targets.is_file() and (builtin_tasks_dir() / "calibration" / f"{targets}.toml").is_file():
+        targets = builtin_tasks_dir() / "calibration" / f"{targets}.toml"
+    _file_arg(targets, "a force-statistics TOML")
+    tg = cal.load_targets(targets)
+    cal.Setup(tg)                                  # the task, its winds and method exist: before any output
+    _out_dir(out)
+    with tempfile.TemporaryDirectory(prefix="ddbench-calibrate-") as tmp:
+        record = cal.calibrate(tg, Path(tmp), workers=workers, log=_log)
+    files = cal.write_outputs(record, out)
+    lines = [f"{r['wind']:>18} {r['statistic']:>12}: simulated {r['simulated']:+.3f}, target {r['target']}, "
+             f"{'met' if r['met'] else 'MISSED'}" for r in record["checks"]]
+    lines.append(f"vehicle {record['vehicle']}: " + ", ".join(f"{k} = {v}" for k, v in record["vehicle_fields"].items()))
+    lines += [f"wind {n}: {w}" for n, w in record["winds"].items()]
+    lines += [f"wrote {p}" for p in files.values()]
+    emit({"all_met": record["all_met"], "checks": record["checks"], "vehicle_fields": record["vehicle_fields"],
+          "winds": record["winds"], "files": [str(p) for p in files.values()]}, as_json, "\n".join(lines))
+    if not record["all_met"]:
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -266,7 +266,7 @@ def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> list:
     jobs = []
     for name, cfg in cfgs.items():
         if used_models(cfg):
-            data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log)
+            data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log, cfg.rate_hz)
             jobs += [replace(j, label=f"{j.label} for {name}")
                      for j in train_jobs(cfg, data_dir, cache, training_data_dirs(cfg, cache, log))]
     train_missing(jobs, log, workers)

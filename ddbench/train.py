@@ -70,6 +70,9 @@ def train_model(name: str, data: str | Path, preset: str = "tiny", *, out: str |
     np.random.seed(seed % 2**32)
     cfg = {"seed": seed, **(config or {})}
     model = build_model(name, preset, horizon, **cfg)
+    check = getattr(model, "check_features", None)
+    if callable(check):                  # a model that reads given features: refuse a list without them now
+        check(features or FeatureSpec())
     component = registry.models.info(name)
     model.to_device(resolve_device(device, tuple(model.devices)))
     ds = dataset if dataset is not None else load_dataset(data, model.horizon, seed=seed, val_split=val_split,

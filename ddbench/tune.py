@@ -120,18 +120,17 @@ def gains_from_factors(center: dict[str, Any], params: list[Param], factors: dic
 def training_flights(cfg, flights: int | None = None) -> tuple[list[dict[str, Any]], list[str]]:
     """(the planned training flights to tune on, the names of those dropped for flying a test
     trajectory). ``flights``: an evenly spread fixed subset of that many."""
-    from ddbench.data.collect import PRESETS, load_spec, plan
+    from ddbench.data.collect import plan, resolve_spec
     from ddbench.eval.task import conditions
 
     if cfg.training.collect is None:
         raise UserError(f"tune: task '{cfg.name}': [training] collect is required (a collect preset or spec "
                         "TOML): tuning flies the training trajectories it lists")
-    c = cfg.training.collect
-    spec = load_spec(preset=c) if c in PRESETS else load_spec(spec=c)
+    spec = resolve_spec(cfg.training.collect, cfg.rate_hz)
     test = {cond["trajectory"] for cond in conditions(cfg)}
     pred = cfg.prediction.collect if cfg.prediction is not None else None
     if pred is not None:                      # the held-out flights of the prediction evaluation
-        test |= {f["trajectory"] for f in plan(load_spec(preset=pred) if pred in PRESETS else load_spec(spec=pred))}
+        test |= {f["trajectory"] for f in plan(resolve_spec(pred, cfg.rate_hz))}
     planned = plan(spec)
     keep = [f for f in planned if f["trajectory"] not in test]
     dropped = [f["name"] for f in planned if f["trajectory"] in test]
@@ -237,7 +236,7 @@ def _checkpoint(cfg, method: str, cache: Path, log: Log, train_seed: int | None)
     from ddbench.eval.task import training_spec
 
     tspec = training_spec(cfg, ms.model)                  # [training], or the model's [training_sets] entry
-    data_dir = ensure_data(tspec.collect, tspec.dataset, cache, log)
+    data_dir = ensure_data(tspec.collect, tspec.dataset, cache, log, cfg.rate_hz)
     sets = {cfg.models[ms.model].training: data_dir} if cfg.models[ms.model].training else None
     mseed = model_seed(ms.model, cfg, train_seed)
     jobs = [j for j in train_jobs(cfg, data_dir, cache, sets, models=[ms.model]) if j.train_seed == mseed]
@@ -254,7 +253,7 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
     from optuna.storages.journal import JournalFileBackend
 
     from ddbench import registry
-    from ddbench.data.collect import PRESETS, load_spec
+    from ddbench.data.collect import resolve_spec
     from ddbench.eval.matrix import build_controller, default_cache
     from ddbench.eval.task import TaskConfig, load_task
     from ddbench.io import write_json
@@ -279,8 +278,7 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
     if n_total < 1:
         raise UserError(f"--budget {budget}: one trial flies {k} training flights; give --budget >= {k} "
                         "or fewer --flights")
-    c = cfg.training.collect
-    spec = load_spec(preset=c) if c in PRESETS else load_spec(spec=c)
+    spec = resolve_spec(cfg.training.collect, cfg.rate_hz)
 
     ts = tuning_train_seed(cfg, method, train_seed)
     ckpt = _checkpoint(cfg, method, Path(cache) if cache is not None else default_cache(), log, ts)

@@ -87,7 +87,8 @@ def sim_csv(tmp_path_factory):
 def test_vector_csv_without_acceleration_imports_with_given_mass(sim_csv, capsys, tmp_path):
     d, truth, mass = sim_csv
     code, _, err = _cli(capsys, "data", "import", str(d / "flight.csv"), "--format", "csv", "--mapping",
-                        str(d / "map.toml"), "--mass", str(mass), "--out", str(tmp_path / "logs"), "--json")
+                        str(d / "map.toml"), "--mass", str(mass), "--rate", "30", "--out", str(tmp_path / "logs"),
+                        "--json")   # --rate: the grid is the exact 30 Hz one (inferred, ms stamps give 30.0003 Hz)
     assert code == 0, err
     (log,) = load_logs(tmp_path / "logs")
     assert log.meta["mass"] == mass and log.m_bar == mass and log.meta["mass_source"] == "--mass"

@@ -43,8 +43,8 @@ def cli(*args):
 
 
 @pytest.mark.parametrize("kw, expect", [
-    ({"payload": "nan"}, "matrix[0].payloads: nan is not a finite number; expected 0 <= payload <= 2"),
-    ({"payload": "-1.0"}, "matrix[0].payloads: -1.0 is out of range; expected 0 <= payload <= 2"),
+    ({"payload": "nan"}, "matrix[0].payloads: nan is not a finite number; expected 0 <= payload <= 100"),
+    ({"payload": "-1.0"}, "matrix[0].payloads: -1.0 is out of range; expected 0 <= payload <= 100"),
     ({"traj": "complex-a", "speed": "40.0"}, "matrix[0].speeds: 40.0 is out of range; expected 0 < speed <= 5"),
     ({"payload": "1.5"}, "matrix[0].payloads: 1.5 is infeasible for vehicle iris"),
     ({"duration": "1e6"}, "matrix[0].duration: 1000000.0 makes a 1e+06 s flight; the limit is 600 s"),
@@ -109,12 +109,12 @@ def test_cli_task_and_fly_one_line_exit_2_no_out_folder(tmp_path):
     assert not out.exists()
     r = cli("fly", "--payload", "nan", "--out", str(out))
     assert r.returncode == 2 and r.stderr.strip() == (
-        "error: --payload: nan is not a finite number; expected 0 <= payload <= 2 (extra mass at the CoM, kg)")
+        "error: --payload: nan is not a finite number; expected 0 <= payload <= 100 (extra mass at the CoM, kg; what the vehicle can lift is checked against its thrust)")
     assert not out.exists()
 
 
 @pytest.mark.parametrize("opts, expect", [
-    (["--payload", "-3"], "--payload: -3.0 is out of range; expected 0 <= payload <= 2"),
+    (["--payload", "-3"], "--payload: -3.0 is out of range; expected 0 <= payload <= 100"),
     (["--duration", "1e6"], "--duration: 1000000.0 makes a 1e+06 s flight; the limit is 600 s"),
     (["--wind", "bogus"], "--wind: 'bogus' is not a wind"),
     (["--controller", "pid", "--gains", "bogus"], "--gains: 'bogus' is not a gain preset"),

@@ -18,9 +18,10 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from ddbench.config import StrictModel, load_config
+from ddbench.definitions import Definitions
 from ddbench.errors import UserError
-from ddbench.provenance import provenance
 from ddbench.io import write_json
+from ddbench.provenance import provenance
 
 
 class CollectSpec(StrictModel):
@@ -43,12 +44,17 @@ class CollectSpec(StrictModel):
     a_max: float | None = Field(None, gt=0.0, description="speed-scaled paths: enlarge each path so that its "
                                                           "peak acceleration is <= a_max, m/s^2 "
                                                           "(ddbench.trajectories.path_scale)")
+    rate_hz: float = Field(30.0, gt=0, le=500.0, description="outer-loop rate of every flight, Hz")
+    #: named inline trajectories and winds (ddbench.definitions), as in a task
+    define: Definitions = Field(default_factory=Definitions)
 
     @field_validator("payloads")
     @classmethod
     def _payloads(cls, v):
-        if any(p < 0 or p > 2.0 for p in v):
-            raise ValueError("payloads must be in [0, 2] kg")
+        from ddbench.eval.closed_loop import MAX_PAYLOAD_KG
+
+        if any(p < 0 or p > MAX_PAYLOAD_KG for p in v):   # NaN: check_collect names it; thrust: too
+            raise ValueError(f"payloads must be in [0, {MAX_PAYLOAD_KG:g}] kg")
         return v
 
     @field_validator("speeds")
@@ -109,6 +115,16 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def resolve_spec(collect: str | dict[str, Any], rate_hz: float | None = None) -> CollectSpec:
+    """The CollectSpec a task's ``collect`` names: a preset, a spec file, or an inline table (already
+    completed by :func:`ddbench.eval.task.inline_collect`). ``rate_hz`` sets a preset's or a file's outer
+    rate (the task's); an inline table carries its own."""
+    if isinstance(collect, dict):
+        return CollectSpec.model_validate(collect)
+    spec = load_spec(preset=collect) if collect in PRESETS else load_spec(spec=collect)
+    return spec if rate_hz is None else spec.model_copy(update={"rate_hz": float(rate_hz)})
+
+
 def load_spec(spec: str | Path | None = None, preset: str | None = None) -> CollectSpec:
     if (spec is None) == (preset is None):
         raise UserError("data collect: give exactly one of --spec FILE or --preset NAME "
@@ -120,7 +136,7 @@ def load_spec(spec: str | Path | None = None, preset: str | None = None) -> Coll
     return load_config(CollectSpec, spec)
 
 
-def expand_trajectories(names: list[str]) -> list[str]:
+def expand_trajectories(names: list[str], defined: Definitions | None = None) -> list[str]:
     from ddbench.trajectories import complex_names, get_trajectory, primitive_names
 
     out: list[str] = []
@@ -129,6 +145,8 @@ def expand_trajectories(names: list[str]) -> list[str]:
             out += primitive_names()
         elif n == "complex":
             out += complex_names()
+        elif defined is not None and n in defined.trajectory:
+            out.append(n)
         else:
             get_trajectory(n)  # validates the name (UserError listing the known ones)
             out.append(n)
@@ -152,11 +170,11 @@ def plan(spec: CollectSpec, skipped: list[str] | None = None) -> list[dict[str, 
     from ddbench.sim.wind import make_wind
 
     for w in spec.winds:
-        make_wind(w)
+        make_wind(spec.define.wind_spec(w) or w, f"winds: {w}")
     for s in spec.scenarios:
         load_scenario(s)
     flights = []
-    for traj, speed, wind, scen in itertools.product(expand_trajectories(spec.trajectories), spec.speeds,
+    for traj, speed, wind, scen in itertools.product(expand_trajectories(spec.trajectories, spec.define), spec.speeds,
                                                      spec.winds, spec.scenarios):
         for payload, rep in itertools.product(spec.payloads, range(spec.repeats)):
             name = flight_name(traj, speed, payload, wind, scen, rep)
@@ -178,7 +196,9 @@ def flight_spec(spec: CollectSpec, trajectory: str, speed: float, wind: str, sce
     hover = trajectory == "hover"
     return FlightSpec(trajectory=trajectory, speed=None if hover else speed,
                       duration=spec.hover_duration if hover else None, wind=wind, scenario=scenario,
-                      vehicle=spec.vehicle, hold=spec.hold, a_max=None if hover else spec.a_max)
+                      vehicle=spec.vehicle, hold=spec.hold, a_max=None if hover else spec.a_max,
+                      trajectory_spec=spec.define.trajectory_spec(trajectory), wind_spec=spec.define.wind_spec(wind),
+                      rate_hz=spec.rate_hz)
 
 
 def _is_complete(path: Path) -> bool:

@@ -91,6 +91,23 @@ class FeatureSpec:
         return None
 
 
+    def slice_of(self, name: str, cond_dim: int) -> slice | None:
+        """Columns of feature ``name`` at the current step (the first block) in a condition of width
+        ``cond_dim`` (None if not a feature); a motor feature's width is what the other features leave
+        of one step, cond_dim / (history + 1)."""
+        if name not in self.names:
+            return None
+        step = cond_dim // (self.history + 1)
+        fixed = {n: 4 if n == "q" else 3 for n in FEATURES if n != "motor"}
+        widths = {n: fixed.get(n, step - sum(fixed[m] for m in self.names if m != "motor")) for n in self.names}
+        off = 0
+        for n in self.names:
+            if n == name:
+                return slice(off, off + widths[n])
+            off += widths[n]
+        return None
+
+
 def motor_columns(log) -> list[str]:
     cols = [c for c in log.df.columns if c.startswith("motor_") and c[6:].isdigit()]
     return sorted(cols, key=lambda c: int(c[6:]))

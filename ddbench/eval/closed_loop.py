@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import defaultdict
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, Callable, Literal, Sequence
@@ -48,6 +49,7 @@ from ddbench.control.lag import direction_lag
 from ddbench.control.pid import PIDController
 from ddbench.data.flightlog import FlightLog
 from ddbench.data.residual import same_step_residual, true_residual
+from ddbench.data.spill import StepRows
 from ddbench.errors import UserError
 from ddbench.models.base import predicts_leading_steps
 from ddbench.types import COND_DIM, H_DIM, Context, make_cond
@@ -56,13 +58,18 @@ from ddbench.types import COND_DIM, H_DIM, Context, make_cond
 ABSURD_WEIGHTS = 5.0
 
 
+#: a sanity bound on any payload (kg); what a vehicle can lift is checked against its thrust
+MAX_PAYLOAD_KG = 100.0
+
+
 class FlightSpec(StrictModel):
     """One flight condition (a matrix cell without the method)."""
 
     trajectory: str = "hover"
     speed: float | None = Field(None, gt=0, le=5.0, description="mean speed, m/s (None: trajectory default)")
     duration: float | None = Field(None, gt=0, description="hover duration, s")
-    payload: float = Field(0.0, ge=0.0, le=2.0, description="extra mass at the CoM, kg")
+    payload: float = Field(0.0, ge=0.0, le=MAX_PAYLOAD_KG, description="extra mass at the CoM, kg; what "
+                           "the vehicle can lift is checked against its thrust")
     wind: str = "none"
     scenario: str = "nominal"
     vehicle: str = "iris"
@@ -74,6 +81,12 @@ class FlightSpec(StrictModel):
                                                         "(ddbench.trajectories.ScaledTrajectory)")
     a_max: float | None = Field(None, gt=0, description="scale the path so that its peak acceleration is "
                                                         "<= a_max, m/s^2 (ddbench.trajectories.path_scale)")
+    trajectory_spec: dict[str, Any] | None = Field(
+        None, description="an inline trajectory table naming `trajectory` (ddbench.trajectories.parametric)")
+    wind_spec: dict[str, Any] | None = Field(
+        None, description="an inline wind table naming `wind` (ddbench.sim.wind.make_wind)")
+    rate_hz: float = Field(30.0, gt=0, le=500.0, description="outer-loop (controller and model) rate, Hz")
+    warmup_s: float = Field(0.0, ge=0, description="time from take-off not scored by any RMSE, s")
     lead_s: float | Literal["measured"] = Field(
         "measured", description="attitude-lag feed-forward: every controller is given the reference "
                                 "acceleration a_ref(t + lead_s), s (0 <= lead_s <= 1); \"measured\": the "
@@ -254,10 +267,11 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     check_flyable(model)
     vehicle = load_vehicle(spec.vehicle)
     traj = get_trajectory(spec.trajectory, speed=spec.speed, duration=spec.duration, scale=spec.scale,
-                          a_max=spec.a_max)
+                          a_max=spec.a_max, spec=spec.trajectory_spec)
     ref0 = traj.at(0.0)
     payload_arr = np.full(B, spec.payload) if payloads is None else np.asarray(payloads, dtype=float)
-    sim = QuadSim(vehicle, B, scenario=spec.scenario, wind=spec.wind, payload_kg=payload_arr, seeds=seeds,
+    sim = QuadSim(vehicle, B, scenario=spec.scenario, wind=flight_wind(spec), payload_kg=payload_arr, seeds=seeds,
+                  outer_hz=spec.rate_hz,
                   p0=np.asarray(ref0.p, dtype=float), yaw0=float(np.asarray(ref0.yaw)),
                   payload_events=[tuple(e) for e in spec.payload_events])
     dt = sim.dt_outer
@@ -276,12 +290,13 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         from ddbench.eval.latency import LatencyQueue
 
         lat = LatencyQueue(latency_ms, dt, B)
-        rows_age: list[np.ndarray] = []
+        rows_age = StepRows()
         q_ready = 0
     total_t = traj.duration + spec.hold
     n_steps = int(math.ceil(total_t / dt - 1e-9))
 
-    rows: dict[str, list[np.ndarray]] = {k: [] for k in (
+    # per-step rows, spilled to a temporary file every SPILL_STEPS steps (bounded memory, ddbench.data.spill)
+    rows: dict[str, StepRows] = {k: StepRows() for k in (
         "t", "p", "v", "a", "q", "omega", "u", "u_cmd", "u_prev", "ref_p", "ref_v", "ref_a", "fault", "model_ms",
         "h_hat", "true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "alive", "H_now")}
     u_prev = np.zeros((B, 3))
@@ -294,7 +309,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     plan_idx = 0
     plan = None
     ref_next = None
-    diag_rows: dict[str, list[np.ndarray]] = {}
+    diag_rows: dict[str, StepRows] = defaultdict(StepRows)
     # H_now (the same-step truth) is computed only where it is logged or a same-step oracle reads it
     need_now = record_truth or (guard is not None and guard.needs_truth and guard.truth_timing == "same-step")
     if not need_now:
@@ -329,7 +344,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
             if bad.any():  # a controller fed garbage keeps the previous command
                 F[bad] = F_prev[bad]
                 fault |= bad
-            thrust, q_des = force_to_attitude(F, ref.yaw, vehicle.max_thrust)   # ref.yaw is (B,) here
+            thrust, q_des = force_to_attitude(F, ref.yaw, vehicle.max_thrust, vehicle.max_tilt_rad)  # ref.yaw (B,)
             u = est.body_z() * thrust[:, None]                 # u = R [0, 0, T], R measured
             alive = ~sim.crashed.copy()
             rows["t"].append(np.full(B, t)); rows["p"].append(est.p); rows["v"].append(est.v); rows["a"].append(est.a)
@@ -344,7 +359,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
             for key, val in controller.diagnostics().items():
                 row = np.empty(B)
                 row[...] = val                                   # a (B,) copy of a scalar or (B,) value
-                diag_rows.setdefault(key, []).append(row)
+                diag_rows[key].append(row)
             sim.step(thrust, q_des)
             tr = sim.truth()
             rows["true_p"].append(tr.p); rows["true_v"].append(tr.v); rows["true_a"].append(tr.a)
@@ -363,13 +378,13 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
                 progress(t, total_t)
             if sim.crashed.all():
                 break
-    a_next = np.stack(rows["a"][1:] + [est.a])  # (T, B, 3): â_{k+1}
-    arr = {k: np.stack(v) for k, v in rows.items()}
+    arr = {k: v.stack() for k, v in rows.items()}
+    a_next = np.concatenate([arr["a"][1:], est.a[None]])  # (T, B, 3): â_{k+1}
     arr["H"] = arr["u"] - m_bar * a_next
     # truth columns, vectorised over the flight: the force-term residual and the oracle's u − m̄·p̈_true
     arr["H_true"] = true_residual(arr["mass"], arr["true_a"], arr["f_aero"], m_bar)
     arr["H_oracle"] = arr["u"] - m_bar * arr["true_a"]
-    diag = {k: np.stack(v) for k, v in diag_rows.items()}
+    diag = {k: v.stack() for k, v in diag_rows.items()}
     logs, metrics = [], []
     base_meta = {"m_bar": m_bar, "vehicle": spec.vehicle, "trajectory": spec.trajectory,
                  "speed": spec.speed, "payload": spec.payload, "wind": spec.wind, "scenario": spec.scenario,
@@ -386,7 +401,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         for dk, dv in diag.items():
             cols[dk] = dv[sl, b]
         if lat is not None:
-            cols["latency_steps"] = np.stack(rows_age)[sl, b]
+            cols["latency_steps"] = rows_age.stack()[sl, b]
         if record_truth:
             for name in ("true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "H_true", "H_oracle", "H_now"):
                 cols[name] = arr[name][sl, b]
@@ -396,20 +411,32 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
                   "crash_time": float(sim.crash_time[b]) if crashed else None}
         log = FlightLog.from_arrays(arr["t"][sl, b], meta=meta_b, **cols)
         logs.append(log)
-        metrics.append(flight_metrics(log, dt * spec.reuse, crashed, float(sim.crash_time[b])))
+        metrics.append(flight_metrics(log, dt * spec.reuse, crashed, float(sim.crash_time[b]), spec.warmup_s))
         if lat is not None:
             metrics[-1]["delay_steps"] = float(np.mean(cols["latency_steps"]))
     return FlightResult(logs, metrics, time.perf_counter() - t_wall, {"sim": sim.implementation})
 
 
-def flight_metrics(log: FlightLog, query_period: float, crashed: bool, crash_time: float) -> dict[str, Any]:
-    """Tracking and model metrics of one flight.
+def flight_wind(spec: FlightSpec):
+    """What the simulator's ``wind`` argument is for ``spec``: its inline table, else its wind name."""
+    return spec.wind_spec if spec.wind_spec is not None else spec.wind
+
+
+def flight_metrics(log: FlightLog, query_period: float, crashed: bool, crash_time: float,
+                   warmup_s: float = 0.0) -> dict[str, Any]:
+    """Tracking and model metrics of one flight, over the steps at t >= t_0 + ``warmup_s`` (s; all steps
+    when the flight ended before that).
 
     rmse_m = sqrt(mean_t ‖p_true − p_ref‖²) (true position when logged, else the estimate);
     pred_rmse_n = sqrt(mean_t ‖Ĥ_t − H_t‖²) over steps with a model; truth_rmse_n the same against the
     residual with the true acceleration, ``H_oracle`` = u − m̄·p̈_true (no estimator noise); ETE = model time
     per query / time between queries (paper §III-C).
     """
+    full = log
+    if warmup_s > 0:
+        keep = log.t >= log.t[0] + warmup_s
+        if keep.sum() >= 2:
+            log = FlightLog(log.df[keep].reset_index(drop=True), log.meta)
     p = log.vec("true_p") if log.has("true_p") else log.vec("p")
     e = p - log.vec("ref_p")
     en = np.linalg.norm(e, axis=1)
@@ -423,7 +450,7 @@ def flight_metrics(log: FlightLog, query_period: float, crashed: bool, crash_tim
         "crash_time": float(crash_time) if crashed else float("nan"),
         "effort": float(np.mean(np.linalg.norm(log.vec("u"), axis=1))),
         "faults": int(log.df["fault"].sum()),
-        "duration_s": float(log.t[-1] - log.t[0]),
+        "duration_s": float(full.t[-1] - full.t[0]),
     }
     if log.has("h_hat") and np.isfinite(log.vec("h_hat")).any():
         hh = log.vec("h_hat")

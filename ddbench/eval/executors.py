@@ -78,9 +78,11 @@ def _run(job: dict[str, Any]) -> tuple[str, list[dict[str, Any]]]:
     return job["cell"]["cell_id"], run_cell(job)
 
 
-def run_local(jobs: list[dict[str, Any]], workers: int) -> Iterator[tuple[str, list[dict[str, Any]]]]:
+def run_local(jobs: list[dict[str, Any]], workers: int, threads: int = 1
+              ) -> Iterator[tuple[str, list[dict[str, Any]]]]:
+    """Run ``jobs`` in ``workers`` spawned processes (here when 1), each with ``threads`` torch threads."""
     if workers <= 1 or len(jobs) <= 1:
-        _init_worker(1)
+        _init_worker(threads)
         for job in jobs:
             yield _run(job)
         return
@@ -88,7 +90,7 @@ def run_local(jobs: list[dict[str, Any]], workers: int) -> Iterator[tuple[str, l
 
     ctx = mp.get_context("spawn")  # fork after torch has started threads can deadlock
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(1, os.getpid())) as pool:
+                             initargs=(threads, os.getpid())) as pool:
         futs = [pool.submit(_run, j) for j in jobs]
         try:
             for f in as_completed(futs):
@@ -98,7 +100,7 @@ def run_local(jobs: list[dict[str, Any]], workers: int) -> Iterator[tuple[str, l
             raise
 
 
-def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None
+def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None, threads: int = 1
             ) -> Iterator[tuple[str, list[dict[str, Any]]]]:
     try:
         import ray
@@ -114,9 +116,9 @@ def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None
             ray.init(num_cpus=max(1, workers), **kw)
         started = True
 
-    @ray.remote(num_cpus=1)
+    @ray.remote(num_cpus=threads)
     def remote(job):
-        _init_worker(1)
+        _init_worker(threads)
         return _run(job)
 
     try:
@@ -130,10 +132,11 @@ def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None
             ray.shutdown()
 
 
-def executor(name: str, workers: int, address: str | None = None
+def executor(name: str, workers: int, address: str | None = None, threads: int = 1
              ) -> Callable[[list[dict[str, Any]]], Iterable[tuple[str, list[dict[str, Any]]]]]:
+    """The job runner ``name`` (local | ray): ``workers`` processes of ``threads`` torch threads each."""
     if name == "local":
-        return lambda jobs: run_local(jobs, workers)
+        return lambda jobs: run_local(jobs, workers, threads)
     if name == "ray":
-        return lambda jobs: run_ray(jobs, workers, address)
+        return lambda jobs: run_ray(jobs, workers, address, threads)
     raise UserError(f"unknown executor '{name}'; expected local or ray")

@@ -36,7 +36,14 @@ import pandas as pd
 from ddbench import registry
 from ddbench.errors import UserError
 from ddbench.eval.store import ResultStore
-from ddbench.eval.task import TaskConfig, cells, load_task, method_training_label, training_spec
+from ddbench.eval.task import (
+    OPTIONAL_CONDITION_KEYS,
+    TaskConfig,
+    cells,
+    load_task,
+    method_training_label,
+    training_spec,
+)
 from ddbench.io import data_digest, write_json
 from ddbench.provenance import code_hash, config_hash, git_revision, package_versions, provenance
 from ddbench.tune import method_gains
@@ -56,8 +63,12 @@ def default_cache() -> Path:
 
 
 # ---- stage 1 & 2 -------------------------------------------------------------------------------
-def ensure_data(collect: str | None, dataset: str | None, cache: Path, log: Log) -> Path:
-    from ddbench.data.collect import PRESETS, load_spec
+def ensure_data(collect: str | dict | None, dataset: str | None, cache: Path, log: Log,
+                rate_hz: float = 30.0) -> Path:
+    """The folder of a training / test set: ``dataset`` as is, else the flights of ``collect`` (a preset
+    name, a spec path, or an inline table already completed by :func:`ddbench.eval.task.inline_collect`)
+    collected into the cache. A preset or spec file is flown at the task's outer rate ``rate_hz``."""
+    from ddbench.data.collect import PRESETS, resolve_spec
     from ddbench.data.collect import collect as run_collect
 
     if dataset is not None:
@@ -65,10 +76,10 @@ def ensure_data(collect: str | None, dataset: str | None, cache: Path, log: Log)
         if not p.exists():
             raise UserError(f"training.dataset: {dataset}: no such directory")
         return p
-    spec = load_spec(preset=collect) if collect in PRESETS else load_spec(spec=collect)
+    spec = resolve_spec(collect, rate_hz)
     key = config_hash({"spec": spec.model_dump(mode="json"), "version": package_versions().get("ddbench"),
                        "code": code_hash()})
-    out = cache / "data" / f"{collect if collect in PRESETS else 'spec'}-{key}"
+    out = cache / "data" / f"{collect if isinstance(collect, str) and collect in PRESETS else 'spec'}-{key}"
     t0 = time.perf_counter()
     res = run_collect(spec, out)
     if res["flown"]:
@@ -80,7 +91,8 @@ def training_data_dirs(cfg: TaskConfig, cache: Path, log: Log) -> dict[str, Path
     """``ensure_data`` of every ``[training_sets]`` entry that a used model trains on: name -> folder
     (the default ``[training]`` set is the ``data_dir`` argument of :func:`train_jobs`)."""
     names = dict.fromkeys(cfg.models[m].training for m in used_models(cfg) if cfg.models[m].training)
-    return {n: ensure_data(cfg.training_sets[n].collect, cfg.training_sets[n].dataset, cache, log) for n in names}
+    return {n: ensure_data(cfg.training_sets[n].collect, cfg.training_sets[n].dataset, cache, log,
+                             cfg.rate_hz) for n in names}
 
 
 def model_data_dir(mname: str, cfg: TaskConfig, data_dir: Path, data_dirs: dict[str, Path] | None) -> Path:
@@ -305,7 +317,8 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
         spec = FlightSpec(trajectory=cell["trajectory"], speed=cell["speed"], duration=cell.get("duration"),
                           payload=cell["payload"], wind=cell["wind"], scenario=cell["scenario"],
                           payload_events=[tuple(e) for e in cell.get("payload_events", [])], reuse=cell["reuse"],
-                          vehicle=cell.get("vehicle", "iris"), a_max=cell.get("a_max"))
+                          vehicle=cell.get("vehicle", "iris"), a_max=cell.get("a_max"),
+                          **{k: cell[k] for k in OPTIONAL_CONDITION_KEYS if k in cell})
         feas = trial_feasibility(spec, job["seeds"])        # max_tw, feasible: known before the flight
         if spec.a_max is not None:                          # speed-scaled path: the rule's outcome
             from ddbench.sim.feasibility import spec_feasibility
@@ -425,7 +438,8 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, **kw: Any) -> dic
 def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str = "local", workers: int = 2,
                 resume: bool = False, address: str | None = None, cache: str | Path | None = None,
                 log: Log = lambda s: None, progress_factory=None, debug: bool = False,
-                lockstep: bool = True) -> dict[str, Any]:
+                lockstep: bool = True, threads: int = 1) -> dict[str, Any]:
+    """``threads``: torch threads of each worker (1: oversubscribed threads were measured 13x slower)."""
     from ddbench.eval.executors import executor as make_executor
 
     cfg = task if isinstance(task, TaskConfig) else load_task(task)
@@ -446,7 +460,7 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
     write_json(out / "provenance.json", provenance(cfg, cfg.seed, executor=executor, workers=workers,
                                                    components=components))
 
-    data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log) if cfg.models else None
+    data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log, cfg.rate_hz) if cfg.models else None
     data_dirs = training_data_dirs(cfg, cache, log) if data_dir is not None else {}
     jobs_t = train_jobs(cfg, data_dir, cache, data_dirs) if data_dir is not None else []
     train_missing(jobs_t, log, workers=workers if executor == "local" else 1)
@@ -457,7 +471,7 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
     if cfg.prediction is not None and ckpts:
         pred_path = out / "prediction.parquet"
         if not (resume and pred_path.is_file()):
-            test_dir = ensure_data(cfg.prediction.collect, cfg.prediction.dataset, cache, log)
+            test_dir = ensure_data(cfg.prediction.collect, cfg.prediction.dataset, cache, log, cfg.rate_hz)
             pjobs = []
             for (mname, ts), ck in ckpts.items():
                 meths = [k for k, ms in cfg.methods.items() if ms.model == mname]
@@ -468,7 +482,7 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
                               "row": {"model_key": mname, "method": meths[0],
                                       "training_set": method_training_label(cfg, meths[0])},
                               "stands_for": [int(s) for s in stands_for]})
-            scored = dict(make_executor(executor, workers, address)(pjobs))   # one job per trained model
+            scored = dict(make_executor(executor, workers, address, threads)(pjobs))   # one job per trained model
             rows = [r for j in pjobs for r in scored[j["id"]]]                # in the models' order
             from ddbench.io import atomic_path
 
@@ -517,7 +531,7 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
                          "lockstep": lockstep, "training_set": method_training_label(cfg, cell0["method"])})
     # longest cells first: better packing on the pool
     jobs.sort(key=lambda j: 0 if j["cell"]["trajectory"] == "hover" else 1)
-    run = make_executor(executor, workers, address)
+    run = make_executor(executor, workers, address, threads)
     bar = progress_factory(len(jobs)) if progress_factory else None
     for cell_id, recs in run(jobs):
         store.write_cell(cell_id, recs)

@@ -5,7 +5,10 @@ condition (ζ_t, u_{t-1}) and its history and predicts the first horizon step Ĥ
 
 Scores (per flight; N = newtons):
 
-* ``pred_rmse_n``  = sqrt(mean_t ‖Ĥ_t − H_t‖²) with Ĥ from ``predict`` (what the controller uses);
+* ``pred_rmse_n``  = sqrt(mean_t ‖Ĥ_t − H_t‖²) with Ĥ from ``predict`` (what the controller uses),
+  the 3-D norm;
+* ``pred_rmse_x|y|z`` = sqrt(mean_t (Ĥ_t,a − H_t,a)²) per world axis a (N); their squares add up to
+  ``pred_rmse_n``²;
 * ``mean_rmse_n``  the same with the mean of ``n_samples`` draws;
 * ``energy_score`` ES = E‖X − y‖ − ½ E‖X − X'‖ (3-D, lower is better; Gneiting & Raftery 2007);
 * ``crps_x|y|z``   CRPS per axis = E|X − y| − ½ E|X − X'|;
@@ -18,6 +21,12 @@ Scores (per flight; N = newtons):
 Reference rows (:func:`reference_models`, added by :func:`evaluate` unless ``references=False``):
 ``nominal`` (m̄ g ẑ), ``indi`` (u_{t−1} − m̄ â_t) and ``ridge`` (linear in the same condition),
 the bounds every learned model must beat (:mod:`ddbench.models.reference`).
+
+Labels (:func:`model_labels`): the ``model`` column of :func:`evaluate` is the reference's name
+(``nominal``, ``indi``, ``ridge``) for a reference row and ``ckpt:<folder name>`` for a trained
+checkpoint (more of its path when two folders share a name), so a checkpoint of a reference model
+(``ddbench train --model ridge``) never reads like the reference itself; ``kind`` says which
+(``reference`` | ``checkpoint``) and ``model_name`` is the registered model either way.
 * ``mmd``          squared MMD (RBF kernel, median-heuristic bandwidth) between the predicted draws
   and the observed H pooled within path segments (``segments`` by time), averaged over segments.
 Deterministic models (DNN) have zero spread: their ES equals the mean error norm and coverage is
@@ -206,6 +215,7 @@ def evaluate_model(model: ResidualModel, logs: Sequence[FlightLog], *, n_samples
             "flight": fi, "name": log.meta.get("name", str(fi)), "trajectory": log.meta.get("trajectory", ""),
             "payload": log.meta.get("payload", 0.0), "speed": log.meta.get("speed", np.nan),
             "pred_rmse_n": float(np.sqrt(np.mean(np.sum((pred[:, 0] - H) ** 2, axis=1)))),
+            **{f"pred_rmse_{a}": float(np.sqrt(np.mean((pred[:, 0, i] - H[:, i]) ** 2))) for i, a in enumerate("xyz")},
             "mean_rmse_n": float(np.sqrt(np.mean(np.sum((samp.mean(1) - y) ** 2, axis=1)))),
             "energy_score": float(energy_score(samp, y).mean()),
             **{f"crps_{a}": float(crps(samp[..., i], y[:, i]).mean()) for i, a in enumerate("xyz")},
@@ -283,20 +293,45 @@ def evaluate(checkpoints: Sequence[str | Path], data: str | Path, *, references:
         models += reference_models(logs, max(m.horizon for _, m in models), train_data, log,
                                    features=getattr(models[0][1], "features", None))[0]
     out = []
+    labels = model_labels([path for path, _ in models])
     for path, model in models:
+        kind = "reference" if path.startswith("reference:") else "checkpoint"
         for r in evaluate_model(model, logs, **kw):
-            out.append({"checkpoint": path, "model": model.name, "device": model.device, **r})
+            out.append({"checkpoint": path, "model": labels[path], "kind": kind, "model_name": model.name,
+                        "device": model.device, **r})
     if not out:
         raise UserError(f"{data}: no flight is longer than the model horizon")
     return pd.DataFrame(out)
 
 
+def model_labels(keys: Sequence[str]) -> dict[str, str]:
+    """The ``model`` label of each :func:`evaluate` key: a reference ``"reference:NAME"`` -> ``NAME``; a
+    checkpoint path -> ``"ckpt:<folder>"``, with as many trailing path parts as make it unique among
+    the checkpoints (``ckpt:a/ddpm``, ``ckpt:b/ddpm``)."""
+    out: dict[str, str] = {}
+    ckpts = [k for k in keys if not k.startswith("reference:")]
+    parts = {k: Path(k).resolve().parts if Path(k).exists() else Path(k).parts for k in ckpts}
+    for k in keys:
+        if k.startswith("reference:"):
+            out[k] = k.split(":", 1)[1]
+    n = 1
+    while True:
+        lab = {k: "/".join(parts[k][-n:]) for k in ckpts}
+        dup = len(set(lab.values())) < len(set(ckpts)) and n < max((len(p) for p in parts.values()), default=1)
+        if not dup:
+            break
+        n += 1
+    out.update({k: f"ckpt:{lab[k]}" for k in ckpts})
+    return out
+
+
 def summary(df: pd.DataFrame) -> dict[str, Any]:
     """Per model: mean scores over flights, and per trajectory RMSE."""
-    cols = ["pred_rmse_n", "mean_rmse_n", "zero_rmse_n", "trainmean_rmse_n", "energy_score", "crps_x", "crps_y", "crps_z", "coverage90", "mmd"]
+    cols = ["pred_rmse_n", "pred_rmse_x", "pred_rmse_y", "pred_rmse_z", "mean_rmse_n", "zero_rmse_n", "trainmean_rmse_n", "energy_score", "crps_x", "crps_y", "crps_z", "coverage90", "mmd"]
     cols += [f"{m}_h{k}" for k in HORIZON_STEPS for m in ("rmse", "es", "cov90") if f"{m}_h{k}" in df.columns]
     res: dict[str, Any] = {}
     for ck, g in df.groupby("checkpoint", sort=False):
-        res[ck] = {"model": g["model"].iloc[0], **{c: float(g[c].mean()) for c in cols},
+        extra = {k: g[k].iloc[0] for k in ("kind", "model_name") if k in g}
+        res[ck] = {"model": g["model"].iloc[0], **extra, **{c: float(g[c].mean()) for c in cols if c in g},
                    "by_trajectory": {t: float(gg["pred_rmse_n"].mean()) for t, gg in g.groupby("trajectory")}}
     return res

@@ -48,6 +48,7 @@ from typing import Any, Literal
 from pydantic import Field, field_validator
 
 from ddbench.config import StrictModel, read_toml, validate
+from ddbench.definitions import Definitions, check_definitions, read_definitions
 from ddbench.errors import ConfigError, UserError
 from ddbench.models.estimate import EstimateSpec
 from ddbench.provenance import config_hash
@@ -66,7 +67,9 @@ def builtin_tasks(matrix_only: bool = True) -> dict[str, Path]:
 
 
 class TrainingSpec(StrictModel):
-    collect: str | None = Field(None, description="data-collect preset name or spec TOML path")
+    collect: str | dict[str, Any] | None = Field(
+        None, description="data-collect preset name, spec TOML path, or an inline collect table (it inherits "
+                          "the task's [define] tables and rate_hz)")
     dataset: str | None = Field(None, description="existing flight-log directory")
     horizon: int = Field(16, ge=1, le=256)
     context: int = Field(20, ge=0, le=256)
@@ -134,7 +137,7 @@ class MatrixBlock(StrictModel):
 
 
 class PredictionSpec(StrictModel):
-    collect: str | None = None
+    collect: str | dict[str, Any] | None = None
     dataset: str | None = None
     n_samples: int = Field(16, ge=1, le=1000)
 
@@ -179,6 +182,11 @@ class TaskConfig(StrictModel):
     methods: dict[str, MethodSpec] = Field(min_length=1)
     matrix: list[MatrixBlock] = Field(min_length=1)
     prediction: PredictionSpec | None = None
+    #: named inline trajectories and winds (ddbench.definitions), usable wherever a built-in name is
+    define: Definitions = Field(default_factory=Definitions)
+    rate_hz: float = Field(30.0, gt=0, le=500.0, description="outer-loop (controller and model) rate of every "
+                                                             "flight and of inline-collected data, Hz")
+    warmup_s: float = Field(0.0, ge=0, description="time from take-off not scored by any RMSE, s")
 
 
 def resolve_task_path(task: str | Path) -> Path:
@@ -197,10 +205,17 @@ def load_task(task: str | Path) -> TaskConfig:
     paths (``[training]``, ``[prediction]``) are resolved against the task file's folder, so a task
     runs the same from any working directory."""
     path = resolve_task_path(task)
-    cfg = validate(TaskConfig, read_toml(path), str(path))
-    for spec in (cfg.training, cfg.prediction, *cfg.training_sets.values()):
+    raw = read_toml(path)
+    if "define" in raw:
+        raw["define"] = read_definitions(raw["define"], path.parent, str(path))
+    cfg = validate(TaskConfig, raw, str(path))
+    check_definitions(cfg.define, str(path))
+    for key, spec in (("training", cfg.training), ("prediction", cfg.prediction),
+                      *((f"training_sets.{n}", ts) for n, ts in cfg.training_sets.items())):
         if spec is not None:
             _resolve_paths(spec, path.parent)
+            if isinstance(spec.collect, dict):
+                spec.collect = inline_collect(cfg, spec.collect, path, f"{key}.collect")
     check_names(cfg, str(path))
     from ddbench.eval.validate import check_task
 
@@ -213,8 +228,23 @@ def _resolve_paths(spec: TrainingSpec | PredictionSpec, base: Path) -> None:
 
     if spec.dataset is not None and not Path(spec.dataset).is_absolute():
         spec.dataset = str(base / spec.dataset)
-    if spec.collect is not None and spec.collect not in PRESETS and not Path(spec.collect).is_absolute():
+    if isinstance(spec.collect, str) and spec.collect not in PRESETS and not Path(spec.collect).is_absolute():
         spec.collect = str(base / spec.collect)
+
+
+def inline_collect(cfg: TaskConfig, table: dict[str, Any], path: Path, key: str) -> dict[str, Any]:
+    """An inline collect table completed with the task's definitions (its own win on a shared name) and
+    outer rate, validated as a CollectSpec (errors name ``key``); returned as the plain table that
+    ``ensure_data`` reads (and hashes into the cache key)."""
+    from ddbench.data.collect import CollectSpec
+
+    table = dict(table)
+    own = read_definitions(table.pop("define", None), path.parent, f"{path}: {key}")
+    defs = cfg.define.merged(validate(Definitions, own, f"{path}: {key}.define"))
+    table.setdefault("rate_hz", cfg.rate_hz)
+    spec = validate(CollectSpec, {**table, "define": defs.model_dump()}, f"{path}: {key}")
+    check_definitions(spec.define, f"{path}: {key}")
+    return spec.model_dump(mode="json")
 
 
 def check_names(cfg: TaskConfig, src: str) -> None:
@@ -271,8 +301,8 @@ def check_names(cfg: TaskConfig, src: str) -> None:
                 fail(f"methods.{meth}.gains", ms.gains, [*GAIN_PRESETS, "tuned:PATH"])
     if cfg.table != "generic" and cfg.reference_method not in cfg.methods:
         fail("reference_method", cfg.reference_method, sorted(cfg.methods))
-    trajs = set(trajectory_names())
-    winds = set(wind_names())
+    trajs = set(trajectory_names()) | set(cfg.define.trajectory)
+    winds = set(wind_names()) | set(cfg.define.wind)
     scens = set(scenario_names())
     for i, b in enumerate(cfg.matrix):
         for t in b.trajectories:
@@ -378,12 +408,33 @@ def conditions(cfg: TaskConfig) -> list[dict[str, Any]]:
                 cond["vehicle"] = b.vehicle
             if b.a_max is not None and traj != "hover":
                 cond["a_max"] = float(b.a_max)
+            cond.update(optional_condition(cfg, traj, wind))
             key = config_hash(cond)
             entry = out.setdefault(key, {**cond, "cond_id": key, "methods": []})
             for m in (b.methods or list(cfg.methods)):
                 if m not in entry["methods"]:
                     entry["methods"].append(m)
     return list(out.values())
+
+
+def optional_condition(cfg: TaskConfig, trajectory: str, wind: str) -> dict[str, Any]:
+    """The condition keys that exist only when a task sets them (so older tasks' condition ids, and so
+    their trial seeds and cached cells, are unchanged): inline trajectory / wind tables, the outer rate
+    and the warm-up cut. Every key is a FlightSpec field of the same name."""
+    out: dict[str, Any] = {}
+    if trajectory in cfg.define.trajectory:
+        out["trajectory_spec"] = cfg.define.trajectory[trajectory]
+    if wind in cfg.define.wind:
+        out["wind_spec"] = cfg.define.wind[wind]
+    if cfg.rate_hz != 30.0:
+        out["rate_hz"] = float(cfg.rate_hz)
+    if cfg.warmup_s:
+        out["warmup_s"] = float(cfg.warmup_s)
+    return out
+
+
+#: the optional condition keys (:func:`optional_condition`), each a FlightSpec field
+OPTIONAL_CONDITION_KEYS = ("trajectory_spec", "wind_spec", "rate_hz", "warmup_s")
 
 
 def cells(cfg: TaskConfig) -> list[dict[str, Any]]:

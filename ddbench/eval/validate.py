@@ -48,7 +48,7 @@ def task_labels(i: int) -> dict[str, str]:
     keys = {"trajectory": "trajectories", "speed": "speeds", "payload": "payloads", "wind": "winds",
             "scenario": "scenarios", "duration": "duration", "vehicle": "vehicle",
             "payload_events": "payload_events", "reuse": "reuse", "a_max": "a_max"}
-    return {f: f"matrix[{i}].{k}" for f, k in keys.items()}
+    return {**{f: f"matrix[{i}].{k}" for f, k in keys.items()}, "warmup_s": "warmup_s", "rate_hz": "rate_hz"}
 
 
 def _flight_spec_cls():
@@ -108,6 +108,21 @@ def flight_spec(kw: dict[str, Any], labels: dict[str, str], src: str = "", err: 
 
 
 @lru_cache(maxsize=64)
+def wind_conflict(scenario: str, wind: str) -> str | None:
+    """Why a flight cannot take both ``wind`` and ``scenario`` (a scenario that names its own wind): the
+    flight's wind would replace the scenario's, so the pair is refused rather than one silently dropped."""
+    from ddbench.sim.scenario import load_scenario
+
+    if wind in (None, "none"):
+        return None
+    sc_wind = load_scenario(scenario).wind
+    if sc_wind is None:
+        return None
+    return (f"cannot be combined with scenario '{scenario}', which brings its own wind "
+            f"{sc_wind if isinstance(sc_wind, str) else 'table'}; give wind \"none\" to fly the scenario's "
+            f"wind, or a scenario without one")
+
+
 def _scenario_problem(scenario: str) -> str | None:
     """None, or why the scenario (or a wind it names) cannot be flown."""
     from ddbench.sim.scenario import load_scenario
@@ -156,7 +171,17 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
     p = _scenario_problem(spec.scenario)
     if p is not None:
         raise _fail(src, lab("scenario"), spec.scenario, f"cannot be flown: {p}", err)
-    if spec.wind != "none":
+    p = wind_conflict(spec.scenario, spec.wind)
+    if p is not None:
+        raise _fail(src, lab("wind"), spec.wind, p, err)
+    if spec.wind_spec is not None:
+        from ddbench.sim.wind import make_wind
+
+        try:
+            make_wind(spec.wind_spec, f"wind {spec.wind}")
+        except UserError as e:
+            raise _fail(src, lab("wind"), spec.wind, f"is not a wind: {e}", err) from None
+    elif spec.wind != "none":
         p = _wind_problem(spec.wind)
         if p is not None:
             raise _fail(src, lab("wind"), spec.wind, f"is not a wind: {p}", err)
@@ -182,7 +207,12 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
                         f"{(vehicle.mass + mass) * GRAVITY:.1f} N, its maximum thrust is {vehicle.max_thrust:.1f} N "
                         f"(payload <= {lift:.2f} kg)", err)
     try:
-        total = _flight_s(spec.trajectory, spec.speed, spec.duration, spec.scale, spec.a_max) + spec.hold
+        if spec.trajectory_spec is not None:
+            from ddbench.trajectories import get_trajectory
+
+            total = get_trajectory(spec.trajectory, speed=spec.speed, spec=spec.trajectory_spec).duration + spec.hold
+        else:
+            total = _flight_s(spec.trajectory, spec.speed, spec.duration, spec.scale, spec.a_max) + spec.hold
     except UserError as e:
         raise _fail(src, lab("trajectory"), spec.trajectory, f"cannot be flown: {e}", err) from None
     if not total <= MAX_FLIGHT_S:
@@ -191,6 +221,9 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
         raise _fail(src, lab(f), val, f"makes a {total:.6g} s flight; the limit is {MAX_FLIGHT_S:g} s of simulated "
                                       "time per flight (ddbench.eval.validate.MAX_FLIGHT_S: its log is held in memory)",
                     err)
+    if spec.warmup_s >= total:
+        raise _fail(src, lab("warmup_s"), spec.warmup_s, f"is not shorter than the {total:.6g} s flight; expected "
+                                                         "0 <= warmup_s < the flight's duration", err)
 
 
 def _within(info, v: float) -> bool:
@@ -231,17 +264,22 @@ def check_gains(controller: str, gains: str, label: str = "--gains", src: str = 
         raise _fail(src, label, gains, f"cannot build controller {controller!r}: {e}", err) from None
 
 
-def check_fly(kw: dict[str, Any], controller: str | None = None, gains: str = "spec", has_model: bool = False):
-    """The FlightSpec of a ``fly`` command, checked like a task's cells (options named as typed)."""
+def check_fly(kw: dict[str, Any], controller: str | None = None, gains: str = "spec", has_model: bool = False,
+              params: dict[str, Any] | None = None):
+    """The FlightSpec of a ``fly`` command, checked like a task's cells (options named as typed);
+    ``params``: its ``--gain`` keywords, checked by building the controller with them."""
     spec = flight_spec(kw, FLY_LABELS)
     check_spec(spec, FLY_LABELS)
     if controller is not None:
-        check_gains(controller, gains, has_model=has_model)
+        check_gains(controller, gains, label="--gain" if params else "--gains", params=params, has_model=has_model)
     return spec
 
 
-def block_specs(block) -> list[tuple[dict[str, Any], Any]]:
-    """The FlightSpec keyword sets of every condition of one ``[[matrix]]`` block (as :func:`conditions`)."""
+def block_specs(block, cfg=None) -> list[dict[str, Any]]:
+    """The FlightSpec keyword sets of every condition of one ``[[matrix]]`` block (as :func:`conditions`),
+    with the task ``cfg``'s optional keys (:func:`ddbench.eval.task.optional_condition`) when given."""
+    from ddbench.eval.task import optional_condition
+
     out = []
     for traj, pay, spd, wind, scen, reuse in itertools.product(block.trajectories, block.payloads, block.speeds,
                                                                block.winds, block.scenarios, block.reuse):
@@ -249,7 +287,8 @@ def block_specs(block) -> list[tuple[dict[str, Any], Any]]:
         out.append({"trajectory": traj, "payload": float(pay), "speed": None if hover else spd, "wind": wind,
                     "scenario": scen, "reuse": int(reuse), "duration": block.duration if hover else None,
                     "payload_events": [tuple(e) for e in block.payload_events], "vehicle": block.vehicle,
-                    "a_max": block.a_max if not hover else None})
+                    "a_max": block.a_max if not hover else None,
+                    **(optional_condition(cfg, traj, wind) if cfg is not None else {})})
     return out
 
 
@@ -258,7 +297,7 @@ def check_task(cfg, src: str) -> None:
     seen: set[str] = set()
     for i, b in enumerate(cfg.matrix):
         labels = task_labels(i)
-        for kw in block_specs(b):
+        for kw in block_specs(b, cfg):
             key = repr(sorted(kw.items()))
             if key in seen:
                 continue
@@ -281,14 +320,14 @@ def check_collect(collect: str, label: str = "", src: str = "", err: type[UserEr
     cell, before any is flown; the fields are named ``LABEL (spec or preset): payloads`` etc. Returns
     the CollectSpec. A spec with ``skip_infeasible`` leaves out the flights its vehicle cannot fly, so
     the lift check is not applied to it."""
-    from ddbench.data.collect import PRESETS, expand_trajectories, load_spec
+    from ddbench.data.collect import expand_trajectories, resolve_spec
 
     try:
-        cs = load_spec(preset=collect) if collect in PRESETS else load_spec(spec=collect)
-        trajs = expand_trajectories(cs.trajectories)
+        cs = resolve_spec(collect)
+        trajs = expand_trajectories(cs.trajectories, cs.define)
     except UserError as e:
         raise err(f"{src + ': ' if src else ''}{label + ': ' if label else ''}{e}") from None
-    where = f"{label} ({collect})" if label else str(collect)
+    where = f"{label} ({collect if isinstance(collect, str) else 'inline'})" if label else str(collect)
     keys = {"trajectory": "trajectories", "speed": "speeds", "payload": "payloads", "wind": "winds",
             "scenario": "scenarios", "duration": "hover_duration", "vehicle": "vehicle", "hold": "hold",
             "a_max": "a_max"}
@@ -298,7 +337,8 @@ def check_collect(collect: str, label: str = "", src: str = "", err: type[UserEr
         hover = traj == "hover"
         kw = {"trajectory": traj, "speed": None if hover else speed, "payload": float(pay), "wind": wind,
               "scenario": scen, "duration": cs.hover_duration if hover else None, "vehicle": cs.vehicle,
-              "hold": cs.hold, "a_max": None if hover else cs.a_max}
+              "hold": cs.hold, "a_max": None if hover else cs.a_max, "rate_hz": cs.rate_hz,
+              "trajectory_spec": cs.define.trajectory_spec(traj), "wind_spec": cs.define.wind_spec(wind)}
         k = repr(sorted(kw.items()))
         if k in seen:
             continue

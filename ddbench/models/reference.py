@@ -131,21 +131,50 @@ class NominalModel(_MassReference):
 
 
 class IndiModel(_MassReference):
-    """Ĥ_t = u_{t−1} − m̄·â_t (N), from the condition (p, v, a, u_prev); held over the horizon."""
+    """Ĥ_t = u_{t−1} − m̄·â_t (N), from the condition's a and u_prev; held over the horizon.
+
+    Any feature list that holds ``a`` and ``u_prev`` works (their current-step columns are located
+    in it, history or not); one without them is refused before any data is read
+    (:meth:`check_features`)."""
 
     name = "indi"
+    #: the features it reads; every list passed to ``train --features`` must hold them
+    required_features: ClassVar[tuple[str, ...]] = ("a", "u_prev")
+
+    @classmethod
+    def check_features(cls, spec) -> None:
+        """UserError (one line, exit 2) unless ``spec`` (a FeatureSpec) holds a and u_prev."""
+        from ddbench.data.features import FEATURES
+
+        missing = [n for n in cls.required_features if n not in spec.names]
+        if missing:
+            raise UserError(f"--features {','.join(spec.names)}: model '{cls.name}' reads "
+                            f"{' and '.join(cls.required_features)} (H = u_prev - m_bar * a), which the list lacks "
+                            f"({', '.join(missing)}); give a feature list that includes "
+                            f"{','.join(cls.required_features)} (valid features: {', '.join(FEATURES)})")
 
     def fit(self, data, progress=None) -> FitReport:
-        report = super().fit(data, progress)
-        if self.features is not None:
-            raise DataError("indi reads u_{t-1} and a_t from the paper's condition (p, v, a, u_prev); "
-                            f"this data set has features {self.features.get('names')}")
-        return report
+        from ddbench.data.features import FeatureSpec
+
+        feats = getattr(data, "features", None)
+        if feats is not None:
+            self.check_features(FeatureSpec.from_dict(feats))
+        return super().fit(data, progress)
+
+    def _slices(self) -> tuple[slice, slice]:
+        if self.features is None:
+            return slice(6, 9), slice(9, 12)
+        from ddbench.data.features import FeatureSpec
+
+        spec = FeatureSpec.from_dict(self.features)
+        self.check_features(spec)
+        return spec.slice_of("a", self.cond_dim), spec.slice_of("u_prev", self.cond_dim)
 
     def predict(self, ctx: Context) -> np.ndarray:
         self.check_context(ctx)
         c = ctx.cond
-        return self._hold(c[:, 9:12] - self.nominal_mass(ctx) * c[:, 6:9])
+        a, u = self._slices()
+        return self._hold(c[:, u] - self.nominal_mass(ctx) * c[:, a])
 
 
 class OracleModel(_MassReference):

@@ -50,7 +50,7 @@ def _run_dirs(results: Path) -> list[Path]:
 
 
 #: the paper's experiments first, in the paper's order
-ORDER = ("paper-sim", "paper-adaptation", "tuned-gains", "hover-horizon", "agile", "hidden-state")
+ORDER = ("paper-sim", "paper-adaptation", "wind-tunnel", "tuned-gains", "hover-horizon", "agile", "hidden-state")
 
 
 def _records_line(run: Path) -> str:

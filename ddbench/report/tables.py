@@ -53,6 +53,8 @@ NO_WIND = {"", "none", "calm", "no", "off", "zero", "nan", "0", "0.0"}
 METRIC_NAMES = {"rmse_m": ("tracking RMSE", "m"), "rmse_x": ("tracking RMSE x", "m"),
                 "rmse_y": ("tracking RMSE y", "m"), "rmse_z": ("tracking RMSE z", "m"),
                 "max_error_m": ("max position error", "m"), "pred_rmse_n": ("prediction RMSE", "N"),
+                "pred_rmse_x": ("prediction RMSE x", "N"), "pred_rmse_y": ("prediction RMSE y", "N"),
+                "pred_rmse_z": ("prediction RMSE z", "N"),
                 "energy_score": ("energy score", "N"), "crps_x": ("CRPS x", "N"),
                 "crps_y": ("CRPS y", "N"), "crps_z": ("CRPS z", "N"),
                 "coverage90": ("90% interval coverage", ""), "mmd": ("MMD", ""),

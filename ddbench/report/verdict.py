@@ -45,7 +45,8 @@ DISCRIMINATES, DOES_NOT, NO_VERDICT = "discriminates", "does not discriminate", 
 def is_error_metric(metric: str) -> bool:
     """Metrics the headroom applies to: errors of the residual or of the tracking (not time, effort, ETE)."""
     return metric in ("rmse_m", "rmse_x", "rmse_y", "rmse_z", "max_error_m", "pred_rmse_n", "mean_rmse_n",
-                      "truth_rmse_n", "energy_score", "mmd") or metric.startswith(("crps_", "rmse_h", "es_h"))
+                      "truth_rmse_n", "energy_score", "mmd") or metric.startswith(("crps_", "rmse_h", "es_h",
+                                                                                    "pred_rmse_"))
 
 
 def role(model_type: str | None) -> str:

@@ -11,7 +11,8 @@ For rotor i at hub r_i (body), speed w_i (rad/s), spin sign d_i (+1 ccw):
     F_i   = -|w_i| lambda v_perp                     rotor drag (N)
     M_i   = -|w_i| d_i mu v_perp                     rolling moment (N m)
     Q_i   = -d_i (k_m/k_f) T_i z_b                   reaction yaw torque (N m)
-    D     = -c (.) |v_b| v_b                         quadratic body drag at the CoM (N), c per body axis
+    D     = -(c_1 + c |v_b|) (.) v_b + f_0           linear + quadratic body drag at the CoM (N), c_1, c per
+                                                    body axis, and a constant body force f_0 (still-air offset)
 Total body wrench: F = sum(T_i z_b + F_i) + D,  M = sum(r_i x (T_i z_b + F_i) + M_i + Q_i); both are
 rotated to the world. ``s`` is the per-trial thrust scale (motor health, air density, battery).
 """
@@ -51,6 +52,31 @@ def body_drag_force(c_body: np.ndarray, vb: np.ndarray) -> np.ndarray:
     return -(c_body * np.sqrt((vb * vb).sum(axis=1, keepdims=True)) * vb)
 
 
+def linear_body_force(c_lin: np.ndarray, f_offset: np.ndarray, vb: np.ndarray) -> np.ndarray:
+    """The body force's terms beyond the quadratic drag: -c_1 (.) v_b + f_0 (N, body axes), (B, 3)."""
+    return f_offset - c_lin * vb
+
+
+class BodyForce:
+    """The body drag D = -(c_1 + c |v_b|) (.) v_b + f_0 of a vehicle (N, body axes), shared by the linear
+    and the blade-element stages. Each term is added only when the vehicle has it, so that a vehicle
+    without linear drag or offset gets exactly the quadratic drag's numbers."""
+
+    def __init__(self, vehicle: Vehicle):
+        self.c_body = np.asarray(vehicle.body_drag, float)
+        self.body_drag = bool(np.any(self.c_body > 0))
+        self.c_lin = np.asarray(vehicle.body_drag_linear, float)
+        self.f_offset = np.asarray(vehicle.force_offset, float)
+        self.linear = bool(np.any(self.c_lin > 0) or np.any(self.f_offset != 0))
+
+    def add_to(self, F: np.ndarray, vb: np.ndarray) -> None:
+        """F (B, 3) body force += D(v_b)."""
+        if self.body_drag:
+            F += body_drag_force(self.c_body, vb)
+        if self.linear:
+            F += linear_body_force(self.c_lin, self.f_offset, vb)
+
+
 def hub_velocity_matrix(r: np.ndarray) -> np.ndarray:
     """(6, 3n) Mv with [v_b, Omega] @ Mv = the hub airspeeds v_i = v_b + Omega x r_i = v_b - [r_i]x Omega,
     laid out [x(n), y(n), z(n)] (body frame, m/s)."""
@@ -77,8 +103,7 @@ class AeroStage(Stage):
         self.r = r
         self.k_f = vehicle.k_f
         self.inv_vloss = 1.0 / vehicle.thrust_loss_speed
-        self.c_body = np.asarray(vehicle.body_drag, float)
-        self.body_drag = bool(np.any(self.c_body > 0))
+        self.body = BodyForce(vehicle)
         self.Rr = vehicle.rotor_radius
         self.ground = vehicle.ground_effect
         self.ge_c = (vehicle.rotor_radius / 4.0) ** 2
@@ -110,8 +135,7 @@ class AeroStage(Stage):
             T = with_ground_effect(T, rotor_heights(st.p, R, self.rT, self.h_min), self.ge_c)
         wv = (vi[:, :2 * n].reshape(-1, 2, n) * w[:, None, :]).reshape(-1, 2 * n)
         W = np.concatenate((wv, T), axis=1) @ self.K                     # (B, 6) body
-        if self.body_drag:
-            W[:, :3] += body_drag_force(self.c_body, vb)
+        self.body.add_to(W[:, :3], vb)
         st.force_thrust = R[:, :, 2] * T.sum(axis=1, keepdims=True)
         out = R @ W.reshape(-1, 2, 3).transpose(0, 2, 1)                  # (B, 3, 2): force, moment
         st.force_aero = out[:, :, 0]

@@ -60,7 +60,7 @@ SeedSequence child), so a trial's fluctuation does not depend on the batch. |dT/
 (``vrs_fluctuation``, 0.15 by default: measured VRS thrust fluctuations are 10-20 %).
 
 All loads are multiplied by the per-trial thrust scale s (motor health, air density, battery); the
-thrust by the ground-effect ratio of :mod:`.aero`; the body drag is :func:`.aero.body_drag_force`.
+thrust by the ground-effect ratio of :mod:`.aero`; the body force is :class:`.aero.BodyForce`.
 
 Iris calibration (``vehicles/iris-bem.toml``): an approximate APC-style 10x4.5 planform (c/R 0.12 at
 r/R = 0.15, 0.18 at 0.45, 0.06 at the tip; R = 0.128 m, 2 blades, a = 5.7/rad, c_l,max = 1.2,
@@ -80,7 +80,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ddbench.sim.aero import body_drag_force, hub_velocity_matrix, rotor_heights, skew, with_ground_effect
+from ddbench.sim.aero import BodyForce, hub_velocity_matrix, rotor_heights, skew, with_ground_effect
 from ddbench.sim.stage import Stage, StepState
 from ddbench.sim.vehicle import BladeGeometry, Vehicle
 
@@ -262,8 +262,7 @@ class BEMStage(Stage):
         self.k_f = vehicle.k_f
         self.Mv = hub_velocity_matrix(r)
         self.rT = r.T.copy()
-        self.c_body = np.asarray(vehicle.body_drag, float)
-        self.body_drag = bool(np.any(self.c_body > 0))
+        self.body = BodyForce(vehicle)
         self.ground = vehicle.ground_effect
         self.ge_c = (vehicle.rotor_radius / 4.0) ** 2
         self.h_min = 0.5 * vehicle.rotor_radius
@@ -344,8 +343,7 @@ class BEMStage(Stage):
         Z = np.concatenate((T, hs * vx, hs * vy, ms * vx, ms * vy, QH[..., 0]), axis=1)
         Z = (Z.reshape(-1, 6, n) * st.thrust_scale[:, None, :]).reshape(-1, 6 * n)
         W = Z @ self.K
-        if self.body_drag:
-            W[:, :3] += body_drag_force(self.c_body, vb)
+        self.body.add_to(W[:, :3], vb)
         Ts = Z[:, :n]
         st.force_thrust = R[:, :, 2] * Ts.sum(axis=1, keepdims=True)
         out = R @ W.reshape(-1, 2, 3).transpose(0, 2, 1)                  # (B, 3, 2): force, moment

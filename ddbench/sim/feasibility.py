@@ -74,7 +74,7 @@ def trial_feasibility(spec: FlightSpec, seeds: Sequence[int],
     eta, rho = thrust_scales(sc, seeds)
     pay = np.full(len(seeds), spec.payload) if payloads is None else np.asarray(payloads, dtype=float)
     duration = get_trajectory(spec.trajectory, speed=spec.speed, duration=spec.duration, scale=spec.scale,
-                              a_max=spec.a_max).duration + spec.hold
+                              a_max=spec.a_max, spec=spec.trajectory_spec).duration + spec.hold
     tw = max_thrust_to_weight(load_vehicle(spec.vehicle), eta * rho, pay, spec.payload_events, duration,
                               sc.battery_sag_per_s, sc.battery_floor)
     return [{"max_tw": float(t), "feasible": bool(t >= FEASIBLE_TW), "motor_efficiency": float(e),
@@ -123,8 +123,8 @@ def _drag_and_available(vehicle: Vehicle, n: np.ndarray, v_air: np.ndarray) -> t
     Axial speed V_c = v_air . n (climb), in-plane velocity v_p = v_air - V_c n (|v_p| = V_p).
     Linear aero: D = -n_r lambda w_h v_p, T_avail = n_r k_f w_max^2 clip(1 - |V_c| / v_loss, 0, 1).
     BEM: D = -n_r H(w_h, V_c, V_p) v_p / V_p, T_avail = n_r T(w_max, V_c, V_p) (converged
-    :meth:`ddbench.sim.bem.BEMRotor.solve`). Both add the body drag -c |v| (c_x v_p + c_z V_c n) with
-    c_x = max(c_bx, c_by), the body axes approximated by (v_p, n)."""
+    :meth:`ddbench.sim.bem.BEMRotor.solve`). Both add the body drag -(c_1 + c |v|) (c_x v_p + c_z V_c n)
+    (quadratic and linear terms alike) with c_x = max(c_bx, c_by), the body axes approximated by (v_p, n)."""
     nr = vehicle.n_rotors
     Vc = np.sum(v_air * n, axis=1)
     vp = v_air - Vc[:, None] * n
@@ -141,6 +141,9 @@ def _drag_and_available(vehicle: Vehicle, n: np.ndarray, v_air: np.ndarray) -> t
     cb = np.asarray(vehicle.body_drag, dtype=float)
     speed = np.linalg.norm(v_air, axis=1)
     drag = drag - speed[:, None] * (max(cb[0], cb[1]) * vp + cb[2] * Vc[:, None] * n)
+    cl = np.asarray(vehicle.body_drag_linear, dtype=float)
+    if np.any(cl > 0):
+        drag = drag - (max(cl[0], cl[1]) * vp + cl[2] * Vc[:, None] * n)
     return drag, T_av
 
 
@@ -210,5 +213,5 @@ def spec_feasibility(spec: FlightSpec) -> dict[str, Any]:
 
     traj = get_trajectory(spec.trajectory, speed=spec.speed, duration=spec.duration, scale=spec.scale,
                           a_max=spec.a_max)
-    out = path_feasibility(spec.vehicle, traj, wind_mean(spec.wind), spec.payload)
+    out = path_feasibility(spec.vehicle, traj, wind_mean(spec.wind_spec or spec.wind), spec.payload)
     return {**out, "path_scale": float(getattr(traj, "scale", 1.0))}

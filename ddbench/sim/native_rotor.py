@@ -49,10 +49,11 @@ class BemParams(ctypes.Structure):
 
 class Params(ctypes.Structure):
     """``dd_rotor_params``: inner loop, motors and linear aero constants; ``bp`` NULL for the linear laws."""
-    _fields_ = [("n", _I32), ("bem", _I32), ("ground", _I32), ("body_drag", _I32),
+    _fields_ = [("n", _I32), ("bem", _I32), ("ground", _I32), ("body_drag", _I32), ("body_linear", _I32),
+                ("_pad", _I32),
                 *((k, _D * 3) for k in ("k2", "rate_max", "kp", "ki_dt", "kd_dt", "ilim")),
                 *((k, _D) for k in ("t_max", "inv_kf", "a_up", "a_down", "w_max", "k_f", "inv_vloss", "ge_c", "h_min")),
-                ("c_body", _D * 3), *((k, _P) for k in ("mix_T", "mix_M", "Mv", "K", "rT")),
+                ("c_body", _D * 3), ("c_lin", _D * 3), ("f_off", _D * 3), *((k, _P) for k in ("mix_T", "mix_M", "Mv", "K", "rT")),
                 ("bp", ctypes.POINTER(BemParams))]
 
 
@@ -137,12 +138,14 @@ class NativeRotor:
             return a.ctypes.data
 
         P = self.params = Params(n=n, bem=int(self.bem is not None), ground=int(aero.ground),
-                                 body_drag=int(aero.body_drag), t_max=inner.t_max, inv_kf=inner.inv_kf,
+                                 body_drag=int(aero.body.body_drag), body_linear=int(aero.body.linear), t_max=inner.t_max, inv_kf=inner.inv_kf,
                                  a_up=motors.a_up, a_down=motors.a_down, w_max=motors.w_max, k_f=aero.k_f,
                                  inv_vloss=getattr(aero, "inv_vloss", 0.0), ge_c=aero.ge_c, h_min=aero.h_min)
         for k in ("k2", "rate_max", "kp", "ki_dt", "kd_dt", "ilim"):
             setattr(P, k, (_D * 3)(*np.broadcast_to(getattr(inner, k), (3,))))
-        P.c_body = (_D * 3)(*np.broadcast_to(aero.c_body, (3,)))
+        P.c_body = (_D * 3)(*np.broadcast_to(aero.body.c_body, (3,)))
+        P.c_lin = (_D * 3)(*np.broadcast_to(aero.body.c_lin, (3,)))
+        P.f_off = (_D * 3)(*np.broadcast_to(aero.body.f_offset, (3,)))
         P.mix_T, P.mix_M, P.Mv, P.rT = ptr(inner.mix_T), ptr(inner.mix_M), ptr(aero.Mv), ptr(aero.rT)
         P.K = ptr(aero.K)
         self.io = io = IO()

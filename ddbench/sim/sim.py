@@ -46,7 +46,7 @@ import numpy as np
 
 from ddbench import GRAVITY
 from ddbench.control.attitude import force_to_attitude
-from ddbench.errors import UserError
+from ddbench.errors import ConfigError, UserError
 from ddbench.sim import crash
 from ddbench.sim.aero import AeroStage
 from ddbench.sim.bem import BEMStage
@@ -105,9 +105,13 @@ class QuadSim:
         scale0 = self.motor_efficiency * self.density_scale
 
         # ---- wind --------------------------------------------------------------------------
-        # the flight's wind replaces the scenario's; None and "none" (the default of a task cell and of
-        # `fly`) fly the scenario's own wind (still air when it names none): one rule for every caller
-        wm = make_wind(sc.wind if wind is None or (isinstance(wind, str) and wind == "none") else wind)
+        # None and "none" (the default of a task cell and of `fly`) fly the scenario's own wind (still air
+        # when it names none); a flight's wind and a scenario's are never both given: one rule for every caller
+        own = wind is None or (isinstance(wind, str) and wind == "none")
+        if not own and sc.wind is not None:     # never drop one silently (ddbench.eval.validate.wind_conflict)
+            raise ConfigError(f"wind: scenario '{sc.name}' brings its own wind; a flight's wind cannot replace it "
+                              f"(give wind \"none\" or a scenario without a wind)")
+        wm = make_wind(sc.wind if own else wind)
         if sc.gust_regimes is not None:
             gr = sc.gust_regimes
             wm = SumWind([wm, MarkovWind([make_wind(r, f"scenario {sc.name}: gust_regimes.regimes.{i}")
@@ -391,7 +395,8 @@ class QuadSim:
 
     def step_force(self, u: np.ndarray, yaw: np.ndarray | float = 0.0) -> None:
         """force_to_attitude(u, yaw, limits from the vehicle) then step(). u (B, 3) world N."""
-        T, q = force_to_attitude(np.asarray(u, dtype=float).reshape(self.batch, 3), yaw, self.vehicle.max_thrust)
+        T, q = force_to_attitude(np.asarray(u, dtype=float).reshape(self.batch, 3), yaw, self.vehicle.max_thrust,
+                                  self.vehicle.max_tilt_rad)
         self.step(T, q)
 
     def observe(self) -> State:

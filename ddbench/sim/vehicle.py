@@ -120,6 +120,13 @@ class Vehicle(StrictModel):
     thrust_loss_speed: PositiveFloat                      # m/s
     rotor_radius: PositiveFloat                           # m
     body_drag: tuple[float, float, float] = Field(default=(0.0, 0.0, 0.0))  # N/(m/s)^2, body axes
+    #: linear body drag c_1 (N/(m/s), body axes): D = -(c_1 + c |v_b|) (.) v_b (aero.body_force)
+    body_drag_linear: tuple[float, float, float] = Field(default=(0.0, 0.0, 0.0))
+    #: constant body-frame force (N) present in still air (a thrust-axis misalignment or CoM offset seen by
+    #: the force estimate); zero unless a vehicle's logs show one
+    force_offset: Vec3 = (0.0, 0.0, 0.0)
+    #: the attitude setpoint's tilt limit (deg): force_to_attitude clips the angle between z_b and world z
+    max_tilt_deg: float = Field(35.0, gt=0.0, lt=90.0)
     ground_effect: bool = True
     #: rotor aerodynamics: "linear" (AeroStage, PX4 laws) or "bem" (blade-element momentum, needs [bem])
     aero: Literal["linear", "bem"] = "linear"
@@ -134,6 +141,8 @@ class Vehicle(StrictModel):
     def _physical(self) -> Vehicle:
         if any(c < 0 for c in self.body_drag):
             raise ValueError("body_drag coefficients must be >= 0")
+        if any(c < 0 for c in self.body_drag_linear):
+            raise ValueError("body_drag_linear coefficients must be >= 0")
         ixx, iyy, izz = self.inertia
         if ixx + iyy < izz or ixx + izz < iyy or iyy + izz < ixx:
             raise ValueError(f"inertia {self.inertia} violates the triangle inequality")
@@ -187,6 +196,11 @@ class Vehicle(StrictModel):
     def hover_omega(self) -> float:
         """sqrt(m g / (n k_f)), rad/s."""
         return float(np.sqrt(self.hover_thrust / (self.n_rotors * self.k_f)))
+
+    @property
+    def max_tilt_rad(self) -> float:
+        """The attitude setpoint's tilt limit, rad."""
+        return float(np.radians(self.max_tilt_deg))
 
     @property
     def inertia_matrix(self) -> np.ndarray:

@@ -6,7 +6,7 @@ then ``velocity(t, pos)`` with ``pos`` (B, 3) returns (B, 3), called once per ph
 increasing t (stochastic models advance their state by one step per call).
 
 Models: constant, sinusoid, step (piecewise constant), 1-cos gust, Dryden turbulence, fan jet,
-sum (composition), markov (regime switching), hmm (a hidden continuous-time chain over mean winds
+tunnel (a fan array's uniform stream, optionally modulated, with Dryden turbulence), sum (composition), markov (regime switching), hmm (a hidden continuous-time chain over mean winds
 with turbulence on top, :mod:`.regimes`). ``make_wind(spec)`` takes a preset name, a dict /
 TOML table (``{type = "constant", velocity = [5, 0, 0]}``) or a WindModel.
 """
@@ -21,6 +21,7 @@ import numpy as np
 import scipy.linalg
 import scipy.signal
 from pydantic import Field, PositiveFloat
+from pydantic import NonNegativeFloat as NonNegFloat
 
 from ddbench.config import StrictModel, validate
 from ddbench.errors import ConfigError, UserError
@@ -327,9 +328,28 @@ class _FanSpec(StrictModel):
     type: Literal["fan"]
     origin: Vec3
     direction: Vec3
-    speed: float
+    speed: float = Field(ge=0)
     radius: PositiveFloat = 0.3
     spread: float = Field(default=0.1, ge=0)
+
+
+class _TunnelSpec(StrictModel):
+    """A wind tunnel's (fan array's) uniform stream along the unit ``direction`` d:
+
+        w(t) = U (1 + m sin(2 pi f t)) d + w_turb(t),
+
+    U = ``speed`` (m/s), m = ``modulation`` (fraction, 0 <= m < 1), f = ``modulation_hz``; w_turb is
+    Dryden turbulence (:class:`DrydenWind`, axes along d) with sigma_i = I_i U (``intensity``, per axis
+    along, across, vertical) and scale lengths ``length`` (m), evaluated at V = max(U, v_floor)."""
+
+    type: Literal["tunnel"]
+    speed: float = Field(ge=0, description="mean stream speed, m/s")
+    direction: Vec3 = (1.0, 0.0, 0.0)
+    intensity: tuple[NonNegFloat, NonNegFloat, NonNegFloat] = (0.0, 0.0, 0.0)
+    length: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (1.0, 1.0, 1.0)
+    modulation: float = Field(0.0, ge=0, lt=1)
+    modulation_hz: float = Field(0.0, ge=0)
+    v_floor: PositiveFloat = 1.0
 
 
 class _SumSpec(StrictModel):
@@ -354,7 +374,7 @@ class _HmmSpec(StrictModel):
 
 
 _SPECS = {"constant": _ConstantSpec, "sinusoid": _SinusoidSpec, "step": _StepSpec, "gust": _GustSpec,
-          "dryden": _DrydenSpec, "fan": _FanSpec, "sum": _SumSpec, "markov": _MarkovSpec,
+          "dryden": _DrydenSpec, "fan": _FanSpec, "tunnel": _TunnelSpec, "sum": _SumSpec, "markov": _MarkovSpec,
           "hmm": _HmmSpec}
 
 #: named presets (each a spec table)
@@ -387,6 +407,22 @@ PRESETS: dict[str, dict[str, Any]] = {
                     "rates": [[0.0, 0.1, 0.1], [0.2, 0.0, 0.05], [0.15, 0.1, 0.0]],
                     "turbulence": {"type": "dryden", "w20": 7.7, "altitude": 2.0, "v_floor": 3.0}},
 }
+
+
+def tunnel_wind(s: _TunnelSpec) -> WindModel:
+    """The :class:`_TunnelSpec` stream as a sum of a (modulated) uniform stream and Dryden turbulence."""
+    d = np.asarray(s.direction, float)
+    n = np.linalg.norm(d)
+    if not n > 0:
+        raise ConfigError("tunnel wind: direction must be a non-zero vector")
+    d = d / n
+    mean = s.speed * d
+    sigma = tuple(float(i) * s.speed for i in s.intensity)
+    # the turbulence carries the mean stream (its u axis is along the mean wind's heading)
+    base: WindModel = DrydenWind(sigma, s.length, tuple(mean), s.v_floor) if any(sigma) else ConstantWind(tuple(mean))
+    if s.modulation > 0 and s.modulation_hz > 0:
+        return SumWind([base, SinusoidWind(tuple(s.modulation * mean), (s.modulation_hz,) * 3)])
+    return base
 
 
 def wind_names() -> list[str]:
@@ -433,6 +469,8 @@ def make_wind(spec: str | dict | WindModel | None, source: str = "wind") -> Wind
         return DrydenWind(sigma, length, s.mean, s.v_floor)
     if kind == "fan":
         return FanWind(s.origin, s.direction, s.speed, s.radius, s.spread)
+    if kind == "tunnel":
+        return tunnel_wind(s)
     if kind == "sum":
         return SumWind([make_wind(p, f"{source}.parts.{i}") for i, p in enumerate(s.parts)])
     if kind == "hmm":

@@ -17,10 +17,20 @@ from pydantic import Field, field_validator, model_validator
 from ddbench import registry
 from ddbench.config import StrictModel, load_config
 from ddbench.errors import UserError
-from ddbench.trajectories.scaling import END_STRETCH
 from ddbench.trajectories import primitives
-from ddbench.trajectories.scaling import DEFAULT_SPEED, check_duration, check_positive, check_speed  # noqa: F401
-from ddbench.trajectories.trajectory import HoverTrajectory, PolynomialTrajectory, ScaledTrajectory, Trajectory
+from ddbench.trajectories.scaling import (  # noqa: F401
+    DEFAULT_SPEED,
+    END_STRETCH,
+    check_duration,
+    check_positive,
+    check_speed,
+)
+from ddbench.trajectories.trajectory import (
+    HoverTrajectory,
+    PolynomialTrajectory,
+    ScaledTrajectory,
+    Trajectory,
+)
 from ddbench.types import RefSample
 
 #: Default hover duration, s.
@@ -118,8 +128,12 @@ def _builtin(name: str, speed: float | None, duration: float | None) -> Trajecto
 
 
 def get_trajectory(name: str, speed: float | None = None, duration: float | None = None,
-                   scale: float | None = None, a_max: float | None = None) -> Trajectory:
+                   scale: float | None = None, a_max: float | None = None,
+                   spec: dict | None = None) -> Trajectory:
     """Trajectory ``name`` at mean ``speed`` (m/s, default 0.4; path length / duration).
+
+    ``spec``: an inline table (:mod:`ddbench.trajectories.parametric`: a figure-8 or waypoints) that
+    defines ``name``; a figure-8 ignores ``speed`` and ``duration`` (its timing is its period).
 
     ``duration`` (s) applies only to ``hover`` (default 30 s) and is ignored by the speed-scaled
     trajectories; ``hover`` ignores ``speed``. Both are validated (> 0) whenever given, so one task
@@ -133,6 +147,12 @@ def get_trajectory(name: str, speed: float | None = None, duration: float | None
     """
     if scale is not None and a_max is not None:
         raise UserError(f"trajectory '{name}': give scale or a_max, not both")
+    if spec is not None:
+        if scale is not None or a_max is not None:
+            raise UserError(f"trajectory '{name}': an inline trajectory takes no scale or a_max")
+        from ddbench.trajectories.parametric import from_spec
+
+        return from_spec(name, spec, None if speed is None else check_speed(speed), f"trajectories.{name}")
     if a_max is not None:
         scale = path_scale(name, speed, a_max)
     if scale is not None:

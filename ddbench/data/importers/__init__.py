@@ -2,7 +2,8 @@
 
 Pipeline for every format: read the source streams -> convert units and frames to SI, world ENU
 z-up, body FLU (:mod:`.frames`) -> resample every stream onto the uniform control-rate grid
-(:mod:`.resample`, 30 Hz by default) -> derive
+(:mod:`.resample`; ``rate_hz`` None: the log's own rate, 1 / median dt of its time stamps; the
+Python API's default stays 30 Hz, the CLI's ``--rate`` defaults to the inferred rate) -> derive
 
     u_t      = R_t · T_b,t                      world thrust force, N
     u_prev_t = u_{t-1}  (0 at t = 0)
@@ -18,6 +19,16 @@ code as simulated ones. Reference columns (ref_p, ref_v, ref_a) come from the lo
 it has them (ULog ``trajectory_setpoint``, else ``vehicle_local_position_setpoint``; a mapping's
 ``[reference]`` table) and otherwise equal the measured p, v, a (so tracking error reads 0 there);
 ``meta["ref_source"]`` says which.
+
+Target (``target_column``, CSV / Parquet): a logged force f (N, world, the mapping's frame) in place
+of the derived residual. ``target_kind = "external"`` (default): f is the external force on the
+vehicle (aerodynamics, disturbances; e.g. a load cell or a data set's ``fa``), m p̈ = u − m g ẑ + f, so
+the target is the residual the nominal model leaves, H_t = m̄ g ẑ − f_t (exact when m = m̄);
+``"residual"``: the column already is H (N, paper eq. 3, weight included), H_t = f_t. Either way the
+derived u − m̄ p̈ is kept as ``H_derived`` and ``meta["target_vs_derived_rmse_n"]`` gives the RMS
+difference per axis (N). Provenance of every choice is in the flight's metadata: ``rate_hz`` /
+``rate_source``, ``smoother`` / ``smoother_source`` / ``smoother_params``, ``thrust_source`` (and
+``thrust_model``), ``H_source``.
 """
 
 from __future__ import annotations
@@ -27,21 +38,26 @@ from typing import Any
 
 import numpy as np
 
+from ddbench import GRAVITY
 from ddbench.data.flightlog import FlightLog
 from ddbench.data.residual import next_step, previous, residual
 from ddbench.errors import DataError, UserError
 
 FORMATS = ("ulog", "csv", "parquet")
+#: what a ``target_column`` holds: "external" force f (H = m̄ g ẑ − f) or the "residual" H itself
+TARGET_KINDS = ("external", "residual")
 #: residual alignment: "next" H_t = u_t - m_bar a_{t+1}; "same" H_t = u_t - m_bar a_t
 ALIGNMENTS = ("next", "same")
 MAPPING_DIR = Path(__file__).resolve().parents[1] / "mappings"
 
 
 def import_log(path: str | Path, fmt: str, *, vehicle: str | Path | None = None, mapping: str | Path | None = None,
-               rate_hz: float = 30.0, m_bar: float | None = None, airborne_only: bool = True,
-               mass: float | None = None, hover_thrust: float | None = None, align: str | None = None
-               ) -> list[FlightLog]:
-    """Read one log file and return its flight(s) as FlightLogs resampled to ``rate_hz`` (Hz).
+               rate_hz: float | None = 30.0, m_bar: float | None = None, airborne_only: bool = True,
+               mass: float | None = None, hover_thrust: float | None = None, align: str | None = None,
+               smoother: str | None = None, target_column: str | None = None, target_kind: str = "external",
+               thrust_model: str | Path | Any = None) -> list[FlightLog]:
+    """Read one log file and return its flight(s) as FlightLogs resampled to ``rate_hz`` (Hz; None:
+    the log's own rate, 1 / median dt).
 
     ``fmt``: "ulog" (PX4, needs no mapping) or "csv" / "parquet" (needs ``mapping``: a TOML path or
     the name of a bundled mapping such as "crazyflie"). ``vehicle``: a bundled vehicle name or a
@@ -50,14 +66,33 @@ def import_log(path: str | Path, fmt: str, *, vehicle: str | Path | None = None,
     ("next" | "same") override the mapping's values (module doc).
     ``airborne_only`` (ULog): keep only the airborne runs of the land detector, one flight each
     (ground time has thrust ≈ 0 while the ground holds the weight, which is not a residual force).
+    ``smoother``: how p̈ is obtained (:data:`~ddbench.data.importers.derive.SMOOTHERS`; None: ``logged``
+    where the log has acceleration, else ``kalman-rts``). ``target_column`` / ``target_kind``: a logged
+    force as the target H (module doc; CSV / Parquet). ``thrust_model``: a thrust-model JSON from
+    ``data identify`` (or a :class:`~ddbench.data.importers.thrust_id.ThrustModel`) in place of the
+    mapping's / ULog's thrust conversion.
     """
+    from ddbench.data.importers.derive import check_smoother
+    from ddbench.data.importers.thrust_id import ThrustModel
+
     path = Path(path)
     if fmt not in FORMATS:
         raise UserError(f"unknown import format '{fmt}'; expected one of {', '.join(FORMATS)}")
     if not path.is_file():
         raise DataError(f"{path}: no such file")
-    if not (np.isfinite(rate_hz) and rate_hz > 0):
+    if rate_hz is not None and not (np.isfinite(rate_hz) and rate_hz > 0):
         raise UserError(f"--rate must be a positive number of Hz (got {rate_hz})")
+    check_smoother(smoother)
+    if target_kind not in TARGET_KINDS:
+        raise UserError(f"--target-kind: expected one of {', '.join(TARGET_KINDS)} (got {target_kind!r})")
+    if target_column is not None and not str(target_column).strip():
+        raise UserError("--target-column: give a column name (or three, X,Y,Z)")
+    if target_column is not None and fmt == "ulog":
+        raise UserError("--target-column applies to csv/parquet imports (a ULog logs no force column)")
+    tm_file = None
+    if thrust_model is not None and not isinstance(thrust_model, ThrustModel):
+        tm_file = Path(thrust_model)
+        thrust_model = ThrustModel.load(tm_file)
     for name, x in (("--m-bar", m_bar), ("--mass", mass)):
         if x is not None and not (np.isfinite(x) and x > 0):
             raise UserError(f"{name} must be a positive mass in kg (got {x})")
@@ -98,22 +133,33 @@ def import_log(path: str | Path, fmt: str, *, vehicle: str | Path | None = None,
     align = align or (mp.align if mp is not None and mp.align else "next")
     base = {"source": str(path), "format": fmt, "vehicle": vname, "vehicle_file": str(vfile) if vfile else None,
             "mass": float(mass) if mass is not None else None, "mass_source": mass_source,
-            "m_bar": float(m_bar), "align": align, "rate_hz": float(rate_hz),
+            "m_bar": float(m_bar), "align": align, "rate_hz": float(rate_hz) if rate_hz is not None else None,
+            "rate_source": "--rate" if rate_hz is not None else "inferred",
             "name": path.stem, "trajectory": "imported", "payload": 0.0, "imported": True}
+    if thrust_model is not None:
+        base["thrust_model"] = {**thrust_model.to_dict(), "file": str(tm_file) if tm_file else None}
+    if target_column is not None:
+        base["target_kind"] = target_kind
     if fmt == "ulog":
         from ddbench.data.importers.ulog import read_ulog
 
-        flights = read_ulog(path, mass=mass, rate_hz=rate_hz, airborne_only=airborne_only)
+        flights = read_ulog(path, mass=mass, rate_hz=rate_hz, airborne_only=airborne_only, smoother=smoother,
+                            thrust_model=thrust_model)
     else:
         from ddbench.data.importers.tabular import read_table
 
-        flights = read_table(path, fmt, mfile, rate_hz=rate_hz, mass=mass, hover=hover_thrust)
+        flights = read_table(path, fmt, mfile, rate_hz=rate_hz, mass=mass, hover=hover_thrust, smoother=smoother,
+                             target_column=target_column, thrust_model=thrust_model)
     return [build_log(fl, {**base, **fl.pop("meta", {})}) for fl in flights]
 
 
 def import_to_dir(path: str | Path, fmt: str, out_dir: str | Path, **kw: Any) -> list[Path]:
     """:func:`import_log`, then write each flight atomically to ``<out_dir>/<stem>[_<i>].parquet``."""
-    logs = import_log(path, fmt, **kw)
+    return save_logs(import_log(path, fmt, **kw), path, out_dir)
+
+
+def save_logs(logs: list[FlightLog], path: str | Path, out_dir: str | Path) -> list[Path]:
+    """Write imported flights of the log ``path`` to ``<out_dir>/<stem>[_<i>].parquet`` (atomically)."""
     out_dir = Path(out_dir)
     stem = Path(path).stem
     paths = []
@@ -149,7 +195,27 @@ def build_log(fl: dict[str, Any], meta: dict[str, Any]) -> FlightLog:
     arrays["H"] = residual(arrays["u"], a_paired, m_bar)
     meta = {**meta, "t0": float(t[0]), "ref_source": ref_source, "align": align,
             "H_alignment": "H_t = u_t - m_bar * a_(t+1)" if align == "next" else "H_t = u_t - m_bar * a_t",
-            "duration_s": float(t[-1] - t[0])}
+            "H_source": "derived: u - m_bar * a", "duration_s": float(t[-1] - t[0])}
+    target = fl.get("target")
+    if target is not None:                # a logged force as the target (module doc)
+        f = np.asarray(target, dtype=float)
+        bad = ~np.isfinite(f).all(axis=1)
+        if bad.any():
+            raise DataError(f"{src}: --target-column {meta.get('target_column')!r} has {int(bad.sum())} "
+                            f"non-finite rows after resampling")
+        kind = meta.get("target_kind", "external")
+        if kind not in TARGET_KINDS:
+            raise UserError(f"{src}: target_kind must be one of {', '.join(TARGET_KINDS)} (got {kind!r})")
+        arrays["H_derived"] = arrays["H"]
+        arrays["H"] = f.copy() if kind == "residual" else np.array([0.0, 0.0, m_bar * GRAVITY]) - f
+        diff = arrays["H"] - arrays["H_derived"]
+        meta = {**meta, "H_source": (f"logged column {meta.get('target_column')!r}: "
+                                     + ("H_t = f_t (the column is the residual)" if kind == "residual"
+                                        else "H_t = m_bar * g * z - f_t (f: external force on the vehicle)")),
+                "H_alignment": "H_t = the logged force at t (no shift)",
+                "target_vs_derived_rmse_n": {ax: float(np.sqrt(np.mean(diff[:, i] ** 2)))
+                                             for i, ax in enumerate("xyz")},
+                "target_vs_derived_mean_n": {ax: float(diff[:, i].mean()) for i, ax in enumerate("xyz")}}
     motor = fl.get("motor")
     if motor is not None:                 # per-motor commands as motor_0, motor_1, … (the "motor" feature)
         motor = np.asarray(motor, dtype=float).reshape(len(t), -1)
@@ -191,4 +257,5 @@ def mapping_path(mapping: str | Path) -> Path:
                     f"{', '.join(bundled_mappings())}")
 
 
-__all__ = ["FORMATS", "build_log", "import_log", "import_to_dir", "mapping_path", "vehicle_mass"]
+__all__ = ["FORMATS", "TARGET_KINDS", "build_log", "import_log", "import_to_dir", "mapping_path", "save_logs",
+           "vehicle_mass"]

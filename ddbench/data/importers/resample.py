@@ -33,6 +33,19 @@ def uniform_grid(t_start: float, t_end: float, rate_hz: float) -> np.ndarray:
     return t_start + np.arange(n) / rate_hz
 
 
+def infer_rate(t: np.ndarray, source: str, column: str) -> float:
+    """The log's own sample rate, Hz: 1 / median(t_{k+1} - t_k) over the source time stamps ``t`` (s).
+
+    The median ignores dropped samples and jitter (Crazyflie: 9.875 ms -> 101.27 Hz); the value is
+    what ``data import`` resamples to unless ``--rate`` is given."""
+    dt = np.diff(np.asarray(t, dtype=float))
+    dt = dt[np.isfinite(dt) & (dt > 0)]
+    if dt.size == 0:
+        raise DataError(f"{source}: cannot infer a sample rate from time column '{column}' "
+                        f"(fewer than 2 increasing time stamps); give --rate HZ")
+    return float(1.0 / np.median(dt))
+
+
 def check_increasing(t: np.ndarray, source: str, column: str, rows: np.ndarray | None = None) -> None:
     """Raise DataError unless ``t`` is finite and strictly increasing (names the first bad row).
 

@@ -38,6 +38,13 @@ simulator's convention and the default; "same": H_t = u_t - m̄ a_t, for logs wh
 already stamped with the command that caused it). The CLI's ``--mass``, ``--m-bar``, ``--align`` and
 ``--hover-thrust`` override them.
 
+Import options (CLI ``data import``): ``--rate`` (default: the log's own rate, 1 / median dt of the
+time column, :func:`~ddbench.data.importers.resample.infer_rate`), ``--smoother`` (how p̈ is obtained,
+:data:`~ddbench.data.importers.derive.SMOOTHERS`; default ``logged`` with ``[acceleration]``, else
+``kalman-rts``), ``--thrust-model FILE`` (an identified T = Σ f(σ_i) in place of ``[thrust]``,
+:mod:`.thrust_id`) and ``--target-column COL`` (a logged force as the training target H in place of
+the derived u − m̄ p̈: :func:`target_columns`). Each is recorded in the flight's metadata.
+
 NaN policy (``[nan]``): rows with a NaN in any mapped column are dropped (with a warning naming
 how many and where) when they are at most ``max_fraction`` of the rows and leave no time gap longer
 than ``max_gap_s``; otherwise the import fails with a DataError naming the worst column.
@@ -58,7 +65,13 @@ from pydantic import Field, model_validator
 
 from ddbench import GRAVITY
 from ddbench.config import StrictModel, load_config
-from ddbench.data.importers.derive import JERK_PSD, VELOCITY_STD, acceleration_from_velocity
+from ddbench.data.importers.derive import (
+    JERK_PSD,
+    SMOOTHERS,
+    VELOCITY_STD,
+    check_smoother,
+    derive_acceleration,
+)
 from ddbench.data.importers.frames import (
     euler_zyx_to_quat,
     frd_to_flu,
@@ -66,7 +79,7 @@ from ddbench.data.importers.frames import (
     quat_ned_frd_to_enu_flu,
     thrust_force_world,
 )
-from ddbench.data.importers.resample import check_increasing, interp_linear, slerp, uniform_grid
+from ddbench.data.importers.resample import check_increasing, infer_rate, interp_linear, slerp, uniform_grid
 from ddbench.errors import DataError, UserError
 
 UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "m": 1.0, "cm": 1e-2, "mm": 1e-3,
@@ -188,12 +201,25 @@ def load_mapping(path: str | Path) -> Mapping:
 
 
 # ---- reader -------------------------------------------------------------------------------------
-def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float, mass: float | None,
-               hover: float | None = None) -> list[dict[str, Any]]:
-    """One flight per file: grid arrays t, p, v, a, q, omega, u (and ref_*) plus a ``meta`` dict.
+def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float | None, mass: float | None,
+               hover: float | None = None, smoother: str | None = None, target_column: str | None = None,
+               thrust_model: Any = None) -> list[dict[str, Any]]:
+    """One flight per file: grid arrays t, p, v, a, q, omega, u (and ref_*, motor, target) plus a ``meta`` dict.
 
-    ``mass`` (kg) converts normalised thrust with a hover value; ``hover`` overrides ``[thrust] hover``."""
+    ``mass`` (kg) converts normalised thrust with a hover value; ``hover`` overrides ``[thrust] hover``.
+    ``rate_hz`` None: the log's own rate (:func:`infer_rate`). ``smoother``: one of :data:`SMOOTHERS`
+    (None: ``logged`` when the mapping has ``[acceleration]``, else ``kalman-rts``). ``target_column``:
+    the logged force (N, world, the mapping's frame) returned as ``target`` (:func:`target_columns`).
+    ``thrust_model``: a :class:`~ddbench.data.importers.thrust_id.ThrustModel` of the motor commands."""
     mp = load_mapping(mapping_file)
+    check_smoother(smoother)
+    if smoother == "logged" and mp.acceleration is None:
+        raise UserError(f"--smoother logged: mapping {mapping_file.name} has no [acceleration] columns to use; "
+                        f"choose one that derives p̈ from velocity: "
+                        f"{', '.join(k for k in SMOOTHERS if k != 'logged')}")
+    if thrust_model is not None and mp.motor is None and mp.thrust.kind != "motor_polynomial":
+        raise UserError(f"--thrust-model needs per-motor commands: mapping {mapping_file.name} has no [motor] "
+                        f"table and its [thrust] kind is '{mp.thrust.kind}' (not motor_polynomial)")
     if hover is not None:
         if mp.thrust.kind != "normalised":
             raise UserError(f"--hover-thrust applies to [thrust] kind 'normalised', not '{mp.thrust.kind}' "
@@ -206,6 +232,9 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float, mass
                         f"--vehicle NAME or `mass = …` in mapping {mapping_file.name}")
     df = _read_frame(path, fmt)
     used = _used_columns(mp)
+    tcols = target_columns(path, df, target_column) if target_column is not None else None
+    if tcols is not None:
+        used += [(f"--target-column[{i}]", c) for i, c in enumerate(tcols)]
     df = _expand_vector_columns(path, df, [c for _, c in used])
     for key, col in used:
         if col not in df.columns:
@@ -231,6 +260,12 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float, mass
         i = gaps[0]
         raise DataError(f"{path}: dropping NaN rows leaves a {t_src[i + 1] - t_src[i]:.3f} s gap after data "
                         f"row {rows[i]} (limit nan.max_gap_s = {mp.nan.max_gap_s} s)")
+    if rate_hz is None:
+        rate_hz = infer_rate(t_src, str(path), mp.time.column)
+        rate_source = (f"inferred: 1 / median dt of '{mp.time.column}' "
+                       f"({1e3 / rate_hz:.4g} ms -> {rate_hz:.6g} Hz)")
+    else:
+        rate_source = "--rate"
     grid = uniform_grid(t_src[0], t_src[-1], rate_hz)
     ned = mp.frame == "ned"
 
@@ -239,25 +274,38 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float, mass
         return ned_to_enu(v) if ned else v
 
     p, v = world(mp.position), world(mp.velocity)
-    if mp.acceleration is not None:
+    smoother_source = "--smoother" if smoother is not None else "default"
+    smoother = smoother or ("logged" if mp.acceleration is not None else "kalman-rts")
+    if smoother == "logged":
         a = world(mp.acceleration)
         if mp.acceleration.includes_gravity:
             a = a - np.array([0.0, 0.0, GRAVITY])
-        a_source = "mapping [acceleration]"
+        a_source, smoother_params = "mapping [acceleration]", {}
     else:
         d = mp.derive_acceleration or DeriveSpec()
-        a = acceleration_from_velocity(t_src, v, velocity_std=d.velocity_std, jerk_psd=d.jerk_psd)
-        a_source = (f"derived from velocity: Kalman/RTS smoother, constant-acceleration model, "
-                    f"velocity_std {d.velocity_std:g} m/s, jerk_psd {d.jerk_psd:g} m^2/s^5")
+        a, smoother_params, a_source = derive_acceleration(smoother, t_src, v, velocity_std=d.velocity_std,
+                                                           jerk_psd=d.jerk_psd)
     q_src = _attitude(X, mp.attitude)
     q_src = quat_ned_frd_to_enu_flu(q_src) if ned else q_src
     omega = _vector(X, mp.angular_rate) if mp.angular_rate else np.zeros((len(t_src), 3))
     omega = frd_to_flu(omega) if ned else omega
-    T = _thrust(X, mp.thrust, mass)
+    if mp.motor is not None:
+        motor_src = np.stack([X[c] for c in mp.motor.columns], axis=1) * mp.motor.scale
+    elif mp.thrust.kind == "motor_polynomial":
+        motor_src = np.stack([X[c] for c in mp.thrust.columns], axis=1) / mp.thrust.pwm_max
+    else:
+        motor_src = None
+    if thrust_model is not None:
+        T = thrust_model.thrust(motor_src, str(path))
+        thrust_source = f"identified thrust model ({thrust_model.equation()})"
+        where = "--thrust-model"
+    else:
+        T = _thrust(X, mp.thrust, mass)
+        thrust_source, where = mp.thrust.kind, f"[thrust] in {mapping_file.name}"
     bad = np.flatnonzero(~np.isfinite(T) | (T < 0))
     if bad.size:
         raise DataError(f"{path}: thrust conversion gives {bad.size} negative or non-finite values "
-                        f"(first at data row {rows[bad[0]]}: {T[bad[0]]:g} N); check [thrust] in {mapping_file.name}")
+                        f"(first at data row {rows[bad[0]]}: {T[bad[0]]:g} N); check {where}")
 
     q = slerp(t_src, q_src, grid)
     Tg = interp_linear(t_src, T, grid)
@@ -266,11 +314,14 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float, mass
         "a": interp_linear(t_src, a, grid), "q": q, "omega": interp_linear(t_src, omega, grid),
         "u": thrust_force_world(q, np.stack([np.zeros_like(Tg), np.zeros_like(Tg), Tg], axis=1)),
     }
-    if mp.motor is not None:
-        out["motor"] = interp_linear(t_src, np.stack([X[c] for c in mp.motor.columns], axis=1) * mp.motor.scale, grid)
-    elif mp.thrust.kind == "motor_polynomial":
-        out["motor"] = interp_linear(t_src, np.stack([X[c] for c in mp.thrust.columns], axis=1) / mp.thrust.pwm_max,
-                                     grid)
+    if motor_src is not None:
+        out["motor"] = interp_linear(t_src, motor_src, grid)
+    target_meta: dict[str, Any] = {}
+    if tcols is not None:
+        f = np.stack([X[c] for c in tcols], axis=1)
+        out["target"] = interp_linear(t_src, ned_to_enu(f) if ned else f, grid)
+        target_meta = {"target_column": target_column, "target_columns": list(tcols),
+                       "target_frame": "world NED -> ENU" if ned else "world ENU"}
     ref_source = "measured (mapping has no [reference])"
     if mp.reference is not None:
         parts = []
@@ -280,12 +331,51 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float, mass
                 out[key] = interp_linear(t_src, world(spec), grid)
                 parts.append(key)
         ref_source = f"mapping [reference] ({', '.join(parts) or 'none'}; others measured)"
-    out["meta"] = {"ref_source": ref_source, "mapping": str(mapping_file), "thrust_source": mp.thrust.kind,
+    out["meta"] = {"ref_source": ref_source, "mapping": str(mapping_file), "thrust_source": thrust_source,
                    "omega_source": "mapping" if mp.angular_rate else "zeros", "a_source": a_source,
+                   "smoother": smoother, "smoother_source": smoother_source, "smoother_params": smoother_params,
+                   "rate_hz": float(rate_hz), "rate_source": rate_source,
                    "src_rows": len(df),
                    "rows_dropped": int(len(df) - len(rows)),
-                   "src_rate_hz": float((len(t_src) - 1) / (t_src[-1] - t_src[0]))}
+                   "src_rate_hz": float((len(t_src) - 1) / (t_src[-1] - t_src[0])), **target_meta}
     return [out]
+
+
+def target_columns(path: Path, df: pd.DataFrame, spec: str) -> list[str]:
+    """The three columns (x, y, z; N, world, the mapping's frame) of ``--target-column SPEC``:
+
+    * ``"FX,FY,FZ"``: three column names;
+    * ``"NAME"`` where the file has ``NAME_x/_y/_z`` or ``NAME.x/.y/.z`` (either case) or
+      ``NAME[0]``, ``NAME[1]``, ``NAME[2]``;
+    * ``"NAME"`` of a vector-string column (cells ``"[fx, fy, fz]"``), addressed as ``NAME[0..2]``.
+
+    A one-line DataError naming the file and the column when none of these is there."""
+    cols = [str(c) for c in df.columns]
+    shown = ", ".join(cols[:8]) + (" …" if len(cols) > 8 else "")
+    names = [n.strip() for n in str(spec).split(",")]
+    if len(names) > 1:
+        if len(names) != 3 or not all(names):
+            raise UserError(f"--target-column {spec!r}: expected one vector column or three columns X,Y,Z")
+        missing = [n for n in names if n not in cols]
+        if missing:
+            raise DataError(f"{path}: --target-column '{missing[0]}' not found; file has {len(cols)} columns: {shown}")
+        return names
+    name = names[0]
+    for suffixes in (("_x", "_y", "_z"), (".x", ".y", ".z"), ("_X", "_Y", "_Z"), (".X", ".Y", ".Z"),
+                     ("[0]", "[1]", "[2]")):
+        cand = [name + s for s in suffixes]
+        if all(c in cols for c in cand):
+            return cand
+    if name in cols:
+        x = pd.to_numeric(df[name], errors="coerce")
+        if x.notna().sum() == df[name].notna().sum():       # numeric: one component, not a force vector
+            raise DataError(f"{path}: --target-column '{name}' is one number per row; a force target needs "
+                            f"x, y, z: give three columns X,Y,Z or a vector column")
+        k = _parse_vectors(path, name, df[name]).shape[1]
+        if k != 3:
+            raise DataError(f"{path}: --target-column '{name}' holds {k}-element vectors; expected 3 (x, y, z)")
+        return [f"{name}[{i}]" for i in range(3)]
+    raise DataError(f"{path}: --target-column '{name}' not found; file has {len(cols)} columns: {shown}")
 
 
 def _read_frame(path: Path, fmt: str) -> pd.DataFrame:

@@ -14,7 +14,15 @@ vehicle_angular_velocity           xyz[0..2] (rad/s, FRD); else sensor_combined 
                                    else zeros
 trajectory_setpoint                position/velocity/acceleration[0..2] (NED; NaN = unused);   optional
                                    else vehicle_local_position_setpoint x.., vx.., acceleration
+actuator_motors                    control[0..n-1]: normalised motor commands 0…1 (NaN =       optional
+                                   no motor); stored as motor_0… (the ``motor`` feature, and
+                                   the input of ``--thrust-model``)
 =================================  =========================================================  =========
+
+Rate: ``rate_hz`` None resamples to the rate of ``vehicle_local_position`` (1 / median dt), the
+stream p, v and a come from. Acceleration: ``smoother`` "logged" (default) keeps its ax, ay, az;
+a deriving smoother (:data:`~ddbench.data.importers.derive.SMOOTHERS`) computes p̈ from vx, vy, vz
+at that stream's own times, before resampling.
 
 Thrust in newtons: the normalised command s maps to force through the hover estimate h (the
 normalised thrust that holds the vehicle's weight), |T| = s · m·g / h, so at hover T = m·g exactly.
@@ -34,8 +42,16 @@ from typing import Any
 import numpy as np
 
 from ddbench import GRAVITY
+from ddbench.data.importers.derive import check_smoother, derive_acceleration
 from ddbench.data.importers.frames import frd_to_flu, ned_to_enu, quat_ned_frd_to_enu_flu, thrust_force_world
-from ddbench.data.importers.resample import check_increasing, interp_hold, interp_linear, slerp, uniform_grid
+from ddbench.data.importers.resample import (
+    check_increasing,
+    infer_rate,
+    interp_hold,
+    interp_linear,
+    slerp,
+    uniform_grid,
+)
 from ddbench.errors import DataError
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
@@ -59,8 +75,13 @@ def check_complete(path: Path) -> None:
                         f"than the file's {len(b)}); re-copy the complete log")
 
 
-def read_ulog(path: Path, *, mass: float, rate_hz: float, airborne_only: bool = True) -> list[dict[str, Any]]:
-    """Flights as dicts of grid arrays t, p, v, a, q, omega, u, ref_p/v/a and a ``meta`` dict.
+def read_ulog(path: Path, *, mass: float, rate_hz: float | None, airborne_only: bool = True,
+              smoother: str | None = None, thrust_model: Any = None) -> list[dict[str, Any]]:
+    """Flights as dicts of grid arrays t, p, v, a, q, omega, u, ref_p/v/a (motor) and a ``meta`` dict.
+
+    ``rate_hz`` None: the local-position stream's rate; ``smoother``: how p̈ is obtained (module doc);
+    ``thrust_model``: an identified T = Σ f(σ_i) of ``actuator_motors`` (:mod:`.thrust_id`) in place of
+    the hover-estimate conversion.
 
     ``airborne_only``: one flight per airborne run of ``vehicle_land_detected.landed`` (at least
     :data:`MIN_FLIGHT_S` long), so ground time — thrust ≈ 0 while the ground carries the weight — does
@@ -70,6 +91,7 @@ def read_ulog(path: Path, *, mass: float, rate_hz: float, airborne_only: bool = 
     from pyulog.core import ULogException
 
     path = Path(path)
+    check_smoother(smoother)
     check_complete(path)
     try:
         ulog = ULog(str(path))
@@ -140,17 +162,44 @@ def read_ulog(path: Path, *, mass: float, rate_hz: float, airborne_only: bool = 
         hover = (np.array([0.0]), np.array([float(h)]))
         hover_source = "parameter MPC_THR_HOVER"
 
+    motors = None
+    am = topics.get("actuator_motors")
+    if am is not None:
+        idx = [i for i in range(16) if f"control[{i}]" in am and np.isfinite(am[f"control[{i}]"].astype(float)).any()]
+        motors = stream("actuator_motors", [f"control[{i}]" for i in idx]) if idx else None
+    if thrust_model is not None and motors is None:
+        raise DataError(f"{path}: --thrust-model needs motor commands; the ULog has no usable 'actuator_motors'")
+
     t_start = max(pos[0][0], att[0][0], thr_t[0])
     t_end = min(pos[0][-1], att[0][-1], thr_t[-1])
     if t_end <= t_start:
         raise DataError(f"{path}: local position, attitude and thrust streams do not overlap in time")
+    if rate_hz is None:
+        rate_hz = infer_rate(pos[0], f"{path} [vehicle_local_position]", "timestamp")
+        rate_source = (f"inferred: 1 / median dt of vehicle_local_position.timestamp "
+                       f"({1e3 / rate_hz:.4g} ms -> {rate_hz:.6g} Hz)")
+    else:
+        rate_source = "--rate"
     grid = uniform_grid(t_start, t_end, rate_hz)
 
     pva = interp_linear(pos[0], pos[1], grid)
     p, v, a = (ned_to_enu(pva[:, i:i + 3]) for i in (0, 3, 6))
+    smoother_source = "--smoother" if smoother is not None else "default"
+    smoother = smoother or "logged"
+    if smoother == "logged":
+        a_source, smoother_params = "vehicle_local_position ax, ay, az", {}
+    else:
+        a_src, smoother_params, a_source = derive_acceleration(smoother, pos[0], pos[1][:, 3:6])
+        a = ned_to_enu(interp_linear(pos[0], a_src, grid))
     q = quat_ned_frd_to_enu_flu(slerp(att[0], att[1], grid))
-    h = interp_linear(hover[0], hover[1], grid)
-    thrust_b = interp_linear(thr_t, thrust_flu, grid) * (mass * GRAVITY / h)[:, None]   # N, FLU
+    motor = interp_linear(motors[0], motors[1], grid) if motors is not None else None
+    if thrust_model is not None:
+        T = thrust_model.thrust(motor, str(path))
+        thrust_b = np.stack([np.zeros_like(T), np.zeros_like(T), T], axis=1)               # N, FLU
+        thrust_source = f"identified thrust model ({thrust_model.equation()}) of actuator_motors"
+    else:
+        h = interp_linear(hover[0], hover[1], grid)
+        thrust_b = interp_linear(thr_t, thrust_flu, grid) * (mass * GRAVITY / h)[:, None]   # N, FLU
     u = thrust_force_world(q, thrust_b)
 
     omega_source = "zeros (no vehicle_angular_velocity or sensor_combined)"
@@ -164,6 +213,8 @@ def read_ulog(path: Path, *, mass: float, rate_hz: float, airborne_only: bool = 
             break
 
     out: dict[str, Any] = {"t": grid, "p": p, "v": v, "a": a, "q": q, "omega": omega, "u": u}
+    if motor is not None:
+        out["motor"] = motor
     ref_source = "measured (no set-point topic)"
     for topic, names in (("trajectory_setpoint", (["position" + i for i in ax3], ["velocity" + i for i in ax3],
                                                   ["acceleration" + i for i in ax3])),
@@ -184,7 +235,12 @@ def read_ulog(path: Path, *, mass: float, rate_hz: float, airborne_only: bool = 
 
     meta = {"ref_source": ref_source, "thrust_source": thrust_source, "hover_source": hover_source,
             "omega_source": omega_source, "ulog_sys": ulog.msg_info_dict.get("sys_name", ""),
-            "ulog_hw": ulog.msg_info_dict.get("ver_hw", ""), "src_rows": len(pos[0])}
+            "ulog_hw": ulog.msg_info_dict.get("ver_hw", ""), "src_rows": len(pos[0]),
+            "a_source": a_source, "smoother": smoother, "smoother_source": smoother_source,
+            "smoother_params": smoother_params, "rate_hz": float(rate_hz), "rate_source": rate_source,
+            "src_rate_hz": float(infer_rate(pos[0], str(path), "timestamp"))}
+    if thrust_model is not None:
+        meta["hover_source"] = "not used (--thrust-model)"
     if not airborne_only:
         return [{**out, "meta": {**meta, "segment": "whole log"}}]
     land = stream("vehicle_land_detected", ["landed"])

@@ -13,7 +13,7 @@
  * BEM aero:    per rotor, warm-started Newton steps on the annulus inflow (bem.py: BEMRotor.evaluate,
  *              .newton, .mass_flow), then T (x VRS fluctuation) [/(1 - c_ge / h_i^2)], and
  *              W = s_i [T, H v_x/V_p, H v_y/V_p, M_r v_x/V_p, M_r v_y/V_p, Q] K_bem
- * both:        [- c_body |v_b| v_b on the force];  F_thrust = R e_z sum_i T_i,  F_aero = R W_force,
+ * both:        [- c_body |v_b| v_b on the force] [- c_lin v_b + f_off on the force];  F_thrust = R e_z sum_i T_i,  F_aero = R W_force,
  *              torque = R W_moment.
  *
  * Arrays are named fields of dd_rotor_io (a dd_arr each: row of trial b at physics step s at
@@ -35,9 +35,9 @@ typedef struct {     /* the BEM rotor (bem.py, BEMRotor / BEMStage): a_sin, a_co
 } dd_bem_params;
 
 typedef struct {
-    int32_t n, bem, ground, body_drag;
+    int32_t n, bem, ground, body_drag, body_linear, _pad;
     double k2[3], rate_max[3], kp[3], ki_dt[3], kd_dt[3], ilim[3];
-    double t_max, inv_kf, a_up, a_down, w_max, k_f, inv_vloss, ge_c, h_min, c_body[3];
+    double t_max, inv_kf, a_up, a_down, w_max, k_f, inv_vloss, ge_c, h_min, c_body[3], c_lin[3], f_off[3];
     const double *mix_T, *mix_M, *Mv, *K, *rT;    /* n, 3 x n, 6 x 3n, 3n x 6, 3 x n */
     const dd_bem_params *bp;                         /* NULL: the linear laws */
 } dd_rotor_params;
@@ -266,6 +266,8 @@ static void rotor_trial(const dd_rotor_params *P, const dd_rotor_io *io, int b, 
         double sp = sqrt(vb[0] * vb[0] + vb[1] * vb[1] + vb[2] * vb[2]);
         for (int j = 0; j < 3; j++) W[j] -= P->c_body[j] * sp * vb[j];
     }
+    if (P->body_linear)
+        for (int j = 0; j < 3; j++) W[j] += P->f_off[j] - P->c_lin[j] * vb[j];
     double Tsum = 0.0;
     for (int i = 0; i < n; i++) Tsum += Tout[i];
     for (int i = 0; i < 3; i++) {
