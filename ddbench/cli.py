@@ -543,6 +543,52 @@ def check_model_cmd(name: str = typer.Argument(..., help="registered model name"
         raise typer.Exit(1)
 
 
+@check_app.command("sim-to-real")
+def check_sim_to_real_cmd(
+        sim_run: Path = typer.Argument(..., help="results folder of `eval matrix`, or a folder of flight logs "
+                                       "(with --fly-sim-from-log: the folder the simulated flights are written to)"),
+        real_logs: Path = typer.Argument(..., help="results folder of the same form, or a folder of imported "
+                                         "flight logs (`ddbench data import` output)"),
+        out: Path = typer.Option(..., help="folder for sim-to-real.json and sim-to-real.csv"),
+        by: str = typer.Option("method", help="rank: method | controller"),
+        match: str = typer.Option("trajectory,wind,payload,speed", help="condition labels that must agree "
+                                  "(comma-separated subset; \"\": one condition)"),
+        n_boot: int = typer.Option(2000, "--n-boot", help="bootstrap draws"),
+        seed: int = typer.Option(0, help="bootstrap seed (and the first trial seed of --fly-sim-from-log)"),
+        forces_only: bool = typer.Option(False, "--forces-only", help="compare the unexplained-force statistics "
+                                         "only (real logs without a reference, e.g. one controller's log)"),
+        fly_sim_from_log: bool = typer.Option(False, "--fly-sim-from-log", help="first fly the simulated "
+                                              "counterpart of each real log along its own path into SIM_RUN "
+                                              "(implies --forces-only)"),
+        vehicle: Optional[str] = typer.Option(None, help="--fly-sim-from-log: vehicle name or TOML (default: "
+                                              "the real log's)"),
+        controller: str = typer.Option("pid", help="--fly-sim-from-log: controller"),
+        trials: int = typer.Option(3, help="--fly-sim-from-log: simulated flights per real log"),
+        wind: str = typer.Option("none", help="--fly-sim-from-log: wind"),
+        spacing: float = typer.Option(0.25, help="--fly-sim-from-log: waypoint spacing along the logged path, m"),
+        as_json: bool = typer.Option(False, "--json")) -> None:
+    """Does the sim ranking of controllers carry over to real flights? Kendall τ per condition and pooled
+    within conditions with bootstrap CIs, the prediction-model ranking, sim/real ratios of the unexplained
+    force F = m̄ g ẑ − H per axis, and a verdict (definitions: ddbench/eval/sim_to_real.py, docs/sim-to-real.md)."""
+    from ddbench.eval.sim_to_real import check_options, compare, fly_from_logs, format_report, write_outputs
+
+    check_options(by, match, n_boot)
+    _check_finished_run(sim_run)
+    _check_finished_run(real_logs)
+    _out_dir(out)
+    flown = []
+    if fly_sim_from_log:
+        forces_only = True
+        flown = fly_from_logs(real_logs, sim_run, vehicle=vehicle, controller=controller, trials=trials,
+                              wind=wind, spacing=spacing, seed=seed, log=_log)
+    res = compare(sim_run, real_logs, by=by, match=match, n_boot=n_boot, seed=seed, forces_only=forces_only)
+    if flown:
+        res["flown"] = [str(p) for p in flown]
+    paths = write_outputs(res, out)
+    res["files"] = [str(p) for p in paths]
+    emit(res, as_json, format_report(res) + "\n" + "\n".join(f"wrote {p}" for p in paths))
+
+
 # ---- eval --------------------------------------------------------------------------------------
 @eval_app.command("prediction")
 def eval_prediction(models: list[Path] = typer.Option(..., "--models", help="checkpoint folders"),

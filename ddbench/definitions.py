@@ -1,10 +1,10 @@
 """Named inline definitions a task or a collect spec may carry: ``[define.trajectory.NAME]`` and
-``[define.wind.NAME]``.
+``[define.wind.NAME]`` and ``[define.vehicle.NAME]``.
 
 A definition is a table (a trajectory of :mod:`ddbench.trajectories.parametric`, a wind spec of
 :func:`ddbench.sim.wind.make_wind`) or the path of a TOML file holding one (relative to the file that
 names it). Files are read when the task is loaded, so every flight condition carries the table itself
-(``FlightSpec.trajectory_spec`` / ``wind_spec``): a condition id hashes the content, a run is
+(``FlightSpec.trajectory_spec`` / ``wind_spec`` / ``vehicle_spec``): a condition id hashes the content, a run is
 reproducible from its records, and a moved file cannot change a stored result. Names are then used
 wherever a built-in name is (matrix blocks, collect specs); a definition may not reuse a built-in name.
 """
@@ -25,6 +25,8 @@ class Definitions(StrictModel):
 
     trajectory: dict[str, dict[str, Any]] = Field(default_factory=dict)
     wind: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    #: name -> vehicle table (the keys of a vehicle file; ``extends`` a built-in or a file)
+    vehicle: dict[str, dict[str, Any]] = Field(default_factory=dict)
 
     def trajectory_spec(self, name: str) -> dict[str, Any] | None:
         return self.trajectory.get(name)
@@ -32,9 +34,13 @@ class Definitions(StrictModel):
     def wind_spec(self, name: str) -> dict[str, Any] | None:
         return self.wind.get(name)
 
+    def vehicle_spec(self, name: str) -> dict[str, Any] | None:
+        return self.vehicle.get(name)
+
     def merged(self, other: "Definitions") -> "Definitions":
         """These definitions with ``other``'s added (``other`` wins on a shared name)."""
-        return Definitions(trajectory={**self.trajectory, **other.trajectory}, wind={**self.wind, **other.wind})
+        return Definitions(trajectory={**self.trajectory, **other.trajectory}, wind={**self.wind, **other.wind},
+                           vehicle={**self.vehicle, **other.vehicle})
 
 
 def read_definitions(raw: Any, base_dir: Path, source: str) -> dict[str, Any]:
@@ -42,7 +48,7 @@ def read_definitions(raw: Any, base_dir: Path, source: str) -> dict[str, Any]:
     if raw is None:
         return {}
     if not isinstance(raw, dict):
-        raise ConfigError(f"{source}: define: expected a table with 'trajectory' and/or 'wind' tables")
+        raise ConfigError(f"{source}: define: expected a table with 'trajectory', 'wind' and/or 'vehicle' tables")
     out: dict[str, Any] = {}
     for kind, entries in raw.items():
         if not isinstance(entries, dict):
@@ -75,6 +81,12 @@ def check_definitions(defs: Definitions, source: str) -> None:
         if name in builtin_traj:
             raise ConfigError(f"{source}: define.trajectory.{name}: shadows a built-in trajectory; choose another name")
         check_spec(spec, f"{source}: define.trajectory.{name}")
+    from ddbench.sim.vehicle import vehicle_from_table, vehicle_names
+
+    for name, spec in defs.vehicle.items():
+        if name in vehicle_names():
+            raise ConfigError(f"{source}: define.vehicle.{name}: shadows a built-in vehicle; choose another name")
+        vehicle_from_table(spec, f"{source}: define.vehicle.{name}")
     builtin_wind = set(wind_names())
     for name, spec in defs.wind.items():
         if name in builtin_wind:

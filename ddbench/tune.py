@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from ddbench.errors import UserError
-from ddbench.sim.vehicle import load_vehicle
+from ddbench.sim.vehicle import resolve_vehicle
 
 #: a crashed flight's contribution to the objective, m (a flight is crashed beyond 1.5 m of error)
 CRASH_PENALTY_M = 10.0
@@ -55,12 +55,14 @@ def _space() -> dict[type, tuple[str, ...]]:
     """Tunable gains per controller class (looked up along the MRO, most specific first)."""
     from baselines.l1_adaptive import L1AdaptiveController
     from ddbench.control.geometric import GeometricController
+    from ddbench.control.indi import INDIController
     from ddbench.control.pid import PIDController
     from ddbench.control.sliding import AdaptiveController, RobustController, SlidingModeController
 
     return {
         PIDController: ("kp", "kd", "ki"),                      # 1/s², 1/s, 1/s³ (per axis)
         GeometricController: ("kp", "kv"),                      # 1/s², 1/s (per axis)
+        INDIController: ("kp", "kd"),                           # 1/s², 1/s (per axis)
         L1AdaptiveController: ("kp", "kv", "a_v", "omega_c"),   # + A_v 1/s (< 0), ω_c rad/s
         AdaptiveController: ("Lambda", "Phi", "nu"),           # N·s/m, 1/s (per axis), ν 1/s
         RobustController: ("Lambda", "Phi", "sigma_m"),        # + σ_m N
@@ -289,7 +291,7 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
         model = apply_estimate(model, ms.estimate)
     preset, method_params = method_gains(ms.gains, ms.controller, ms.params, f"methods.{method}.gains")
     base = build_controller(ms.controller, preset, method_params, has_model=model is not None)
-    base.reset(1, load_vehicle(spec.vehicle), 1.0)     # resolves the spec preset's gains (dt does not enter them)
+    base.reset(1, resolve_vehicle(spec.vehicle, spec.define.vehicle_spec(spec.vehicle)), 1.0)     # resolves the spec preset's gains (dt does not enter them)
     center = {key: _configured(base, key) for key in keys}
     center_j = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in center.items()}
     params = search_params(center)

@@ -42,9 +42,12 @@ def test_minimax_step_equalises_the_largest_errors():
     assert x[0] == pytest.approx(0.0, abs=1e-9)          # the trust box binds
 
 
-def test_targets_are_met_within_tolerance_or_inside_their_range():
+def test_targets_are_met_within_tolerance_of_the_number_or_of_the_range():
     assert cal.target_met(-3.4, -3.15, 0.15) and not cal.target_met(-3.7, -3.15, 0.15)
-    assert cal.target_met(2.0, (1.6, 2.6), 0.15) and not cal.target_met(1.5, (1.6, 2.6), 0.15)
+    assert cal.target_met(2.0, (1.6, 2.6), 0.15) and cal.inside_range(2.0, (1.6, 2.6))
+    assert cal.target_met(2.9, (1.6, 2.6), 0.15) and cal.inside_range(2.9, (1.6, 2.6)) is False
+    assert not cal.target_met(3.1, (1.6, 2.6), 0.15) and not cal.target_met(1.3, (1.6, 2.6), 0.15)
+    assert cal.inside_range(2.0, 2.0) is None
 
 
 def test_the_shipped_vehicle_and_task_hold_the_calibrated_values():

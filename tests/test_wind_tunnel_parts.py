@@ -268,3 +268,52 @@ def test_eval_matrix_threads_reach_the_workers(tmp_path, monkeypatch):
     assert seen == [3]
     r = _cli("eval", "matrix", "quick", "--threads", "0", "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "--threads" in r.stderr
+
+
+def test_a_vehicle_defined_in_the_task_travels_with_its_condition(tmp_path):
+    from ddbench.eval.closed_loop import FlightSpec, flight_vehicle
+    from ddbench.eval.task import OPTIONAL_CONDITION_KEYS, conditions, load_task
+
+    text = TASK.replace('vehicle = "windtunnel-quad"', 'vehicle = "heavier"') + textwrap.dedent("""
+        [define.vehicle.heavier]
+        extends = "windtunnel-quad"
+        mass = 3.0
+        """)
+    (tmp_path / "t.toml").write_text(textwrap.dedent(text))
+    (cond,) = conditions(load_task(tmp_path / "t.toml"))
+    assert cond["vehicle_spec"] == {"extends": "windtunnel-quad", "mass": 3.0}
+    spec = FlightSpec(trajectory=cond["trajectory"], vehicle=cond["vehicle"],
+                      **{k: cond[k] for k in OPTIONAL_CONDITION_KEYS if k in cond})
+    veh = flight_vehicle(spec)
+    assert veh.mass == 3.0 and veh.max_tilt_deg == 45.0            # the rest is windtunnel-quad's
+    # a vehicle file named by the task is found beside the task file, from any working directory
+    (tmp_path / "quad.toml").write_text('extends = "windtunnel-quad"\nmass = 2.8\n')
+    (tmp_path / "u.toml").write_text(textwrap.dedent(TASK.replace('"windtunnel-quad"', '"quad.toml"')))
+    (cond2,) = conditions(load_task(tmp_path / "u.toml"))
+    assert flight_vehicle(FlightSpec(trajectory="hover", vehicle=cond2["vehicle"])).mass == 2.8
+    bad = text.replace("mass = 3.0", "mass = -3.0")
+    (tmp_path / "b.toml").write_text(textwrap.dedent(bad))
+    r = _cli("eval", "matrix", str(tmp_path / "b.toml"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "define.vehicle.heavier" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_accelerometer_vibration_is_vertical_noise_on_the_measured_acceleration_only():
+    from ddbench.sim.sim import QuadSim
+    from ddbench.sim.vehicle import load_vehicle
+
+    base = load_vehicle("windtunnel-quad").model_copy(update={"accel_vibration": (0.0, 0.0, 0.0)})
+    shaky = base.model_copy(update={"accel_vibration": (0.0, 0.0, 2.0)})
+
+    def hover(veh):
+        sim = QuadSim(veh, 1, seeds=[4])
+        est, true = [], []
+        for _ in range(300):
+            sim.step_force(np.array([[0.0, 0.0, veh.mass * 9.81]]), 0.0)
+            est.append(sim.observe().a[0].copy())
+            true.append(sim.truth().p[0].copy())
+        return np.array(est), np.array(true)
+
+    (ea, pa), (eb, pb) = hover(base), hover(shaky)
+    assert np.array_equal(pa, pb)                             # the vehicle flies the same: only sensing changes
+    assert np.array_equal(ea[:, :2], eb[:, :2])               # x, y measurement unchanged (same draws)
+    assert eb[:, 2].std() > 3 * ea[:, 2].std()                # z carries the vibration

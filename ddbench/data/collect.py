@@ -198,7 +198,7 @@ def flight_spec(spec: CollectSpec, trajectory: str, speed: float, wind: str, sce
                       duration=spec.hover_duration if hover else None, wind=wind, scenario=scenario,
                       vehicle=spec.vehicle, hold=spec.hold, a_max=None if hover else spec.a_max,
                       trajectory_spec=spec.define.trajectory_spec(trajectory), wind_spec=spec.define.wind_spec(wind),
-                      rate_hz=spec.rate_hz)
+                      vehicle_spec=spec.define.vehicle_spec(spec.vehicle), rate_hz=spec.rate_hz)
 
 
 def _is_complete(path: Path) -> bool:

@@ -2,11 +2,12 @@
 
 The statistic is the force the thrust command leaves unexplained, in the world frame (N):
 
-    F_t = m (p̈_t + g ẑ) − u_t,          u_t = R_t [0, 0, T_cmd,t]                        (1)
+    F_t = m (â_t + g ẑ) − u_t,          u_t = R_t [0, 0, T_cmd,t]                        (1)
 
-with m the vehicle's mass, p̈ the true acceleration and u the commanded thrust vector at the measured
-attitude — what a real log's aerodynamic-force column is (m a − m g minus the thrust a thrust model
-gives for the motor commands). It is computed over t >= t_0 + warm-up on flights of the task's
+with m the vehicle's mass, â the measured acceleration (the flight's IMU-based estimate, so it carries the
+sensors' noise as a real log's does) and u the commanded thrust vector at the measured attitude — what a
+real log's aerodynamic-force column is (m a − m g minus the thrust a thrust model gives for the motor
+commands). It is computed over t >= t_0 + warm-up on flights of the task's
 baseline method (``controller``, PID) along its figure-8, and summarised per flight as mean F_x, std
 F_x and std F_z, averaged over trials (x is the stream's axis); for the modulated fan, as the peak of
 F_x's amplitude spectrum A(f) = (2/N) |sum_k (F_x,k − mean) e^(−2πi f t_k)| over 0.05–2 Hz, its
@@ -20,17 +21,21 @@ Fitted (and only these; everything else is the vehicle file's):
   over the wind speeds (the criterion is "every statistic within tolerance"): Gauss-Newton steps
   on a finite-difference Jacobian J, each the linear minimax problem min_δ max_i |r_i + (J δ)_i| in a
   trust box, solved as a linear programme (``scipy.optimize.linprog``), halved until max |r| falls;
-* per wind speed, the tunnel turbulence intensities I_u (= I_v, the across axis has no target) and
-  I_w (:class:`ddbench.sim.wind._TunnelSpec`), each by a secant step on std² ≈ s_0² + k² I² against
-  std F_x and std F_z, capped at :data:`MAX_INTENSITY` (a statistic that needs more is reported missed,
-  not forced);
+* per wind speed, the tunnel's turbulence intensity I, isotropic (I_u = I_v = I_w, :class:`ddbench.sim.wind._TunnelSpec`),
+  by a secant step on std F_x² ≈ s_0² + k² I², capped at :data:`MAX_INTENSITY` (a statistic that needs
+  more is reported missed, not forced);
+* the airframe's vertical accelerometer vibration σ_z (``Vehicle.accel_vibration``, m/s²; one value for
+  the vehicle, as it does not depend on the wind): from std F_z² ≈ s_turb² + c² σ_z² (a secant step per
+  wind), each wind allows an interval of σ_z that puts its std F_z inside its target range, and σ_z is the
+  middle between the largest lower end and the smallest upper end (of the intersection, when it exists);
 * the modulated fan's modulation depth m, by a secant step on the peak amplitude; its frequency is
   the fan's setting (``modulation_hz``), which the spectrum's peak must then show.
 
 Mean and turbulence interact (the quadratic drag's mean grows with the turbulence), so the two fits
 alternate for ``rounds`` rounds. Every flight uses fixed seeds (common random numbers: the objective
 is deterministic); the result is then verified on fresh seeds, and each verified statistic must land
-within ``tolerance`` (relative) of its target, or inside it where the target is a range.
+within ``tolerance`` (relative) of its figure — of the number, or of the range where the source gives
+one (each row also says whether it is inside the range itself).
 Nothing here reads a controller ranking or a tracking error.
 """
 
@@ -76,7 +81,8 @@ class Start(StrictModel):
     rotor_drag: PositiveFloat
     body_drag: float = Field(0.0, ge=0)
     force_offset_x: float = 0.0
-    intensity: tuple[float, float] = (0.05, 0.05)
+    intensity: float = Field(0.05, ge=0, le=1)
+    vibration: float = Field(0.5, gt=0, description="vertical accelerometer vibration, m/s^2")
     modulation: float = Field(0.2, gt=0, lt=1)
 
 
@@ -102,10 +108,17 @@ def target_value(t: Target) -> float:
 
 
 def target_met(value: float, t: Target, tol: float) -> bool:
-    """Inside the range, or within ``tol`` of the number (relative)."""
+    """Within ``tol`` (relative) of the figure: of the number, or of the range [lo, hi] (so inside
+    [lo − tol |lo|, hi + tol |hi|]); :func:`inside_range` says whether a value is inside the range itself."""
     if isinstance(t, tuple):
-        return min(t) <= value <= max(t)
+        lo, hi = min(t), max(t)
+        return lo - tol * abs(lo) <= value <= hi + tol * abs(hi)
     return abs(value - t) <= tol * abs(t)
+
+
+def inside_range(value: float, t: Target) -> bool | None:
+    """For a range target: whether ``value`` lies in it (None for a number)."""
+    return min(t) <= value <= max(t) if isinstance(t, tuple) else None
 
 
 def load_targets(path: str | Path) -> ForceTargets:
@@ -114,9 +127,9 @@ def load_targets(path: str | Path) -> ForceTargets:
 
 # ---- one flight's statistics --------------------------------------------------------------------
 def unexplained_force(log) -> np.ndarray:
-    """(T, 3) F of eq. (1), N."""
+    """(T, 3) F of eq. (1), N, with the measured acceleration (the flight's estimate ``a``)."""
     m = log.df["mass"].to_numpy()[:, None]
-    return m * (log.vec("true_a") + np.array([0.0, 0.0, GRAVITY])) - log.vec("u")
+    return m * (log.vec("a") + np.array([0.0, 0.0, GRAVITY])) - log.vec("u")
 
 
 def spectral_peak(t: np.ndarray, x: np.ndarray, f_lo: float = 0.05, f_hi: float = 2.0) -> tuple[float, float]:
@@ -184,10 +197,10 @@ class Setup:
         return flight_stats(res.logs, self.cfg.warmup_s)
 
 
-def vehicle_overrides(theta: np.ndarray) -> dict[str, Any]:
-    """The vehicle fields of the parameter vector (rotor drag, body drags, offset)."""
+def vehicle_overrides(theta: np.ndarray, vibration: float) -> dict[str, Any]:
+    """The vehicle fields of the parameter vector (rotor drag, body drag, offset) and vertical vibration."""
     lam, c2, f0 = (float(v) for v in theta)
-    return {"rotor_drag": lam, "body_drag": [c2] * 3,
+    return {"rotor_drag": lam, "body_drag": [c2] * 3, "accel_vibration": [0.0, 0.0, float(vibration)],
             "force_offset": [f0, 0.0, 0.0]}
 
 
@@ -252,12 +265,12 @@ BOUNDS = {"rotor_drag": (0.0, 2e-3), "body_drag": (0.0, 0.5),
           "force_offset_x": (-5.0, 5.0)}
 
 
-def tunnel(base: dict[str, Any], intensity: tuple[float, float] | None = None,
+def tunnel(base: dict[str, Any], intensity: float | None = None,
            modulation: float | None = None) -> dict[str, Any]:
+    """A tunnel wind table with isotropic turbulence intensity I (I_u = I_v = I_w) and modulation m."""
     out = dict(base)
     if intensity is not None:
-        iu, iw = (max(0.0, float(x)) for x in intensity)
-        out["intensity"] = [iu, iu, iw]
+        out["intensity"] = [max(0.0, float(intensity))] * 3
     if modulation is not None:
         out["modulation"] = float(modulation)
     return out
@@ -274,43 +287,49 @@ def calibrate(targets: ForceTargets, folder: Path, *, workers: int = 1, log=prin
     hi = np.array([BOUNDS[k][1] for k in VEHICLE_PARAMS])
     scale = np.array([st.rotor_drag, 0.02, 0.5])
     steady = targets.steady
-    turb = [w.std_fx is not None or w.std_fz is not None for w in steady]
-    inten = {w.wind: tuple(st.intensity) if t else (0.0, 0.0) for w, t in zip(steady, turb)}
+    inten = {w.wind: st.intensity if w.std_fx is not None else 0.0 for w in steady}
+    vib = st.vibration
     history: list[dict[str, Any]] = []
 
     def winds(intens):
         return [tunnel(setup.winds[w.wind], intens[w.wind]) for w in steady]
 
-    def fly_steady(th, intens):
-        return fl.run([(vehicle_overrides(th), w) for w in winds(intens)], seeds)
+    def fly_steady(th, intens, v=None):
+        return fl.run([(vehicle_overrides(th, vib if v is None else v), w) for w in winds(intens)], seeds)
 
     def mean_residuals(stats):
         return np.array([(s["mean_fx"] - target_value(w.mean_fx)) / max(abs(target_value(w.mean_fx)), 1.0)
                          for s, w in zip(stats, steady) if w.mean_fx is not None])
 
     for rnd in range(targets.rounds):
-        # turbulence: std^2 = s0^2 + k^2 I^2 per axis, from I = 0 and the current I, then one check
-        zero = fly_steady(theta, {w.wind: (0.0, 0.0) for w in steady})
+        # turbulence I per wind on std F_x and the vibration on std F_z, each a secant step on
+        # std^2 = s_0^2 + k^2 x^2 (s_0: the statistic without it), then one check
+        zero = fly_steady(theta, {w.wind: 0.0 for w in steady}, 0.0)
         for it in range(2):
+            quiet = fly_steady(theta, inten, 0.0)              # the turbulence alone
             cur = fly_steady(theta, inten)
             new = {}
-            for w, s0, s1, t in zip(steady, zero, cur, turb):
-                if not t:
-                    new[w.wind] = (0.0, 0.0)
+            for w, s0, s1 in zip(steady, zero, quiet):
+                I = inten[w.wind]
+                if w.std_fx is None or I <= 0:
+                    new[w.wind] = I
                     continue
-                out = []
-                for ax, tg, I in (("std_fx", w.std_fx, inten[w.wind][0]), ("std_fz", w.std_fz, inten[w.wind][1])):
-                    if tg is None or I <= 0:
-                        out.append(I)
-                        continue
-                    k2 = max(s1[ax] ** 2 - s0[ax] ** 2, 1e-9) / I ** 2
-                    out.append(min(MAX_INTENSITY, math.sqrt(max(target_value(tg) ** 2 - s0[ax] ** 2, 0.0) / k2)))
-                new[w.wind] = tuple(out)
+                k2 = max(s1["std_fx"] ** 2 - s0["std_fx"] ** 2, 1e-9) / I ** 2
+                new[w.wind] = min(MAX_INTENSITY, math.sqrt(max(target_value(w.std_fx) ** 2 - s0["std_fx"] ** 2, 0)
+                                                           / k2))
+            lo_hi = []                     # per wind: the vibrations that put its std F_z inside its target
+            for w, s1, s2 in zip(steady, quiet, cur):
+                if w.std_fz is not None and vib > 0:
+                    c2 = max(s2["std_fz"] ** 2 - s1["std_fz"] ** 2, 1e-9) / vib ** 2
+                    ends = w.std_fz if isinstance(w.std_fz, tuple) else (w.std_fz, w.std_fz)
+                    lo_hi.append([math.sqrt(max(x ** 2 - s1["std_fz"] ** 2, 0.0) / c2) for x in sorted(ends)])
             inten = new
-            history.append({"round": rnd, "step": f"turbulence {it}", "intensity": dict(inten),
+            if lo_hi:                      # one airframe, one value: the middle of what every wind allows
+                vib = 0.5 * (max(v[0] for v in lo_hi) + min(v[1] for v in lo_hi))
+            history.append({"round": rnd, "step": f"turbulence {it}", "intensity": dict(inten), "vibration": vib,
                             "std": [(s["std_fx"], s["std_fz"]) for s in cur]})
-            log(f"round {rnd} turbulence {it}: " + ", ".join(f"{k} I_u {v[0]:.3f} I_w {v[1]:.3f}"
-                                                             for k, v in inten.items()))
+            log(f"round {rnd} turbulence {it}: vibration {vib:.3f} m/s^2, "
+                + ", ".join(f"{k} I {v:.3f}" for k, v in inten.items()))
         # mean force: minimax Gauss-Newton on the relative errors of mean F_x
         for it in range(3):
             base = fly_steady(theta, inten)
@@ -323,7 +342,7 @@ def calibrate(targets: ForceTargets, folder: Path, *, workers: int = 1, log=prin
                 if theta[j] + h[j] > hi[j]:
                     h[j] = -h[j]
                 probes.append(h)
-            flat = fl.run([(vehicle_overrides(theta + h), w) for h in probes for w in winds(inten)], seeds)
+            flat = fl.run([(vehicle_overrides(theta + h, vib), w) for h in probes for w in winds(inten)], seeds)
             for j, h in enumerate(probes):
                 J[:, j] = (mean_residuals(flat[j * len(steady):(j + 1) * len(steady)]) - r) / h[j]
             # a trust region of one scale unit per parameter, then halve the step until the cost falls
@@ -348,24 +367,24 @@ def calibrate(targets: ForceTargets, folder: Path, *, workers: int = 1, log=prin
         mt = targets.modulated
         m_base = setup.winds[mt.wind]
         ref = next((inten[w.wind] for w in steady if setup.winds[w.wind]["speed"] == m_base["speed"]), None)
-        m_int = ref if ref is not None else tuple(m_base.get("intensity", [0, 0, 0])[i] for i in (0, 2))
+        m_int = ref if ref is not None else float(m_base.get("intensity", [0.0])[0])
         m = st.modulation
         for it in range(2):
-            (s,) = fl.run([(vehicle_overrides(theta), tunnel(m_base, m_int, m))], seeds)
+            (s,) = fl.run([(vehicle_overrides(theta, vib), tunnel(m_base, m_int, m))], seeds)
             history.append({"step": f"modulation {it}", "modulation": m, "amplitude_fx": s["amplitude_fx"],
                             "peak_hz": s["peak_hz"]})
             m = min(0.9, m * mt.amplitude_fx / max(s["amplitude_fx"], 1e-6))
             log(f"modulation {it}: amplitude {s['amplitude_fx']:.3f} N at {s['peak_hz']:.3f} Hz -> m {m:.4f}")
-        modulation = {"wind": mt.wind, "intensity": list(m_int), "modulation": m}
+        modulation = {"wind": mt.wind, "intensity": m_int, "modulation": m}
 
     # verification on fresh seeds
-    jobs = [(vehicle_overrides(theta), w) for w in winds(inten)]
+    jobs = [(vehicle_overrides(theta, vib), w) for w in winds(inten)]
     if modulation is not None:
-        jobs.append((vehicle_overrides(theta), tunnel(setup.winds[modulation["wind"]], modulation["intensity"],
+        jobs.append((vehicle_overrides(theta, vib), tunnel(setup.winds[modulation["wind"]], modulation["intensity"],
                                                       modulation["modulation"])))
     verified = fl.run(jobs, targets.verify_seeds)
     fl.close()
-    record = calibration_record(targets, setup, theta, inten, modulation, verified)
+    record = calibration_record(targets, setup, theta, vib, inten, modulation, verified)
     record["fit"] = {"flights": fl.n, "history": history}
     return record
 
@@ -383,7 +402,7 @@ def minimax_step(J: np.ndarray, r: np.ndarray, lo: np.ndarray, hi: np.ndarray) -
     return res.x[:n] if res.success else np.zeros(n)
 
 
-def calibrated_winds(setup: Setup, intensity: dict[str, tuple[float, float]],
+def calibrated_winds(setup: Setup, intensity: dict[str, float],
                      modulation: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
     """Each calibrated wind's full table (what the task's ``[define.wind.*]`` must hold)."""
     out = {n: tunnel(setup.winds[n], intensity[n]) for n in intensity}
@@ -404,7 +423,8 @@ def check_targets(targets: ForceTargets, verified: list[dict[str, float]]) -> li
                 tv = target_value(tg)
                 rows.append({"wind": name, "statistic": key, "target": list(tg) if isinstance(tg, tuple) else tg,
                              "simulated": s[key], "relative_error": (s[key] - tv) / abs(tv),
-                             "met": target_met(s[key], tg, targets.tolerance)})
+                             "met": target_met(s[key], tg, targets.tolerance),
+                             "inside_range": inside_range(s[key], tg)})
     if targets.modulated is not None:
         mt, s = targets.modulated, verified[len(targets.steady)]
         for key in ("peak_hz", "amplitude_fx"):
@@ -414,10 +434,10 @@ def check_targets(targets: ForceTargets, verified: list[dict[str, float]]) -> li
     return rows
 
 
-def calibration_record(targets, setup, theta, inten, modulation, verified) -> dict[str, Any]:
+def calibration_record(targets, setup, theta, vib, inten, modulation, verified) -> dict[str, Any]:
     rows = check_targets(targets, verified)
     return {"source": targets.source, "task": targets.task, "vehicle": setup.vehicle,
-            "vehicle_fields": vehicle_overrides(theta), "winds": calibrated_winds(setup, inten, modulation),
+            "vehicle_fields": vehicle_overrides(theta, vib), "winds": calibrated_winds(setup, inten, modulation),
             "targets": targets.model_dump(mode="json"), "verify_seeds": targets.verify_seeds,
             "verified": {n: s for n, s in zip([w.wind for w in targets.steady]
                                                + ([modulation["wind"]] if modulation else []), verified)},
@@ -456,13 +476,18 @@ def write_outputs(record: dict[str, Any], out: Path) -> dict[str, Path]:
                                    r["statistic"] in ("peak_hz", "amplitude_fx"))]
         for i, r in enumerate(sel):
             t = r["target"]
-            lo, hi = (min(t), max(t)) if isinstance(t, list) else (t * (1 - 0.15), t * (1 + 0.15))
-            ax.add_patch(plt.Rectangle((i - 0.35, min(lo, hi)), 0.7, abs(hi - lo), color="0.85", zorder=0))
+            tol = record["targets"]["tolerance"]
+            lo, hi = (min(t), max(t)) if isinstance(t, list) else (t, t)
+            lo, hi = lo - tol * abs(lo), hi + tol * abs(hi)
+            ax.add_patch(plt.Rectangle((i - 0.35, lo), 0.7, hi - lo, color="0.85", zorder=0))
+            if isinstance(t, list):
+                ax.add_patch(plt.Rectangle((i - 0.35, min(t)), 0.7, max(t) - min(t), color="0.7", zorder=0))
             ax.plot([i - 0.35, i + 0.35], [target_value(tuple(t) if isinstance(t, list) else t)] * 2, "k-", lw=1)
             ax.plot(i, r["simulated"], "o", color="C0" if r["met"] else "C3")
         ax.set_xticks(range(len(sel)), [f"{r['wind']}\n{r['statistic']}" for r in sel], fontsize=7)
         ax.set_title(title, fontsize=9)
-    fig.suptitle("simulated (dots; red: outside) vs real target (line; grey: ±15 % or the source's range)", fontsize=9)
+    fig.suptitle("simulated (dots; red: missed) vs real figure (line; dark grey: the source's range; light grey: "
+                 "within the tolerance)", fontsize=9)
     fig.tight_layout()
     with atomic_path(out / "calibration.png") as tmp:
         fig.savefig(tmp, format="png", dpi=120)

@@ -85,6 +85,8 @@ class FlightSpec(StrictModel):
         None, description="an inline trajectory table naming `trajectory` (ddbench.trajectories.parametric)")
     wind_spec: dict[str, Any] | None = Field(
         None, description="an inline wind table naming `wind` (ddbench.sim.wind.make_wind)")
+    vehicle_spec: dict[str, Any] | None = Field(
+        None, description="an inline vehicle table naming `vehicle` (ddbench.sim.vehicle.vehicle_from_table)")
     rate_hz: float = Field(30.0, gt=0, le=500.0, description="outer-loop (controller and model) rate, Hz")
     warmup_s: float = Field(0.0, ge=0, description="time from take-off not scored by any RMSE, s")
     lead_s: float | Literal["measured"] = Field(
@@ -256,7 +258,6 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     """
     from ddbench.control.attitude import force_to_attitude
     from ddbench.sim.sim import QuadSim
-    from ddbench.sim.vehicle import load_vehicle
     from ddbench.trajectories import get_trajectory
 
     t_wall = time.perf_counter()
@@ -265,7 +266,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     if B < 1:
         raise UserError("fly: need at least one trial seed")
     check_flyable(model)
-    vehicle = load_vehicle(spec.vehicle)
+    vehicle = flight_vehicle(spec)
     traj = get_trajectory(spec.trajectory, speed=spec.speed, duration=spec.duration, scale=spec.scale,
                           a_max=spec.a_max, spec=spec.trajectory_spec)
     ref0 = traj.at(0.0)
@@ -415,6 +416,13 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         if lat is not None:
             metrics[-1]["delay_steps"] = float(np.mean(cols["latency_steps"]))
     return FlightResult(logs, metrics, time.perf_counter() - t_wall, {"sim": sim.implementation})
+
+
+def flight_vehicle(spec: FlightSpec):
+    """The Vehicle of ``spec``: its inline table, else the named or file vehicle."""
+    from ddbench.sim.vehicle import resolve_vehicle
+
+    return resolve_vehicle(spec.vehicle, spec.vehicle_spec)
 
 
 def flight_wind(spec: FlightSpec):

@@ -216,6 +216,11 @@ def load_task(task: str | Path) -> TaskConfig:
             _resolve_paths(spec, path.parent)
             if isinstance(spec.collect, dict):
                 spec.collect = inline_collect(cfg, spec.collect, path, f"{key}.collect")
+    for b in cfg.matrix:                  # a vehicle file is relative to the task file, as data paths are
+        v = Path(b.vehicle)
+        if b.vehicle not in cfg.define.vehicle and v.suffix == ".toml" and not v.is_absolute() \
+                and (path.parent / v).is_file():
+            b.vehicle = str(path.parent / v)
     check_names(cfg, str(path))
     from ddbench.eval.validate import check_task
 
@@ -314,7 +319,7 @@ def check_names(cfg: TaskConfig, src: str) -> None:
         for s in b.scenarios:
             if s not in scens and not Path(s).is_file():
                 fail(f"matrix[{i}].scenarios", s, sorted(scens))
-        if b.vehicle != "iris":
+        if b.vehicle != "iris" and b.vehicle not in cfg.define.vehicle:
             from ddbench.sim.vehicle import load_vehicle
 
             try:
@@ -408,7 +413,7 @@ def conditions(cfg: TaskConfig) -> list[dict[str, Any]]:
                 cond["vehicle"] = b.vehicle
             if b.a_max is not None and traj != "hover":
                 cond["a_max"] = float(b.a_max)
-            cond.update(optional_condition(cfg, traj, wind))
+            cond.update(optional_condition(cfg, traj, wind, b.vehicle))
             key = config_hash(cond)
             entry = out.setdefault(key, {**cond, "cond_id": key, "methods": []})
             for m in (b.methods or list(cfg.methods)):
@@ -417,7 +422,7 @@ def conditions(cfg: TaskConfig) -> list[dict[str, Any]]:
     return list(out.values())
 
 
-def optional_condition(cfg: TaskConfig, trajectory: str, wind: str) -> dict[str, Any]:
+def optional_condition(cfg: TaskConfig, trajectory: str, wind: str, vehicle: str = "iris") -> dict[str, Any]:
     """The condition keys that exist only when a task sets them (so older tasks' condition ids, and so
     their trial seeds and cached cells, are unchanged): inline trajectory / wind tables, the outer rate
     and the warm-up cut. Every key is a FlightSpec field of the same name."""
@@ -426,6 +431,8 @@ def optional_condition(cfg: TaskConfig, trajectory: str, wind: str) -> dict[str,
         out["trajectory_spec"] = cfg.define.trajectory[trajectory]
     if wind in cfg.define.wind:
         out["wind_spec"] = cfg.define.wind[wind]
+    if vehicle in cfg.define.vehicle:
+        out["vehicle_spec"] = cfg.define.vehicle[vehicle]
     if cfg.rate_hz != 30.0:
         out["rate_hz"] = float(cfg.rate_hz)
     if cfg.warmup_s:
@@ -434,7 +441,7 @@ def optional_condition(cfg: TaskConfig, trajectory: str, wind: str) -> dict[str,
 
 
 #: the optional condition keys (:func:`optional_condition`), each a FlightSpec field
-OPTIONAL_CONDITION_KEYS = ("trajectory_spec", "wind_spec", "rate_hz", "warmup_s")
+OPTIONAL_CONDITION_KEYS = ("trajectory_spec", "wind_spec", "vehicle_spec", "rate_hz", "warmup_s")
 
 
 def cells(cfg: TaskConfig) -> list[dict[str, Any]]:

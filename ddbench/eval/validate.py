@@ -163,7 +163,6 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
                feasibility: bool = True) -> None:
     """Names, vehicle feasibility (``feasibility``) and flight time of one FlightSpec (see the module doc)."""
     from ddbench import GRAVITY
-    from ddbench.sim.vehicle import load_vehicle
 
     def lab(f: str) -> str:
         return labels.get(f, f)
@@ -186,7 +185,9 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
         if p is not None:
             raise _fail(src, lab("wind"), spec.wind, f"is not a wind: {p}", err)
     try:
-        vehicle = load_vehicle(spec.vehicle)
+        from ddbench.eval.closed_loop import flight_vehicle
+
+        vehicle = flight_vehicle(spec)
     except UserError as e:
         raise _fail(src, lab("vehicle"), spec.vehicle, f"is not a vehicle: {e}", err) from None
     mass = spec.payload
@@ -219,7 +220,7 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
         f = "duration" if spec.duration is not None else ("speed" if spec.speed is not None else "trajectory")
         val = {"duration": spec.duration, "speed": spec.speed, "trajectory": spec.trajectory}[f]
         raise _fail(src, lab(f), val, f"makes a {total:.6g} s flight; the limit is {MAX_FLIGHT_S:g} s of simulated "
-                                      "time per flight (ddbench.eval.validate.MAX_FLIGHT_S: its log is held in memory)",
+                                      "time per flight (ddbench.eval.validate.MAX_FLIGHT_S, a guard against absurd values)",
                     err)
     if spec.warmup_s >= total:
         raise _fail(src, lab("warmup_s"), spec.warmup_s, f"is not shorter than the {total:.6g} s flight; expected "
@@ -288,7 +289,7 @@ def block_specs(block, cfg=None) -> list[dict[str, Any]]:
                     "scenario": scen, "reuse": int(reuse), "duration": block.duration if hover else None,
                     "payload_events": [tuple(e) for e in block.payload_events], "vehicle": block.vehicle,
                     "a_max": block.a_max if not hover else None,
-                    **(optional_condition(cfg, traj, wind) if cfg is not None else {})})
+                    **(optional_condition(cfg, traj, wind, block.vehicle) if cfg is not None else {})})
     return out
 
 
@@ -338,7 +339,8 @@ def check_collect(collect: str, label: str = "", src: str = "", err: type[UserEr
         kw = {"trajectory": traj, "speed": None if hover else speed, "payload": float(pay), "wind": wind,
               "scenario": scen, "duration": cs.hover_duration if hover else None, "vehicle": cs.vehicle,
               "hold": cs.hold, "a_max": None if hover else cs.a_max, "rate_hz": cs.rate_hz,
-              "trajectory_spec": cs.define.trajectory_spec(traj), "wind_spec": cs.define.wind_spec(wind)}
+              "trajectory_spec": cs.define.trajectory_spec(traj), "wind_spec": cs.define.wind_spec(wind),
+              "vehicle_spec": cs.define.vehicle_spec(cs.vehicle)}
         k = repr(sorted(kw.items()))
         if k in seen:
             continue

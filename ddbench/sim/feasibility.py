@@ -27,7 +27,7 @@ import numpy as np
 from ddbench import GRAVITY
 from ddbench.errors import UserError
 from ddbench.sim.scenario import Scenario, draw_thrust_scales, load_scenario, trial_streams
-from ddbench.sim.vehicle import Vehicle, load_vehicle
+from ddbench.sim.vehicle import Vehicle, load_vehicle, resolve_vehicle
 
 if TYPE_CHECKING:
     from ddbench.eval.closed_loop import FlightSpec
@@ -75,7 +75,7 @@ def trial_feasibility(spec: FlightSpec, seeds: Sequence[int],
     pay = np.full(len(seeds), spec.payload) if payloads is None else np.asarray(payloads, dtype=float)
     duration = get_trajectory(spec.trajectory, speed=spec.speed, duration=spec.duration, scale=spec.scale,
                               a_max=spec.a_max, spec=spec.trajectory_spec).duration + spec.hold
-    tw = max_thrust_to_weight(load_vehicle(spec.vehicle), eta * rho, pay, spec.payload_events, duration,
+    tw = max_thrust_to_weight(resolve_vehicle(spec.vehicle, spec.vehicle_spec), eta * rho, pay, spec.payload_events, duration,
                               sc.battery_sag_per_s, sc.battery_floor)
     return [{"max_tw": float(t), "feasible": bool(t >= FEASIBLE_TW), "motor_efficiency": float(e),
              "density_scale": float(r)} for t, e, r in zip(tw, eta, rho)]

@@ -39,11 +39,16 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 class Sensors:
-    def __init__(self, noise: NoiseSpec, kalman: KalmanSpec, dt: float, rngs):
+    def __init__(self, noise: NoiseSpec, kalman: KalmanSpec, dt: float, rngs,
+                 vibration: tuple[float, float, float] = (0.0, 0.0, 0.0)):
+        """``vibration``: the vehicle's accelerometer vibration (m/s^2 per world axis), added in quadrature
+        to ``noise.accel`` on the same draws (a vehicle without it gets the very same numbers); the
+        filter's R stays the scenario's, as a flight stack's filter is tuned without the airframe's."""
         self.noise = noise
         self.batch = len(rngs)
+        acc = [float(np.hypot(noise.accel, v)) if v else noise.accel for v in vibration]
         self.sig = np.array([noise.position] * 3 + [noise.velocity] * 3 + [noise.attitude] * 3 + [noise.gyro] * 3
-                            + [noise.accel] * 3)
+                            + acc)
         self.buf = NoiseBuffer(rngs, 15, chunk=64)
         self.nz = 3 if noise.imu else 2
         kf = KalmanFilter(dim_x=3, dim_z=self.nz)

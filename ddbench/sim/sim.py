@@ -173,7 +173,7 @@ class QuadSim:
         ]
         for s in self.stages:
             s.reset(st, rng_flight)
-        self.sensors = Sensors(sc.noise, sc.kalman, self.dt_outer, rng_sens)
+        self.sensors = Sensors(sc.noise, sc.kalman, self.dt_outer, rng_sens, vehicle.accel_vibration)
 
         # ---- bookkeeping -------------------------------------------------------------------------
         self.t = 0.0

@@ -125,6 +125,10 @@ class Vehicle(StrictModel):
     #: constant body-frame force (N) present in still air (a thrust-axis misalignment or CoM offset seen by
     #: the force estimate); zero unless a vehicle's logs show one
     force_offset: Vec3 = (0.0, 0.0, 0.0)
+    #: accelerometer vibration (m/s^2, std per world axis of the outer-period acceleration measurement, white;
+    #: ~ the body axes at small tilt): the airframe's, added to the scenario's sensor noise, which the
+    #: Kalman filter is not told about (ddbench.sim.sensors); zero unless a vehicle's logs show it
+    accel_vibration: tuple[float, float, float] = Field(default=(0.0, 0.0, 0.0))
     #: the attitude setpoint's tilt limit (deg): force_to_attitude clips the angle between z_b and world z
     max_tilt_deg: float = Field(35.0, gt=0.0, lt=90.0)
     ground_effect: bool = True
@@ -143,6 +147,8 @@ class Vehicle(StrictModel):
             raise ValueError("body_drag coefficients must be >= 0")
         if any(c < 0 for c in self.body_drag_linear):
             raise ValueError("body_drag_linear coefficients must be >= 0")
+        if any(not c >= 0 for c in self.accel_vibration):
+            raise ValueError("accel_vibration must be >= 0 m/s^2 per axis")
         ixx, iyy, izz = self.inertia
         if ixx + iyy < izz or ixx + izz < iyy or iyy + izz < ixx:
             raise ValueError(f"inertia {self.inertia} violates the triangle inequality")
@@ -251,6 +257,28 @@ def load_vehicle(name_or_path: str | Path = "iris") -> Vehicle:
     replace the base's (a table such as ``[inner_loop]`` or ``[bem]`` is replaced whole)."""
     path = named_toml_path(name_or_path, VEHICLE_DIR, "vehicle", vehicle_names())
     return validate(Vehicle, _vehicle_data(path, ()), str(path))
+
+
+def resolve_vehicle(name: str | Path, table: dict | None = None) -> Vehicle:
+    """The vehicle a flight names: its inline ``table`` when given (:func:`vehicle_from_table`), else the
+    built-in ``name`` or the file at that path (:func:`load_vehicle`)."""
+    return load_vehicle(name) if table is None else vehicle_from_table(table, f"vehicle {name}")
+
+
+def vehicle_from_table(table: dict, source: str) -> Vehicle:
+    """A vehicle from an inline table (a task's ``[define.vehicle.NAME]``); ``extends = "<name or path>"``
+    starts it from another vehicle, as in a file. Errors name ``source`` and the field."""
+    data = dict(table)
+    base = data.pop("extends", None)
+    if base is not None:
+        if not isinstance(base, str):
+            raise ConfigError(f"{source}: extends: expected a vehicle name or path (string), got {base!r}")
+        try:
+            bpath = named_toml_path(base, VEHICLE_DIR, "vehicle", vehicle_names())
+        except ConfigError as err:
+            raise ConfigError(f"{source}: extends: {err}") from None
+        data = {**_vehicle_data(bpath, ()), **data}
+    return validate(Vehicle, data, source)
 
 
 def _vehicle_data(path: Path, seen: tuple) -> dict:

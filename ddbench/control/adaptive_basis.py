@@ -1,0 +1,128 @@
+"""Learned-basis adaptive control: DM-AC with a residual Ĥ = φ(x)ᵀ â whose last layer â adapts online.
+
+The family of Neural-Fly (O'Connell et al., Science Robotics 2022): a basis φ learned offline across
+conditions, a linear last layer â adapted in flight by a composite law (tracking error and prediction
+error), with forgetting and a bounded adaptation gain. Here the basis is the residual model's own
+output, normalised, and a constant:
+
+    φ_t = [ Ĥ_model,t / (m_v g) ; 1 ]  ∈ R⁴         (Ĥ_model,t: the model's estimate, N; m_v g ẑ without one)
+    Ĥ_t = â_tᵀ φ_t                     (N),   â ∈ R^{4×3},   â_0 = [m_v g I₃ ; 0]   (so Ĥ_0 = Ĥ_model)
+
+so that any registered model (a learned one trained across winds, ``ridge``, ``indi``, ``nominal``, or none)
+is a basis, and â can rescale it per axis and add the offset it misses. Richer bases (a network's hidden
+layer) need the feature interface of issue 38 item 3, which does not exist yet.
+
+Law. The force command is DM-AC's (:mod:`ddbench.control.sliding`, eq. 9) with Ĥ_t in place of the model's:
+
+    u = −Λ s + m̄ (p̈_d − Φ ė_p) + Ĥ_t − σ̂ s/√(‖s‖² + ϖ),     s = ė_p + Φ e_p                 (N)
+
+and the closed loop is m̄ ṡ + Λ s = Ĥ − H (+ the robust term). Composite adaptation, with the measured
+residual of the previous period y_{t−1} = u_{t−1} − m̄ â_t (u the realised thrust vector R [0, 0, T], the same
+H the runner logs) and its basis φ_{t−1}:
+
+    â' = −λ (â − â_0) − P φ (φᵀ â − y)ᵀ / R − P φ sᵀ / R_s
+    P' = −2 λ P + Q I − P φ φᵀ P / R,          P ≤ p_max I  (eigenvalues clipped: a bounded gain)
+
+integrated with one Euler step of the outer period dt (the prediction-error term with φ_{t−1}, y_{t−1};
+the tracking term with the current φ_t, s_t). Units: â (N), φ (1), P (N²), R (N² s), R_s (N m),
+Q (N²/s), λ (1/s).
+
+Stability (sketch, the standard composite-adaptation argument, Slotine & Li 1989): with H = aᵀφ + ε and
+ã = â − a, V = ½ m̄ sᵀ s + ½ tr(ãᵀ P⁻¹ ã) gives V' = −sᵀ Λ s − tr(ãᵀ φ φᵀ ã) / R − λ tr(ãᵀ P⁻¹ ã) + … terms
+in ε, λ a and Q, so s and ã are uniformly ultimately bounded when φ is bounded (it is: the model's output is
+finite and normalised) and P stays between positive bounds (Q > 0 keeps it from vanishing; p_max caps it).
+The robust term σ̂ of DM-AC is kept unchanged.
+
+Gains (``params`` of a task method, ``--gain`` of ``fly``): ``lam`` 0.1 1/s, ``R`` 1.0 N² s, ``R_s`` 10 N m,
+``Q`` 1.0 N²/s, ``P0`` 25 N² (a prior of ±5 N on each weight), ``p_max`` 100 N². They are fixed once here from
+the units above (adaptation time constant R / P ≈ 0.04–0.1 s on the prediction error, slower than the
+50 Hz sample, faster than the position loop), not tuned on a task.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ddbench import GRAVITY
+from ddbench.control.attitude import force_to_attitude
+from ddbench.control.gains import DEFAULT_PRESET
+from ddbench.control.sliding import E3, AdaptiveController, broadcast_ref, check_h_hat
+from ddbench.errors import UserError
+from ddbench.types import RefSample, State, body_z
+
+#: adaptation gains and their defaults (module docstring)
+ADAPT_DEFAULTS = {"lam": 0.1, "R": 1.0, "R_s": 10.0, "Q": 1.0, "P0": 25.0, "p_max": 100.0}
+
+
+class AdaptiveBasisController(AdaptiveController):
+    """DM-AC over Ĥ = φᵀ â with â adapted online by the composite law (module docstring)."""
+
+    name: ClassVar[str] = "adaptive-basis"
+
+    def __init__(self, preset: str = DEFAULT_PRESET, **gains: Any):
+        adapt = {k: gains.pop(k) for k in list(gains) if k in ADAPT_DEFAULTS}
+        super().__init__(preset, **gains)
+        self.adapt = {**ADAPT_DEFAULTS, **{k: float(v) for k, v in adapt.items()}}
+        for k, v in self.adapt.items():
+            if not (np.isfinite(v) and (v > 0 or (k == "lam" and v >= 0))):
+                raise UserError(f"controller 'adaptive-basis': {k} must be a positive number (got {v})")
+        self.gains.update(adapt)
+
+    def reset(self, batch: int, vehicle, dt: float) -> None:
+        super().reset(batch, vehicle, dt)
+        self.vehicle = vehicle
+        B, k = self._batch, 4
+        self.weight = float(self.vehicle_mass * GRAVITY)
+        self.a0 = np.zeros((k, 3))
+        self.a0[:3] = self.weight * np.eye(3)
+        self.a_hat = np.broadcast_to(self.a0, (B, k, 3)).copy()
+        self.P = np.broadcast_to(self.adapt["P0"] * np.eye(k), (B, k, k)).copy()
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None     # (φ_{t−1}, realised u_{t−1})
+        self._pred_err = np.zeros(B)
+
+    def _basis(self, h_model: np.ndarray) -> np.ndarray:
+        return np.concatenate([h_model / self.weight, np.ones((len(h_model), 1))], axis=1)
+
+    def _update(self, phi_prev: np.ndarray, y_prev: np.ndarray, phi: np.ndarray, s: np.ndarray) -> None:
+        g, dt, a, P = self.adapt, self.dt, self.a_hat, self.P
+        e = np.einsum("bk,bkj->bj", phi_prev, a) - y_prev                         # (B, 3) N
+        self._pred_err = np.linalg.norm(e, axis=1)
+        Pphi_prev = np.einsum("bkl,bl->bk", P, phi_prev)
+        Pphi = np.einsum("bkl,bl->bk", P, phi)
+        da = (-g["lam"] * (a - self.a0) - Pphi_prev[:, :, None] * e[:, None, :] / g["R"]
+              - Pphi[:, :, None] * s[:, None, :] / g["R_s"])
+        dP = (-2.0 * g["lam"] * P + g["Q"] * np.eye(P.shape[1])
+              - Pphi_prev[:, :, None] * Pphi_prev[:, None, :] / g["R"])
+        self.a_hat = a + dt * da
+        P = P + dt * dP
+        P = 0.5 * (P + np.transpose(P, (0, 2, 1)))
+        w, V = np.linalg.eigh(P)
+        w = np.clip(w, 1e-9, g["p_max"])                                         # bounded gain, P > 0
+        self.P = np.einsum("bij,bj,bkj->bik", V, w, V)
+
+    def command(self, t: float, est: State, ref: RefSample, h_hat: np.ndarray | None) -> np.ndarray:
+        B = self._batch
+        if B is None:
+            raise UserError("controller 'adaptive-basis': call reset(batch, vehicle, dt) before command()")
+        h_model = (np.broadcast_to(self.weight * E3, (B, 3)) if h_hat is None
+                   else check_h_hat(h_hat, B, "controller 'adaptive-basis'"))
+        phi = self._basis(np.asarray(h_model, float))
+        r = broadcast_ref(ref, B)
+        s = (est.v - r.v) + self.Phi * (est.p - r.p)
+        if self._prev is not None:
+            phi_prev, u_prev = self._prev
+            self._update(phi_prev, u_prev - self.m_bar * est.a, phi, s)
+        h_adapt = np.einsum("bk,bkj->bj", phi, self.a_hat)
+        u = super().command(t, est, ref, h_adapt)
+        T, _ = force_to_attitude(u, r.yaw, self.vehicle.max_thrust, self.vehicle.max_tilt_rad)
+        self._prev = (phi, body_z(est.q) * T[:, None])                          # u = R [0, 0, T], R measured
+        return u
+
+    def diagnostics(self) -> dict[str, np.ndarray]:
+        d = super().diagnostics()
+        if self._batch:
+            d["adapt_pred_err_n"] = self._pred_err.copy()
+            d["adapt_offset_n"] = np.linalg.norm(self.a_hat[:, 3, :], axis=1)
+        return d
