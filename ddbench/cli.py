@@ -198,6 +198,8 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         gain: list[str] = typer.Option([], "--gain", help="NAME=VALUE: a controller keyword over the preset, "
                                        "e.g. --gain kp=[4,4,6] --gain ki_max=20 (repeatable; a TOML value)"),
         reuse: int = typer.Option(1, min=1, help="predictions used from one model sample"),
+        adapt: str = typer.Option("none", help="adapt the model's estimate online: none | rls | kalman "
+                                  "(a last layer over its output; ddbench/models/online.py)"),
         payload_step: Optional[str] = typer.Option(None, help="TIME:KG mid-flight payload change, e.g. 10:0.4"),
         out: Optional[Path] = typer.Option(None, help="folder for the flight log(s) and plot"),
         device: Optional[str] = typer.Option(None, help="cpu | cuda | auto (default auto: a GPU when torch sees one)"),
@@ -231,12 +233,21 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
     mdl = load_checkpoint(checkpoint, backend=backend) if checkpoint is not None else None
     if mdl is not None and model is not None and mdl.name != model:
         raise UserError(f"{checkpoint}: checkpoint is of model '{mdl.name}', not '{model}'")
+    from ddbench.models.online import check_adapt
+
+    check_adapt(adapt, "--adapt")
+    if adapt != "none" and mdl is None:
+        raise UserError("--adapt needs a model to adapt (--checkpoint DIR)")
     if mdl is not None:
         from ddbench.device import resolve_device
-        from ddbench.eval.closed_loop import check_flyable
+        from ddbench.eval.closed_loop import check_flyable, flight_vehicle
 
         check_flyable(mdl)
         mdl.to_device(resolve_device(device, tuple(mdl.devices)))
+        if adapt != "none":
+            from ddbench.models.online import OnlineAdaptedModel
+
+            mdl = OnlineAdaptedModel(mdl, adapt, 1.0 / spec.rate_hz, flight_vehicle(spec).mass)
     elif device is not None:
         from ddbench.device import resolve_device
 
@@ -257,7 +268,7 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "provenance.json", provenance(
             {**spec.model_dump(mode="json"), "controller": controller, "gains": gains,
-             "checkpoint": str(checkpoint) if checkpoint else None}, seed, trials=trials,
+             "checkpoint": str(checkpoint) if checkpoint else None, "adapt": adapt}, seed, trials=trials,
             device=mdl.device if mdl is not None else None, sim=res.extra.get("sim"), backend=backend_of(mdl)))
         for i, log in enumerate(res.logs):
             stem = f"{controller}_{trajectory}_s{seed + i}"

@@ -33,10 +33,12 @@ in ε, λ a and Q, so s and ã are uniformly ultimately bounded when φ is bound
 finite and normalised) and P stays between positive bounds (Q > 0 keeps it from vanishing; p_max caps it).
 The robust term σ̂ of DM-AC is kept unchanged.
 
-Gains (``params`` of a task method, ``--gain`` of ``fly``): ``lam`` 0.1 1/s, ``R`` 1.0 N² s, ``R_s`` 10 N m,
-``Q`` 1.0 N²/s, ``P0`` 25 N² (a prior of ±5 N on each weight), ``p_max`` 100 N². They are fixed once here from
-the units above (adaptation time constant R / P ≈ 0.04–0.1 s on the prediction error, slower than the
-50 Hz sample, faster than the position loop), not tuned on a task.
+The update is :class:`ddbench.models.online.LastLayerAdapter`'s ``composite`` kind (one definition with the
+``adapt = "rls" | "kalman"`` wrappers of any model). Gains (``params`` of a task method, ``--gain`` of
+``fly``): ``lam`` 0.1 1/s, ``R`` 1.0 N² s, ``R_s`` 10 N m, ``Q`` 1.0 N²/s, ``P0`` 25 N² (a prior of ±5 N on
+each weight), ``p_max`` 100 N². They are fixed once from the units above (adaptation time constant R / P ≈
+0.04–0.1 s on the prediction error, slower than the sample, faster than the position loop), not tuned on a
+task.
 """
 
 from __future__ import annotations
@@ -50,10 +52,8 @@ from ddbench.control.attitude import force_to_attitude
 from ddbench.control.gains import DEFAULT_PRESET
 from ddbench.control.sliding import E3, AdaptiveController, broadcast_ref, check_h_hat
 from ddbench.errors import UserError
+from ddbench.models.online import ADAPT_DEFAULTS, LastLayerAdapter, basis
 from ddbench.types import RefSample, State, body_z
-
-#: adaptation gains and their defaults (module docstring)
-ADAPT_DEFAULTS = {"lam": 0.1, "R": 1.0, "R_s": 10.0, "Q": 1.0, "P0": 25.0, "p_max": 100.0}
 
 
 class AdaptiveBasisController(AdaptiveController):
@@ -62,45 +62,18 @@ class AdaptiveBasisController(AdaptiveController):
     name: ClassVar[str] = "adaptive-basis"
 
     def __init__(self, preset: str = DEFAULT_PRESET, **gains: Any):
-        adapt = {k: gains.pop(k) for k in list(gains) if k in ADAPT_DEFAULTS}
+        adapt = {k: gains.pop(k) for k in list(gains) if k in ADAPT_DEFAULTS["composite"]}
         super().__init__(preset, **gains)
-        self.adapt = {**ADAPT_DEFAULTS, **{k: float(v) for k, v in adapt.items()}}
-        for k, v in self.adapt.items():
-            if not (np.isfinite(v) and (v > 0 or (k == "lam" and v >= 0))):
-                raise UserError(f"controller 'adaptive-basis': {k} must be a positive number (got {v})")
+        self.adapt = adapt
+        LastLayerAdapter("composite", 1, 1.0, 1.0, **adapt)          # bad gains: one line, before flying
         self.gains.update(adapt)
 
     def reset(self, batch: int, vehicle, dt: float) -> None:
         super().reset(batch, vehicle, dt)
         self.vehicle = vehicle
-        B, k = self._batch, 4
         self.weight = float(self.vehicle_mass * GRAVITY)
-        self.a0 = np.zeros((k, 3))
-        self.a0[:3] = self.weight * np.eye(3)
-        self.a_hat = np.broadcast_to(self.a0, (B, k, 3)).copy()
-        self.P = np.broadcast_to(self.adapt["P0"] * np.eye(k), (B, k, k)).copy()
+        self.adapter = LastLayerAdapter("composite", self._batch, self.weight, self.dt, **self.adapt)
         self._prev: tuple[np.ndarray, np.ndarray] | None = None     # (φ_{t−1}, realised u_{t−1})
-        self._pred_err = np.zeros(B)
-
-    def _basis(self, h_model: np.ndarray) -> np.ndarray:
-        return np.concatenate([h_model / self.weight, np.ones((len(h_model), 1))], axis=1)
-
-    def _update(self, phi_prev: np.ndarray, y_prev: np.ndarray, phi: np.ndarray, s: np.ndarray) -> None:
-        g, dt, a, P = self.adapt, self.dt, self.a_hat, self.P
-        e = np.einsum("bk,bkj->bj", phi_prev, a) - y_prev                         # (B, 3) N
-        self._pred_err = np.linalg.norm(e, axis=1)
-        Pphi_prev = np.einsum("bkl,bl->bk", P, phi_prev)
-        Pphi = np.einsum("bkl,bl->bk", P, phi)
-        da = (-g["lam"] * (a - self.a0) - Pphi_prev[:, :, None] * e[:, None, :] / g["R"]
-              - Pphi[:, :, None] * s[:, None, :] / g["R_s"])
-        dP = (-2.0 * g["lam"] * P + g["Q"] * np.eye(P.shape[1])
-              - Pphi_prev[:, :, None] * Pphi_prev[:, None, :] / g["R"])
-        self.a_hat = a + dt * da
-        P = P + dt * dP
-        P = 0.5 * (P + np.transpose(P, (0, 2, 1)))
-        w, V = np.linalg.eigh(P)
-        w = np.clip(w, 1e-9, g["p_max"])                                         # bounded gain, P > 0
-        self.P = np.einsum("bij,bj,bkj->bik", V, w, V)
 
     def command(self, t: float, est: State, ref: RefSample, h_hat: np.ndarray | None) -> np.ndarray:
         B = self._batch
@@ -108,14 +81,13 @@ class AdaptiveBasisController(AdaptiveController):
             raise UserError("controller 'adaptive-basis': call reset(batch, vehicle, dt) before command()")
         h_model = (np.broadcast_to(self.weight * E3, (B, 3)) if h_hat is None
                    else check_h_hat(h_hat, B, "controller 'adaptive-basis'"))
-        phi = self._basis(np.asarray(h_model, float))
+        phi = basis(np.asarray(h_model, float), self.weight)
         r = broadcast_ref(ref, B)
         s = (est.v - r.v) + self.Phi * (est.p - r.p)
         if self._prev is not None:
             phi_prev, u_prev = self._prev
-            self._update(phi_prev, u_prev - self.m_bar * est.a, phi, s)
-        h_adapt = np.einsum("bk,bkj->bj", phi, self.a_hat)
-        u = super().command(t, est, ref, h_adapt)
+            self.adapter.update(phi_prev, u_prev - self.m_bar * est.a, phi, s)
+        u = super().command(t, est, ref, self.adapter.predict(phi))
         T, _ = force_to_attitude(u, r.yaw, self.vehicle.max_thrust, self.vehicle.max_tilt_rad)
         self._prev = (phi, body_z(est.q) * T[:, None])                          # u = R [0, 0, T], R measured
         return u
@@ -123,6 +95,6 @@ class AdaptiveBasisController(AdaptiveController):
     def diagnostics(self) -> dict[str, np.ndarray]:
         d = super().diagnostics()
         if self._batch:
-            d["adapt_pred_err_n"] = self._pred_err.copy()
-            d["adapt_offset_n"] = np.linalg.norm(self.a_hat[:, 3, :], axis=1)
+            d["adapt_pred_err_n"] = self.adapter.pred_err.copy()
+            d["adapt_offset_n"] = np.linalg.norm(self.adapter.a_hat[:, 3, :], axis=1)
         return d

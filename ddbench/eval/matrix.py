@@ -319,6 +319,12 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
                           payload_events=[tuple(e) for e in cell.get("payload_events", [])], reuse=cell["reuse"],
                           vehicle=cell.get("vehicle", "iris"), a_max=cell.get("a_max"),
                           **{k: cell[k] for k in OPTIONAL_CONDITION_KEYS if k in cell})
+        if method.get("adapt"):
+            from ddbench.eval.closed_loop import flight_vehicle
+            from ddbench.models.online import OnlineAdaptedModel
+
+            model = OnlineAdaptedModel(model, method["adapt"], 1.0 / spec.rate_hz, flight_vehicle(spec).mass)
+            base["adapt"] = method["adapt"]
         feas = trial_feasibility(spec, job["seeds"])        # max_tw, feasible: known before the flight
         if spec.a_max is not None:                          # speed-scaled path: the rule's outcome
             from ddbench.sim.feasibility import spec_feasibility
@@ -511,6 +517,8 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
                 method["latency_ms"] = ms.latency_ms
             if ms.estimate is not None:
                 method["estimate"] = ms.estimate.model_dump(mode="json")
+            if ms.adapt != "none":                       # only when set: other hashes stay as they were
+                method["adapt"] = ms.adapt
             cell = dict(cell0)
             if len(fly_seeds) > 1:
                 cell["cell_id"] = seed_cell_id(cell0["cell_id"], ts)

@@ -108,6 +108,9 @@ class MethodSpec(StrictModel):
         None, description="apply each model estimate only once it would be ready: a fixed compute time "
                           "(ms, >= 0) or \"measured\" (the model call's wall time; ddbench.eval.latency)")
 
+    adapt: Literal["none", "rls", "kalman"] = Field(
+        "none", description="adapt the model's estimate online in flight: a last layer over its output, "
+                            "updated from the measured residual (ddbench.models.online)")
     estimate: EstimateSpec | None = Field(
         None, description="how the model is queried in flight: the mean / median of several draws, or "
                           "another sampler (ddbench.models.estimate); the trained model is the same")
@@ -282,6 +285,9 @@ def check_names(cfg: TaskConfig, src: str) -> None:
                               "could be late; give latency_ms only with a model")
         if ms.model is not None and ms.model not in cfg.models:
             fail(f"methods.{meth}.model", ms.model, sorted(cfg.models) or ["(no [models] defined)"])
+        if ms.adapt != "none" and ms.model is None:
+            raise ConfigError(f"{src}: methods.{meth}.adapt: the method has no model to adapt; give adapt only "
+                              "with a model (or use the adaptive-basis controller, whose basis needs none)")
         if ms.estimate is not None:
             if ms.model is None:
                 raise ConfigError(f"{src}: methods.{meth}.estimate: the method has no model to query; give "

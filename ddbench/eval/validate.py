@@ -15,11 +15,10 @@ and its description, never restated here. Checked beyond FlightSpec's fields:
 * names: trajectory, wind, scenario (and the wind and gust regimes its file names), vehicle, gains;
 * the vehicle can lift itself and its payload at nominal thrust (thrust-to-weight >= 1 through every
   payload event; the drawn per-trial feasibility of :mod:`ddbench.sim.feasibility` stays a record field);
-* memory: a flight's log is held in memory (peak about 5 kB per trial per 30 Hz outer step, measured
-  with tracemalloc: 3.5 MB for a 20 s PID hover, 12.1 MB for 80 s), so the
-  simulated time of one flight — the trajectory's duration at its speed plus the final hold — must be
-  at most :data:`MAX_FLIGHT_S` (a hover ``duration = 1e6`` or a 0.0001 m/s ``complex-a``, 33 h, are
-  refused up front).
+* flight time: the simulated time of one flight — the trajectory's duration at its speed plus the final
+  hold — must be at most :data:`MAX_FLIGHT_S` (a hover ``duration = 1e6`` or a 0.0001 m/s ``complex-a``,
+  33 h, are refused up front). Memory no longer sets it (a flight's rows spill to disk,
+  :mod:`ddbench.data.spill`, docs/flight-memory.md); it guards against absurd values.
 """
 
 from __future__ import annotations

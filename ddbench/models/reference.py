@@ -130,6 +130,19 @@ class NominalModel(_MassReference):
         return out
 
 
+def measured_residual_slices(features: dict | None, cond_dim: int, who: str | None = None) -> tuple[slice, slice]:
+    """The condition columns of â_t and u_{t−1} (current step) for a model's feature list (None: the
+    paper's (p, v, a, u_prev)): what H_{t−1} = u_{t−1} − m̄ â_t is read from. UserError naming the
+    valid features when the list lacks them."""
+    if features is None:
+        return slice(6, 9), slice(9, 12)
+    from ddbench.data.features import FeatureSpec
+
+    spec = FeatureSpec.from_dict(features)
+    IndiModel.check_features(spec, who)
+    return spec.slice_of("a", cond_dim), spec.slice_of("u_prev", cond_dim)
+
+
 class IndiModel(_MassReference):
     """Ĥ_t = u_{t−1} − m̄·â_t (N), from the condition's a and u_prev; held over the horizon.
 
@@ -142,13 +155,14 @@ class IndiModel(_MassReference):
     required_features: ClassVar[tuple[str, ...]] = ("a", "u_prev")
 
     @classmethod
-    def check_features(cls, spec) -> None:
-        """UserError (one line, exit 2) unless ``spec`` (a FeatureSpec) holds a and u_prev."""
+    def check_features(cls, spec, who: str | None = None) -> None:
+        """UserError (one line, exit 2) unless ``spec`` (a FeatureSpec) holds a and u_prev (``who``: what
+        reads them, default this model)."""
         from ddbench.data.features import FEATURES
 
         missing = [n for n in cls.required_features if n not in spec.names]
         if missing:
-            raise UserError(f"--features {','.join(spec.names)}: model '{cls.name}' reads "
+            raise UserError(f"--features {','.join(spec.names)}: {who or f'model {cls.name!r}'} reads "
                             f"{' and '.join(cls.required_features)} (H = u_prev - m_bar * a), which the list lacks "
                             f"({', '.join(missing)}); give a feature list that includes "
                             f"{','.join(cls.required_features)} (valid features: {', '.join(FEATURES)})")
@@ -162,13 +176,7 @@ class IndiModel(_MassReference):
         return super().fit(data, progress)
 
     def _slices(self) -> tuple[slice, slice]:
-        if self.features is None:
-            return slice(6, 9), slice(9, 12)
-        from ddbench.data.features import FeatureSpec
-
-        spec = FeatureSpec.from_dict(self.features)
-        self.check_features(spec)
-        return spec.slice_of("a", self.cond_dim), spec.slice_of("u_prev", self.cond_dim)
+        return measured_residual_slices(self.features, self.cond_dim)
 
     def predict(self, ctx: Context) -> np.ndarray:
         self.check_context(ctx)
