@@ -27,6 +27,16 @@ def residual(u: np.ndarray, a: np.ndarray, m_bar: float) -> np.ndarray:
     return u - float(m_bar) * a
 
 
+def unexplained_force(log) -> np.ndarray:
+    """(T, 3) F_t = m̄ g ẑ − H_t (N, world): the force that moves the vehicle beyond its thrust and its
+    nominal weight (drag, wind, payload, thrust-model and mass errors), from a flight log's own H and m̄.
+    With H = u − m̄ a_{t+1} it is m̄ (a_{t+1} + g ẑ) − u_t; an imported log whose H is a logged force column
+    (``H_source``) gives that force. One definition for ``ddbench calibrate`` and ``check sim-to-real``."""
+    from ddbench import GRAVITY
+
+    return np.array([0.0, 0.0, float(log.m_bar) * GRAVITY]) - log.vec("H")
+
+
 def true_residual(mass: np.ndarray, true_a: np.ndarray, f_aero: np.ndarray, m_bar: float) -> np.ndarray:
     """The residual the simulator applies, from its own force terms (N, world):
 

@@ -2,12 +2,13 @@
 
 The statistic is the force the thrust command leaves unexplained, in the world frame (N):
 
-    F_t = m (â_t + g ẑ) − u_t,          u_t = R_t [0, 0, T_cmd,t]                        (1)
+    F_t = m̄ g ẑ − H_t = m̄ (â_{t+1} + g ẑ) − u_t,      u_t = R_t [0, 0, T_cmd,t]                  (1)
 
-with m the vehicle's mass, â the measured acceleration (the flight's IMU-based estimate, so it carries the
-sensors' noise as a real log's does) and u the commanded thrust vector at the measured attitude — what a
-real log's aerodynamic-force column is (m a − m g minus the thrust a thrust model gives for the motor
-commands). It is computed over t >= t_0 + warm-up on flights of the task's
+(:func:`ddbench.data.residual.unexplained_force`, the same as ``check sim-to-real``'s) with m̄ the vehicle's
+mass (the calibration flights carry no payload), â the measured acceleration (the flight's IMU-based
+estimate, so it carries the sensors' noise as a real log's does) of the period u drives and u the
+commanded thrust vector at the measured attitude — what a real log's aerodynamic-force column is
+(m a − m g minus the thrust a thrust model gives for the motor commands). It is computed over t >= t_0 + warm-up on flights of the task's
 baseline method (``controller``, PID) along its figure-8, and summarised per flight as mean F_x, std
 F_x and std F_z, averaged over trials (x is the stream's axis); for the modulated fan, as the peak of
 F_x's amplitude spectrum A(f) = (2/N) |sum_k (F_x,k − mean) e^(−2πi f t_k)| over 0.05–2 Hz, its
@@ -51,8 +52,8 @@ from typing import Any
 import numpy as np
 from pydantic import Field, PositiveFloat
 
-from ddbench import GRAVITY
 from ddbench.config import StrictModel, read_toml, validate
+from ddbench.data.residual import unexplained_force
 from ddbench.errors import ConfigError
 
 Target = float | tuple[float, float]
@@ -126,12 +127,6 @@ def load_targets(path: str | Path) -> ForceTargets:
 
 
 # ---- one flight's statistics --------------------------------------------------------------------
-def unexplained_force(log) -> np.ndarray:
-    """(T, 3) F of eq. (1), N, with the measured acceleration (the flight's estimate ``a``)."""
-    m = log.df["mass"].to_numpy()[:, None]
-    return m * (log.vec("a") + np.array([0.0, 0.0, GRAVITY])) - log.vec("u")
-
-
 def spectral_peak(t: np.ndarray, x: np.ndarray, f_lo: float = 0.05, f_hi: float = 2.0) -> tuple[float, float]:
     """(frequency Hz, amplitude) of the largest A(f) = (2/N)|sum (x − x̄) e^(−2πi f t)| on a 1 mHz grid."""
     x = x - x.mean()
@@ -148,7 +143,7 @@ def flight_stats(logs, warmup_s: float) -> dict[str, float]:
         keep = log.t >= log.t[0] + warmup_s
         if keep.sum() < 10:                  # crashed during the warm-up: nothing to score
             keep = np.ones(len(log), bool)
-        F, t = unexplained_force(log)[keep], log.t[keep]
+        F, t = unexplained_force(log)[keep], log.t[keep]                     # eq. (1)
         peak_hz, amp = spectral_peak(t, F[:, 0])
         z = log.vec("true_p") if log.has("true_p") else log.vec("p")
         tilt = np.degrees(np.arccos(np.clip(log.vec("u")[:, 2] / np.linalg.norm(log.vec("u"), axis=1), -1, 1)))

@@ -83,7 +83,6 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import pandas as pd
 
-from ddbench import GRAVITY
 from ddbench.errors import DataError, UserError
 
 CONDITION_KEYS = ("trajectory", "wind", "payload", "speed")
@@ -355,8 +354,10 @@ def verdict(pooled: dict[str, Any], what: str = "controller ranking") -> str:
 
 # ---- forces --------------------------------------------------------------------------------------
 def unexplained_force(log) -> np.ndarray:
-    """F_t = m̄ g ẑ − H_t (N, world; rows with a non-finite H dropped): module doc."""
-    F = np.array([0.0, 0.0, log.m_bar * GRAVITY]) - log.vec("H")
+    """:func:`ddbench.data.residual.unexplained_force`, rows with a non-finite H dropped (N, world)."""
+    from ddbench.data.residual import unexplained_force as force
+
+    F = force(log)
     return F[np.isfinite(F).all(axis=1)]
 
 
