@@ -317,3 +317,24 @@ def test_accelerometer_vibration_is_vertical_noise_on_the_measured_acceleration_
     assert np.array_equal(pa, pb)                             # the vehicle flies the same: only sensing changes
     assert np.array_equal(ea[:, :2], eb[:, :2])               # x, y measurement unchanged (same draws)
     assert eb[:, 2].std() > 3 * ea[:, 2].std()                # z carries the vibration
+
+
+def test_a_waypoint_trajectory_file_in_a_task(tmp_path):
+    from ddbench.eval.closed_loop import FlightSpec
+    from ddbench.eval.task import OPTIONAL_CONDITION_KEYS, conditions, load_task
+    from ddbench.trajectories import get_trajectory
+
+    (tmp_path / "paths").mkdir()
+    (tmp_path / "paths" / "zigzag.toml").write_text(
+        'type = "waypoints"\nwaypoints = [[0.0, 0.0, 1.0], [1.0, 0.5, 1.2], [2.0, 0.0, 1.0]]\n')
+    text = TASK.replace("[define.trajectory.f8]", '[define.trajectory]\nzigzag = "paths/zigzag.toml"\n'
+                        '[define.trajectory.f8]').replace('trajectories = ["f8"]', 'trajectories = ["zigzag"]')
+    (tmp_path / "t.toml").write_text(textwrap.dedent(text))
+    (cond,) = conditions(load_task(tmp_path / "t.toml"))
+    assert cond["trajectory_spec"]["type"] == "waypoints"
+    spec = FlightSpec(trajectory="zigzag", speed=0.5, **{k: cond[k] for k in OPTIONAL_CONDITION_KEYS if k in cond})
+    tr = get_trajectory(spec.trajectory, speed=spec.speed, spec=spec.trajectory_spec)
+    assert np.allclose(tr.at(0.0).p, [0.0, 0.0, 1.0]) and np.allclose(tr.at(tr.duration).p, [2.0, 0.0, 1.0])
+    (tmp_path / "paths" / "zigzag.toml").write_text('type = "waypoints"\nwaypoints = [[0.0, 0.0, 1.0]]\n')
+    r = _cli("eval", "matrix", str(tmp_path / "t.toml"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "define.trajectory.zigzag" in r.stderr and len(r.stderr.strip().splitlines()) == 1
