@@ -722,6 +722,8 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
                 models_preset: Optional[str] = typer.Option(None, help="override every model's preset (paper | cpu | tiny)"),
                 threads: int = typer.Option(1, "--threads", min=1, help="torch threads of each worker (workers × "
                                             "threads should not exceed the cores)"),
+                adapt: Optional[str] = typer.Option(None, help="override every model method's online adaptation: "
+                                                    "none | rls | kalman (ddbench/models/online.py)"),
                 as_json: bool = typer.Option(False, "--json")) -> None:
     """Run a task matrix (cells × trials) and print its table."""
     from ddbench.eval.matrix import run_matrix
@@ -732,6 +734,13 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
         cfg.trials = trials
     if train_seeds is not None:
         cfg.train_seeds = list(range(train_seeds))
+    if adapt is not None:
+        from ddbench.models.online import check_adapt
+
+        check_adapt(adapt, "--adapt")
+        for ms in cfg.methods.values():          # recorded with the task (task.json, provenance)
+            if ms.model is not None:
+                ms.adapt = adapt
     if models_preset is not None:
         if models_preset not in ("paper", "cpu", "tiny"):
             raise UserError(f"--models-preset: expected paper, cpu or tiny (got {models_preset!r})")

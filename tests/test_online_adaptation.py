@@ -82,3 +82,34 @@ def test_bad_adaptation_input_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "ddbench.cli", "eval", "matrix", str(task), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "methods.A.adapt" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_eval_matrix_adapt_overrides_every_model_method(tmp_path):
+    task = tmp_path / "t.toml"
+    task.write_text(textwrap.dedent("""
+        name = "adapt-override"
+        table = "generic"
+        reference_method = "N"
+        trials = 1
+        save_flights = 0
+        [training]
+        collect = "quick-train"
+        [models.nominal]
+        [methods]
+        "N" = { controller = "ac", model = "nominal" }
+        "P" = { controller = "pid" }
+        [[matrix]]
+        trajectories = ["hover"]
+        duration = 3.0
+        """))
+    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "eval", "matrix", str(task), "--adapt", "kalman",
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    import pandas as pd
+
+    saved = json.loads((tmp_path / "o" / "task.json").read_text())
+    assert saved["methods"]["N"]["adapt"] == "kalman" and saved["methods"]["P"]["adapt"] == "none"
+    rec = pd.read_parquet(tmp_path / "o" / "records.parquet")
+    assert set(rec.loc[rec.method == "N", "adapt"]) == {"kalman"}

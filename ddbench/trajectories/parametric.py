@@ -1,6 +1,6 @@
 """Trajectories defined by a table instead of a name: a parametric figure-8 and inline waypoints.
 
-A task names them under ``[trajectories.<name>]`` (:class:`ddbench.eval.task.TaskConfig`); the table
+A task names them under ``[define.trajectory.<name>]`` (:mod:`ddbench.definitions`); the table
 travels with every flight condition (``FlightSpec.trajectory_spec``), so a flight is reproducible from
 its record alone and the condition id hashes the path's content, not a file's location.
 
