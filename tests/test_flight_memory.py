@@ -157,12 +157,19 @@ def longest_builtin_flight_s() -> float:
     from ddbench.eval.task import builtin_tasks, load_task
     from ddbench.eval.validate import _flight_s, block_specs
 
+    from ddbench.trajectories import get_trajectory
+
     longest = 0.0
     for path in builtin_tasks().values():
-        for block in load_task(str(path)).matrix:
-            for kw in block_specs(block):
+        cfg = load_task(str(path))
+        for block in cfg.matrix:
+            for kw in block_specs(block, cfg):
                 s = FlightSpec(**kw)
-                longest = max(longest, _flight_s(s.trajectory, s.speed, s.duration, s.scale, s.a_max) + s.hold)
+                if s.trajectory_spec is not None:          # a task's inline trajectory (its timing is its own)
+                    d = get_trajectory(s.trajectory, speed=s.speed, spec=s.trajectory_spec).duration
+                else:
+                    d = _flight_s(s.trajectory, s.speed, s.duration, s.scale, s.a_max)
+                longest = max(longest, d + s.hold)
     return longest
 
 
