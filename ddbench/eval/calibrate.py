@@ -9,7 +9,7 @@ mass (the calibration flights carry no payload), â the measured acceleration (t
 estimate, so it carries the sensors' noise as a real log's does) of the period u drives and u the
 commanded thrust vector at the measured attitude — what a real log's aerodynamic-force column is
 (m a − m g minus the thrust a thrust model gives for the motor commands). It is computed over t >= t_0 + warm-up on flights of the task's
-baseline method (``controller``, PID) along its figure-8, and summarised per flight as mean F_x, std
+baseline method (``method``, PID) along its figure-8, and summarised per flight as mean F_x, std
 F_x and std F_z, averaged over trials (x is the stream's axis); for the modulated fan, as the peak of
 F_x's amplitude spectrum A(f) = (2/N) |sum_k (F_x,k − mean) e^(−2πi f t_k)| over 0.05–2 Hz, its
 frequency and amplitude.
@@ -232,7 +232,14 @@ class Flights:
     def __init__(self, setup: Setup, folder: Path, workers: int = 1, log=print):
         self.setup, self.folder, self.workers, self.log = setup, folder, workers, log
         self.n = 0
-        self.pool = ProcessPoolExecutor(workers, initializer=_one_thread) if workers > 1 else None
+        self.pool = None
+        if workers > 1:                 # spawned, one thread each, dying with this process (as the matrix's)
+            import multiprocessing as mp
+
+            from ddbench.eval.executors import _init_worker
+
+            self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                            initargs=(1, os.getpid()))
 
     def run(self, jobs: list[tuple[dict[str, Any], dict[str, Any]]], seeds: list[int]) -> list[dict[str, float]]:
         args = [(self.setup.targets, write_vehicle(self.setup.vehicle, v, self.folder), w, seeds) for v, w in jobs]
@@ -244,12 +251,6 @@ class Flights:
     def close(self):
         if self.pool is not None:
             self.pool.shutdown()
-
-
-def _one_thread():
-    import torch
-
-    torch.set_num_threads(1)
 
 
 # ---- the fit -----------------------------------------------------------------------------------
