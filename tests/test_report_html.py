@@ -110,7 +110,7 @@ def test_ladder_and_sim_to_real_render_when_present_and_are_skipped_when_not(run
     pd.DataFrame([{"controller": "ac", "rung": rung, "trajectory": "hover", "trial": k, "truth_rmse_n": x + k / 100,
                    "rmse_m": y + k / 1000, "crashed": False} for rung, x, y in rungs for k in range(3)]
                  ).to_csv(copy / "ladder.csv", index=False)
-    (copy / "sim_to_real.json").write_text(json.dumps({"kendall_tau": 0.8, "conditions": [
+    (copy / "sim-to-real.json").write_text(json.dumps({"kendall_tau": 0.8, "conditions": [
         {"condition": "hover", "sim_rmse_m": 0.05, "real_rmse_m": 0.07},
         {"condition": "complex-a", "sim_rmse_m": 0.09, "real_rmse_m": 0.12}]}))
     page = build_page(copy, n_boot=200)

@@ -6,7 +6,8 @@ each with its discrimination verdict (:func:`~ddbench.report.verdict.table_verdi
 any column (click a header); a drill-down per cell (click it) drawn from the flight saved for it under
 ``RUN/flights/`` (3-D path against the reference, position error over time, the residual H against
 the model's Ĥ, the commands); the model-sensitivity ladder (``RUN/ladder.csv``) and the sim-to-real
-comparison (``RUN/sim_to_real.json``) when the run has them; and the run's provenance.
+comparison (``RUN/sim-to-real.json``, what ``ddbench check sim-to-real --out RUN`` writes) when the run
+has them; and the run's provenance.
 
 Self-contained: plotly.js (``plotly.offline.get_plotlyjs()``, embedded once) and each flight's trace
 are stored gzip-compressed and base64-encoded in the page and unpacked by the browser
@@ -379,11 +380,14 @@ def _sim_real_pairs(obj: Any) -> list[dict]:
 
 
 def sim_to_real_section(run_dir: Path) -> tuple[str, dict | None]:
-    """(HTML, figure) of ``run_dir/sim_to_real.json``: a sim-vs-real scatter of the records holding a
-    sim and a real figure, and every top-level field; ("", None) when the file is absent."""
+    """(HTML, figure) of ``run_dir/sim-to-real.json`` (:data:`ddbench.eval.sim_to_real.JSON_NAME`): a
+    sim-vs-real scatter of the records holding a sim and a real figure, and every top-level field; ("",
+    None) when the file is absent."""
     import plotly.graph_objects as go
 
-    path = run_dir / "sim_to_real.json"
+    from ddbench.eval.sim_to_real import JSON_NAME
+
+    path = run_dir / JSON_NAME
     if not path.is_file():
         return "", None
     try:
