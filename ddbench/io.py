@@ -117,6 +117,26 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     return Path(path)
 
 
+def strict_json(o: Any) -> Any:
+    """``o`` as strict-JSON values (no NaN): numpy values and arrays as Python ones, NaN / ±inf as None,
+    dict keys as strings, anything else that is not str / int / float / bool / None as its ``str``."""
+    import math
+
+    import numpy as np
+
+    if isinstance(o, dict):
+        return {str(k): strict_json(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [strict_json(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return strict_json(o.tolist())
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o if o is None or isinstance(o, (str, int, float, bool)) else str(o)
+
+
 def _json_default(o: Any) -> Any:
     import numpy as np
 

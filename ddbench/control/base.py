@@ -10,7 +10,16 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ddbench.errors import UserError
 from ddbench.types import RefSample, State
+
+
+def check_reset(who: str, batch: int, dt: float) -> None:
+    """One-line UserError unless ``batch`` >= 1 and ``dt`` is a positive period (s): every ``reset``'s check."""
+    if int(batch) < 1:
+        raise UserError(f"{who}: batch must be >= 1, got {batch}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise UserError(f"{who}: dt must be a positive period in s, got {dt}")
 
 
 class Controller(ABC):

@@ -125,14 +125,19 @@ L1_PRESETS: dict[str, dict[str, Any]] = {"spec": {}, "paper": _L1QUAD, "l1quad-s
 DEFAULT_PRESET = "spec"
 
 
-def _resolve(model, presets: dict[str, dict[str, Any]], preset: str, overrides: dict[str, Any], who: str):
+def check_preset_and_keys(who: str, preset: str, presets: dict[str, Any], gains: dict[str, Any],
+                          keys: Any) -> None:
+    """One-line UserError unless ``preset`` is one of ``presets`` and every key of ``gains`` one of ``keys``
+    (the one check of every controller's gains)."""
     if preset not in presets:
         raise UserError(f"{who}: unknown gain preset '{preset}'; expected one of {', '.join(presets)}")
-    unknown = sorted(set(overrides) - set(model.model_fields))
+    unknown = sorted(set(gains) - set(keys))
     if unknown:
-        raise UserError(
-            f"{who}: unknown gain key(s) {', '.join(unknown)}; allowed: {', '.join(model.model_fields)}"
-        )
+        raise UserError(f"{who}: unknown gain key(s) {', '.join(unknown)}; allowed: {', '.join(keys)}")
+
+
+def _resolve(model, presets: dict[str, dict[str, Any]], preset: str, overrides: dict[str, Any], who: str):
+    check_preset_and_keys(who, preset, presets, overrides, model.model_fields)
     return validate(model, {**presets[preset], **overrides}, f"{who} gains (preset '{preset}')")
 
 

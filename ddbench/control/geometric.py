@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ddbench import GRAVITY
-from ddbench.control.base import Controller
+from ddbench.control.base import Controller, check_reset
 from ddbench.control.gains import DEFAULT_PRESET, GeometricGains, geometric_gains
 from ddbench.control.sliding import broadcast_ref
 from ddbench.control.spec import pd_per_kg
@@ -45,10 +45,7 @@ class GeometricController(Controller):
         return geometric_gains(preset, who=f"controller '{self.name}'", **gains)
 
     def reset(self, batch: int, vehicle, dt: float) -> None:
-        if int(batch) < 1:
-            raise UserError(f"controller '{self.name}': batch must be >= 1, got {batch}")
-        if not (np.isfinite(dt) and dt > 0):
-            raise UserError(f"controller '{self.name}': dt must be a positive period in s, got {dt}")
+        check_reset(f"controller '{self.name}'", batch, dt)
         mass = self.g.mass if self.g.mass is not None else getattr(vehicle, "mass", None)
         if mass is None or not mass > 0:
             raise UserError(f"controller '{self.name}': vehicle.mass must be > 0 kg, got {mass}")

@@ -55,8 +55,8 @@ import numpy as np
 
 from ddbench import GRAVITY
 from ddbench.control.attitude import force_to_attitude
-from ddbench.control.base import Controller
-from ddbench.control.gains import DEFAULT_PRESET
+from ddbench.control.base import Controller, check_reset
+from ddbench.control.gains import DEFAULT_PRESET, check_preset_and_keys
 from ddbench.control.sliding import broadcast_ref
 from ddbench.control.spec import pd_per_kg
 from ddbench.errors import UserError
@@ -120,11 +120,7 @@ class INDIController(Controller):
     uses_model: ClassVar[bool] = False
 
     def __init__(self, preset: str = DEFAULT_PRESET, **gains: Any):
-        unknown = set(gains) - set(GAIN_KEYS)
-        if unknown:
-            raise UserError(f"indi: unknown gain(s) {sorted(unknown)}; allowed: {sorted(GAIN_KEYS)}")
-        if preset not in PRESETS:
-            raise UserError(f"indi: unknown gain preset '{preset}'; expected one of {', '.join(PRESETS)}")
+        check_preset_and_keys("indi", preset, PRESETS, gains, GAIN_KEYS)
         super().__init__(preset, **gains)
         g = {**PRESETS[preset], **gains}
         self._kp = None if g.get("kp") is None else _positive_vec3("kp", g["kp"])
@@ -137,10 +133,7 @@ class INDIController(Controller):
 
     # ---- contract -----------------------------------------------------------------------------
     def reset(self, batch: int, vehicle, dt: float) -> None:
-        if int(batch) < 1:
-            raise UserError(f"indi: batch must be >= 1, got {batch}")
-        if not (np.isfinite(dt) and dt > 0):
-            raise UserError(f"indi: dt must be a positive period in s, got {dt}")
+        check_reset("indi", batch, dt)
         self.dt = float(dt)
         fc = min(DEFAULT_FILTER_HZ, 1.0 / (6.0 * self.dt)) if self._filter_hz is None else self._filter_hz
         if fc >= 0.5 / self.dt:

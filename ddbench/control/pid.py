@@ -19,7 +19,7 @@ import numpy as np
 
 from ddbench import GRAVITY
 from ddbench.control.base import Controller
-from ddbench.control.gains import DEFAULT_PRESET
+from ddbench.control.gains import DEFAULT_PRESET, check_preset_and_keys
 from ddbench.control.spec import integral_limit, pid_per_kg
 from ddbench.errors import UserError
 from ddbench.types import RefSample, State
@@ -36,11 +36,7 @@ class PIDController(Controller):
     uses_model: ClassVar[bool] = False
 
     def __init__(self, preset: str = DEFAULT_PRESET, **gains: Any):
-        unknown = set(gains) - set(GAIN_KEYS)
-        if unknown:
-            raise UserError(f"pid: unknown gain(s) {sorted(unknown)}; allowed: {sorted(GAIN_KEYS)}")
-        if preset not in PRESETS:
-            raise UserError(f"pid: unknown gain preset '{preset}'; expected one of {', '.join(PRESETS)}")
+        check_preset_and_keys("pid", preset, PRESETS, gains, GAIN_KEYS)
         super().__init__(preset, **gains)
         self._given = {**PRESETS[preset], **gains}
         self.kp = self.kd = self.ki = self.i_max = None

@@ -32,7 +32,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ddbench import GRAVITY
-from ddbench.control.base import Controller
+from ddbench.control.base import Controller, check_reset
 from ddbench.control.gains import DEFAULT_PRESET, SlidingGains, sliding_gains
 from ddbench.control.spec import sliding_per_kg
 from ddbench.errors import UserError
@@ -88,10 +88,7 @@ class SlidingController(Controller):
 
     # ---- contract -----------------------------------------------------------------------------
     def reset(self, batch: int, vehicle, dt: float) -> None:
-        if int(batch) < 1:
-            raise UserError(f"controller '{self.name}': batch must be >= 1, got {batch}")
-        if not (np.isfinite(dt) and dt > 0):
-            raise UserError(f"controller '{self.name}': dt must be a positive period in s, got {dt}")
+        check_reset(f"controller '{self.name}'", batch, dt)
         self._batch = int(batch)
         self.dt = float(dt)
         self.vehicle_mass = float(vehicle.mass)

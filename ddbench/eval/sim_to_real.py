@@ -541,21 +541,6 @@ def force_verdict(forces: dict[str, Any]) -> str:
 
 
 # ---- output --------------------------------------------------------------------------------------
-def clean(o: Any) -> Any:
-    """``o`` with numpy values as Python ones and NaN / ±inf as None (strict JSON)."""
-    if isinstance(o, dict):
-        return {str(k): clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [clean(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return clean(o.tolist())
-    if isinstance(o, np.generic):
-        o = o.item()
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    return o
-
-
 def csv_rows(res: dict[str, Any]) -> pd.DataFrame:
     rows = []
     for sec, key in (("rmse", "ranking"), ("prediction", "prediction")):
@@ -587,10 +572,10 @@ def csv_rows(res: dict[str, Any]) -> pd.DataFrame:
 
 def write_outputs(res: dict[str, Any], out: str | Path) -> list[Path]:
     """``sim-to-real.json`` and ``sim-to-real.csv`` in ``out``, each written atomically."""
-    from ddbench.io import write_json, write_text
+    from ddbench.io import strict_json, write_json, write_text
 
     out = Path(out)
-    return [write_json(out / JSON_NAME, clean(res)), write_text(out / CSV_NAME, csv_rows(res).to_csv(index=False))]
+    return [write_json(out / JSON_NAME, strict_json(res)), write_text(out / CSV_NAME, csv_rows(res).to_csv(index=False))]
 
 
 def _f(v, d=3) -> str:

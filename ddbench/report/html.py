@@ -35,7 +35,7 @@ from ddbench.data.flightlog import FlightLog
 from ddbench.errors import DataError, UserError
 from ddbench.eval.ladder import insensitive_controllers, load_ladder, summarise
 from ddbench.eval.matrix import flight_replicate
-from ddbench.io import atomic_path
+from ddbench.io import atomic_path, strict_json
 from ddbench.report.tables import TableData, build_tables, format_cells, load_run
 from ddbench.report.verdict import (
     DISCRIMINATES,
@@ -103,30 +103,17 @@ def flight_trace(log: FlightLog, max_points: int = MAX_POINTS) -> dict[str, Any]
     meta = {k: log.meta.get(k) for k in ("method", "trajectory", "speed", "payload", "wind", "scenario",
                                          "controller", "model", "seed", "trial", "crashed", "crash_time")}
     meta["sim"] = log.meta.get("sim")
-    meta = _clean(meta)
+    meta = strict_json(meta)
     return {"t": _round(log.t[idx], 2), "p": _vec(log, pos, idx, 3), "ref": _vec(log, "ref_p", idx, 3),
-            "e": _round(full_e[idx], 4), "rms_e": _clean(float(np.sqrt(np.mean(full_e ** 2)))), "pos": pos,
+            "e": _round(full_e[idx], 4), "rms_e": strict_json(float(np.sqrt(np.mean(full_e ** 2)))), "pos": pos,
             "H": _vec(log, res, idx, 2), "H_source": res, "h_hat": _vec(log, "h_hat", idx, 2), **cmd, "meta": meta}
 
 
-def _clean(o: Any) -> Any:
-    """``o`` with numpy values as Python ones and NaN / ±inf as None (strict JSON for the browser)."""
-    if isinstance(o, dict):
-        return {str(k): _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _clean(o.tolist())
-    if isinstance(o, np.generic):
-        o = o.item()
-    if isinstance(o, float) and not np.isfinite(o):
-        return None
-    return o if o is None or isinstance(o, (str, int, float, bool)) else str(o)
 
 
 def _dumps(obj: Any) -> str:
     """Compact strict JSON of :func:`_clean` ``(obj)``."""
-    return json.dumps(_clean(obj), separators=(",", ":"), allow_nan=False)
+    return json.dumps(strict_json(obj), separators=(",", ":"), allow_nan=False)
 
 
 def _pack(obj: Any) -> str:

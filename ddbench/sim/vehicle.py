@@ -268,30 +268,25 @@ def resolve_vehicle(name: str | Path, table: dict | None = None) -> Vehicle:
 def vehicle_from_table(table: dict, source: str) -> Vehicle:
     """A vehicle from an inline table (a task's ``[define.vehicle.NAME]``); ``extends = "<name or path>"``
     starts it from another vehicle, as in a file. Errors name ``source`` and the field."""
-    data = dict(table)
-    base = data.pop("extends", None)
-    if base is not None:
-        if not isinstance(base, str):
-            raise ConfigError(f"{source}: extends: expected a vehicle name or path (string), got {base!r}")
-        try:
-            bpath = named_toml_path(base, VEHICLE_DIR, "vehicle", vehicle_names())
-        except ConfigError as err:
-            raise ConfigError(f"{source}: extends: {err}") from None
-        data = {**_vehicle_data(bpath, ()), **data}
-    return validate(Vehicle, data, source)
+    return validate(Vehicle, _extended(dict(table), source, ()), source)
 
 
 def _vehicle_data(path: Path, seen: tuple) -> dict:
-    data = read_toml(path)
+    return _extended(read_toml(path), str(path), seen, path.resolve())
+
+
+def _extended(data: dict, source: str, seen: tuple, here: Path | None = None) -> dict:
+    """``data`` (a vehicle file's or table's keys, ``here`` its resolved path) laid over the vehicle its
+    ``extends`` names, recursively; a top-level key replaces the base's. ``seen``: the files above it."""
     base = data.pop("extends", None)
     if base is None:
         return data
     if not isinstance(base, str):
-        raise ConfigError(f"{path}: extends: expected a vehicle name or path (string), got {base!r}")
+        raise ConfigError(f"{source}: extends: expected a vehicle name or path (string), got {base!r}")
     try:
         bpath = named_toml_path(base, VEHICLE_DIR, "vehicle", vehicle_names())
     except ConfigError as err:
-        raise ConfigError(f"{path}: extends: {err}") from None
-    if bpath.resolve() in seen or bpath.resolve() == path.resolve():
-        raise ConfigError(f"{path}: extends: '{base}' forms a cycle")
-    return {**_vehicle_data(bpath, seen + (path.resolve(),)), **data}
+        raise ConfigError(f"{source}: extends: {err}") from None
+    if bpath.resolve() in seen or bpath.resolve() == here:
+        raise ConfigError(f"{source}: extends: '{base}' forms a cycle")
+    return {**_vehicle_data(bpath, seen + ((here,) if here is not None else ())), **data}
