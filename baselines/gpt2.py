@@ -128,7 +128,8 @@ def _modules():
             self.register_buffer("causal", torch.tril(torch.ones(T, T, dtype=torch.bool)), persistent=False)
             self.register_buffer("eye", torch.eye(T, dtype=torch.bool), persistent=False)
 
-        def forward(self, cond, H, real):
+        def hidden(self, cond, H, real):
+            """The final-LayerNorm state at every cond token (B, K, d): what the linear head reads."""
             B, K, _ = cond.shape
             P = self.pos.weight[:K]
             tc = self.embed_c(cond) + P
@@ -144,7 +145,10 @@ def _modules():
             x = self.drop(self.ln_in(x))
             for blk in self.blocks:
                 x = blk(x, mask[:, None])
-            return self.head(self.ln_f(x[:, 0::2]))
+            return self.ln_f(x[:, 0::2])
+
+        def forward(self, cond, H, real):
+            return self.head(self.hidden(cond, H, real))
 
     return GPTNet
 
@@ -262,6 +266,20 @@ class GPTResidualModel(ResidualModel):
             if passes == 1:
                 out[:] = out[:, :1]
         return self.norm.H_inv(out)
+
+    def feature_layer(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
+        """φ = [the last cond token's final-LayerNorm state, 1], W = the linear head in N (Ĥ_1 = φ W)."""
+        import torch
+
+        self.check_context(ctx)
+        wc, wh, real = self._windows(ctx.cond, ctx.hist_cond, ctx.hist_H, ctx.hist_mask)
+        with torch.inference_mode():
+            c, h, m = (torch.from_numpy(a).to(self.device) for a in (wc, wh, real))
+            z = self.net.hidden(c, h, m)[:, -1].cpu().numpy().astype(np.float64)
+            W = self.net.head.weight.cpu().numpy().astype(np.float64)
+            b = self.net.head.bias.cpu().numpy().astype(np.float64)
+        std, mean = np.asarray(self.norm.H_std, float), np.asarray(self.norm.H_mean, float)
+        return np.concatenate([z, np.ones((len(z), 1))], axis=1), np.vstack([W.T * std, b[None] * std + mean])
 
     def _save_weights(self, directory: Path) -> None:
         save_torch(Path(directory) / "gpt.pt", FORMAT, VERSION, self.net.state_dict())

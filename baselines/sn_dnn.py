@@ -188,6 +188,21 @@ class SNDNNResidualModel(ResidualModel):
             y = self.net(x).reshape(len(x), self.horizon, H_DIM) * c["H_std"] + c["H_mean"]
         return y.cpu().numpy().astype(np.float64)
 
+    def feature_layer(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
+        """φ = [the last hidden layer's activations, 1], W = the output layer's first-step rows in N
+        (its weights are the spectrally projected ones: the projection is applied to them in place)."""
+        import torch
+
+        self.check_context(ctx)
+        c = self._cache
+        with torch.inference_mode():
+            x = (torch.as_tensor(ctx.cond, dtype=torch.float32, device=self.device) - c["cond_mean"]) / c["cond_std"]
+            h = self.net[:-1](x).cpu().numpy().astype(np.float64)
+            out = self.net[-1]
+            W, b = out.weight[:H_DIM].cpu().numpy().astype(np.float64), out.bias[:H_DIM].cpu().numpy().astype(np.float64)
+        std, mean = np.asarray(self.norm.H_std, float), np.asarray(self.norm.H_mean, float)
+        return np.concatenate([h, np.ones((len(h), 1))], axis=1), np.vstack([W.T * std, b[None] * std + mean])
+
     def _save_weights(self, directory: Path) -> None:
         save_torch(Path(directory) / "sn_dnn.pt", "ddbench-sn-dnn", 1, self.net.state_dict())
 

@@ -200,6 +200,9 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         reuse: int = typer.Option(1, min=1, help="predictions used from one model sample"),
         adapt: str = typer.Option("none", help="adapt the model's estimate online: none | rls | kalman "
                                   "(a last layer over its output; ddbench/models/online.py)"),
+        adapt_basis: str = typer.Option("output", help="what --adapt adapts: output (a layer over the model's "
+                                        "output, any model) | features (the model's own last layer: ridge, "
+                                        "sn-dnn, gpt, linear-head models)"),
         payload_step: Optional[str] = typer.Option(None, help="TIME:KG mid-flight payload change, e.g. 10:0.4"),
         out: Optional[Path] = typer.Option(None, help="folder for the flight log(s) and plot"),
         device: Optional[str] = typer.Option(None, help="cpu | cuda | auto (default auto: a GPU when torch sees one)"),
@@ -233,11 +236,14 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
     mdl = load_checkpoint(checkpoint, backend=backend) if checkpoint is not None else None
     if mdl is not None and model is not None and mdl.name != model:
         raise UserError(f"{checkpoint}: checkpoint is of model '{mdl.name}', not '{model}'")
-    from ddbench.models.online import check_adapt
+    from ddbench.models.online import check_adapt, check_adapt_basis
 
     check_adapt(adapt, "--adapt")
+    check_adapt_basis(adapt_basis, "--adapt-basis")
     if adapt != "none" and mdl is None:
         raise UserError("--adapt needs a model to adapt (--checkpoint DIR)")
+    if adapt_basis != "output" and adapt == "none":
+        raise UserError("--adapt-basis: nothing is adapted; give it with --adapt rls or --adapt kalman")
     if mdl is not None:
         from ddbench.device import resolve_device
         from ddbench.eval.closed_loop import check_flyable, flight_vehicle
@@ -247,7 +253,7 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         if adapt != "none":
             from ddbench.models.online import OnlineAdaptedModel
 
-            mdl = OnlineAdaptedModel(mdl, adapt, 1.0 / spec.rate_hz, flight_vehicle(spec).mass)
+            mdl = OnlineAdaptedModel(mdl, adapt, 1.0 / spec.rate_hz, flight_vehicle(spec).mass, adapt_basis)
     elif device is not None:
         from ddbench.device import resolve_device
 
@@ -268,7 +274,8 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "provenance.json", provenance(
             {**spec.model_dump(mode="json"), "controller": controller, "gains": gains,
-             "checkpoint": str(checkpoint) if checkpoint else None, "adapt": adapt}, seed, trials=trials,
+             "checkpoint": str(checkpoint) if checkpoint else None, "adapt": adapt,
+             "adapt_basis": adapt_basis}, seed, trials=trials,
             device=mdl.device if mdl is not None else None, sim=res.extra.get("sim"), backend=backend_of(mdl)))
         for i, log in enumerate(res.logs):
             stem = f"{controller}_{trajectory}_s{seed + i}"
@@ -724,6 +731,8 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
                                             "threads should not exceed the cores)"),
                 adapt: Optional[str] = typer.Option(None, help="override every model method's online adaptation: "
                                                     "none | rls | kalman (ddbench/models/online.py)"),
+                adapt_basis: Optional[str] = typer.Option(None, help="override what every adapted method adapts: "
+                                                          "output | features (the model's own last layer)"),
                 as_json: bool = typer.Option(False, "--json")) -> None:
     """Run a task matrix (cells × trials) and print its table."""
     from ddbench.eval.matrix import run_matrix
@@ -741,6 +750,18 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
         for ms in cfg.methods.values():          # recorded with the task (task.json, provenance)
             if ms.model is not None:
                 ms.adapt = adapt
+                if adapt == "none":
+                    ms.adapt_basis = "output"
+    if adapt_basis is not None:
+        from ddbench.eval.task import check_feature_layer
+        from ddbench.models.online import check_adapt_basis
+
+        check_adapt_basis(adapt_basis, "--adapt-basis")
+        for meth, ms in cfg.methods.items():
+            if ms.adapt != "none":
+                if adapt_basis == "features":
+                    check_feature_layer(cfg, ms.model, f"--adapt-basis features: methods.{meth}")
+                ms.adapt_basis = adapt_basis
     if models_preset is not None:
         if models_preset not in ("paper", "cpu", "tiny"):
             raise UserError(f"--models-preset: expected paper, cpu or tiny (got {models_preset!r})")

@@ -53,7 +53,7 @@ def comparable(df: pd.DataFrame) -> pd.DataFrame:
     ('trials = "many"', "", "trials"),
     ("trials = 2", '[methods.X]\ncontroller = "nope"\n', "methods.X.controller: unknown value 'nope'; allowed: ac"),
     ("trials = 2", '[methods.Y]\ncontroller = "ac"\nmodel = "ghost"\n', "methods.Y.model"),
-    ("trials = 2", '[methods.Z]\ncontroller = "ac"\ngain = 3\n', "methods.Z.gain: unknown key; allowed keys: adapt, controller"),
+    ("trials = 2", '[methods.Z]\ncontroller = "ac"\ngain = 3\n', "methods.Z.gain: unknown key; allowed keys: adapt, adapt_basis, controller"),
 ])
 def test_bad_task_files_one_line_exit_2(tmp_path, mutation, extra, expect):
     text = TINY_TASK.replace("trials = 2", mutation, 1) + extra

@@ -9,8 +9,9 @@ output, normalised, and a constant:
     Ĥ_t = â_tᵀ φ_t                     (N),   â ∈ R^{4×3},   â_0 = [m_v g I₃ ; 0]   (so Ĥ_0 = Ĥ_model)
 
 so that any registered model (a learned one trained across winds, ``ridge``, ``indi``, ``nominal``, or none)
-is a basis, and â can rescale it per axis and add the offset it misses. Richer bases (a network's hidden
-layer) need the feature interface of issue 38 item 3, which does not exist yet.
+is a basis, and â can rescale it per axis and add the offset it misses. A network's hidden layer as the
+basis is ``adapt = "rls" | "kalman"`` with ``adapt_basis = "features"`` over DM-AC (:mod:`ddbench.models.online`);
+this controller keeps the output basis, which needs no feature layer and also serves ``nominal`` or no model.
 
 Law. The force command is DM-AC's (:mod:`ddbench.control.sliding`, eq. 9) with Ĥ_t in place of the model's:
 
@@ -52,7 +53,7 @@ from ddbench.control.attitude import force_to_attitude
 from ddbench.control.gains import DEFAULT_PRESET
 from ddbench.control.sliding import E3, AdaptiveController, broadcast_ref, check_h_hat
 from ddbench.errors import UserError
-from ddbench.models.online import ADAPT_DEFAULTS, LastLayerAdapter, basis
+from ddbench.models.online import ADAPT_DEFAULTS, LastLayerAdapter, basis, output_basis_prior
 from ddbench.types import RefSample, State, body_z
 
 
@@ -65,14 +66,15 @@ class AdaptiveBasisController(AdaptiveController):
         adapt = {k: gains.pop(k) for k in list(gains) if k in ADAPT_DEFAULTS["composite"]}
         super().__init__(preset, **gains)
         self.adapt = adapt
-        LastLayerAdapter("composite", 1, 1.0, 1.0, **adapt)          # bad gains: one line, before flying
+        LastLayerAdapter("composite", 1, output_basis_prior(1.0), 1.0, **adapt)          # bad gains: one line, before flying
         self.gains.update(adapt)
 
     def reset(self, batch: int, vehicle, dt: float) -> None:
         super().reset(batch, vehicle, dt)
         self.vehicle = vehicle
         self.weight = float(self.vehicle_mass * GRAVITY)
-        self.adapter = LastLayerAdapter("composite", self._batch, self.weight, self.dt, **self.adapt)
+        self.adapter = LastLayerAdapter("composite", self._batch, output_basis_prior(self.weight), self.dt,
+                                        **self.adapt)
         self._prev: tuple[np.ndarray, np.ndarray] | None = None     # (φ_{t−1}, realised u_{t−1})
 
     def command(self, t: float, est: State, ref: RefSample, h_hat: np.ndarray | None) -> np.ndarray:

@@ -323,8 +323,10 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
             from ddbench.eval.closed_loop import flight_vehicle
             from ddbench.models.online import OnlineAdaptedModel
 
-            model = OnlineAdaptedModel(model, method["adapt"], 1.0 / spec.rate_hz, flight_vehicle(spec).mass)
+            basis = method.get("adapt_basis", "output")
+            model = OnlineAdaptedModel(model, method["adapt"], 1.0 / spec.rate_hz, flight_vehicle(spec).mass, basis)
             base["adapt"] = method["adapt"]
+            base["adapt_basis"] = basis
         feas = trial_feasibility(spec, job["seeds"])        # max_tw, feasible: known before the flight
         if spec.a_max is not None:                          # speed-scaled path: the rule's outcome
             from ddbench.sim.feasibility import spec_feasibility
@@ -519,6 +521,8 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
                 method["estimate"] = ms.estimate.model_dump(mode="json")
             if ms.adapt != "none":                       # only when set: other hashes stay as they were
                 method["adapt"] = ms.adapt
+                if ms.adapt_basis != "output":
+                    method["adapt_basis"] = ms.adapt_basis
             cell = dict(cell0)
             if len(fly_seeds) > 1:
                 cell["cell_id"] = seed_cell_id(cell0["cell_id"], ts)

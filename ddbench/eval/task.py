@@ -111,6 +111,9 @@ class MethodSpec(StrictModel):
     adapt: Literal["none", "rls", "kalman"] = Field(
         "none", description="adapt the model's estimate online in flight: a last layer over its output, "
                             "updated from the measured residual (ddbench.models.online)")
+    adapt_basis: Literal["output", "features"] = Field(
+        "output", description="what adapt adapts: a 4×3 layer over the model's output (any model), or the "
+                              "model's own last layer over its features (ridge, sn-dnn, gpt, linear_head)")
     estimate: EstimateSpec | None = Field(
         None, description="how the model is queried in flight: the mean / median of several draws, or "
                           "another sampler (ddbench.models.estimate); the trained model is the same")
@@ -288,6 +291,11 @@ def check_names(cfg: TaskConfig, src: str) -> None:
         if ms.adapt != "none" and ms.model is None:
             raise ConfigError(f"{src}: methods.{meth}.adapt: the method has no model to adapt; give adapt only "
                               "with a model (or use the adaptive-basis controller, whose basis needs none)")
+        if ms.adapt_basis != "output":
+            if ms.adapt == "none":
+                raise ConfigError(f"{src}: methods.{meth}.adapt_basis: nothing is adapted (adapt = \"none\"); "
+                                  "give adapt_basis only with adapt = \"rls\" or \"kalman\"")
+            check_feature_layer(cfg, ms.model, f"{src}: methods.{meth}.adapt_basis")
         if ms.estimate is not None:
             if ms.model is None:
                 raise ConfigError(f"{src}: methods.{meth}.estimate: the method has no model to query; give "
@@ -340,6 +348,19 @@ def check_names(cfg: TaskConfig, src: str) -> None:
     check_training_sets(cfg, src)
     if not cells(cfg):
         raise ConfigError(f"{src}: matrix: the task has no cells (empty matrix)")
+
+
+def check_feature_layer(cfg: TaskConfig, mname: str, where: str) -> None:
+    """A one-line ConfigError unless task model ``mname`` exposes a feature layer (its class overrides
+    ``feature_layer``, or it has a linear head), as ``adapt_basis = "features"`` needs."""
+    from ddbench import registry
+    from ddbench.models.base import exposes_features
+
+    m = cfg.models[mname]
+    typ = m.type or mname
+    if not (m.linear_head or exposes_features(registry.models.get(typ))):
+        raise ConfigError(f"{where}: model {typ} exposes no feature layer (ridge, sn-dnn, gpt and any model "
+                          "with linear_head = true do); use adapt_basis = \"output\"")
 
 
 def training_spec(cfg: TaskConfig, mname: str) -> TrainingSpec:

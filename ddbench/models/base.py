@@ -126,6 +126,14 @@ class ResidualModel(ABC):
         return np.concatenate([self.sample(context_rows(ctx, slice(i, i + 1)), n, np.random.default_rng(int(s)))
                                for i, s in enumerate(seeds)])
 
+    def feature_layer(self, ctx: Context) -> tuple[np.ndarray, np.ndarray] | None:
+        """The model's last linear layer at ``ctx``, for online last-layer adaptation
+        (:mod:`ddbench.models.online`, ``adapt_basis = "features"``): ``(φ, W)`` with φ (B, k) the
+        features the first horizon step is linear in (last column 1, the bias) and W (k, 3) that layer's
+        weights in N, so that the part of Ĥ_1 linear in φ is φ W (the whole of Ĥ_1 for ridge, SN-DNN and
+        GPT; the ridge part of a linear-head model). None: the model exposes no feature layer (the default)."""
+        return None
+
     def to_device(self, device: str) -> "ResidualModel":
         """Train and sample on ``device`` (one of :attr:`devices`); torch models move their network
         too (they override :meth:`_move`). Returns self."""
@@ -233,6 +241,11 @@ class ResidualModel(ABC):
         except Exception as err:
             raise DataError(f"{directory}: cannot read {cls.name} weights ({type(err).__name__}: {err})") from None
         return obj
+
+
+def exposes_features(cls: type) -> bool:
+    """Whether residual-model class ``cls`` overrides :meth:`ResidualModel.feature_layer`."""
+    return getattr(cls, "feature_layer", None) is not ResidualModel.feature_layer
 
 
 def context_rows(ctx: Context, rows) -> Context:

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ddbench.io import write_json
-from ddbench.models.base import FitReport, ResidualModel, predicts_leading_steps
+from ddbench.models.base import FitReport, ResidualModel, exposes_features, predicts_leading_steps
 from ddbench.models.reference import RidgeModel
 from ddbench.types import Context
 
@@ -107,6 +107,19 @@ class LinearHead(ResidualModel):
             return lin + self.inner.predict(c)
         out = self.inner.predict(c, steps=steps)
         return lin[:, :out.shape[1]] + out
+
+    def feature_layer(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
+        """The ridge map's layer (φ_L, W_L), joined with the inner model's (φ_M, W_M) where it exposes one:
+        φ = [φ_L without its 1, φ_M], W = [W_L without its bias; W_M + the bias row] (Ĥ_1 = L + M is linear
+        in both). For an inner model without one (the DDPM), the inner estimate is the part held fixed."""
+        phi, W = self.head.feature_layer(ctx)
+        if not exposes_features(type(self.inner)):
+            return phi, W
+        _, c = self._shift(ctx)
+        phi_m, W_m = self.inner.feature_layer(c)
+        W_m = W_m.copy()
+        W_m[-1] += W[-1]
+        return np.concatenate([phi[:, :-1], phi_m], axis=1), np.vstack([W[:-1], W_m])
 
     def sample(self, ctx: Context, n: int, rng: np.random.Generator | None = None) -> np.ndarray:
         lin, c = self._shift(ctx)

@@ -342,6 +342,13 @@ class RidgeModel(ResidualModel):
         yn = (self.design(ctx.cond) @ self.W + self.b).reshape(ctx.batch, self.horizon, 3)
         return self.norm.H_inv(yn)
 
+    def feature_layer(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
+        """φ = [standardised condition (:meth:`design`), 1], W = the first step's ridge map in N."""
+        self.check_context(ctx)
+        std, mean = np.asarray(self.norm.H_std, float), np.asarray(self.norm.H_mean, float)
+        phi = np.concatenate([self.design(ctx.cond), np.ones((ctx.batch, 1))], axis=1)
+        return phi, np.vstack([self.W[:, :3] * std, self.b[None, :3] * std + mean])
+
     def _save_weights(self, directory: Path) -> None:
         from ddbench.io import atomic_path
 
