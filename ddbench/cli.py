@@ -915,19 +915,22 @@ def report_benchmarks(bench_json: Path = typer.Argument(..., help="output of `dd
 
 @report_app.command("readme")
 def report_readme(results: Path = typer.Argument(Path("results"), help="results folder"),
-                  readme: Path = typer.Option(Path("README.md"), help="README holding the results markers"),
-                  check: bool = typer.Option(False, "--check", help="write nothing; exit 1 if README differs"),
+                  readme: Path = typer.Option(Path("README.md"), help="README holding the headline markers"),
+                  check: bool = typer.Option(False, "--check", help="write nothing; exit 1 if either file differs"),
                   as_json: bool = typer.Option(False, "--json")) -> None:
-    """README's Results section, generated from RESULTS between its two markers (ddbench/report/readme.py)."""
-    from ddbench.report.readme import write_readme
+    """The results index (RESULTS/README.md) and README's headline, generated from RESULTS between their
+    markers (ddbench/report/readme.py)."""
+    from ddbench.report.readme import INDEX_NAME, write_readme
 
-    _file_arg(readme, "the README file holding the results markers")
+    _file_arg(readme, "the README file holding the headline markers")
+    index = results / INDEX_NAME
     same = write_readme(results, readme, check=check)
     if check and not same:
-        emit({"up_to_date": False}, as_json, f"{readme}: Results section differs from `ddbench report readme {results}`")
+        emit({"up_to_date": False}, as_json,
+             f"{index} or {readme}: differs from `ddbench report readme {results}`")
         raise typer.Exit(1)
-    emit({"up_to_date": True, "readme": str(readme)}, as_json,
-         f"{readme}: Results section {'matches' if check else 'written from'} {results}")
+    emit({"up_to_date": True, "readme": str(readme), "index": str(index)}, as_json,
+         f"{index} and {readme}: {'match' if check else 'written from'} {results}")
 
 
 # ---- analyses ----------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
-"""README's Results section is generated from results/ (ddbench/report/readme.py): it must equal the
-generated text, every decimal figure in it must occur in a file under results/, and a claim whose
-supporting figure is not in its file is refused."""
+"""The results index (results/README.md) and README's headline are generated from results/
+(ddbench/report/readme.py): each must equal the generated text, every decimal figure in README and in the
+index's generated section must occur in a file under results/ (the index itself not counted), and a claim
+whose supporting figure is not in its file is refused."""
 
 from __future__ import annotations
 
@@ -12,29 +13,66 @@ from pathlib import Path
 import pytest
 
 from ddbench.errors import DataError
-from ddbench.report.readme import BEGIN, END, load_claims, results_section, splice
+from ddbench.report.readme import (
+    BEGIN,
+    END,
+    HEADLINE_BEGIN,
+    HEADLINE_END,
+    INDEX_NAME,
+    headline_section,
+    load_claims,
+    results_section,
+    splice,
+    write_readme,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
+INDEX = ROOT / "results" / INDEX_NAME
+FIGURE = re.compile(r"(?<![\w.])\d+\.\d+(?![\w.])")
 
 
-def _section(text: str) -> str:
-    return text.split(BEGIN, 1)[1].split(END, 1)[0]
+def _section(text: str, begin: str = BEGIN, end: str = END) -> str:
+    return text.split(begin, 1)[1].split(end, 1)[0]
 
 
-def test_readme_results_section_is_the_generated_one():
-    readme = (ROOT / "README.md").read_text()
-    assert _section(readme).strip() == results_section(ROOT / "results").strip(), (
-        "README's Results section differs from `ddbench report readme results`: rerun it")
+def test_the_results_index_and_readme_headline_are_the_generated_ones():
+    assert _section(INDEX.read_text()).strip() == results_section(ROOT / "results").strip(), (
+        "results/README.md's Results section differs from `ddbench report readme results`: rerun it")
+    headline = _section((ROOT / "README.md").read_text(), HEADLINE_BEGIN, HEADLINE_END)
+    assert headline.strip() == headline_section(ROOT / "results").strip(), (
+        "README's headline differs from `ddbench report readme results`: rerun it")
+    assert "verdict" in headline and "Oracle-AC" in headline
 
 
-def test_every_decimal_figure_of_the_section_is_in_a_results_file():
-    texts = "\n".join(p.read_text(errors="replace") for p in (ROOT / "results").rglob("*")
-                      if p.is_file() and p.suffix in (".md", ".json", ".csv", ".tex", ".toml"))
-    section = _section((ROOT / "README.md").read_text())
-    figures = set(re.findall(r"(?<![\w.])\d+\.\d+(?![\w.])", section))
-    assert figures, "the Results section quotes no figure"
+def test_readme_fits_on_a_screen():
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 250
+
+
+def _results_texts() -> str:
+    return "\n".join(p.read_text(errors="replace") for p in (ROOT / "results").rglob("*")
+                     if p.is_file() and p.suffix in (".md", ".json", ".csv", ".tex", ".toml") and p != INDEX)
+
+
+@pytest.mark.parametrize("where", ["README.md", "results/README.md (generated section)"])
+def test_every_decimal_figure_is_in_a_results_file(where):
+    text = (ROOT / "README.md").read_text() if where == "README.md" else _section(INDEX.read_text())
+    figures = set(FIGURE.findall(text))
+    assert figures, f"{where} quotes no figure"
+    texts = _results_texts()
     missing = sorted(f for f in figures if f not in texts)
-    assert not missing, f"figures in README's Results with no file under results/: {missing[:10]}"
+    assert not missing, f"figures in {where} with no file under results/: {missing[:10]}"
+
+
+def test_a_refused_headline_writes_neither_file(tmp_path):
+    res = tmp_path / "results"
+    res.mkdir()
+    (res / INDEX_NAME).write_text(f"# r\n{BEGIN}\nold\n{END}\n")
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n{HEADLINE_BEGIN}\nold\n{HEADLINE_END}\n")
+    with pytest.raises(DataError, match="paper-sim"):
+        write_readme(res, readme)
+    assert (res / INDEX_NAME).read_text() == f"# r\n{BEGIN}\nold\n{END}\n"
+    assert readme.read_text() == f"# x\n{HEADLINE_BEGIN}\nold\n{HEADLINE_END}\n"
 
 
 def _results(tmp_path: Path, claim_figure: str) -> Path:
@@ -56,12 +94,14 @@ def test_a_claim_whose_figure_is_not_in_its_file_is_refused(tmp_path):
     res = _results(tmp_path, "0.031")
     with pytest.raises(DataError, match="does not occur"):
         load_claims(res)
+    index = res / INDEX_NAME
+    index.write_text(f"# x\n{BEGIN}\nold\n{END}\ntail\n")
     readme = tmp_path / "README.md"
-    readme.write_text(f"# x\n{BEGIN}\nold\n{END}\ntail\n")
+    readme.write_text(f"# x\n{HEADLINE_BEGIN}\nold\n{HEADLINE_END}\n")
     r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "readme", str(res), "--readme", str(readme)],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "claim[0]" in r.stderr
-    assert readme.read_text() == f"# x\n{BEGIN}\nold\n{END}\ntail\n"      # nothing half-written
+    assert index.read_text() == f"# x\n{BEGIN}\nold\n{END}\ntail\n"      # nothing half-written
 
 
 def test_splice_needs_both_markers_and_keeps_the_rest():

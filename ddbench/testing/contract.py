@@ -15,6 +15,8 @@ H = −0.8·v + 0.3·tanh(u_prev + g_v) + [0, 0, −0.5] N plus noise) and runs 
   same data the same model (to 1e-6);
 * ``beats-zero-and-mean`` (``learns=True``): first-step validation RMSE below 0.9 × that of Ĥ = 0
   and of Ĥ = the training mean;
+* ``feature-layer`` (a model that overrides ``feature_layer``; skipped otherwise): φ (B, k) ends in the
+  constant 1, W is (k, 3), and for a deterministic model φ W is its first-step estimate;
 * ``bad-condition``: a condition of the wrong width is a UserError naming the expected 12;
 * ``nan-training-data``: NaN in the training set is a DataError naming NaN;
 * ``other-model-checkpoint``: a checkpoint whose model.json names another model, or whose weight
@@ -39,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from ddbench.errors import DataError, UserError
+from ddbench.models.base import exposes_features
 from ddbench.models.torch_util import first_step_rmse
 
 HORIZON = 16
@@ -264,6 +267,20 @@ def check_model(model: str | type, *, horizon: int = HORIZON, preset: str = "tin
         msg = _expect_data_error(lambda: cls.load(broken), "truncated weight files")
         assert "\n" not in msg, "the DataError for truncated weights spans several lines"
 
+    def check_feature_layer():
+        if not exposes_features(cls):
+            raise _Skip("exposes no feature layer (optional)")
+        m = state["fitted"]
+        ctx = context_of(data.val, slice(0, 16))
+        phi, W = m.feature_layer(ctx)
+        assert phi.shape[0] == ctx.batch and W.shape == (phi.shape[1], 3), \
+            f"feature_layer gave φ {phi.shape} and W {W.shape}; expected ({ctx.batch}, k) and (k, 3)"
+        assert np.all(phi[:, -1] == 1.0), "the last feature is not the constant 1 (the bias)"
+        if not m.stochastic:        # a deterministic model's first step is φ W (float32 networks: 1e-4 relative)
+            h1 = m.predict(ctx)[:, 0]
+            np.testing.assert_allclose(phi @ W, h1, rtol=0, atol=1e-4 * max(1.0, float(np.abs(h1).max())),
+                                       err_msg="φ W is not the model's first-step estimate")
+
     try:
         run("fit", check_fit, needs=())
         run("shapes", check_shapes)
@@ -271,6 +288,7 @@ def check_model(model: str | type, *, horizon: int = HORIZON, preset: str = "tin
         run("save-load", check_save_load)
         run("deterministic", check_deterministic)
         run("beats-zero-and-mean", check_beats)
+        run("feature-layer", check_feature_layer)
         run("bad-condition", check_bad_condition)
         run("nan-training-data", check_nan, needs=())
         run("other-model-checkpoint", check_other_checkpoint, needs=("checkpoint",))
