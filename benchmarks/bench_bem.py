@@ -48,7 +48,7 @@ def main() -> None:
         out[f"bem_over_numpy_linear_b{B}"] = rate["bem"] / rate["numpy_linear"]
         out[f"bem_c_over_bem_numpy_b{B}"] = rate["bem"] / rate["bem_numpy"]
         out[f"bem_over_default_period_b{B}"] = rate["bem_period"] / rate["default_period"]
-    from ddbench.report.benchmarks import cpu_description
+    from ddbench.provenance import cpu_description
 
     out["machine"] = cpu_description()
     out["command"] = "python benchmarks/bench_bem.py " + " ".join(sys.argv[1:])

@@ -27,7 +27,7 @@ def run(rows: int = 1024, repeats: int = 3, isa: str = "x86-64-v3") -> dict:
     from ddbench.accel import native_unet as R
     from ddbench.bench import untrained_paper_ddpm
     from ddbench.models.ddpm.bench import _isa_info, timed_calls
-    from ddbench.report.benchmarks import cpu_description
+    from ddbench.provenance import cpu_description
 
     torch.set_num_threads(1)
     out: dict = {"rows": rows, "repeats": repeats, "K": 20, "threads": 1, "clock": "thread CPU",

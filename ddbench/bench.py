@@ -198,7 +198,7 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
     if what == "few-step" and not (model and data):
         raise UserError("bench few-step: needs --model CHECKPOINT (a trained ddpm) and --data DIR (flight logs)")
     _threads1()
-    from ddbench.report.benchmarks import cpu_description
+    from ddbench.provenance import cpu_description
 
     res: dict[str, Any] = {"machine": {**cpu_description(), "isa_build": isa}}   # the page header (report benchmarks)
     todo = parts if what == "all" else (what,)

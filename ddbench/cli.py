@@ -587,8 +587,14 @@ def check_sim_to_real_cmd(
         as_json: bool = typer.Option(False, "--json")) -> None:
     """Does the sim ranking of controllers carry over to real flights? Kendall τ per condition and pooled
     within conditions with bootstrap CIs, the prediction-model ranking, sim/real ratios of the unexplained
-    force F = m̄ g ẑ − H per axis, and a verdict (definitions: ddbench/eval/sim_to_real.py, docs/sim-to-real.md)."""
-    from ddbench.eval.sim_to_real import check_options, compare, fly_from_logs, format_report, write_outputs
+    force F = m̄ g ẑ − H per axis, and a verdict (definitions: ddbench/analysis/sim_to_real.py, docs/sim-to-real.md)."""
+    from ddbench.analysis.sim_to_real import (
+        check_options,
+        compare,
+        fly_from_logs,
+        format_report,
+        write_outputs,
+    )
 
     check_options(by, match, n_boot)
     _check_finished_run(sim_run)

@@ -110,6 +110,19 @@ def write_json(path: str | os.PathLike, obj: Any) -> Path:
     return write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
+#: resolution of every PNG figure ddbench writes (dots per inch)
+FIGURE_DPI = 110
+
+
+def save_figure(fig: Any, path: str | os.PathLike, dpi: int = FIGURE_DPI, **savefig: Any) -> Path:
+    """Write matplotlib figure ``fig`` as PNG atomically (temp file + rename; ``savefig`` keywords such as
+    ``bbox_inches`` passed on): the one PNG writer of the package."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi, **savefig)
+    return path
+
+
 def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     with atomic_path(path) as tmp:
         _NEEDED[id(tmp)] = len(data)          # for the message if the disk is full (atomic_path pops it)

@@ -99,3 +99,22 @@ def provenance(config: Any = None, seed: int | None = None, **extra: Any) -> dic
         "native": native_paths(),
         **extra,
     }
+
+
+def cpu_description() -> dict[str, Any]:
+    """CPU model, vector ISA class and logical cores of this host (the CPU model and feature flags as
+    the native builder reads them, :mod:`ddbench.accel.build`; cores and platform from
+    :func:`machine`)."""
+    from ddbench.accel.build import _cpu_key, cpu_model
+
+    flags = set(_cpu_key().partition(":")[2].split())
+    if "avx512f" in flags:
+        isa = "AVX-512 (avx512f)"
+    elif {"avx2", "fma"} <= flags:
+        isa = "AVX2 + FMA (no AVX-512)"
+    elif "asimd" in flags or platform.machine() in ("aarch64", "arm64"):
+        isa = "ARM64 NEON"
+    else:
+        isa = "no AVX2/AVX-512/NEON"
+    m = machine()
+    return {"cpu_model": cpu_model(), "isa": isa, "cores": m["cpus"], "platform": m["platform"]}

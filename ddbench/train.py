@@ -17,7 +17,7 @@ from ddbench import registry
 from ddbench.data.dataset import SequenceDataset
 from ddbench.data.features import FeatureSpec
 from ddbench.errors import UserError
-from ddbench.io import atomic_path, write_json
+from ddbench.io import save_figure, write_json
 from ddbench.provenance import backend_of, provenance
 
 
@@ -131,7 +131,6 @@ def training_curve(report, path: Path) -> Path | None:
         ax2.set_ylabel("validation RMSE (N)")
     ax.set_title(f"{report.model} ({report.preset})")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
     return path

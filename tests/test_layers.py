@@ -77,6 +77,7 @@ LAYER_OF: dict[str, str] = {
     "ddbench.sim.vehicle": "catalog",
     "ddbench.sim.scenario": "catalog",
     "ddbench.sim.wind": "catalog",
+    "ddbench.sim.wind_model": "catalog",  # the wind interface both of them build on
     "ddbench.sim.regimes": "catalog",  # the Markov-chain regime wind, one of the named winds of sim.wind
     # --- sim, control, models: the simulator, the controllers, the residual models and what serves them
     "ddbench.sim": "sim",
@@ -100,6 +101,7 @@ LAYER_OF: dict[str, str] = {
     "ddbench.reproduce": "cli",  # an entry point like the CLI (`make reproduce`): it drives experiment, report and analysis
     "ddbench.bench": "experiment",   # `ddbench bench`: speed measurements
     "ddbench.data.collect": "experiment",  # flies the PID over a collect spec (eval.closed_loop)
+    "ddbench.data.importers": "experiment",  # `data import`: real logs in, against a vehicle of the catalog
     # --- report, analysis
     "ddbench.report": "report",
     "ddbench.data.summary": "report",  # `ddbench data show`: statistics and plots of a log folder

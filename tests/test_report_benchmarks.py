@@ -6,7 +6,8 @@ import json
 import subprocess
 import sys
 
-from ddbench.report.benchmarks import benchmarks_markdown, cpu_description
+from ddbench.provenance import cpu_description
+from ddbench.report.benchmarks import benchmarks_markdown
 
 
 def test_page_names_the_machine_and_every_figure():

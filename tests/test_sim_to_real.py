@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ddbench.eval.sim_to_real import CSV_COLUMNS, CSV_NAME, JSON_NAME, pair_counts, tau_b
+from ddbench.analysis.sim_to_real import CSV_COLUMNS, CSV_NAME, JSON_NAME, pair_counts, tau_b
 
 TASK = """
 name = "s2r-tiny"

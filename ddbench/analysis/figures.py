@@ -19,7 +19,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ddbench.errors import UserError
-from ddbench.io import atomic_path
+from ddbench.io import save_figure
 
 COLORS = {"observed": "tab:red", "ddpm": "tab:blue", "gp": "tab:green", "dnn": "tab:orange",
           "sn_dnn": "tab:orange", "gpt": "tab:purple", "none": "tab:gray", "oracle": "black"}
@@ -35,16 +35,14 @@ def color_of(name: str, i: int = 0) -> str:
 def _save(fig: Figure, path: str | Path) -> Path:
     path = Path(path)
     FigureCanvasAgg(fig)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
-    return path
+    return save_figure(fig, path, dpi=120, bbox_inches="tight")
 
 
 def density_figure(logs, segment: int, segments: int, path: str | Path,
                    pairs: Sequence[tuple[str, str]] = (("x", "y"), ("x", "z"), ("y", "z")),
                    bins: int = 40) -> Path:
     """Path (segment in red) + hist2d densities of H (N) for axis ``pairs`` in ``segment``."""
-    from ddbench.analysis.multimodality import path_phase
+    from ddbench.analysis.phase import path_phase
     from ddbench.data.flightlog import AXES
 
     if not 0 <= segment < segments:
@@ -170,7 +168,7 @@ def segment_model_samples(logs, models: dict, segment: int, segments: int, seed:
     condition (ζ_t, u_{t−1}) and history of every observed sample and draws once (``sample``), so
     the clouds compare p(H | condition) as learned against what was flown (paper Fig. 5).
     """
-    from ddbench.analysis.multimodality import path_phase
+    from ddbench.analysis.phase import path_phase
     from ddbench.data.dataset import windows
 
     if not 0 <= segment < segments:

@@ -14,7 +14,7 @@ import numpy as np
 
 from ddbench.data.flightlog import AXES, FlightLog, list_logs
 from ddbench.errors import DataError
-from ddbench.io import atomic_path
+from ddbench.io import save_figure
 
 #: at most this many flights are drawn in each plot (the first ones, in directory order)
 MAX_PLOTTED = 8
@@ -113,8 +113,7 @@ def plot(logs: list[FlightLog], out_dir: Path) -> list[str]:
 def _save(fig, path: Path) -> str:
     import matplotlib.pyplot as plt
 
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
+    save_figure(fig, path, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return str(path)
 

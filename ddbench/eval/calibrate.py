@@ -458,7 +458,7 @@ def write_outputs(record: dict[str, Any], out: Path) -> dict[str, Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ddbench.io import atomic_path, write_json
+    from ddbench.io import save_figure, write_json
     from ddbench.provenance import provenance
 
     out.mkdir(parents=True, exist_ok=True)
@@ -485,8 +485,7 @@ def write_outputs(record: dict[str, Any], out: Path) -> dict[str, Path]:
     fig.suptitle("simulated (dots; red: missed) vs real figure (line; dark grey: the source's range; light grey: "
                  "within the tolerance)", fontsize=9)
     fig.tight_layout()
-    with atomic_path(out / "calibration.png") as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
+    save_figure(fig, out / "calibration.png", dpi=120)
     plt.close(fig)
     files["png"] = out / "calibration.png"
     return files

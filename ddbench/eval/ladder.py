@@ -199,7 +199,7 @@ def ladder_figure(summary: dict[str, dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ddbench.io import atomic_path
+    from ddbench.io import save_figure
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for ctrl, s in summary.items():
@@ -211,8 +211,7 @@ def ladder_figure(summary: dict[str, dict[str, Any]], path: Path) -> None:
     ax.set_title("Model-sensitivity ladder (degraded same-step oracle)")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
+    save_figure(fig, path, dpi=120)
     plt.close(fig)
 
 

@@ -19,22 +19,12 @@ from matplotlib.figure import Figure
 
 from ddbench.data.flightlog import FlightLog
 from ddbench.errors import DataError
-from ddbench.io import atomic_path
+from ddbench.io import save_figure
 from ddbench.report.tables import METRIC_NAMES, TableData, build_tables
-
-DPI = 110
 
 
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip("_") or "figure"
-
-
-def save_figure(fig: Figure, path: str | Path) -> Path:
-    """Write ``fig`` as PNG atomically (temp file + rename)."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=DPI)
-    return path
 
 
 def bar_chart(table: TableData, path: str | Path) -> Path:

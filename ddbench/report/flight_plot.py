@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ddbench.data.flightlog import FlightLog
-from ddbench.io import atomic_path
+from ddbench.io import save_figure
 
 
 def flight_plot(log: FlightLog, path: str | Path) -> Path:
@@ -45,7 +45,6 @@ def flight_plot(log: FlightLog, path: str | Path) -> Path:
     fig.suptitle(f"{meta.get('controller', '')} {meta.get('model', '')} — {meta.get('trajectory', '')}, "
                  f"payload {meta.get('payload', 0)} kg, wind {meta.get('wind', '')}, seed {meta.get('seed', '')}")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=90)
+    save_figure(fig, path, dpi=90)
     plt.close(fig)
     return path

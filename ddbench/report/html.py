@@ -367,12 +367,12 @@ def _sim_real_pairs(obj: Any) -> list[dict]:
 
 
 def sim_to_real_section(run_dir: Path) -> tuple[str, dict | None]:
-    """(HTML, figure) of ``run_dir/sim-to-real.json`` (:data:`ddbench.eval.sim_to_real.JSON_NAME`): a
+    """(HTML, figure) of ``run_dir/sim-to-real.json`` (:data:`ddbench.analysis.sim_to_real.JSON_NAME`): a
     sim-vs-real scatter of the records holding a sim and a real figure, and every top-level field; ("",
     None) when the file is absent."""
     import plotly.graph_objects as go
 
-    from ddbench.eval.sim_to_real import JSON_NAME
+    from ddbench.analysis.sim_to_real import JSON_NAME
 
     path = run_dir / JSON_NAME
     if not path.is_file():

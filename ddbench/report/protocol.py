@@ -358,7 +358,7 @@ def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str
         raise DataError("performance profile table: no rows to plot")
     from matplotlib.figure import Figure
 
-    from ddbench.report.figures import save_figure  # lazy: figures imports tables
+    from ddbench.io import save_figure
 
     fig = Figure(figsize=(6.0, 4.0), layout="constrained")
     ax = fig.subplots()

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from functools import lru_cache
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -29,8 +29,9 @@ from ddbench.errors import UserError
 from ddbench.sim.scenario import Scenario, draw_thrust_scales, load_scenario, trial_streams
 from ddbench.sim.vehicle import Vehicle, load_vehicle, resolve_vehicle
 
-if TYPE_CHECKING:
-    from ddbench.eval.closed_loop import FlightSpec
+#: a flight's spec, :class:`ddbench.eval.closed_loop.FlightSpec`: named, not imported, so that the simulator
+#: does not depend on the experiment layer that uses it
+FlightSpec = Any
 
 #: a trial whose max_tw is below this is infeasible (issue 17)
 FEASIBLE_TW = 1.05

@@ -25,7 +25,7 @@ import numpy as np
 
 from ddbench.errors import ConfigError
 from ddbench.sim.rng import child_rngs
-from ddbench.sim.wind import WindModel
+from ddbench.sim.wind_model import WindModel
 
 
 def rate_matrix(rates: Sequence[Sequence[float]], source: str = "rates") -> np.ndarray:

@@ -13,7 +13,6 @@ TOML table (``{type = "constant", velocity = [5, 0, 0]}``) or a WindModel.
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -25,29 +24,12 @@ from pydantic import NonNegativeFloat as NonNegFloat
 
 from ddbench.config import StrictModel, validate
 from ddbench.errors import ConfigError, UserError
+from ddbench.sim.regimes import RegimeWind
 from ddbench.sim.rng import NoiseBuffer, child_rngs
+from ddbench.sim.wind_model import WindModel  # noqa: F401 (the interface, importable from here too)
 
 Vec3 = tuple[float, float, float]
 FT = 0.3048  # m per foot
-
-
-class WindModel(ABC):
-    """Air velocity field. Subclasses implement ``velocity``; stochastic ones also ``reset``."""
-
-    batch: int = 1
-    #: whether ``velocity`` reads ``pos`` (the safe default; a model that ignores it says False, and
-    #: the simulator may then evaluate a whole outer period's winds ahead of its physics steps)
-    uses_position: bool = True
-    #: whether ``velocity`` is the same at every time (one evaluation serves a whole period)
-    constant_in_time: bool = False
-
-    def reset(self, rngs: Sequence[np.random.Generator], dt: float) -> None:
-        self.batch = len(rngs)
-        self.dt = dt
-
-    @abstractmethod
-    def velocity(self, t: float, pos: np.ndarray) -> np.ndarray:
-        """(B, 3) wind velocity (m/s, world) at time t (s) and positions pos (B, 3) (m)."""
 
 
 class ConstantWind(WindModel):
@@ -474,7 +456,5 @@ def make_wind(spec: str | dict | WindModel | None, source: str = "wind") -> Wind
     if kind == "sum":
         return SumWind([make_wind(p, f"{source}.parts.{i}") for i, p in enumerate(s.parts)])
     if kind == "hmm":
-        from ddbench.sim.regimes import RegimeWind
-
         return RegimeWind(s.means, s.rates, make_wind(s.turbulence, f"{source}.turbulence"), s.initial, source)
     return MarkovWind([make_wind(p, f"{source}.regimes.{i}") for i, p in enumerate(s.regimes)], s.mean_dwell)

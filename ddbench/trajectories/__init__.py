@@ -20,8 +20,13 @@ from ddbench.trajectories.library import (
                                              primitive_names,
                                              sample,
 )
-from ddbench.trajectories.trajectory import (HOVER_POINT, HoverTrajectory, PolynomialTrajectory, ScaledTrajectory,
-                                             Trajectory)
+from ddbench.trajectories.trajectory import (
+                                             HOVER_POINT,
+                                             HoverTrajectory,
+                                             PolynomialTrajectory,
+                                             ScaledTrajectory,
+                                             Trajectory,
+)
 
 __all__ = [
                                              "DEFAULT_SPEED",

@@ -12,12 +12,12 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from pydantic import Field, field_validator, model_validator
 
 from ddbench import registry
-from ddbench.config import StrictModel, load_config
+from ddbench.config import load_config
 from ddbench.errors import UserError
 from ddbench.trajectories import primitives
+from ddbench.trajectories.parametric import MIN_START_Z, MIN_Z, WaypointFile  # noqa: F401 (public here too)
 from ddbench.trajectories.scaling import (  # noqa: F401
     DEFAULT_SPEED,
     END_STRETCH,
@@ -35,46 +35,7 @@ from ddbench.types import RefSample
 
 #: Default hover duration, s.
 DEFAULT_HOVER_S = 30.0
-#: Lowest allowed waypoint height, m (start: ``MIN_START_Z``).
-MIN_Z = 0.3
-MIN_START_Z = 0.5
-
 _COMPLEX = ("complex-a", "complex-b", "complex-c", "complex-d")
-
-
-class WaypointFile(StrictModel):
-    """A waypoint TOML file: ``name``, optional ``description``, ``waypoints`` [[x, y, z], ...] (m),
-    optional ``yaw`` (rad, one per waypoint)."""
-
-    name: str
-    description: str = ""
-    waypoints: list[tuple[float, float, float]] = Field(min_length=2)
-    yaw: list[float] | None = None
-
-    @field_validator("waypoints")
-    @classmethod
-    def _heights(cls, wp):
-        a = np.asarray(wp, dtype=float)
-        if not np.all(np.isfinite(a)):
-            raise ValueError("waypoints must be finite numbers (m)")
-        if a[0, 2] < MIN_START_Z:
-            raise ValueError(f"the first waypoint must have z >= {MIN_START_Z} m, got z = {a[0, 2]}")
-        low = np.flatnonzero(a[:, 2] < MIN_Z)
-        if low.size:
-            raise ValueError(f"waypoint {low[0]} has z = {a[low[0], 2]} m, expected z >= {MIN_Z} m")
-        d = np.linalg.norm(np.diff(a, axis=0), axis=1)
-        same = np.flatnonzero(d < 1e-6)
-        if same.size:
-            raise ValueError(f"waypoints {same[0]} and {same[0] + 1} coincide; consecutive waypoints "
-                             "must differ")
-        return wp
-
-    @model_validator(mode="after")
-    def _yaw_len(self):
-        if self.yaw is not None and len(self.yaw) != len(self.waypoints):
-            raise ValueError(f"yaw has {len(self.yaw)} entries, expected one per waypoint "
-                             f"({len(self.waypoints)})")
-        return self
 
 
 def primitive_names() -> list[str]:

@@ -25,12 +25,51 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, PositiveFloat
+from pydantic import Field, PositiveFloat, field_validator, model_validator
 
 from ddbench.config import StrictModel, validate
 from ddbench.errors import ConfigError
 from ddbench.trajectories.trajectory import Trajectory
 from ddbench.types import RefSample
+
+#: Lowest allowed waypoint height, m (start: ``MIN_START_Z``).
+MIN_Z = 0.3
+MIN_START_Z = 0.5
+
+
+class WaypointFile(StrictModel):
+    """A waypoint TOML file: ``name``, optional ``description``, ``waypoints`` [[x, y, z], ...] (m),
+    optional ``yaw`` (rad, one per waypoint)."""
+
+    name: str
+    description: str = ""
+    waypoints: list[tuple[float, float, float]] = Field(min_length=2)
+    yaw: list[float] | None = None
+
+    @field_validator("waypoints")
+    @classmethod
+    def _heights(cls, wp):
+        a = np.asarray(wp, dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise ValueError("waypoints must be finite numbers (m)")
+        if a[0, 2] < MIN_START_Z:
+            raise ValueError(f"the first waypoint must have z >= {MIN_START_Z} m, got z = {a[0, 2]}")
+        low = np.flatnonzero(a[:, 2] < MIN_Z)
+        if low.size:
+            raise ValueError(f"waypoint {low[0]} has z = {a[low[0], 2]} m, expected z >= {MIN_Z} m")
+        d = np.linalg.norm(np.diff(a, axis=0), axis=1)
+        same = np.flatnonzero(d < 1e-6)
+        if same.size:
+            raise ValueError(f"waypoints {same[0]} and {same[0] + 1} coincide; consecutive waypoints "
+                             "must differ")
+        return wp
+
+    @model_validator(mode="after")
+    def _yaw_len(self):
+        if self.yaw is not None and len(self.yaw) != len(self.waypoints):
+            raise ValueError(f"yaw has {len(self.yaw)} entries, expected one per waypoint "
+                             f"({len(self.waypoints)})")
+        return self
 
 #: plane name -> the (e_u, e_w) world axes (indices)
 PLANES = {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
@@ -134,8 +173,6 @@ def check_spec(spec: Any, source: str) -> StrictModel:
     if kind not in _SPECS:
         raise ConfigError(f"{source}: type: unknown trajectory type {kind!r}; expected one of {', '.join(_SPECS)}")
     if kind == "waypoints":
-        from ddbench.trajectories.library import WaypointFile
-
         validate(WaypointFile, {"name": "inline", **{k: v for k, v in spec.items() if k != "type"}}, source)
     return validate(_SPECS[kind], spec, source)
 

@@ -631,7 +631,7 @@ def path_waypoints(p: np.ndarray, spacing: float) -> tuple[np.ndarray, list[str]
     """Waypoints every ``spacing`` m of arc length of the positions ``p`` (T, 3), the first and last
     position included (an intermediate one closer than spacing/2 to the last is dropped), heights
     raised to the waypoint files' floors (notes say so)."""
-    from ddbench.trajectories.library import MIN_START_Z, MIN_Z
+    from ddbench.trajectories.parametric import MIN_START_Z, MIN_Z
 
     p = np.asarray(p, dtype=float)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
