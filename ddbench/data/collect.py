@@ -17,6 +17,7 @@ from typing import Any, Callable
 import numpy as np
 from pydantic import Field, field_validator
 
+from ddbench import OUTER_RATE_HZ
 from ddbench.config import StrictModel, load_config
 from ddbench.definitions import Definitions
 from ddbench.errors import UserError
@@ -44,7 +45,7 @@ class CollectSpec(StrictModel):
     a_max: float | None = Field(None, gt=0.0, description="speed-scaled paths: enlarge each path so that its "
                                                           "peak acceleration is <= a_max, m/s^2 "
                                                           "(ddbench.trajectories.path_scale)")
-    rate_hz: float = Field(30.0, gt=0, le=500.0, description="outer-loop rate of every flight, Hz")
+    rate_hz: float = Field(OUTER_RATE_HZ, gt=0, le=500.0, description="outer-loop rate of every flight, Hz")
     #: named inline trajectories and winds (ddbench.definitions), as in a task
     define: Definitions = Field(default_factory=Definitions)
 

@@ -41,7 +41,7 @@ from typing import Any, Callable, Literal, Sequence
 import numpy as np
 from pydantic import Field, field_validator
 
-from ddbench import GRAVITY
+from ddbench import GRAVITY, OUTER_RATE_HZ
 from ddbench.accel.gcpause import young_collections_only
 from ddbench.config import StrictModel
 from ddbench.control.base import Controller
@@ -87,7 +87,7 @@ class FlightSpec(StrictModel):
         None, description="an inline wind table naming `wind` (ddbench.sim.wind.make_wind)")
     vehicle_spec: dict[str, Any] | None = Field(
         None, description="an inline vehicle table naming `vehicle` (ddbench.sim.vehicle.vehicle_from_table)")
-    rate_hz: float = Field(30.0, gt=0, le=500.0, description="outer-loop (controller and model) rate, Hz")
+    rate_hz: float = Field(OUTER_RATE_HZ, gt=0, le=500.0, description="outer-loop (controller and model) rate, Hz")
     warmup_s: float = Field(0.0, ge=0, description="time from take-off not scored by any RMSE, s")
     lead_s: float | Literal["measured"] = Field(
         "measured", description="attitude-lag feed-forward: every controller is given the reference "

@@ -2,7 +2,7 @@
 
 A method may say ``latency_ms = 40`` (a fixed compute time d, ms) or ``latency_ms = "measured"`` (d = the
 wall time of the model call that produced the estimate). The estimate Ĥ_t computed from the state at
-outer step t (period T_s = 1/30 s) is ready at step
+outer step t (period T_s = 1 / rate_hz, 1/30 s at the default rate) is ready at step
 
     r_t = t + k_t,   k_t = ceil(d_t / T_s)                                           (steps)
 

@@ -33,7 +33,7 @@ from typing import Any, Callable
 import numpy as np
 import pandas as pd
 
-from ddbench import registry
+from ddbench import OUTER_RATE_HZ, registry
 from ddbench.errors import UserError
 from ddbench.eval.store import ResultStore
 from ddbench.eval.task import (
@@ -64,7 +64,7 @@ def default_cache() -> Path:
 
 # ---- stage 1 & 2 -------------------------------------------------------------------------------
 def ensure_data(collect: str | dict | None, dataset: str | None, cache: Path, log: Log,
-                rate_hz: float = 30.0) -> Path:
+                rate_hz: float = OUTER_RATE_HZ) -> Path:
     """The folder of a training / test set: ``dataset`` as is, else the flights of ``collect`` (a preset
     name, a spec path, or an inline table already completed by :func:`ddbench.eval.task.inline_collect`)
     collected into the cache. A preset or spec file is flown at the task's outer rate ``rate_hz``."""

@@ -47,6 +47,7 @@ from typing import Any, Literal
 
 from pydantic import Field, field_validator
 
+from ddbench import OUTER_RATE_HZ
 from ddbench.config import StrictModel, read_toml, validate
 from ddbench.definitions import Definitions, check_definitions, read_definitions
 from ddbench.errors import ConfigError, UserError
@@ -190,7 +191,7 @@ class TaskConfig(StrictModel):
     prediction: PredictionSpec | None = None
     #: named inline trajectories and winds (ddbench.definitions), usable wherever a built-in name is
     define: Definitions = Field(default_factory=Definitions)
-    rate_hz: float = Field(30.0, gt=0, le=500.0, description="outer-loop (controller and model) rate of every "
+    rate_hz: float = Field(OUTER_RATE_HZ, gt=0, le=500.0, description="outer-loop (controller and model) rate of every "
                                                              "flight and of inline-collected data, Hz")
     warmup_s: float = Field(0.0, ge=0, description="time from take-off not scored by any RMSE, s")
 
@@ -460,7 +461,7 @@ def optional_condition(cfg: TaskConfig, trajectory: str, wind: str, vehicle: str
         out["wind_spec"] = cfg.define.wind[wind]
     if vehicle in cfg.define.vehicle:
         out["vehicle_spec"] = cfg.define.vehicle[vehicle]
-    if cfg.rate_hz != 30.0:
+    if cfg.rate_hz != OUTER_RATE_HZ:
         out["rate_hz"] = float(cfg.rate_hz)
     if cfg.warmup_s:
         out["warmup_s"] = float(cfg.warmup_s)

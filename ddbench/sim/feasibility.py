@@ -149,8 +149,9 @@ def _drag_and_available(vehicle: Vehicle, n: np.ndarray, v_air: np.ndarray) -> t
 
 
 def path_feasibility(vehicle: Vehicle | str, traj, wind_mean=(0.0, 0.0, 0.0), payload_kg: float = 0.0,
-                     rate_hz: float = 100.0) -> dict[str, Any]:
-    """Quasi-static demands of a reference on a vehicle, sampled at ``rate_hz`` over the trajectory:
+                     sample_hz: float = 100.0) -> dict[str, Any]:
+    """Quasi-static demands of a reference on a vehicle, sampled at ``sample_hz`` over the trajectory (a
+    check of the path, not the outer-loop rate):
 
         F(t) = m (a_ref + g z) - D(v_ref - w),   tilt = angle(F, z),   thrust = |F|
 
@@ -163,7 +164,7 @@ def path_feasibility(vehicle: Vehicle | str, traj, wind_mean=(0.0, 0.0, 0.0), pa
 
     veh = load_vehicle(vehicle) if isinstance(vehicle, str) else vehicle
     m = veh.mass + float(payload_kg)
-    _, ref = sample(traj, rate_hz)
+    _, ref = sample(traj, sample_hz)
     a = np.atleast_2d(ref.a)
     v_air = np.atleast_2d(ref.v) - np.asarray(wind_mean, dtype=float)[None, :]
     F0 = m * (a + np.array([0.0, 0.0, GRAVITY]))

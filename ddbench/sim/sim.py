@@ -44,7 +44,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from ddbench import GRAVITY
+from ddbench import GRAVITY, OUTER_RATE_HZ
 from ddbench.control.attitude import force_to_attitude
 from ddbench.errors import ConfigError, UserError
 from ddbench.sim import crash
@@ -71,7 +71,7 @@ class QuadSim:
     def __init__(self, vehicle: Vehicle, batch: int = 1, *, scenario: Scenario | str = "nominal",
                  wind: WindModel | str | dict | None = None, payload_kg: float | np.ndarray = 0.0,
                  seeds: Sequence[int] | None = None, p0=(0.0, 0.0, 0.8), yaw0: float = 0.0,
-                 dt: float = 0.002, outer_hz: float = 30.0,
+                 dt: float = 0.002, outer_hz: float = OUTER_RATE_HZ,
                  payload_events: Sequence[tuple[float, float]] = (), native_rotor: bool = True,
                  native_period: bool = True, rotor_isa: str = "native"):
         if not isinstance(vehicle, Vehicle):

@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ddbench import GRAVITY
+from ddbench import GRAVITY, OUTER_RATE_HZ
 from ddbench.data.dataset import SequenceDataset
 from ddbench.data.flightlog import FlightLog
 
-DT = 1.0 / 30.0
+DT = 1.0 / OUTER_RATE_HZ
 
 
 def synthetic_flight(rng: np.random.Generator, steps: int = 240, residual: str = "smooth",

@@ -7,9 +7,9 @@ import numpy as np
 from ddbench.trajectories.trajectory import Trajectory
 
 
-def resample_by_arc(traj: Trajectory, ds: float = 0.01, rate_hz: float = 400.0) -> np.ndarray:
+def resample_by_arc(traj: Trajectory, ds: float = 0.01, sample_hz: float = 400.0) -> np.ndarray:
     """Points (N, 3) spaced ``ds`` m apart along the path (linear interpolation of a dense sampling)."""
-    t = np.linspace(0.0, traj.duration, max(2, int(traj.duration * rate_hz) + 1))
+    t = np.linspace(0.0, traj.duration, max(2, int(traj.duration * sample_hz) + 1))
     p = traj.at(t).p
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
     if s[-1] < ds:

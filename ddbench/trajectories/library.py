@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ddbench import registry
+from ddbench import OUTER_RATE_HZ, registry
 from ddbench.config import load_config
 from ddbench.errors import UserError
 from ddbench.trajectories import primitives
@@ -182,7 +182,7 @@ def path_scale(name: str, speed: float | None, a_max: float) -> float:
     return max(1.0, acceleration_constant(name) * v * v / a_max)
 
 
-def sample(traj: Trajectory, rate_hz: float = 30.0) -> tuple[np.ndarray, RefSample]:
+def sample(traj: Trajectory, rate_hz: float = OUTER_RATE_HZ) -> tuple[np.ndarray, RefSample]:
     """Times t_k = k / rate_hz for k = 0 .. floor(duration * rate_hz) (s) and the batched RefSample."""
     rate = check_positive(rate_hz, "rate_hz", "rate", "Hz")
     n = int(np.floor(traj.duration * rate + 1e-9)) + 1

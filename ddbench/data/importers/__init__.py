@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from ddbench import GRAVITY
+from ddbench import GRAVITY, OUTER_RATE_HZ
 from ddbench.data.flightlog import FlightLog
 from ddbench.data.residual import next_step, previous, residual
 from ddbench.errors import DataError, UserError
@@ -52,7 +52,7 @@ MAPPING_DIR = Path(__file__).resolve().parents[1] / "mappings"
 
 
 def import_log(path: str | Path, fmt: str, *, vehicle: str | Path | None = None, mapping: str | Path | None = None,
-               rate_hz: float | None = 30.0, m_bar: float | None = None, airborne_only: bool = True,
+               rate_hz: float | None = OUTER_RATE_HZ, m_bar: float | None = None, airborne_only: bool = True,
                mass: float | None = None, hover_thrust: float | None = None, align: str | None = None,
                smoother: str | None = None, target_column: str | None = None, target_kind: str = "external",
                thrust_model: str | Path | Any = None) -> list[FlightLog]:
