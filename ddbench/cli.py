@@ -212,20 +212,47 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
     from ddbench.eval.closed_loop import fly as run_fly
     from ddbench.eval.matrix import build_controller
     from ddbench.eval.validate import check_fly
-    from ddbench.models.base import load_checkpoint
 
-    events = []
-    if payload_step:
-        try:
-            ts, kg = payload_step.split(":")
-            events = [(float(ts), float(kg))]
-        except ValueError:
-            raise UserError(f"--payload-step: expected TIME:KG, e.g. 10:0.4 (got {payload_step!r})") from None
+    events = _payload_events(payload_step)
     # the task loader's validation (ddbench.eval.validate): one line naming the option, before any work
     spec = check_fly({"trajectory": trajectory, "speed": speed, "duration": duration, "payload": payload,
                       "wind": wind, "scenario": scenario, "vehicle": vehicle, "payload_events": events,
                       "reuse": reuse}, controller=controller, gains=gains, has_model=checkpoint is not None,
                      params=parse_gains(gain))
+    mdl = _fly_model(spec, model, checkpoint, backend, device, adapt, adapt_basis)
+    ctrl = build_controller(controller, gains, parse_gains(gain), has_model=mdl is not None)
+    _out_dir(out)
+    with _progress() as prog:                      # over simulated seconds
+        task = prog.add_task("flight (sim s)", total=spec.duration or None)
+        res = run_fly(spec, ctrl, mdl, [seed + i for i in range(trials)],
+                      progress=lambda t, total: prog.update(task, completed=round(t, 1), total=round(total, 1)))
+        prog.update(task, completed=prog.tasks[0].total or 0)
+    files = []
+    if out is not None:
+        setup = {**spec.model_dump(mode="json"), "controller": controller, "gains": gains,
+                 "checkpoint": str(checkpoint) if checkpoint else None, "adapt": adapt, "adapt_basis": adapt_basis}
+        files = _save_flights(out, res, setup, mdl, backend, f"{controller}_{trajectory}", seed, trials)
+    emit(*_fly_summary(res, controller, mdl, trajectory, files, as_json))
+
+
+def _payload_events(payload_step: str | None) -> list[tuple[float, float]]:
+    """``--payload-step TIME:KG`` as one (s, kg) event (none without the option)."""
+    if not payload_step:
+        return []
+    try:
+        ts, kg = payload_step.split(":")
+        return [(float(ts), float(kg))]
+    except ValueError:
+        raise UserError(f"--payload-step: expected TIME:KG, e.g. 10:0.4 (got {payload_step!r})") from None
+
+
+def _fly_model(spec, model: str | None, checkpoint: Path | None, backend: str | None, device: str | None,
+               adapt: str, adapt_basis: str):
+    """The model ``fly`` flies (None without ``--checkpoint``): loaded, checked, on its device, and wrapped for
+    online adaptation when ``--adapt`` asks; every bad option is a one-line UserError."""
+    from ddbench.models.base import load_checkpoint
+    from ddbench.models.online import check_adapt, check_adapt_basis
+
     if model is not None and checkpoint is None:
         from ddbench import registry
 
@@ -236,52 +263,52 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
     mdl = load_checkpoint(checkpoint, backend=backend) if checkpoint is not None else None
     if mdl is not None and model is not None and mdl.name != model:
         raise UserError(f"{checkpoint}: checkpoint is of model '{mdl.name}', not '{model}'")
-    from ddbench.models.online import check_adapt, check_adapt_basis
-
     check_adapt(adapt, "--adapt")
     check_adapt_basis(adapt_basis, "--adapt-basis")
     if adapt != "none" and mdl is None:
         raise UserError("--adapt needs a model to adapt (--checkpoint DIR)")
     if adapt_basis != "output" and adapt == "none":
         raise UserError("--adapt-basis: nothing is adapted; give it with --adapt rls or --adapt kalman")
-    if mdl is not None:
-        from ddbench.device import resolve_device
-        from ddbench.eval.closed_loop import check_flyable, flight_vehicle
+    from ddbench.device import resolve_device
 
-        check_flyable(mdl)
-        mdl.to_device(resolve_device(device, tuple(mdl.devices)))
-        if adapt != "none":
-            from ddbench.models.online import OnlineAdaptedModel
+    if mdl is None:
+        if device is not None:
+            resolve_device(device, ("cpu", "cuda"))   # a bad --device is an error even without a model
+        return None
+    from ddbench.eval.closed_loop import check_flyable, flight_vehicle
 
-            mdl = OnlineAdaptedModel(mdl, adapt, 1.0 / spec.rate_hz, flight_vehicle(spec).mass, adapt_basis)
-    elif device is not None:
-        from ddbench.device import resolve_device
+    check_flyable(mdl)
+    mdl.to_device(resolve_device(device, tuple(mdl.devices)))
+    if adapt != "none":
+        from ddbench.models.online import OnlineAdaptedModel
 
-        resolve_device(device, ("cpu", "cuda"))   # a bad --device is an error even without a model
-    ctrl = build_controller(controller, gains, parse_gains(gain), has_model=mdl is not None)
-    _out_dir(out)
-    with _progress() as prog:                      # over simulated seconds
-        task = prog.add_task("flight (sim s)", total=spec.duration or None)
-        res = run_fly(spec, ctrl, mdl, [seed + i for i in range(trials)],
-                      progress=lambda t, total: prog.update(task, completed=round(t, 1), total=round(total, 1)))
-        prog.update(task, completed=prog.tasks[0].total or 0)
+        mdl = OnlineAdaptedModel(mdl, adapt, 1.0 / spec.rate_hz, flight_vehicle(spec).mass, adapt_basis)
+    return mdl
+
+
+def _save_flights(out: Path, res, setup: dict[str, Any], mdl, backend: str | None, stem: str, seed: int,
+                  trials: int) -> list[str]:
+    """``fly --out``: provenance.json, then each trial's log (Parquet) and plot (PNG); the files written."""
+    from ddbench.io import write_json
+    from ddbench.provenance import backend_of, provenance
+    from ddbench.report.flight_plot import flight_plot
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "provenance.json", provenance(
+        setup, seed, trials=trials, device=mdl.device if mdl is not None else None, sim=res.extra.get("sim"),
+        backend=backend_of(mdl)))
     files = []
-    if out is not None:
-        from ddbench.io import write_json
-        from ddbench.provenance import backend_of, provenance
-        from ddbench.report.flight_plot import flight_plot
+    for i, log in enumerate(res.logs):
+        name = f"{stem}_s{seed + i}"
+        files.append(str(log.save(out / f"{name}.parquet")))
+        files.append(str(flight_plot(log, out / f"{name}.png")))
+    return files
 
-        out.mkdir(parents=True, exist_ok=True)
-        write_json(out / "provenance.json", provenance(
-            {**spec.model_dump(mode="json"), "controller": controller, "gains": gains,
-             "checkpoint": str(checkpoint) if checkpoint else None, "adapt": adapt,
-             "adapt_basis": adapt_basis}, seed, trials=trials,
-            device=mdl.device if mdl is not None else None, sim=res.extra.get("sim"), backend=backend_of(mdl)))
-        for i, log in enumerate(res.logs):
-            stem = f"{controller}_{trajectory}_s{seed + i}"
-            files.append(str(log.save(out / f"{stem}.parquet")))
-            files.append(str(flight_plot(log, out / f"{stem}.png")))
+
+def _fly_summary(res, controller: str, mdl, trajectory: str, files: list[str], as_json: bool):
+    """(JSON object, human line, as_json) of a ``fly`` result: means over trials of the finite figures."""
     m = res.metrics
+
     def _mean(vals):
         vals = np.asarray(vals, dtype=float)
         vals = vals[np.isfinite(vals)]
@@ -296,7 +323,7 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
     human = (f"{controller}{'+' + mdl.name if mdl else ''} on {trajectory}: RMSE {agg['rmse_m']:.4f} m, "
              f"max {agg['max_error_m']:.3f} m, crashed {obj['crashes']}/{len(m)}{model_part}, "
              f"faults {obj['faults']}, wall {res.wall_s:.1f} s")
-    emit(obj, as_json, human)
+    return obj, as_json, human
 
 
 def parse_gains(items: list[str]) -> dict[str, Any]:

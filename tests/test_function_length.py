@@ -18,7 +18,6 @@ LONG_FUNCTIONS = {
     "ddbench/data/importers/tabular.py:read_table": 138,
     "ddbench/sim/sim.py:QuadSim.__init__": 130,
     "ddbench/eval/matrix.py:_run_matrix": 124,
-    "ddbench/cli.py:fly": 112,
     "ddbench/eval/calibrate.py:calibrate": 111,
     "ddbench/tune.py:tune": 109,
     "ddbench/report/tables.py:build_table": 104,
