@@ -23,7 +23,6 @@ LONG_FUNCTIONS = {
     "ddbench/report/tables.py:build_table": 104,
     "ddbench/analysis/multimodality.py:analyse": 104,
     "ddbench/data/importers/__init__.py:import_log": 100,
-    "ddbench/eval/task.py:check_names": 90,
 }
 
 

@@ -259,81 +259,104 @@ def inline_collect(cfg: TaskConfig, table: dict[str, Any], path: Path, key: str)
     return spec.model_dump(mode="json")
 
 
+def _fail(src: str, key: str, value: Any, allowed: list[str]):
+    """The one-line ConfigError of an unknown name: the file, the key, the value and what is allowed."""
+    raise ConfigError(f"{src}: {key}: unknown value {value!r}; allowed: {', '.join(map(str, allowed))}")
+
+
+def _loadable(src: str, reg, key: str, name: str) -> None:
+    """A registered name whose plugin fails to load: its one-line reason, under ``key``."""
+    try:
+        reg.get(name)
+    except UserError as err:
+        raise ConfigError(f"{src}: {key}: {err}") from None
+
+
 def check_names(cfg: TaskConfig, src: str) -> None:
     """Cross-field checks: every method/model/trajectory/wind/scenario name exists."""
+    from ddbench import registry
+
+    for mname, m in cfg.models.items():
+        typ = m.type or mname
+        if typ not in registry.models:
+            _fail(src, f"models.{mname}.type", typ, registry.models.names())
+        _loadable(src, registry.models, f"models.{mname}.type", typ)
+    for meth, ms in cfg.methods.items():
+        _check_method(cfg, src, meth, ms)
+    if cfg.table != "generic" and cfg.reference_method not in cfg.methods:
+        _fail(src, "reference_method", cfg.reference_method, sorted(cfg.methods))
+    _check_matrix_names(cfg, src)
+    if cfg.training.collect is None and cfg.training.dataset is None and cfg.models:
+        raise ConfigError(f"{src}: training: give collect = PRESET|SPEC or dataset = DIR (models need training data)")
+    check_training_sets(cfg, src)
+    if not cells(cfg):
+        raise ConfigError(f"{src}: matrix: the task has no cells (empty matrix)")
+
+
+def _check_method(cfg: TaskConfig, src: str, meth: str, ms: MethodSpec) -> None:
+    """One method's controller, model, latency, adaptation, estimate and gains (one-line ConfigErrors)."""
+    from ddbench import registry
+
+    if ms.controller not in registry.controllers:
+        _fail(src, f"methods.{meth}.controller", ms.controller, registry.controllers.names())
+    _loadable(src, registry.controllers, f"methods.{meth}.controller", ms.controller)
+    if ms.latency_ms is not None and ms.model is None:
+        raise ConfigError(f"{src}: methods.{meth}.latency_ms: the method has no model whose estimate "
+                          "could be late; give latency_ms only with a model")
+    if ms.model is not None and ms.model not in cfg.models:
+        _fail(src, f"methods.{meth}.model", ms.model, sorted(cfg.models) or ["(no [models] defined)"])
+    if ms.adapt != "none" and ms.model is None:
+        raise ConfigError(f"{src}: methods.{meth}.adapt: the method has no model to adapt; give adapt only "
+                          "with a model (or use the adaptive-basis controller, whose basis needs none)")
+    if ms.adapt_basis != "output":
+        if ms.adapt == "none":
+            raise ConfigError(f"{src}: methods.{meth}.adapt_basis: nothing is adapted (adapt = \"none\"); "
+                              "give adapt_basis only with adapt = \"rls\" or \"kalman\"")
+        check_feature_layer(cfg, ms.model, f"{src}: methods.{meth}.adapt_basis")
+    if ms.estimate is not None:
+        if ms.model is None:
+            raise ConfigError(f"{src}: methods.{meth}.estimate: the method has no model to query; give "
+                              "estimate only with a model")
+        typ = cfg.models[ms.model].type or ms.model
+        keys = getattr(registry.models.get(typ), "inference_keys", ())
+        for k in ms.estimate.inference():
+            if k not in keys:
+                raise ConfigError(f"{src}: methods.{meth}.estimate.{k}: model {typ} has no inference "
+                                  f"setting {k}; it has {', '.join(keys) or 'none'}")
+    if ms.gains.startswith("tuned:"):
+        from ddbench.eval.matrix import method_fly_seeds
+        from ddbench.tune import method_gains
+
+        # every training seed the method flies must find its gains (one file, or one per seed)
+        for ts in method_fly_seeds(ms, cfg):
+            method_gains(ms.gains, ms.controller, ms.params, f"{src}: methods.{meth}.gains", train_seed=ts)
+    else:
+        from ddbench.eval.validate import GAIN_PRESETS
+
+        if ms.gains not in GAIN_PRESETS:
+            _fail(src, f"methods.{meth}.gains", ms.gains, [*GAIN_PRESETS, "tuned:PATH"])
+
+
+def _check_matrix_names(cfg: TaskConfig, src: str) -> None:
+    """Every trajectory, wind, scenario, vehicle and method a matrix block names exists."""
     from ddbench import registry
     from ddbench.catalog import scenario_names
     from ddbench.sim.wind import wind_names
     from ddbench.trajectories import names as trajectory_names
 
-    def fail(key: str, value: Any, allowed: list[str]):
-        raise ConfigError(f"{src}: {key}: unknown value {value!r}; allowed: {', '.join(map(str, allowed))}")
-
-    def loadable(reg, key: str, name: str) -> None:   # a broken plugin: its one-line reason
-        try:
-            reg.get(name)
-        except UserError as err:
-            raise ConfigError(f"{src}: {key}: {err}") from None
-
-    for mname, m in cfg.models.items():
-        typ = m.type or mname
-        if typ not in registry.models:
-            fail(f"models.{mname}.type", typ, registry.models.names())
-        loadable(registry.models, f"models.{mname}.type", typ)
-    for meth, ms in cfg.methods.items():
-        if ms.controller not in registry.controllers:
-            fail(f"methods.{meth}.controller", ms.controller, registry.controllers.names())
-        loadable(registry.controllers, f"methods.{meth}.controller", ms.controller)
-        if ms.latency_ms is not None and ms.model is None:
-            raise ConfigError(f"{src}: methods.{meth}.latency_ms: the method has no model whose estimate "
-                              "could be late; give latency_ms only with a model")
-        if ms.model is not None and ms.model not in cfg.models:
-            fail(f"methods.{meth}.model", ms.model, sorted(cfg.models) or ["(no [models] defined)"])
-        if ms.adapt != "none" and ms.model is None:
-            raise ConfigError(f"{src}: methods.{meth}.adapt: the method has no model to adapt; give adapt only "
-                              "with a model (or use the adaptive-basis controller, whose basis needs none)")
-        if ms.adapt_basis != "output":
-            if ms.adapt == "none":
-                raise ConfigError(f"{src}: methods.{meth}.adapt_basis: nothing is adapted (adapt = \"none\"); "
-                                  "give adapt_basis only with adapt = \"rls\" or \"kalman\"")
-            check_feature_layer(cfg, ms.model, f"{src}: methods.{meth}.adapt_basis")
-        if ms.estimate is not None:
-            if ms.model is None:
-                raise ConfigError(f"{src}: methods.{meth}.estimate: the method has no model to query; give "
-                                  "estimate only with a model")
-            typ = cfg.models[ms.model].type or ms.model
-            keys = getattr(registry.models.get(typ), "inference_keys", ())
-            for k in ms.estimate.inference():
-                if k not in keys:
-                    raise ConfigError(f"{src}: methods.{meth}.estimate.{k}: model {typ} has no inference "
-                                      f"setting {k}; it has {', '.join(keys) or 'none'}")
-        if ms.gains.startswith("tuned:"):
-            from ddbench.eval.matrix import method_fly_seeds
-            from ddbench.tune import method_gains
-
-            # every training seed the method flies must find its gains (one file, or one per seed)
-            for ts in method_fly_seeds(ms, cfg):
-                method_gains(ms.gains, ms.controller, ms.params, f"{src}: methods.{meth}.gains", train_seed=ts)
-        else:
-            from ddbench.eval.validate import GAIN_PRESETS
-
-            if ms.gains not in GAIN_PRESETS:
-                fail(f"methods.{meth}.gains", ms.gains, [*GAIN_PRESETS, "tuned:PATH"])
-    if cfg.table != "generic" and cfg.reference_method not in cfg.methods:
-        fail("reference_method", cfg.reference_method, sorted(cfg.methods))
     trajs = set(trajectory_names()) | set(cfg.define.trajectory)
     winds = set(wind_names()) | set(cfg.define.wind)
     scens = set(scenario_names())
     for i, b in enumerate(cfg.matrix):
         for t in b.trajectories:
             if t not in trajs and t not in registry.trajectories:
-                fail(f"matrix[{i}].trajectories", t, sorted(trajs))
+                _fail(src, f"matrix[{i}].trajectories", t, sorted(trajs))
         for w in b.winds:
             if w not in winds and not Path(w).is_file():
-                fail(f"matrix[{i}].winds", w, sorted(winds))
-        for s in b.scenarios:
-            if s not in scens and not Path(s).is_file():
-                fail(f"matrix[{i}].scenarios", s, sorted(scens))
+                _fail(src, f"matrix[{i}].winds", w, sorted(winds))
+        for sc in b.scenarios:
+            if sc not in scens and not Path(sc).is_file():
+                _fail(src, f"matrix[{i}].scenarios", sc, sorted(scens))
         if b.vehicle != "iris" and b.vehicle not in cfg.define.vehicle:
             from ddbench.sim.vehicle import load_vehicle
 
@@ -343,12 +366,7 @@ def check_names(cfg: TaskConfig, src: str) -> None:
                 raise ConfigError(f"{src}: matrix[{i}].vehicle: {err}") from None
         for meth in b.methods or []:
             if meth not in cfg.methods:
-                fail(f"matrix[{i}].methods", meth, sorted(cfg.methods))
-    if cfg.training.collect is None and cfg.training.dataset is None and cfg.models:
-        raise ConfigError(f"{src}: training: give collect = PRESET|SPEC or dataset = DIR (models need training data)")
-    check_training_sets(cfg, src)
-    if not cells(cfg):
-        raise ConfigError(f"{src}: matrix: the task has no cells (empty matrix)")
+                _fail(src, f"matrix[{i}].methods", meth, sorted(cfg.methods))
 
 
 def check_feature_layer(cfg: TaskConfig, mname: str, where: str) -> None:
