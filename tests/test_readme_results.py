@@ -1,6 +1,6 @@
 """The results index (results/README.md) and README's headline are generated from results/
 (ddbench/report/readme.py): each must equal the generated text, every decimal figure in README and in the
-index's generated section must occur in a file under results/ (the index itself not counted), and a claim
+index must occur in a file under results/ (the index itself not counted), and a claim
 whose supporting figure is not in its file is refused."""
 
 from __future__ import annotations
@@ -53,9 +53,10 @@ def _results_texts() -> str:
                      if p.is_file() and p.suffix in (".md", ".json", ".csv", ".tex", ".toml") and p != INDEX)
 
 
-@pytest.mark.parametrize("where", ["README.md", "results/README.md (generated section)"])
+@pytest.mark.parametrize("where", ["README.md", "results/README.md"])
 def test_every_decimal_figure_is_in_a_results_file(where):
-    text = (ROOT / "README.md").read_text() if where == "README.md" else _section(INDEX.read_text())
+    """The hand-written notes as well as the generated parts: a figure typed by hand must be in a file."""
+    text = (ROOT / where).read_text()
     figures = set(FIGURE.findall(text))
     assert figures, f"{where} quotes no figure"
     texts = _results_texts()
