@@ -22,7 +22,6 @@ LONG_FUNCTIONS = {
     "ddbench/tune.py:tune": 109,
     "ddbench/report/tables.py:build_table": 104,
     "ddbench/analysis/multimodality.py:analyse": 104,
-    "ddbench/data/importers/__init__.py:import_log": 100,
 }
 
 

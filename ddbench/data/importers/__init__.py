@@ -72,64 +72,16 @@ def import_log(path: str | Path, fmt: str, *, vehicle: str | Path | None = None,
     ``data identify`` (or a :class:`~ddbench.data.importers.thrust_id.ThrustModel`) in place of the
     mapping's / ULog's thrust conversion.
     """
-    from ddbench.data.importers.derive import check_smoother
     from ddbench.data.importers.thrust_id import ThrustModel
 
     path = Path(path)
-    if fmt not in FORMATS:
-        raise UserError(f"unknown import format '{fmt}'; expected one of {', '.join(FORMATS)}")
-    if not path.is_file():
-        raise DataError(f"{path}: no such file")
-    if rate_hz is not None and not (np.isfinite(rate_hz) and rate_hz > 0):
-        raise UserError(f"--rate must be a positive number of Hz (got {rate_hz})")
-    check_smoother(smoother)
-    if target_kind not in TARGET_KINDS:
-        raise UserError(f"--target-kind: expected one of {', '.join(TARGET_KINDS)} (got {target_kind!r})")
-    if target_column is not None and not str(target_column).strip():
-        raise UserError("--target-column: give a column name (or three, X,Y,Z)")
-    if target_column is not None and fmt == "ulog":
-        raise UserError("--target-column applies to csv/parquet imports (a ULog logs no force column)")
+    _check_import_options(path, fmt, rate_hz, smoother, target_column, target_kind, m_bar, mass, align)
     tm_file = None
     if thrust_model is not None and not isinstance(thrust_model, ThrustModel):
         tm_file = Path(thrust_model)
         thrust_model = ThrustModel.load(tm_file)
-    for name, x in (("--m-bar", m_bar), ("--mass", mass)):
-        if x is not None and not (np.isfinite(x) and x > 0):
-            raise UserError(f"{name} must be a positive mass in kg (got {x})")
-    if align is not None and align not in ALIGNMENTS:
-        raise UserError(f"--align: expected one of {', '.join(ALIGNMENTS)} (got {align!r})")
-    mp = mfile = None
-    if fmt == "ulog":
-        if mapping is not None:
-            raise UserError("--mapping applies to csv/parquet imports only, not ulog")
-        if hover_thrust is not None:
-            raise UserError("--hover-thrust applies to csv/parquet imports; a ULog carries its hover estimate")
-    else:
-        if mapping is None:
-            raise UserError(f"{path}: a --mapping TOML is required for {fmt} import "
-                            f"(bundled: {', '.join(bundled_mappings())})")
-        from ddbench.data.importers.tabular import load_mapping
-
-        mfile = mapping_path(mapping)
-        mp = load_mapping(mfile)
-    vname = vfile = None
-    if vehicle is not None or (fmt == "ulog" and mass is None):
-        vname, vfile, v_mass = vehicle_mass(vehicle if vehicle is not None else "iris")
-    if mass is not None:
-        mass_source = "--mass"
-    elif mp is not None and mp.mass is not None:
-        mass, mass_source = mp.mass, f"mapping {mfile.name}"
-    elif vname is not None:
-        mass, mass_source = v_mass, f"vehicle {vname}" + ("" if vehicle is not None else " (ULog default)")
-    elif m_bar is not None:
-        mass, mass_source = m_bar, "--m-bar (no vehicle mass given)"
-    else:
-        mass, mass_source = None, None
-    if m_bar is None:
-        m_bar = mp.m_bar if mp is not None and mp.m_bar is not None else mass
-    if m_bar is None:
-        raise UserError(f"{path}: no vehicle mass: give --mass KG, --m-bar KG, --vehicle NAME|TOML or "
-                        f"`mass = …` in mapping {mfile.name if mfile else ''}")
+    mp, mfile = _import_mapping(path, fmt, mapping, hover_thrust)
+    mass, mass_source, m_bar, vname, vfile = _import_masses(path, fmt, vehicle, mass, m_bar, mp, mfile)
     align = align or (mp.align if mp is not None and mp.align else "next")
     base = {"source": str(path), "format": fmt, "vehicle": vname, "vehicle_file": str(vfile) if vfile else None,
             "mass": float(mass) if mass is not None else None, "mass_source": mass_source,
@@ -151,6 +103,74 @@ def import_log(path: str | Path, fmt: str, *, vehicle: str | Path | None = None,
         flights = read_table(path, fmt, mfile, rate_hz=rate_hz, mass=mass, hover=hover_thrust, smoother=smoother,
                              target_column=target_column, thrust_model=thrust_model)
     return [build_log(fl, {**base, **fl.pop("meta", {})}) for fl in flights]
+
+
+def _check_import_options(path: Path, fmt: str, rate_hz, smoother, target_column, target_kind, m_bar, mass,
+                          align) -> None:
+    """The options of :func:`import_log` that need no file read: one-line errors naming the option."""
+    from ddbench.data.importers.derive import check_smoother
+
+    if fmt not in FORMATS:
+        raise UserError(f"unknown import format '{fmt}'; expected one of {', '.join(FORMATS)}")
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    if rate_hz is not None and not (np.isfinite(rate_hz) and rate_hz > 0):
+        raise UserError(f"--rate must be a positive number of Hz (got {rate_hz})")
+    check_smoother(smoother)
+    if target_kind not in TARGET_KINDS:
+        raise UserError(f"--target-kind: expected one of {', '.join(TARGET_KINDS)} (got {target_kind!r})")
+    if target_column is not None and not str(target_column).strip():
+        raise UserError("--target-column: give a column name (or three, X,Y,Z)")
+    if target_column is not None and fmt == "ulog":
+        raise UserError("--target-column applies to csv/parquet imports (a ULog logs no force column)")
+    for name, x in (("--m-bar", m_bar), ("--mass", mass)):
+        if x is not None and not (np.isfinite(x) and x > 0):
+            raise UserError(f"{name} must be a positive mass in kg (got {x})")
+    if align is not None and align not in ALIGNMENTS:
+        raise UserError(f"--align: expected one of {', '.join(ALIGNMENTS)} (got {align!r})")
+
+
+def _import_mapping(path: Path, fmt: str, mapping, hover_thrust):
+    """(mapping, its file) of a CSV / Parquet import; (None, None) for a ULog, which takes neither a mapping
+    nor a hover thrust."""
+    if fmt == "ulog":
+        if mapping is not None:
+            raise UserError("--mapping applies to csv/parquet imports only, not ulog")
+        if hover_thrust is not None:
+            raise UserError("--hover-thrust applies to csv/parquet imports; a ULog carries its hover estimate")
+        return None, None
+    if mapping is None:
+        raise UserError(f"{path}: a --mapping TOML is required for {fmt} import "
+                        f"(bundled: {', '.join(bundled_mappings())})")
+    from ddbench.data.importers.tabular import load_mapping
+
+    mfile = mapping_path(mapping)
+    return load_mapping(mfile), mfile
+
+
+def _import_masses(path: Path, fmt: str, vehicle, mass, m_bar, mp, mfile):
+    """(mass, where it came from, m̄, vehicle name, vehicle file): the mass from ``--mass``, the mapping, the
+    vehicle (a ULog defaults to the Iris) or ``--m-bar``, in that order; m̄ from ``--m-bar``, the mapping, or
+    the mass. No mass at all is a one-line UserError."""
+    vname = vfile = None
+    if vehicle is not None or (fmt == "ulog" and mass is None):
+        vname, vfile, v_mass = vehicle_mass(vehicle if vehicle is not None else "iris")
+    if mass is not None:
+        mass_source = "--mass"
+    elif mp is not None and mp.mass is not None:
+        mass, mass_source = mp.mass, f"mapping {mfile.name}"
+    elif vname is not None:
+        mass, mass_source = v_mass, f"vehicle {vname}" + ("" if vehicle is not None else " (ULog default)")
+    elif m_bar is not None:
+        mass, mass_source = m_bar, "--m-bar (no vehicle mass given)"
+    else:
+        mass, mass_source = None, None
+    if m_bar is None:
+        m_bar = mp.m_bar if mp is not None and mp.m_bar is not None else mass
+    if m_bar is None:
+        raise UserError(f"{path}: no vehicle mass: give --mass KG, --m-bar KG, --vehicle NAME|TOML or "
+                        f"`mass = …` in mapping {mfile.name if mfile else ''}")
+    return mass, mass_source, m_bar, vname, vfile
 
 
 def import_to_dir(path: str | Path, fmt: str, out_dir: str | Path, **kw: Any) -> list[Path]:
