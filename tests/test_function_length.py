@@ -20,7 +20,6 @@ LONG_FUNCTIONS = {
     "ddbench/eval/matrix.py:_run_matrix": 124,
     "ddbench/eval/calibrate.py:calibrate": 111,
     "ddbench/tune.py:tune": 109,
-    "ddbench/report/tables.py:build_table": 104,
     "ddbench/analysis/multimodality.py:analyse": 104,
 }
 

@@ -249,7 +249,48 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
     ``feasible == False`` (the drawn vehicle cannot hover), and — with ``exclude_crashed`` (tracking
     tables: the RMSE is over completed flights) — crashed trials.
     """
-    from ddbench.report.protocol import cell_rng, hierarchical_ci, holm, infeasible_mask, seed_shared_mask
+    from ddbench.report.protocol import holm
+
+    df, row_names, seeded = _flag_rows(df, colkey, rows, reference)
+    pair_on = [p for i, p in enumerate(pair_on) if p in df.columns and
+               (i == 0 or (df.groupby("_col")[p].nunique() > 1).any())]
+    if seeded and pair_on:
+        pair_on = ["train_seed", *pair_on]
+    ref_present = reference is not None and reference in row_names
+    shared = _shared_rows(df, seeded)
+    groups = {k: g for k, g in df.groupby(["_row", "_col"], sort=False)}
+    cell_ids = {k: sorted(g["cell_id"].astype(str).unique()) for k, g in groups.items()} if "cell_id" in df else {}
+    cells, paired = _cell_statistics(groups, columns, row_names, shared, seeded, pair_on, exclude_crashed,
+                                     n_boot, seed)
+    tested: list[Cell] = []
+    for col in columns:
+        if ref_present:
+            tested += _test_against(cells, paired, col, row_names, reference, shared, seeded, n_boot, seed)
+        _mark_best(cells, col, row_names)
+    for c, ph in zip(tested, holm([c.p for c in tested])):
+        c.p_holm = float(ph)
+
+    better = columns[0].better if columns else "lower"
+    notes = _stat_footnotes(reference if ref_present else None, pair_on, n_boot, seed, better,
+                            seeded=seeded, n_tests=int(np.isfinite([c.p for c in tested]).sum())) \
+        + list(footnotes)
+    if reference is not None and not ref_present:
+        notes.append(f"Reference method {reference} is not in the data: no paired tests.")
+    used_rows = [r for r in row_names if any((r, c.key) in cells for c in columns)]
+    models, controllers = {}, {}
+    for key, into in (("model", models), ("controller", controllers)):
+        if key in df.columns:
+            for r, g in df.groupby("_row"):
+                into[str(r)] = str(g[key].fillna("").astype(str).iloc[0])
+    return TableData(name=name, title=title, rows=used_rows, columns=columns, cells=cells,
+                     reference=reference if ref_present else None, footnotes=notes, paired=paired,
+                     models=models, controllers=controllers, seeded=seeded, n_boot=n_boot, seed=seed, shared=shared, cell_ids=cell_ids)
+
+
+def _flag_rows(df: pd.DataFrame, colkey: pd.Series, rows: str, reference: str | None):
+    """(records with their column key ``_col``, row ``_row`` and the ``_failed`` / ``_crashed`` /
+    ``_infeasible`` flags, in a canonical order; the row names in table order; whether training seeds vary)."""
+    from ddbench.report.protocol import infeasible_mask
 
     df = df.assign(_col=colkey.to_numpy())
     row_names = order_methods(df[rows].astype(str).unique(), reference)
@@ -270,21 +311,27 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
     # order its cells finished, which varies with the workers
     df = df.sort_values(["_row", "_col", *(c for c in ("train_seed", "trial", "seed") if c in df.columns)],
                         kind="stable")
-    pair_on = [p for i, p in enumerate(pair_on) if p in df.columns and
-               (i == 0 or (df.groupby("_col")[p].nunique() > 1).any())]
-    if seeded and pair_on:
-        pair_on = ["train_seed", *pair_on]
-    ref_present = reference is not None and reference in row_names
-    # rows flown once whose records stand for every training seed (train_seed_shared): their copies are
-    # not independent seeds, so their intervals are over the trials of one copy
-    shared = set()
+    return df, row_names, seeded
+
+
+def _shared_rows(df: pd.DataFrame, seeded: bool) -> set[str]:
+    """Rows flown once whose records stand for every training seed (``train_seed_shared``): their copies
+    are not independent seeds, so their intervals are over the trials of one copy."""
+    from ddbench.report.protocol import seed_shared_mask
+
     if seeded and "train_seed_shared" in df.columns:
-        shared = {r for r, g in seed_shared_mask(df).groupby(df["_row"]) if g.all()}
+        return {r for r, g in seed_shared_mask(df).groupby(df["_row"]) if g.all()}
+    return set()
+
+
+def _cell_statistics(groups, columns: list[Column], row_names: list[str], shared: set[str], seeded: bool,
+                     pair_on: list[str], exclude_crashed: bool, n_boot: int, seed: int):
+    """(cells, paired values): each (row, column)'s mean and two-level CI over its kept trials, and its
+    per-pair means for the paired tests (every seed's copy, so a shared row pairs with seeded rows)."""
+    from ddbench.report.protocol import cell_rng, hierarchical_ci
 
     cells: dict[tuple[str, str], Cell] = {}
     paired: dict[tuple[str, str], pd.Series] = {}
-    groups = {k: g for k, g in df.groupby(["_row", "_col"], sort=False)}
-    cell_ids = {k: sorted(g["cell_id"].astype(str).unique()) for k, g in groups.items()} if "cell_id" in df else {}
     for col in columns:
         for r in row_names:
             sub = groups.get((r, col.key))
@@ -308,36 +355,27 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
                                        failed=int(sub["_failed"].sum()),
                                        infeasible=int(sub["_infeasible"].sum()), n_seeds=ci.n_seeds,
                                        shared=r in shared)
-    tested: list[Cell] = []
-    for col in columns:
-        if ref_present and (reference, col.key) in paired:
-            ref = paired[(reference, col.key)]
-            for r in row_names:
-                if r != reference and (r, col.key) in paired:
-                    t = paired_test(paired[(r, col.key)], ref, seeded, n_boot, cell_rng(seed, r, reference, col.key),
-                                    both_shared=r in shared and reference in shared)
-                    c = cells[(r, col.key)]
-                    c.p, c.n_pairs = t.p, t.n_pairs
-                    tested.append(c)
-        _mark_best(cells, col, row_names)
-    for c, ph in zip(tested, holm([c.p for c in tested])):
-        c.p_holm = float(ph)
+    return cells, paired
 
-    better = columns[0].better if columns else "lower"
-    notes = _stat_footnotes(reference if ref_present else None, pair_on, n_boot, seed, better,
-                            seeded=seeded, n_tests=int(np.isfinite([c.p for c in tested]).sum())) \
-        + list(footnotes)
-    if reference is not None and not ref_present:
-        notes.append(f"Reference method {reference} is not in the data: no paired tests.")
-    used_rows = [r for r in row_names if any((r, c.key) in cells for c in columns)]
-    models, controllers = {}, {}
-    for key, into in (("model", models), ("controller", controllers)):
-        if key in df.columns:
-            for r, g in df.groupby("_row"):
-                into[str(r)] = str(g[key].fillna("").astype(str).iloc[0])
-    return TableData(name=name, title=title, rows=used_rows, columns=columns, cells=cells,
-                     reference=reference if ref_present else None, footnotes=notes, paired=paired,
-                     models=models, controllers=controllers, seeded=seeded, n_boot=n_boot, seed=seed, shared=shared, cell_ids=cell_ids)
+
+def _test_against(cells, paired, col: Column, row_names: list[str], reference: str, shared: set[str],
+                  seeded: bool, n_boot: int, seed: int) -> list[Cell]:
+    """Column ``col``'s paired tests of every row against ``reference``; sets each cell's p and pair count
+    and returns the cells tested (Holm-corrected by the caller, over the whole table)."""
+    from ddbench.report.protocol import cell_rng
+
+    if (reference, col.key) not in paired:
+        return []
+    ref = paired[(reference, col.key)]
+    tested = []
+    for r in row_names:
+        if r != reference and (r, col.key) in paired:
+            t = paired_test(paired[(r, col.key)], ref, seeded, n_boot, cell_rng(seed, r, reference, col.key),
+                            both_shared=r in shared and reference in shared)
+            c = cells[(r, col.key)]
+            c.p, c.n_pairs = t.p, t.n_pairs
+            tested.append(c)
+    return tested
 
 
 def _score(mean: float, better) -> float:
