@@ -10,7 +10,7 @@ Needs a Debian host with root (apt), the network to Debian and PyPI, and about 1
 
     dpkg --add-architecture arm64 && apt-get update
     apt-get install gcc-aarch64-linux-gnu qemu-user
-    python benchmarks/aarch64_emulated.py --out benchmarks/aarch64-emulated.json
+    python benchmarks/aarch64_emulated.py --out results/benchmarks/aarch64-emulated.json
 
 Notes on what runs:
 

@@ -2,7 +2,7 @@
 (``iris``: linear rotor laws in the native C pipeline), same run, B = 1 and B = 10 (prints JSON, and
 writes it to ``--out`` with the machine).
 
-    .venv/bin/python benchmarks/bench_bem.py [--seconds 3] [--repeats 3] [--out benchmarks/bem.json]
+    .venv/bin/python benchmarks/bench_bem.py [--seconds 3] [--repeats 3] [--out results/benchmarks/bem.json]
 
 Same workload as ``bench_sim.py``'s physics rate (all stages: Dryden wind, impulses, delay, battery
 sag, noise: one Python iteration per physics step), and the nominal scenario in light Dryden wind

@@ -5,8 +5,8 @@ alternating processes, because this host's timing varies by more than the effect
 * ``--stub``: this checkout against itself with ``force_to_attitude`` and ``Sensors.measure`` replaced by
   functions returning constants (an upper bound on what making both free could gain).
 
-    python benchmarks/bench_flight_ab.py --base /tmp/base --rounds 4 --out benchmarks/flight-ab.json
-    python benchmarks/bench_flight_ab.py --stub --rounds 3 --out benchmarks/flight-stub.json
+    python benchmarks/bench_flight_ab.py --base /tmp/base --rounds 4 --out results/benchmarks/flight-ab.json
+    python benchmarks/bench_flight_ab.py --stub --rounds 3 --out results/benchmarks/flight-stub.json
 
 Each process flies ``--flights`` flights after a 2 s warm-up; the JSON holds every wall time, the medians
 and the real-time factors (60 s / median wall).

@@ -7,7 +7,7 @@ timed in a tight loop of ``--loop`` calls each. Per probe: the median µs in fli
 and their ratio. The probes are the torch calls the DDPM query made before session 12 and, for
 comparison, a numpy ufunc on a few numbers.
 
-    python benchmarks/bench_flight_calls.py --out benchmarks/flight-calls.json
+    python benchmarks/bench_flight_calls.py --out results/benchmarks/flight-calls.json
 """
 
 from __future__ import annotations

@@ -131,7 +131,7 @@ def train(builds: list[str], rounds: int, steps: int, batch: int = 256) -> dict:
 SECTIONS = ("sampler", "flight", "sim", "train")
 
 
-def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9, sections: tuple[str, ...] = SECTIONS) -> dict:
+def main(out_path: str = "results/benchmarks/isa_builds.json", repeats: int = 9, sections: tuple[str, ...] = SECTIONS) -> dict:
     from ddbench.accel.build import cpu_model, executable_isas
     from ddbench.io import write_json
     from ddbench.provenance import provenance
@@ -158,5 +158,5 @@ def main(out_path: str = "benchmarks/isa_builds.json", repeats: int = 9, section
 
 if __name__ == "__main__":
     a = sys.argv[1:]
-    print(json.dumps(main(a[0] if a else "benchmarks/isa_builds.json", int(a[1]) if len(a) > 1 else 9,
+    print(json.dumps(main(a[0] if a else "results/benchmarks/isa_builds.json", int(a[1]) if len(a) > 1 else 9,
                           tuple(a[2].split(",")) if len(a) > 2 else SECTIONS), indent=2))

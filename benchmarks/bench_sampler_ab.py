@@ -12,7 +12,7 @@ configurations:
 
     git worktree add --detach /tmp/base REV
     python benchmarks/bench_sampler_ab.py --base /tmp/base --rounds 6 --isa x86-64-v3 x86-64-v2 \\
-        --out benchmarks/sampler-ab.json
+        --out results/benchmarks/sampler-ab.json
 """
 
 from __future__ import annotations

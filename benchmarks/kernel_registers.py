@@ -16,7 +16,7 @@ build, and is reported as ``unused`` (on 16 registers, 6 x 4 spills: the check c
 This is the property issue #20 found broken (64-byte vectors on 16 x 256-bit registers spilled); it
 is not a timing. Usage::
 
-    python benchmarks/kernel_registers.py [--out benchmarks/kernel-registers.json]
+    python benchmarks/kernel_registers.py [--out results/benchmarks/kernel-registers.json]
 
 Targets: every :data:`ISAS` build with ``$CC`` (default ``cc``), plus AArch64 when
 ``aarch64-linux-gnu-gcc`` is on PATH (Debian: ``apt-get install gcc-aarch64-linux-gnu``).

@@ -33,7 +33,7 @@ _HASHES: dict[tuple, str] = {}
 #: left out of :func:`module_hash`, so that editing a table renderer or a task file does not retrain
 #: every model and refly every training flight. Everything else — new modules included — is hashed:
 #: a deny-list errs towards retraining, never towards a stale cache.
-NOT_CACHE_INPUTS = {"ddbench": ("report", "analysis", "tasks", "cli.py", "reproduce.py", "stages.py", "bench.py",
+NOT_CACHE_INPUTS = {"ddbench": ("report", "analysis", "tasks", "cli.py", "reproduce.py", "resumable.py", "bench.py",
                                 "tune.py", "progress.py", "catalog.py")}
 
 

@@ -22,7 +22,7 @@ toy ablation           toy --config toy-ddpm-only            OUT/toy-ddpm-only/
 trajectory per block, short hovers; the tasks beyond the paper's keep one block and three methods,
 and tuning spends one flight per method) — the CI smoke test that the command works end to end.
 All models of all tasks are trained first, in one pool of ``workers`` processes (longest first).
-Wall time of each stage is recorded in ``OUT/reproduce.json``. Resumable (:mod:`ddbench.stages`): an
+Wall time of each stage is recorded in ``OUT/reproduce.json``. Resumable (:mod:`ddbench.resumable`): an
 interrupted run continues where it stopped — trained models and flown cells are cached, and a stage
 whose outputs still match its config is skipped, its wall time carried over from the run that made it
 — so the protocol can be run in pieces.
@@ -105,7 +105,7 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     from ddbench.eval.task import load_task
     from ddbench.report.html import write_html
     from ddbench.report.tables import FORMATS, build_tables, make_tables
-    from ddbench.stages import Stages
+    from ddbench.resumable import Stages
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -110,7 +110,7 @@ def test_native_and_eager_training_give_the_same_curve():
     np.testing.assert_allclose(la, lb, rtol=1e-4)                # ... the same way on both backends
     # the weights: Adam divides by sqrt(v), so rounding in a near-zero gradient can move a weight by up
     # to lr per step; after 30 steps they agree to less than half a step (lr = 1e-3). Eager PyTorch
-    # alone moves that weight by 3.7e-4 between x86-64 and AArch64 (benchmarks/aarch64-emulated.json)
+    # alone moves that weight by 3.7e-4 between x86-64 and AArch64 (results/benchmarks/aarch64-emulated.json)
     diff = max(float((p - q).detach().abs().max()) for p, q in zip(cores[0].net.parameters(),
                                                                    cores[1].net.parameters()))
     assert diff < 0.5e-3

@@ -97,7 +97,7 @@ LAYER_OF: dict[str, str] = {
     "ddbench.eval": "experiment",
     "ddbench.train": "experiment",
     "ddbench.tune": "experiment",
-    "ddbench.stages": "experiment",
+    "ddbench.resumable": "experiment",  # resumable pipeline stages of `reproduce` (not the simulator's sim/stage.py)
     "ddbench.reproduce": "cli",  # an entry point like the CLI (`make reproduce`): it drives experiment, report and analysis
     "ddbench.bench": "experiment",   # `ddbench bench`: speed measurements
     "ddbench.data.collect": "experiment",  # flies the PID over a collect spec (eval.closed_loop)

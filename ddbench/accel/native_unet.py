@@ -40,7 +40,7 @@ TOEPLITZ_MIN_BATCH = 4
 TOEPLITZ_MAX_GROWTH = 1.5
 #: arena bytes per C sampler call (NativeUnet.rows_per_call): a batch is sampled in chunks of rows that keep
 #: the arena (every activation of the net) near the caches. Per row, K = 20, x86-64-v3, one thread
-#: (benchmarks/bench_sampler_rows.py, benchmarks/sampler-rows.json): fastest at 16-32 rows per call.
+#: (benchmarks/bench_sampler_rows.py, results/benchmarks/sampler-rows.json): fastest at 16-32 rows per call.
 ARENA_BUDGET_BYTES = 2 << 20
 
 
@@ -371,7 +371,7 @@ class NativeUnet:
     # ---- calls --------------------------------------------------------------------------------
     # The calls take and return numpy arrays, and a call's buffers and addresses are made once per
     # chunk size (_CallBuffers): inside a flight each torch call on this path cost 17–35 µs
-    # (benchmarks/flight-calls.json) and each ndarray ``.ctypes.data`` ≈ 3 µs, against a ≈ 0.85 ms
+    # (results/benchmarks/flight-calls.json) and each ndarray ``.ctypes.data`` ≈ 3 µs, against a ≈ 0.85 ms
     # `cpu`-net sample (docs/speed-notes.md, session 12).
     def embedding(self, cond_mlp, e_t: torch.Tensor) -> _Embedding:
         """The constants of ``dd_embed_terms`` for the condition MLP ``cond_mlp`` ((W1, b1), (W2, b2),

@@ -314,7 +314,7 @@ class DiffusionCore:
         """:meth:`sample_tensor` with numpy conditions (B, cond_dim) in (rounded to float32) and float32
         samples out. On the native sampler the only torch call is the noise draw: a flight makes one
         query per control step, and there each torch call costs 17–35 µs against 1–7 µs in a tight
-        loop (benchmarks/flight-calls.json)."""
+        loop (results/benchmarks/flight-calls.json)."""
         if self.backend.native("sampler"):
             return self.native_sampler().sample(c, sampler, steps, generator=generator,
                                                 noise=None if noise is None else noise.numpy())
