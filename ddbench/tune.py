@@ -251,16 +251,87 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
     """Tune ``method``'s controller gains of ``task`` with ``budget`` flights, flying the model of training
     seed ``train_seed`` (default: the task's first); writes DIR/tuned_gains.json and returns its content."""
     import optuna
-    from optuna.storages import JournalStorage
-    from optuna.storages.journal import JournalFileBackend
 
+    from ddbench.io import write_json
+    from ddbench.provenance import provenance
+
+    st = _study_inputs(task, method, budget, flights, cache, log, train_seed, seed)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    study = _open_study(out, st, seed)
+    spent_states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL,
+                    optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.PRUNED)
+    done = len(study.get_trials(deepcopy=False, states=spent_states))
+    todo = max(0, st.n_total - done)
+    log(f"tune {st.cfg.name}:{method} ({st.ms.controller}): {st.k} training flights per trial, {st.n_total} "
+        f"trials for {st.budget} flights; {done} done, {todo} to run")
+    t0 = time.perf_counter()
+
+    def objective(trial) -> float:
+        factors = {p.name: trial.suggest_float(p.name, *FACTOR_RANGE, log=True) for p in st.params}
+        gains = gains_from_factors(st.center, st.params, factors)
+        r = evaluate(st.fl, st.spec, st.ms.controller, st.preset, {**st.method_params, **gains}, st.model)
+        trial.set_user_attr("flights", r["flights"])
+        trial.set_user_attr("crashed", r["crashed"])
+        log(f"trial {trial.number}: mean RMSE {r['value']:.4f} m ({r['crashed']} crashed)")
+        return r["value"]
+
+    if todo:
+        study.optimize(objective, n_trials=todo)
+    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    if not complete:
+        raise UserError(f"{out}: the study has no completed trial")
+    best = min(complete, key=lambda t: t.value)
+    first = min(complete, key=lambda t: t.number)
+    flown = sum(int(t.user_attrs.get("flights", st.k)) for t in study.get_trials(deepcopy=False, states=spent_states))
+    result = {
+        "task": st.cfg.name, "method": method, "controller": st.ms.controller, "preset": st.preset,
+        "params": st.method_params, "gains": gains_from_factors(st.center, st.params, best.params),
+        "configured_gains": st.settings["center"],
+        "factors": best.params, "best_value": float(best.value), "best_trial": best.number,
+        "baseline_value": float(first.value) if first.params == {p.name: 1.0 for p in st.params} else None,
+        "objective": f"mean tracking RMSE (m) over the training flights; crash = {CRASH_PENALTY_M} m",
+        "budget": st.budget, "flights_per_trial": st.k, "trials": len(complete), "flights_flown": flown,
+        "seed": int(seed), "sampler": "optuna TPESampler", "optuna": optuna.__version__,
+        "training_flights": [f["name"] for f in st.fl], "dropped_test_trajectory_flights": st.dropped,
+        "checkpoint": st.settings["checkpoint"], "train_seed": st.settings["train_seed"],
+        "study": str(out / STUDY_FILE), "wall_s": round(time.perf_counter() - t0, 2),
+        "provenance": provenance(st.cfg, int(seed), command="tune"),
+    }
+    write_json(out / RESULT_FILE, result)
+    return result
+
+
+@dataclass
+class _StudyInputs:
+    """What a tuning study flies and searches: the task and method, the training flights, the model, the
+    configured gains (the search's centre) and the settings a resumed study must match."""
+
+    cfg: Any
+    ms: Any
+    budget: int
+    fl: list[dict[str, Any]]
+    dropped: Any
+    k: int
+    n_total: int
+    spec: Any
+    model: Any
+    preset: str
+    method_params: dict[str, Any]
+    center: dict[str, Any]
+    params: list
+    settings: dict[str, Any]
+
+
+def _study_inputs(task, method: str, budget: int, flights: int | None, cache, log: Log, train_seed: int | None,
+                  seed: int) -> _StudyInputs:
+    """Everything :func:`tune` needs before the study opens; a bad budget, method or controller is a
+    one-line UserError."""
     from ddbench import registry
     from ddbench.data.collect import resolve_spec
     from ddbench.eval.matrix import build_controller, default_cache
     from ddbench.eval.task import TaskConfig, load_task
-    from ddbench.io import write_json
     from ddbench.models.base import load_checkpoint
-    from ddbench.provenance import provenance
 
     if int(budget) < 1:
         raise UserError(f"--budget: expected a positive number of flights, got {budget}")
@@ -294,64 +365,31 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
     base.reset(1, resolve_vehicle(spec.vehicle, spec.define.vehicle_spec(spec.vehicle)), 1.0)     # resolves the spec preset's gains (dt does not enter them)
     center = {key: _configured(base, key) for key in keys}
     center_j = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in center.items()}
-    params = search_params(center)
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     settings = {"task": cfg.name, "method": method, "controller": ms.controller, "preset": preset,
                 "params": method_params, "center": center_j, "flights": [f["name"] for f in fl], "seed": int(seed),
                 "factor_range": list(FACTOR_RANGE), "checkpoint": str(ckpt) if ckpt else None, "train_seed": ts,
                 **({"estimate": ms.estimate.label()} if ms.estimate is not None else {})}
+    return _StudyInputs(cfg, ms, budget, fl, dropped, k, n_total, spec, model, preset, method_params, center,
+                        search_params(center), settings)
+
+
+def _open_study(out: Path, st: _StudyInputs, seed: int):
+    """The study journal in ``out`` (created, or resumed when its settings equal these; else a one-line
+    UserError), with the configured gains enqueued as its first trial."""
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     storage = JournalStorage(JournalFileBackend(str(out / STUDY_FILE)))
-    sampler = optuna.samplers.TPESampler(seed=int(seed), n_startup_trials=min(10, max(2, n_total // 3)))
-    study = optuna.create_study(study_name=f"{cfg.name}:{method}", storage=storage, sampler=sampler,
-                                direction="minimize", load_if_exists=True)
+    sampler = optuna.samplers.TPESampler(seed=int(seed), n_startup_trials=min(10, max(2, st.n_total // 3)))
+    study = optuna.create_study(study_name=f"{st.cfg.name}:{st.settings['method']}", storage=storage,
+                                sampler=sampler, direction="minimize", load_if_exists=True)
     stored = study.user_attrs.get("settings")
     if stored is None:
-        study.set_user_attr("settings", settings)
-        study.enqueue_trial({p.name: 1.0 for p in params})       # the configured gains first
-    elif stored != settings:
-        diff = sorted(kk for kk in settings if stored.get(kk) != settings[kk])
+        study.set_user_attr("settings", st.settings)
+        study.enqueue_trial({p.name: 1.0 for p in st.params})       # the configured gains first
+    elif stored != st.settings:
+        diff = sorted(kk for kk in st.settings if stored.get(kk) != st.settings[kk])
         raise UserError(f"{out}: holds a tuning study with other settings ({', '.join(diff)}); use another --out")
-    spent_states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL,
-                    optuna.trial.TrialState.RUNNING, optuna.trial.TrialState.PRUNED)
-    done = len(study.get_trials(deepcopy=False, states=spent_states))
-    todo = max(0, n_total - done)
-    log(f"tune {cfg.name}:{method} ({ms.controller}): {k} training flights per trial, {n_total} trials "
-        f"for {budget} flights; {done} done, {todo} to run")
-    t0 = time.perf_counter()
-
-    def objective(trial) -> float:
-        factors = {p.name: trial.suggest_float(p.name, *FACTOR_RANGE, log=True) for p in params}
-        gains = gains_from_factors(center, params, factors)
-        r = evaluate(fl, spec, ms.controller, preset, {**method_params, **gains}, model)
-        trial.set_user_attr("flights", r["flights"])
-        trial.set_user_attr("crashed", r["crashed"])
-        log(f"trial {trial.number}: mean RMSE {r['value']:.4f} m ({r['crashed']} crashed)")
-        return r["value"]
-
-    if todo:
-        study.optimize(objective, n_trials=todo)
-    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
-    if not complete:
-        raise UserError(f"{out}: the study has no completed trial")
-    best = min(complete, key=lambda t: t.value)
-    first = min(complete, key=lambda t: t.number)
-    flown = sum(int(t.user_attrs.get("flights", k)) for t in study.get_trials(deepcopy=False, states=spent_states))
-    result = {
-        "task": cfg.name, "method": method, "controller": ms.controller, "preset": preset,
-        "params": method_params, "gains": gains_from_factors(center, params, best.params),
-        "configured_gains": center_j,
-        "factors": best.params, "best_value": float(best.value), "best_trial": best.number,
-        "baseline_value": float(first.value) if first.params == {p.name: 1.0 for p in params} else None,
-        "objective": f"mean tracking RMSE (m) over the training flights; crash = {CRASH_PENALTY_M} m",
-        "budget": budget, "flights_per_trial": k, "trials": len(complete), "flights_flown": flown,
-        "seed": int(seed), "sampler": "optuna TPESampler", "optuna": optuna.__version__,
-        "training_flights": [f["name"] for f in fl], "dropped_test_trajectory_flights": dropped,
-        "checkpoint": str(ckpt) if ckpt else None, "train_seed": ts, "study": str(out / STUDY_FILE),
-        "wall_s": round(time.perf_counter() - t0, 2),
-        "provenance": provenance(cfg, int(seed), command="tune"),
-    }
-    write_json(out / RESULT_FILE, result)
-    return result
+    return study

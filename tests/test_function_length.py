@@ -19,7 +19,6 @@ LONG_FUNCTIONS = {
     "ddbench/sim/sim.py:QuadSim.__init__": 130,
     "ddbench/eval/matrix.py:_run_matrix": 124,
     "ddbench/eval/calibrate.py:calibrate": 111,
-    "ddbench/tune.py:tune": 109,
     "ddbench/analysis/multimodality.py:analyse": 104,
 }
 
