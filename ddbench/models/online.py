@@ -19,10 +19,11 @@ Bases (``adapt_basis``, chosen explicitly per method and recorded; :data:`ADAPT_
   — the learned last layer is re-estimated in flight; the part of Ĥ not linear in φ (a linear-head DDPM's
   diffusion part) is kept as it is, and the correction learned on the first step is applied to the horizon.
 
-Measurement. The residual of the previous period, y_{t−1} = u_{t−1} − m̄ a_t (N), the H of paper eq. 3 that the
+Measurement. The residual of the previous period, y_{t−1} = u_{t−1} − m̄ â_t (N), the H of paper eq. 3 that the
 runner logs, paired with that period's basis φ_{t−1}; e = y_{t−1} − r_{t−1} − â_{t−1}ᵀ φ_{t−1} (N) is the
 prediction error (r = Ĥ_model,1 − φᵀ â_0, the part held fixed; 0 for ``output``).
 The gain matrix P (k×k) is shared by the three axes. Per kind, one step of the outer period dt:
+
 * ``rls``: recursive least squares with exponential forgetting f = exp(−dt / T_f) (memory T_f, s):
   K = P φ / (f + φᵀ P φ),  â += K eᵀ,  P = (P − K φᵀ P) / f.
 * ``kalman``: a random-walk Kalman filter on â (process noise Q, measurement noise R):

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ddbench.io import atomic_path
+from ddbench.io import save_figure
 from ddbench.trajectories.library import complex_names, get_trajectory, sample
 from ddbench.trajectories.primitives import PLANES, SHAPES
 
@@ -50,9 +50,7 @@ def _plot2d(ax, traj, plane: str, title: str) -> None:
 
 
 def _save(fig, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=80)
-        tmp.chmod(0o644)
+    save_figure(fig, path, dpi=80)       # the file's mode follows the umask, as every file ddbench writes
 
 
 def render(outdir: str | Path, speed: float = 0.4) -> list[Path]:
