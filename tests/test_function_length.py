@@ -17,7 +17,6 @@ LONG_FUNCTIONS = {
     "ddbench/eval/closed_loop.py:fly": 172,
     "ddbench/data/importers/tabular.py:read_table": 138,
     "ddbench/sim/sim.py:QuadSim.__init__": 130,
-    "ddbench/eval/matrix.py:_run_matrix": 124,
     "ddbench/eval/calibrate.py:calibrate": 111,
     "ddbench/analysis/multimodality.py:analyse": 104,
 }

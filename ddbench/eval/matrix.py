@@ -443,61 +443,35 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, **kw: Any) -> dic
         return _run_matrix(task, out, **kw)
 
 
-def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str = "local", workers: int = 2,
-                resume: bool = False, address: str | None = None, cache: str | Path | None = None,
-                log: Log = lambda s: None, progress_factory=None, debug: bool = False,
-                lockstep: bool = True, threads: int = 1) -> dict[str, Any]:
-    """``threads``: torch threads of each worker (1: oversubscribed threads were measured 13x slower)."""
-    from ddbench.eval.executors import executor as make_executor
+def _score_predictions(cfg: TaskConfig, ckpts: dict, out: Path, resume: bool, cache: Path, log: Log, run) -> None:
+    """``RUN/prediction.parquet``: every trained model scored on the held-out flights (one ``run`` job per
+    model), unless a resumed run already has it."""
+    pred_path = out / "prediction.parquet"
+    if not (resume and pred_path.is_file()):
+        test_dir = ensure_data(cfg.prediction.collect, cfg.prediction.dataset, cache, log, cfg.rate_hz)
+        pjobs = []
+        for (mname, ts), ck in ckpts.items():
+            meths = [k for k, ms in cfg.methods.items() if ms.model == mname]
+            # a deterministic model stands for every training seed (as in the records)
+            stands_for = cfg.train_seeds if len(model_train_seeds(mname, cfg)) == 1 else [ts]
+            pjobs.append({"kind": "prediction", "id": f"prediction:{mname}:{ts}", "checkpoint": str(ck),
+                          "test_dir": str(test_dir), "n_samples": cfg.prediction.n_samples, "seed": cfg.seed,
+                          "row": {"model_key": mname, "method": meths[0],
+                                  "training_set": method_training_label(cfg, meths[0])},
+                          "stands_for": [int(s) for s in stands_for]})
+        scored = dict(run(pjobs))   # one job per trained model
+        rows = [r for j in pjobs for r in scored[j["id"]]]                # in the models' order
+        from ddbench.io import atomic_path
 
-    cfg = task if isinstance(task, TaskConfig) else load_task(task)
-    lockstep = lockstep and cfg.lockstep
-    out = Path(out)
-    store = ResultStore(out)
-    if store.any_records() and not resume:
-        raise UserError(f"{out}: already holds results; pass --resume to continue it or choose another --out")
-    cache = Path(cache) if cache is not None else default_cache()
-    t0 = time.perf_counter()
-    write_json(out / "task.json", cfg.model_dump(mode="json"))
-    invocation = {"start": _utc_now(), "pid": os.getpid(), "end": None, "git_revision": git_revision(),
-                  "code": code_hash(), "executor": executor, "workers": workers}
-    _record_invocation(out, invocation)
-    components = {"models": {m: registry.models.info(cfg.models[m].type or m) for m in used_models(cfg)},
-                  "controllers": {c: registry.controllers.info(c) for c in sorted({ms.controller for ms in
-                                                                                  cfg.methods.values()})}}
-    write_json(out / "provenance.json", provenance(cfg, cfg.seed, executor=executor, workers=workers,
-                                                   components=components))
+        with atomic_path(pred_path) as tmp:
+            pd.DataFrame(rows).to_parquet(tmp, index=False)
+        log(f"prediction evaluation of {len(pjobs)} trained models on the held-out flights -> {pred_path}")
 
-    data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log, cfg.rate_hz) if cfg.models else None
-    data_dirs = training_data_dirs(cfg, cache, log) if data_dir is not None else {}
-    jobs_t = train_jobs(cfg, data_dir, cache, data_dirs) if data_dir is not None else []
-    train_missing(jobs_t, log, workers=workers if executor == "local" else 1)
-    if jobs_t:
-        _record_training(out, jobs_t)
-    ckpts = {(j.model, j.train_seed): j.out for j in jobs_t}
 
-    if cfg.prediction is not None and ckpts:
-        pred_path = out / "prediction.parquet"
-        if not (resume and pred_path.is_file()):
-            test_dir = ensure_data(cfg.prediction.collect, cfg.prediction.dataset, cache, log, cfg.rate_hz)
-            pjobs = []
-            for (mname, ts), ck in ckpts.items():
-                meths = [k for k, ms in cfg.methods.items() if ms.model == mname]
-                # a deterministic model stands for every training seed (as in the records)
-                stands_for = cfg.train_seeds if len(model_train_seeds(mname, cfg)) == 1 else [ts]
-                pjobs.append({"kind": "prediction", "id": f"prediction:{mname}:{ts}", "checkpoint": str(ck),
-                              "test_dir": str(test_dir), "n_samples": cfg.prediction.n_samples, "seed": cfg.seed,
-                              "row": {"model_key": mname, "method": meths[0],
-                                      "training_set": method_training_label(cfg, meths[0])},
-                              "stands_for": [int(s) for s in stands_for]})
-            scored = dict(make_executor(executor, workers, address, threads)(pjobs))   # one job per trained model
-            rows = [r for j in pjobs for r in scored[j["id"]]]                # in the models' order
-            from ddbench.io import atomic_path
-
-            with atomic_path(pred_path) as tmp:
-                pd.DataFrame(rows).to_parquet(tmp, index=False)
-            log(f"prediction evaluation of {len(pjobs)} trained models on the held-out flights -> {pred_path}")
-
+def _cell_jobs(cfg: TaskConfig, ckpts: dict, data_dir, data_dirs: dict, out: Path, resume_store, debug: bool,
+               lockstep: bool) -> tuple[list[dict[str, Any]], int, list[str]]:
+    """(the cell jobs to fly, how many a resumed run skips, every cell id): one job per cell and training
+    seed it flies, each with its config hash (``resume_store``: the store of a resumed run, else None)."""
     rev, versions = git_revision(), package_versions()
     import json
 
@@ -534,13 +508,53 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
                              "seeds": seeds, "record_seeds": record_seeds, "task": cfg.name,
                              **({} if lockstep else {"lockstep": False})})
             all_ids.append(cell["cell_id"])
-            if resume and store.has(cell["cell_id"], h):
+            if resume_store is not None and resume_store.has(cell["cell_id"], h):
                 skipped += 1
                 continue
             jobs.append({"cell": cell, "method": method, "checkpoint": str(ck) if ck else None, "seeds": seeds,
                          "record_seeds": record_seeds, "task": cfg.name, "config_hash": h, "git_revision": rev,
                          "versions": versions_s, "out": str(out), "save_flights": cfg.save_flights, "debug": debug,
                          "lockstep": lockstep, "training_set": method_training_label(cfg, cell0["method"])})
+    return jobs, skipped, all_ids
+
+
+def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str = "local", workers: int = 2,
+                resume: bool = False, address: str | None = None, cache: str | Path | None = None,
+                log: Log = lambda s: None, progress_factory=None, debug: bool = False,
+                lockstep: bool = True, threads: int = 1) -> dict[str, Any]:
+    """``threads``: torch threads of each worker (1: oversubscribed threads were measured 13x slower)."""
+    from ddbench.eval.executors import executor as make_executor
+
+    cfg = task if isinstance(task, TaskConfig) else load_task(task)
+    lockstep = lockstep and cfg.lockstep
+    out = Path(out)
+    store = ResultStore(out)
+    if store.any_records() and not resume:
+        raise UserError(f"{out}: already holds results; pass --resume to continue it or choose another --out")
+    cache = Path(cache) if cache is not None else default_cache()
+    t0 = time.perf_counter()
+    write_json(out / "task.json", cfg.model_dump(mode="json"))
+    invocation = {"start": _utc_now(), "pid": os.getpid(), "end": None, "git_revision": git_revision(),
+                  "code": code_hash(), "executor": executor, "workers": workers}
+    _record_invocation(out, invocation)
+    components = {"models": {m: registry.models.info(cfg.models[m].type or m) for m in used_models(cfg)},
+                  "controllers": {c: registry.controllers.info(c) for c in sorted({ms.controller for ms in
+                                                                                  cfg.methods.values()})}}
+    write_json(out / "provenance.json", provenance(cfg, cfg.seed, executor=executor, workers=workers,
+                                                   components=components))
+
+    data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log, cfg.rate_hz) if cfg.models else None
+    data_dirs = training_data_dirs(cfg, cache, log) if data_dir is not None else {}
+    jobs_t = train_jobs(cfg, data_dir, cache, data_dirs) if data_dir is not None else []
+    train_missing(jobs_t, log, workers=workers if executor == "local" else 1)
+    if jobs_t:
+        _record_training(out, jobs_t)
+    ckpts = {(j.model, j.train_seed): j.out for j in jobs_t}
+
+    if cfg.prediction is not None and ckpts:
+        _score_predictions(cfg, ckpts, out, resume, cache, log, make_executor(executor, workers, address, threads))
+    jobs, skipped, all_ids = _cell_jobs(cfg, ckpts, data_dir, data_dirs, out, store if resume else None, debug,
+                                        lockstep)
     # longest cells first: better packing on the pool
     jobs.sort(key=lambda j: 0 if j["cell"]["trajectory"] == "hover" else 1)
     run = make_executor(executor, workers, address, threads)
