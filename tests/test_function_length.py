@@ -18,7 +18,6 @@ LONG_FUNCTIONS = {
     "ddbench/data/importers/tabular.py:read_table": 138,
     "ddbench/sim/sim.py:QuadSim.__init__": 130,
     "ddbench/eval/calibrate.py:calibrate": 111,
-    "ddbench/analysis/multimodality.py:analyse": 104,
 }
 
 

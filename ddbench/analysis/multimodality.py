@@ -284,48 +284,11 @@ def analyse(logs: list[FlightLog], segments: int = 100, axes=("x", "y", "z"), al
         n = int(m.sum())
         sep80 = min_detectable_separation(n, alpha, seed=seed) if power else float("nan")
         for a in axes:
-            j = AXES.index(a)
-            y = H[m, j]
-            dip, p_raw = dip_pvalue(y)
-            yd = detrend_poly(s[m], y, detrend_degree) if detrend else y
-            dip_d, p_d = dip_pvalue(yd) if detrend else (dip, p_raw)
-            if A is not None:
-                ya = A[m, j]
-                ya = detrend_poly(s[m], ya, detrend_degree) if detrend else ya
-                p_a = dip_pvalue(ya)[1]
-            else:
-                p_a = float("nan")
-            bic_k, dbic, bsep = bic_components(yd, seed)
-            extra = {}
-            for kk, (mk, rk) in ahead.items():
-                for name, src in (("marginal", mk), ("conditional", rk)):
-                    v = src[m, j]
-                    fin = np.isfinite(v)
-                    if fin.sum() < 4:
-                        extra[f"p_{name}_k{kk}"] = float("nan")
-                        continue
-                    v = detrend_poly(s[m][fin], v[fin], detrend_degree) if detrend else v[fin]
-                    extra[f"p_{name}_k{kk}"] = dip_pvalue(v)[1]
-            rows.append({**extra, "segment": k, "axis": a, "n": n, "flights": len(np.unique(flight[m])),
-                             "phase_lo": k / segments, "phase_hi": (k + 1) / segments,
-                             "dip": dip, "p_raw": p_raw, "dip_detrended": dip_d, "p_detrended": p_d, "p_aero": p_a,
-                             "bic_k": bic_k, "delta_bic": dbic, "bic_sep_sigma": bsep, "power_sep_sigma": sep80,
-                             "trend_caveat": bool(detrend and p_raw < alpha and p_d >= alpha)})
+            rows.append(_axis_row(a, k, m, n, sep80, H, A, s, flight, ahead, segments, detrend, detrend_degree,
+                                  alpha, seed))
     per = pd.DataFrame(rows)
 
-    tests = ["raw"] + (["detrended"] if detrend else []) + (["aero"] if A is not None else [])
-    col = {"raw": "p_raw", "detrended": "p_detrended", "aero": "p_aero"}
-    for kk in ks:
-        for name in ("marginal", "conditional"):
-            tests.append(f"{name} k={kk}")
-            col[f"{name} k={kk}"] = f"p_{name}_k{kk}"
-    summ_rows, index = [], []
-    for t in tests:
-        comb = {a: combine(per.loc[per.axis == a, col[t]]) for a in axes}
-        for mth in METHODS:
-            index.append((t, METHOD_NAMES[mth]))
-            summ_rows.append({a: comb[a][mth] for a in axes})
-    summary = pd.DataFrame(summ_rows, index=pd.MultiIndex.from_tuples(index, names=["test", "method"]))
+    summary = _combined(per, axes, detrend, A is not None, ks)
 
     verdict = _verdict(per, summary, axes, alpha, detrend, bic_fraction, verdict_method, aero_src)
     if ks:
@@ -337,6 +300,56 @@ def analyse(logs: list[FlightLog], segments: int = 100, axes=("x", "y", "z"), al
                 "bic_fraction": bic_fraction, "conditional_k": list(ks), "ridge": ridge if ks else None,
                 "guard": guard if ks else None}
     return MultimodalityResult(per, summary, verdict, meta)
+
+
+def _axis_row(a: str, k: int, m: np.ndarray, n: int, sep80: float, H, A, s, flight, ahead, segments: int,
+              detrend: bool, detrend_degree: int, alpha: float, seed: int) -> dict[str, Any]:
+    """One (segment ``k``, axis ``a``) row of the per-segment table: the dip tests of H (raw, detrended),
+    of the aerodynamic force, of H_{t+k} marginal and conditional, and the BIC mixture fit."""
+    j = AXES.index(a)
+    y = H[m, j]
+    dip, p_raw = dip_pvalue(y)
+    yd = detrend_poly(s[m], y, detrend_degree) if detrend else y
+    dip_d, p_d = dip_pvalue(yd) if detrend else (dip, p_raw)
+    if A is not None:
+        ya = A[m, j]
+        ya = detrend_poly(s[m], ya, detrend_degree) if detrend else ya
+        p_a = dip_pvalue(ya)[1]
+    else:
+        p_a = float("nan")
+    bic_k, dbic, bsep = bic_components(yd, seed)
+    extra = {}
+    for kk, (mk, rk) in ahead.items():
+        for name, src in (("marginal", mk), ("conditional", rk)):
+            v = src[m, j]
+            fin = np.isfinite(v)
+            if fin.sum() < 4:
+                extra[f"p_{name}_k{kk}"] = float("nan")
+                continue
+            v = detrend_poly(s[m][fin], v[fin], detrend_degree) if detrend else v[fin]
+            extra[f"p_{name}_k{kk}"] = dip_pvalue(v)[1]
+    return {**extra, "segment": k, "axis": a, "n": n, "flights": len(np.unique(flight[m])),
+            "phase_lo": k / segments, "phase_hi": (k + 1) / segments,
+            "dip": dip, "p_raw": p_raw, "dip_detrended": dip_d, "p_detrended": p_d, "p_aero": p_a,
+            "bic_k": bic_k, "delta_bic": dbic, "bic_sep_sigma": bsep, "power_sep_sigma": sep80,
+            "trend_caveat": bool(detrend and p_raw < alpha and p_d >= alpha)}
+
+
+def _combined(per: pd.DataFrame, axes, detrend: bool, has_aero: bool, ks) -> pd.DataFrame:
+    """Each test's per-segment p-values combined over the segments, per axis and combination method."""
+    tests = ["raw"] + (["detrended"] if detrend else []) + (["aero"] if has_aero else [])
+    col = {"raw": "p_raw", "detrended": "p_detrended", "aero": "p_aero"}
+    for kk in ks:
+        for name in ("marginal", "conditional"):
+            tests.append(f"{name} k={kk}")
+            col[f"{name} k={kk}"] = f"p_{name}_k{kk}"
+    summ_rows, index = [], []
+    for t in tests:
+        comb = {a: combine(per.loc[per.axis == a, col[t]]) for a in axes}
+        for mth in METHODS:
+            index.append((t, METHOD_NAMES[mth]))
+            summ_rows.append({a: comb[a][mth] for a in axes})
+    return pd.DataFrame(summ_rows, index=pd.MultiIndex.from_tuples(index, names=["test", "method"]))
 
 
 def _check_args(logs, segments, axes, alpha, min_flights, verdict_method) -> None:
