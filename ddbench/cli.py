@@ -821,7 +821,7 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
         summ = run_matrix(cfg, out, executor=executor, workers=workers, resume=resume, address=address,
                           cache=cache, log=_log, progress_factory=factory, debug=_STATE["debug"], lockstep=lockstep,
                           threads=threads)
-    from ddbench.report.tables import make_tables
+    from ddbench.report.run_tables import make_tables
 
     tables = make_tables(out, "md")
     summ["tables"] = tables
@@ -880,7 +880,7 @@ def report_tables(directory: Path = typer.Argument(...), fmt: str = typer.Option
                   as_json: bool = typer.Option(False, "--json")) -> None:
     """Paper-shaped tables: mean ± 95% two-level bootstrap CI, best in bold, paired test vs the reference
     (Holm-corrected), crashes."""
-    from ddbench.report.tables import make_tables
+    from ddbench.report.run_tables import make_tables
 
     if fmt not in ("md", "latex", "csv"):
         raise UserError(f"--format: expected md, latex or csv (got {fmt!r})")

@@ -104,7 +104,8 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
     from ddbench.eval.matrix import run_matrix
     from ddbench.eval.task import load_task
     from ddbench.report.html import write_html
-    from ddbench.report.tables import FORMATS, build_tables, make_tables
+    from ddbench.report.run_tables import make_tables
+    from ddbench.report.tables import FORMATS, build_tables
     from ddbench.resumable import Stages
 
     out = Path(out)
@@ -211,7 +212,8 @@ def _tuning(paper_sim, out: Path, stages, tiny: bool, workers: int, cache, log, 
     """Stage ``tune``: every :data:`TUNED` method's gains tuned with the same flight budget on paper-sim's
     training primitives (resumable Optuna studies); stage ``tuned-gains``: paper vs tuned gains."""
     from ddbench.eval.matrix import run_matrix
-    from ddbench.report.tables import FORMATS, make_tables
+    from ddbench.report.run_tables import make_tables
+    from ddbench.report.tables import FORMATS
     from ddbench.tune import tune
 
     budget, flights = (1, 1) if tiny else (TUNE_BUDGET, TUNE_FLIGHTS)

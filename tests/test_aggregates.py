@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from ddbench.report.aggregates import aggregate_block, flight_scores
-from ddbench.report.tables import make_tables
+from ddbench.report.run_tables import make_tables
 
 CELLS = [("double_infinity", 0.4, 0.35, "none"), ("double_infinity", 0.8, 0.5, "none"),
          ("hover", 0.4, np.nan, "fan")]

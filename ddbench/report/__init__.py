@@ -2,10 +2,10 @@
 Holm-corrected: :mod:`ddbench.report.protocol`) and figures."""
 
 from ddbench.report.figures import make_figures
+from ddbench.report.run_tables import make_tables
 from ddbench.report.tables import (
                                    TableData,
                                    adaptation_table,
-                                   make_tables,
                                    prediction_table,
                                    render,
                                    tracking_table,
