@@ -148,7 +148,7 @@ def few_step_bench(checkpoint: str, data: str, repeats: int = 10, backend: str |
     latency at B = 1, RMSE and energy score (N)."""
     from ddbench.data.dataset import SequenceDataset
     from ddbench.errors import UserError
-    from ddbench.models.base import load_checkpoint
+    from ddbench.models.checkpoint import load_checkpoint
     from ddbench.models.ddpm.bench import few_step_curve
 
     _threads1()

@@ -250,7 +250,7 @@ def _fly_model(spec, model: str | None, checkpoint: Path | None, backend: str | 
                adapt: str, adapt_basis: str):
     """The model ``fly`` flies (None without ``--checkpoint``): loaded, checked, on its device, and wrapped for
     online adaptation when ``--adapt`` asks; every bad option is a one-line UserError."""
-    from ddbench.models.base import load_checkpoint
+    from ddbench.models.checkpoint import load_checkpoint
     from ddbench.models.online import check_adapt, check_adapt_basis
 
     if model is not None and checkpoint is None:
@@ -1011,7 +1011,7 @@ def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repe
             files.append(str(density_figure(flights, sgm, segments, out / f"density-seg{sgm}.png")))
         if models:
             from ddbench.analysis.figures import segment_model_samples, tsne_figure
-            from ddbench.models.base import load_checkpoint
+            from ddbench.models.checkpoint import load_checkpoint
 
             loaded = {}
             for ck in models:

@@ -300,7 +300,7 @@ def _multimodality(out: Path, tiny: bool, cache, log, tsne_models: dict[str, Pat
     from ddbench.data.collect import PRESETS, CollectSpec, collect
     from ddbench.data.flightlog import load_logs
     from ddbench.eval.matrix import default_cache
-    from ddbench.models.base import load_checkpoint
+    from ddbench.models.checkpoint import load_checkpoint
 
     cache = Path(cache) if cache is not None else default_cache()
     base = dict(PRESETS["multimodal-infinity"])

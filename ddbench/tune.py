@@ -331,7 +331,7 @@ def _study_inputs(task, method: str, budget: int, flights: int | None, cache, lo
     from ddbench.data.collect import resolve_spec
     from ddbench.eval.matrix import build_controller, default_cache
     from ddbench.eval.task import TaskConfig, load_task
-    from ddbench.models.base import load_checkpoint
+    from ddbench.models.checkpoint import load_checkpoint
 
     if int(budget) < 1:
         raise UserError(f"--budget: expected a positive number of flights, got {budget}")

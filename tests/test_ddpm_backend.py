@@ -131,7 +131,7 @@ def test_backend_is_recorded_in_the_checkpoint_provenance(tmp_path):
     assert {k: prov["backend"][k] for k in ("requested", "backend", "sampler", "training", "isa")} == {
         "requested": "auto", "backend": "native", "sampler": "native", "training": "native", "isa": "native"}
     assert prov["backend"]["isa_flags"] == "-march=native" and prov["backend"]["cpu"]   # the build that ran
-    from ddbench.models.base import load_checkpoint
+    from ddbench.models.checkpoint import load_checkpoint
     from ddbench.provenance import backend_of
 
     assert backend_of(load_checkpoint(tmp_path / "ck", backend="eager"))["backend"] == "eager"   # --backend

@@ -15,7 +15,7 @@ from ddbench import registry
 from ddbench.cli import app, main
 from ddbench.device import resolve_device
 from ddbench.errors import UserError
-from ddbench.models.base import load_checkpoint
+from ddbench.models.checkpoint import load_checkpoint
 
 NO_GPU = not torch.cuda.is_available()
 

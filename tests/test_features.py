@@ -12,7 +12,7 @@ from synthetic import synthetic_logs
 from ddbench.data.dataset import SequenceDataset
 from ddbench.data.features import FeatureSpec, feature_matrix
 from ddbench.errors import DataError, UserError
-from ddbench.models.base import load_checkpoint
+from ddbench.models.checkpoint import load_checkpoint
 from ddbench.train import build_model
 
 

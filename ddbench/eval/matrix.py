@@ -294,7 +294,7 @@ def build_controller(controller: str, gains: str = "spec", params: dict[str, Any
 def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
     """Fly every trial of one cell in lockstep; one record per trial. Never raises for a failed flight."""
     from ddbench.eval.closed_loop import FlightSpec, fly
-    from ddbench.models.base import load_checkpoint
+    from ddbench.models.checkpoint import load_checkpoint
     from ddbench.sim.feasibility import trial_feasibility
 
     cell, method = job["cell"], job["method"]
@@ -418,7 +418,7 @@ def score_prediction(job: dict[str, Any]) -> list[dict[str, Any]]:
     only (``evaluate_model`` seeds each flight's draws), not on which worker runs the job."""
     from ddbench.data.flightlog import load_logs
     from ddbench.eval.prediction import evaluate_model
-    from ddbench.models.base import load_checkpoint
+    from ddbench.models.checkpoint import load_checkpoint
 
     model = load_checkpoint(job["checkpoint"])
     shared = len(job["stands_for"]) > 1

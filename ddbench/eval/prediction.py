@@ -49,7 +49,8 @@ import pandas as pd
 from ddbench.data.dataset import windows
 from ddbench.data.flightlog import FlightLog, load_logs
 from ddbench.errors import DataError, UserError
-from ddbench.models.base import ResidualModel, load_checkpoint, read_model_json
+from ddbench.models.base import ResidualModel, read_model_json
+from ddbench.models.checkpoint import load_checkpoint
 
 
 def energy_score(samples: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -288,15 +288,12 @@ def read_model_json(directory: Path) -> dict[str, Any]:
     return meta
 
 
-def load_checkpoint(path: str | Path, backend: str | None = None) -> ResidualModel:
-    """Load any registered model's checkpoint directory (``backend``: see :meth:`ResidualModel.load`)."""
+def load_registered(path: str | Path, backend: str | None = None) -> ResidualModel:
+    """Load the checkpoint directory of a registered model class (``backend``: see
+    :meth:`ResidualModel.load`); a linear-head checkpoint is :func:`ddbench.models.checkpoint.load_checkpoint`'s."""
     from ddbench import registry
 
     meta = read_model_json(Path(path))
-    if meta.get("linear_head"):
-        from ddbench.models.linear_head import LinearHead
-
-        return LinearHead.load(path, backend=backend)
     cls = registry.models.get(meta["model"])
     if backend is None or not cls.has_backend:
         if backend == "native":

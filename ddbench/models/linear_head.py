@@ -23,7 +23,13 @@ from typing import Any
 import numpy as np
 
 from ddbench.io import write_json
-from ddbench.models.base import FitReport, ResidualModel, exposes_features, predicts_leading_steps
+from ddbench.models.base import (
+    FitReport,
+    ResidualModel,
+    exposes_features,
+    load_registered,
+    predicts_leading_steps,
+)
 from ddbench.models.reference import RidgeModel
 from ddbench.types import Context
 
@@ -143,10 +149,8 @@ class LinearHead(ResidualModel):
 
     @classmethod
     def load(cls, path: str | Path, backend: str | None = None) -> LinearHead:
-        from ddbench.models.base import load_checkpoint
-
         directory = Path(path)
-        obj = cls(load_checkpoint(directory / INNER, backend=backend))
+        obj = cls(load_registered(directory / INNER, backend=backend))
         obj.head = RidgeModel.load(directory / HEAD)
         return obj
 
