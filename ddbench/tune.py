@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from ddbench.control.tuned import RESULT_FILE, TRAIN_SEED_FIELD, TUNED_PREFIX, method_gains  # noqa: F401
 from ddbench.errors import UserError
 from ddbench.sim.vehicle import resolve_vehicle
 
@@ -46,7 +47,6 @@ CRASH_PENALTY_M = 10.0
 #: log-uniform range of the factor on each configured gain
 FACTOR_RANGE = (0.25, 4.0)
 STUDY_FILE = "study.journal"
-RESULT_FILE = "tuned_gains.json"
 
 Log = Callable[[str], None]
 
@@ -152,9 +152,9 @@ def evaluate(flights: list[dict[str, Any]], spec, controller: str, preset: str, 
              model=None) -> dict[str, Any]:
     """Fly ``flights`` (entries of ``collect.plan``) with one gain set; flights that differ only in payload
     share a lockstep batch. Returns the objective and per-flight RMSEs."""
+    from ddbench.control.build import build_controller
     from ddbench.data.collect import flight_spec
     from ddbench.eval.closed_loop import fly
-    from ddbench.eval.matrix import build_controller
 
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for f in flights:
@@ -168,51 +168,6 @@ def evaluate(flights: list[dict[str, Any]], spec, controller: str, preset: str, 
             crashed += bool(m["crashed"])
             rmse.append(CRASH_PENALTY_M if m["crashed"] else float(m["rmse_m"]))
     return {"value": float(np.mean(rmse)), "flights": len(rmse), "crashed": crashed}
-
-
-TUNED_PREFIX = "tuned:"
-#: in a ``tuned:PATH``, the training seed of the model flown: each seed's model flies the gains tuned with it
-TRAIN_SEED_FIELD = "{train_seed}"
-
-
-def method_gains(gains: str, controller: str, params: dict[str, Any], where: str,
-                 train_seed: int | None = None) -> tuple[str, dict[str, Any]]:
-    """(gain preset, controller keyword arguments) of a task method. ``gains = "tuned:PATH"`` (PATH a
-    ``tuned_gains.json`` or the ``--out`` folder holding one) flies the tuned gains: the file's preset and
-    params, the method's own params, then the tuned gains; a method param that names a tuned gain is an
-    error. Any other value is a preset name, with the method's params.
-
-    ``train_seed``: the training seed of the model the gains are flown with (None: no model). PATH may
-    hold ``{train_seed}`` (e.g. ``tuned:tune/DM_AC/seed-{train_seed}``, each folder written by
-    ``ddbench tune --train-seed N``), so that every seed's model flies the gains tuned with it; gains
-    tuned with one seed's model (the file records it) flown with another seed's model are an error."""
-    if not gains.startswith(TUNED_PREFIX):
-        return gains, dict(params)
-    import json
-
-    spec = gains[len(TUNED_PREFIX):]
-    if TRAIN_SEED_FIELD in spec:
-        if train_seed is None:
-            raise UserError(f"{where}: {gains}: {TRAIN_SEED_FIELD} needs the training seed the gains are flown at")
-        spec = spec.replace(TRAIN_SEED_FIELD, str(int(train_seed)))
-    path = Path(spec)
-    if path.is_dir():
-        path = path / RESULT_FILE
-    try:
-        tuned = json.loads(path.read_text())
-        preset, tparams, tgains, tctrl = tuned["preset"], tuned["params"], tuned["gains"], tuned["controller"]
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise UserError(f"{where}: {path}: expected a tuned_gains.json written by `ddbench tune` ({err})") from None
-    if tctrl != controller:
-        raise UserError(f"{where}: {path} holds gains of controller '{tctrl}', not '{controller}'")
-    tuned_seed = tuned.get("train_seed")
-    if tuned_seed is not None and train_seed is not None and int(tuned_seed) != int(train_seed):
-        raise UserError(f"{where}: {path} was tuned for training seed {tuned_seed}, not seed {train_seed}; "
-                        f"tune each seed (`ddbench tune --train-seed N`) and name the folders with {TRAIN_SEED_FIELD}")
-    clash = sorted(set(params) & set(tgains))
-    if clash:
-        raise UserError(f"{where}: params {', '.join(clash)} conflict with the tuned gains of {path}")
-    return preset, {**tparams, **params, **tgains}
 
 
 def tuning_train_seed(cfg, method: str, train_seed: int | None) -> int | None:
@@ -328,8 +283,9 @@ def _study_inputs(task, method: str, budget: int, flights: int | None, cache, lo
     """Everything :func:`tune` needs before the study opens; a bad budget, method or controller is a
     one-line UserError."""
     from ddbench import registry
+    from ddbench.control.build import build_controller
     from ddbench.data.collect import resolve_spec
-    from ddbench.eval.matrix import build_controller, default_cache
+    from ddbench.eval.matrix import default_cache
     from ddbench.eval.task import TaskConfig, load_task
     from ddbench.models.checkpoint import load_checkpoint
 

@@ -138,7 +138,7 @@ def test_tune_flies_the_model_as_the_method_queries_it(tmp_path, monkeypatch):
 
     seen = []
     monkeypatch.setattr(T, "_checkpoint", lambda *a: tmp_path / "ckpt")
-    monkeypatch.setattr("ddbench.models.base.load_checkpoint", lambda path: Fake())
+    monkeypatch.setattr("ddbench.models.checkpoint.load_checkpoint", lambda path: Fake())
     monkeypatch.setattr(T, "evaluate", lambda fl, spec, ctrl, preset, gains, model: (
         seen.append(model) or {"value": 1.0, "flights": len(fl), "crashed": 0}))
     extra = """"AC-mean" = { controller = "ac", model = "gp", estimate = { draws = 4, statistic = "mean" } }
@@ -154,13 +154,13 @@ def test_each_training_seed_flies_the_gains_tuned_with_its_model(tmp_path, monke
     gives every seed's model its own gains, and a seed's model flown with another seed's gains is an error.
     A method without a seed-dependent model tuned per seed is flown once per seed, one study each."""
     from ddbench import tune as T
+    from ddbench.control.tuned import method_gains
     from ddbench.errors import UserError
     from ddbench.eval.task import load_task
-    from ddbench.tune import method_gains
 
     asked = []
     monkeypatch.setattr(T, "_checkpoint", lambda cfg, m, cache, log, ts: asked.append(ts) or tmp_path / "ckpt")
-    monkeypatch.setattr("ddbench.models.base.load_checkpoint", lambda path: object())
+    monkeypatch.setattr("ddbench.models.checkpoint.load_checkpoint", lambda path: object())
     monkeypatch.setattr(T, "evaluate", lambda fl, spec, ctrl, preset, gains, model: {
         "value": 1.0 / gains["Lambda"][0], "flights": len(fl), "crashed": 0})
     extra = '"AC" = { controller = "ac", model = "gp" }\n[models.gp]'

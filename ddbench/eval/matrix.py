@@ -34,6 +34,8 @@ import numpy as np
 import pandas as pd
 
 from ddbench import OUTER_RATE_HZ, registry
+from ddbench.control.build import build_controller  # noqa: F401 (a task's controllers; importable from here too)
+from ddbench.control.tuned import method_gains
 from ddbench.errors import UserError
 from ddbench.eval.store import ResultStore
 from ddbench.eval.task import (
@@ -46,7 +48,6 @@ from ddbench.eval.task import (
 )
 from ddbench.io import data_digest, write_json
 from ddbench.provenance import code_hash, config_hash, git_revision, package_versions, provenance
-from ddbench.tune import method_gains
 
 Log = Callable[[str], None]
 
@@ -168,7 +169,7 @@ def method_fly_seeds(ms, cfg: TaskConfig) -> list[int]:
     """The training seeds a method is flown with, once each: every seed for a seed-dependent model or
     for gains tuned per seed (``tuned:…{train_seed}…``, one study per replicate: :mod:`ddbench.tune`),
     else only the first (its records then stand for every seed)."""
-    from ddbench.tune import TRAIN_SEED_FIELD
+    from ddbench.control.tuned import TRAIN_SEED_FIELD
 
     if TRAIN_SEED_FIELD in ms.gains:
         return list(cfg.train_seeds)
@@ -276,21 +277,6 @@ def train_missing(jobs: list[TrainJob], log: Log, workers: int = 1) -> None:
 
 
 # ---- stage 4: one cell -------------------------------------------------------------------------
-def build_controller(controller: str, gains: str = "spec", params: dict[str, Any] | None = None,
-                     has_model: bool = False):
-    from ddbench.signature import construct
-
-    cls = registry.controllers.get(controller)
-    kw = dict(params or {})
-    # offered where the constructor takes them; ``params`` keys must all be accepted.
-    # Ĥ = 0 leaves no gravity term in the paper's law (H holds −m g_v): with no model, add the
-    # nominal m_v g so that "AC without a model" is a meaningful baseline, not a free fall.
-    offered = {"preset": gains, "gravity_feedforward": True if getattr(cls, "uses_model", False) and not has_model
-               else None}
-    offered = {k: v for k, v in offered.items() if k not in kw}
-    return construct(cls, "controller", controller, offered, kw, "parameters")
-
-
 def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
     """Fly every trial of one cell in lockstep; one record per trial. Never raises for a failed flight."""
     from ddbench.eval.closed_loop import FlightSpec, fly

@@ -324,8 +324,8 @@ def _check_method(cfg: TaskConfig, src: str, meth: str, ms: MethodSpec) -> None:
                 raise ConfigError(f"{src}: methods.{meth}.estimate.{k}: model {typ} has no inference "
                                   f"setting {k}; it has {', '.join(keys) or 'none'}")
     if ms.gains.startswith("tuned:"):
+        from ddbench.control.tuned import method_gains
         from ddbench.eval.matrix import method_fly_seeds
-        from ddbench.tune import method_gains
 
         # every training seed the method flies must find its gains (one file, or one per seed)
         for ts in method_fly_seeds(ms, cfg):

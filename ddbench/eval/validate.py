@@ -253,7 +253,7 @@ def check_gains(controller: str, gains: str, label: str = "--gains", src: str = 
                 err: type[UserError] = UserError, params: dict[str, Any] | None = None,
                 has_model: bool = False) -> None:
     """``gains`` is a known preset and the controller is built with it and ``params`` (one line otherwise)."""
-    from ddbench.eval.matrix import build_controller
+    from ddbench.control.build import build_controller
 
     if gains not in GAIN_PRESETS:
         raise _fail(src, label, gains, f"is not a gain preset; expected one of {', '.join(GAIN_PRESETS)}"
