@@ -9,7 +9,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ddbench.errors import UserError
-from ddbench.eval.ladder import insensitive_controllers
 from ddbench.io import write_json, write_text
 from ddbench.report.aggregates import write_aggregates
 from ddbench.report.ci_levels import write_ci_levels
@@ -30,6 +29,9 @@ def make_tables(run_dir: str | Path, fmt: str | Sequence[str] = "md", n_boot: in
     first format, with the verdict section under ``"verdict"`` and the aggregates under
     ``"aggregates"``. ``tables``: the run's :func:`build_tables` with the same ``n_boot`` and
     ``seed``, when the caller has them already."""
+
+    # imported here: eval.ladder imports report.protocol, whose package imports this module
+    from ddbench.eval.ladder import insensitive_controllers
 
     fmts = [fmt] if isinstance(fmt, str) else list(fmt)
     if not fmts:
