@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from ddbench.control.tuned import RESULT_FILE, TRAIN_SEED_FIELD, TUNED_PREFIX, method_gains  # noqa: F401
+from ddbench.control.tuned import RESULT_FILE, method_gains
 from ddbench.errors import UserError
 from ddbench.sim.vehicle import resolve_vehicle
 

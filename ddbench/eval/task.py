@@ -373,13 +373,12 @@ def check_feature_layer(cfg: TaskConfig, mname: str, where: str) -> None:
     """A one-line ConfigError unless task model ``mname`` exposes a feature layer (its class overrides
     ``feature_layer``, or it has a linear head), as ``adapt_basis = "features"`` needs."""
     from ddbench import registry
-    from ddbench.models.base import exposes_features
+    from ddbench.models.base import exposes_features, no_feature_layer
 
     m = cfg.models[mname]
     typ = m.type or mname
     if not (m.linear_head or exposes_features(registry.models.get(typ))):
-        raise ConfigError(f"{where}: model {typ} exposes no feature layer (ridge, sn-dnn, gpt and any model "
-                          "with linear_head = true do); use adapt_basis = \"output\"")
+        raise ConfigError(f"{where}: {no_feature_layer(typ)}")
 
 
 def training_spec(cfg: TaskConfig, mname: str) -> TrainingSpec:

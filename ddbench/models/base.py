@@ -248,6 +248,12 @@ def exposes_features(cls: type) -> bool:
     return getattr(cls, "feature_layer", None) is not ResidualModel.feature_layer
 
 
+def no_feature_layer(name: str) -> str:
+    """The one-line reason ``adapt_basis = "features"`` is refused for model ``name``."""
+    return (f"model {name} exposes no feature layer (ridge, sn-dnn, gpt and any model with linear_head = true "
+            'do); use adapt_basis = "output"')
+
+
 def context_rows(ctx: Context, rows) -> Context:
     """The rows ``rows`` (a slice or index array) of every batched field of ``ctx``."""
     return Context(ctx.cond[rows], ctx.hist_cond[rows], ctx.hist_H[rows], ctx.hist_mask[rows],

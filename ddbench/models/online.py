@@ -153,17 +153,18 @@ class OnlineAdaptedModel:
     one-line UserError (no fallback to ``output``)."""
 
     def __init__(self, model, kind: str, dt: float, mass: float, basis: str = "output", **gains: Any):
-        from ddbench.models.base import exposes_features
+        from ddbench.models.base import exposes_features, no_feature_layer
 
         self.model, self.kind, self.dt, self.mass, self.gains = model, kind, float(dt), float(mass), gains
         self.basis = check_adapt_basis(basis)
         name = getattr(model, "name", type(model).__name__)
         if basis == "features" and not exposes_features(type(model)):
-            raise UserError(f"adapt_basis features: model {name} exposes no feature layer (ridge, sn-dnn, gpt "
-                            "and any model with linear_head = true do); use adapt_basis = \"output\"")
+            raise UserError(f"adapt_basis features: {no_feature_layer(name)}")
+        self.weight = self.mass * GRAVITY
+        self.output_prior = output_basis_prior(self.weight)
         self.adapter: LastLayerAdapter | None = None
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None          # (φ_{t−1}, r_{t−1})
-        LastLayerAdapter(kind, 1, output_basis_prior(mass * GRAVITY), dt, **gains)   # bad gains: before flying
+        self._prev: tuple[np.ndarray, np.ndarray | float] | None = None     # (φ_{t−1}, r_{t−1})
+        LastLayerAdapter(kind, 1, self.output_prior, dt, **gains)          # bad gains: one line, before flying
 
     def __getattr__(self, name):                 # everything else is the wrapped model's
         return getattr(self.model, name)
@@ -177,11 +178,10 @@ class OnlineAdaptedModel:
         m_bar = ctx.m_bar if ctx.m_bar is not None else self.mass
         return ctx.cond[:, u_sl], ctx.cond[:, u_sl] - m_bar * ctx.cond[:, a_sl]
 
-    def _layer(self, ctx: Context, out: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(φ_t, â_0, r_t): the basis, its prior and the part of Ĥ_1 held fixed."""
+    def _layer(self, ctx: Context, out: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | float]:
+        """(φ_t, â_0, r_t): the basis, its prior and the part of Ĥ_1 held fixed (0 for ``output``)."""
         if self.basis == "output":
-            weight = self.mass * GRAVITY
-            return basis(out[:, 0], weight), output_basis_prior(weight), np.zeros_like(out[:, 0])
+            return basis(out[:, 0], self.weight), self.output_prior, 0.0
         phi, W = self.model.feature_layer(ctx)
         return phi, W, out[:, 0] - phi @ W
 
@@ -195,9 +195,10 @@ class OnlineAdaptedModel:
             self._prev = None
         if self._prev is not None:
             phi_prev, r_prev = self._prev
-            self.adapter.update(phi_prev, y_prev - r_prev if self.basis == "features" else y_prev)
+            self.adapter.update(phi_prev, y_prev - r_prev)
         self._prev = (phi, r)
-        if self.basis == "features":
-            return out + self.adapter.predict(phi)[:, None] - (phi @ a0)[:, None]
-        weight = self.mass * GRAVITY
-        return np.stack([self.adapter.predict(basis(out[:, k], weight)) for k in range(out.shape[1])], axis=1)
+        if self.basis == "features":             # Ĥ_j + φ_tᵀ (â − â_0) for every horizon step j
+            return out + self.adapter.predict(phi)[:, None] - (phi @ self.adapter.a0)[:, None]
+        first = self.adapter.predict(phi)
+        return np.stack([first] + [self.adapter.predict(basis(out[:, k], self.weight))
+                                   for k in range(1, out.shape[1])], axis=1)

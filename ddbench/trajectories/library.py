@@ -17,7 +17,7 @@ from ddbench import OUTER_RATE_HZ, registry
 from ddbench.config import load_config
 from ddbench.errors import UserError
 from ddbench.trajectories import primitives
-from ddbench.trajectories.parametric import MIN_START_Z, MIN_Z, WaypointFile  # noqa: F401 (public here too)
+from ddbench.trajectories.parametric import WaypointFile
 from ddbench.trajectories.scaling import (  # noqa: F401
     DEFAULT_SPEED,
     END_STRETCH,
