@@ -1031,7 +1031,7 @@ def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repe
 
 @app.command()
 def calibrate(targets: Path = typer.Argument(..., help="force-statistics TOML (e.g. "
-                                             "ddbench/tasks/calibration/wind-tunnel.toml, or its name)"),
+                                             "tasks/calibration/wind-tunnel.toml, or its name)"),
               out: Path = typer.Option(..., help="folder for calibration.json and calibration.png"),
               workers: int = typer.Option(1, min=1, help="processes flying the calibration flights"),
               as_json: bool = typer.Option(False, "--json")) -> None:

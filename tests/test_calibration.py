@@ -19,7 +19,7 @@ from ddbench.eval import calibrate as cal
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORD = ROOT / "results" / "wind-tunnel" / "calibration.json"
-TARGETS = ROOT / "ddbench" / "tasks" / "calibration" / "wind-tunnel.toml"
+TARGETS = ROOT / "tasks" / "calibration" / "wind-tunnel.toml"
 
 
 def _record() -> dict:

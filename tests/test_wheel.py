@@ -64,9 +64,17 @@ def _tracked(*dirs: str) -> list[str]:
     return sorted(line for line in out.splitlines() if (ROOT / line).is_file())
 
 
+def _setuptools() -> dict:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+
+
 def _package_data_globs() -> list[str]:
-    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    return cfg["tool"]["setuptools"]["package-data"]["ddbench"]
+    return _setuptools()["package-data"]["ddbench"]
+
+
+def _in_wheel(tracked: str) -> str:
+    """The wheel path of a tracked file: the top-level ``tasks/`` installs as ``ddbench/tasks/``."""
+    return "ddbench/" + tracked if tracked.startswith("tasks/") else tracked
 
 
 def _matches(rel: str, pattern: str) -> bool:
@@ -77,8 +85,8 @@ def _matches(rel: str, pattern: str) -> bool:
 def test_every_resource_lookup_is_listed():
     """Every module that locates files relative to itself is in RESOURCES (or explained)."""
     res = _resources()
-    for f in _tracked("ddbench"):
-        if not f.endswith(".py"):
+    for f in _tracked("ddbench", "tasks"):
+        if not f.endswith(".py") or f.startswith("tasks/"):
             continue
         text = (ROOT / f).read_text()
         if "__file__" in text or "resources.files(" in text:
@@ -92,21 +100,30 @@ def test_package_data_covers_every_data_file():
     data = [f for f in _tracked("ddbench", "baselines") if not f.endswith(".py")]
     assert not [f for f in data if f.startswith("baselines/")], "baselines has no package-data globs"
     loaded = {str(p.resolve().relative_to(ROOT)) for ps in _resources().values() for p in ps}
-    assert loaded <= set(data), f"resources the code loads that are not tracked: {sorted(loaded - set(data))}"
+    tasks = _tracked("tasks")
+    assert loaded <= set(data) | set(tasks), \
+        f"resources the code loads that are not tracked: {sorted(loaded - set(data) - set(tasks))}"
     for f in data:
         rel = f.removeprefix("ddbench/")
         assert any(_matches(rel, g) for g in globs), f"{f} is not shipped: no package-data glob matches it"
     for g in globs:
         assert any(_matches(f.removeprefix("ddbench/"), g) for f in data), f"package-data glob {g} matches nothing"
-    assert not list((ROOT / "tasks").glob("*.toml")), \
-        "top-level tasks/*.toml: the built-in tasks live in ddbench/tasks/ (one definition)"
+    for f in tasks:   # the top-level tasks/ is the package ddbench.tasks (pyproject.toml's package-dir)
+        if f.endswith(".py"):
+            continue
+        pkg = "ddbench." + str(Path(f).parent).replace("/", ".")
+        assert _setuptools()["package-dir"].get(pkg) == str(Path(f).parent), f"{f}: {pkg} is not mapped"
+        assert any(fnmatch.fnmatch(Path(f).name, g) for g in _setuptools()["package-data"].get(pkg, [])), \
+            f"{f} is not shipped: no package-data glob of {pkg} matches it"
+    assert not (ROOT / "ddbench" / "tasks").exists(), \
+        "ddbench/tasks/: the built-in tasks live in the top-level tasks/ (one definition)"
 
 
 def test_wheel_holds_every_file_the_code_loads(tmp_path):
     """Build the wheel from the tracked files and compare its file list with the packages' files
     and the resources the code loads (about 2 s)."""
     src = tmp_path / "src"
-    for f in _tracked("ddbench", "baselines") + ["pyproject.toml", "README.md"]:
+    for f in _tracked("ddbench", "baselines", "tasks") + ["pyproject.toml", "README.md"]:
         (src / f).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / f, src / f)
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
@@ -114,11 +131,11 @@ def test_wheel_holds_every_file_the_code_loads(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     (wheel,) = (tmp_path / "dist").glob("ddbench-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    missing = [f for f in _tracked("ddbench", "baselines") if f not in names]
+    missing = [f for f in _tracked("ddbench", "baselines", "tasks") if _in_wheel(f) not in names]
     assert not missing, f"files left out of the wheel: {missing}"
     for mod, paths in _resources().items():
         for p in paths:
-            rel = str(p.resolve().relative_to(ROOT))
+            rel = _in_wheel(str(p.resolve().relative_to(ROOT)))
             assert rel in names, f"{mod} loads {rel}, which the wheel lacks"
     # the built-in tasks are there and the console script and entry points are declared
     assert {f"ddbench/tasks/{n}.toml" for n in ("quick", "paper-sim", "paper-adaptation", "hover-horizon",

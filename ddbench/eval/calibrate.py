@@ -88,7 +88,7 @@ class Start(StrictModel):
 
 
 class ForceTargets(StrictModel):
-    """A force-statistics file (``ddbench/tasks/calibration/*.toml``)."""
+    """A force-statistics file (``tasks/calibration/*.toml``)."""
 
     source: str = Field(description="where the figures come from")
     task: str = Field(description="the task whose vehicle, path, rate, warm-up and winds are calibrated")

@@ -1,4 +1,4 @@
-"""Task files (the built-ins are ``ddbench/tasks/*.toml``, package data, addressed by name): a
+"""Task files (the built-ins are ``tasks/*.toml``, shipped as package data ``ddbench.tasks``, addressed by name): a
 training set, models with presets, methods (controller + model) and the evaluation axes,
 validated by pydantic; every error names the file, the key path and the allowed values.
 
@@ -56,9 +56,10 @@ from ddbench.provenance import config_hash
 
 
 def builtin_tasks_dir() -> Path:
-    """The folder of the built-in task files, ``ddbench/tasks`` (package data, so an installed wheel
-    has it too; the one definition of the built-in tasks)."""
-    return Path(str(resources.files("ddbench") / "tasks"))
+    """The folder of the built-in task files: ``tasks/`` at the top of the source tree, installed as the
+    package data ``ddbench.tasks`` (pyproject.toml maps it, so an installed wheel has it too; the one
+    definition of the built-in tasks)."""
+    return Path(str(resources.files("ddbench.tasks")))
 
 
 def builtin_tasks(matrix_only: bool = True) -> dict[str, Path]:

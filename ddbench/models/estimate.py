@@ -10,7 +10,7 @@ never how it is trained, so the variants of one model share its cached training:
   :attr:`~ddbench.models.base.ResidualModel.inference_keys` (the DDPM: DDPM / DDIM / DPM-Solver++ and
   its number of steps).
 
-The ablations task (``ddbench/tasks/ablations.toml``) flies DM-AC with one draw, DDIM and the mean of
+The ablations task (``tasks/ablations.toml``) flies DM-AC with one draw, DDIM and the mean of
 16 draws on the same trained models.
 """
 
