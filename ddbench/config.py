@@ -101,15 +101,3 @@ def _fields_at(model: type[BaseModel], loc: tuple) -> list[str]:
 def load_config(model: type[M], path: str | Path) -> M:
     """Read and validate a TOML file into ``model``; errors name the file and key path."""
     return validate(model, read_toml(path), str(path))
-
-
-def named_toml_path(name_or_path: str | Path, directory: Path, kind: str, names: list[str]) -> Path:
-    """A built-in ``directory/NAME.toml`` by name, or a TOML file by path; unknown names list the known ones."""
-    s = str(name_or_path)
-    path = Path(s)
-    if not (s.endswith(".toml") or path.is_file()):
-        path = directory / f"{s}.toml"
-        if not path.is_file():
-            raise ConfigError(f"unknown {kind} '{s}'; known {kind}s: {', '.join(names)} "
-                              "(or give a path to a .toml file)")
-    return path

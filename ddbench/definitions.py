@@ -72,24 +72,23 @@ def read_definitions(raw: Any, base_dir: Path, source: str) -> dict[str, Any]:
 def check_definitions(defs: Definitions, source: str) -> None:
     """Each definition builds (one line naming ``define.<kind>.<name>.<key>`` otherwise) and none shadows
     a built-in name."""
-    from ddbench.sim.wind import make_wind, wind_names
-    from ddbench.trajectories import names as trajectory_names
+    from ddbench import registry
+    from ddbench.sim.wind import make_wind
     from ddbench.trajectories.parametric import check_spec
 
-    builtin_traj = set(trajectory_names()) | {"primitives", "complex"}
+    builtin_traj = set(registry.trajectories.names()) | {"primitives", "complex"}
     for name, spec in defs.trajectory.items():
         if name in builtin_traj:
             raise ConfigError(f"{source}: define.trajectory.{name}: shadows a built-in trajectory; choose another name")
         check_spec(spec, f"{source}: define.trajectory.{name}")
-    from ddbench.sim.vehicle import vehicle_from_table, vehicle_names
+    from ddbench.sim.vehicle import vehicle_from_table
 
     for name, spec in defs.vehicle.items():
-        if name in vehicle_names():
+        if name in registry.vehicles:
             raise ConfigError(f"{source}: define.vehicle.{name}: shadows a built-in vehicle; choose another name")
         vehicle_from_table(spec, f"{source}: define.vehicle.{name}")
-    builtin_wind = set(wind_names())
     for name, spec in defs.wind.items():
-        if name in builtin_wind:
+        if name in registry.winds:
             raise ConfigError(f"{source}: define.wind.{name}: shadows a built-in wind; choose another name")
         try:
             make_wind(spec, f"{source}: define.wind.{name}")

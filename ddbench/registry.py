@@ -1,4 +1,14 @@
-"""Registries of named components, filled from Python entry points.
+"""Registries of named components: one :class:`Registry` per kind (models, controllers, trajectories,
+winds, vehicles, scenarios), one mechanism for all of them, and ``ddbench list`` reads them (:mod:`ddbench.catalog`).
+
+A registry's names come from three sources, looked up in this order:
+
+1. **Built-ins** given as data (trajectories, wind presets, vehicle and scenario files): a
+   ``"module:function"`` that returns ``{name: object}``, imported the first time a name is asked for
+   (the registry sits below the modules that define them, so it names them rather than importing them).
+2. Components added at run time with :meth:`Registry.register` (tests, notebooks).
+3. Python **entry points** of the registry's group. ddbench's own models and controllers register
+   through them, in its own pyproject.toml, exactly as a plugin does.
 
 A third-party package adds a model by declaring, in its own pyproject.toml::
 
@@ -18,20 +28,39 @@ validation, ``train``, ``eval``) is a one-line :class:`~ddbench.errors.UserError
 
 from __future__ import annotations
 
+import importlib
 from importlib import metadata
+from pathlib import Path
 from typing import Any, Callable
 
-from ddbench.errors import UserError
+from ddbench.errors import ConfigError, UserError
 
 
 class Registry:
-    def __init__(self, group: str, kind: str):
+    def __init__(self, group: str, kind: str, builtins: str | None = None):
+        """``group``: the entry-point group; ``kind``: the word in messages; ``builtins``: ``"module:function"``
+        returning the built-in ``{name: object}`` (or None: built-ins are entry points too)."""
         self.group = group
         self.kind = kind
+        self._builtins_spec = builtins
+        self._builtins: dict[str, Any] | None = None
         self._eps: dict[str, metadata.EntryPoint] | None = None
         self._runtime: dict[str, Any] = {}
         self._loaded: dict[str, Any] = {}
         self._broken: dict[str, str] = {}
+
+    def builtins(self) -> dict[str, Any]:
+        """The built-in ``{name: object}`` given as data (empty for a registry without them)."""
+        if self._builtins is None:
+            if self._builtins_spec is None:
+                self._builtins = {}
+            else:
+                module, _, func = self._builtins_spec.partition(":")
+                self._builtins = dict(getattr(importlib.import_module(module), func)())
+        return self._builtins
+
+    def is_builtin(self, name: str) -> bool:
+        return name in self.builtins()
 
     def _entry_points(self) -> dict[str, metadata.EntryPoint]:
         if self._eps is None:
@@ -39,9 +68,11 @@ class Registry:
         return self._eps
 
     def names(self) -> list[str]:
-        return sorted(set(self._entry_points()) | set(self._runtime))
+        return sorted(set(self.builtins()) | set(self._entry_points()) | set(self._runtime))
 
     def register(self, name: str, obj: Any) -> Any:
+        if self.is_builtin(name):
+            raise UserError(f"{self.kind} '{name}' is built in: register it under another name")
         self._check_name(name, obj, "register()")
         self._runtime[name] = obj
         self._loaded.pop(name, None)
@@ -75,12 +106,15 @@ class Registry:
         from ddbench.plugins import component_info
 
         obj = self.get(name)
-        return component_info(obj, None if name in self._runtime else self._entry_points().get(name))
+        return component_info(obj, self._entry_points().get(name) if name in self._entry_points()
+                              and not self.is_builtin(name) and name not in self._runtime else None)
 
     def __contains__(self, name: str) -> bool:
-        return name in self._runtime or name in self._entry_points()
+        return name in self.builtins() or name in self._runtime or name in self._entry_points()
 
     def get(self, name: str) -> Any:
+        if name in self.builtins():
+            return self._builtins[name]
         if name in self._runtime:
             return self._runtime[name]
         if name in self._loaded:
@@ -112,11 +146,29 @@ class Registry:
 
 models = Registry("ddbench.models", "model")
 controllers = Registry("ddbench.controllers", "controller")
-trajectories = Registry("ddbench.trajectories", "trajectory")
-winds = Registry("ddbench.winds", "wind")
+#: name -> factory(speed=None, duration=None) -> Trajectory
+trajectories = Registry("ddbench.trajectories", "trajectory", "ddbench.trajectories.library:builtin_trajectories")
+#: name -> a wind spec table, a WindModel, or a callable returning either
+winds = Registry("ddbench.winds", "wind", "ddbench.sim.wind:builtin_winds")
+#: name -> path of a vehicle TOML file
+vehicles = Registry("ddbench.vehicles", "vehicle", "ddbench.sim.vehicle:builtin_vehicles")
+#: name -> path of a scenario TOML file
+scenarios = Registry("ddbench.scenarios", "scenario", "ddbench.sim.scenario:builtin_scenarios")
 
-ALL: dict[str, Registry] = {"models": models, "controllers": controllers,
-                            "trajectories": trajectories, "winds": winds}
+ALL: dict[str, Registry] = {"models": models, "controllers": controllers, "trajectories": trajectories,
+                            "winds": winds, "vehicles": vehicles, "scenarios": scenarios}
+
+
+def toml_path(name_or_path: str | Path, reg: Registry) -> Path:
+    """A registered TOML file (vehicles, scenarios) by name, or a TOML file by path; an unknown name is a
+    ConfigError listing the registered ones."""
+    s = str(name_or_path)
+    if s.endswith(".toml") or Path(s).is_file():
+        return Path(s)
+    if s not in reg:
+        raise ConfigError(f"unknown {reg.kind} '{s}'; known {reg.kind}s: {', '.join(reg.names())} "
+                          "(or give a path to a .toml file)")
+    return Path(reg.get(s))
 
 
 def component(registry: Registry, name: str) -> Callable[[Any], Any]:

@@ -267,3 +267,28 @@ def test_cache_keys_follow_the_code_they_depend_on_not_the_commit(monkeypatch, t
     k1 = matrix.model_key("ddpm", cfg, tmp_path, 0)
     monkeypatch.setattr(matrix, "git_revision", lambda: "another-commit")
     assert matrix.model_key("ddpm", cfg, tmp_path, 0) == k1 and k1["code"]
+
+
+def test_every_kind_is_one_registry_and_a_plugin_vehicle_or_scenario_works_like_a_built_in(tmp_path, capsys):
+    """Issue 35 item 2: six kinds, one mechanism. A vehicle and a scenario added through their entry-point
+    groups load by name, are listed by ``ddbench list``, and a built-in name cannot be taken over."""
+    from ddbench.catalog import listing
+    from ddbench.sim.scenario import load_scenario
+
+    assert set(listing()) == set(registry.ALL) == {"models", "controllers", "trajectories", "winds", "vehicles",
+                                                   "scenarios"}
+    (tmp_path / "heavy.toml").write_text('extends = "iris"\nmass = 2.0\n')
+    (tmp_path / "calm.toml").write_text('wind = "none"\n')
+    mod = write_module(tmp_path, f"VEHICLE = {str(tmp_path / 'heavy.toml')!r}\n"
+                                 f"SCENARIO = {str(tmp_path / 'calm.toml')!r}\n", "files")
+    with entry_points(registry.vehicles, heavy=f"{mod}:VEHICLE"), \
+            entry_points(registry.scenarios, calm=f"{mod}:SCENARIO"):
+        assert load_vehicle("heavy").mass == 2.0 and load_vehicle("iris").mass != 2.0
+        assert load_scenario("calm").name == "calm"
+        main(["list", "vehicles", "--json"])
+        out = json.loads(capsys.readouterr().out)
+        assert "heavy" in out["vehicles"] and "iris" in out["vehicles"]
+    with pytest.raises(UserError, match="built in"):
+        registry.vehicles.register("iris", str(tmp_path / "heavy.toml"))
+    with pytest.raises(ConfigError, match="unknown vehicle 'nosuch'; known vehicles: crazyflie, iris"):
+        load_vehicle("nosuch")

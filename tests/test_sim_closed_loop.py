@@ -4,10 +4,11 @@ import diptest
 import numpy as np
 import pytest
 
+from ddbench import registry
 from ddbench.control.attitude import force_to_attitude
 from ddbench.control.pid import PIDController
 from ddbench.errors import UserError
-from ddbench.sim.scenario import load_scenario, scenario_names
+from ddbench.sim.scenario import load_scenario
 from ddbench.sim.sim import QuadSim
 from ddbench.sim.vehicle import load_vehicle
 from ddbench.types import RefSample
@@ -74,7 +75,7 @@ def test_bad_scenario_file_names_file_and_field(tmp_path):
 
 def test_scenarios_ship_and_errors():
     for n in ("nominal", "multimodal", "windy", "heavy-tailed", "ideal"):
-        assert n in scenario_names()
+        assert n in registry.scenarios.names()
         load_scenario(n)
     assert load_scenario("nominal").motor_health.efficiency == [1.0]
     with pytest.raises(UserError, match="known scenarios"):

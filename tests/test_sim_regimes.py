@@ -4,9 +4,10 @@ it is exact in continuous time (independent of the sampling step), turbulence ri
 import numpy as np
 import pytest
 
+from ddbench import registry
 from ddbench.errors import ConfigError
 from ddbench.sim.regimes import rate_matrix
-from ddbench.sim.wind import PRESETS, dryden_parameters, make_wind, wind_names
+from ddbench.sim.wind import PRESETS, dryden_parameters, make_wind
 
 
 def _regimes(w, B, n, dt, seed0=0):
@@ -28,7 +29,7 @@ def _runs(seq):
 
 def test_dwell_times_and_jumps_match_the_rates():
     """Mean dwell 1/q_i within 10 % and jump probabilities q_ij/q_i within 0.05, over ~12 800 s."""
-    assert "hmm-regimes" in wind_names()
+    assert "hmm-regimes" in registry.winds.names()
     w = make_wind("hmm-regimes")
     Q = rate_matrix(PRESETS["hmm-regimes"]["rates"])
     dt = 0.05

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import scipy.signal
 
+from ddbench import registry
 from ddbench.errors import ConfigError, UserError
-from ddbench.sim.wind import DrydenWind, dryden_parameters, make_wind, wind_names
+from ddbench.sim.wind import DrydenWind, dryden_parameters, make_wind
 
 
 def run(w, B, n, dt, seed0=0, pos=None):
@@ -80,7 +81,7 @@ def test_markov_regimes_switch():
 
 
 def test_names_and_errors():
-    names = wind_names()
+    names = registry.winds.names()
     for n in ("none", "constant-5", "breeze", "gusty", "dryden-light", "dryden-moderate", "fan"):
         assert n in names
         make_wind(n)

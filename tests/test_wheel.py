@@ -47,8 +47,6 @@ def _resources() -> dict[str, list[Path]]:
         "ddbench/accel/train_kernels.py": with_headers(train_kernels.SOURCE),
         "ddbench/accel/build.py": [build.VECMATH],     # GN_MAX_CHANNELS is read from it
         "ddbench/trajectories/library.py": files(library._data_path("complex-a").parent),
-        # the catalog lists vehicles and scenarios from the same folders as vehicle.py/scenario.py
-        "ddbench/catalog.py": files(vehicle.VEHICLE_DIR) + files(scenario.SCENARIO_DIR),
     }
 
 

@@ -209,10 +209,9 @@ def _toml_value(v: Any) -> str:
 
 def write_vehicle(base: str, overrides: dict[str, Any], folder: Path) -> str:
     """A vehicle file that extends ``base`` with ``overrides`` (flat keys); returns its path."""
-    from ddbench.config import named_toml_path
-    from ddbench.sim.vehicle import VEHICLE_DIR, vehicle_names
+    from ddbench import registry
 
-    base_path = named_toml_path(base, VEHICLE_DIR, "vehicle", vehicle_names())
+    base_path = registry.toml_path(base, registry.vehicles)
     text = f"extends = {_toml_value(str(base_path))}\n" + "".join(f"{k} = {_toml_value(v)}\n"
                                                                    for k, v in overrides.items())
     fd, path = tempfile.mkstemp(suffix=".toml", dir=folder)

@@ -341,16 +341,13 @@ def _check_method(cfg: TaskConfig, src: str, meth: str, ms: MethodSpec) -> None:
 def _check_matrix_names(cfg: TaskConfig, src: str) -> None:
     """Every trajectory, wind, scenario, vehicle and method a matrix block names exists."""
     from ddbench import registry
-    from ddbench.catalog import scenario_names
-    from ddbench.sim.wind import wind_names
-    from ddbench.trajectories import names as trajectory_names
 
-    trajs = set(trajectory_names()) | set(cfg.define.trajectory)
-    winds = set(wind_names()) | set(cfg.define.wind)
-    scens = set(scenario_names())
+    trajs = set(registry.trajectories.names()) | set(cfg.define.trajectory)
+    winds = set(registry.winds.names()) | set(cfg.define.wind)
+    scens = set(registry.scenarios.names())
     for i, b in enumerate(cfg.matrix):
         for t in b.trajectories:
-            if t not in trajs and t not in registry.trajectories:
+            if t not in trajs:
                 _fail(src, f"matrix[{i}].trajectories", t, sorted(trajs))
         for w in b.winds:
             if w not in winds and not Path(w).is_file():

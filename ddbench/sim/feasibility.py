@@ -188,11 +188,11 @@ def wind_mean(wind: str | dict) -> np.ndarray:
     """The largest mean air velocity (m/s, (3,)) of a wind preset name or spec table: ``constant`` its
     velocity, ``dryden`` its mean, ``sum`` the sum of its parts, ``hmm`` / ``markov`` the largest of its
     regimes. Other kinds (gusts, sinusoids, fans) raise UserError: they have no single mean."""
-    from ddbench.sim.wind import PRESETS
+    from ddbench import registry
 
-    spec = PRESETS.get(wind) if isinstance(wind, str) else wind
-    if spec is None:
-        raise UserError(f"feasibility: wind {wind!r} is not a preset; give its spec table")
+    spec = registry.winds.get(wind) if isinstance(wind, str) and wind in registry.winds else wind
+    if not isinstance(spec, dict):
+        raise UserError(f"feasibility: wind {wind!r} is not a registered wind table; give its spec table")
     kind = spec.get("type")
     if kind == "constant":
         return np.asarray(spec["velocity"], dtype=float)

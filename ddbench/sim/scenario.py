@@ -23,7 +23,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, NonNegativeFloat, NonNegativeInt, PositiveFloat, model_validator
 
-from ddbench.config import StrictModel, named_toml_path, read_toml, validate
+from ddbench import registry
+from ddbench.config import StrictModel, read_toml, validate
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -137,15 +138,17 @@ class Scenario(StrictModel):
     nominal_mass: PositiveFloat | None = None
 
 
-def scenario_names() -> list[str]:
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+def builtin_scenarios() -> dict[str, Path]:
+    """name -> file of each built-in scenario (``ddbench/scenarios/*.toml``): the built-ins of
+    ``registry.scenarios``."""
+    return {p.stem: p for p in sorted(SCENARIO_DIR.glob("*.toml"))}
 
 
 def load_scenario(name_or_path: str | Path | Scenario = "nominal") -> Scenario:
     """A built-in scenario by name, or a scenario TOML by path (errors name the file and field)."""
     if isinstance(name_or_path, Scenario):
         return name_or_path
-    path = named_toml_path(name_or_path, SCENARIO_DIR, "scenario", scenario_names())
+    path = registry.toml_path(name_or_path, registry.scenarios)
     data = read_toml(path)
     data.setdefault("name", path.stem)
     return validate(Scenario, data, str(path))

@@ -20,8 +20,8 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, PositiveFloat, model_validator
 
-from ddbench import GRAVITY
-from ddbench.config import StrictModel, named_toml_path, read_toml, validate
+from ddbench import GRAVITY, registry
+from ddbench.config import StrictModel, read_toml, validate
 from ddbench.errors import ConfigError
 
 VEHICLE_DIR = Path(__file__).parent / "vehicles"
@@ -246,8 +246,9 @@ class Vehicle(StrictModel):
         })
 
 
-def vehicle_names() -> list[str]:
-    return sorted(p.stem for p in VEHICLE_DIR.glob("*.toml"))
+def builtin_vehicles() -> dict[str, Path]:
+    """name -> file of each built-in vehicle (``sim/vehicles/*.toml``): the built-ins of ``registry.vehicles``."""
+    return {p.stem: p for p in sorted(VEHICLE_DIR.glob("*.toml"))}
 
 
 def load_vehicle(name_or_path: str | Path = "iris") -> Vehicle:
@@ -255,7 +256,7 @@ def load_vehicle(name_or_path: str | Path = "iris") -> Vehicle:
 
     A file may start from another vehicle with ``extends = "<name or path>"``: its top-level keys
     replace the base's (a table such as ``[inner_loop]`` or ``[bem]`` is replaced whole)."""
-    path = named_toml_path(name_or_path, VEHICLE_DIR, "vehicle", vehicle_names())
+    path = registry.toml_path(name_or_path, registry.vehicles)
     return validate(Vehicle, _vehicle_data(path, ()), str(path))
 
 
@@ -284,7 +285,7 @@ def _extended(data: dict, source: str, seen: tuple, here: Path | None = None) ->
     if not isinstance(base, str):
         raise ConfigError(f"{source}: extends: expected a vehicle name or path (string), got {base!r}")
     try:
-        bpath = named_toml_path(base, VEHICLE_DIR, "vehicle", vehicle_names())
+        bpath = registry.toml_path(base, registry.vehicles)
     except ConfigError as err:
         raise ConfigError(f"{source}: extends: {err}") from None
     if bpath.resolve() in seen or bpath.resolve() == here:

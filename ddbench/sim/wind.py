@@ -407,10 +407,9 @@ def tunnel_wind(s: _TunnelSpec) -> WindModel:
     return base
 
 
-def wind_names() -> list[str]:
-    from ddbench import registry
-
-    return sorted(set(PRESETS) | set(registry.winds.names()))
+def builtin_winds() -> dict[str, dict[str, Any]]:
+    """The wind presets by name: the built-ins of ``registry.winds``."""
+    return PRESETS
 
 
 def make_wind(spec: str | dict | WindModel | None, source: str = "wind") -> WindModel:
@@ -420,14 +419,13 @@ def make_wind(spec: str | dict | WindModel | None, source: str = "wind") -> Wind
     if isinstance(spec, WindModel):
         return spec
     if isinstance(spec, str):
-        if spec in PRESETS:
-            return make_wind(PRESETS[spec], f"wind preset '{spec}'")
         from ddbench import registry
 
-        if spec in registry.winds:
-            obj = registry.winds.get(spec)
-            return make_wind(obj() if callable(obj) and not isinstance(obj, dict) else obj, source)
-        raise UserError(f"unknown wind '{spec}'; known winds: {', '.join(wind_names())}")
+        if spec not in registry.winds:
+            raise UserError(f"unknown wind '{spec}'; known winds: {', '.join(registry.winds.names())}")
+        obj = registry.winds.get(spec)
+        src = f"wind preset '{spec}'" if registry.winds.is_builtin(spec) else source
+        return make_wind(obj() if callable(obj) and not isinstance(obj, dict) else obj, src)
     if not isinstance(spec, dict):
         raise ConfigError(f"{source}: expected a wind name or a table with 'type', got {type(spec).__name__}")
     kind = spec.get("type")

@@ -7,6 +7,8 @@ in the same format also works as a name.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
@@ -125,10 +127,6 @@ def get_trajectory(name: str, speed: float | None = None, duration: float | None
         speed = check_speed(speed)
     if duration is not None:
         duration = check_duration(duration)
-    if name in names():
-        if name == "hover":
-            return _builtin(name, None, duration)
-        return _builtin(name, speed, None)
     if name in registry.trajectories:
         traj = registry.trajectories.get(name)(speed=speed, duration=duration)
         if not isinstance(traj, Trajectory):
@@ -137,9 +135,18 @@ def get_trajectory(name: str, speed: float | None = None, duration: float | None
         return traj
     if str(name).endswith(".toml") and Path(name).is_file():
         return from_file(name, speed)
-    known = names() + [n for n in registry.trajectories.names() if n not in names()]
-    raise UserError(f"unknown trajectory '{name}'; known trajectories: {', '.join(known)} "
+    raise UserError(f"unknown trajectory '{name}'; known trajectories: {', '.join(registry.trajectories.names())} "
                     "(or a path to a waypoint .toml file)")
+
+
+def builtin_trajectories() -> dict[str, Callable[..., Trajectory]]:
+    """name -> factory(speed=None, duration=None) of each built-in (:func:`names`): the built-ins of
+    ``registry.trajectories``. ``hover`` takes only the duration, the others only the speed."""
+    return {name: functools.partial(_builtin_factory, name) for name in names()}
+
+
+def _builtin_factory(name: str, speed: float | None = None, duration: float | None = None) -> Trajectory:
+    return _builtin(name, None, duration) if name == "hover" else _builtin(name, speed, None)
 
 
 #: samples per polynomial segment in :func:`peak_acceleration`
