@@ -26,10 +26,11 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import Field
 
-from ddbench.models.torch_util import checkpoint_norm, first_step_rmse, resolve_config
 from ddbench.config import StrictModel
 from ddbench.errors import DataError
+from ddbench.metrics.errors import first_step_rmse
 from ddbench.models.base import FitReport, ResidualModel
+from ddbench.models.torch_util import checkpoint_norm, resolve_config
 from ddbench.types import H_DIM, Context
 
 FORMAT, VERSION = "ddbench-gp", 1

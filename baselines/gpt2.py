@@ -31,9 +31,11 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field
 
+from ddbench.config import StrictModel
+from ddbench.metrics.errors import first_step_rmse
+from ddbench.models.base import FitReport, ResidualModel
 from ddbench.models.torch_util import (
     checkpoint_norm,
-    first_step_rmse,
     load_state_dict,
     load_torch,
     predict_in_chunks,
@@ -42,8 +44,6 @@ from ddbench.models.torch_util import (
     train_loop,
     val_subset,
 )
-from ddbench.config import StrictModel
-from ddbench.models.base import FitReport, ResidualModel
 from ddbench.types import COND_DIM, H_DIM, Context
 
 FORMAT, VERSION = "ddbench-gpt", 1

@@ -86,13 +86,11 @@ LAYER_OF: dict[str, str] = {
     "ddbench.accel": "models",       # the compiled DDPM paths (U-Net, sampler, training tape, flat Adam)
     "ddbench.testing": "models",     # the residual-model contract as checks, and its synthetic data
     "baselines": "models",           # GP, SN-DNN, GPT models; the L1 controller
-    # --- metrics: statistics over records. Only report.protocol (two-level bootstrap CIs, paired tests,
-    # Holm) is a metrics module today: experiment code (eval.ladder, eval.sim_to_real) and analysis use
-    # it, and it reads no table or figure. The per-flight scores (eval.closed_loop.flight_metrics, the
-    # prediction RMSEs of eval.prediction) live inside experiment modules; report.verdict and
-    # report.ci_levels compute statistics *for* a table column and render them, so they stay report; the
-    # dip test (analysis.multimodality, analysis.power) is a study of its own and stays analysis.
-    "ddbench.report.protocol": "metrics",
+    # --- metrics: every RMSE, CI, τ, dip and crash-rate interval (ddbench.metrics, issue 35 item 3); experiment,
+    # report and analysis call it. Its error norms (metrics.errors: pure numpy) are also a model's validation
+    # score during training, so they sit with core, below the models.
+    "ddbench.metrics": "metrics",
+    "ddbench.metrics.errors": "core",
     # --- experiment: tasks, the matrix, executors, the store, training, tuning, pipelines
     "ddbench.eval": "experiment",
     "ddbench.train": "experiment",

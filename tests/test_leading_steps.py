@@ -92,7 +92,7 @@ def _fit_asking(model, data) -> tuple[object, list]:
 def test_training_validates_on_the_first_step_only_with_the_same_rmse():
     """fit's validation RMSE is of the first horizon step; it asks for that step alone (one forward
     pass per window instead of ``horizon``) and gets the RMSE the full rollout gives."""
-    from ddbench.models.torch_util import first_step_rmse
+    from ddbench.metrics.errors import first_step_rmse
 
     data = synthetic_dataset(n_flights=2, steps=120, horizon=8, seed=3)
     m = GPTResidualModel(horizon=8, preset="tiny", steps=30)

@@ -8,9 +8,10 @@ from scipy.stats import combine_pvalues
 
 from ddbench.analysis import figures
 from ddbench.analysis.multimodality import analyse, combine, detrend_poly, write_multimodality_outputs
-from ddbench.analysis.power import dip_power, dip_pvalue, min_detectable_separation
+from ddbench.analysis.power import dip_power, min_detectable_separation
 from ddbench.data.flightlog import FlightLog
 from ddbench.errors import UserError
+from ddbench.metrics.modality import dip_pvalue
 
 RATE = 30.0
 T_PATH = 20.0

@@ -1,4 +1,4 @@
-"""ddbench.report.protocol: statistics of a replicated protocol (training seeds × trials).
+"""ddbench.metrics.stats: statistics of a replicated protocol (training seeds × trials).
 
 Coverage is measured on synthetic two-level data with a known mean: x_{s,t} = μ + a_s + e_{s,t},
 a_s ~ N(0, σ_seed²) shared by the trials of one trained model, e_{s,t} ~ N(0, σ_trial²).
@@ -10,7 +10,8 @@ import pytest
 from scipy import stats
 
 from ddbench.errors import DataError, UserError
-from ddbench.report import protocol as P
+from ddbench.metrics import stats as P
+from ddbench.report.aggregates import performance_profile_figure
 
 S, T = 5, 10
 SEEDS = np.repeat(np.arange(S), T)
@@ -164,8 +165,8 @@ def test_performance_profile_is_a_cdf_and_the_figure_is_written(tmp_path):
     assert P.performance_profile({"x": [0.5, 1.0, 2.0]}, [1.0])[0] == pytest.approx(2 / 3)
     df = pd.concat([pd.DataFrame({"method": m, "tau": taus, "fraction": P.performance_profile(cols, taus)})
                     for m, cols in mats.items()])
-    out = P.performance_profile_figure(df, tmp_path / "profile.png", title="t")
+    out = performance_profile_figure(df, tmp_path / "profile.png", title="t")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in tmp_path.iterdir()] == ["profile.png"]
     with pytest.raises(DataError):
-        P.performance_profile_figure(df.drop(columns="tau"), tmp_path / "bad.png")
+        performance_profile_figure(df.drop(columns="tau"), tmp_path / "bad.png")

@@ -11,13 +11,13 @@ import pytest
 
 from ddbench.data.flightlog import FlightLog
 from ddbench.errors import DataError, UserError
+from ddbench.metrics.stats import hierarchical_ci
 from ddbench.report import (
     make_figures,
     make_tables,
     render,
     tracking_table,
 )
-from ddbench.report.protocol import hierarchical_ci
 from ddbench.report.tables import adaptation_table, crash_table, prediction_table
 
 TRAJ = ["complex_a", "complex_b", "complex_c", "complex_d"]
@@ -101,7 +101,7 @@ def test_paired_test_small_for_clearly_better_large_for_identical():
     twin = rec[rec.method == "DM-AC"].assign(method="TWIN")   # exactly DM-AC's values
     t = tracking_table(pd.concat([rec, twin]), n_boot=N_BOOT)
     col = t.columns[0].key                                    # A: DM-AC clearly best
-    # the table's test is the paired bootstrap (ddbench.report.protocol), Holm-corrected over the table
+    # the table's test is the paired bootstrap (ddbench.metrics.stats), Holm-corrected over the table
     assert t.cells[("GP-AC", col)].p_holm < 0.01 and t.cells[("GP-AC", col)].p <= t.cells[("GP-AC", col)].p_holm
     assert t.cells[("GP-AC", col)].n_pairs == 10
     assert t.cells[("TWIN", col)].p == 1.0                    # all differences zero: no raise

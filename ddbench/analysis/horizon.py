@@ -8,7 +8,7 @@ Per n_reuse:
 
 * ``rmse_m_mean`` over the trials that did **not** crash (a crashed flight's RMS error measures the
   crash, not the tracking), with the 95 % interval ``rmse_m_ci_lo/hi`` of the one statistics module
-  (:func:`ddbench.report.protocol.hierarchical_ci`: the two-level bootstrap over training seeds, then
+  (:func:`ddbench.metrics.stats.hierarchical_ci`: the two-level bootstrap over training seeds, then
   flights, when the records carry ``train_seed``; flights share a trained model, so a Student-t
   interval over flights was too narrow) and ``rmse_m_pm`` its half-width (the larger side);
 * ``crash_rate`` = crashes / trials, with a 95 % Wilson interval ``crash_ci_lo/hi`` (scipy binomtest);
@@ -24,7 +24,7 @@ import pandas as pd
 from scipy import stats
 
 from ddbench.errors import UserError
-from ddbench.report.protocol import hierarchical_ci
+from ddbench.metrics.stats import hierarchical_ci
 
 #: bootstrap resamples per horizon row
 N_BOOT = 4000

@@ -53,10 +53,11 @@ from scipy.stats import combine_pvalues
 from sklearn.mixture import GaussianMixture
 
 from ddbench.analysis.phase import path_phase  # noqa: F401 (importable from here too)
-from ddbench.analysis.power import dip_pvalue, min_detectable_separation
+from ddbench.analysis.power import min_detectable_separation
 from ddbench.data.flightlog import AXES, FlightLog
 from ddbench.errors import UserError
 from ddbench.io import atomic_path, write_text
+from ddbench.metrics.modality import dip_pvalue
 
 METHODS = ("fisher", "stouffer", "tippett")
 METHOD_NAMES = {"fisher": "Fisher", "stouffer": "Stouffer", "tippett": "Tippett"}

@@ -84,6 +84,7 @@ import numpy as np
 import pandas as pd
 
 from ddbench.errors import DataError, UserError
+from ddbench.metrics.errors import rms, vector_rmse
 
 CONDITION_KEYS = ("trajectory", "wind", "payload", "speed")
 UNITS = ("method", "controller")
@@ -172,7 +173,7 @@ def load_side(path: str | Path, role: str, keys: Sequence[str] = CONDITION_KEYS)
 
 
 def _run_side(path: Path, role: str, keys: Sequence[str]) -> Side:
-    from ddbench.report.protocol import infeasible_mask, seed_shared_mask
+    from ddbench.metrics.stats import infeasible_mask, seed_shared_mask
     from ddbench.report.tables import load_run
 
     rec, _, _ = load_run(path)
@@ -239,13 +240,13 @@ def _logs_side(path: Path, role: str, keys: Sequence[str]) -> Side:
             side.no_reference.append((str(f), why))
         pos = log.vec("true_p") if log.has("true_p") else log.vec("p")
         e = np.linalg.norm(pos - log.vec("ref_p"), axis=1)
-        rmse = float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan")
+        rmse = rms(e) if len(e) else float("nan")
         pred = float("nan")
         if log.has("h_hat"):
             hh = log.vec("h_hat")
             ok = np.isfinite(hh).all(axis=1)
             if ok.any():
-                pred = float(np.sqrt(np.mean(np.sum((hh[ok] - log.vec("H")[ok]) ** 2, axis=1))))
+                pred = vector_rmse(hh[ok] - log.vec("H")[ok])
         crashed = bool(log.meta.get("crashed", False))
         rows.append({**lab, "condition": condition_key(lab, keys), "rmse_m": rmse, "pred_rmse_n": pred,
                      "usable": (not crashed) and math.isfinite(rmse), "source": str(f)})

@@ -51,6 +51,7 @@ from ddbench.data.flightlog import FlightLog
 from ddbench.data.residual import same_step_residual, true_residual
 from ddbench.data.spill import StepRows
 from ddbench.errors import UserError
+from ddbench.metrics.errors import rms, vector_rmse
 from ddbench.models.base import predicts_leading_steps
 from ddbench.types import COND_DIM, H_DIM, Context, make_cond
 
@@ -449,10 +450,10 @@ def flight_metrics(log: FlightLog, query_period: float, crashed: bool, crash_tim
     e = p - log.vec("ref_p")
     en = np.linalg.norm(e, axis=1)
     out: dict[str, Any] = {
-        "rmse_m": float(np.sqrt(np.mean(en ** 2))),
-        "rmse_x": float(np.sqrt(np.mean(e[:, 0] ** 2))),
-        "rmse_y": float(np.sqrt(np.mean(e[:, 1] ** 2))),
-        "rmse_z": float(np.sqrt(np.mean(e[:, 2] ** 2))),
+        "rmse_m": rms(en),
+        "rmse_x": rms(e[:, 0]),
+        "rmse_y": rms(e[:, 1]),
+        "rmse_z": rms(e[:, 2]),
         "max_error_m": float(en.max()),
         "crashed": bool(crashed),
         "crash_time": float(crash_time) if crashed else float("nan"),
@@ -464,10 +465,10 @@ def flight_metrics(log: FlightLog, query_period: float, crashed: bool, crash_tim
         hh = log.vec("h_hat")
         ok = np.all(np.isfinite(hh), axis=1)
         d = hh[ok] - log.vec("H")[ok]
-        out["pred_rmse_n"] = float(np.sqrt(np.mean(np.sum(d ** 2, axis=1)))) if ok.any() else float("nan")
+        out["pred_rmse_n"] = vector_rmse(d) if ok.any() else float("nan")
         if log.has("H_oracle") and ok.any():
             dt_ = hh[ok] - log.vec("H_oracle")[ok]
-            out["truth_rmse_n"] = float(np.sqrt(np.mean(np.sum(dt_ ** 2, axis=1))))
+            out["truth_rmse_n"] = vector_rmse(dt_)
         else:
             out["truth_rmse_n"] = float("nan")
         ms = log.df["model_ms"].to_numpy(dtype=float)

@@ -10,7 +10,7 @@ against the period's true residual (``truth_rmse_n``, N), y = mean tracking RMSE
 controller:
 
 * Kendall τ between x and y over the rungs (scipy's τ-b), with a 95 % CI from the one statistics
-  module (:func:`ddbench.report.protocol.unit_bootstrap_ci`: expanded percentile) that resamples the
+  module (:func:`ddbench.metrics.stats.unit_bootstrap_ci`: expanded percentile) that resamples the
   flights, paired across rungs (every rung flies the same path and seed), ``N_BOOT`` times;
 * slope = least-squares dy/dx over the rungs (m per N).
 
@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from ddbench.errors import UserError
-from ddbench.report.protocol import unit_bootstrap_ci
+from ddbench.metrics.stats import kendall_tau, unit_bootstrap_ci
 
 #: τ below this flags a controller model-insensitive
 TAU_MIN = 0.8
@@ -67,13 +67,6 @@ def ladder_rungs(noise: Sequence[float] = DEFAULT_NOISE, delays: Sequence[int] =
         raise UserError(f"ladder: need at least 3 rungs to rank (got {len(rungs)}: "
                         f"{', '.join(r.label for r in rungs) or 'none'})")
     return rungs
-
-
-def kendall_tau(x: np.ndarray, y: np.ndarray) -> float:
-    """Kendall's τ-b of two equal-length vectors (NaN when either is constant)."""
-    from scipy.stats import kendalltau
-
-    return float(kendalltau(x, y).statistic)
 
 
 def sensitivity(df: pd.DataFrame, seed: int = 0, n_boot: int = N_BOOT) -> dict[str, Any]:

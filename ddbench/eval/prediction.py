@@ -49,6 +49,7 @@ import pandas as pd
 from ddbench.data.dataset import windows
 from ddbench.data.flightlog import FlightLog, load_logs
 from ddbench.errors import DataError, UserError
+from ddbench.metrics.errors import rms, vector_rmse
 from ddbench.models.base import ResidualModel, read_model_json
 from ddbench.models.checkpoint import load_checkpoint
 
@@ -209,21 +210,21 @@ def evaluate_model(model: ResidualModel, logs: Sequence[FlightLog], *, n_samples
                 continue
             sk, yk = samp_all[:, :, k - 1], target[idx, k - 1]
             lo_k, hi_k = np.quantile(sk, 0.05, axis=1), np.quantile(sk, 0.95, axis=1)
-            per_step[f"rmse_h{k}"] = float(np.sqrt(np.mean(np.sum((pred[:, k - 1] - target[:, k - 1]) ** 2, axis=1))))
+            per_step[f"rmse_h{k}"] = vector_rmse(pred[:, k - 1] - target[:, k - 1])
             per_step[f"es_h{k}"] = float(energy_score(sk, yk).mean())
             per_step[f"cov90_h{k}"] = float(((yk >= lo_k) & (yk <= hi_k)).mean())
         rows.append({
             "flight": fi, "name": log.meta.get("name", str(fi)), "trajectory": log.meta.get("trajectory", ""),
             "payload": log.meta.get("payload", 0.0), "speed": log.meta.get("speed", np.nan),
-            "pred_rmse_n": float(np.sqrt(np.mean(np.sum((pred[:, 0] - H) ** 2, axis=1)))),
-            **{f"pred_rmse_{a}": float(np.sqrt(np.mean((pred[:, 0, i] - H[:, i]) ** 2))) for i, a in enumerate("xyz")},
-            "mean_rmse_n": float(np.sqrt(np.mean(np.sum((samp.mean(1) - y) ** 2, axis=1)))),
+            "pred_rmse_n": vector_rmse(pred[:, 0] - H),
+            **{f"pred_rmse_{a}": rms(pred[:, 0, i] - H[:, i]) for i, a in enumerate("xyz")},
+            "mean_rmse_n": vector_rmse(samp.mean(1) - y),
             "energy_score": float(energy_score(samp, y).mean()),
             **{f"crps_{a}": float(crps(samp[..., i], y[:, i]).mean()) for i, a in enumerate("xyz")},
             "coverage90": float(((y >= lo) & (y <= hi)).mean()),
             "mmd": float(np.nanmean(mmds)) if np.isfinite(mmds).any() else float("nan"),
-            "zero_rmse_n": float(np.sqrt(np.mean(np.sum(H ** 2, axis=1)))),
-            "trainmean_rmse_n": float(np.sqrt(np.mean(np.sum((H - np.asarray(model.norm.H_mean)) ** 2, axis=1)))),
+            "zero_rmse_n": vector_rmse(H),
+            "trainmean_rmse_n": vector_rmse(H - np.asarray(model.norm.H_mean)),
             **per_step,
             "windows": int(len(w)),
         })

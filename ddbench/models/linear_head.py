@@ -98,7 +98,8 @@ class LinearHead(ResidualModel):
         report = self.inner.fit(res, progress=progress, **kw)
         report.extra = {**report.extra, "linear_head": {"alpha": head.extra["alpha"], "val_rmse": head.val_rmse}}
         if len(data.val):       # the validation score of the whole model, in N (the inner one scored the residual)
-            from ddbench.models.torch_util import first_step_rmse, predict_in_chunks
+            from ddbench.metrics.errors import first_step_rmse
+            from ddbench.models.torch_util import predict_in_chunks
 
             # of the first step only: an autoregressive inner model computes just that (one pass, not horizon)
             pred = predict_in_chunks(lambda ctx: self.predict(ctx, steps=1), data.val, 1024)

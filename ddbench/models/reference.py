@@ -44,8 +44,8 @@ import numpy as np
 
 from ddbench import GRAVITY
 from ddbench.errors import DataError, UserError
+from ddbench.metrics.errors import first_step_rmse
 from ddbench.models.base import FitReport, ResidualModel
-from ddbench.models.torch_util import first_step_rmse
 from ddbench.types import Context
 
 #: Candidate ridge penalties (standardised features and targets, sklearn's ``alpha`` convention).

@@ -40,15 +40,6 @@ def checkpoint_norm(norm):
     return Normaliser.from_dict(norm.to_dict())
 
 
-def first_step_rmse(pred: np.ndarray, target: np.ndarray) -> float:
-    """RMSE (N) of the first horizon step: sqrt(mean over windows of ‖Ĥ_t − H_t‖²), the force-vector
-    norm over the three axes — the definition of ``eval prediction``'s ``pred_rmse_n``, so a model's
-    validation score and its prediction table agree. ``pred`` and ``target`` are (windows, horizon, 3)."""
-    if len(target) == 0:
-        return float("nan")
-    return float(np.sqrt(np.mean(np.sum((pred[:, 0] - target[:, 0]) ** 2, axis=-1))))
-
-
 def predict_in_chunks(fn: Callable[[Any], np.ndarray], split, chunk: int = 4096) -> np.ndarray:
     """Apply ``fn(ctx) -> (b, h, 3)`` to a SequenceSplit in chunks (bounded memory)."""
     outs = [fn(split.context(slice(i, i + chunk))) for i in range(0, len(split), chunk)]

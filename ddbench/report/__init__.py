@@ -1,5 +1,5 @@
 """``ddbench report tables|figures``: paper-shaped tables (two-level bootstrap CIs and paired tests,
-Holm-corrected: :mod:`ddbench.report.protocol`) and figures."""
+Holm-corrected: :mod:`ddbench.metrics.stats`) and figures."""
 
 from ddbench.report.figures import make_figures
 from ddbench.report.run_tables import make_tables

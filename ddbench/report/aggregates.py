@@ -24,7 +24,7 @@ fewer than 25 % of a method's flights (else IQM = +inf, "∞"), the improvement 
 them last (two crashes tie), and a profile never counts them (it saturates at the completion
 rate). Failed flights (status failed) and infeasible draws (max T/W < 1.05) are excluded.
 
-**Statistics** (:mod:`ddbench.report.protocol`, rliable's definitions):
+**Statistics** (:mod:`ddbench.metrics.stats`, rliable's definitions):
 
 * IQM: ``scipy.stats.trim_mean(z, 0.25)`` over all the method's flights of all cells pooled;
 * P(X better than Y): per cell the Mann–Whitney probability that a random flight of X has a lower
@@ -52,7 +52,10 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ddbench.report.protocol import (
+from ddbench.errors import DataError
+from ddbench.io import save_figure
+from ddbench.metrics.stats import (
+    PROFILE_COLUMNS,
     cell_rng,
     column_keys,
     improvement_probability,
@@ -307,8 +310,6 @@ def write_aggregates(run_dir: str | Path, records: pd.DataFrame, task: dict, *, 
     per training-set block of a run (atomic writes); returns the paths written."""
     from ddbench.io import write_json, write_text
     from ddbench.report.blocks import slug, training_blocks
-    from ddbench.report.protocol import performance_profile_figure
-
     run_dir = Path(run_dir)
     name = task.get("name", run_dir.name)
     aggs = [aggregate_block(b.records, b.reference, label=b.label, n_boot=n_boot, seed=seed)
@@ -336,3 +337,31 @@ def aggregates_section(run_dir: str | Path) -> list[str]:
 
 
 __all__ = ["aggregate_block", "aggregates_section", "flight_scores", "write_aggregates"]
+
+
+def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str = "",
+                               xlabel: str = "τ (error / reference mean error)", logx: bool = False) -> Path:
+    """Step plot F(τ) per method from a long table (method, tau, fraction) of :func:`performance_profile`
+    values (``ddbench.report.aggregates.aggregate_block`` builds it); PNG written atomically
+    (matplotlib ``Figure``, no pyplot state, i.e. the Agg canvas). ``logx``: τ on a log axis (ratios
+    spanning decades; τ ≤ 0 is then not drawn)."""
+    missing = [c for c in PROFILE_COLUMNS if c not in df.columns]
+    if missing:
+        raise DataError(f"performance profile table: missing column(s) {', '.join(missing)}")
+    if df.empty:
+        raise DataError("performance profile table: no rows to plot")
+    from matplotlib.figure import Figure
+
+
+    fig = Figure(figsize=(6.0, 4.0), layout="constrained")
+    ax = fig.subplots()
+    for m, g in df.groupby("method", sort=True):
+        g = g.sort_values("tau")
+        ax.step(g["tau"], g["fraction"], where="post", label=str(m))
+    ax.axvline(1.0, color="k", lw=0.8, ls=":")
+    if logx:
+        ax.set_xscale("log")
+    ax.set(xlabel=xlabel, ylabel="fraction of runs with score ≤ τ", ylim=(0.0, 1.02), title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)

@@ -3,7 +3,7 @@
 For every learned-model row (``train_seed_shared`` false) of every table column, the same completed
 flights are summarised twice:
 
-* **seeds, then trials** — :func:`ddbench.report.protocol.hierarchical_ci` with the training seed as
+* **seeds, then trials** — :func:`ddbench.metrics.stats.hierarchical_ci` with the training seed as
   the upper level (what the tables print);
 * **trial-only** — the same flights pooled as if they came from one trained model, so the bootstrap
   resamples flights only (the first wave's interval, which ignores that a new training run gives a
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ddbench.report.protocol import cell_rng, column_keys, hierarchical_ci, markdown_key, seed_shared_mask
+from ddbench.metrics.stats import cell_rng, column_keys, hierarchical_ci, markdown_key, seed_shared_mask
 
 COLUMNS = ("column", "method", "n_seeds", "n_flights", "mean", "width_seeds", "width_trials", "ratio")
 

@@ -20,6 +20,7 @@ from matplotlib.figure import Figure
 from ddbench.data.flightlog import FlightLog
 from ddbench.errors import DataError
 from ddbench.io import save_figure
+from ddbench.metrics.errors import rms
 from ddbench.report.tables import METRIC_NAMES, TableData, build_tables
 
 
@@ -89,7 +90,7 @@ def tracking_plot(log: FlightLog, path: str | Path, title: str = "") -> Path:
     ax_e.plot(t, e, lw=1.2)
     ax_e.set_ylim(bottom=0.0, top=max(1e-3, 1.1 * float(np.max(e))))
     ax_e.set(xlabel="t (s)", ylabel="‖p − p_ref‖ (m)",
-             title=f"position error, RMS {np.sqrt(np.mean(e ** 2)):.3f} m")
+             title=f"position error, RMS {rms(e):.3f} m")
     for ax in (ax_xy, ax_z, ax_e):
         ax.grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
@@ -104,7 +105,7 @@ def error_overlay(logs: list[tuple[str, FlightLog]], path: str | Path, title: st
     for label, log in logs:
         e = position_error(log)
         top = max(top, 1.1 * float(np.nanmax(e)))
-        ax.plot(log.t, e, lw=1, label=f"{label} (RMS {np.sqrt(np.mean(e ** 2)):.3f} m)")
+        ax.plot(log.t, e, lw=1, label=f"{label} (RMS {rms(e):.3f} m)")
     ax.set(xlabel="t (s)", ylabel="‖p − p_ref‖ (m)", title=title)
     ax.set_ylim(bottom=0.0, top=top)
     ax.grid(alpha=0.3)

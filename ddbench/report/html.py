@@ -36,6 +36,7 @@ from ddbench.errors import DataError, UserError
 from ddbench.eval.ladder import insensitive_controllers, load_ladder, summarise
 from ddbench.eval.matrix import flight_replicate
 from ddbench.io import atomic_path, strict_json
+from ddbench.metrics.errors import rms
 from ddbench.report.tables import TableData, build_tables, format_cells, load_run
 from ddbench.report.verdict import (
     DISCRIMINATES,
@@ -105,7 +106,7 @@ def flight_trace(log: FlightLog, max_points: int = MAX_POINTS) -> dict[str, Any]
     meta["sim"] = log.meta.get("sim")
     meta = strict_json(meta)
     return {"t": _round(log.t[idx], 2), "p": _vec(log, pos, idx, 3), "ref": _vec(log, "ref_p", idx, 3),
-            "e": _round(full_e[idx], 4), "rms_e": strict_json(float(np.sqrt(np.mean(full_e ** 2)))), "pos": pos,
+            "e": _round(full_e[idx], 4), "rms_e": strict_json(rms(full_e)), "pos": pos,
             "H": _vec(log, res, idx, 2), "H_source": res, "h_hat": _vec(log, "h_hat", idx, 2), **cmd, "meta": meta}
 
 

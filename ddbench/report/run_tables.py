@@ -30,7 +30,7 @@ def make_tables(run_dir: str | Path, fmt: str | Sequence[str] = "md", n_boot: in
     ``"aggregates"``. ``tables``: the run's :func:`build_tables` with the same ``n_boot`` and
     ``seed``, when the caller has them already."""
 
-    # imported here: eval.ladder imports report.protocol, whose package imports this module
+    # imported here: eval.ladder (experiment layer) sits below report; see docs/architecture.md
     from ddbench.eval.ladder import insensitive_controllers
 
     fmts = [fmt] if isinstance(fmt, str) else list(fmt)

@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import spearmanr
 
-from ddbench.report.protocol import infeasible_mask, seed_shared_mask
+from ddbench.metrics.stats import infeasible_mask, seed_shared_mask
 
 COLUMNS = ("method", "n_seeds", "n_cells", "cell", "n_trials", "spread", "track_lo", "track_hi", "pred_lo",
            "pred_hi", "rho", "n_pairs")

@@ -11,7 +11,7 @@ Input is a task-matrix run directory (``records.parquet``, optional ``prediction
   :mod:`ddbench.report.blocks`).
 * ``"generic"``: rows = methods, columns = every combination of the axes that vary.
 
-Cell statistics (all from :mod:`ddbench.report.protocol`, the one statistics module): the mean over
+Cell statistics (all from :mod:`ddbench.metrics.stats`, the one statistics module): the mean over
 training seeds of the per-seed trial means with its two-level (seeds, then trials) expanded-percentile
 bootstrap CI, crash / failure counts, and the two-sided paired two-level bootstrap p-value of the row
 against the reference method in the same column (paired by training seed and trial), Holm-corrected
@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from ddbench.errors import DataError, UserError
+from ddbench.metrics.stats import wilson_interval
 
 #: the axes a cell of a task matrix varies on (one definition: the tables' columns, the tests' pairing
 #: and the aggregates' cells all read it)
@@ -218,10 +219,10 @@ def _cell_seed(seed: int, row: str, key: str) -> np.random.SeedSequence:
 # ---- table construction -------------------------------------------------------------------------
 def paired_test(x: pd.Series, y: pd.Series, seeded: bool, n_boot: int, rng, both_shared: bool = False):
     """The table's paired test of x against y (Series indexed by the pairing keys, ``train_seed``
-    first when ``seeded``): :func:`ddbench.report.protocol.paired_hierarchical` on the inner join.
+    first when ``seeded``): :func:`ddbench.metrics.stats.paired_hierarchical` on the inner join.
     ``both_shared``: neither row depends on the training seed (each was flown once and its records
     stand for every seed), so one seed's copy is tested, over trials only."""
-    from ddbench.report.protocol import paired_hierarchical
+    from ddbench.metrics.stats import paired_hierarchical
 
     j = pd.concat([x.rename("x"), y.rename("y")], axis=1, join="inner")
     j = j[np.isfinite(j["x"].astype(float)) & np.isfinite(j["y"].astype(float))]
@@ -239,7 +240,7 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
                 footnotes: Sequence[str] = (), exclude_crashed: bool = False) -> TableData:
     """Summarise ``df`` into cells. ``colkey`` gives each row of ``df`` its :class:`Column` key.
 
-    Statistics (:mod:`ddbench.report.protocol`): the mean over training seeds of the per-seed trial
+    Statistics (:mod:`ddbench.metrics.stats`): the mean over training seeds of the per-seed trial
     means with the two-level (seeds, then trials) bootstrap CI when ``train_seed`` varies, the trial
     bootstrap otherwise; the paired two-level bootstrap test against ``reference``, paired by
     (train seed, ``pair_on``); every p of the table Holm-corrected together (``Cell.p_holm``).
@@ -248,7 +249,7 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
     ``feasible == False`` (the drawn vehicle cannot hover), and — with ``exclude_crashed`` (tracking
     tables: the RMSE is over completed flights) — crashed trials.
     """
-    from ddbench.report.protocol import holm
+    from ddbench.metrics.stats import holm
 
     df, row_names, seeded = _flag_rows(df, colkey, rows, reference)
     pair_on = [p for i, p in enumerate(pair_on) if p in df.columns and
@@ -289,7 +290,7 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
 def _flag_rows(df: pd.DataFrame, colkey: pd.Series, rows: str, reference: str | None):
     """(records with their column key ``_col``, row ``_row`` and the ``_failed`` / ``_crashed`` /
     ``_infeasible`` flags, in a canonical order; the row names in table order; whether training seeds vary)."""
-    from ddbench.report.protocol import infeasible_mask
+    from ddbench.metrics.stats import infeasible_mask
 
     df = df.assign(_col=colkey.to_numpy())
     row_names = order_methods(df[rows].astype(str).unique(), reference)
@@ -316,7 +317,7 @@ def _flag_rows(df: pd.DataFrame, colkey: pd.Series, rows: str, reference: str | 
 def _shared_rows(df: pd.DataFrame, seeded: bool) -> set[str]:
     """Rows flown once whose records stand for every training seed (``train_seed_shared``): their copies
     are not independent seeds, so their intervals are over the trials of one copy."""
-    from ddbench.report.protocol import seed_shared_mask
+    from ddbench.metrics.stats import seed_shared_mask
 
     if seeded and "train_seed_shared" in df.columns:
         return {r for r, g in seed_shared_mask(df).groupby(df["_row"]) if g.all()}
@@ -327,7 +328,7 @@ def _cell_statistics(groups, columns: list[Column], row_names: list[str], shared
                      pair_on: list[str], exclude_crashed: bool, n_boot: int, seed: int):
     """(cells, paired values): each (row, column)'s mean and two-level CI over its kept trials, and its
     per-pair means for the paired tests (every seed's copy, so a shared row pairs with seeded rows)."""
-    from ddbench.report.protocol import cell_rng, hierarchical_ci
+    from ddbench.metrics.stats import cell_rng, hierarchical_ci
 
     cells: dict[tuple[str, str], Cell] = {}
     paired: dict[tuple[str, str], pd.Series] = {}
@@ -361,7 +362,7 @@ def _test_against(cells, paired, col: Column, row_names: list[str], reference: s
                   seeded: bool, n_boot: int, seed: int) -> list[Cell]:
     """Column ``col``'s paired tests of every row against ``reference``; sets each cell's p and pair count
     and returns the cells tested (Holm-corrected by the caller, over the whole table)."""
-    from ddbench.report.protocol import cell_rng
+    from ddbench.metrics.stats import cell_rng
 
     if (reference, col.key) not in paired:
         return []
@@ -451,17 +452,6 @@ def tracking_table(records: pd.DataFrame, rows: str = "method", cols: Sequence[s
     return build_table(records, keys, columns, name=name, rows=rows, pair_on=pair_on,
                        title=title or (f"{mname[0].upper() + mname[1:]} ({unit})" if unit else mname),
                        reference=reference, n_boot=n_boot, seed=seed, footnotes=notes, exclude_crashed=True)
-
-
-def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion k/n: (p̂ + z²/2n ± z √(p̂(1−p̂)/n + z²/4n²)) / (1 + z²/n)."""
-    if n <= 0:
-        return float("nan"), float("nan")
-    ph = k / n
-    den = 1.0 + z * z / n
-    centre = (ph + z * z / (2 * n)) / den
-    half = z / den * math.sqrt(ph * (1 - ph) / n + z * z / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def crash_table(table: TableData, *, name: str = "crash-rate", title: str | None = None) -> TableData:

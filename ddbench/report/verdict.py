@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from ddbench.report.protocol import cell_rng, holm
+from ddbench.metrics.stats import cell_rng, holm
 
 ALPHA = 0.05
 #: closed-loop tracking metrics: the ones a ladder-flagged controller cannot rank models by (prediction

@@ -42,9 +42,9 @@ from typing import Any
 import numpy as np
 
 from ddbench.errors import DataError, UserError
+from ddbench.metrics.errors import first_step_rmse
 from ddbench.models.base import construct, exposes_features
 from ddbench.models.checkpoint import load_checkpoint
-from ddbench.models.torch_util import first_step_rmse
 from ddbench.testing.synthetic import synthetic_dataset
 from ddbench.types import Context
 

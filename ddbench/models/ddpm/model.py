@@ -27,12 +27,12 @@ import torch
 
 from ddbench.errors import DataError
 from ddbench.io import atomic_path
+from ddbench.metrics.errors import first_step_rmse
 from ddbench.models.base import FitReport, ResidualModel
 from ddbench.models.ddpm.core import DiffusionCore
 from ddbench.models.ddpm.presets import resolve
 from ddbench.models.ddpm.samplers import check_sampler
 from ddbench.models.ddpm.schedule import trailing_timesteps
-from ddbench.models.torch_util import first_step_rmse
 from ddbench.types import COND_DIM, H_DIM, Context
 
 WEIGHTS = "ddpm_weights.pt"

@@ -1,4 +1,4 @@
-"""Statistics of a replicated protocol: training seeds × trials, many methods, many columns.
+"""Statistics of a replicated protocol (part of :mod:`ddbench.metrics`): training seeds × trials, many methods, many columns.
 
 Records are two-level: a learned method is trained once per **training seed** s = 1..S, and each
 trained model flies T_s **trials** (sensor-noise / draw seeds). Trials of one seed share the trained
@@ -21,9 +21,12 @@ model, so they are not independent replicates of the *method*; the statistics he
 * :func:`unit_bootstrap_ci` — the same expanded-percentile interval for a statistic that is not a mean
   (the model-sensitivity ladder's Kendall τ), resampling independent units (paired flights).
 * :func:`holm` — Holm–Bonferroni step-down adjusted p-values.
+* :func:`kendall_tau` — Kendall's τ-b (the ladder's rank agreement); :func:`wilson_interval` — the
+  score interval of a proportion (crash rates).
 * rliable-style aggregates over a table's columns (Agarwal et al. 2021, "Deep RL at the edge of the
   statistical precipice"): :func:`iqm` (interquartile mean), :func:`improvement_probability` and
-  :func:`performance_profile` with its figure. Their bootstrap, which draws a training seed once for
+  :func:`performance_profile` (its figure: :func:`ddbench.report.aggregates.performance_profile_figure`).
+  Their bootstrap, which draws a training seed once for
   all columns (one trained model flies every column), is :mod:`ddbench.report.aggregates`; the
   tables' cells are :mod:`ddbench.report.tables`. These are the only definitions of each.
 
@@ -34,16 +37,16 @@ input gives NaN, never an exception (bad *arguments* raise :class:`ddbench.error
 
 from __future__ import annotations
 
+import math
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ddbench.errors import DataError, UserError
+from ddbench.errors import UserError
 
 Rng = int | np.random.SeedSequence | np.random.Generator
 _CHUNK = 4_000_000          # max elements of one (boot, seed, trial) index block
@@ -345,30 +348,17 @@ def markdown_key(key: str) -> str:
     return str(key).replace("|", " · ")
 
 
-def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str = "",
-                               xlabel: str = "τ (error / reference mean error)", logx: bool = False) -> Path:
-    """Step plot F(τ) per method from a long table (method, tau, fraction) of :func:`performance_profile`
-    values (``ddbench.report.aggregates.aggregate_block`` builds it); PNG written atomically
-    (matplotlib ``Figure``, no pyplot state, i.e. the Agg canvas). ``logx``: τ on a log axis (ratios
-    spanning decades; τ ≤ 0 is then not drawn)."""
-    missing = [c for c in PROFILE_COLUMNS if c not in df.columns]
-    if missing:
-        raise DataError(f"performance profile table: missing column(s) {', '.join(missing)}")
-    if df.empty:
-        raise DataError("performance profile table: no rows to plot")
-    from matplotlib.figure import Figure
+def kendall_tau(x: np.ndarray, y: np.ndarray) -> float:
+    """Kendall's τ-b of two equal-length vectors (NaN when either is constant)."""
+    return float(stats.kendalltau(x, y).statistic)
 
-    from ddbench.io import save_figure
 
-    fig = Figure(figsize=(6.0, 4.0), layout="constrained")
-    ax = fig.subplots()
-    for m, g in df.groupby("method", sort=True):
-        g = g.sort_values("tau")
-        ax.step(g["tau"], g["fraction"], where="post", label=str(m))
-    ax.axvline(1.0, color="k", lw=0.8, ls=":")
-    if logx:
-        ax.set_xscale("log")
-    ax.set(xlabel=xlabel, ylabel="fraction of runs with score ≤ τ", ylim=(0.0, 1.02), title=title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    return save_figure(fig, path)
+def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion k/n: (p̂ + z²/2n ± z √(p̂(1−p̂)/n + z²/4n²)) / (1 + z²/n)."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    ph = k / n
+    den = 1.0 + z * z / n
+    centre = (ph + z * z / (2 * n)) / den
+    half = z / den * math.sqrt(ph * (1 - ph) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
