@@ -213,6 +213,8 @@ def fit_gp(x, d, cfg: ToyConfig, seed: int):
 def fit_dnn(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
     import torch
 
+    from ddbench.models.training import run_steps
+
     nx, nd = _Robust(x), _Robust(d)
     transform, estimate = treatment(cfg, "dnn")
     fwd, inv = _coords(transform)
@@ -225,12 +227,16 @@ def fit_dnn(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
     X = torch.as_tensor(nx.fwd(x), dtype=torch.float32, device=device)[:, None]
     Y = torch.as_tensor(fwd(nd.fwd(d)), dtype=torch.float32, device=device)[:, None]
     opt = torch.optim.Adam(net.parameters(), lr=cfg.dnn.lr)
-    for _ in range(cfg.dnn.steps):  # full batch: 800 samples
+
+    def step(k: int) -> float:      # full batch: 800 samples
         opt.zero_grad()
         err = net(X) - Y
         loss = torch.mean(err ** 2) if estimate == "mean" else torch.mean(err.abs())
         loss.backward()
         opt.step()
+        return float(loss.detach())
+
+    run_steps(step, cfg.dnn.steps, record_every=cfg.dnn.steps)    # the one training loop (models.training)
     net.eval()
 
     def predict(xq):

@@ -5,7 +5,8 @@ weight files that fail with one-line :class:`DataError` messages. See ``docs/wri
 * :func:`resolve_config` — preset defaults + overrides, validated by a pydantic model;
 * :func:`checkpoint_norm` — the normaliser as a checkpoint restores it (set ``self.norm`` to it);
 * :func:`first_step_rmse`, :func:`predict_in_chunks`, :func:`val_subset` — validation;
-* :func:`torch_generator`, :func:`train_loop` — seeded, resumable Adam(W) training;
+* :func:`torch_generator`, :func:`train_loop` — seeded, resumable Adam(W) training (on the one
+  loop, :func:`ddbench.models.training.run_steps`);
 * :func:`save_torch`, :func:`load_torch`, :func:`load_state_dict` — weight files.
 """
 
@@ -70,10 +71,12 @@ def train_loop(model: str, preset: str, *, params, step_fn: Callable[[np.ndarray
                val_fn: Callable[[], float] | None = None, val_every: int = 0,
                progress=None, module=None, checkpoint_path: str | Path | None = None,
                checkpoint_every: int = 0, resume: bool = False):
-    """Mini-batch training: Adam(W) with linear warm-up lr·min(1, (k+1)/warmup), optional global
+    """Mini-batch training on the one training loop (:func:`ddbench.models.training.run_steps`, which
+    owns the steps, curve, progress, divergence check and checkpoints): Adam(W) with linear warm-up lr·min(1, (k+1)/warmup), optional global
     grad-norm clip; ``step_fn(idx)`` returns the loss tensor for training rows ``idx``;
     ``after_step()`` runs after each optimiser step (SN-DNN's spectral projection); ``val_fn()``
-    (validation RMSE, N) every ``val_every`` steps and at the end.
+    (validation RMSE, N) every ``val_every`` steps and at the end; the curve also records the EMA
+    training loss every ``steps // 50`` steps; ``progress(step, steps, {"loss", ["val_rmse"]})``.
 
     Resumable: with ``module`` (the nn.Module owning ``params``), ``checkpoint_path`` and
     ``checkpoint_every``, the weights, optimiser, schedule, batch order, RNG states and curve are
@@ -85,33 +88,17 @@ def train_loop(model: str, preset: str, *, params, step_fn: Callable[[np.ndarray
     import torch
 
     from ddbench.models.base import FitReport
+    from ddbench.models.training import run_steps
 
     opt_cls = torch.optim.AdamW if adamw else torch.optim.Adam
     opt = opt_cls(params, lr=lr, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: min(1.0, (k + 1) / warmup) if warmup > 0 else 1.0)
     rng = np.random.default_rng(seed)
-    batch = max(1, min(batch, n_train))
-    curve: list[dict[str, float]] = []
+    batches = _Batches(rng, n_train, max(1, min(batch, n_train)))
     t0 = time.perf_counter()
-    perm, pos = rng.permutation(n_train), 0
-    ema = float("nan")
-    start = 0
-    ck = Path(checkpoint_path) if checkpoint_path is not None and module is not None else None
-    if resume and ck is not None and ck.is_file():
-        st = _read_train_state(ck, model, n_train)
-        module.load_state_dict(st["module"])
-        opt.load_state_dict(st["opt"])
-        sched.load_state_dict(st["sched"])
-        rng.bit_generator.state = st["rng"]
-        torch.set_rng_state(st["torch_rng"])
-        perm, pos, ema, curve, start = st["perm"].numpy(), int(st["pos"]), float(st["ema"]), \
-            list(st["curve"]), int(st["step"])
-    for k in range(start, steps):
-        if pos + batch > n_train:
-            perm, pos = rng.permutation(n_train), 0
-        idx = perm[pos:pos + batch]
-        pos += batch
-        loss = step_fn(idx)
+
+    def step(k: int) -> float:
+        loss = step_fn(batches.next())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if clip:
@@ -120,49 +107,66 @@ def train_loop(model: str, preset: str, *, params, step_fn: Callable[[np.ndarray
         sched.step()
         if after_step is not None:
             after_step()
-        lv = float(loss.detach())
-        ema = lv if not np.isfinite(ema) else 0.95 * ema + 0.05 * lv
-        if not np.isfinite(lv):
-            raise DataError(f"{model}: training diverged (loss {lv}) at step {k}; lower lr or check the data")
-        last = k == steps - 1
-        if val_fn is not None and val_every and ((k + 1) % val_every == 0 or last):
-            curve.append({"step": k + 1, "train_loss": ema, "val_rmse": float(val_fn())})
-        elif (k + 1) % max(1, steps // 50) == 0 or last:
-            curve.append({"step": k + 1, "train_loss": ema})
-        if ck is not None and checkpoint_every and ((k + 1) % checkpoint_every == 0 or last):
-            _write_train_state(ck, {"module": module.state_dict(), "opt": opt.state_dict(),
-                                    "sched": sched.state_dict(), "rng": rng.bit_generator.state,
-                                    "torch_rng": torch.get_rng_state(), "perm": torch.from_numpy(perm), "pos": pos,
-                                    "ema": ema, "curve": curve, "step": k + 1, "n_train": n_train})
-        if progress is not None:
-            progress(k + 1, steps, {"loss": ema, **({"val_rmse": curve[-1]["val_rmse"]}
-                                                   if curve and curve[-1]["step"] == k + 1 and "val_rmse" in curve[-1]
-                                                   else {})})
-    return FitReport(model, preset, steps=steps, train_loss=ema, wall_s=time.perf_counter() - t0, curve=curve)
+        return float(loss.detach())
+
+    ck = None
+    if checkpoint_path is not None and module is not None:
+        ck = _train_state(Path(checkpoint_path), checkpoint_every, model, n_train, module, opt, sched, rng,
+                          batches)
+    run = run_steps(step, steps, train_loss="ema", record_every=max(1, steps // 50),
+                    validate=(lambda k: {"val_rmse": float(val_fn())}) if val_fn is not None else None,
+                    val_every=val_every, progress=progress, info=_loss_info, checkpoint=ck, resume=resume,
+                    diverged=model)
+    return FitReport(model, preset, steps=steps, train_loss=run.loss.ema, wall_s=time.perf_counter() - t0,
+                     curve=run.curve)
 
 
-def _write_train_state(path: Path, state: dict[str, Any]) -> None:
+class _Batches:
+    """Mini-batches of training-row indices, without replacement: a new permutation when the next
+    batch no longer fits in the current one."""
+
+    def __init__(self, rng: np.random.Generator, n: int, batch: int):
+        self.rng, self.n, self.batch = rng, n, batch
+        self.perm, self.pos = rng.permutation(n), 0
+
+    def next(self) -> np.ndarray:
+        if self.pos + self.batch > self.n:
+            self.perm, self.pos = self.rng.permutation(self.n), 0
+        idx = self.perm[self.pos:self.pos + self.batch]
+        self.pos += self.batch
+        return idx
+
+
+def _loss_info(loss, rec) -> dict[str, Any]:
+    """train_loop's progress info: the EMA loss, and the validation RMSE at a validation step."""
+    return {"loss": loss.ema, **({"val_rmse": rec["val_rmse"]} if rec is not None and "val_rmse" in rec else {})}
+
+
+def _train_state(path: Path, every: int, model: str, n_train: int, module, opt, sched, rng, batches):
+    """train_loop's resumable state (:class:`ddbench.models.training.Checkpoint`): weights, optimiser,
+    schedule, batch order and RNG states; refused for another number of training windows."""
     import torch
 
-    from ddbench.io import atomic_path
+    from ddbench.models.training import Checkpoint
 
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    def state() -> dict[str, Any]:
+        return {"module": module.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                "perm": torch.from_numpy(batches.perm), "pos": batches.pos, "n_train": n_train}
 
+    def load_state(st: dict[str, Any]) -> None:
+        if st.get("n_train") != n_train:
+            raise DataError(f"{path}: cannot resume {model} training: saved for {st.get('n_train')} training "
+                            f"windows, this dataset has {n_train} (a different dataset or horizon)")
+        module.load_state_dict(st["module"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        rng.bit_generator.state = st["rng"]
+        torch.set_rng_state(st["torch_rng"])
+        batches.perm, batches.pos = st["perm"].numpy(), int(st["pos"])
 
-def _read_train_state(path: Path, model: str, n_train: int) -> dict[str, Any]:
-    import torch
-
-    try:
-        st = torch.load(path, map_location="cpu", weights_only=True)
-        for key in ("module", "opt", "sched", "rng", "torch_rng", "perm", "pos", "ema", "curve", "step"):
-            st[key]
-    except Exception as err:  # noqa: BLE001 — torch.load raises many types on a bad file
-        raise DataError(f"{path}: cannot resume {model} training ({type(err).__name__}: {err})") from None
-    if st.get("n_train") != n_train:
-        raise DataError(f"{path}: cannot resume {model} training: saved for {st.get('n_train')} training "
-                        f"windows, this dataset has {n_train} (a different dataset or horizon)")
-    return st
+    return Checkpoint(path, every, state, load_state, what=model, before_progress=True,
+                      keys=("module", "opt", "sched", "rng", "torch_rng", "perm", "pos", "ema", "curve", "step"))
 
 
 def val_subset(split, n: int = 512, seed: int = 0):

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -36,12 +35,11 @@ import torch
 
 from ddbench.accel import backend as accel_backend
 from ddbench.accel.flat import FlatAdam, flatten_, is_flat
-from ddbench.accel.gcpause import young_collections_only
 from ddbench.errors import DataError, UserError
-from ddbench.io import atomic_path
 from ddbench.models.ddpm import samplers as S
 from ddbench.models.ddpm.schedule import Schedule
 from ddbench.models.ddpm.unet import MLPDenoiser, TemporalUnet, check_horizon, n_params
+from ddbench.models.training import Checkpoint, run_steps
 
 NETS = ("unet", "mlp")
 
@@ -189,7 +187,9 @@ class DiffusionCore:
             val: tuple[np.ndarray, np.ndarray] | None = None, progress=None, eval_every: int = 0,
             val_metric: Callable[[DiffusionCore], dict] | None = None, checkpoint_every: int | None = None,
             checkpoint_path: str | Path | None = None, resume: bool = False, grad_clip: float = 1.0) -> list[dict]:
-        """Train ``steps`` Adam steps on normalised (cond (N, cond_dim), x (N, horizon, x_dim)).
+        """Train ``steps`` Adam steps on normalised (cond (N, cond_dim), x (N, horizon, x_dim)), on the
+        one training loop (:func:`ddbench.models.training.run_steps`; each step is :meth:`train_step`,
+        native on the backend's training part).
 
         Returns the curve: one record per ``eval_every`` steps (and the last) with ``step``,
         ``train_loss`` (mean since the previous record), ``val_loss`` if ``val`` is given, plus
@@ -211,36 +211,44 @@ class DiffusionCore:
             kernels = train_kernels.load(self.isa)
         opt = FlatAdam(self.net.parameters(), lr=lr, kernels=kernels)   # Adam, clipping and EMA in one pass
         g = torch.Generator().manual_seed(self.seed + 1)
-        curve: list[dict] = []
-        start = 0
-        ck = Path(checkpoint_path) if checkpoint_path is not None else None
-        if resume and ck is not None and ck.is_file():
-            st = self._read_checkpoint(ck)
+        eval_every = int(eval_every) or max(1, steps)
+        N = len(cond_t)
+        ck = None if checkpoint_path is None else self._train_state(Path(checkpoint_path), checkpoint_every, opt, g)
+
+        def step(k: int) -> float:
+            loss = self.train_step(opt, g, cond_t, x_t, N, batch, grad_clip, ema=True)
+            self.steps_done = k
+            return loss
+
+        def validate(k: int) -> dict[str, Any]:
+            rec: dict[str, Any] = {"val_loss": self.val_loss(*val_t)} if val_t is not None else {}
+            if val_metric is not None:
+                rec.update(val_metric(self))
+            return rec
+
+        self.net.train()
+        run = run_steps(step, steps, train_loss="mean", record_every=eval_every, validate=validate,
+                        val_every=eval_every, timed=True, progress=progress, checkpoint=ck, resume=resume,
+                        pause_gc=True)     # no full collections mid-training (accel.gcpause)
+        self.net.eval()
+        return run.curve
+
+    def _train_state(self, path: Path, every: int | None, opt: FlatAdam, g: torch.Generator) -> Checkpoint:
+        """fit's resumable state (:class:`ddbench.models.training.Checkpoint`): the weights, EMA,
+        optimiser and generator; written after the step's progress call."""
+        def load_state(st: dict[str, Any]) -> None:
             self.load_state_dict(st["core"])
             opt.load_state_dict(st["opt"])
             g.set_state(st["gen"])
-            start, curve = int(st["step"]), list(st["curve"])
             if st.get("gens"):
-                raise DataError(f"{ck}: a data-parallel training state (several generators); "
+                raise DataError(f"{path}: a data-parallel training state (several generators); "
                                 "data-parallel training was removed, restart the run")
-        eval_every = int(eval_every) or max(1, steps)
-        N = len(cond_t)
-        ck_every = checkpoint_every if ck is not None else None
-        self.net.train()
-        acc, n_acc, t0 = 0.0, 0, time.perf_counter()
-        with young_collections_only() as gc_tick:     # no full collections mid-training (accel.gcpause)
-            for step in range(start + 1, steps + 1):
-                gc_tick()
-                loss = self.train_step(opt, g, cond_t, x_t, N, batch, grad_clip, ema=True)
-                self.steps_done = step
-                acc += loss
-                n_acc += 1
-                self._after_step(step, steps, eval_every, acc, n_acc, t0, curve, val_t, val_metric, progress,
-                                 ck, ck_every, opt, g)
-                if step % eval_every == 0 or step == steps:
-                    acc, n_acc = 0.0, 0
-        self.net.eval()
-        return curve
+
+        def state() -> dict[str, Any]:
+            return {"core": self.state_dict(), "opt": opt.state_dict(), "gen": g.get_state()}
+
+        return Checkpoint(path, every, state, load_state, keys=("core", "opt", "gen", "step", "curve"), what="ddpm",
+                          before_progress=False)
 
     def train_step(self, opt: FlatAdam, g: torch.Generator, cond_t: torch.Tensor, x_t: torch.Tensor, N: int,
                    batch: int, grad_clip: float, ema: bool = False) -> float:
@@ -255,23 +263,6 @@ class DiffusionCore:
         value = float(loss.detach())
         opt.step(grad_clip or 0.0, self._ema_target(opt.flat) if ema else None)
         return value
-
-    def _after_step(self, step, steps, eval_every, acc, n_acc, t0, curve, val, val_metric, progress, ck,
-                    ck_every, opt, g) -> None:
-        """The bookkeeping after a step: the curve record, progress, checkpoint."""
-        if step % eval_every == 0 or step == steps:
-            rec: dict[str, Any] = {"step": step, "train_loss": acc / n_acc, "wall_s": time.perf_counter() - t0}
-            if val is not None:
-                rec["val_loss"] = self.val_loss(*val)
-            if val_metric is not None:
-                rec.update(val_metric(self))
-            curve.append(rec)
-            if progress is not None:
-                progress(step, steps, rec)
-        elif progress is not None:                  # between records: the running loss, for progress lines
-            progress(step, steps, {"train_loss": acc / n_acc})
-        if ck is not None and ck_every and (step % ck_every == 0 or step == steps):
-            self._write_checkpoint(ck, opt, g, step, curve)
 
     @torch.no_grad()
     def val_loss(self, c: torch.Tensor, x0: torch.Tensor, max_n: int = 4096) -> float:
@@ -375,18 +366,3 @@ class DiffusionCore:
         if not (np.isfinite(cond).all() and np.isfinite(x).all()):
             raise DataError(f"ddpm: NaN or inf in {what} data")
         return torch.from_numpy(cond), torch.from_numpy(np.ascontiguousarray(x))
-
-    def _write_checkpoint(self, path: Path, opt, g, step, curve) -> None:
-        with atomic_path(path) as tmp:
-            torch.save({"core": self.state_dict(), "opt": opt.state_dict(), "gen": g.get_state(),
-                        "step": step, "curve": curve}, tmp)
-
-    @staticmethod
-    def _read_checkpoint(path: Path) -> dict:
-        try:
-            st = torch.load(path, map_location="cpu", weights_only=True)
-            for k in ("core", "opt", "gen", "step", "curve"):
-                st[k]
-            return st
-        except Exception as err:  # noqa: BLE001 — torch.load raises many types on a bad file
-            raise DataError(f"{path}: cannot resume ddpm training ({type(err).__name__}: {err})") from None
