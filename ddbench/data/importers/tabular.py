@@ -211,6 +211,58 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float | Non
     (None: ``logged`` when the mapping has ``[acceleration]``, else ``kalman-rts``). ``target_column``:
     the logged force (N, world, the mapping's frame) returned as ``target`` (:func:`target_columns`).
     ``thrust_model``: a :class:`~ddbench.data.importers.thrust_id.ThrustModel` of the motor commands."""
+    mp = _checked_mapping(path, mapping_file, mass=mass, hover=hover, smoother=smoother,
+                          thrust_model=thrust_model)
+    df = _read_frame(path, fmt)
+    used = _used_columns(mp)
+    tcols = target_columns(path, df, target_column) if target_column is not None else None
+    if tcols is not None:
+        used += [(f"--target-column[{i}]", c) for i, c in enumerate(tcols)]
+    df = _expand_vector_columns(path, df, [c for _, c in used])
+    raw = _numeric_columns(path, mapping_file, df, used)
+    keep = _nan_rows(path, raw, mp.nan, len(df))
+    rows = np.flatnonzero(keep)
+    X = {c: v[keep] for c, v in raw.items()}
+    t_src, grid, rate_hz, rate_source = _time_grid(path, X, mp, rows, len(df), rate_hz)
+    ned = mp.frame == "ned"
+
+    p, v = _world(X, mp.position, ned), _world(X, mp.velocity, ned)
+    a, smoother, smoother_source, smoother_params, a_source = _acceleration(X, mp, ned, smoother, t_src, v)
+    q_src = _attitude(X, mp.attitude)
+    q_src = quat_ned_frd_to_enu_flu(q_src) if ned else q_src
+    omega = _vector(X, mp.angular_rate) if mp.angular_rate else np.zeros((len(t_src), 3))
+    omega = frd_to_flu(omega) if ned else omega
+    motor_src, T, thrust_source = _motors_and_thrust(path, mapping_file, X, mp, rows, mass, thrust_model)
+
+    q = slerp(t_src, q_src, grid)
+    Tg = interp_linear(t_src, T, grid)
+    out: dict[str, Any] = {
+        "t": grid, "p": interp_linear(t_src, p, grid), "v": interp_linear(t_src, v, grid),
+        "a": interp_linear(t_src, a, grid), "q": q, "omega": interp_linear(t_src, omega, grid),
+        "u": thrust_force_world(q, np.stack([np.zeros_like(Tg), np.zeros_like(Tg), Tg], axis=1)),
+    }
+    if motor_src is not None:
+        out["motor"] = interp_linear(t_src, motor_src, grid)
+    target_meta: dict[str, Any] = {}
+    if tcols is not None:
+        f = np.stack([X[c] for c in tcols], axis=1)
+        out["target"] = interp_linear(t_src, ned_to_enu(f) if ned else f, grid)
+        target_meta = {"target_column": target_column, "target_columns": list(tcols),
+                       "target_frame": "world NED -> ENU" if ned else "world ENU"}
+    ref_source = _add_references(out, X, mp, ned, t_src, grid)
+    out["meta"] = {"ref_source": ref_source, "mapping": str(mapping_file), "thrust_source": thrust_source,
+                   "omega_source": "mapping" if mp.angular_rate else "zeros", "a_source": a_source,
+                   "smoother": smoother, "smoother_source": smoother_source, "smoother_params": smoother_params,
+                   "rate_hz": float(rate_hz), "rate_source": rate_source,
+                   "src_rows": len(df),
+                   "rows_dropped": int(len(df) - len(rows)),
+                   "src_rate_hz": float((len(t_src) - 1) / (t_src[-1] - t_src[0])), **target_meta}
+    return [out]
+
+
+def _checked_mapping(path: Path, mapping_file: Path, *, mass: float | None, hover: float | None,
+                     smoother: str | None, thrust_model: Any) -> Mapping:
+    """The mapping of ``mapping_file`` with ``hover`` applied, once the options are checked against it."""
     mp = load_mapping(mapping_file)
     check_smoother(smoother)
     if smoother == "logged" and mp.acceleration is None:
@@ -230,12 +282,12 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float | Non
     if mp.thrust.kind == "normalised" and mp.thrust.hover is not None and mass is None:
         raise UserError(f"{path}: normalised thrust with a hover value needs the vehicle mass: give --mass KG, "
                         f"--vehicle NAME or `mass = …` in mapping {mapping_file.name}")
-    df = _read_frame(path, fmt)
-    used = _used_columns(mp)
-    tcols = target_columns(path, df, target_column) if target_column is not None else None
-    if tcols is not None:
-        used += [(f"--target-column[{i}]", c) for i, c in enumerate(tcols)]
-    df = _expand_vector_columns(path, df, [c for _, c in used])
+    return mp
+
+
+def _numeric_columns(path: Path, mapping_file: Path, df: pd.DataFrame,
+                     used: list[tuple[str, str]]) -> dict[str, np.ndarray]:
+    """Each used column as floats (NaN where a cell is not a number); DataError if missing or not numeric."""
     for key, col in used:
         if col not in df.columns:
             shown = ", ".join(map(str, df.columns[:8])) + (" …" if len(df.columns) > 8 else "")
@@ -249,14 +301,16 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float | Non
         if nonnum and nonnum == int(df[c].notna().sum()):
             raise DataError(f"{path}: column '{c}' is not numeric (e.g. {df[c].dropna().iloc[0]!r})")
         raw[c] = x
-    keep = _nan_rows(path, raw, mp.nan, len(df))
-    rows = np.flatnonzero(keep)
-    X = {c: v[keep] for c, v in raw.items()}
+    return raw
 
+
+def _time_grid(path: Path, X: dict[str, np.ndarray], mp: Mapping, rows: np.ndarray, n_rows: int,
+               rate_hz: float | None) -> tuple[np.ndarray, np.ndarray, float, str]:
+    """(source times s, uniform grid s, rate Hz, its source); DataError on a gap the dropped rows leave."""
     t_src = X[mp.time.column] * UNITS[mp.time.unit]
     check_increasing(t_src, str(path), mp.time.column, rows)
     gaps = np.flatnonzero(np.diff(t_src) > mp.nan.max_gap_s)
-    if gaps.size and len(rows) < len(df):
+    if gaps.size and len(rows) < n_rows:
         i = gaps[0]
         raise DataError(f"{path}: dropping NaN rows leaves a {t_src[i + 1] - t_src[i]:.3f} s gap after data "
                         f"row {rows[i]} (limit nan.max_gap_s = {mp.nan.max_gap_s} s)")
@@ -266,18 +320,22 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float | Non
                        f"({1e3 / rate_hz:.4g} ms -> {rate_hz:.6g} Hz)")
     else:
         rate_source = "--rate"
-    grid = uniform_grid(t_src[0], t_src[-1], rate_hz)
-    ned = mp.frame == "ned"
+    return t_src, uniform_grid(t_src[0], t_src[-1], rate_hz), rate_hz, rate_source
 
-    def world(spec) -> np.ndarray:
-        v = _vector(X, spec)
-        return ned_to_enu(v) if ned else v
 
-    p, v = world(mp.position), world(mp.velocity)
+def _world(X: dict[str, np.ndarray], spec, ned: bool) -> np.ndarray:
+    """A mapped world vector (n, 3) in SI units, ENU (converted from NED when ``ned``)."""
+    v = _vector(X, spec)
+    return ned_to_enu(v) if ned else v
+
+
+def _acceleration(X: dict[str, np.ndarray], mp: Mapping, ned: bool, smoother: str | None,
+                  t_src: np.ndarray, v: np.ndarray):
+    """(p̈ (n, 3) m/s² ENU, smoother, its source, params, a_source): the mapped columns, or derived from v."""
     smoother_source = "--smoother" if smoother is not None else "default"
     smoother = smoother or ("logged" if mp.acceleration is not None else "kalman-rts")
     if smoother == "logged":
-        a = world(mp.acceleration)
+        a = _world(X, mp.acceleration, ned)
         if mp.acceleration.includes_gravity:
             a = a - np.array([0.0, 0.0, GRAVITY])
         a_source, smoother_params = "mapping [acceleration]", {}
@@ -285,10 +343,13 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float | Non
         d = mp.derive_acceleration or DeriveSpec()
         a, smoother_params, a_source = derive_acceleration(smoother, t_src, v, velocity_std=d.velocity_std,
                                                            jerk_psd=d.jerk_psd)
-    q_src = _attitude(X, mp.attitude)
-    q_src = quat_ned_frd_to_enu_flu(q_src) if ned else q_src
-    omega = _vector(X, mp.angular_rate) if mp.angular_rate else np.zeros((len(t_src), 3))
-    omega = frd_to_flu(omega) if ned else omega
+    return a, smoother, smoother_source, smoother_params, a_source
+
+
+def _motors_and_thrust(path: Path, mapping_file: Path, X: dict[str, np.ndarray], mp: Mapping,
+                       rows: np.ndarray, mass: float | None,
+                       thrust_model: Any) -> tuple[np.ndarray | None, np.ndarray, str]:
+    """(motor commands (n, motors) or None, collective thrust T (n,) N, its source); T < 0 or NaN fails."""
     if mp.motor is not None:
         motor_src = np.stack([X[c] for c in mp.motor.columns], axis=1) * mp.motor.scale
     elif mp.thrust.kind == "motor_polynomial":
@@ -306,39 +367,22 @@ def read_table(path: Path, fmt: str, mapping_file: Path, *, rate_hz: float | Non
     if bad.size:
         raise DataError(f"{path}: thrust conversion gives {bad.size} negative or non-finite values "
                         f"(first at data row {rows[bad[0]]}: {T[bad[0]]:g} N); check {where}")
+    return motor_src, T, thrust_source
 
-    q = slerp(t_src, q_src, grid)
-    Tg = interp_linear(t_src, T, grid)
-    out: dict[str, Any] = {
-        "t": grid, "p": interp_linear(t_src, p, grid), "v": interp_linear(t_src, v, grid),
-        "a": interp_linear(t_src, a, grid), "q": q, "omega": interp_linear(t_src, omega, grid),
-        "u": thrust_force_world(q, np.stack([np.zeros_like(Tg), np.zeros_like(Tg), Tg], axis=1)),
-    }
-    if motor_src is not None:
-        out["motor"] = interp_linear(t_src, motor_src, grid)
-    target_meta: dict[str, Any] = {}
-    if tcols is not None:
-        f = np.stack([X[c] for c in tcols], axis=1)
-        out["target"] = interp_linear(t_src, ned_to_enu(f) if ned else f, grid)
-        target_meta = {"target_column": target_column, "target_columns": list(tcols),
-                       "target_frame": "world NED -> ENU" if ned else "world ENU"}
+
+def _add_references(out: dict[str, Any], X: dict[str, np.ndarray], mp: Mapping, ned: bool,
+                    t_src: np.ndarray, grid: np.ndarray) -> str:
+    """Add the mapping's [reference] ref_p/v/a (m, m/s, m/s², ENU, on ``grid``) to ``out``; return its source."""
     ref_source = "measured (mapping has no [reference])"
     if mp.reference is not None:
         parts = []
         for key, spec in (("ref_p", mp.reference.position), ("ref_v", mp.reference.velocity),
                           ("ref_a", mp.reference.acceleration)):
             if spec is not None:
-                out[key] = interp_linear(t_src, world(spec), grid)
+                out[key] = interp_linear(t_src, _world(X, spec, ned), grid)
                 parts.append(key)
         ref_source = f"mapping [reference] ({', '.join(parts) or 'none'}; others measured)"
-    out["meta"] = {"ref_source": ref_source, "mapping": str(mapping_file), "thrust_source": thrust_source,
-                   "omega_source": "mapping" if mp.angular_rate else "zeros", "a_source": a_source,
-                   "smoother": smoother, "smoother_source": smoother_source, "smoother_params": smoother_params,
-                   "rate_hz": float(rate_hz), "rate_source": rate_source,
-                   "src_rows": len(df),
-                   "rows_dropped": int(len(df) - len(rows)),
-                   "src_rate_hz": float((len(t_src) - 1) / (t_src[-1] - t_src[0])), **target_meta}
-    return [out]
+    return ref_source
 
 
 def target_columns(path: Path, df: pd.DataFrame, spec: str) -> list[str]:
