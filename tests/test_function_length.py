@@ -14,7 +14,6 @@ MAX_LINES = 80
 #: "path:qualified name" -> its length (lines, decorators excluded) when the rule came (session 16)
 LONG_FUNCTIONS = {
     "ddbench/eval/closed_loop.py:fly": 172,
-    "ddbench/sim/sim.py:QuadSim.__init__": 130,
     "ddbench/eval/calibrate.py:calibrate": 111,
 }
 

@@ -67,6 +67,37 @@ from ddbench.types import State
 G_V = np.array([0.0, 0.0, -GRAVITY])
 
 
+def _check_arguments(vehicle, batch, dt: float, outer_hz: float, rotor_isa: str) -> None:
+    """UserError unless QuadSim's vehicle, batch, dt (s), outer_hz (Hz) and rotor_isa are valid."""
+    if not isinstance(vehicle, Vehicle):
+        raise UserError(f"QuadSim: vehicle must be a Vehicle (load_vehicle), got {type(vehicle).__name__}")
+    if int(batch) < 1:
+        raise UserError(f"QuadSim: batch must be >= 1, got {batch}")
+    if not (0 < dt <= 0.01):
+        raise UserError(f"QuadSim: dt must be in (0, 0.01] s, got {dt}")
+    if not (0 < outer_hz <= 1.0 / dt):
+        raise UserError(f"QuadSim: outer_hz must be in (0, 1/dt], got {outer_hz}")
+    from ddbench.accel.build import ISAS
+
+    if rotor_isa not in ISAS:
+        raise UserError(f"QuadSim: rotor_isa must be one of {', '.join(ISAS)}, got {rotor_isa!r}")
+
+
+def _flight_wind(sc: Scenario, wind) -> WindModel:
+    """The wind model flown: the flight's ``wind`` or the scenario's own, plus its gust regimes if any."""
+    # None and "none" (the default of a task cell and of `fly`) fly the scenario's own wind (still air
+    # when it names none); a flight's wind and a scenario's are never both given: one rule for every caller
+    own = wind is None or (isinstance(wind, str) and wind == "none")
+    if not own and sc.wind is not None:     # never drop one silently (ddbench.eval.validate.wind_conflict)
+        raise ConfigError(f"wind: scenario '{sc.name}' brings its own wind; a flight's wind cannot replace it "
+                          f"(give wind \"none\" or a scenario without a wind)")
+    wm = make_wind(sc.wind if own else wind)
+    if sc.gust_regimes is not None:
+        gr = sc.gust_regimes
+        wm = SumWind([wm, MarkovWind([make_wind(r, f"scenario {sc.name}: gust_regimes.regimes.{i}")
+                                      for i, r in enumerate(gr.regimes)], gr.mean_dwell)])
+    return wm
+
 class QuadSim:
     def __init__(self, vehicle: Vehicle, batch: int = 1, *, scenario: Scenario | str = "nominal",
                  wind: WindModel | str | dict | None = None, payload_kg: float | np.ndarray = 0.0,
@@ -74,18 +105,7 @@ class QuadSim:
                  dt: float = 0.002, outer_hz: float = OUTER_RATE_HZ,
                  payload_events: Sequence[tuple[float, float]] = (), native_rotor: bool = True,
                  native_period: bool = True, rotor_isa: str = "native"):
-        if not isinstance(vehicle, Vehicle):
-            raise UserError(f"QuadSim: vehicle must be a Vehicle (load_vehicle), got {type(vehicle).__name__}")
-        if int(batch) < 1:
-            raise UserError(f"QuadSim: batch must be >= 1, got {batch}")
-        if not (0 < dt <= 0.01):
-            raise UserError(f"QuadSim: dt must be in (0, 0.01] s, got {dt}")
-        if not (0 < outer_hz <= 1.0 / dt):
-            raise UserError(f"QuadSim: outer_hz must be in (0, 1/dt], got {outer_hz}")
-        from ddbench.accel.build import ISAS
-
-        if rotor_isa not in ISAS:
-            raise UserError(f"QuadSim: rotor_isa must be one of {', '.join(ISAS)}, got {rotor_isa!r}")
+        _check_arguments(vehicle, batch, dt, outer_hz, rotor_isa)
         self._rotor_isa = rotor_isa
         B = self.batch = int(batch)
         self.vehicle = vehicle
@@ -99,29 +119,34 @@ class QuadSim:
         self.seeds = seeds
         rng_flight, rng_wind, rng_sens, rng_imp, rng_hidden, rng_aero = trial_streams(seeds)
 
-        # ---- per-flight draws ------------------------------------------------------------
+        # ---- per-flight draws, wind -------------------------------------------------------
         sc = self.scenario
         self.motor_efficiency, self.density_scale = draw_thrust_scales(sc, rng_flight)
         scale0 = self.motor_efficiency * self.density_scale
-
-        # ---- wind --------------------------------------------------------------------------
-        # None and "none" (the default of a task cell and of `fly`) fly the scenario's own wind (still air
-        # when it names none); a flight's wind and a scenario's are never both given: one rule for every caller
-        own = wind is None or (isinstance(wind, str) and wind == "none")
-        if not own and sc.wind is not None:     # never drop one silently (ddbench.eval.validate.wind_conflict)
-            raise ConfigError(f"wind: scenario '{sc.name}' brings its own wind; a flight's wind cannot replace it "
-                              f"(give wind \"none\" or a scenario without a wind)")
-        wm = make_wind(sc.wind if own else wind)
-        if sc.gust_regimes is not None:
-            gr = sc.gust_regimes
-            wm = SumWind([wm, MarkovWind([make_wind(r, f"scenario {sc.name}: gust_regimes.regimes.{i}")
-                                          for i, r in enumerate(gr.regimes)], gr.mean_dwell)])
-        self.wind = wm
+        self.wind = _flight_wind(sc, wind)
         self.wind.reset(rng_wind, self.dt)
 
-        # ---- MuJoCo --------------------------------------------------------------------------
-        self.payload = PayloadSchedule(vehicle.mass, payload_kg, B, payload_events)
+        # ---- MuJoCo, step state and stages, bookkeeping ---------------------------------------
+        self._build_mujoco(payload_kg, payload_events, p0, yaw0, rng_hidden)
+        self._build_stages(scale0, rng_flight, rng_sens, rng_imp, rng_hidden, rng_aero)
+        self._init_bookkeeping()
+
+        # ---- the step plan (.plan) --------------------------------------------------------------
+        self._native_rotor, self._native_period = bool(native_rotor), bool(native_period)
         cable = sc.cable_payload
+        self._blocked_period = None if cable is None else (
+            f"scenario {sc.name}: cable_payload adds a ball joint (nq = {self.model.nq}); "
+            "the C period callback handles the vehicle's free joint only")
+        #: periods that ran step by step although the plan runs them in C, by reason (payload event, crash)
+        self.period_fallbacks: dict[str, int] = {}
+        self._plan: StepPlan | None = None
+        self._replan(warn=True)
+        self._est = self.sensors.measure(self._truth_state(np.zeros((B, 3))))
+
+    def _build_mujoco(self, payload_kg, payload_events, p0, yaw0, rng_hidden) -> None:
+        """The payload schedule, the MuJoCo model and batch (bound arrays) and the initial pose (m, rad)."""
+        B, vehicle, cable = self.batch, self.vehicle, self.scenario.cable_payload
+        self.payload = PayloadSchedule(vehicle.mass, payload_kg, B, payload_events)
         self.model = build_model(vehicle, self.dt, cable)
         self._mj = mujoco.batch.Batch(self.model, B, nthread=1, persistent=True)
         self._qpos = self._mj.bind("qpos")
@@ -152,7 +177,10 @@ class QuadSim:
         self._xfrc_body = (self._xfrc[:, 1, :3], self._xfrc[:, 1, 3:])     # the vehicle's force, torque rows
         self._sums = (np.zeros((B, 3)), np.zeros((B, 3)))                 # F_thrust, F_other over a period
 
-        # ---- step state and stages -------------------------------------------------------------
+    def _build_stages(self, scale0, rng_flight, rng_sens, rng_imp, rng_hidden, rng_aero) -> None:
+        """The step state at hover (rotor speeds, rad/s), the physics stages in order, and the sensors."""
+        B, vehicle, sc = self.batch, self.vehicle, self.scenario
+        cable = sc.cable_payload
         st = self.state = StepState(B, vehicle.n_rotors, self.dt)
         self._sync_state()
         self.cable_mass = float(cable.mass) if cable is not None else 0.0
@@ -175,7 +203,9 @@ class QuadSim:
             s.reset(st, rng_flight)
         self.sensors = Sensors(sc.noise, sc.kalman, self.dt_outer, rng_sens, vehicle.accel_vibration)
 
-        # ---- bookkeeping -------------------------------------------------------------------------
+    def _init_bookkeeping(self) -> None:
+        """Clock (s), crash flags and the per-period force (N) and acceleration records, all zero."""
+        B = self.batch
         self.t = 0.0
         self._n_phys = 0
         self._k_outer = 0
@@ -189,15 +219,6 @@ class QuadSim:
         #: True if the mass changed inside the last outer period (the momentum identity then mixes masses)
         self.mass_changed = False
         self.f_cable = np.zeros((B, 3))
-        self._native_rotor, self._native_period = bool(native_rotor), bool(native_period)
-        self._blocked_period = None if cable is None else (
-            f"scenario {sc.name}: cable_payload adds a ball joint (nq = {self.model.nq}); "
-            "the C period callback handles the vehicle's free joint only")
-        #: periods that ran step by step although the plan runs them in C, by reason (payload event, crash)
-        self.period_fallbacks: dict[str, int] = {}
-        self._plan: StepPlan | None = None
-        self._replan(warn=True)
-        self._est = self.sensors.measure(self._truth_state(np.zeros((B, 3))))
 
     # ---- public API ---------------------------------------------------------------------------------
     @property
