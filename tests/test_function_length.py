@@ -13,7 +13,6 @@ MAX_LINES = 80
 
 #: "path:qualified name" -> its length (lines, decorators excluded) when the rule came (session 16)
 LONG_FUNCTIONS = {
-    "ddbench/eval/closed_loop.py:fly": 172,
     "ddbench/eval/calibrate.py:calibrate": 111,
 }
 

@@ -256,8 +256,6 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     in ms or "measured"; :mod:`ddbench.eval.latency`) applies each model estimate only once it would be
     ready; the logs then hold the applied Ĥ and its age ``latency_steps``, the metrics ``delay_steps``.
     """
-    from ddbench.control.attitude import force_to_attitude
-    from ddbench.sim.sim import QuadSim
     from ddbench.trajectories import get_trajectory
 
     t_wall = time.perf_counter()
@@ -269,52 +267,71 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     vehicle = flight_vehicle(spec)
     traj = get_trajectory(spec.trajectory, speed=spec.speed, duration=spec.duration, scale=spec.scale,
                           a_max=spec.a_max, spec=spec.trajectory_spec)
-    ref0 = traj.at(0.0)
     payload_arr = np.full(B, spec.payload) if payloads is None else np.asarray(payloads, dtype=float)
-    sim = QuadSim(vehicle, B, scenario=spec.scenario, wind=flight_wind(spec), payload_kg=payload_arr, seeds=seeds,
-                  outer_hz=spec.rate_hz,
-                  p0=np.asarray(ref0.p, dtype=float), yaw0=float(np.asarray(ref0.yaw)),
-                  payload_events=[tuple(e) for e in spec.payload_events])
+    sim = _flight_sim(spec, vehicle, traj, payload_arr, seeds)
     dt = sim.dt_outer
     lead_s = flight_lead(spec)
     nominal = nominal_vehicle(vehicle, sim.scenario)
     controller.reset(B, nominal, dt)
     m_bar = flight_m_bar(controller, nominal)
-    guard = None
-    if model is not None:
-        if hasattr(model, "seed"):
-            model.seed(int(np.random.SeedSequence(seeds).generate_state(1)[0]))
-        weight = (vehicle.mass + float(payload_arr.max()) + sum(d for _, d in spec.payload_events if d > 0)) * GRAVITY
-        guard = ModelGuard(model, B, ABSURD_WEIGHTS * weight, steps=spec.reuse, m_bar=m_bar)
+    guard = _flight_guard(model, spec, vehicle, payload_arr, seeds, m_bar)
     lat = None
     if guard is not None and latency_ms is not None:
         from ddbench.eval.latency import LatencyQueue
 
         lat = LatencyQueue(latency_ms, dt, B)
-        rows_age = StepRows()
-        q_ready = 0
     total_t = traj.duration + spec.hold
     n_steps = int(math.ceil(total_t / dt - 1e-9))
-
-    # per-step rows, spilled to a temporary file every SPILL_STEPS steps (bounded memory, ddbench.data.spill)
-    rows: dict[str, StepRows] = {k: StepRows() for k in (
-        "t", "p", "v", "a", "q", "omega", "u", "u_cmd", "u_prev", "ref_p", "ref_v", "ref_a", "fault", "model_ms",
-        "h_hat", "true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "alive", "H_now")}
-    u_prev = np.zeros((B, 3))
-    F_prev = np.tile([0.0, 0.0, vehicle.mass * GRAVITY], (B, 1))
-    est = sim.observe()
-    # the delayed oracle's residual of the latest period, H = u − m̄·p̈_true (paper eq. 3 with the true
-    # acceleration); before the first period the vehicle rests on a hover command: H = m·g·ẑ
-    h_true = true_residual(np.array(sim.mass, dtype=float), np.zeros((B, 3)), np.zeros((B, 3)), m_bar)
-    u_last = None                  # the command the current forces realise (None: no command issued yet)
-    plan_idx = 0
-    plan = None
-    ref_next = None
-    diag_rows: dict[str, StepRows] = defaultdict(StepRows)
     # H_now (the same-step truth) is computed only where it is logged or a same-step oracle reads it
     need_now = record_truth or (guard is not None and guard.needs_truth and guard.truth_timing == "same-step")
-    if not need_now:
-        del rows["H_now"]
+    rows, diag_rows, rows_age, est = _fly_steps(sim, traj, controller, guard, lat, spec, vehicle, B, m_bar,
+                                                lead_s, n_steps, total_t, need_now, progress)
+    arr = _flight_arrays(rows, est.a, m_bar)
+    diag = {k: v.stack() for k, v in diag_rows.items()}
+    base_meta = {"m_bar": m_bar, "vehicle": spec.vehicle, "trajectory": spec.trajectory,
+                 "speed": spec.speed, "payload": spec.payload, "wind": spec.wind, "scenario": spec.scenario,
+                 "controller": controller.name, "model": getattr(model, "name", "") if model is not None else "",
+                 "reuse": spec.reuse, "dt_outer": dt, "sim": sim.implementation, "lead_s": lead_s,
+                 **({"latency_ms": latency_ms} if lat is not None else {}), **(meta or {})}
+    logs, metrics = _trial_logs(arr, diag, rows_age, sim, spec, seeds, payload_arr, trial_meta, base_meta,
+                                record_truth)
+    return FlightResult(logs, metrics, time.perf_counter() - t_wall, {"sim": sim.implementation})
+
+
+def _flight_sim(spec: FlightSpec, vehicle, traj, payload_arr: np.ndarray, seeds: list[int]):
+    """The lockstep QuadSim of ``spec``: one trial per seed, starting at rest at the path's start (m, rad)."""
+    from ddbench.sim.sim import QuadSim
+
+    ref0 = traj.at(0.0)
+    return QuadSim(vehicle, len(seeds), scenario=spec.scenario, wind=flight_wind(spec),
+                   payload_kg=payload_arr, seeds=seeds, outer_hz=spec.rate_hz,
+                   p0=np.asarray(ref0.p, dtype=float), yaw0=float(np.asarray(ref0.yaw)),
+                   payload_events=[tuple(e) for e in spec.payload_events])
+
+
+def _flight_guard(model, spec: FlightSpec, vehicle, payload_arr: np.ndarray, seeds: list[int],
+                  m_bar: float) -> ModelGuard | None:
+    """The model, seeded from the trial seeds, behind a ModelGuard (|Ĥ| limit in N); None without a model."""
+    if model is None:
+        return None
+    if hasattr(model, "seed"):
+        model.seed(int(np.random.SeedSequence(seeds).generate_state(1)[0]))
+    weight = (vehicle.mass + float(payload_arr.max()) + sum(d for _, d in spec.payload_events if d > 0)) * GRAVITY
+    return ModelGuard(model, len(seeds), ABSURD_WEIGHTS * weight, steps=spec.reuse, m_bar=m_bar)
+
+
+def _fly_steps(sim, traj, controller: Controller, guard: ModelGuard | None, lat, spec: FlightSpec, vehicle,
+               B: int, m_bar: float, lead_s: float, n_steps: int, total_t: float, need_now: bool,
+               progress: Callable[[float, float], None] | None):
+    """The closed loop of the module doc, at most ``n_steps`` steps: (rows, diagnostics, Ĥ ages, last est)."""
+    from ddbench.control.attitude import force_to_attitude
+
+    rows_age = StepRows() if lat is not None else None
+    rows = _step_rows(need_now)
+    u_prev, F_prev, est, h_true = _initial_state(sim, vehicle, B, m_bar)
+    u_last = None                  # the command the current forces realise (None: no command issued yet)
+    plan, plan_idx, q_ready, ref_next = None, 0, 0, None
+    diag_rows: dict[str, StepRows] = defaultdict(StepRows)
     with young_collections_only() as gc_tick:      # no full collections mid-flight (see ddbench.accel.gcpause)
         for k in range(n_steps):
             gc_tick()
@@ -379,20 +396,50 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
                 progress(t, total_t)
             if sim.crashed.all():
                 break
+    return rows, diag_rows, rows_age, est
+
+
+def _step_rows(need_now: bool) -> dict[str, StepRows]:
+    """The empty per-step row buffers of a flight (H_now only when ``need_now``)."""
+    # per-step rows, spilled to a temporary file every SPILL_STEPS steps (bounded memory, ddbench.data.spill)
+    rows: dict[str, StepRows] = {k: StepRows() for k in (
+        "t", "p", "v", "a", "q", "omega", "u", "u_cmd", "u_prev", "ref_p", "ref_v", "ref_a", "fault", "model_ms",
+        "h_hat", "true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "alive", "H_now")}
+    if not need_now:
+        del rows["H_now"]
+    return rows
+
+
+def _initial_state(sim, vehicle, B: int, m_bar: float):
+    """(u_prev, F_prev, est, h_true) before the first step: no command, hover force (N), the first estimate."""
+    u_prev = np.zeros((B, 3))
+    F_prev = np.tile([0.0, 0.0, vehicle.mass * GRAVITY], (B, 1))
+    est = sim.observe()
+    # the delayed oracle's residual of the latest period, H = u − m̄·p̈_true (paper eq. 3 with the true
+    # acceleration); before the first period the vehicle rests on a hover command: H = m·g·ẑ
+    h_true = true_residual(np.array(sim.mass, dtype=float), np.zeros((B, 3)), np.zeros((B, 3)), m_bar)
+    return u_prev, F_prev, est, h_true
+
+
+def _flight_arrays(rows: dict[str, StepRows], a_last: np.ndarray, m_bar: float) -> dict[str, np.ndarray]:
+    """The stacked (T, B, ...) rows plus H = u − m̄·â_{k+1}, H_true, H_oracle (N); ``a_last``: the final â."""
     arr = {k: v.stack() for k, v in rows.items()}
-    a_next = np.concatenate([arr["a"][1:], est.a[None]])  # (T, B, 3): â_{k+1}
+    a_next = np.concatenate([arr["a"][1:], a_last[None]])  # (T, B, 3): â_{k+1}
     arr["H"] = arr["u"] - m_bar * a_next
     # truth columns, vectorised over the flight: the force-term residual and the oracle's u − m̄·p̈_true
     arr["H_true"] = true_residual(arr["mass"], arr["true_a"], arr["f_aero"], m_bar)
     arr["H_oracle"] = arr["u"] - m_bar * arr["true_a"]
-    diag = {k: v.stack() for k, v in diag_rows.items()}
+    return arr
+
+
+def _trial_logs(arr: dict[str, np.ndarray], diag: dict[str, np.ndarray], rows_age: StepRows | None, sim,
+                spec: FlightSpec, seeds: list[int], payload_arr: np.ndarray,
+                trial_meta: Sequence[dict[str, Any]] | None, base_meta: dict[str, Any],
+                record_truth: bool) -> tuple[list[FlightLog], list[dict[str, Any]]]:
+    """One FlightLog (up to its crash, at least 2 rows) and its metrics per trial of the flight's arrays."""
+    dt = sim.dt_outer
     logs, metrics = [], []
-    base_meta = {"m_bar": m_bar, "vehicle": spec.vehicle, "trajectory": spec.trajectory,
-                 "speed": spec.speed, "payload": spec.payload, "wind": spec.wind, "scenario": spec.scenario,
-                 "controller": controller.name, "model": getattr(model, "name", "") if model is not None else "",
-                 "reuse": spec.reuse, "dt_outer": dt, "sim": sim.implementation, "lead_s": lead_s,
-                 **({"latency_ms": latency_ms} if lat is not None else {}), **(meta or {})}
-    for b in range(B):
+    for b in range(len(seeds)):
         n = int(arr["alive"][:, b].sum()) if sim.crashed[b] else len(arr["t"])
         n = max(n, 2)
         sl = slice(0, n)
@@ -401,7 +448,7 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         cols["h_hat"] = arr["h_hat"][sl, b]
         for dk, dv in diag.items():
             cols[dk] = dv[sl, b]
-        if lat is not None:
+        if rows_age is not None:
             cols["latency_steps"] = rows_age.stack()[sl, b]
         if record_truth:
             for name in ("true_p", "true_v", "true_a", "f_aero", "f_thrust", "mass", "H_true", "H_oracle", "H_now"):
@@ -413,9 +460,9 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
         log = FlightLog.from_arrays(arr["t"][sl, b], meta=meta_b, **cols)
         logs.append(log)
         metrics.append(flight_metrics(log, dt * spec.reuse, crashed, float(sim.crash_time[b]), spec.warmup_s))
-        if lat is not None:
+        if rows_age is not None:
             metrics[-1]["delay_steps"] = float(np.mean(cols["latency_steps"]))
-    return FlightResult(logs, metrics, time.perf_counter() - t_wall, {"sim": sim.implementation})
+    return logs, metrics
 
 
 def flight_vehicle(spec: FlightSpec):
