@@ -12,9 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MAX_LINES = 80
 
 #: "path:qualified name" -> its length (lines, decorators excluded) when the rule came (session 16)
-LONG_FUNCTIONS = {
-    "ddbench/eval/calibrate.py:calibrate": 111,
-}
+LONG_FUNCTIONS: dict[str, int] = {}
 
 
 def function_lengths(path: Path, rel: str) -> dict[str, int]:

@@ -276,113 +276,142 @@ def calibrate(targets: ForceTargets, folder: Path, *, workers: int = 1, log=prin
     """Fit (module docstring) and verify; returns the calibration record (calibration.json)."""
     setup = Setup(targets)
     fl = Flights(setup, folder, workers, log)
-    seeds = targets.seeds
     st = targets.start
     theta = np.array([st.rotor_drag, st.body_drag, st.force_offset_x], float)
-    lo = np.array([BOUNDS[k][0] for k in VEHICLE_PARAMS])
-    hi = np.array([BOUNDS[k][1] for k in VEHICLE_PARAMS])
-    scale = np.array([st.rotor_drag, 0.02, 0.5])
-    steady = targets.steady
-    inten = {w.wind: st.intensity if w.std_fx is not None else 0.0 for w in steady}
+    inten = {w.wind: st.intensity if w.std_fx is not None else 0.0 for w in targets.steady}
     vib = st.vibration
     history: list[dict[str, Any]] = []
-
-    def winds(intens):
-        return [tunnel(setup.winds[w.wind], intens[w.wind]) for w in steady]
-
-    def fly_steady(th, intens, v=None):
-        return fl.run([(vehicle_overrides(th, vib if v is None else v), w) for w in winds(intens)], seeds)
-
-    def mean_residuals(stats):
-        return np.array([(s["mean_fx"] - target_value(w.mean_fx)) / max(abs(target_value(w.mean_fx)), 1.0)
-                         for s, w in zip(stats, steady) if w.mean_fx is not None])
-
     for rnd in range(targets.rounds):
-        # turbulence I per wind on std F_x and the vibration on std F_z, each a secant step on
-        # std^2 = s_0^2 + k^2 x^2 (s_0: the statistic without it), then one check
-        zero = fly_steady(theta, {w.wind: 0.0 for w in steady}, 0.0)
-        for it in range(2):
-            quiet = fly_steady(theta, inten, 0.0)              # the turbulence alone
-            cur = fly_steady(theta, inten)
-            new = {}
-            for w, s0, s1 in zip(steady, zero, quiet):
-                I = inten[w.wind]
-                if w.std_fx is None or I <= 0:
-                    new[w.wind] = I
-                    continue
-                k2 = max(s1["std_fx"] ** 2 - s0["std_fx"] ** 2, 1e-9) / I ** 2
-                new[w.wind] = min(MAX_INTENSITY, math.sqrt(max(target_value(w.std_fx) ** 2 - s0["std_fx"] ** 2, 0)
-                                                           / k2))
-            lo_hi = []                     # per wind: the vibrations that put its std F_z inside its target
-            for w, s1, s2 in zip(steady, quiet, cur):
-                if w.std_fz is not None and vib > 0:
-                    c2 = max(s2["std_fz"] ** 2 - s1["std_fz"] ** 2, 1e-9) / vib ** 2
-                    ends = w.std_fz if isinstance(w.std_fz, tuple) else (w.std_fz, w.std_fz)
-                    lo_hi.append([math.sqrt(max(x ** 2 - s1["std_fz"] ** 2, 0.0) / c2) for x in sorted(ends)])
-            inten = new
-            if lo_hi:                      # one airframe, one value: the middle of what every wind allows
-                vib = 0.5 * (max(v[0] for v in lo_hi) + min(v[1] for v in lo_hi))
-            history.append({"round": rnd, "step": f"turbulence {it}", "intensity": dict(inten), "vibration": vib,
-                            "std": [(s["std_fx"], s["std_fz"]) for s in cur]})
-            log(f"round {rnd} turbulence {it}: vibration {vib:.3f} m/s^2, "
-                + ", ".join(f"{k} I {v:.3f}" for k, v in inten.items()))
-        # mean force: minimax Gauss-Newton on the relative errors of mean F_x
-        for it in range(3):
-            base = fly_steady(theta, inten)
-            r = mean_residuals(base)
-            J = np.empty((len(r), len(theta)))
-            probes = []
-            for j in range(len(theta)):
-                h = np.zeros_like(theta)
-                h[j] = 0.2 * max(abs(theta[j]), scale[j])
-                if theta[j] + h[j] > hi[j]:
-                    h[j] = -h[j]
-                probes.append(h)
-            flat = fl.run([(vehicle_overrides(theta + h, vib), w) for h in probes for w in winds(inten)], seeds)
-            for j, h in enumerate(probes):
-                J[:, j] = (mean_residuals(flat[j * len(steady):(j + 1) * len(steady)]) - r) / h[j]
-            # a trust region of one scale unit per parameter, then halve the step until the cost falls
-            box_lo = np.maximum((lo - theta) / scale, -1.0)
-            box_hi = np.minimum((hi - theta) / scale, 1.0)
-            step = minimax_step(J * scale, r, box_lo, box_hi) * scale
-            for _ in range(4):
-                trial = fly_steady(np.clip(theta + step, lo, hi), inten)
-                if not any(s["crashed"] for s in trial) and np.abs(mean_residuals(trial)).max() < np.abs(r).max():
-                    break
-                step = step / 2
-            else:
-                step = np.zeros_like(step)
-            history.append({"round": rnd, "step": f"mean {it}", "theta": theta.tolist(),
-                            "mean_fx": [s["mean_fx"] for s in base], "residuals": r.tolist()})
-            theta = np.clip(theta + step, lo, hi)
-            log(f"round {rnd} mean {it}: max |rel err| {np.abs(r).max():.3f} -> theta "
-                + ", ".join(f"{k} {v:.4g}" for k, v in zip(VEHICLE_PARAMS, theta)))
-
-    modulation = None
-    if targets.modulated is not None:
-        mt = targets.modulated
-        m_base = setup.winds[mt.wind]
-        ref = next((inten[w.wind] for w in steady if setup.winds[w.wind]["speed"] == m_base["speed"]), None)
-        m_int = ref if ref is not None else float(m_base.get("intensity", [0.0])[0])
-        m = st.modulation
-        for it in range(2):
-            (s,) = fl.run([(vehicle_overrides(theta, vib), tunnel(m_base, m_int, m))], seeds)
-            history.append({"step": f"modulation {it}", "modulation": m, "amplitude_fx": s["amplitude_fx"],
-                            "peak_hz": s["peak_hz"]})
-            m = min(0.9, m * mt.amplitude_fx / max(s["amplitude_fx"], 1e-6))
-            log(f"modulation {it}: amplitude {s['amplitude_fx']:.3f} N at {s['peak_hz']:.3f} Hz -> m {m:.4f}")
-        modulation = {"wind": mt.wind, "intensity": m_int, "modulation": m}
+        inten, vib = _fit_turbulence(fl, setup, targets, theta, inten, vib, rnd, history, log)
+        theta = _fit_mean(fl, setup, targets, theta, inten, vib, rnd, history, log)
+    modulation = _fit_modulation(fl, setup, targets, theta, inten, vib, history, log)
 
     # verification on fresh seeds
-    jobs = [(vehicle_overrides(theta, vib), w) for w in winds(inten)]
+    jobs = [(vehicle_overrides(theta, vib), w) for w in _steady_winds(setup, targets.steady, inten)]
     if modulation is not None:
-        jobs.append((vehicle_overrides(theta, vib), tunnel(setup.winds[modulation["wind"]], modulation["intensity"],
-                                                      modulation["modulation"])))
+        jobs.append((vehicle_overrides(theta, vib), tunnel(setup.winds[modulation["wind"]],
+                                                          modulation["intensity"], modulation["modulation"])))
     verified = fl.run(jobs, targets.verify_seeds)
     fl.close()
     record = calibration_record(targets, setup, theta, vib, inten, modulation, verified)
     record["fit"] = {"flights": fl.n, "history": history}
     return record
+
+
+def _steady_winds(setup: Setup, steady: list[WindTarget], intens: dict[str, float]) -> list[dict[str, Any]]:
+    """The tunnel table of each steady wind with its turbulence intensity ``intens[wind]`` (sigma / U)."""
+    return [tunnel(setup.winds[w.wind], intens[w.wind]) for w in steady]
+
+
+def _fly_steady(fl: Flights, setup: Setup, targets: ForceTargets, theta: np.ndarray, intens: dict[str, float],
+                vib: float) -> list[dict[str, float]]:
+    """The statistics of the steady winds flown with parameters ``theta`` and vibration ``vib`` (m/s²)."""
+    return fl.run([(vehicle_overrides(theta, vib), w) for w in _steady_winds(setup, targets.steady, intens)],
+                  targets.seeds)
+
+
+def _mean_residuals(stats: list[dict[str, float]], steady: list[WindTarget]) -> np.ndarray:
+    """Relative errors of mean F_x against the steady winds' targets (those that give one)."""
+    return np.array([(s["mean_fx"] - target_value(w.mean_fx)) / max(abs(target_value(w.mean_fx)), 1.0)
+                     for s, w in zip(stats, steady) if w.mean_fx is not None])
+
+
+def _fit_turbulence(fl: Flights, setup: Setup, targets: ForceTargets, theta: np.ndarray,
+                    inten: dict[str, float], vib: float, rnd: int, history: list,
+                    log) -> tuple[dict[str, float], float]:
+    """One round's secant steps on each wind's intensity I (std F_x) and the vibration (m/s², std F_z)."""
+    # turbulence I per wind on std F_x and the vibration on std F_z, each a secant step on
+    # std^2 = s_0^2 + k^2 x^2 (s_0: the statistic without it), then one check
+    steady = targets.steady
+    zero = _fly_steady(fl, setup, targets, theta, {w.wind: 0.0 for w in steady}, 0.0)
+    for it in range(2):
+        quiet = _fly_steady(fl, setup, targets, theta, inten, 0.0)              # the turbulence alone
+        cur = _fly_steady(fl, setup, targets, theta, inten, vib)
+        new = {}
+        for w, s0, s1 in zip(steady, zero, quiet):
+            I = inten[w.wind]
+            if w.std_fx is None or I <= 0:
+                new[w.wind] = I
+                continue
+            k2 = max(s1["std_fx"] ** 2 - s0["std_fx"] ** 2, 1e-9) / I ** 2
+            new[w.wind] = min(MAX_INTENSITY, math.sqrt(max(target_value(w.std_fx) ** 2 - s0["std_fx"] ** 2, 0)
+                                                       / k2))
+        lo_hi = []                     # per wind: the vibrations that put its std F_z inside its target
+        for w, s1, s2 in zip(steady, quiet, cur):
+            if w.std_fz is not None and vib > 0:
+                c2 = max(s2["std_fz"] ** 2 - s1["std_fz"] ** 2, 1e-9) / vib ** 2
+                ends = w.std_fz if isinstance(w.std_fz, tuple) else (w.std_fz, w.std_fz)
+                lo_hi.append([math.sqrt(max(x ** 2 - s1["std_fz"] ** 2, 0.0) / c2) for x in sorted(ends)])
+        inten = new
+        if lo_hi:                      # one airframe, one value: the middle of what every wind allows
+            vib = 0.5 * (max(v[0] for v in lo_hi) + min(v[1] for v in lo_hi))
+        history.append({"round": rnd, "step": f"turbulence {it}", "intensity": dict(inten), "vibration": vib,
+                        "std": [(s["std_fx"], s["std_fz"]) for s in cur]})
+        log(f"round {rnd} turbulence {it}: vibration {vib:.3f} m/s^2, "
+            + ", ".join(f"{k} I {v:.3f}" for k, v in inten.items()))
+    return inten, vib
+
+
+def _fit_mean(fl: Flights, setup: Setup, targets: ForceTargets, theta: np.ndarray, inten: dict[str, float],
+              vib: float, rnd: int, history: list, log) -> np.ndarray:
+    """One round's minimax Gauss-Newton steps on the relative errors of mean F_x: the new parameter vector."""
+    steady = targets.steady
+    lo = np.array([BOUNDS[k][0] for k in VEHICLE_PARAMS])
+    hi = np.array([BOUNDS[k][1] for k in VEHICLE_PARAMS])
+    scale = np.array([targets.start.rotor_drag, 0.02, 0.5])
+    for it in range(3):
+        base = _fly_steady(fl, setup, targets, theta, inten, vib)
+        r = _mean_residuals(base, steady)
+        J = np.empty((len(r), len(theta)))
+        probes = []
+        for j in range(len(theta)):
+            h = np.zeros_like(theta)
+            h[j] = 0.2 * max(abs(theta[j]), scale[j])
+            if theta[j] + h[j] > hi[j]:
+                h[j] = -h[j]
+            probes.append(h)
+        flat = fl.run([(vehicle_overrides(theta + h, vib), w) for h in probes
+                       for w in _steady_winds(setup, steady, inten)], targets.seeds)
+        for j, h in enumerate(probes):
+            J[:, j] = (_mean_residuals(flat[j * len(steady):(j + 1) * len(steady)], steady) - r) / h[j]
+        # a trust region of one scale unit per parameter, then halve the step until the cost falls
+        box_lo = np.maximum((lo - theta) / scale, -1.0)
+        box_hi = np.minimum((hi - theta) / scale, 1.0)
+        step = minimax_step(J * scale, r, box_lo, box_hi) * scale
+        for _ in range(4):
+            trial = _fly_steady(fl, setup, targets, np.clip(theta + step, lo, hi), inten, vib)
+            if (not any(s["crashed"] for s in trial)
+                    and np.abs(_mean_residuals(trial, steady)).max() < np.abs(r).max()):
+                break
+            step = step / 2
+        else:
+            step = np.zeros_like(step)
+        history.append({"round": rnd, "step": f"mean {it}", "theta": theta.tolist(),
+                        "mean_fx": [s["mean_fx"] for s in base], "residuals": r.tolist()})
+        theta = np.clip(theta + step, lo, hi)
+        log(f"round {rnd} mean {it}: max |rel err| {np.abs(r).max():.3f} -> theta "
+            + ", ".join(f"{k} {v:.4g}" for k, v in zip(VEHICLE_PARAMS, theta)))
+    return theta
+
+
+def _fit_modulation(fl: Flights, setup: Setup, targets: ForceTargets, theta: np.ndarray,
+                    inten: dict[str, float], vib: float, history: list, log) -> dict[str, Any] | None:
+    """The modulated fan's depth m by secant steps on the peak amplitude (N): its wind, I and m, or None."""
+    if targets.modulated is None:
+        return None
+    mt = targets.modulated
+    m_base = setup.winds[mt.wind]
+    ref = next((inten[w.wind] for w in targets.steady if setup.winds[w.wind]["speed"] == m_base["speed"]),
+               None)
+    m_int = ref if ref is not None else float(m_base.get("intensity", [0.0])[0])
+    m = targets.start.modulation
+    for it in range(2):
+        (s,) = fl.run([(vehicle_overrides(theta, vib), tunnel(m_base, m_int, m))], targets.seeds)
+        history.append({"step": f"modulation {it}", "modulation": m, "amplitude_fx": s["amplitude_fx"],
+                        "peak_hz": s["peak_hz"]})
+        m = min(0.9, m * mt.amplitude_fx / max(s["amplitude_fx"], 1e-6))
+        log(f"modulation {it}: amplitude {s['amplitude_fx']:.3f} N at {s['peak_hz']:.3f} Hz -> m {m:.4f}")
+    return {"wind": mt.wind, "intensity": m_int, "modulation": m}
 
 
 def minimax_step(J: np.ndarray, r: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
