@@ -58,9 +58,9 @@ PLATFORM = ["--platform", "manylinux_2_28_aarch64", "--platform", "manylinux_2_1
             "--platform", "manylinux2014_aarch64", "--python-version", "3.11", "--implementation", "cp",
             "--only-binary=:all:"]
 #: the tests of the native kernels (sampler, training tape, rotor pipeline, whole-period simulator step)
-TESTS = ["tests/test_native_isa.py", "tests/test_ddpm_native.py", "tests/test_ddpm_backend.py",
-         "tests/test_ddpm_flat.py", "tests/test_ddpm_train_tape.py", "tests/test_sim_native_rotor.py",
-         "tests/test_sim_native_period.py", "tests/test_sim_plan.py", "tests/test_gcpause.py"]
+TESTS = ["tests/unit/test_native_isa.py", "tests/unit/test_ddpm_native.py", "tests/unit/test_ddpm_backend.py",
+         "tests/unit/test_ddpm_flat.py", "tests/unit/test_ddpm_train_tape.py", "tests/unit/test_sim_native_rotor.py",
+         "tests/unit/test_sim_native_period.py", "tests/unit/test_sim_plan.py", "tests/unit/test_gcpause.py"]
 CROSS_CC = "aarch64-linux-gnu-gcc"
 
 
@@ -113,7 +113,7 @@ def python(work: Path) -> list[str]:
     return ["qemu-aarch64", "-L", str(work / "root"), str(work / "root/usr/bin/python3.11")]
 
 
-#: trains the net of tests/test_ddpm_backend.py::test_native_and_eager_training_give_the_same_curve on both
+#: trains the net of tests/unit/test_ddpm_backend.py::test_native_and_eager_training_give_the_same_curve on both
 #: backends (its ``trained_on_both_backends``) and saves the weights (argv[1], .npz), so that the two
 #: platforms' weights can be compared
 WEIGHTS_PROBE = r"""

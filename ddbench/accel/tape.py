@@ -25,7 +25,7 @@ list ("tape") of kernels on time-major (B, T, C) buffers allocated once per (net
   embedding terms, concatenated (B, ΣC): the embedding MLP stays in ordinary autograd.
 
 The function and its gradients are those of ``TemporalUnet.forward`` (equal to float rounding;
-``tests/test_ddpm_train_tape.py`` checks them against autograd through the eager network).
+``tests/unit/test_ddpm_train_tape.py`` checks them against autograd through the eager network).
 Additive conditioning only: a FiLM network, one with frozen parameters, or any architecture
 :func:`why_unsupported` rejects trains eager (the DDPM's backend says so, :mod:`.backend`).
 

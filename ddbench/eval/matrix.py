@@ -113,7 +113,7 @@ def model_key(mname: str, cfg: TaskConfig, data_dir: Path, train_seed: int = 0) 
     :func:`ddbench.io.data_digest`, not by the folder's path). Horizon and context come from
     its training set (``[training]`` unless ``models.X.training`` names one); the set's name and label
     are not in the key (the folder is), so a model without ``training`` keeps the key it always had
-    (tests/test_training_sets.py pins it)."""
+    (tests/integration/test_training_sets.py pins it)."""
     ms = cfg.models[mname]
     tspec = training_spec(cfg, mname)
     return {"type": ms.type or mname, "preset": ms.preset, "config": ms.config, "seed": ms.seed + int(train_seed),

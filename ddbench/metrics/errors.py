@@ -8,7 +8,7 @@
   model's validation score during training, the same definition as ``eval prediction``'s ``pred_rmse_n``.
 
 Pure numpy and imported by the model layer (training validation) as well as by the experiments and the
-report, so it sits with the core modules in the layer map (tests/test_layers.py).
+report, so it sits with the core modules in the layer map (tests/unit/test_layers.py).
 """
 
 from __future__ import annotations

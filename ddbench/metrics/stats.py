@@ -14,7 +14,7 @@ model, so they are not independent replicates of the *method*; the statistics he
   S = 5 seeds × 10 trials and seed σ = trial σ the plain percentile interval of the two-stage
   bootstrap covers ≈ 86–88 % at a nominal 95 % (the bootstrap variance of a mean of n units is
   (n−1)/n of the truth and the tails are t_{n−1}, not normal); the expanded one ≈ 96 %
-  (tests/test_protocol_stats.py measures both). Resampling trials as well as seeds counts the
+  (tests/unit/test_protocol_stats.py measures both). Resampling trials as well as seeds counts the
   trial noise twice, so with small seed σ the interval is conservative (≈ 99 % at seed σ = 0).
 * :func:`paired_hierarchical` — the same for the paired difference d = x − y of two methods flown
   on the same (seed, trial), with a two-sided p-value for H0: E[d] = 0 (see its docstring).

@@ -163,7 +163,7 @@ def _resample_cells(cols: dict[str, Runs], n_boot: int, rng: np.random.Generator
     whole block** (with replacement from the union of the method's seeds) and uses that draw in every
     cell; within a cell each slot then takes as many trials as it holds from the drawn seed's trials
     there. Drawing seeds per cell instead would average a shared seed effect down by the number of
-    cells and give intervals too narrow (``tests/test_aggregates.py`` measures both). A cell that
+    cells and give intervals too narrow (``tests/unit/test_aggregates.py`` measures both). A cell that
     lacks the drawn seed (a failed or excluded model's flights) draws one of its own seeds for that
     slot; a row with one level (flown once for every seed, or one seed) resamples its trials."""
     two = {c: r for c, r in cols.items() if r.seeds is not None and np.unique(r.seeds).size >= 2}

@@ -16,7 +16,7 @@ Defaults σ_v = 0.05 m/s, q = 10 m²/s⁵ (``[derive_acceleration]`` in a mappin
 on 100 Hz velocity: the smoothed acceleration keeps 99.6 % of a 1 Hz sinusoid's amplitude, 94 % at
 2 Hz, 76 % at 3 Hz, 29 % at 5 Hz (a larger q passes more, and more noise); with 0.05 m/s velocity
 noise its error is ≈ 0.17–0.19 m/s² RMS where finite differences give ≈ 3.8 m/s². The test
-(tests/test_import_real_csv.py) asserts an RMS error below 0.25 m/s² on a 2 m/s², 1 Hz sinusoid.
+(tests/integration/test_import_real_csv.py) asserts an RMS error below 0.25 m/s² on a 2 m/s², 1 Hz sinusoid.
 Cost: one filterpy pass over the log (≈ 0.2 s per 1 000 samples).
 
 Smoothers (``ddbench data import --smoother NAME``, :data:`SMOOTHERS`): how the acceleration p̈ of an

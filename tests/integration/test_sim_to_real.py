@@ -37,7 +37,7 @@ duration = 4.0
 winds = ["breeze", "constant-5"]
 """
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 if not DATA.is_dir():
     DATA = Path("/work/shared/data")
 CF = DATA / "crazyflie-flight.csv"

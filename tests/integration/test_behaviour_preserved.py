@@ -5,7 +5,7 @@ cache with one training seed and one trial per cell, gives the records stored in
 The models are retrained here, so this also checks that training is reproducible. The reference was made at
 ee7c5da, and that code's full ``quick`` run (2 training seeds, 54 records) equals the records of 4c1b616, the
 revision before the session that began moving modules, to the bit in every metric. A change meant to change
-behaviour rewrites the reference (``python tests/test_behaviour_preserved.py --store``) and says why in its
+behaviour rewrites the reference (``python tests/integration/test_behaviour_preserved.py --store``) and says why in its
 commit message.
 """
 
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 REFERENCE = ROOT / "tests" / "data" / "quick-reference.parquet"
 KEY = ["cell_id", "method", "trial", "train_seed"]
 #: measured wall-clock times, which no code change can hold fixed

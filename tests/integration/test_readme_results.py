@@ -26,7 +26,7 @@ from ddbench.report.readme import (
     write_readme,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 INDEX = ROOT / "results" / INDEX_NAME
 FIGURE = re.compile(r"(?<![\w.])\d+\.\d+(?![\w.])")
 

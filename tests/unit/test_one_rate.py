@@ -9,7 +9,7 @@ from pathlib import Path
 
 import ddbench
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RATE_NAMES = {"rate_hz", "outer_hz"}
 
 

@@ -27,7 +27,7 @@ from ddbench.data.summary import format_summary, show, summarise
 from ddbench.errors import ConfigError, DataError, UserError
 from ddbench.types import quat_to_rot
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 if not DATA.is_dir():
     DATA = Path("/work/shared/data")
 ULG = DATA / "px4-sitl-flight.ulg"
@@ -286,7 +286,7 @@ def test_csv_non_monotonic_time_is_named(tmp_path):
 
 
 def test_mapping_with_unknown_key_names_file_and_key(tmp_path):
-    text = (Path(__file__).resolve().parents[1] / "ddbench/data/mappings/crazyflie.toml").read_text()
+    text = (Path(__file__).resolve().parents[2] / "ddbench/data/mappings/crazyflie.toml").read_text()
     m = tmp_path / "m.toml"
     m.write_text(text.replace('unit = "g"', 'unit = "g"\ngravity_included = true'))
     with pytest.raises(ConfigError, match=r"m\.toml: acceleration\.gravity_included: unknown key"):

@@ -52,7 +52,7 @@ winds = ["breeze"]
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-gpu", "--disable-component-update",
                  "--disable-sync", "--no-first-run"]
-SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "img" / "report.png"
+SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "img" / "report.png"
 
 
 @pytest.fixture(scope="module")

@@ -94,7 +94,7 @@ def test_smoother_is_chosen_listed_and_recorded(capsys, tmp_path):
                          "--out", str(tmp_path / "x")), "--smoother", "fancy", "kalman-rts", "savgol")
     assert not (tmp_path / "x").exists()
     # a mapping without acceleration columns cannot use "logged": one line naming the mapping
-    mp = (Path(__file__).resolve().parents[1] / "ddbench/data/mappings/crazyflie.toml").read_text()
+    mp = (Path(__file__).resolve().parents[2] / "ddbench/data/mappings/crazyflie.toml").read_text()
     start = mp.index("[acceleration]")
     (tmp_path / "noacc.toml").write_text(mp[:start] + mp[mp.index("[attitude]"):])
     _one_line_exit2(_cli(capsys, "data", "import", str(CF), "--format", "csv", "--mapping",

@@ -17,7 +17,7 @@ import pytest
 
 from ddbench.eval import calibrate as cal
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 RECORD = ROOT / "results" / "wind-tunnel" / "calibration.json"
 TARGETS = ROOT / "tasks" / "calibration" / "wind-tunnel.toml"
 

@@ -135,7 +135,7 @@ def test_isa_build_is_checked_and_recorded(capsys):
 
 
 def _kernel_registers():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "kernel_registers.py"
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "kernel_registers.py"
     spec = importlib.util.spec_from_file_location("kernel_registers", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -28,7 +28,7 @@ def test_tiny_run_keeps_the_references_at_their_configured_gains():
 def test_published_task_file_is_the_task_reproduce_builds():
     """results/tuned-gains/tuned-gains.toml (what `eval matrix` flew) and reproduce's _tuned_task are two
     spellings of one task: they must not drift apart."""
-    published = load_task(Path(__file__).parents[1] / "results" / "tuned-gains" / "tuned-gains.toml")
+    published = load_task(Path(__file__).parents[2] / "results" / "tuned-gains" / "tuned-gains.toml")
     built = _tuned_task(load_task("paper-sim"), Path("results/tuned-gains/tune"))
     a, b = (c.model_dump(mode="json", exclude={"description"}) for c in (published, built))
     assert a == b

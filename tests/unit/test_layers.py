@@ -13,10 +13,10 @@ one, else to ``x``; relative imports are resolved. Parent packages that Python r
 
 Two kinds of violation are measured: an **upward edge** (the importer's layer is below the imported
 module's) and a **cycle** (a strongly connected component of more than one module over all edges).
-The ones that exist today are debts listed in ``tests/layer_debts.toml``. This test fails on a violation
+The ones that exist today are debts listed in ``tests/unit/layer_debts.toml``. This test fails on a violation
 that is not listed and on a listed debt that no longer exists, so the list can only shrink and stays exact.
 
-``python tests/test_layers.py`` prints the counts and every debt; ``--prune`` rewrites the debt file
+``python tests/unit/test_layers.py`` prints the counts and every debt; ``--prune`` rewrites the debt file
 keeping only debts that still exist (shrunk cycles replace the cycle they came from); it never adds one.
 """
 
@@ -29,7 +29,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 PACKAGES = ("ddbench", "baselines")
 DEBTS = Path(__file__).resolve().with_name("layer_debts.toml")
 
@@ -268,15 +268,15 @@ def summary(graph: Graph, up: set, cyc: list) -> str:
 
 def render_debts(up: set[tuple[str, str]], cyc: list[frozenset[str]]) -> str:
     lines = [
-        "# Known layering debts of ddbench (issue #35), checked by tests/test_layers.py.",
+        "# Known layering debts of ddbench (issue #35), checked by tests/unit/test_layers.py.",
         "#",
         "# upward: an import from a lower layer to a higher one (\"importer -> imported\"; the layers and",
-        "#   the module -> layer table are in tests/test_layers.py). cycles: each strongly connected",
+        "#   the module -> layer table are in tests/unit/test_layers.py). cycles: each strongly connected",
         "#   component of more than one module over all internal imports (function-level ones included).",
         "#",
         "# This list may only SHRINK. The test fails on any upward edge or cycle not listed here, and on a",
         "# listed one that no longer exists: when you remove a debt, remove its line (`python",
-        "# tests/test_layers.py --prune` does it). Never add a line to make a new violation pass.",
+        "# tests/unit/test_layers.py --prune` does it). Never add a line to make a new violation pass.",
         "",
         "upward = [",
         *[f'  "{fmt_edge(e)}",' for e in sorted(up)],
@@ -298,7 +298,7 @@ def render_debts(up: set[tuple[str, str]], cyc: list[frozenset[str]]) -> str:
 def test_layers_ratchet():
     graph = build_graph()
     unmapped = sorted(m for m in graph.modules if layer_of(m) is None)
-    assert not unmapped, ("modules with no layer (add them to LAYER_OF in tests/test_layers.py):\n  "
+    assert not unmapped, ("modules with no layer (add them to LAYER_OF in tests/unit/test_layers.py):\n  "
                           + "\n  ".join(unmapped))
     up, cyc = upward_edges(graph), cycles(graph)
     print("\n" + summary(graph, up, cyc))
@@ -307,7 +307,7 @@ def test_layers_ratchet():
     problems = []
     new_up = sorted(up - known_up)
     if new_up:
-        problems.append("upward imports not in tests/layer_debts.toml (a lower layer importing a higher "
+        problems.append("upward imports not in tests/unit/layer_debts.toml (a lower layer importing a higher "
                         "one; move the code or invert the dependency):\n  "
                         + "\n  ".join(where(graph, e) for e in new_up))
     new_cyc = [c for c in cyc if c not in known_cyc]
@@ -321,12 +321,12 @@ def test_layers_ratchet():
                         + "\n  edges inside it:\n    " + "\n    ".join(fmt_edge(e) for e in inner))
     gone_up = sorted(known_up - up)
     if gone_up:
-        problems.append("listed upward debts that no longer exist (delete them from tests/layer_debts.toml):"
+        problems.append("listed upward debts that no longer exist (delete them from tests/unit/layer_debts.toml):"
                         "\n  " + "\n  ".join(fmt_edge(e) for e in gone_up))
     gone_cyc = [k for k in known_cyc if k not in cyc]
     for k in gone_cyc:
         problems.append("listed cycle that no longer exists as such (delete or replace it in "
-                        "tests/layer_debts.toml):\n  " + "\n  ".join(sorted(k)))
+                        "tests/unit/layer_debts.toml):\n  " + "\n  ".join(sorted(k)))
     assert not problems, "\n\n".join(problems)
 
 

@@ -18,7 +18,7 @@ from ddbench import registry
 
 torch.set_num_threads(1)
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "writing-a-model.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "writing-a-model.md"
 
 
 def doc_files() -> dict[str, str]:
