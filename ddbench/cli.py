@@ -1086,8 +1086,50 @@ def toy(config: Path = typer.Option(Path("toy"), help="toy experiment TOML, or a
          toy_mod.toy_markdown(res))
 
 
-@app.command()
-def bench(what: str = typer.Argument("all", help="sampler | train | sim | flight | all | lockstep | few-step"),
+#: where :class:`_BenchCommand` keeps the arguments after a script's name (``ctx.meta``)
+_SCRIPT_ARGV = "ddbench.benchmarks.script_argv"
+
+
+class _BenchCommand(typer.core.TyperCommand):
+    """``ddbench bench``: a script's name (:data:`ddbench.benchmarks.SCRIPTS`) given first takes every
+    argument after it unparsed, for the script's own parser (``--help`` included); the help lists the
+    scripts, each with its docstring's first line."""
+
+    def parse_args(self, ctx, args):
+        from ddbench.benchmarks import SCRIPTS
+
+        if args and args[0] in SCRIPTS:
+            ctx.meta[_SCRIPT_ARGV], args = list(args[1:]), args[:1]
+        return super().parse_args(ctx, args)
+
+    def format_help(self, ctx, formatter):
+        from ddbench.benchmarks import SCRIPTS, description
+
+        rows = [(name, description(name).replace("``", "")) for name in SCRIPTS]
+        title = "Scripts: ddbench bench NAME [ITS ARGS]... (NAME --help: its usage)"
+        if not (typer.core.HAS_RICH and self.rich_markup_mode):
+            super().format_help(ctx, formatter)
+            with formatter.section(title):
+                formatter.write_dl(rows)
+            return
+        from rich.console import Console
+        from rich.markup import escape
+        from rich.panel import Panel
+        from rich.table import Table
+
+        super().format_help(ctx, formatter)          # typer prints the usage, docstring, arguments and options
+        table = Table(show_header=False, expand=True, box=None, pad_edge=False)
+        table.add_column(style="bold cyan", no_wrap=True)
+        table.add_column()
+        for name, text in rows:
+            table.add_row(name, escape(text))
+        Console().print(Panel(table, border_style="dim", title=escape(title), title_align="left"))
+
+
+@app.command(cls=_BenchCommand)
+def bench(ctx: typer.Context,
+          what: str = typer.Argument("all", help="sampler | train | sim | flight | all | lockstep | few-step, "
+                                     "or a script's name (below) followed by its own arguments"),
           repeats: int = typer.Option(20, help="timed repeats (medians reported)"),
           model: Optional[Path] = typer.Option(None, "--model", help="few-step: a trained ddpm checkpoint"),
           data: Optional[Path] = typer.Option(None, "--data", help="few-step: flight logs to evaluate on"),
@@ -1096,10 +1138,15 @@ def bench(what: str = typer.Argument("all", help="sampler | train | sim | flight
                                   "native | x86-64-v4 | x86-64-v3 | x86-64-v2"),
           as_json: bool = typer.Option(False, "--json")) -> None:
     """Speed figures as ratios against a baseline measured in the same run."""
-    from ddbench import bench as bench_mod
+    from ddbench import benchmarks
 
-    res = bench_mod.run(what, repeats=repeats, log=_log, model=str(model) if model else None,
-                        data=str(data) if data else None, backend=_check_backend(backend), isa=isa)
+    if what in benchmarks.SCRIPTS:
+        benchmarks.run_script(what, ctx.meta.get(_SCRIPT_ARGV, []))
+        return
+    if what not in benchmarks.SUITE:
+        raise benchmarks.unknown(what)
+    res = benchmarks.suite.run(what, repeats=repeats, log=_log, model=str(model) if model else None,
+                               data=str(data) if data else None, backend=_check_backend(backend), isa=isa)
     emit(res, as_json, "\n".join(f"{k}: {v}" for k, v in res.items()))
 
 

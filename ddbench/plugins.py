@@ -29,13 +29,13 @@ _SKIP_SUFFIXES = (".pyc", ".pyo", ".so", ".pyd", ".dll", ".dylib")
 _HASHES: dict[tuple, str] = {}
 
 #: Parts of the ``ddbench`` package (first path component below its root) that no cached artefact
-#: depends on: reporting, analyses, the built-in task files (``tasks``: the top-level tasks/ of a source tree,
-#: which lies outside the package folder, is ``ddbench/tasks`` in an installed wheel), the CLI and the pipeline
-#: drivers. They are
+#: depends on: reporting, analyses, the speed benchmarks (``benchmarks``: the suite, the DDPM timing harness,
+#: the scripts), the built-in task files (``tasks``: the top-level tasks/ of a source tree, which lies outside
+#: the package folder, is ``ddbench/tasks`` in an installed wheel), the CLI and the pipeline drivers. They are
 #: left out of :func:`module_hash`, so that editing a table renderer or a task file does not retrain
 #: every model and refly every training flight. Everything else — new modules included — is hashed:
 #: a deny-list errs towards retraining, never towards a stale cache.
-NOT_CACHE_INPUTS = {"ddbench": ("report", "analysis", "tasks", "cli.py", "reproduce.py", "resumable.py", "bench.py",
+NOT_CACHE_INPUTS = {"ddbench": ("report", "analysis", "tasks", "benchmarks", "cli.py", "reproduce.py", "resumable.py",
                                 "tune.py", "progress.py", "catalog.py")}
 
 

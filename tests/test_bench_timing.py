@@ -1,10 +1,10 @@
-"""The timing harness behind `bench sampler` and benchmarks/bench_isa.py (ddbench.models.ddpm.bench)."""
+"""The timing harness behind `bench sampler` and `bench isa-builds` (ddbench.benchmarks.ddpm)."""
 
 from __future__ import annotations
 
 import pytest
 
-from ddbench.models.ddpm.bench import timed_calls
+from ddbench.benchmarks.ddpm import timed_calls
 
 
 def test_timed_calls_interleaves_warm_blocks():

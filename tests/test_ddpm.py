@@ -164,7 +164,7 @@ def test_samples_recover_both_modes_of_a_bimodal_residual(trained, sampler, step
 
 
 def test_few_step_curve_and_calibrated_spread(trained):
-    from ddbench.models.ddpm.bench import energy_score, few_step_curve
+    from ddbench.benchmarks.ddpm import energy_score, few_step_curve
 
     model, data, _ = trained
     rows = few_step_curve(model, data.val, steps=(1, 4), n_samples=6, max_rows=48, repeats=2)

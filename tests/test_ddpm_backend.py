@@ -95,7 +95,7 @@ def test_native_and_eager_models_draw_the_same_samples():
 
 def trained_on_both_backends():
     """The same small net trained 30 Adam steps (lr 1e-3) natively and eagerly: [(core, curve)] for
-    native, eager (also run on emulated AArch64 by benchmarks/aarch64_emulated.py)."""
+    native, eager (also run on emulated AArch64 by `ddbench bench aarch64-emulated`)."""
     c, x = _data()
     cores = [DiffusionCore(12, 3, 8, dim=16, dim_mults=(1, 2), seed=1, backend=b) for b in ("native", "eager")]
     return [(core, core.fit(c, x, steps=30, batch=32, lr=1e-3, eval_every=5)) for core in cores]

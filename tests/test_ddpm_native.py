@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from ddbench.accel import native_unet as R
-from ddbench.models.ddpm.bench import energy_score, paper_core
+from ddbench.benchmarks.ddpm import energy_score, paper_core
 from ddbench.models.ddpm.core import DiffusionCore
 
 torch.set_num_threads(1)

@@ -82,7 +82,7 @@ LAYER_OF: dict[str, str] = {
     # --- sim, control, models: the simulator, the controllers, the residual models and what serves them
     "ddbench.sim": "sim",
     "ddbench.control": "control",
-    "ddbench.models": "models",      # incl. models.ddpm.bench: the DDPM's own speed probes
+    "ddbench.models": "models",
     "ddbench.accel": "models",       # the compiled DDPM paths (U-Net, sampler, training tape, flat Adam)
     "ddbench.testing": "models",     # the residual-model contract as checks, and its synthetic data
     "baselines": "models",           # GP, SN-DNN, GPT models; the L1 controller
@@ -99,7 +99,7 @@ LAYER_OF: dict[str, str] = {
     "ddbench.tune": "experiment",
     "ddbench.resumable": "experiment",  # resumable pipeline stages of `reproduce` (not the simulator's sim/stage.py)
     "ddbench.reproduce": "cli",  # an entry point like the CLI (`make reproduce`): it drives experiment, report and analysis
-    "ddbench.bench": "experiment",   # `ddbench bench`: speed measurements
+    "ddbench.benchmarks": "experiment",  # `ddbench bench`: every speed measurement (suite, harness, scripts)
     "ddbench.data.collect": "experiment",  # flies the PID over a collect spec (eval.closed_loop)
     "ddbench.data.importers": "experiment",  # `data import`: real logs in, against a vehicle of the catalog
     # --- report, analysis

@@ -6,11 +6,9 @@ register blocking (vecmath.h), and each must give the same numbers."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import platform
 import shutil
-from pathlib import Path
 
 import pytest
 import torch
@@ -18,8 +16,8 @@ import torch
 from ddbench.accel import tape, train_kernels
 from ddbench.accel.build import ISAS, check_isa, executable_isas
 from ddbench.accel.native_unet import panel_widths
+from ddbench.benchmarks.ddpm import paper_core
 from ddbench.errors import UserError
-from ddbench.models.ddpm.bench import paper_core
 from ddbench.models.ddpm.unet import TemporalUnet
 
 pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CC", "cc")) is None,
@@ -134,21 +132,14 @@ def test_isa_build_is_checked_and_recorded(capsys):
     assert f"native ({isa}: " in train_kernels.LIBRARY.describe()
 
 
-def _kernel_registers():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "kernel_registers.py"
-    spec = importlib.util.spec_from_file_location("kernel_registers", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"), reason="x86-64 levels: an x86-64 compiler")
 def test_matrix_kernels_keep_their_blocks_in_registers_on_every_x86_level():
     """Compiled, not run (x86-64-v4 too, on a host without AVX-512): in every matrix kernel a build
     uses (rows up to its MR_MAX), the inner loop makes MR·NV multiply(-add)s per step and never
     addresses the stack — the accumulator block, weights and broadcast fit the register file. The
     check sees a spill: a kernel too large for 16 registers (6 x 4) addresses the stack there."""
-    kr = _kernel_registers()
+    from ddbench.benchmarks import kernel_registers as kr
+
     cc = os.environ.get("CC", "cc")
     for isa in ("x86-64-v4", "x86-64-v3", "x86-64-v2"):
         res = kr.check(cc, ISAS[isa])

@@ -251,15 +251,16 @@ def test_controller_gets_only_the_keys_it_accepts(tmp_path):
 
 
 def test_cache_keys_follow_the_code_they_depend_on_not_the_commit(monkeypatch, tmp_path):
-    """A commit that changes only reports, analyses, task files or the CLI keeps every cache key (a
-    protocol run in pieces resumes across it); a change anywhere else in ddbench is hashed."""
+    """A commit that changes only reports, analyses, benchmarks, task files or the CLI keeps every cache
+    key (a protocol run in pieces resumes across it); a change anywhere else in ddbench is hashed."""
     from ddbench import plugins
     from ddbench.eval import matrix
     from ddbench.eval.task import load_task
 
     root = tmp_path / "ddbench"
     files = [root / p for p in ("report/tables.py", "analysis/toy.py", "tasks/quick.toml", "cli.py",
-                                "sim/sim.py", "models/ddpm/model.py", "eval/matrix.py", "newmodule.py")]
+                                "benchmarks/suite.py", "sim/sim.py", "models/ddpm/model.py", "eval/matrix.py",
+                                "newmodule.py")]
     kept = {f.relative_to(root).as_posix() for f in plugins.cache_input_files("ddbench", root, files)}
     assert kept == {"sim/sim.py", "models/ddpm/model.py", "eval/matrix.py", "newmodule.py"}
     assert plugins.cache_input_files("baselines", root, files) == files       # a plugin: every file

@@ -111,7 +111,7 @@ def test_command_delay_sequence_equals_its_calls():
 
 
 def test_bench_sim_reports_the_three_paths():
-    from ddbench.bench import sim_bench
+    from ddbench.benchmarks.suite import sim_bench
 
     out = sim_bench(seconds=0.2)
     assert out["period_backend"] == "native" and out["rotor_backend"] == "native"

@@ -54,7 +54,8 @@ def _resources() -> dict[str, list[Path]]:
 
 #: modules that mention __file__ for something other than a package resource
 NOT_RESOURCES = {"ddbench/provenance.py": "the git revision of the source tree",
-                 "ddbench/plugins.py": "hashes a component's installed source files"}
+                 "ddbench/plugins.py": "hashes a component's installed source files",
+                 "ddbench/benchmarks/__init__.py": "the source checkout benchmark scripts run child processes in"}
 
 
 def _tracked(*dirs: str) -> list[str]:

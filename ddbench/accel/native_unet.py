@@ -40,7 +40,7 @@ TOEPLITZ_MIN_BATCH = 4
 TOEPLITZ_MAX_GROWTH = 1.5
 #: arena bytes per C sampler call (NativeUnet.rows_per_call): a batch is sampled in chunks of rows that keep
 #: the arena (every activation of the net) near the caches. Per row, K = 20, x86-64-v3, one thread
-#: (benchmarks/bench_sampler_rows.py, results/benchmarks/sampler-rows.json): fastest at 16-32 rows per call.
+#: (ddbench bench sampler-rows, results/benchmarks/sampler-rows.json): fastest at 16-32 rows per call.
 ARENA_BUDGET_BYTES = 2 << 20
 
 
@@ -58,7 +58,7 @@ def _setup(lib: ctypes.CDLL) -> None:
     lib.dd_isa.restype = ctypes.c_char_p
 
 
-#: compiler flags of the library beside -O3 and the ISA build's (benchmarks/kernel_registers.py compiles with them too)
+#: compiler flags of the library beside -O3 and the ISA build's (ddbench bench kernel-registers compiles with them too)
 CFLAGS = ["-ffp-contract=fast"]
 _LIB = NativeLibrary(SOURCE, "ddunet", CFLAGS, "dd_abi_version", ABI_VERSION, _setup)
 

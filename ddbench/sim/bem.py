@@ -71,7 +71,7 @@ variant's km_over_kf), thrust -40 % in a 5 m/s climb, +13 % at 5 m/s edgewise, H
 0.0123 N/(m/s) per rotor — 11x below the linear model's lambda w_h = 0.141 (no blade flapping here).
 
 Speed: as numpy this stage adds about 80 small numpy operations per physics step; in the C pipeline
-(the default) a BEM physics step costs about 1.1x a linear one (``benchmarks/bench_bem.py``).
+(the default) a BEM physics step costs about 1.1x a linear one (``ddbench bench bem``).
 """
 
 from __future__ import annotations

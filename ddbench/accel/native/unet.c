@@ -67,7 +67,7 @@ typedef void (*kern_fn)(const float *const *, int, const float *, int, const flo
 /* KERNELS[NV - 1][MR - 1]; rows per block at most MR_MAX[NV - 1]: MR·NV accumulators + NV weights
  * + 1 broadcast (+ 1 product without FMA) within the register file (32 registers: 24 accumulators at
  * most; 16 registers: 8 x 1, 6 x 2, 4 x 3, 2 x 4 with FMA — 3 x 4 needs 17 — and 3 x 3 without).
- * benchmarks/kernel_registers.py checks the compiled loops: no used kernel touches the stack. */
+ * ddbench bench kernel-registers checks the compiled loops: no used kernel touches the stack. */
 static const kern_fn KERNELS[4][8] = {
     {kern_1_1, kern_2_1, kern_3_1, kern_4_1, kern_5_1, kern_6_1, kern_7_1, kern_8_1},
     {kern_1_2, kern_2_2, kern_3_2, kern_4_2, kern_5_2, kern_6_2, kern_7_2, kern_8_2},

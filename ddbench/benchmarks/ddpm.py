@@ -1,5 +1,7 @@
 """Latency and training-speed measurements of the DDPM model (ratios against eager in the same run).
 
+The timing harness of the suite's ``sampler`` and ``train`` parts and of the scripts beside it.
+
 All timings: one thread (``torch.set_num_threads(1)``), medians over ``repeats`` repeats, eager and
 fast calls interleaved repeat by repeat so that load from other processes hits both alike
 (:func:`timed_calls`; the sampler's in warm blocks, :data:`SAMPLER_BLOCK`). Milliseconds; keys ending

@@ -1,6 +1,6 @@
 """Peak memory of one flight with and without spilling its rows (a script, not a test; prints JSON).
 
-    .venv/bin/python benchmarks/bench_flight_memory.py [--durations 60 240 1193] [--trials 1 5]
+    ddbench bench flight-memory [--durations 60 240 1193] [--trials 1 5]
 
 Each (duration, trials, spill threshold) flies a PID hover in a fresh subprocess and reports VmHWM
 (peak RSS) after a warm-up flight (imports done) and after the measured flight, the RSS sampled while
@@ -10,12 +10,13 @@ the all-in-memory path the flight took before ddbench/data/spill.py.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
 import sys
 import textwrap
+
+from ddbench.benchmarks import arg_parser
 
 PROBE = textwrap.dedent("""
     import json, sys, time
@@ -55,12 +56,12 @@ def probe(duration: float, trials: int, spill_steps: int) -> dict:
     return r
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("--durations", type=float, nargs="+", default=[60.0, 240.0, 1193.0])
     ap.add_argument("--trials", type=int, nargs="+", default=[1, 5])
     ap.add_argument("--spill", type=int, nargs="+", default=[1024, 0], help="spill thresholds (0: never)")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     rows = [probe(d, b, s) for b in a.trials for d in a.durations for s in a.spill]
     print(json.dumps({"runs": rows}, indent=1))
 

@@ -5,7 +5,7 @@ AVX-512 build's machine code is unchanged: compile ``unet.c`` and ``train.c`` (w
 the same revision) for ``-march`` at both revisions and compare each function's instructions, with
 addresses and jump targets masked.
 
-Usage: python benchmarks/isa_disasm.py OLD_REV [NEW_REV|WORKTREE] [-march=x86-64-v4 ...]   (prints JSON)
+Usage: ddbench bench isa-disasm OLD_REV [NEW_REV|WORKTREE] [-march=x86-64-v4 ...]   (prints JSON)
 
 Another target's compiler and disassembler from ``$CC`` and ``$OBJDUMP``, e.g. AArch64 (NEON):
 ``CC=aarch64-linux-gnu-gcc OBJDUMP=aarch64-linux-gnu-objdump ... -march=armv8-a``.
@@ -18,9 +18,10 @@ import json
 import os
 import re
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
+
+from ddbench.benchmarks import arg_parser, checkout
 
 SRC = "ddbench/accel/native"
 #: where the sources lived before they moved into accel/ (a revision before the move is read there)
@@ -32,11 +33,12 @@ def _sources(rev: str, into: Path) -> Path:
     into.mkdir(parents=True)
     for f in FILES:
         if rev == "WORKTREE":
-            text = Path(SRC, f).read_text()
+            text = (checkout() / SRC / f).read_text()
         else:
-            r = subprocess.run(["git", "show", f"{rev}:{SRC}/{f}"], capture_output=True, text=True)
+            r = subprocess.run(["git", "show", f"{rev}:{SRC}/{f}"], cwd=checkout(), capture_output=True, text=True)
             if r.returncode != 0:
-                r = subprocess.run(["git", "show", f"{rev}:{OLD_SRC}/{f}"], check=True, capture_output=True, text=True)
+                r = subprocess.run(["git", "show", f"{rev}:{OLD_SRC}/{f}"], cwd=checkout(), check=True,
+                                   capture_output=True, text=True)
             text = r.stdout
         (into / f).write_text(text)
     return into
@@ -83,9 +85,16 @@ def compare(old: str, new: str, march: str) -> dict:
         return res
 
 
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
+    ap.add_argument("old", metavar="OLD_REV")
+    ap.add_argument("new", metavar="NEW_REV", nargs="?", default="WORKTREE", help="default WORKTREE: this checkout")
+    a, rest = ap.parse_known_args(argv)              # the -march=... flags, handed to the compiler
+    if bad := [x for x in rest if not x.startswith("-march=")]:
+        ap.error(f"unrecognized arguments: {' '.join(bad)}")
+    marches = rest or ["-march=x86-64-v4", "-march=skylake-avx512"]
+    print(json.dumps({m: compare(a.old, a.new, m) for m in marches}, indent=2))
+
+
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    old = args[0]
-    new = args[1] if len(args) > 1 and not args[1].startswith("-") else "WORKTREE"
-    marches = [a for a in args if a.startswith("-march=")] or ["-march=x86-64-v4", "-march=skylake-avx512"]
-    print(json.dumps({m: compare(old, new, m) for m in marches}, indent=2))
+    main()

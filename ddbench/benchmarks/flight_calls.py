@@ -7,12 +7,11 @@ timed in a tight loop of ``--loop`` calls each. Per probe: the median µs in fli
 and their ratio. The probes are the torch calls the DDPM query made before session 12 and, for
 comparison, a numpy ufunc on a few numbers.
 
-    python benchmarks/bench_flight_calls.py --out results/benchmarks/flight-calls.json
+    ddbench bench flight-calls --out results/benchmarks/flight-calls.json
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import time
@@ -20,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from ddbench.benchmarks import arg_parser
 
 
 def _probes() -> dict:
@@ -43,7 +44,7 @@ def _probes() -> dict:
 
 
 def run(seconds: float, loop: int, isa: str) -> dict:
-    from ddbench.bench import untrained_paper_ddpm
+    from ddbench.benchmarks.suite import untrained_paper_ddpm
     from ddbench.eval.closed_loop import FlightSpec, fly
     from ddbench.eval.matrix import build_controller
 
@@ -80,14 +81,14 @@ def run(seconds: float, loop: int, isa: str) -> dict:
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--loop", type=int, default=2000)
     ap.add_argument("--isa", default="x86-64-v3")
     ap.add_argument("--out", type=Path)
-    a = ap.parse_args()
-    from ddbench.report.benchmarks import cpu_description
+    a = ap.parse_args(argv)
+    from ddbench.provenance import cpu_description
 
     res = run(a.seconds, a.loop, a.isa)
     res["machine"] = cpu_description()

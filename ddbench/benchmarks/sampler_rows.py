@@ -8,25 +8,26 @@ repeat (``timed_calls``: load from other processes hits all alike). Per variant:
 over repeats, thread CPU time) and its ratio to one call of all rows in the same run. The arena
 size of one call is given beside it.
 
-Usage: .venv/bin/python benchmarks/bench_sampler_rows.py [out.json] [repeats] [isa]
+Usage: ddbench bench sampler-rows [out.json] [repeats] [isa]
 """
 
 from __future__ import annotations
 
 import json
-import sys
 from functools import partial
 
 import numpy as np
 import torch
+
+from ddbench.benchmarks import arg_parser
 
 CHUNKS = (8, 16, 32, 64, 128, 256, 1024)
 
 
 def run(rows: int = 1024, repeats: int = 3, isa: str = "x86-64-v3") -> dict:
     from ddbench.accel import native_unet as R
-    from ddbench.bench import untrained_paper_ddpm
-    from ddbench.models.ddpm.bench import _isa_info, timed_calls
+    from ddbench.benchmarks.ddpm import _isa_info, timed_calls
+    from ddbench.benchmarks.suite import untrained_paper_ddpm
     from ddbench.provenance import cpu_description
 
     torch.set_num_threads(1)
@@ -58,11 +59,19 @@ def run(rows: int = 1024, repeats: int = 3, isa: str = "x86-64-v3") -> dict:
     return out
 
 
-if __name__ == "__main__":
-    a = sys.argv[1:]
-    res = run(repeats=int(a[1]) if len(a) > 1 else 3, isa=a[2] if len(a) > 2 else "x86-64-v3")
-    if a:
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
+    ap.add_argument("out", nargs="?", default=None, help="also write the JSON here")
+    ap.add_argument("repeats", nargs="?", type=int, default=3)
+    ap.add_argument("isa", nargs="?", default="x86-64-v3", help="native kernels' build")
+    a = ap.parse_args(argv)
+    res = run(repeats=a.repeats, isa=a.isa)
+    if a.out:
         from ddbench.io import write_json
 
-        write_json(a[0], res)
+        write_json(a.out, res)
     print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()

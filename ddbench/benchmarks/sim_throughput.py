@@ -1,6 +1,6 @@
-"""Simulator throughput (a script, not a test; prints JSON).
+"""Simulator throughput, step by step, native and numpy stages, and a PID flight (prints JSON).
 
-    .venv/bin/python benchmarks/bench_sim.py [--seconds 10] [--repeats 3]
+    ddbench bench sim-throughput [--seconds 10] [--repeats 3]
 
 * physics steps/s with all stages active (Dryden wind, impulses, delay, battery sag, noise) for
   B = 1 and B = 10 (trial-steps/s = B x steps/s), and the B = 10 / B = 1 cost ratio per step;
@@ -11,12 +11,12 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 
 import numpy as np
 
+from ddbench.benchmarks import arg_parser
 from ddbench.control.pid import PIDController
 from ddbench.sim.sim import QuadSim
 from ddbench.sim.vehicle import load_vehicle
@@ -76,11 +76,11 @@ def calibration() -> dict:
     return {"bare_mujoco_rk4_step_us_b1": 1e6 * mj, "numpy_small_op_us": 1e6 * op}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per measurement")
     ap.add_argument("--repeats", type=int, default=3, help="best of N (the machine may be shared)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     best = lambda f, key: max((f() for _ in range(args.repeats)), key=lambda r: r[key])
     b1 = best(lambda: physics_rate(1, args.seconds), "physics_steps_per_s")
     b10 = best(lambda: physics_rate(10, args.seconds), "physics_steps_per_s")

@@ -1,8 +1,8 @@
-"""``ddbench bench``: speed figures, each as a ratio against a baseline measured in the same run
+"""The suite of ``ddbench bench``: speed figures, each as a ratio against a baseline measured in the same run
 (these machines are noisy; absolute numbers drift, ratios much less).
 
 * ``sampler`` — K = 20 ancestral sample, horizon 16, paper-size U-Net, one thread, B = 1 and 10:
-  fast path vs the same network in plain eager PyTorch (``ddbench.models.ddpm.bench``).
+  fast path vs the same network in plain eager PyTorch (:mod:`ddbench.benchmarks.ddpm`).
 * ``train``   — paper-preset training step at batch 256: fast vs eager.
 * ``sim``     — physics steps per second with every stage, B = 1 and B = 10, native rotor pipeline
   against the numpy stages (and B = 10 against B = 1).
@@ -22,6 +22,11 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
+PARTS = ("sampler", "train", "sim", "flight")     # ``all``
+EXTRA = ("lockstep", "few-step")                 # run when named
+#: the names ``run`` takes
+NAMES = ("all", *PARTS, *EXTRA)
 
 
 def _threads1() -> None:
@@ -114,7 +119,7 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 
             out[f"{key}_model_ms"] = round(float(np.median([r.metrics[0]["model_ms"] for r in runs])), 3)
         out["dmac_model_ms"] = out["dmac_k20_model_ms"]
         from ddbench.accel.native_unet import load_library
-        from ddbench.models.ddpm.bench import _isa_info
+        from ddbench.benchmarks.ddpm import _isa_info
 
         out.update(_isa_info(load_library(isa)))
     return out
@@ -146,10 +151,10 @@ def few_step_bench(checkpoint: str, data: str, repeats: int = 10, backend: str |
     """DDIM and DPM-Solver++ at 1–20 steps against the K-step ancestral sampler of a trained DDPM
     checkpoint on 256 windows of held-out flight logs ``data`` (e.g. a ``paper-test`` collection):
     latency at B = 1, RMSE and energy score (N)."""
+    from ddbench.benchmarks.ddpm import few_step_curve
     from ddbench.data.dataset import SequenceDataset
     from ddbench.errors import UserError
     from ddbench.models.checkpoint import load_checkpoint
-    from ddbench.models.ddpm.bench import few_step_curve
 
     _threads1()
     model = load_checkpoint(checkpoint, backend=backend)
@@ -191,26 +196,24 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
     from ddbench.errors import UserError
 
     check_isa(isa)
-    parts = ("sampler", "train", "sim", "flight")
-    extra = ("lockstep", "few-step")
-    if what not in (*parts, *extra, "all"):
-        raise UserError(f"unknown benchmark '{what}'; expected one of: all, {', '.join(parts + extra)}")
+    if what not in NAMES:
+        raise UserError(f"unknown benchmark '{what}'; expected one of: {', '.join(NAMES)}")
     if what == "few-step" and not (model and data):
         raise UserError("bench few-step: needs --model CHECKPOINT (a trained ddpm) and --data DIR (flight logs)")
     _threads1()
     from ddbench.provenance import cpu_description
 
     res: dict[str, Any] = {"machine": {**cpu_description(), "isa_build": isa}}   # the page header (report benchmarks)
-    todo = parts if what == "all" else (what,)
+    todo = PARTS if what == "all" else (what,)
     for p in todo:
         if len(todo) > 1:
             log(f"bench {p} …")
         if p == "sampler":
-            from ddbench.models.ddpm.bench import sampler_bench
+            from ddbench.benchmarks.ddpm import sampler_bench
 
             res.update(sampler_bench(repeats=repeats, backend=backend, isa=isa))
         elif p == "train":
-            from ddbench.models.ddpm.bench import train_bench
+            from ddbench.benchmarks.ddpm import train_bench
 
             res.update(train_bench(backend=backend, isa=isa))
         elif p == "sim":

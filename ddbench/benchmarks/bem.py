@@ -1,11 +1,13 @@
-"""Physics steps/s with the blade-element momentum rotors (``iris-bem``) against today's default
-(``iris``: linear rotor laws in the native C pipeline), same run, B = 1 and B = 10 (prints JSON, and
-writes it to ``--out`` with the machine).
+"""Physics steps/s of the blade-element momentum rotors (iris-bem) against the linear laws (iris).
 
-    .venv/bin/python benchmarks/bench_bem.py [--seconds 3] [--repeats 3] [--out results/benchmarks/bem.json]
+The blade-element momentum rotors (``iris-bem``) against today's default (``iris``: linear rotor laws
+in the native C pipeline), same run, B = 1 and B = 10 (prints JSON, and writes it to ``--out`` with the
+machine).
 
-Same workload as ``bench_sim.py``'s physics rate (all stages: Dryden wind, impulses, delay, battery
-sag, noise: one Python iteration per physics step), and the nominal scenario in light Dryden wind
+    ddbench bench bem [--seconds 3] [--repeats 3] [--out results/benchmarks/bem.json]
+
+Same workload as the physics rate of ``ddbench bench sim-throughput`` (all stages: Dryden wind, impulses,
+delay, battery sag, noise: one Python iteration per physics step), and the nominal scenario in light Dryden wind
 (``*_period``: whole outer periods inside MuJoCo). The variants are measured alternately and each
 ratio uses the best of ``repeats``, so load from other processes on a shared machine hits all alike.
 Also reported: BEM against the linear laws in numpy, and BEM in numpy (``bem_numpy``, the stage's
@@ -14,21 +16,20 @@ definition) against BEM in C.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
-from bench_sim import physics_rate
+from ddbench.benchmarks import arg_parser
+from ddbench.benchmarks.sim_throughput import physics_rate
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("--seconds", type=float, default=3.0, help="simulated seconds per measurement")
     ap.add_argument("--repeats", type=int, default=3, help="best of N, alternating the variants")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here (with the machine)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     nominal = {"scenario": "nominal", "wind": "dryden-light"}
     variants = {"default": {"native": True, "vehicle": "iris"}, "numpy_linear": {"native": False, "vehicle": "iris"},
                 "bem": {"native": True, "vehicle": "iris-bem"}, "bem_numpy": {"native": False, "vehicle": "iris-bem"},
@@ -51,7 +52,7 @@ def main() -> None:
     from ddbench.provenance import cpu_description
 
     out["machine"] = cpu_description()
-    out["command"] = "python benchmarks/bench_bem.py " + " ".join(sys.argv[1:])
+    out["command"] = "ddbench bench bem " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.out is not None:
         from ddbench.io import write_json
 

@@ -1,23 +1,26 @@
-"""Cost of one closed-loop query of the GPT residual model: the whole horizon (the autoregressive
-rollout, one forward pass per step) against the ``reuse`` leading steps the closed loop asks for
-(``predict(ctx, steps=reuse)``, ``ddbench/models/base.py: predicts_leading_steps``), in one run,
-interleaved, minimum over repeats (the machine is shared and noisy: compare the ratio).
+"""Cost of one closed-loop query of the GPT residual model: the whole horizon against its leading steps.
+
+The whole horizon (the autoregressive rollout, one forward pass per step) against the ``reuse`` leading
+steps the closed loop asks for (``predict(ctx, steps=reuse)``, ``ddbench/models/base.py:
+predicts_leading_steps``), in one run, interleaved, minimum over repeats (the machine is shared and noisy:
+compare the ratio).
 
 The network is randomly initialised at the ``cpu`` preset's size (the compute per query is that of a
 trained one). Also checks that the leading steps equal the first steps of the whole rollout.
 
-Usage: .venv/bin/python benchmarks/bench_gpt_query.py [--batches 1 10] [--reuse 1] [--repeats 20] [--out FILE.json]
+Usage: ddbench bench gpt-query [--batches 1 10] [--reuse 1] [--repeats 20] [--out FILE.json]
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
 import time
 
 import numpy as np
+
+from ddbench.benchmarks import arg_parser
 
 
 def gpt_model(horizon: int = 16, preset: str = "cpu"):
@@ -49,15 +52,15 @@ def best_ms(fn, repeats: int) -> float:
     return best * 1e3
 
 
-def main() -> None:
-    import torch
-
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 10])
     ap.add_argument("--reuse", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--out", default=None)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
+    import torch
+
     torch.set_num_threads(1)
     m = gpt_model()
     res = {"model": "gpt", "preset": "cpu", "horizon": m.horizon, "context": m.cfg.context, "threads": 1,

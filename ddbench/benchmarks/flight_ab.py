@@ -1,12 +1,14 @@
-"""The 60 s DM-AC flight of ``bench flight`` (``cpu``-size untrained DDPM, K = 20, one thread), timed in
-alternating processes, because this host's timing varies by more than the effects measured:
+"""The 60 s DM-AC flight of ``bench flight``, this checkout against another one or a stubbed one.
+
+The flight (``cpu``-size untrained DDPM, K = 20, one thread) is timed in alternating processes, because
+this host's timing varies by more than the effects measured:
 
 * ``--base DIR``: a checkout of another revision (``git worktree add DIR REV``) against this one;
 * ``--stub``: this checkout against itself with ``force_to_attitude`` and ``Sensors.measure`` replaced by
   functions returning constants (an upper bound on what making both free could gain).
 
-    python benchmarks/bench_flight_ab.py --base /tmp/base --rounds 4 --out results/benchmarks/flight-ab.json
-    python benchmarks/bench_flight_ab.py --stub --rounds 3 --out results/benchmarks/flight-stub.json
+    ddbench bench flight-ab --base /tmp/base --rounds 4 --out results/benchmarks/flight-ab.json
+    ddbench bench flight-ab --stub --rounds 3 --out results/benchmarks/flight-stub.json
 
 Each process flies ``--flights`` flights after a 2 s warm-up; the JSON holds every wall time, the medians
 and the real-time factors (60 s / median wall).
@@ -14,7 +16,6 @@ and the real-time factors (60 s / median wall).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -22,10 +23,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ddbench.benchmarks import arg_parser, checkout
+
 CHILD = r"""
 import sys, numpy as np, torch
 torch.set_num_threads(1)
-from ddbench.bench import untrained_paper_ddpm
+try:
+    from ddbench.benchmarks.suite import untrained_paper_ddpm
+except ImportError:   # a checkout from before ddbench/benchmarks/ (issue #35)
+    from ddbench.bench import untrained_paper_ddpm
 from ddbench.eval.closed_loop import FlightSpec, fly
 from ddbench.eval.matrix import build_controller
 if sys.argv[2] == "stub":
@@ -48,18 +54,18 @@ def _walls(root: Path, flights: int, mode: str, isa: str) -> list[float]:
     return [float(x) for x in out.stdout.split()]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("--base", type=Path, help="a checkout of the revision to compare with")
     ap.add_argument("--stub", action="store_true", help="compare with attitude and sensors made free")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--flights", type=int, default=2)
     ap.add_argument("--isa", default="x86-64-v3")
     ap.add_argument("--out", type=Path)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     if (a.base is None) == (not a.stub):
         ap.error("give exactly one of --base DIR and --stub")
-    here = Path(__file__).resolve().parents[1]
+    here = checkout()
     sides = {"base": (a.base, "real"), "this": (here, "real")} if a.base else \
         {"real": (here, "real"), "stub": (here, "stub")}
     walls: dict[str, list[float]] = {k: [] for k in sides}

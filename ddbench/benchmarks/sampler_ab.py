@@ -2,7 +2,7 @@
 
 This host's timing varies by more than a kernel change moves it, so each round runs one process per
 checkout and ISA build, the order alternating between rounds; each process times 40 calls (this
-thread's CPU time, after 3 untimed ones: ``ddbench.models.ddpm.bench.timed_calls``) of three
+thread's CPU time, after 3 untimed ones: ``ddbench.benchmarks.ddpm.timed_calls``) of three
 configurations:
 
 * ``H16_B1``, ``H16_B10``: the paper-size net (horizon 16) at batch 1 and 10 — the rows of its
@@ -11,13 +11,12 @@ configurations:
   3-row matrices.
 
     git worktree add --detach /tmp/base REV
-    python benchmarks/bench_sampler_ab.py --base /tmp/base --rounds 6 --isa x86-64-v3 x86-64-v2 \\
+    ddbench bench sampler-ab --base /tmp/base --rounds 6 --isa x86-64-v3 x86-64-v2 \\
         --out results/benchmarks/sampler-ab.json
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -25,14 +24,19 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from ddbench.benchmarks import arg_parser, checkout
+
+ROOT = checkout()
 CONFIGS = ((16, 1), (16, 10), (8, 3))
 
 CHILD = r"""
 import json, sys
 import numpy as np, torch
 torch.set_num_threads(1)
-from ddbench.models.ddpm.bench import paper_core, timed_calls
+try:
+    from ddbench.benchmarks.ddpm import paper_core, timed_calls
+except ImportError:   # a checkout from before ddbench/benchmarks/ (issue #35)
+    from ddbench.models.ddpm.bench import paper_core, timed_calls
 out = {}
 for H, B in json.loads(sys.argv[2]):
     core = paper_core(H, isa=sys.argv[1], backend="native")
@@ -49,17 +53,17 @@ def _child(tree: Path, isa: str) -> dict[str, float]:
     r = subprocess.run([sys.executable, "-c", CHILD, isa, json.dumps(CONFIGS)], env=env, cwd=tree,
                        capture_output=True, text=True, check=False)
     if r.returncode:
-        sys.exit(f"bench_sampler_ab: {tree} ({isa}) failed:\n{r.stderr[-2000:]}")
+        sys.exit(f"bench sampler-ab: {tree} ({isa}) failed:\n{r.stderr[-2000:]}")
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("--base", type=Path, required=True, help="a checkout of the other revision")
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--isa", nargs="+", default=["x86-64-v3"])
     ap.add_argument("--out", type=Path)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if not (args.base / "ddbench" / "accel").is_dir():
         ap.error(f"--base {args.base}: not a ddbench checkout (no ddbench/accel/ there)")
     trees = {"base": args.base.resolve(), "new": ROOT}

@@ -5,13 +5,12 @@ batch sizes on every ISA build this CPU executes, in a child process of each che
 same noise, and compares the float32 bits. A kernel change that keeps each output's summation order
 (register blocking, weight layout, alignment) must print ``true`` everywhere.
 
-Usage: .venv/bin/python benchmarks/sampler_bits.py OTHER_CHECKOUT [--batches 1,3,10,40]
+Usage: ddbench bench sampler-bits OTHER_CHECKOUT [--batches 1,3,10,40]
 (prints JSON; e.g. ``git worktree add --detach /tmp/base REV``)
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -21,12 +20,18 @@ from pathlib import Path
 
 import numpy as np
 
+from ddbench.benchmarks import arg_parser, checkout
+
 CHILD = r"""
 import sys, numpy as np, torch
 torch.set_num_threads(1)
 from ddbench.accel.build import executable_isas
-from ddbench.bench import untrained_paper_ddpm
-from ddbench.models.ddpm.bench import paper_core
+try:
+    from ddbench.benchmarks.ddpm import paper_core
+    from ddbench.benchmarks.suite import untrained_paper_ddpm
+except ImportError:   # a checkout from before ddbench/benchmarks/ (issue #35)
+    from ddbench.bench import untrained_paper_ddpm
+    from ddbench.models.ddpm.bench import paper_core
 out = {}
 for isa in executable_isas():
     for B in map(int, sys.argv[2].split(",")):
@@ -48,13 +53,13 @@ def _samples(checkout: Path, batches: str, into: Path) -> dict:
         return {k: f[k] for k in f.files}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("other", type=Path, help="the checkout to compare with")
     ap.add_argument("--batches", default="1,3,10,40")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as d:
-        this = _samples(Path(__file__).resolve().parents[1], a.batches, Path(d) / "this.npz")
+        this = _samples(checkout(), a.batches, Path(d) / "this.npz")
         other = _samples(a.other.resolve(), a.batches, Path(d) / "other.npz")
     res = {k: bool(k in other and np.array_equal(v.view(np.uint32), other[k].view(np.uint32))) for k, v in this.items()}
     print(json.dumps({"bit_equal": res, "all": all(res.values())}, indent=1))

@@ -6,7 +6,7 @@ generic 128-bit path; ``x86-64-v4`` where the CPU has AVX-512) and for eager:
 * sampler: K = 20 ancestral sample of the paper-size U-Net (horizon 16), B = 1 and B = 10 —
   median wall ms and median thread-CPU ms over ``repeats`` repeats, every configuration in turn in
   each repeat (load from other processes hits all alike), each as a warm block of consecutive calls
-  (``ddbench.models.ddpm.bench.timed_calls``, ``SAMPLER_BLOCK``);
+  (``ddbench.benchmarks.ddpm.timed_calls``, ``SAMPLER_BLOCK``);
 * flight: a 60 s DM-AC hover with the default ``cpu``-preset network (``bench flight``'s
   ``dmac_cpu_k20``), real-time factor (simulated s per wall s), median of ``flights``; eager flies
   ``eager_flight_s`` seconds (it is ~10x slower) and is reported as a factor too (one flight
@@ -19,22 +19,23 @@ generic 128-bit path; ``x86-64-v4`` where the CPU has AVX-512) and for eager:
 
 Ratios ``*_vs_eager`` are per repeat / round, then the median. Output: JSON on stdout and in ``out``.
 
-Usage: .venv/bin/python benchmarks/bench_isa.py [out.json] [repeats] [sections, e.g. sim,train]
+Usage: ddbench bench isa-builds [out.json] [repeats] [sections, e.g. sim,train]
 """
 
 from __future__ import annotations
 
 import json
 import platform
-import sys
 import time
 
 import numpy as np
 import torch
 
+from ddbench.benchmarks import arg_parser
+
 
 def sampler(builds: list[str], repeats: int) -> dict:
-    from ddbench.models.ddpm.bench import SAMPLER_BLOCK, paper_core, timed_calls
+    from ddbench.benchmarks.ddpm import SAMPLER_BLOCK, paper_core, timed_calls
 
     cores = {isa: paper_core(16, isa=isa, backend="native") for isa in builds}
     eager = paper_core(16, backend="eager")
@@ -63,7 +64,7 @@ def sampler(builds: list[str], repeats: int) -> dict:
 
 
 def flight(builds: list[str], flights: int, eager_s: float) -> dict:
-    from ddbench.bench import untrained_paper_ddpm
+    from ddbench.benchmarks.suite import untrained_paper_ddpm
     from ddbench.eval.closed_loop import FlightSpec, fly
     from ddbench.eval.matrix import build_controller
 
@@ -87,7 +88,7 @@ def sim(builds: list[str], rounds: int, seconds: float = 2.0) -> dict:
     """Physics steps per second of the simulator (whole outer periods inside MuJoCo) at B = 1 and 10
     with each build of the rotor pipeline (``QuadSim(rotor_isa=...)``) and with the numpy stages;
     every configuration in turn in each round, medians; ``*_vs_numpy`` per round, then the median."""
-    from ddbench.bench import sim_steps_per_s
+    from ddbench.benchmarks.suite import sim_steps_per_s
 
     configs = [(k, B) for k in [*builds, "numpy"] for B in (1, 10)]
     rates: dict[tuple, list[float]] = {c: [] for c in configs}
@@ -104,7 +105,7 @@ def sim(builds: list[str], rounds: int, seconds: float = 2.0) -> dict:
 
 
 def train(builds: list[str], rounds: int, steps: int, batch: int = 256) -> dict:
-    from ddbench.models.ddpm.bench import _plain_eager_steps, paper_core
+    from ddbench.benchmarks.ddpm import _plain_eager_steps, paper_core
 
     rng = np.random.default_rng(0)
     c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
@@ -129,9 +130,10 @@ def train(builds: list[str], rounds: int, steps: int, batch: int = 256) -> dict:
 
 
 SECTIONS = ("sampler", "flight", "sim", "train")
+OUT = "results/benchmarks/isa_builds.json"
 
 
-def main(out_path: str = "results/benchmarks/isa_builds.json", repeats: int = 9, sections: tuple[str, ...] = SECTIONS) -> dict:
+def run(out_path: str = OUT, repeats: int = 9, sections: tuple[str, ...] = SECTIONS) -> dict:
     from ddbench.accel.build import cpu_model, executable_isas
     from ddbench.io import write_json
     from ddbench.provenance import provenance
@@ -151,12 +153,24 @@ def main(out_path: str = "results/benchmarks/isa_builds.json", repeats: int = 9,
     res["wall_s"] = round(time.perf_counter() - t0, 1)
     with open("/proc/loadavg") as f:
         res["loadavg_at_end"] = f.read().split()[:3]
-    res["provenance"] = provenance({"script": "benchmarks/bench_isa.py", "repeats": repeats, "sections": list(sections)})
+    res["provenance"] = provenance({"script": "ddbench bench isa-builds", "repeats": repeats,
+                                    "sections": list(sections)})
     write_json(out_path, res)
     return res
 
 
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
+    ap.add_argument("out", nargs="?", default=OUT, help=f"the JSON file (default {OUT})")
+    ap.add_argument("repeats", nargs="?", type=int, default=9)
+    ap.add_argument("sections", nargs="?", default=",".join(SECTIONS),
+                    help="comma-separated, of " + ",".join(SECTIONS))
+    a = ap.parse_args(argv)
+    sections = tuple(a.sections.split(","))
+    if bad := [s for s in sections if s not in SECTIONS]:
+        ap.error(f"unknown section {bad[0]!r}; expected some of {','.join(SECTIONS)}")
+    print(json.dumps(run(a.out, a.repeats, sections), indent=2))
+
+
 if __name__ == "__main__":
-    a = sys.argv[1:]
-    print(json.dumps(main(a[0] if a else "results/benchmarks/isa_builds.json", int(a[1]) if len(a) > 1 else 9,
-                          tuple(a[2].split(",")) if len(a) > 2 else SECTIONS), indent=2))
+    main()

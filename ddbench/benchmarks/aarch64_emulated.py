@@ -10,7 +10,7 @@ Needs a Debian host with root (apt), the network to Debian and PyPI, and about 1
 
     dpkg --add-architecture arm64 && apt-get update
     apt-get install gcc-aarch64-linux-gnu qemu-user
-    python benchmarks/aarch64_emulated.py --out results/benchmarks/aarch64-emulated.json
+    ddbench bench aarch64-emulated --out results/benchmarks/aarch64-emulated.json
 
 Notes on what runs:
 
@@ -29,7 +29,6 @@ Notes on what runs:
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -40,7 +39,9 @@ import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from ddbench.benchmarks import arg_parser, checkout
+
+ROOT = checkout()
 
 #: Debian (bookworm) arm64 packages of the sysroot: python3.11 and the libraries it and the wheels load
 DEBS = ["gcc-12-base", "libbz2-1.0", "libc6", "libcrypt1", "libdb5.3", "libexpat1", "libffi8", "libgcc-s1",
@@ -150,13 +151,13 @@ def weight_differences(work: Path, env: dict[str, str], py: list[str]) -> dict[s
             "aarch64 eager vs host eager": d(a, "eager", h, "eager")}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("--work", type=Path, default=Path.home() / ".cache/ddbench/aarch64-emulated")
     ap.add_argument("--cpu", default="neoverse-n1", help="QEMU_CPU model (qemu-aarch64 -cpu help)")
     ap.add_argument("--out", type=Path, help="write the JSON here (temp file + rename)")
     ap.add_argument("tests", nargs="*", default=TESTS)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     missing = [t for t in ("qemu-aarch64", CROSS_CC, "apt-get", "dpkg") if shutil.which(t) is None]
     if missing:
         ap.error(f"missing {', '.join(missing)} (apt-get install gcc-aarch64-linux-gnu qemu-user, after "

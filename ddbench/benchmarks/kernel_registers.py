@@ -16,7 +16,7 @@ build, and is reported as ``unused`` (on 16 registers, 6 x 4 spills: the check c
 This is the property issue #20 found broken (64-byte vectors on 16 x 256-bit registers spilled); it
 is not a timing. Usage::
 
-    python benchmarks/kernel_registers.py [--out results/benchmarks/kernel-registers.json]
+    ddbench bench kernel-registers [--out results/benchmarks/kernel-registers.json]
 
 Targets: every :data:`ISAS` build with ``$CC`` (default ``cc``), plus AArch64 when
 ``aarch64-linux-gnu-gcc`` is on PATH (Debian: ``apt-get install gcc-aarch64-linux-gnu``).
@@ -24,22 +24,18 @@ Targets: every :data:`ISAS` build with ``$CC`` (default ``cc``), plus AArch64 wh
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
 import shutil
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 from ddbench.accel.build import FLAGS, ISAS
 from ddbench.accel.native_unet import CFLAGS
 from ddbench.accel.native_unet import SOURCE as UNET
+from ddbench.benchmarks import arg_parser
 
 #: the cross compiler for the AArch64 (NEON) build, run with no -march (armv8-a: NEON is baseline)
 AARCH64_CC = "aarch64-linux-gnu-gcc"
@@ -125,10 +121,10 @@ def targets() -> dict[str, tuple[str, list[str]]]:
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("--out", type=Path, help="write the JSON here (temp file + rename)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     res = {}
     for name, (cc, flags) in targets().items():
         try:
@@ -138,7 +134,7 @@ def main() -> None:
             res[name] = {"error": str(e)}
     from ddbench.provenance import git_revision
 
-    res = {"git_revision": git_revision(ROOT), **res}
+    res = {"git_revision": git_revision(), **res}
     text = json.dumps(res, indent=1) + "\n"
     if args.out:
         tmp = args.out.with_name(args.out.name + ".tmp")

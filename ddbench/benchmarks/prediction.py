@@ -1,5 +1,6 @@
-"""Time to score one flight with ``eval prediction`` (16 draws per window) with a ``cpu``-size DDPM:
-before (the model calls of the previous ``evaluate_model``: ``predict`` on 1024-window chunks, ``sample``
+"""Time to score one flight with ``eval prediction`` (16 draws per window), a ``cpu``-size DDPM.
+
+Before (the model calls of the previous ``evaluate_model``: ``predict`` on 1024-window chunks, ``sample``
 on 1024-window chunks, i.e. up to 16 384 rows per sampler call) against after (``evaluate_model``:
 seeded windows × draws in calls of at most ``BATCH_ROWS`` rows), and after with the eager sampler
 (the same weights, ``backend = "eager"``), in one run, interleaved, minimum over repeats.
@@ -10,13 +11,12 @@ trained one; the draws are meaningless). The flight is synthetic (30 Hz). The co
 ``--target-seconds`` extrapolated by the row count (``*_extrapolated_s``), so that the benchmark
 stays short on a shared machine.
 
-Usage: .venv/bin/python benchmarks/bench_prediction.py [--seconds 50] [--repeats 1] [--isa x86-64-v3] [--out FILE.json]
+Usage: ddbench bench prediction [--seconds 50] [--repeats 1] [--isa x86-64-v3] [--out FILE.json]
 (prints JSON; ``--out`` writes it too).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -24,6 +24,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from ddbench.benchmarks import arg_parser
 
 TARGET_S = 10.0           # issue 20: a 50 s flight, 16 draws per window, on the AVX2 host
 
@@ -66,7 +68,7 @@ def run(seconds: float = 50.0, repeats: int = 1, n_samples: int = 16, target_sec
         isa: str = "native") -> dict:
     import torch
 
-    from ddbench.bench import untrained_paper_ddpm
+    from ddbench.benchmarks.suite import untrained_paper_ddpm
     from ddbench.data.dataset import windows
     from ddbench.eval.prediction import BATCH_ROWS, CONTEXT, evaluate_model
     from ddbench.models.ddpm.model import DDPMResidualModel
@@ -110,18 +112,22 @@ def run(seconds: float = 50.0, repeats: int = 1, n_samples: int = 16, target_sec
     return out
 
 
-if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = arg_parser(__name__, __doc__)
     ap.add_argument("--seconds", type=float, default=50.0, help="flight length timed (s)")
     ap.add_argument("--target-seconds", type=float, default=50.0, help="flight length the figure is for (s)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--draws", type=int, default=16)
     ap.add_argument("--isa", default="native", help="native kernels' build: native | x86-64-v4 | x86-64-v3 | x86-64-v2")
     ap.add_argument("--out", type=Path, default=None)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     res = run(a.seconds, a.repeats, a.draws, a.target_seconds, a.isa)
     if a.out is not None:
         from ddbench.io import write_json
 
         write_json(a.out, res)
     print(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
