@@ -112,13 +112,11 @@ def train_model(name: str, data: str | Path, preset: str = "tiny", *, out: str |
 def training_curve(report, path: Path) -> Path | None:
     if not report.curve:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     steps = [c.get("step", i) for i, c in enumerate(report.curve)]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig = Figure(figsize=(6, 3.5))
+    ax = fig.subplots()
     if any("train_loss" in c for c in report.curve):
         ax.plot(steps, [c.get("train_loss", np.nan) for c in report.curve], label="train loss")
     ax.set_xlabel("step")
@@ -132,5 +130,4 @@ def training_curve(report, path: Path) -> Path | None:
     ax.set_title(f"{report.model} ({report.preset})")
     fig.tight_layout()
     save_figure(fig, path, dpi=100)
-    plt.close(fig)
     return path

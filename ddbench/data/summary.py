@@ -72,10 +72,7 @@ def show(directory: str | Path, out_png_dir: Path | None = None) -> dict[str, An
 
 
 def plot(logs: list[FlightLog], out_dir: Path) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     out_dir.mkdir(parents=True, exist_ok=True)
     shown = logs[:MAX_PLOTTED]
@@ -83,7 +80,7 @@ def plot(logs: list[FlightLog], out_dir: Path) -> list[str]:
     more = f" (first {MAX_PLOTTED} of {len(logs)})" if len(logs) > MAX_PLOTTED else ""
     paths = []
 
-    fig = plt.figure(figsize=(6, 5))
+    fig = Figure(figsize=(6, 5))
     ax = fig.add_subplot(projection="3d")
     for log, name in zip(shown, names):
         p = log.vec("p")
@@ -95,7 +92,8 @@ def plot(logs: list[FlightLog], out_dir: Path) -> list[str]:
     ax.legend(fontsize=7)
     paths.append(_save(fig, out_dir / "paths_3d.png"))
 
-    fig, axs = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
+    fig = Figure(figsize=(7, 6))
+    axs = fig.subplots(3, 1, sharex=True)
     for log, name in zip(shown, names):
         H = log.vec("H")
         for i, a in enumerate(axs):
@@ -111,10 +109,7 @@ def plot(logs: list[FlightLog], out_dir: Path) -> list[str]:
 
 
 def _save(fig, path: Path) -> str:
-    import matplotlib.pyplot as plt
-
     save_figure(fig, path, dpi=100, bbox_inches="tight")
-    plt.close(fig)
     return str(path)
 
 

@@ -481,10 +481,8 @@ def verify(targets: ForceTargets, record: dict[str, Any], folder: Path, workers:
 
 def write_outputs(record: dict[str, Any], out: Path) -> dict[str, Path]:
     """calibration.json (with provenance) and calibration.png: simulated vs target per statistic."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
 
     from ddbench.io import save_figure, write_json
     from ddbench.provenance import provenance
@@ -492,7 +490,8 @@ def write_outputs(record: dict[str, Any], out: Path) -> dict[str, Path]:
     out.mkdir(parents=True, exist_ok=True)
     files = {"json": write_json(out / "calibration.json", {**record, "provenance": provenance(record["targets"], 0)})}
     rows = record["checks"]
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    fig = Figure(figsize=(12, 3.6))
+    axes = fig.subplots(1, 3)
     groups = [("mean_fx", "mean F_x (N)"), ("std", "std F_x, F_z (N)"), ("mod", "modulated fan")]
     for ax, (key, title) in zip(axes, groups):
         sel = [r for r in rows if (r["statistic"] == key if key == "mean_fx" else
@@ -503,9 +502,9 @@ def write_outputs(record: dict[str, Any], out: Path) -> dict[str, Path]:
             tol = record["targets"]["tolerance"]
             lo, hi = (min(t), max(t)) if isinstance(t, list) else (t, t)
             lo, hi = lo - tol * abs(lo), hi + tol * abs(hi)
-            ax.add_patch(plt.Rectangle((i - 0.35, lo), 0.7, hi - lo, color="0.85", zorder=0))
+            ax.add_patch(Rectangle((i - 0.35, lo), 0.7, hi - lo, color="0.85", zorder=0))
             if isinstance(t, list):
-                ax.add_patch(plt.Rectangle((i - 0.35, min(t)), 0.7, max(t) - min(t), color="0.7", zorder=0))
+                ax.add_patch(Rectangle((i - 0.35, min(t)), 0.7, max(t) - min(t), color="0.7", zorder=0))
             ax.plot([i - 0.35, i + 0.35], [target_value(tuple(t) if isinstance(t, list) else t)] * 2, "k-", lw=1)
             ax.plot(i, r["simulated"], "o", color="C0" if r["met"] else "C3")
         ax.set_xticks(range(len(sel)), [f"{r['wind']}\n{r['statistic']}" for r in sel], fontsize=7)
@@ -514,6 +513,5 @@ def write_outputs(record: dict[str, Any], out: Path) -> dict[str, Path]:
                  "within the tolerance)", fontsize=9)
     fig.tight_layout()
     save_figure(fig, out / "calibration.png", dpi=120)
-    plt.close(fig)
     files["png"] = out / "calibration.png"
     return files

@@ -1,5 +1,9 @@
 """Executors run cell and prediction jobs: in-process (1 worker), a local process pool, or Ray.
 
+An executor is given the jobs and the ``work`` function that runs one (``work(job) -> (id, records)``;
+the matrix passes :func:`ddbench.eval.matrix.run_job`). It must be a module-level function, so that a
+spawned worker or a Ray node finds it by name; the executors import no experiment code themselves.
+
 Each worker sets ``torch.set_num_threads(1)`` (oversubscribed threads were measured 13× slower on
 2 cores). Jobs are plain dicts and results plain lists of record dicts, so every executor returns
 the same records.
@@ -68,30 +72,25 @@ def _init_worker(threads: int = 1, parent: int | None = None) -> None:
     torch.set_num_threads(threads)
 
 
-def _run(job: dict[str, Any]) -> tuple[str, list[dict[str, Any]]]:
-    """A cell job (its trials' records) or a prediction job (``kind = "prediction"``: one trained
-    model's prediction rows), with its id."""
-    from ddbench.eval.matrix import run_cell, score_prediction
-
-    if job.get("kind") == "prediction":
-        return job["id"], score_prediction(job)
-    return job["cell"]["cell_id"], run_cell(job)
+#: what runs one job: ``work(job) -> (job id, its records)``
+Work = Callable[[dict[str, Any]], tuple[str, list[dict[str, Any]]]]
 
 
-def run_local(jobs: list[dict[str, Any]], workers: int, threads: int = 1
+def run_local(jobs: list[dict[str, Any]], workers: int, threads: int = 1, *, work: Work
               ) -> Iterator[tuple[str, list[dict[str, Any]]]]:
-    """Run ``jobs`` in ``workers`` spawned processes (here when 1), each with ``threads`` torch threads."""
+    """Run ``work`` on each of ``jobs`` in ``workers`` spawned processes (here when 1), each with ``threads``
+    torch threads."""
     if workers <= 1 or len(jobs) <= 1:
         _init_worker(threads)
         for job in jobs:
-            yield _run(job)
+            yield work(job)
         return
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # fork after torch has started threads can deadlock
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
                              initargs=(threads, os.getpid())) as pool:
-        futs = [pool.submit(_run, j) for j in jobs]
+        futs = [pool.submit(work, j) for j in jobs]
         try:
             for f in as_completed(futs):
                 yield f.result()
@@ -100,8 +99,8 @@ def run_local(jobs: list[dict[str, Any]], workers: int, threads: int = 1
             raise
 
 
-def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None, threads: int = 1
-            ) -> Iterator[tuple[str, list[dict[str, Any]]]]:
+def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None, threads: int = 1, *,
+            work: Work) -> Iterator[tuple[str, list[dict[str, Any]]]]:
     try:
         import ray
     except ImportError:
@@ -119,7 +118,7 @@ def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None
     @ray.remote(num_cpus=threads)
     def remote(job):
         _init_worker(threads)
-        return _run(job)
+        return work(job)
 
     try:
         pending = [remote.remote(j) for j in jobs]
@@ -132,11 +131,12 @@ def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None
             ray.shutdown()
 
 
-def executor(name: str, workers: int, address: str | None = None, threads: int = 1
+def executor(name: str, workers: int, address: str | None = None, threads: int = 1, *, work: Work
              ) -> Callable[[list[dict[str, Any]]], Iterable[tuple[str, list[dict[str, Any]]]]]:
-    """The job runner ``name`` (local | ray): ``workers`` processes of ``threads`` torch threads each."""
+    """The job runner ``name`` (local | ray): ``work`` on each job in ``workers`` processes of ``threads``
+    torch threads each."""
     if name == "local":
-        return lambda jobs: run_local(jobs, workers, threads)
+        return lambda jobs: run_local(jobs, workers, threads, work=work)
     if name == "ray":
-        return lambda jobs: run_ray(jobs, workers, address, threads)
+        return lambda jobs: run_ray(jobs, workers, address, threads, work=work)
     raise UserError(f"unknown executor '{name}'; expected local or ray")

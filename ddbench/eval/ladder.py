@@ -187,14 +187,12 @@ def ladder_markdown(summary: dict[str, dict[str, Any]], baselines: dict[str, dic
 
 def ladder_figure(summary: dict[str, dict[str, Any]], path: Path) -> None:
     """Tracking RMSE against prediction RMSE per rung, one line per controller (PNG, atomic)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from ddbench.io import save_figure
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig = Figure(figsize=(6.4, 4.2))
+    ax = fig.subplots()
     for ctrl, s in summary.items():
         ax.plot(s["pred_rmse_n"], s["rmse_m"], "o-", label=f"{ctrl}: τ = {s['tau']:.2f} ({s['verdict']})")
         for x, y, r in zip(s["pred_rmse_n"], s["rmse_m"], s["rungs"]):
@@ -205,7 +203,6 @@ def ladder_figure(summary: dict[str, dict[str, Any]], path: Path) -> None:
     ax.legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, path, dpi=120)
-    plt.close(fig)
 
 
 def load_ladder(run_dir: Path) -> dict[str, dict[str, Any]] | None:

@@ -39,13 +39,15 @@ from ddbench.control.tuned import method_gains
 from ddbench.errors import UserError
 from ddbench.eval.store import ResultStore
 from ddbench.eval.task import (
-    OPTIONAL_CONDITION_KEYS,
     TaskConfig,
     cells,
     load_task,
+    method_fly_seeds,
     method_training_label,
+    model_train_seeds,
     training_spec,
 )
+from ddbench.eval.validate import OPTIONAL_CONDITION_KEYS
 from ddbench.io import data_digest, write_json
 from ddbench.provenance import code_hash, config_hash, git_revision, package_versions, provenance
 
@@ -156,24 +158,6 @@ def _train_cached(key: dict[str, Any], data_dir: str, out: str, threads: int = 1
 def used_models(cfg: TaskConfig) -> list[str]:
     """The task's models that some method flies (a listed but unused model is not trained)."""
     return [m for m in cfg.models if any(ms.model == m for ms in cfg.methods.values())]
-
-
-def model_train_seeds(mname: str, cfg: TaskConfig) -> list[int]:
-    """The training seeds model ``mname`` is trained with: every ``cfg.train_seeds`` entry for a model
-    whose fit depends on its seed, only the first for a deterministic one (the references)."""
-    cls = registry.models.get(cfg.models[mname].type or mname)
-    return list(cfg.train_seeds) if getattr(cls, "seed_dependent", True) else [cfg.train_seeds[0]]
-
-
-def method_fly_seeds(ms, cfg: TaskConfig) -> list[int]:
-    """The training seeds a method is flown with, once each: every seed for a seed-dependent model or
-    for gains tuned per seed (``tuned:…{train_seed}…``, one study per replicate: :mod:`ddbench.tune`),
-    else only the first (its records then stand for every seed)."""
-    from ddbench.control.tuned import TRAIN_SEED_FIELD
-
-    if TRAIN_SEED_FIELD in ms.gains:
-        return list(cfg.train_seeds)
-    return model_train_seeds(ms.model, cfg) if ms.model else [cfg.train_seeds[0]]
 
 
 def model_seed(mname: str, cfg: TaskConfig, train_seed: int) -> int:
@@ -397,6 +381,14 @@ def _record_training(out: Path, jobs_t: list[TrainJob]) -> None:
     write_json(out / "training.json", {"training_wall_s_total": total, "trainings": rows})
 
 
+def run_job(job: dict[str, Any]) -> tuple[str, list[dict[str, Any]]]:
+    """The executors' ``work``: a cell job (its trials' records) or a prediction job (``kind =
+    "prediction"``: one trained model's prediction rows), with its id."""
+    if job.get("kind") == "prediction":
+        return job["id"], score_prediction(job)
+    return job["cell"]["cell_id"], run_cell(job)
+
+
 def score_prediction(job: dict[str, Any]) -> list[dict[str, Any]]:
     """The prediction rows of one trained model on the held-out flights (``job``: checkpoint, test_dir,
     n_samples, seed, the row's labels and the training seeds it stands for): an executor job like a
@@ -538,12 +530,12 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
     ckpts = {(j.model, j.train_seed): j.out for j in jobs_t}
 
     if cfg.prediction is not None and ckpts:
-        _score_predictions(cfg, ckpts, out, resume, cache, log, make_executor(executor, workers, address, threads))
+        _score_predictions(cfg, ckpts, out, resume, cache, log, make_executor(executor, workers, address, threads, work=run_job))
     jobs, skipped, all_ids = _cell_jobs(cfg, ckpts, data_dir, data_dirs, out, store if resume else None, debug,
                                         lockstep)
     # longest cells first: better packing on the pool
     jobs.sort(key=lambda j: 0 if j["cell"]["trajectory"] == "hover" else 1)
-    run = make_executor(executor, workers, address, threads)
+    run = make_executor(executor, workers, address, threads, work=run_job)
     bar = progress_factory(len(jobs)) if progress_factory else None
     for cell_id, recs in run(jobs):
         store.write_cell(cell_id, recs)

@@ -47,10 +47,11 @@ from typing import Any, Literal
 
 from pydantic import Field, field_validator
 
-from ddbench import OUTER_RATE_HZ
+from ddbench import OUTER_RATE_HZ, registry
 from ddbench.config import StrictModel, read_toml, validate
 from ddbench.definitions import Definitions, check_definitions, read_definitions
 from ddbench.errors import ConfigError, UserError
+from ddbench.eval.validate import GAIN_PRESETS, check_task, optional_condition
 from ddbench.models.estimate import EstimateSpec
 from ddbench.provenance import config_hash
 
@@ -230,8 +231,6 @@ def load_task(task: str | Path) -> TaskConfig:
                 and (path.parent / v).is_file():
             b.vehicle = str(path.parent / v)
     check_names(cfg, str(path))
-    from ddbench.eval.validate import check_task
-
     check_task(cfg, str(path))          # every condition as a FlightSpec: one line, before any work
     return cfg
 
@@ -326,14 +325,11 @@ def _check_method(cfg: TaskConfig, src: str, meth: str, ms: MethodSpec) -> None:
                                   f"setting {k}; it has {', '.join(keys) or 'none'}")
     if ms.gains.startswith("tuned:"):
         from ddbench.control.tuned import method_gains
-        from ddbench.eval.matrix import method_fly_seeds
 
         # every training seed the method flies must find its gains (one file, or one per seed)
         for ts in method_fly_seeds(ms, cfg):
             method_gains(ms.gains, ms.controller, ms.params, f"{src}: methods.{meth}.gains", train_seed=ts)
     else:
-        from ddbench.eval.validate import GAIN_PRESETS
-
         if ms.gains not in GAIN_PRESETS:
             _fail(src, f"methods.{meth}.gains", ms.gains, [*GAIN_PRESETS, "tuned:PATH"])
 
@@ -465,28 +461,6 @@ def conditions(cfg: TaskConfig) -> list[dict[str, Any]]:
     return list(out.values())
 
 
-def optional_condition(cfg: TaskConfig, trajectory: str, wind: str, vehicle: str = "iris") -> dict[str, Any]:
-    """The condition keys that exist only when a task sets them (so older tasks' condition ids, and so
-    their trial seeds and cached cells, are unchanged): inline trajectory / wind tables, the outer rate
-    and the warm-up cut. Every key is a FlightSpec field of the same name."""
-    out: dict[str, Any] = {}
-    if trajectory in cfg.define.trajectory:
-        out["trajectory_spec"] = cfg.define.trajectory[trajectory]
-    if wind in cfg.define.wind:
-        out["wind_spec"] = cfg.define.wind[wind]
-    if vehicle in cfg.define.vehicle:
-        out["vehicle_spec"] = cfg.define.vehicle[vehicle]
-    if cfg.rate_hz != OUTER_RATE_HZ:
-        out["rate_hz"] = float(cfg.rate_hz)
-    if cfg.warmup_s:
-        out["warmup_s"] = float(cfg.warmup_s)
-    return out
-
-
-#: the optional condition keys (:func:`optional_condition`), each a FlightSpec field
-OPTIONAL_CONDITION_KEYS = ("trajectory_spec", "wind_spec", "vehicle_spec", "rate_hz", "warmup_s")
-
-
 def cells(cfg: TaskConfig) -> list[dict[str, Any]]:
     """Every (condition, method) cell with its id."""
     out = []
@@ -497,3 +471,21 @@ def cells(cfg: TaskConfig) -> list[dict[str, Any]]:
             c["cell_id"] = f"{meth}-{cond['cond_id'][:10]}"
             out.append(c)
     return out
+
+
+def model_train_seeds(mname: str, cfg: TaskConfig) -> list[int]:
+    """The training seeds model ``mname`` is trained with: every ``cfg.train_seeds`` entry for a model
+    whose fit depends on its seed, only the first for a deterministic one (the references)."""
+    cls = registry.models.get(cfg.models[mname].type or mname)
+    return list(cfg.train_seeds) if getattr(cls, "seed_dependent", True) else [cfg.train_seeds[0]]
+
+
+def method_fly_seeds(ms, cfg: TaskConfig) -> list[int]:
+    """The training seeds a method is flown with, once each: every seed for a seed-dependent model or
+    for gains tuned per seed (``tuned:…{train_seed}…``, one study per replicate: :mod:`ddbench.tune`),
+    else only the first (its records then stand for every seed)."""
+    from ddbench.control.tuned import TRAIN_SEED_FIELD
+
+    if TRAIN_SEED_FIELD in ms.gains:
+        return list(cfg.train_seeds)
+    return model_train_seeds(ms.model, cfg) if ms.model else [cfg.train_seeds[0]]

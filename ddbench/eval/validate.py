@@ -30,6 +30,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from ddbench import OUTER_RATE_HZ
 from ddbench.errors import ConfigError, UserError
 
 #: the longest simulated flight (trajectory + hold), s: 600 s is 18 000 outer steps, a peak of about
@@ -277,9 +278,7 @@ def check_fly(kw: dict[str, Any], controller: str | None = None, gains: str = "s
 
 def block_specs(block, cfg=None) -> list[dict[str, Any]]:
     """The FlightSpec keyword sets of every condition of one ``[[matrix]]`` block (as :func:`conditions`),
-    with the task ``cfg``'s optional keys (:func:`ddbench.eval.task.optional_condition`) when given."""
-    from ddbench.eval.task import optional_condition
-
+    with the task ``cfg``'s optional keys (:func:`optional_condition`) when given."""
     out = []
     for traj, pay, spd, wind, scen, reuse in itertools.product(block.trajectories, block.payloads, block.speeds,
                                                                block.winds, block.scenarios, block.reuse):
@@ -346,3 +345,27 @@ def check_collect(collect: str, label: str = "", src: str = "", err: type[UserEr
         seen.add(k)
         check_spec(flight_spec(kw, labels, src, err), labels, src, err, feasibility=not cs.skip_infeasible)
     return cs
+
+
+def optional_condition(cfg: Any, trajectory: str, wind: str, vehicle: str = "iris") -> dict[str, Any]:
+    """The condition keys that exist only when a task sets them (so older tasks' condition ids, and so
+    their trial seeds and cached cells, are unchanged): inline trajectory / wind tables, the outer rate
+    and the warm-up cut. Every key is a FlightSpec field of the same name. ``cfg``: a task
+    (:class:`ddbench.eval.task.TaskConfig`, which imports this module: its ``define``, ``rate_hz`` and
+    ``warmup_s``)."""
+    out: dict[str, Any] = {}
+    if trajectory in cfg.define.trajectory:
+        out["trajectory_spec"] = cfg.define.trajectory[trajectory]
+    if wind in cfg.define.wind:
+        out["wind_spec"] = cfg.define.wind[wind]
+    if vehicle in cfg.define.vehicle:
+        out["vehicle_spec"] = cfg.define.vehicle[vehicle]
+    if cfg.rate_hz != OUTER_RATE_HZ:
+        out["rate_hz"] = float(cfg.rate_hz)
+    if cfg.warmup_s:
+        out["warmup_s"] = float(cfg.warmup_s)
+    return out
+
+
+#: the optional condition keys (:func:`optional_condition`), each a FlightSpec field
+OPTIONAL_CONDITION_KEYS = ("trajectory_spec", "wind_spec", "vehicle_spec", "rate_hz", "warmup_s")

@@ -12,16 +12,14 @@ from ddbench.io import save_figure
 
 
 def flight_plot(log: FlightLog, path: str | Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     path = Path(path)
     t = log.t
     p = log.vec("true_p") if log.has("true_p") else log.vec("p")
     ref = log.vec("ref_p")
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    fig = Figure(figsize=(14, 4))
+    axes = fig.subplots(1, 3)
     ax = axes[0]
     ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
     ax.plot(p[:, 0], p[:, 1], lw=1.2, label="flown")
@@ -46,5 +44,4 @@ def flight_plot(log: FlightLog, path: str | Path) -> Path:
                  f"payload {meta.get('payload', 0)} kg, wind {meta.get('wind', '')}, seed {meta.get('seed', '')}")
     fig.tight_layout()
     save_figure(fig, path, dpi=90)
-    plt.close(fig)
     return path

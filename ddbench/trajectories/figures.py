@@ -55,14 +55,11 @@ def _save(fig, path: Path) -> None:
 
 def render(outdir: str | Path, speed: float = 0.4) -> list[Path]:
     """Write primitives.png, complex-a.png .. complex-d.png and double-infinity.png; return paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     out = Path(outdir)
     paths = []
-    fig = plt.figure(figsize=(11, 15))
+    fig = Figure(figsize=(11, 15))
     for i, shape in enumerate(SHAPES):
         for j, plane in enumerate(PLANES):
             ax = fig.add_subplot(len(SHAPES), len(PLANES), i * len(PLANES) + j + 1)
@@ -73,17 +70,15 @@ def render(outdir: str | Path, speed: float = 0.4) -> list[Path]:
     fig.colorbar(sc, ax=fig.axes, shrink=0.3, label="speed (m/s)")
     paths.append(out / "primitives.png")
     _save(fig, paths[-1])
-    plt.close(fig)
     for name in complex_names() + ["double-infinity"]:
         tr = get_trajectory(name, speed=speed)
-        fig = plt.figure(figsize=(6, 5))
+        fig = Figure(figsize=(6, 5))
         ax = fig.add_subplot(111, projection="3d")
         sc = _plot3d(ax, tr, f"{name}: {tr.length():.1f} m, {tr.duration:.1f} s at {speed} m/s mean")
         fig.colorbar(sc, ax=ax, shrink=0.6, pad=0.12, label="speed (m/s)")
         fig.tight_layout()
         paths.append(out / f"{name}.png")
         _save(fig, paths[-1])
-        plt.close(fig)
     return paths
 
 

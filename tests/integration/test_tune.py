@@ -190,8 +190,8 @@ def test_each_training_seed_flies_the_gains_tuned_with_its_model(tmp_path, monke
 
 
 def test_per_seed_gains_replicate_a_method_without_a_seed_dependent_model():
-    from ddbench.eval.matrix import method_fly_seeds, model_seed
-    from ddbench.eval.task import load_task
+    from ddbench.eval.matrix import model_seed
+    from ddbench.eval.task import load_task, method_fly_seeds
 
     cfg = load_task("paper-sim")                                    # 5 training seeds
     pid, ridge = cfg.methods["PID"], cfg.methods["Ridge-AC"]

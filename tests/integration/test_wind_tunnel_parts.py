@@ -264,7 +264,7 @@ def test_eval_matrix_threads_reach_the_workers(tmp_path, monkeypatch):
 
     seen = []
     monkeypatch.setattr(executors, "_init_worker", lambda threads=1, parent=None: seen.append(threads))
-    list(executors.run_local([], 1, threads=3))
+    list(executors.run_local([], 1, threads=3, work=None))
     assert seen == [3]
     r = _cli("eval", "matrix", "quick", "--threads", "0", "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "--threads" in r.stderr
@@ -272,7 +272,8 @@ def test_eval_matrix_threads_reach_the_workers(tmp_path, monkeypatch):
 
 def test_a_vehicle_defined_in_the_task_travels_with_its_condition(tmp_path):
     from ddbench.eval.closed_loop import FlightSpec, flight_vehicle
-    from ddbench.eval.task import OPTIONAL_CONDITION_KEYS, conditions, load_task
+    from ddbench.eval.task import conditions, load_task
+    from ddbench.eval.validate import OPTIONAL_CONDITION_KEYS
 
     text = TASK.replace('vehicle = "windtunnel-quad"', 'vehicle = "heavier"') + textwrap.dedent("""
         [define.vehicle.heavier]
@@ -321,7 +322,8 @@ def test_accelerometer_vibration_is_vertical_noise_on_the_measured_acceleration_
 
 def test_a_waypoint_trajectory_file_in_a_task(tmp_path):
     from ddbench.eval.closed_loop import FlightSpec
-    from ddbench.eval.task import OPTIONAL_CONDITION_KEYS, conditions, load_task
+    from ddbench.eval.task import conditions, load_task
+    from ddbench.eval.validate import OPTIONAL_CONDITION_KEYS
     from ddbench.trajectories import get_trajectory
 
     (tmp_path / "paths").mkdir()
