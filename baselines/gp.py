@@ -20,14 +20,23 @@ the model's ``seed``). ``points="auto"`` fits each size in
 
 from __future__ import annotations
 
+import time
+import warnings
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
+import joblib
 import numpy as np
+import sklearn
 from pydantic import Field
+from sklearn.cluster import KMeans
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 from ddbench.config import StrictModel
 from ddbench.errors import DataError
+from ddbench.io import atomic_path
 from ddbench.metrics.errors import first_step_rmse
 from ddbench.models.base import FitReport, ResidualModel
 from ddbench.models.torch_util import checkpoint_norm, resolve_config
@@ -73,7 +82,6 @@ def prune(X: np.ndarray, bins: int, fraction: float) -> np.ndarray:
 
 def select_points(X: np.ndarray, n: int, rng: np.random.Generator, pool: int) -> np.ndarray:
     """Indices of ``n`` training points: KMeans(n) on X, one random member per cluster."""
-    from sklearn.cluster import KMeans
 
     if len(X) <= n:
         return np.arange(len(X))
@@ -88,9 +96,6 @@ def select_points(X: np.ndarray, n: int, rng: np.random.Generator, pool: int) ->
 
 
 def make_gp(restarts: int, seed: int, width: int = 12, noise_floor: float = 1e-6):
-    from sklearn.gaussian_process import GaussianProcessRegressor
-    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
-
     kernel = (ConstantKernel(0.5, (1e-3, 1e2)) * RBF(length_scale=np.ones(width), length_scale_bounds=(1e-2, 1e3))
               + WhiteKernel(max(1e-2, noise_floor), (noise_floor, 1.0)))
     return GaussianProcessRegressor(kernel=kernel, normalize_y=False, n_restarts_optimizer=restarts,
@@ -112,10 +117,6 @@ class GPResidualModel(ResidualModel):
 
     # ---- fitting --------------------------------------------------------------------------
     def _fit_subset(self, X: np.ndarray, Y: np.ndarray, n: int) -> None:
-        import warnings
-
-        from sklearn.exceptions import ConvergenceWarning
-
         rng = np.random.default_rng(self.cfg.seed if self.cfg.points_seed is None else self.cfg.points_seed)
         idx = select_points(X, n, rng, self.cfg.kmeans_pool)
         Xs, Ys = X[idx], Y[idx]
@@ -129,8 +130,6 @@ class GPResidualModel(ResidualModel):
                                 .fit(Xs, Ys[:, i] - self.y_mean[i]))
 
     def fit(self, data, progress=None) -> FitReport:
-        import time
-
         self.check_data(data)
         self.norm = checkpoint_norm(data.norm)
         t0 = time.perf_counter()
@@ -196,11 +195,6 @@ class GPResidualModel(ResidualModel):
 
     # ---- weights --------------------------------------------------------------------------
     def _save_weights(self, directory: Path) -> None:
-        import joblib
-        import sklearn
-
-        from ddbench.io import atomic_path
-
         obj = {"format": FORMAT, "version": VERSION, "sklearn": sklearn.__version__, "gps": self.gps,
                "y_mean": self.y_mean, "X_train": self.X_train}
         with atomic_path(Path(directory) / "gp.joblib") as tmp:
@@ -208,8 +202,6 @@ class GPResidualModel(ResidualModel):
 
     def _load_weights(self, directory: Path) -> None:
         """Unpickles ``gp.joblib`` — only load checkpoints you trust (pickle can run code)."""
-        import joblib
-        import sklearn
 
         path = Path(directory) / "gp.joblib"
         if not path.is_file():

@@ -29,9 +29,13 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 from pydantic import Field
+from torch import nn
 
 from ddbench.config import StrictModel
+from ddbench.errors import ConfigError
 from ddbench.metrics.errors import first_step_rmse
 from ddbench.models.base import FitReport, ResidualModel
 from ddbench.models.torch_util import (
@@ -77,15 +81,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 @functools.cache
 def _modules():
-    import torch
-    import torch.nn.functional as F
-    from torch import nn
-
     class SelfAttention(nn.Module):
         def __init__(self, d: int, heads: int, dropout: float):
             super().__init__()
             if d % heads:
-                from ddbench.errors import ConfigError
                 raise ConfigError(f"gpt config: width {d} must be divisible by heads {heads}")
             self.h, self.p = heads, dropout
             self.qkv = nn.Linear(d, 3 * d)
@@ -154,8 +153,6 @@ def _modules():
 
 
 def build_net(cfg: GPTConfig, cond_dim: int = COND_DIM):
-    import torch
-
     torch.manual_seed(cfg.seed)
     return _modules()(cfg.context, cfg.width, cfg.layers, cfg.heads, cfg.dropout, cond_dim)
 
@@ -197,7 +194,6 @@ class GPTResidualModel(ResidualModel):
     def fit(self, data, progress=None, checkpoint_dir=None, resume: bool = False) -> FitReport:
         """AdamW with warm-up on the masked MSE of every H token (teacher forcing).
         ``checkpoint_dir``/``resume``: see :func:`ddbench.models.torch_util.train_loop`."""
-        import torch
 
         self.check_data(data)
         self.norm = checkpoint_norm(data.norm)
@@ -245,7 +241,6 @@ class GPTResidualModel(ResidualModel):
     def predict(self, ctx: Context, steps: int | None = None) -> np.ndarray:
         """(B, n, 3) in N: the first n = ``steps`` (default ``horizon``) steps of the rollout — the
         rollout is causal, so step k is the same whatever n (the closed loop asks for ``reuse``)."""
-        import torch
 
         self.check_context(ctx)
         n = self.horizon if steps is None else max(1, min(int(steps), self.horizon))
@@ -269,7 +264,6 @@ class GPTResidualModel(ResidualModel):
 
     def feature_layer(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
         """φ = [the last cond token's final-LayerNorm state, 1], W = the linear head in N (Ĥ_1 = φ W)."""
-        import torch
 
         self.check_context(ctx)
         wc, wh, real = self._windows(ctx.cond, ctx.hist_cond, ctx.hist_H, ctx.hist_mask)

@@ -22,7 +22,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from pydantic import Field
+from torch import nn
 
 from ddbench.config import StrictModel
 from ddbench.metrics.errors import first_step_rmse
@@ -59,8 +61,6 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def build_mlp(n_in: int, hidden: list[int], n_out: int):
-    from torch import nn
-
     dims = [n_in, *hidden, n_out]
     layers: list[nn.Module] = []
     for i in range(len(dims) - 1):
@@ -72,7 +72,6 @@ def build_mlp(n_in: int, hidden: list[int], n_out: int):
 
 def project_spectral(net, c: float) -> None:
     """W ← W·min(1, c/‖W‖₂) for every Linear layer (exact largest singular value)."""
-    import torch
 
     with torch.no_grad():
         for m in net:
@@ -97,8 +96,6 @@ class SNDNNResidualModel(ResidualModel):
 
     # ---- helpers --------------------------------------------------------------------------
     def _build(self):
-        import torch
-
         torch.manual_seed(self.cfg.seed)
         self.net = build_mlp(self.cond_dim, self.cfg.hidden, self.horizon * H_DIM).float().to(self.device)
 
@@ -109,7 +106,6 @@ class SNDNNResidualModel(ResidualModel):
 
     def _prepare(self) -> None:
         """Cache the normaliser as float32 tensors for a lean predict()."""
-        import torch
 
         n = self.norm
         self._cache = {k: torch.as_tensor(np.asarray(getattr(n, k)), dtype=torch.float32, device=self.device)
@@ -122,7 +118,6 @@ class SNDNNResidualModel(ResidualModel):
 
     def lipschitz_bound(self) -> float:
         """∏_i ‖W_i‖₂ — an upper bound on the network's Lipschitz constant (normalised units)."""
-        import torch
 
         with torch.no_grad():
             return float(np.prod([float(torch.linalg.matrix_norm(m.weight, ord=2))
@@ -132,7 +127,6 @@ class SNDNNResidualModel(ResidualModel):
     def fit(self, data, progress=None, checkpoint_dir=None, resume: bool = False) -> FitReport:
         """Adam on the MSE of normalised H over the horizon, spectral projection after each step.
         ``checkpoint_dir``/``resume``: see :func:`ddbench.models.torch_util.train_loop`."""
-        import torch
 
         self.check_data(data)
         self.norm = checkpoint_norm(data.norm)
@@ -179,8 +173,6 @@ class SNDNNResidualModel(ResidualModel):
         return rep
 
     def predict(self, ctx: Context) -> np.ndarray:
-        import torch
-
         self.check_context(ctx)
         c = self._cache
         with torch.inference_mode():
@@ -191,7 +183,6 @@ class SNDNNResidualModel(ResidualModel):
     def feature_layer(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
         """φ = [the last hidden layer's activations, 1], W = the output layer's first-step rows in N
         (its weights are the spectrally projected ones: the projection is applied to them in place)."""
-        import torch
 
         self.check_context(ctx)
         c = self._cache

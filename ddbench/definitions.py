@@ -16,8 +16,12 @@ from typing import Any
 
 from pydantic import Field
 
+from ddbench import registry
 from ddbench.config import StrictModel, read_toml
 from ddbench.errors import ConfigError, UserError
+from ddbench.sim.vehicle import vehicle_from_table
+from ddbench.sim.wind import make_wind
+from ddbench.trajectories.parametric import check_spec
 
 
 class Definitions(StrictModel):
@@ -72,16 +76,12 @@ def read_definitions(raw: Any, base_dir: Path, source: str) -> dict[str, Any]:
 def check_definitions(defs: Definitions, source: str) -> None:
     """Each definition builds (one line naming ``define.<kind>.<name>.<key>`` otherwise) and none shadows
     a built-in name."""
-    from ddbench import registry
-    from ddbench.sim.wind import make_wind
-    from ddbench.trajectories.parametric import check_spec
 
     builtin_traj = set(registry.trajectories.names()) | {"primitives", "complex"}
     for name, spec in defs.trajectory.items():
         if name in builtin_traj:
             raise ConfigError(f"{source}: define.trajectory.{name}: shadows a built-in trajectory; choose another name")
         check_spec(spec, f"{source}: define.trajectory.{name}")
-    from ddbench.sim.vehicle import vehicle_from_table
 
     for name, spec in defs.vehicle.items():
         if name in registry.vehicles:

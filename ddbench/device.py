@@ -13,14 +13,14 @@ are not used; it runs torch's own kernels there. The device used is recorded in 
 
 from __future__ import annotations
 
+import torch
+
 from ddbench.errors import UserError
 
 DEVICES = ("auto", "cpu", "cuda")
 
 
 def cuda_available() -> bool:
-    import torch
-
     return bool(torch.cuda.is_available())
 
 

@@ -6,12 +6,21 @@ A killed run therefore never leaves a half-written file under the final name.
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
 import functools
+import hashlib
 import json
+import math
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
+
+import numpy as np
+
+from ddbench.errors import DiskFullError, UserError
 
 #: the process umask, read once at import (os.umask can only be read by setting it): the temporary
 #: file of mkstemp is created 0600, and the renamed result gets the mode a plain open() would give
@@ -56,7 +65,6 @@ _NEEDED: dict[int, int] = {}
 
 
 def is_disk_full(err: BaseException) -> bool:
-    import errno
 
     # pyarrow's IO errors are OSErrors that may carry only the message
     return isinstance(err, OSError) and (err.errno in (errno.ENOSPC, errno.EDQUOT)
@@ -68,9 +76,7 @@ def disk_full(path: str | os.PathLike, err: OSError | None = None, *, needed: in
     """The one-line :class:`~ddbench.errors.DiskFullError` (exit 4) of a write to ``path`` that ran out
     of space: the path, the bytes it needed (exact when the writer knew its size, else "more than" the
     bytes written before the failure) and the free bytes left on that file system."""
-    import shutil
 
-    from ddbench.errors import DiskFullError
 
     path = Path(path)
     probe = next((q for q in [path.parent, *path.parent.parents] if q.exists()), Path("."))
@@ -88,7 +94,6 @@ def ensure_dir(path: str | os.PathLike, what: str = "--out") -> Path:
     """Create the output folder ``path`` (and its parents) now, before any work is done, or raise a
     one-line :class:`~ddbench.errors.UserError` naming ``what`` and the path: a file in the way, a
     read-only or unwritable parent, a name the file system refuses."""
-    from ddbench.errors import UserError
 
     path = Path(path)
     try:
@@ -133,9 +138,7 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 def strict_json(o: Any) -> Any:
     """``o`` as strict-JSON values (no NaN): numpy values and arrays as Python ones, NaN / ±inf as None,
     dict keys as strings, anything else that is not str / int / float / bool / None as its ``str``."""
-    import math
 
-    import numpy as np
 
     if isinstance(o, dict):
         return {str(k): strict_json(v) for k, v in o.items()}
@@ -151,8 +154,6 @@ def strict_json(o: Any) -> Any:
 
 
 def _json_default(o: Any) -> Any:
-    import numpy as np
-
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
@@ -183,9 +184,7 @@ def dir_lock(folder: str | os.PathLike, what: str = "--out", *, wait: bool = Fal
     Busy: ``wait=False`` raises a one-line :class:`~ddbench.errors.UserError` (exit 2) naming the
     holder's PID; ``wait=True`` logs that line (``log``) and blocks until the holder is done.
     """
-    import fcntl
 
-    from ddbench.errors import UserError
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -216,7 +215,6 @@ def data_digest(path: str | os.PathLike) -> str:
     bytes. The model-cache key holds this, not the folder's location, so a cache copied or moved to
     another path (another machine) is reused. A path that does not exist hashes its name only (a dry
     run's stand-in; nothing can be trained from it). Cached per process on (path, names, sizes, mtimes)."""
-    import hashlib
 
     path = Path(path)
     if not path.exists():
@@ -229,8 +227,6 @@ def data_digest(path: str | os.PathLike) -> str:
 
 @functools.lru_cache(maxsize=64)
 def _digest(stamp: tuple, root: str, is_file: bool) -> str:
-    import hashlib
-
     h = hashlib.sha256()
     for name, _, _ in stamp:
         rel = Path(name).name if is_file else str(Path(name).relative_to(root))

@@ -9,9 +9,13 @@ import json
 import os
 import platform
 import subprocess
+import sys
 from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+from ddbench.accel.build import _cpu_key, cpu_model
+from ddbench.plugins import module_hash
 
 _PACKAGES = ("ddbench", "torch", "numpy", "scipy", "scikit-learn", "mujoco", "pandas", "pyarrow",
              "pydantic", "filterpy", "diptest", "pyulog", "ray")
@@ -51,7 +55,6 @@ def code_hash() -> str | None:
     ``ddbench`` and ``baselines``, reporting and pipeline drivers left out): the ``code`` of the data
     and model cache keys. Unlike the git revision it does not change with a commit that touches only
     tests, docs, results or reports, so a protocol run in pieces across such commits resumes."""
-    from ddbench.plugins import module_hash
 
     return module_hash("ddbench", "baselines")
 
@@ -64,7 +67,6 @@ def machine() -> dict[str, Any]:
 def native_paths() -> dict[str, str]:
     """Whether the simulator's compiled rotor pipeline was used in this process: "native", the reason
     it fell back, or "not used". (A model's backend is recorded from the model itself, :func:`backend_of`.)"""
-    import sys
 
     mod = sys.modules.get("ddbench.sim.native_rotor")
     lib = getattr(mod, "_LIB", None)
@@ -105,7 +107,6 @@ def cpu_description() -> dict[str, Any]:
     """CPU model, vector ISA class and logical cores of this host (the CPU model and feature flags as
     the native builder reads them, :mod:`ddbench.accel.build`; cores and platform from
     :func:`machine`)."""
-    from ddbench.accel.build import _cpu_key, cpu_model
 
     flags = set(_cpu_key().partition(":")[2].split())
     if "avx512f" in flags:

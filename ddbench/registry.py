@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ddbench.errors import ConfigError, UserError
+from ddbench.plugins import component_info
 
 
 class Registry:
@@ -103,7 +104,6 @@ class Registry:
 
     def info(self, name: str) -> dict[str, Any]:
         """Distribution, version and source hash of the component (see :mod:`ddbench.plugins`)."""
-        from ddbench.plugins import component_info
 
         obj = self.get(name)
         return component_info(obj, self._entry_points().get(name) if name in self._entry_points()

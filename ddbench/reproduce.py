@@ -31,11 +31,38 @@ whose outputs still match its config is skipped, its wall time carried over from
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
+from ddbench.analysis import toy
+from ddbench.analysis.conditional import DEFAULT_KS
+from ddbench.analysis.figures import density_figure, segment_model_samples, tsne_figure
+from ddbench.analysis.horizon import horizon_figure, horizon_markdown, run_horizon_table
+from ddbench.analysis.multimodality import analyse
+from ddbench.data.collect import PRESETS, CollectSpec, collect
+from ddbench.data.flightlog import load_logs
+from ddbench.eval.matrix import (
+    default_cache,
+    ensure_data,
+    run_matrix,
+    train_jobs,
+    train_missing,
+    training_data_dirs,
+    used_models,
+)
+from ddbench.eval.task import builtin_tasks, load_task
 from ddbench.io import write_json, write_text
+from ddbench.models.checkpoint import load_checkpoint
+from ddbench.models.reference import REFERENCE_MODELS
 from ddbench.provenance import provenance
+from ddbench.report.compare import compare_results
+from ddbench.report.figures import make_figures
+from ddbench.report.html import write_html
+from ddbench.report.run_tables import make_tables
+from ddbench.report.tables import FORMATS, build_tables
+from ddbench.resumable import Stages
+from ddbench.tune import tune
 
 #: the paper's tasks, then this benchmark's own; every one with its reference rows and training seeds
 TASKS = ("paper-sim", "paper-adaptation", "hover-horizon", "linear-head", "ablations", "gp-stability", "hidden-state",
@@ -101,13 +128,6 @@ def _shrink(cfg):
 
 def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int = 2, resume: bool = True,
               log: Callable[[str], None] = print, cache: str | Path | None = None) -> dict[str, Any]:
-    from ddbench.eval.matrix import run_matrix
-    from ddbench.eval.task import load_task
-    from ddbench.report.html import write_html
-    from ddbench.report.run_tables import make_tables
-    from ddbench.report.tables import FORMATS, build_tables
-    from ddbench.resumable import Stages
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(out, log, resume)
@@ -130,8 +150,6 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
             tables = build_tables(run_dir)
             make_tables(run_dir, tuple(FORMATS), tables=tables)     # every format, one computation
             try:
-                from ddbench.report.figures import make_figures
-
                 make_figures(run_dir, tables=tables, **({"max_flights": TINY_FLIGHT_PLOTS} if tiny else {}))
             except Exception as err:  # figures are a convenience; the tables are the result
                 log(f"figures for {name} skipped: {err}")
@@ -143,7 +161,6 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
         commands.append(f"ddbench eval matrix {name} --out {run_dir} --workers {workers}"
                         + (" (tiny variant)" if tiny else ""))
     _tuning(cfgs["paper-sim"], out, stages, tiny, workers, cache, log, files, commands)
-    from ddbench.models.reference import REFERENCE_MODELS
 
     # the learned models' samples (references have no distribution to embed; the oracle needs truth):
     # training seed 0 of each, named as the task names them (`ddpm`, `ddpm-indist`, ...)
@@ -161,7 +178,6 @@ def reproduce(out: str | Path = "results", *, tiny: bool = False, workers: int =
         stages.run(toy_name, cfg_toy.model_dump(mode="json"), lambda c=cfg_toy, n=toy_name: _toy(c, out / n),
                    files(out / toy_name))
         commands.append(f"ddbench toy --config {toy_name} --out {out / toy_name}")
-    from ddbench.report.compare import compare_results
 
     write_text(out / "COMPARISON.md", compare_results(out))
     commands.append(f"ddbench report compare {out} --out {out / 'COMPARISON.md'}")
@@ -211,10 +227,6 @@ def _slug(method: str) -> str:
 def _tuning(paper_sim, out: Path, stages, tiny: bool, workers: int, cache, log, files, commands) -> None:
     """Stage ``tune``: every :data:`TUNED` method's gains tuned with the same flight budget on paper-sim's
     training primitives (resumable Optuna studies); stage ``tuned-gains``: paper vs tuned gains."""
-    from ddbench.eval.matrix import run_matrix
-    from ddbench.report.run_tables import make_tables
-    from ddbench.report.tables import FORMATS
-    from ddbench.tune import tune
 
     budget, flights = (1, 1) if tiny else (TUNE_BUDGET, TUNE_FLIGHTS)
     tuned = ("PID", "DM-AC") if tiny else TUNED
@@ -253,16 +265,7 @@ def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> list:
     """Collect every task's training data, then train every model of every task in one pool (the
     longest first): a task with a single model (the horizon study) then leaves no core idle.
     Returns the TrainJobs (label "MODEL for TASK", checkpoint folder ``out``)."""
-    from dataclasses import replace
 
-    from ddbench.eval.matrix import (
-        default_cache,
-        ensure_data,
-        train_jobs,
-        train_missing,
-        training_data_dirs,
-        used_models,
-    )
 
     cache = Path(cache) if cache is not None else default_cache()
     jobs = []
@@ -276,8 +279,6 @@ def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> list:
 
 
 def _horizon_outputs(run_dir: Path) -> None:
-    from ddbench.analysis.horizon import horizon_figure, horizon_markdown, run_horizon_table
-
     table, _ = run_horizon_table(run_dir)
     write_text(run_dir / "horizon.md", horizon_markdown(table))
     horizon_figure(table, run_dir / "horizon.png")
@@ -294,13 +295,6 @@ def _multimodality(out: Path, tiny: bool, cache, log, tsne_models: dict[str, Pat
     """Table III, marginal and conditional, for each of :data:`MULTIMODALITY_CONDITIONS`, the density
     figures of two segments (Figs. 4/10/11) and, for the multimodal scenario, the t-SNE of observed H
     against the samples of the paper-adaptation models ``tsne_models`` ({name: checkpoint}; Fig. 5)."""
-    from ddbench.analysis.conditional import DEFAULT_KS
-    from ddbench.analysis.figures import density_figure, segment_model_samples, tsne_figure
-    from ddbench.analysis.multimodality import analyse
-    from ddbench.data.collect import PRESETS, CollectSpec, collect
-    from ddbench.data.flightlog import load_logs
-    from ddbench.eval.matrix import default_cache
-    from ddbench.models.checkpoint import load_checkpoint
 
     cache = Path(cache) if cache is not None else default_cache()
     base = dict(PRESETS["multimodal-infinity"])
@@ -330,9 +324,6 @@ def _multimodality(out: Path, tiny: bool, cache, log, tsne_models: dict[str, Pat
 
 
 def _toy_config(name: str, tiny: bool):
-    from ddbench.analysis import toy
-    from ddbench.eval.task import builtin_tasks
-
     cfg = toy.load_toy_config(builtin_tasks(matrix_only=False)[name])
     if tiny:  # one seed, two initial conditions, short training, 2 s of closed loop (its last second scored)
         cfg = cfg.model_copy(update={"seeds": [0], "x0": [-1.0, 1.0], "sim_s": 2.0})
@@ -342,6 +333,4 @@ def _toy_config(name: str, tiny: bool):
 
 
 def _toy(cfg, out: Path) -> None:
-    from ddbench.analysis import toy
-
     toy.write_toy_outputs(toy.run_toy(cfg), out)

@@ -12,12 +12,17 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+import torch
+from matplotlib.figure import Figure
 
 from ddbench import registry
 from ddbench.data.dataset import SequenceDataset
 from ddbench.data.features import FeatureSpec
+from ddbench.device import resolve_device
 from ddbench.errors import UserError
 from ddbench.io import save_figure, write_json
+from ddbench.models.base import construct
+from ddbench.models.linear_head import LinearHead
 from ddbench.provenance import backend_of, provenance
 
 
@@ -43,7 +48,6 @@ def load_dataset(data: str | Path, horizon: int, context: int = 20, seed: int = 
 def build_model(name: str, preset: str, horizon: int | None = None, seed: int | None = None, **config: Any):
     """The registered model ``name``, given the keys its constructor accepts (see
     :func:`ddbench.models.base.construct`)."""
-    from ddbench.models.base import construct
 
     return construct(registry.models.get(name), name, horizon=horizon, preset=preset, seed=seed, config=config)
 
@@ -61,9 +65,7 @@ def train_model(name: str, data: str | Path, preset: str = "tiny", *, out: str |
     model's condition (:mod:`ddbench.data.features`; None = the paper's p, v, a, u_prev).
     ``linear_head``: wrap the model in :class:`ddbench.models.linear_head.LinearHead` (it learns
     what a ridge map of its condition leaves)."""
-    import torch
 
-    from ddbench.device import resolve_device
 
     torch.set_num_threads(max(1, int(threads)))
     torch.manual_seed(seed)
@@ -86,7 +88,6 @@ def train_model(name: str, data: str | Path, preset: str = "tiny", *, out: str |
     if "resume" in params:
         fit_kw["resume"] = resume
     if linear_head:
-        from ddbench.models.linear_head import LinearHead
 
         model = LinearHead(model)
     t0 = time.perf_counter()
@@ -112,7 +113,6 @@ def train_model(name: str, data: str | Path, preset: str = "tiny", *, out: str |
 def training_curve(report, path: Path) -> Path | None:
     if not report.curve:
         return None
-    from matplotlib.figure import Figure
 
     steps = [c.get("step", i) for i, c in enumerate(report.curve)]
     fig = Figure(figsize=(6, 3.5))

@@ -38,8 +38,23 @@ from typing import Any
 
 import numpy as np
 
+from baselines.l1_adaptive import L1AdaptiveController
+from ddbench import registry
+from ddbench.control.build import build_controller
+from ddbench.control.geometric import GeometricController
+from ddbench.control.indi import INDIController
+from ddbench.control.pid import PIDController
+from ddbench.control.sliding import AdaptiveController, RobustController, SlidingModeController
 from ddbench.control.tuned import RESULT_FILE, method_gains
+from ddbench.data.collect import flight_spec, plan, resolve_spec
 from ddbench.errors import UserError
+from ddbench.eval.closed_loop import fly
+from ddbench.eval.matrix import default_cache, ensure_data, model_seed, train_jobs, train_missing
+from ddbench.eval.task import TaskConfig, conditions, load_task, training_spec
+from ddbench.io import write_json
+from ddbench.models.checkpoint import load_checkpoint
+from ddbench.models.estimate import apply_estimate
+from ddbench.provenance import provenance
 from ddbench.sim.vehicle import resolve_vehicle
 
 #: a crashed flight's contribution to the objective, m (a flight is crashed beyond 1.5 m of error)
@@ -53,11 +68,6 @@ Log = Callable[[str], None]
 
 def _space() -> dict[type, tuple[str, ...]]:
     """Tunable gains per controller class (looked up along the MRO, most specific first)."""
-    from baselines.l1_adaptive import L1AdaptiveController
-    from ddbench.control.geometric import GeometricController
-    from ddbench.control.indi import INDIController
-    from ddbench.control.pid import PIDController
-    from ddbench.control.sliding import AdaptiveController, RobustController, SlidingModeController
 
     return {
         PIDController: ("kp", "kd", "ki"),                      # 1/s², 1/s, 1/s³ (per axis)
@@ -122,8 +132,6 @@ def gains_from_factors(center: dict[str, Any], params: list[Param], factors: dic
 def training_flights(cfg, flights: int | None = None) -> tuple[list[dict[str, Any]], list[str]]:
     """(the planned training flights to tune on, the names of those dropped for flying a test
     trajectory). ``flights``: an evenly spread fixed subset of that many."""
-    from ddbench.data.collect import plan, resolve_spec
-    from ddbench.eval.task import conditions
 
     if cfg.training.collect is None:
         raise UserError(f"tune: task '{cfg.name}': [training] collect is required (a collect preset or spec "
@@ -152,9 +160,6 @@ def evaluate(flights: list[dict[str, Any]], spec, controller: str, preset: str, 
              model=None) -> dict[str, Any]:
     """Fly ``flights`` (entries of ``collect.plan``) with one gain set; flights that differ only in payload
     share a lockstep batch. Returns the objective and per-flight RMSEs."""
-    from ddbench.control.build import build_controller
-    from ddbench.data.collect import flight_spec
-    from ddbench.eval.closed_loop import fly
 
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for f in flights:
@@ -185,12 +190,9 @@ def tuning_train_seed(cfg, method: str, train_seed: int | None) -> int | None:
 
 
 def _checkpoint(cfg, method: str, cache: Path, log: Log, train_seed: int | None) -> Path | None:
-    from ddbench.eval.matrix import ensure_data, model_seed, train_jobs, train_missing
-
     ms = cfg.methods[method]
     if ms.model is None:
         return None
-    from ddbench.eval.task import training_spec
 
     tspec = training_spec(cfg, ms.model)                  # [training], or the model's [training_sets] entry
     data_dir = ensure_data(tspec.collect, tspec.dataset, cache, log, cfg.rate_hz)
@@ -207,8 +209,6 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
     seed ``train_seed`` (default: the task's first); writes DIR/tuned_gains.json and returns its content."""
     import optuna
 
-    from ddbench.io import write_json
-    from ddbench.provenance import provenance
 
     st = _study_inputs(task, method, budget, flights, cache, log, train_seed, seed)
     out = Path(out)
@@ -282,12 +282,6 @@ def _study_inputs(task, method: str, budget: int, flights: int | None, cache, lo
                   seed: int) -> _StudyInputs:
     """Everything :func:`tune` needs before the study opens; a bad budget, method or controller is a
     one-line UserError."""
-    from ddbench import registry
-    from ddbench.control.build import build_controller
-    from ddbench.data.collect import resolve_spec
-    from ddbench.eval.matrix import default_cache
-    from ddbench.eval.task import TaskConfig, load_task
-    from ddbench.models.checkpoint import load_checkpoint
 
     if int(budget) < 1:
         raise UserError(f"--budget: expected a positive number of flights, got {budget}")
@@ -313,7 +307,6 @@ def _study_inputs(task, method: str, budget: int, flights: int | None, cache, lo
     ckpt = _checkpoint(cfg, method, Path(cache) if cache is not None else default_cache(), log, ts)
     model = load_checkpoint(ckpt) if ckpt is not None else None
     if model is not None and ms.estimate is not None:        # queried as the matrix flies the method
-        from ddbench.models.estimate import apply_estimate
 
         model = apply_estimate(model, ms.estimate)
     preset, method_params = method_gains(ms.gains, ms.controller, ms.params, f"methods.{method}.gains")

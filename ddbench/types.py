@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 #: Model condition per step: zeta = (p, p_dot, p_ddot) and the previous command u_{t-1}: 12 numbers.
 COND_DIM = 12
@@ -146,7 +147,6 @@ def body_z(q: np.ndarray) -> np.ndarray:
 
 def rot_to_quat(R: np.ndarray) -> np.ndarray:
     """(…, 3, 3) rotation matrices -> (…, 4) quaternions (w, x, y, z) with w >= 0."""
-    from scipy.spatial.transform import Rotation
 
     shape = R.shape[:-2]
     xyzw = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()

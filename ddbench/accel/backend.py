@@ -22,6 +22,7 @@ import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
+from ddbench.accel.build import ISAS, cpu_model
 from ddbench.errors import UserError
 
 CHOICES = ("native", "eager", "auto")
@@ -58,7 +59,6 @@ class Backend:
         out = {"requested": self.requested, "backend": self.name, **{k: v for k, v in self.parts.items()},
                **({"fallback": dict(self.reasons)} if self.reasons else {})}
         if any(v == "native" for v in self.parts.values()):
-            from ddbench.accel.build import ISAS, cpu_model
 
             out.update(isa=self.isa, isa_flags=" ".join(ISAS.get(self.isa, [])), cpu=cpu_model())
         return out

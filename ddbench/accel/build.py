@@ -25,6 +25,8 @@ import tempfile
 import threading
 from pathlib import Path
 
+from ddbench.errors import UserError
+
 FLAGS = ["-O3", "-std=gnu11", "-fPIC", "-shared"]
 
 
@@ -57,7 +59,6 @@ _LEVEL_FLAGS = {"x86-64-v2": {"cx16", "popcnt", "sse4_1", "sse4_2", "ssse3"},
 
 def check_isa(isa: str) -> None:
     """UserError unless ``isa`` names a build of :data:`ISAS` that this CPU can execute."""
-    from ddbench.errors import UserError
 
     if isa not in ISAS:
         raise UserError(f"isa: unknown instruction-set build '{isa}'; expected one of {', '.join(ISAS)}")

@@ -17,7 +17,11 @@ from pathlib import Path
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from sklearn.manifold import TSNE
 
+from ddbench.analysis.phase import path_phase
+from ddbench.data.dataset import windows
+from ddbench.data.flightlog import AXES
 from ddbench.errors import UserError
 from ddbench.io import save_figure
 
@@ -42,8 +46,6 @@ def density_figure(logs, segment: int, segments: int, path: str | Path,
                    pairs: Sequence[tuple[str, str]] = (("x", "y"), ("x", "z"), ("y", "z")),
                    bins: int = 40) -> Path:
     """Path (segment in red) + hist2d densities of H (N) for axis ``pairs`` in ``segment``."""
-    from ddbench.analysis.phase import path_phase
-    from ddbench.data.flightlog import AXES
 
     if not 0 <= segment < segments:
         raise UserError(f"segment must be in [0, {segments - 1}]; got {segment}")
@@ -68,7 +70,6 @@ def density_figure(logs, segment: int, segments: int, path: str | Path,
 def tsne_figure(observed: np.ndarray, samples: dict[str, np.ndarray], path: str | Path,
                 perplexity: float = 30.0, seed: int = 0, max_points: int = 500) -> Path:
     """t-SNE of observed H (n, 3) and each model's samples H_hat (m, 3), embedded jointly."""
-    from sklearn.manifold import TSNE
 
     obs = np.asarray(observed, dtype=float)
     if obs.ndim != 2 or len(obs) < 5:
@@ -168,8 +169,6 @@ def segment_model_samples(logs, models: dict, segment: int, segments: int, seed:
     condition (ζ_t, u_{t−1}) and history of every observed sample and draws once (``sample``), so
     the clouds compare p(H | condition) as learned against what was flown (paper Fig. 5).
     """
-    from ddbench.analysis.phase import path_phase
-    from ddbench.data.dataset import windows
 
     if not 0 <= segment < segments:
         raise UserError(f"--tsne-segment must be in [0, {segments - 1}], got {segment}")

@@ -23,8 +23,10 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from ddbench.analysis.figures import horizon_plot
 from ddbench.errors import UserError
 from ddbench.metrics.stats import hierarchical_ci
+from ddbench.report.tables import read_task
 
 #: bootstrap resamples per horizon row
 N_BOOT = 4000
@@ -67,7 +69,6 @@ def horizon_table(records: pd.DataFrame, confidence: float = 0.95, method: str |
 def run_horizon_table(run_dir: str | Path) -> tuple[pd.DataFrame, str]:
     """:func:`horizon_table` of a run folder's ``records.parquet``, for the method its ``task.json``
     names as reference (the study's row; default DM-AC), and that method."""
-    from ddbench.report.tables import read_task
 
     run_dir = Path(run_dir)
     method = str(read_task(run_dir).get("reference_method", "DM-AC"))
@@ -87,6 +88,5 @@ def horizon_markdown(table: pd.DataFrame) -> str:
 
 def horizon_figure(table: pd.DataFrame, path: str | Path) -> Path:
     """Fig. 12: RMS error and crash rate vs n (log axis), ETE on a second axis; PNG, atomic."""
-    from ddbench.analysis.figures import horizon_plot
 
     return horizon_plot(table, path)

@@ -52,11 +52,13 @@ import pandas as pd
 from scipy.stats import combine_pvalues
 from sklearn.mixture import GaussianMixture
 
+from ddbench.analysis import conditional as cond
+from ddbench.analysis.figures import pvalue_figure
 from ddbench.analysis.phase import path_phase  # noqa: F401 (importable from here too)
 from ddbench.analysis.power import min_detectable_separation
 from ddbench.data.flightlog import AXES, FlightLog
 from ddbench.errors import UserError
-from ddbench.io import atomic_path, write_text
+from ddbench.io import atomic_path, write_json, write_text
 from ddbench.metrics.modality import dip_pvalue
 
 METHODS = ("fisher", "stouffer", "tippett")
@@ -196,8 +198,6 @@ class MultimodalityResult:
 def write_multimodality_outputs(result: MultimodalityResult, out_dir: str | Path,
                                 stem: str = "multimodality") -> dict[str, Path]:
     """<stem>.md, .tex, .csv (+ _summary.csv), .json and <stem>_pvalues.png under ``out_dir``."""
-    from ddbench.analysis.figures import pvalue_figure
-    from ddbench.io import write_json
 
     out = Path(out_dir)
     paths = {"md": out / f"{stem}.md", "tex": out / f"{stem}.tex", "csv": out / f"{stem}.csv",
@@ -254,7 +254,6 @@ def analyse(logs: list[FlightLog], segments: int = 100, axes=("x", "y", "z"), al
     ks: tuple[int, ...] = ()
     ahead: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     if conditional is not None:
-        from ddbench.analysis import conditional as cond
 
         ks = cond.check_ks(conditional)
         cond.check_logs(logs)

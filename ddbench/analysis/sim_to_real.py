@@ -75,6 +75,7 @@ log's own sampling rate.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,9 +83,19 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 
+from ddbench.data.flightlog import META_KEY, FlightLog, list_logs, load_logs
+from ddbench.data.residual import unexplained_force as force
 from ddbench.errors import DataError, UserError
+from ddbench.eval.closed_loop import FlightSpec, fly
+from ddbench.eval.matrix import build_controller
+from ddbench.io import strict_json, write_json, write_text
 from ddbench.metrics.errors import rms, vector_rmse
+from ddbench.metrics.stats import infeasible_mask, seed_shared_mask
+from ddbench.report.tables import load_run
+from ddbench.trajectories import get_trajectory
+from ddbench.trajectories.parametric import MIN_START_Z, MIN_Z
 
 CONDITION_KEYS = ("trajectory", "wind", "payload", "speed")
 UNITS = ("method", "controller")
@@ -119,8 +130,6 @@ class Side:
     _logs: dict[Path, Any] = field(default_factory=dict, repr=False)
 
     def log(self, path: Path):
-        from ddbench.data.flightlog import FlightLog
-
         if path not in self._logs:
             self._logs[path] = FlightLog.load(path)
         return self._logs[path]
@@ -173,9 +182,6 @@ def load_side(path: str | Path, role: str, keys: Sequence[str] = CONDITION_KEYS)
 
 
 def _run_side(path: Path, role: str, keys: Sequence[str]) -> Side:
-    from ddbench.metrics.stats import infeasible_mask, seed_shared_mask
-    from ddbench.report.tables import load_run
-
     rec, _, _ = load_run(path)
     rec = rec.reset_index(drop=True)
     shared = seed_shared_mask(rec)
@@ -223,8 +229,6 @@ def _no_reference(log) -> str | None:
 
 
 def _logs_side(path: Path, role: str, keys: Sequence[str]) -> Side:
-    from ddbench.data.flightlog import list_logs
-
     try:
         files = list_logs(path)
     except DataError as err:
@@ -356,7 +360,6 @@ def verdict(pooled: dict[str, Any], what: str = "controller ranking") -> str:
 # ---- forces --------------------------------------------------------------------------------------
 def unexplained_force(log) -> np.ndarray:
     """:func:`ddbench.data.residual.unexplained_force`, rows with a non-finite H dropped (N, world)."""
-    from ddbench.data.residual import unexplained_force as force
 
     F = force(log)
     return F[np.isfinite(F).all(axis=1)]
@@ -426,11 +429,8 @@ def force_comparison(sim: Side, real: Side, cells: set[tuple[str, str]] | None, 
 
 def _cell_of(side: Side, f: Path, unit: str) -> tuple[str, str]:
     """(row label, condition key) of the flight log ``f``, read from its metadata."""
-    import json
 
-    import pyarrow.parquet as pq
 
-    from ddbench.data.flightlog import META_KEY
 
     if f in side._logs:
         meta = side._logs[f].meta
@@ -573,7 +573,6 @@ def csv_rows(res: dict[str, Any]) -> pd.DataFrame:
 
 def write_outputs(res: dict[str, Any], out: str | Path) -> list[Path]:
     """``sim-to-real.json`` and ``sim-to-real.csv`` in ``out``, each written atomically."""
-    from ddbench.io import strict_json, write_json, write_text
 
     out = Path(out)
     return [write_json(out / JSON_NAME, strict_json(res)), write_text(out / CSV_NAME, csv_rows(res).to_csv(index=False))]
@@ -632,7 +631,6 @@ def path_waypoints(p: np.ndarray, spacing: float) -> tuple[np.ndarray, list[str]
     """Waypoints every ``spacing`` m of arc length of the positions ``p`` (T, 3), the first and last
     position included (an intermediate one closer than spacing/2 to the last is dropped), heights
     raised to the waypoint files' floors (notes say so)."""
-    from ddbench.trajectories.parametric import MIN_START_Z, MIN_Z
 
     p = np.asarray(p, dtype=float)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
@@ -655,10 +653,6 @@ def fly_from_logs(real_path: str | Path, out_dir: str | Path, *, vehicle: str | 
                   seed: int = 0, log: Callable[[str], None] = lambda s: None) -> list[Path]:
     """Fly ``trials`` simulated counterparts of each flight log under ``real_path`` (module doc) and
     save them as flight logs ``<stem>-sim-t<k>.parquet`` in ``out_dir``; returns their paths."""
-    from ddbench.data.flightlog import list_logs, load_logs
-    from ddbench.eval.closed_loop import FlightSpec, fly
-    from ddbench.eval.matrix import build_controller
-    from ddbench.trajectories import get_trajectory
 
     if trials < 1:
         raise UserError(f"--trials: expected at least 1 (got {trials})")

@@ -49,11 +49,19 @@ from typing import Annotated, Literal
 
 import numpy as np
 import pandas as pd
+import torch
 from pydantic import Field
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+from threadpoolctl import threadpool_limits
 
+from ddbench.analysis.figures import convergence_figure
 from ddbench.config import StrictModel, load_config
 from ddbench.errors import UserError
 from ddbench.io import write_json, write_text
+from ddbench.models.ddpm.core import DiffusionCore
+from ddbench.models.training import run_steps
+from ddbench.provenance import provenance
 
 Pos = Annotated[int, Field(ge=1)]
 PosF = Annotated[float, Field(gt=0)]
@@ -196,9 +204,6 @@ def _coords(transform: str):
 
 
 def fit_gp(x, d, cfg: ToyConfig, seed: int):
-    from sklearn.gaussian_process import GaussianProcessRegressor
-    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
-
     nx, nd = _Robust(x), _Robust(d)
     if len(x) > cfg.gp.max_points:
         idx = np.random.default_rng(seed).choice(len(x), cfg.gp.max_points, replace=False)
@@ -211,10 +216,6 @@ def fit_gp(x, d, cfg: ToyConfig, seed: int):
 
 
 def fit_dnn(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
-    import torch
-
-    from ddbench.models.training import run_steps
-
     nx, nd = _Robust(x), _Robust(d)
     transform, estimate = treatment(cfg, "dnn")
     fwd, inv = _coords(transform)
@@ -248,10 +249,6 @@ def fit_dnn(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
 
 
 def fit_ddpm(x, d, cfg: ToyConfig, seed: int, device: str = "cpu"):
-    import torch
-
-    from ddbench.models.ddpm.core import DiffusionCore
-
     c = cfg.ddpm
     nx, nd = _Robust(x), _Robust(d)
     transform, estimate = treatment(cfg, "ddpm")
@@ -298,8 +295,6 @@ def run_toy(cfg: ToyConfig, progress=None, device: str = "cpu") -> dict:
     """Run every (noise, model, seed); returns {"table": DataFrame, "t": (T,), "traces": {noise: {model:
     (runs, T)}}, "fit_s": {...}, "config": dict, "device": str}. ``progress(msg)`` is called per fitted
     model; ``device`` ("cpu" | "cuda") is where the torch models (dnn, ddpm) train and sample."""
-    import torch
-    from threadpoolctl import threadpool_limits
 
     torch.set_num_threads(1)
     with threadpool_limits(1):  # sklearn's BLAS: one thread, like the torch parts
@@ -381,8 +376,6 @@ def toy_markdown(result: dict) -> str:
 def write_toy_outputs(result: dict, out_dir: str | Path) -> dict[str, Path]:
     """toy.md, toy.csv, toy.json (table + config), toy.png (convergence, as paper Fig. 2) and
     provenance.json (config, package versions, git revision)."""
-    from ddbench.analysis.figures import convergence_figure
-    from ddbench.provenance import provenance
 
     out = Path(out_dir)
     paths = {"md": out / "toy.md", "csv": out / "toy.csv", "json": out / "toy.json", "png": out / "toy.png"}

@@ -37,7 +37,10 @@ import subprocess
 import sys
 import time
 import xml.etree.ElementTree as ET
+import zipfile
 from pathlib import Path
+
+import numpy as np
 
 from ddbench.benchmarks import arg_parser, checkout
 
@@ -92,7 +95,6 @@ def _host_torch() -> str:
 def package_metadata(work: Path) -> Path:
     """This checkout's installed-package metadata (the wheel's ``.dist-info``, with the entry points that
     register the built-in models and controllers), beside the checkout on the emulated path."""
-    import zipfile
 
     wheel_dir, meta = work / "wheel", work / "meta"
     shutil.rmtree(wheel_dir, ignore_errors=True)
@@ -132,7 +134,6 @@ np.savez(sys.argv[1], **out)
 def weight_differences(work: Path, env: dict[str, str], py: list[str]) -> dict[str, dict]:
     """Max |Δ| over the weights after 30 Adam steps (lr 1e-3), and the parameter it is in, between
     backends and platforms: this host (its own Python and torch) and the emulated AArch64."""
-    import numpy as np
 
     host, arm = work / "weights-host.npz", work / "weights-aarch64.npz"
     _run([sys.executable, "-c", WEIGHTS_PROBE, str(host)], cwd=ROOT)

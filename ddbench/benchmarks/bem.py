@@ -22,6 +22,8 @@ from pathlib import Path
 
 from ddbench.benchmarks import arg_parser
 from ddbench.benchmarks.sim_throughput import physics_rate
+from ddbench.io import write_json
+from ddbench.provenance import cpu_description
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -49,12 +51,10 @@ def main(argv: list[str] | None = None) -> None:
         out[f"bem_over_numpy_linear_b{B}"] = rate["bem"] / rate["numpy_linear"]
         out[f"bem_c_over_bem_numpy_b{B}"] = rate["bem"] / rate["bem_numpy"]
         out[f"bem_over_default_period_b{B}"] = rate["bem_period"] / rate["default_period"]
-    from ddbench.provenance import cpu_description
 
     out["machine"] = cpu_description()
     out["command"] = "ddbench bench bem " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.out is not None:
-        from ddbench.io import write_json
 
         write_json(args.out, out)
     print(json.dumps(out, indent=2))

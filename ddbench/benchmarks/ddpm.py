@@ -10,12 +10,15 @@ in ``_cpu_ms`` are the calling thread's CPU time (what a call costs on an idle c
 
 from __future__ import annotations
 
+import ctypes
 import time
 from collections.abc import Callable
 
 import numpy as np
 import torch
 
+from ddbench.accel import train_kernels
+from ddbench.accel.build import build_info
 from ddbench.models.ddpm.core import DiffusionCore
 
 
@@ -67,11 +70,9 @@ def paper_core(horizon: int = 16, seed: int = 0, **kw) -> DiffusionCore:
 def _isa_info(lib) -> dict:
     """The ISA build, compiler flags and CPU model of a native library (and the vector path the
     C source selected for it, ``kernel_isa``, where the library reports one)."""
-    from ddbench.accel.build import build_info
 
     info = build_info(lib)
     if lib is not None and hasattr(lib, "dd_isa"):
-        import ctypes
 
         lib.dd_isa.restype = ctypes.c_char_p
         info["kernel_isa"] = lib.dd_isa().decode()
@@ -164,7 +165,6 @@ def train_bench(steps: int = 5, batch: int = 256, horizon: int = 16, threads: in
     ``train_best_speedup_vs_plain`` is the median of those ratios (``..._range`` their min and max),
     so that the machine's drift between rounds cancels.
     """
-    from ddbench.accel import train_kernels
 
     torch.set_num_threads(threads)
     core = paper_core(horizon, backend=backend, isa=isa)

@@ -21,6 +21,10 @@ import numpy as np
 import torch
 
 from ddbench.benchmarks import arg_parser
+from ddbench.benchmarks.suite import untrained_paper_ddpm
+from ddbench.eval.closed_loop import FlightSpec, fly
+from ddbench.eval.matrix import build_controller
+from ddbench.provenance import cpu_description
 
 
 def _probes() -> dict:
@@ -44,10 +48,6 @@ def _probes() -> dict:
 
 
 def run(seconds: float, loop: int, isa: str) -> dict:
-    from ddbench.benchmarks.suite import untrained_paper_ddpm
-    from ddbench.eval.closed_loop import FlightSpec, fly
-    from ddbench.eval.matrix import build_controller
-
     torch.set_num_threads(1)
     model = untrained_paper_ddpm(preset="cpu", isa=isa)
     probes = _probes()
@@ -88,7 +88,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--isa", default="x86-64-v3")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
-    from ddbench.provenance import cpu_description
 
     res = run(a.seconds, a.loop, a.isa)
     res["machine"] = cpu_description()

@@ -19,14 +19,15 @@ import platform
 import time
 
 import numpy as np
+import torch
 
+from baselines.gpt2 import GPTResidualModel, build_net
 from ddbench.benchmarks import arg_parser
+from ddbench.data.dataset import Normaliser
+from ddbench.types import Context
 
 
 def gpt_model(horizon: int = 16, preset: str = "cpu"):
-    from baselines.gpt2 import GPTResidualModel, build_net
-    from ddbench.data.dataset import Normaliser
-
     m = GPTResidualModel(horizon=horizon, preset=preset)
     m.net = build_net(m.cfg, m.cond_dim).eval()
     m.norm = Normaliser(np.zeros(12), np.ones(12), np.array([0, 0, 15.0]), np.ones(3))
@@ -34,8 +35,6 @@ def gpt_model(horizon: int = 16, preset: str = "cpu"):
 
 
 def context(m, batch: int, seed: int = 0):
-    from ddbench.types import Context
-
     rng = np.random.default_rng(seed)
     C = m.cfg.context
     return Context(rng.standard_normal((batch, 12)) * 0.1, rng.standard_normal((batch, C, 12)) * 0.1,
@@ -59,7 +58,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    import torch
 
     torch.set_num_threads(1)
     m = gpt_model()

@@ -31,12 +31,17 @@ import time
 import numpy as np
 import torch
 
+from ddbench.accel.build import cpu_model, executable_isas
 from ddbench.benchmarks import arg_parser
+from ddbench.benchmarks.ddpm import SAMPLER_BLOCK, _plain_eager_steps, paper_core, timed_calls
+from ddbench.benchmarks.suite import sim_steps_per_s, untrained_paper_ddpm
+from ddbench.eval.closed_loop import FlightSpec, fly
+from ddbench.eval.matrix import build_controller
+from ddbench.io import write_json
+from ddbench.provenance import provenance
 
 
 def sampler(builds: list[str], repeats: int) -> dict:
-    from ddbench.benchmarks.ddpm import SAMPLER_BLOCK, paper_core, timed_calls
-
     cores = {isa: paper_core(16, isa=isa, backend="native") for isa in builds}
     eager = paper_core(16, backend="eager")
     g = torch.Generator().manual_seed(0)
@@ -64,10 +69,6 @@ def sampler(builds: list[str], repeats: int) -> dict:
 
 
 def flight(builds: list[str], flights: int, eager_s: float) -> dict:
-    from ddbench.benchmarks.suite import untrained_paper_ddpm
-    from ddbench.eval.closed_loop import FlightSpec, fly
-    from ddbench.eval.matrix import build_controller
-
     models = {isa: untrained_paper_ddpm(preset="cpu", isa=isa, backend="native") for isa in builds}
     eager = untrained_paper_ddpm(preset="cpu", backend="eager")
     rt: dict[str, list[float]] = {k: [] for k in [*builds, "eager"]}
@@ -88,7 +89,6 @@ def sim(builds: list[str], rounds: int, seconds: float = 2.0) -> dict:
     """Physics steps per second of the simulator (whole outer periods inside MuJoCo) at B = 1 and 10
     with each build of the rotor pipeline (``QuadSim(rotor_isa=...)``) and with the numpy stages;
     every configuration in turn in each round, medians; ``*_vs_numpy`` per round, then the median."""
-    from ddbench.benchmarks.suite import sim_steps_per_s
 
     configs = [(k, B) for k in [*builds, "numpy"] for B in (1, 10)]
     rates: dict[tuple, list[float]] = {c: [] for c in configs}
@@ -105,8 +105,6 @@ def sim(builds: list[str], rounds: int, seconds: float = 2.0) -> dict:
 
 
 def train(builds: list[str], rounds: int, steps: int, batch: int = 256) -> dict:
-    from ddbench.benchmarks.ddpm import _plain_eager_steps, paper_core
-
     rng = np.random.default_rng(0)
     c = rng.normal(size=(batch * 4, 12)).astype(np.float32)
     x = rng.normal(size=(batch * 4, 16, 3)).astype(np.float32)
@@ -134,10 +132,6 @@ OUT = "results/benchmarks/isa_builds.json"
 
 
 def run(out_path: str = OUT, repeats: int = 9, sections: tuple[str, ...] = SECTIONS) -> dict:
-    from ddbench.accel.build import cpu_model, executable_isas
-    from ddbench.io import write_json
-    from ddbench.provenance import provenance
-
     torch.set_num_threads(1)
     builds = [b for b in ("native", "x86-64-v4", "x86-64-v3", "x86-64-v2") if b in executable_isas()]
     t0 = time.perf_counter()

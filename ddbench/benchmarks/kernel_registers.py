@@ -36,6 +36,7 @@ from ddbench.accel.build import FLAGS, ISAS
 from ddbench.accel.native_unet import CFLAGS
 from ddbench.accel.native_unet import SOURCE as UNET
 from ddbench.benchmarks import arg_parser
+from ddbench.provenance import git_revision
 
 #: the cross compiler for the AArch64 (NEON) build, run with no -march (armv8-a: NEON is baseline)
 AARCH64_CC = "aarch64-linux-gnu-gcc"
@@ -132,7 +133,6 @@ def main(argv: list[str] | None = None) -> None:
             res[name] = {"compiler_version": version, **check(cc, flags)}
         except (OSError, subprocess.CalledProcessError, RuntimeError) as e:
             res[name] = {"error": str(e)}
-    from ddbench.provenance import git_revision
 
     res = {"git_revision": git_revision(), **res}
     text = json.dumps(res, indent=1) + "\n"

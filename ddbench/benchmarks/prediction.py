@@ -24,8 +24,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ddbench.benchmarks import arg_parser
+from ddbench.benchmarks.suite import untrained_paper_ddpm
+from ddbench.data.dataset import windows
+from ddbench.eval.prediction import BATCH_ROWS, CONTEXT, evaluate_model
+from ddbench.io import write_json
+from ddbench.models.ddpm.model import DDPMResidualModel
+from ddbench.testing.synthetic import synthetic_flight
 
 TARGET_S = 10.0           # issue 20: a 50 s flight, 16 draws per window, on the AVX2 host
 
@@ -45,7 +52,6 @@ def legacy_model_calls(model, w, n_samples: int, stride: int, seed: int, fi: int
 def rows_of(seconds: float, horizon: int, n_samples: int, stride: int = 3, rate: float = 30.0) -> int:
     """Rows (window × draw) one flight of ``seconds`` costs: every scored window once, every
     ``stride``-th ``n_samples`` times."""
-    from ddbench.eval.prediction import CONTEXT
 
     n = round(seconds * rate) - horizon + 1 - CONTEXT
     return n + -(-n // stride) * n_samples
@@ -66,14 +72,6 @@ def host() -> dict:
 
 def run(seconds: float = 50.0, repeats: int = 1, n_samples: int = 16, target_seconds: float = 50.0,
         isa: str = "native") -> dict:
-    import torch
-
-    from ddbench.benchmarks.suite import untrained_paper_ddpm
-    from ddbench.data.dataset import windows
-    from ddbench.eval.prediction import BATCH_ROWS, CONTEXT, evaluate_model
-    from ddbench.models.ddpm.model import DDPMResidualModel
-    from ddbench.testing.synthetic import synthetic_flight
-
     torch.set_num_threads(1)
     native = untrained_paper_ddpm(preset="cpu", isa=isa)
     eager = DDPMResidualModel(horizon=native.horizon, preset="cpu", backend="eager")
@@ -123,7 +121,6 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     res = run(a.seconds, a.repeats, a.draws, a.target_seconds, a.isa)
     if a.out is not None:
-        from ddbench.io import write_json
 
         write_json(a.out, res)
     print(json.dumps(res, indent=2))

@@ -19,17 +19,17 @@ from functools import partial
 import numpy as np
 import torch
 
+from ddbench.accel import native_unet as R
 from ddbench.benchmarks import arg_parser
+from ddbench.benchmarks.ddpm import _isa_info, timed_calls
+from ddbench.benchmarks.suite import untrained_paper_ddpm
+from ddbench.io import write_json
+from ddbench.provenance import cpu_description
 
 CHUNKS = (8, 16, 32, 64, 128, 256, 1024)
 
 
 def run(rows: int = 1024, repeats: int = 3, isa: str = "x86-64-v3") -> dict:
-    from ddbench.accel import native_unet as R
-    from ddbench.benchmarks.ddpm import _isa_info, timed_calls
-    from ddbench.benchmarks.suite import untrained_paper_ddpm
-    from ddbench.provenance import cpu_description
-
     torch.set_num_threads(1)
     out: dict = {"rows": rows, "repeats": repeats, "K": 20, "threads": 1, "clock": "thread CPU",
                  "arena_budget_bytes": R.ARENA_BUDGET_BYTES}
@@ -67,7 +67,6 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     res = run(repeats=a.repeats, isa=a.isa)
     if a.out:
-        from ddbench.io import write_json
 
         write_json(a.out, res)
     print(json.dumps(res, indent=2))

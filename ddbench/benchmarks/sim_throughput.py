@@ -14,10 +14,12 @@ from __future__ import annotations
 import json
 import time
 
+import mujoco
 import numpy as np
 
 from ddbench.benchmarks import arg_parser
 from ddbench.control.pid import PIDController
+from ddbench.sim.mjcf import build_model
 from ddbench.sim.sim import QuadSim
 from ddbench.sim.vehicle import load_vehicle
 from ddbench.types import RefSample
@@ -58,10 +60,7 @@ def pid_flight(seconds: float) -> dict:
 
 def calibration() -> dict:
     """This machine's speed for two primitives, to compare figures across machines."""
-    import mujoco
-    import mujoco.batch
 
-    from ddbench.sim.mjcf import build_model
 
     b = mujoco.batch.Batch(build_model(load_vehicle()), 1, nthread=1, persistent=True)
     t0 = time.perf_counter()

@@ -22,6 +22,21 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import torch
+
+from ddbench.accel.build import check_isa
+from ddbench.accel.native_unet import load_library
+from ddbench.benchmarks.ddpm import _isa_info, few_step_curve, sampler_bench, train_bench
+from ddbench.control.pid import PIDController
+from ddbench.data.dataset import Normaliser, SequenceDataset
+from ddbench.errors import UserError
+from ddbench.eval.closed_loop import FlightSpec, fly
+from ddbench.eval.matrix import build_controller
+from ddbench.models.checkpoint import load_checkpoint
+from ddbench.models.ddpm.model import DDPMResidualModel
+from ddbench.provenance import cpu_description
+from ddbench.sim.sim import QuadSim
+from ddbench.sim.vehicle import load_vehicle
 
 PARTS = ("sampler", "train", "sim", "flight")     # ``all``
 EXTRA = ("lockstep", "few-step")                 # run when named
@@ -30,8 +45,6 @@ NAMES = ("all", *PARTS, *EXTRA)
 
 
 def _threads1() -> None:
-    import torch
-
     torch.set_num_threads(1)
 
 
@@ -71,8 +84,6 @@ def sim_steps_per_s(batch: int, seconds: float, **sim_options) -> tuple[float, A
     """Physics steps per wall second of a hovering ``batch``-trial QuadSim (Iris, Dryden light wind,
     sensors read every outer tick) over ``seconds`` of simulated flight, and the simulator;
     ``sim_options`` go to QuadSim (``native_rotor``, ``native_period``, ``rotor_isa``)."""
-    from ddbench.sim.sim import QuadSim
-    from ddbench.sim.vehicle import load_vehicle
 
     veh = load_vehicle("iris")
     sim = QuadSim(veh, batch, scenario="nominal", wind="dryden-light", seeds=list(range(batch)), **sim_options)
@@ -96,8 +107,6 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 
     with the paper-size DDPM (``dmac_k20_*``) and with the default ``cpu``-preset size
     (``dmac_cpu_k20_*``, the network ``ddbench train`` builds unless told otherwise); each the
     median of ``repeats`` flights (these machines are noisy)."""
-    from ddbench.control.pid import PIDController
-    from ddbench.eval.closed_loop import FlightSpec, fly
 
     _threads1()
     out: dict[str, Any] = {}
@@ -105,7 +114,6 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 
              for _ in range(repeats)]
     out["pid_hover_realtime_factor"] = round(20.0 / float(np.median(walls)), 1)
     if with_ddpm:
-        from ddbench.eval.matrix import build_controller
 
         for key, preset in (("dmac_k20", "paper"), ("dmac_cpu_k20", "cpu")):
             model = untrained_paper_ddpm(preset=preset, backend=backend, isa=isa)
@@ -118,8 +126,6 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 
                                                    round(duration / min(r.wall_s for r in runs), 1)]
             out[f"{key}_model_ms"] = round(float(np.median([r.metrics[0]["model_ms"] for r in runs])), 3)
         out["dmac_model_ms"] = out["dmac_k20_model_ms"]
-        from ddbench.accel.native_unet import load_library
-        from ddbench.benchmarks.ddpm import _isa_info
 
         out.update(_isa_info(load_library(isa)))
     return out
@@ -130,8 +136,6 @@ def lockstep_bench(batches=(1, 2, 4, 8, 16, 32, 64), duration: float = 4.0, back
     """DM-AC hover flights of B lockstep trials (one model call per control step for all B):
     flights per minute, counted as 60 s flights (B·duration/60 per wall minute), and the gain over
     B = 1 measured in the same run. Paper-size DDPM, K = 20, one thread."""
-    from ddbench.eval.closed_loop import FlightSpec, fly
-    from ddbench.eval.matrix import build_controller
 
     _threads1()
     model = untrained_paper_ddpm(backend=backend, isa=isa)
@@ -151,10 +155,6 @@ def few_step_bench(checkpoint: str, data: str, repeats: int = 10, backend: str |
     """DDIM and DPM-Solver++ at 1–20 steps against the K-step ancestral sampler of a trained DDPM
     checkpoint on 256 windows of held-out flight logs ``data`` (e.g. a ``paper-test`` collection):
     latency at B = 1, RMSE and energy score (N)."""
-    from ddbench.benchmarks.ddpm import few_step_curve
-    from ddbench.data.dataset import SequenceDataset
-    from ddbench.errors import UserError
-    from ddbench.models.checkpoint import load_checkpoint
 
     _threads1()
     model = load_checkpoint(checkpoint, backend=backend)
@@ -178,8 +178,6 @@ def untrained_paper_ddpm(horizon: int = 16, preset: str = "paper", backend: str 
     Its outputs are arbitrary; the closed-loop guard rejects absurd values, so the flight is a
     speed measurement only.
     """
-    from ddbench.data.dataset import Normaliser
-    from ddbench.models.ddpm.model import DDPMResidualModel
 
     m = DDPMResidualModel(horizon=horizon, preset=preset, backend=backend, isa=isa)
     m.norm = Normaliser(np.zeros(12), np.ones(12), np.array([0, 0, 15.0]), np.ones(3))
@@ -192,8 +190,6 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
     """``all`` runs the four that need no trained model; ``lockstep`` and ``few-step`` (needs
     ``model`` and ``data``) run when named. ``backend``: the DDPM's (:mod:`ddbench.accel.backend`);
     ``isa``: the instruction-set build of its native kernels (:data:`ddbench.accel.build.ISAS`)."""
-    from ddbench.accel.build import check_isa
-    from ddbench.errors import UserError
 
     check_isa(isa)
     if what not in NAMES:
@@ -201,7 +197,6 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
     if what == "few-step" and not (model and data):
         raise UserError("bench few-step: needs --model CHECKPOINT (a trained ddpm) and --data DIR (flight logs)")
     _threads1()
-    from ddbench.provenance import cpu_description
 
     res: dict[str, Any] = {"machine": {**cpu_description(), "isa_build": isa}}   # the page header (report benchmarks)
     todo = PARTS if what == "all" else (what,)
@@ -209,11 +204,9 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
         if len(todo) > 1:
             log(f"bench {p} …")
         if p == "sampler":
-            from ddbench.benchmarks.ddpm import sampler_bench
 
             res.update(sampler_bench(repeats=repeats, backend=backend, isa=isa))
         elif p == "train":
-            from ddbench.benchmarks.ddpm import train_bench
 
             res.update(train_bench(backend=backend, isa=isa))
         elif p == "sim":

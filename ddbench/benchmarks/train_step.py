@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 
 from ddbench.benchmarks import arg_parser
+from ddbench.benchmarks.ddpm import train_bench
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -17,7 +18,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("batch", nargs="?", type=int, default=256)
     ap.add_argument("threads", nargs="?", type=int, default=1)
     a = ap.parse_args(argv)
-    from ddbench.benchmarks.ddpm import train_bench
 
     print(json.dumps(train_bench(steps=a.steps, batch=a.batch, threads=a.threads), indent=2))
 

@@ -5,13 +5,14 @@ from __future__ import annotations
 
 from typing import Any
 
+from ddbench import registry
+from ddbench.signature import construct
+
 
 def build_controller(controller: str, gains: str = "spec", params: dict[str, Any] | None = None,
                      has_model: bool = False):
     """Controller ``controller`` of the registry at gain preset ``gains`` with keyword ``params`` (each must be
     a constructor parameter: a one-line UserError otherwise)."""
-    from ddbench import registry
-    from ddbench.signature import construct
 
     cls = registry.controllers.get(controller)
     kw = dict(params or {})

@@ -4,6 +4,7 @@ a task, its matrix and its checks read them without importing the tuner."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,6 @@ def method_gains(gains: str, controller: str, params: dict[str, Any], where: str
     tuned with one seed's model (the file records it) flown with another seed's model are an error."""
     if not gains.startswith(TUNED_PREFIX):
         return gains, dict(params)
-    import json
 
     spec = gains[len(TUNED_PREFIX):]
     if TRAIN_SEED_FIELD in spec:

@@ -17,12 +17,18 @@ from typing import Any, Callable
 import numpy as np
 from pydantic import Field, field_validator
 
-from ddbench import OUTER_RATE_HZ
+from ddbench import OUTER_RATE_HZ, registry
 from ddbench.config import StrictModel, load_config
+from ddbench.data.flightlog import FlightLog
 from ddbench.definitions import Definitions
-from ddbench.errors import UserError
+from ddbench.errors import DataError, UserError
+from ddbench.eval.closed_loop import MAX_PAYLOAD_KG, FlightSpec, fly
 from ddbench.io import write_json
 from ddbench.provenance import provenance
+from ddbench.sim.feasibility import spec_feasibility
+from ddbench.sim.scenario import load_scenario
+from ddbench.sim.wind import make_wind
+from ddbench.trajectories import complex_names, get_trajectory, primitive_names
 
 
 class CollectSpec(StrictModel):
@@ -52,8 +58,6 @@ class CollectSpec(StrictModel):
     @field_validator("payloads")
     @classmethod
     def _payloads(cls, v):
-        from ddbench.eval.closed_loop import MAX_PAYLOAD_KG
-
         if any(p < 0 or p > MAX_PAYLOAD_KG for p in v):   # NaN: check_collect names it; thrust: too
             raise ValueError(f"payloads must be in [0, {MAX_PAYLOAD_KG:g}] kg")
         return v
@@ -138,8 +142,6 @@ def load_spec(spec: str | Path | None = None, preset: str | None = None) -> Coll
 
 
 def expand_trajectories(names: list[str], defined: Definitions | None = None) -> list[str]:
-    from ddbench.trajectories import complex_names, get_trajectory, primitive_names
-
     out: list[str] = []
     for n in names:
         if n == "primitives":
@@ -166,9 +168,6 @@ def flight_seed(base: int, name: str) -> int:
 def plan(spec: CollectSpec, skipped: list[str] | None = None) -> list[dict[str, Any]]:
     """The flights of ``spec``; with ``skip_infeasible`` those whose reference is infeasible are left out
     and their names appended to ``skipped``."""
-    from ddbench.sim.feasibility import spec_feasibility
-    from ddbench.sim.scenario import load_scenario
-    from ddbench.sim.wind import make_wind
 
     for w in spec.winds:
         make_wind(spec.define.wind_spec(w) or w, f"winds: {w}")
@@ -192,7 +191,6 @@ def plan(spec: CollectSpec, skipped: list[str] | None = None) -> list[dict[str, 
 
 def flight_spec(spec: CollectSpec, trajectory: str, speed: float, wind: str, scenario: str):
     """The FlightSpec of a planned flight (payload and seed are per trial, see ``plan``)."""
-    from ddbench.eval.closed_loop import FlightSpec
 
     hover = trajectory == "hover"
     return FlightSpec(trajectory=trajectory, speed=None if hover else speed,
@@ -203,9 +201,6 @@ def flight_spec(spec: CollectSpec, trajectory: str, speed: float, wind: str, sce
 
 
 def _is_complete(path: Path) -> bool:
-    from ddbench.data.flightlog import FlightLog
-    from ddbench.errors import DataError
-
     if not path.is_file():
         return False
     try:
@@ -218,8 +213,6 @@ def _is_complete(path: Path) -> bool:
 def collect(spec: CollectSpec, out_dir: str | Path,
             progress: Callable[[int, int, str], None] | None = None) -> dict[str, Any]:
     """Fly every planned flight not already on disk; returns a summary dict."""
-    from ddbench import registry
-    from ddbench.eval.closed_loop import fly
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -34,7 +34,7 @@ from ddbench.data.features import FeatureSpec, feature_matrix
 from ddbench.data.flightlog import FlightLog, load_logs
 from ddbench.errors import DataError, UserError
 from ddbench.io import atomic_path, write_json
-from ddbench.types import COND_DIM, H_DIM
+from ddbench.types import COND_DIM, H_DIM, Context
 
 _ARRAYS = ("cond", "target", "hist_cond", "hist_H", "hist_mask", "flight", "step")
 VAL_SPLITS = ("auto", "by-flight", "by-time", "fraction")
@@ -101,7 +101,6 @@ class SequenceSplit:
 
     def context(self, idx: np.ndarray | slice | None = None):
         """The model :class:`~ddbench.types.Context` for rows ``idx`` (all rows by default)."""
-        from ddbench.types import Context
 
         idx = slice(None) if idx is None else idx
         return Context(self.cond[idx], self.hist_cond[idx], self.hist_H[idx], self.hist_mask[idx])

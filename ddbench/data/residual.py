@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ddbench import GRAVITY
 from ddbench.errors import DataError
 
 
@@ -32,7 +33,6 @@ def unexplained_force(log) -> np.ndarray:
     nominal weight (drag, wind, payload, thrust-model and mass errors), from a flight log's own H and m̄.
     With H = u − m̄ a_{t+1} it is m̄ (a_{t+1} + g ẑ) − u_t; an imported log whose H is a logged force column
     (``H_source``) gives that force. One definition for ``ddbench calibrate`` and ``check sim-to-real``."""
-    from ddbench import GRAVITY
 
     return np.array([0.0, 0.0, float(log.m_bar) * GRAVITY]) - log.vec("H")
 
@@ -46,7 +46,6 @@ def true_residual(mass: np.ndarray, true_a: np.ndarray, f_aero: np.ndarray, m_ba
     aerodynamic + disturbance force over the same physics period. Since m·p̈_true = f_thrust + m·g_v +
     f_aero, H* = f_thrust − m̄·p̈_true: paper eq. 3 with the realised thrust force in place of u.
     """
-    from ddbench import GRAVITY
 
     m = np.asarray(mass, dtype=float)
     if m.ndim == np.ndim(true_a) - 1:
@@ -67,7 +66,6 @@ def same_step_residual(u_last: np.ndarray, f_thrust: np.ndarray, f_other: np.nda
     m·g·ẑ − f_other + (u_last − f_thrust): weight, aerodynamics and the thrust not realised. It is what
     the same-step ``oracle`` reads (:mod:`ddbench.models.reference`) and the log column ``H_now``.
     """
-    from ddbench import GRAVITY
 
     m = np.asarray(mass, dtype=float)[..., None]
     a_now = (np.asarray(f_thrust, dtype=float) + np.asarray(f_other, dtype=float)) / m

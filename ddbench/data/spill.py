@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from ddbench.io import disk_full, is_disk_full
+
 #: entries one :class:`StepRows` keeps in memory before it spills them to its file (0: never spill)
 SPILL_STEPS = 1024
 #: environment variable naming the folder of the spill files (default: Python's temporary folder)
@@ -113,8 +115,6 @@ class StepRows:
         self._dtype = np.dtype(dtype)
 
     def _fail(self, err: OSError, nbytes: int):
-        from ddbench.io import disk_full, is_disk_full
-
         if is_disk_full(err):
             raise disk_full(os.path.join(spill_dir(), "ddbench-flight-*"), err, needed=nbytes) from None
         raise err

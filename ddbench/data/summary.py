@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from ddbench.data.flightlog import AXES, FlightLog, list_logs
 from ddbench.errors import DataError
@@ -72,8 +73,6 @@ def show(directory: str | Path, out_png_dir: Path | None = None) -> dict[str, An
 
 
 def plot(logs: list[FlightLog], out_dir: Path) -> list[str]:
-    from matplotlib.figure import Figure
-
     out_dir.mkdir(parents=True, exist_ok=True)
     shown = logs[:MAX_PLOTTED]
     names = [str(log.meta.get("name", i)) for i, log in enumerate(shown)]

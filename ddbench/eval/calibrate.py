@@ -43,6 +43,7 @@ Nothing here reads a controller ranking or a tracking error.
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 import os
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
@@ -50,11 +51,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 from pydantic import Field, PositiveFloat
+from scipy.optimize import linprog
 
+from ddbench import registry
 from ddbench.config import StrictModel, read_toml, validate
 from ddbench.data.residual import unexplained_force
 from ddbench.errors import ConfigError
+from ddbench.eval.closed_loop import FlightSpec, fly
+from ddbench.eval.executors import _init_worker
+from ddbench.eval.matrix import build_controller
+from ddbench.eval.task import load_task
+from ddbench.io import save_figure, write_json
+from ddbench.provenance import provenance
 
 Target = float | tuple[float, float]
 #: the fitted vehicle fields, in the parameter vector's order
@@ -159,8 +170,6 @@ class Setup:
     """What the flights need from the task: its vehicle file, path, winds, rate, warm-up, method."""
 
     def __init__(self, targets: ForceTargets):
-        from ddbench.eval.task import load_task
-
         self.targets = targets
         cfg = load_task(targets.task)
         self.cfg = cfg
@@ -181,9 +190,6 @@ class Setup:
         self.winds = {n: dict(cfg.define.wind[n]) for n in names}
 
     def flight(self, vehicle_file: str, wind: dict[str, Any], seeds: list[int]) -> dict[str, float]:
-        from ddbench.eval.closed_loop import FlightSpec, fly
-        from ddbench.eval.matrix import build_controller
-
         ms = self.cfg.methods[self.targets.method]
         spec = FlightSpec(trajectory=self.targets.trajectory, vehicle=vehicle_file, wind="calibration",
                           trajectory_spec=self.cfg.define.trajectory[self.targets.trajectory], wind_spec=wind,
@@ -209,7 +215,6 @@ def _toml_value(v: Any) -> str:
 
 def write_vehicle(base: str, overrides: dict[str, Any], folder: Path) -> str:
     """A vehicle file that extends ``base`` with ``overrides`` (flat keys); returns its path."""
-    from ddbench import registry
 
     base_path = registry.toml_path(base, registry.vehicles)
     text = f"extends = {_toml_value(str(base_path))}\n" + "".join(f"{k} = {_toml_value(v)}\n"
@@ -233,9 +238,7 @@ class Flights:
         self.n = 0
         self.pool = None
         if workers > 1:                 # spawned, one thread each, dying with this process (as the matrix's)
-            import multiprocessing as mp
 
-            from ddbench.eval.executors import _init_worker
 
             self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                             initargs=(1, os.getpid()))
@@ -416,7 +419,6 @@ def _fit_modulation(fl: Flights, setup: Setup, targets: ForceTargets, theta: np.
 def minimax_step(J: np.ndarray, r: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """argmin_x max_i |r_i + (J x)_i| subject to lo <= x <= hi: the linear programme
     min t s.t. -t <= r + J x <= t, over (x, t)."""
-    from scipy.optimize import linprog
 
     n = J.shape[1]
     c = np.r_[np.zeros(n), 1.0]
@@ -481,11 +483,7 @@ def verify(targets: ForceTargets, record: dict[str, Any], folder: Path, workers:
 
 def write_outputs(record: dict[str, Any], out: Path) -> dict[str, Path]:
     """calibration.json (with provenance) and calibration.png: simulated vs target per statistic."""
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Rectangle
 
-    from ddbench.io import save_figure, write_json
-    from ddbench.provenance import provenance
 
     out.mkdir(parents=True, exist_ok=True)
     files = {"json": write_json(out / "calibration.json", {**record, "provenance": provenance(record["targets"], 0)})}

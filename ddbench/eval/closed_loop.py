@@ -44,6 +44,7 @@ from pydantic import Field, field_validator
 from ddbench import GRAVITY, OUTER_RATE_HZ
 from ddbench.accel.gcpause import young_collections_only
 from ddbench.config import StrictModel
+from ddbench.control.attitude import force_to_attitude
 from ddbench.control.base import Controller
 from ddbench.control.lag import direction_lag
 from ddbench.control.pid import PIDController
@@ -51,8 +52,12 @@ from ddbench.data.flightlog import FlightLog
 from ddbench.data.residual import same_step_residual, true_residual
 from ddbench.data.spill import StepRows
 from ddbench.errors import UserError
+from ddbench.eval.latency import LatencyQueue
 from ddbench.metrics.errors import rms, vector_rmse
 from ddbench.models.base import predicts_leading_steps
+from ddbench.sim.sim import QuadSim
+from ddbench.sim.vehicle import resolve_vehicle
+from ddbench.trajectories import get_trajectory
 from ddbench.types import COND_DIM, H_DIM, Context, make_cond
 
 #: |Ĥ| above this many vehicle weights is treated as absurd (fault)
@@ -257,7 +262,6 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     in ms or "measured"; :mod:`ddbench.eval.latency`) applies each model estimate only once it would be
     ready; the logs then hold the applied Ĥ and its age ``latency_steps``, the metrics ``delay_steps``.
     """
-    from ddbench.trajectories import get_trajectory
 
     t_wall = time.perf_counter()
     seeds = [int(s) for s in seeds]
@@ -278,7 +282,6 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     guard = _flight_guard(model, spec, vehicle, payload_arr, seeds, m_bar)
     lat = None
     if guard is not None and latency_ms is not None:
-        from ddbench.eval.latency import LatencyQueue
 
         lat = LatencyQueue(latency_ms, dt, B)
     total_t = traj.duration + spec.hold
@@ -301,7 +304,6 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
 
 def _flight_sim(spec: FlightSpec, vehicle, traj, payload_arr: np.ndarray, seeds: list[int]):
     """The lockstep QuadSim of ``spec``: one trial per seed, starting at rest at the path's start (m, rad)."""
-    from ddbench.sim.sim import QuadSim
 
     ref0 = traj.at(0.0)
     return QuadSim(vehicle, len(seeds), scenario=spec.scenario, wind=flight_wind(spec),
@@ -325,7 +327,6 @@ def _fly_steps(sim, traj, controller: Controller, guard: ModelGuard | None, lat,
                B: int, m_bar: float, lead_s: float, n_steps: int, total_t: float, need_now: bool,
                progress: Callable[[float, float], None] | None):
     """The closed loop of the module doc, at most ``n_steps`` steps: (rows, diagnostics, Ĥ ages, last est)."""
-    from ddbench.control.attitude import force_to_attitude
 
     rows_age = StepRows() if lat is not None else None
     rows = _step_rows(need_now)
@@ -468,7 +469,6 @@ def _trial_logs(arr: dict[str, np.ndarray], diag: dict[str, np.ndarray], rows_ag
 
 def flight_vehicle(spec: FlightSpec):
     """The Vehicle of ``spec``: its inline table, else the named or file vehicle."""
-    from ddbench.sim.vehicle import resolve_vehicle
 
     return resolve_vehicle(spec.vehicle, spec.vehicle_spec)
 

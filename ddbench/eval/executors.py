@@ -11,9 +11,15 @@ the same records.
 
 from __future__ import annotations
 
+import ctypes
+import multiprocessing as mp
 import os
+import signal
+import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Callable, Iterable, Iterator
+
+import torch
 
 from ddbench.errors import UserError
 
@@ -28,12 +34,9 @@ def die_with_parent(parent: int | None = None) -> bool:
     worker was started by; if it died before the call (the worker was re-parented), exit now. The
     signal follows the parent *thread* that spawned the worker: the pools here are driven from the
     caller's thread, which lives as long as the pool."""
-    import sys
 
     if not sys.platform.startswith("linux"):
         return False
-    import ctypes
-    import signal
 
     PR_SET_PDEATHSIG = 1
     try:
@@ -62,12 +65,10 @@ def _init_worker(threads: int = 1, parent: int | None = None) -> None:
     """A pool worker's set-up (``parent``: the PID of the process that starts the pool, given only to
     spawned workers: they die with it); called with ``parent=None`` when work runs in this process."""
     if parent is not None:
-        import signal
 
         die_with_parent(parent)
         signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle (it stops us)
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
-    import torch
 
     torch.set_num_threads(threads)
 
@@ -85,7 +86,6 @@ def run_local(jobs: list[dict[str, Any]], workers: int, threads: int = 1, *, wor
         for job in jobs:
             yield work(job)
         return
-    import multiprocessing as mp
 
     ctx = mp.get_context("spawn")  # fork after torch has started threads can deadlock
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,

@@ -24,15 +24,23 @@ flight), ``ladder.json`` (per controller: rungs, τ, CI, slope, verdict; the bas
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 import pandas as pd
+from matplotlib.figure import Figure
 
+from ddbench.control.pid import PIDController
+from ddbench.data.dataset import SequenceDataset
 from ddbench.errors import UserError
+from ddbench.eval.closed_loop import FlightSpec, fly
+from ddbench.eval.matrix import build_controller
+from ddbench.io import save_figure
 from ddbench.metrics.stats import kendall_tau, unit_bootstrap_ci
+from ddbench.models.reference import DelayedOracleModel, OracleModel
 
 #: τ below this flags a controller model-insensitive
 TAU_MIN = 0.8
@@ -108,9 +116,6 @@ def family_taus(rungs: Sequence[str], x: np.ndarray, y: np.ndarray) -> dict[str,
 
 def _fit_norm_data():
     """A short PID flight's windows: the oracle reads only m̄ and the normaliser from them."""
-    from ddbench.control.pid import PIDController
-    from ddbench.data.dataset import SequenceDataset
-    from ddbench.eval.closed_loop import FlightSpec, fly
 
     log = fly(FlightSpec(trajectory="line-xy", speed=0.5, hold=0.0), PIDController(), None, [0]).logs[0]
     return SequenceDataset.from_logs([log], horizon=16, val_fraction=0.0)
@@ -122,9 +127,6 @@ def fly_ladder(controllers: Sequence[str], trajectories: Sequence[str], rungs: S
                progress: Callable[[str], None] = lambda s: None) -> pd.DataFrame:
     """One row per flight: controller, rung, trajectory, trial, seed and the flight's metrics.
     ``baselines``: controllers without a model (PID, L1) flown on the same cells, rung ``BASELINE``."""
-    from ddbench.eval.closed_loop import FlightSpec, fly
-    from ddbench.eval.matrix import build_controller
-    from ddbench.models.reference import DelayedOracleModel, OracleModel
 
     if oracle not in ORACLES:
         raise UserError(f"ladder --oracle: expected one of {', '.join(ORACLES)} (got {oracle!r})")
@@ -187,9 +189,7 @@ def ladder_markdown(summary: dict[str, dict[str, Any]], baselines: dict[str, dic
 
 def ladder_figure(summary: dict[str, dict[str, Any]], path: Path) -> None:
     """Tracking RMSE against prediction RMSE per rung, one line per controller (PNG, atomic)."""
-    from matplotlib.figure import Figure
 
-    from ddbench.io import save_figure
 
     fig = Figure(figsize=(6.4, 4.2))
     ax = fig.subplots()
@@ -207,7 +207,6 @@ def ladder_figure(summary: dict[str, dict[str, Any]], path: Path) -> None:
 
 def load_ladder(run_dir: Path) -> dict[str, dict[str, Any]] | None:
     """``ladder.json``'s per-controller summaries of a run folder, or None when it has none."""
-    import json
 
     p = Path(run_dir) / "ladder.json"
     return json.loads(p.read_text())["controllers"] if p.is_file() else None

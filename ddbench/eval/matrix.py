@@ -20,23 +20,36 @@ every method sees the same seeds in the same condition, so comparisons are paire
 
 from __future__ import annotations
 
+import contextlib
+import datetime as dt
+import json
+import multiprocessing as mp
 import os
 import re
 import sys
 import time
 import traceback
 import zlib
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
+import torch
 
 from ddbench import OUTER_RATE_HZ, registry
 from ddbench.control.build import build_controller  # noqa: F401 (a task's controllers; importable from here too)
 from ddbench.control.tuned import method_gains
-from ddbench.errors import UserError
+from ddbench.data.collect import PRESETS, resolve_spec
+from ddbench.data.collect import collect as run_collect
+from ddbench.data.flightlog import load_logs
+from ddbench.errors import RunFailedError, UserError
+from ddbench.eval.closed_loop import FlightSpec, flight_vehicle, fly
+from ddbench.eval.executors import _init_worker, stop_pool
+from ddbench.eval.executors import executor as make_executor
+from ddbench.eval.prediction import evaluate_model
 from ddbench.eval.store import ResultStore
 from ddbench.eval.task import (
     TaskConfig,
@@ -48,8 +61,13 @@ from ddbench.eval.task import (
     training_spec,
 )
 from ddbench.eval.validate import OPTIONAL_CONDITION_KEYS
-from ddbench.io import data_digest, write_json
+from ddbench.io import atomic_path, data_digest, dir_lock, write_json
+from ddbench.models.checkpoint import load_checkpoint
+from ddbench.models.estimate import EstimateSpec, apply_estimate
+from ddbench.models.online import OnlineAdaptedModel
 from ddbench.provenance import code_hash, config_hash, git_revision, package_versions, provenance
+from ddbench.sim.feasibility import spec_feasibility, trial_feasibility
+from ddbench.train import train_model
 
 Log = Callable[[str], None]
 
@@ -60,8 +78,6 @@ def trial_seeds(task_seed: int, task_name: str, cond_id: str, trials: int) -> li
 
 
 def default_cache() -> Path:
-    import os
-
     return Path(os.environ.get("DDBENCH_CACHE", ".ddbench-cache"))
 
 
@@ -71,8 +87,6 @@ def ensure_data(collect: str | dict | None, dataset: str | None, cache: Path, lo
     """The folder of a training / test set: ``dataset`` as is, else the flights of ``collect`` (a preset
     name, a spec path, or an inline table already completed by :func:`ddbench.eval.task.inline_collect`)
     collected into the cache. A preset or spec file is flown at the task's outer rate ``rate_hz``."""
-    from ddbench.data.collect import PRESETS, resolve_spec
-    from ddbench.data.collect import collect as run_collect
 
     if dataset is not None:
         p = Path(dataset)
@@ -135,11 +149,7 @@ def model_dir(mname: str, cfg: TaskConfig, data_dir: Path, cache: Path, train_se
 def _train_cached(key: dict[str, Any], data_dir: str, out: str, threads: int = 1) -> dict[str, Any]:
     """Train one model into its cache folder; ``resume=True`` continues an interrupted training
     (the folder is keyed by the whole config, so its train-state belongs to this very model)."""
-    import json
-    import sys
 
-    from ddbench.io import dir_lock
-    from ddbench.train import train_model
 
     t0 = time.perf_counter()
     # one trainer per cache entry: another run training the same model is waited for, then reused
@@ -237,16 +247,12 @@ def train_missing(jobs: list[TrainJob], log: Log, workers: int = 1) -> None:
         log(f"trained {j.label} ({j.key['preset']}) in {res['wall_s']:.1f} s: val RMSE {res['val_rmse_n']:.3f} N")
 
     if workers <= 1 or len(todo) == 1:
-        import torch
 
         threads = torch.get_num_threads()
         for j in todo:
             done(j, _train_cached(j.key, str(j.data_dir), str(j.out), threads=threads))
         return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from ddbench.eval.executors import _init_worker, stop_pool
 
     slow_first = sorted(todo, key=_est_minutes, reverse=True)
     with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=mp.get_context("spawn"),
@@ -263,9 +269,6 @@ def train_missing(jobs: list[TrainJob], log: Log, workers: int = 1) -> None:
 # ---- stage 4: one cell -------------------------------------------------------------------------
 def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
     """Fly every trial of one cell in lockstep; one record per trial. Never raises for a failed flight."""
-    from ddbench.eval.closed_loop import FlightSpec, fly
-    from ddbench.models.checkpoint import load_checkpoint
-    from ddbench.sim.feasibility import trial_feasibility
 
     cell, method = job["cell"], job["method"]
     base = {"task": job["task"], "cell_id": cell["cell_id"], "trajectory": cell["trajectory"],
@@ -277,7 +280,6 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
     try:
         model = load_checkpoint(job["checkpoint"]) if job.get("checkpoint") else None
         if method.get("estimate") is not None:
-            from ddbench.models.estimate import EstimateSpec, apply_estimate
 
             est = EstimateSpec.model_validate(method["estimate"])
             model = apply_estimate(model, est)
@@ -290,8 +292,6 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
                           vehicle=cell.get("vehicle", "iris"), a_max=cell.get("a_max"),
                           **{k: cell[k] for k in OPTIONAL_CONDITION_KEYS if k in cell})
         if method.get("adapt"):
-            from ddbench.eval.closed_loop import flight_vehicle
-            from ddbench.models.online import OnlineAdaptedModel
 
             basis = method.get("adapt_basis", "output")
             model = OnlineAdaptedModel(model, method["adapt"], 1.0 / spec.rate_hz, flight_vehicle(spec).mass, basis)
@@ -299,7 +299,6 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
             base["adapt_basis"] = basis
         feas = trial_feasibility(spec, job["seeds"])        # max_tw, feasible: known before the flight
         if spec.a_max is not None:                          # speed-scaled path: the rule's outcome
-            from ddbench.sim.feasibility import spec_feasibility
 
             pf = spec_feasibility(spec)
             base.update(a_max=spec.a_max, path_scale=pf["path_scale"], peak_acc=pf["peak_acc"],
@@ -347,8 +346,6 @@ def _per_train_seed(job: dict[str, Any], recs: list[dict[str, Any]]) -> list[dic
 
 # ---- the whole task ----------------------------------------------------------------------------
 def _utc_now() -> str:
-    import datetime as dt
-
     return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
 
@@ -356,7 +353,6 @@ def _record_invocation(out: Path, entry: dict[str, Any]) -> list[dict[str, Any]]
     """Append (or, with the same ``start`` and ``pid``, update) this invocation in ``RUN/invocations.json``: a run
     made in pieces (``--resume``) keeps every piece's wall time, where ``summary.json`` holds the
     last one only. An invocation that was killed keeps ``end = null``."""
-    import json
 
     path = out / "invocations.json"
     runs = json.loads(path.read_text()) if path.is_file() else []
@@ -368,7 +364,6 @@ def _record_invocation(out: Path, entry: dict[str, Any]) -> list[dict[str, Any]]
 def _record_training(out: Path, jobs_t: list[TrainJob]) -> None:
     """``RUN/training.json``: each trained model's training wall time and validation RMSE, read from
     its cache entry's ``fit.json`` (the time it took when it was trained, in whichever invocation)."""
-    import json
 
     rows = []
     for j in jobs_t:
@@ -394,9 +389,6 @@ def score_prediction(job: dict[str, Any]) -> list[dict[str, Any]]:
     n_samples, seed, the row's labels and the training seeds it stands for): an executor job like a
     cell, so a task's models are scored in parallel. The scores depend on the model and the flights
     only (``evaluate_model`` seeds each flight's draws), not on which worker runs the job."""
-    from ddbench.data.flightlog import load_logs
-    from ddbench.eval.prediction import evaluate_model
-    from ddbench.models.checkpoint import load_checkpoint
 
     model = load_checkpoint(job["checkpoint"])
     shared = len(job["stands_for"]) > 1
@@ -412,7 +404,6 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, **kw: Any) -> dic
     (:meth:`ResultStore.locked`): a second run into the same folder exits 2 naming this one's PID; with
     ``resume`` it waits for the holder instead, then resumes, reusing the holder's finished cells and
     (through the cache) its models."""
-    import contextlib
 
     locked = getattr(ResultStore, "locked", None)       # a stand-in store (a test's dry run) has no lock
     resume = bool(kw.get("resume", False))
@@ -439,7 +430,6 @@ def _score_predictions(cfg: TaskConfig, ckpts: dict, out: Path, resume: bool, ca
                           "stands_for": [int(s) for s in stands_for]})
         scored = dict(run(pjobs))   # one job per trained model
         rows = [r for j in pjobs for r in scored[j["id"]]]                # in the models' order
-        from ddbench.io import atomic_path
 
         with atomic_path(pred_path) as tmp:
             pd.DataFrame(rows).to_parquet(tmp, index=False)
@@ -451,7 +441,6 @@ def _cell_jobs(cfg: TaskConfig, ckpts: dict, data_dir, data_dirs: dict, out: Pat
     """(the cell jobs to fly, how many a resumed run skips, every cell id): one job per cell and training
     seed it flies, each with its config hash (``resume_store``: the store of a resumed run, else None)."""
     rev, versions = git_revision(), package_versions()
-    import json
 
     versions_s = json.dumps(versions, sort_keys=True)
     jobs, skipped, all_ids = [], 0, []
@@ -501,7 +490,6 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
                 log: Log = lambda s: None, progress_factory=None, debug: bool = False,
                 lockstep: bool = True, threads: int = 1) -> dict[str, Any]:
     """``threads``: torch threads of each worker (1: oversubscribed threads were measured 13x slower)."""
-    from ddbench.eval.executors import executor as make_executor
 
     cfg = task if isinstance(task, TaskConfig) else load_task(task)
     lockstep = lockstep and cfg.lockstep
@@ -553,7 +541,6 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
     _record_invocation(out, {**invocation, "end": _utc_now(), "wall_s": round(wall, 2), "cell_jobs_run": len(jobs),
                              "cell_jobs_skipped": skipped})
     if summary["records"] and summary["failed"] == summary["records"]:   # exit 3, not a table of NaNs
-        from ddbench.errors import RunFailedError
 
         first = str(df.loc[df["status"] == "failed", "message"].iloc[0])
         raise RunFailedError(f"{out}: every flight failed ({summary['failed']} of {summary['records']} records, "

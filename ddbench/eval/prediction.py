@@ -46,12 +46,16 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import pandas as pd
 
-from ddbench.data.dataset import windows
+from ddbench.data.dataset import SequenceDataset, windows
+from ddbench.data.features import FeatureSpec
 from ddbench.data.flightlog import FlightLog, load_logs
+from ddbench.device import resolve_device
 from ddbench.errors import DataError, UserError
 from ddbench.metrics.errors import rms, vector_rmse
 from ddbench.models.base import ResidualModel, read_model_json
 from ddbench.models.checkpoint import load_checkpoint
+from ddbench.models.reference import IndiModel, NominalModel, RidgeModel
+from ddbench.train import load_dataset
 
 
 def energy_score(samples: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -175,7 +179,6 @@ def evaluate_model(model: ResidualModel, logs: Sequence[FlightLog], *, n_samples
     """One row of scores per flight; ``*_h{k}`` columns score horizon step k (target H_{t+k-1}).
     Windows starting before step ``warmup`` are not scored (every model is scored on the same rows).
     The model is called on batches of windows (:func:`model_outputs`, ``batch_rows`` rows each)."""
-    from ddbench.data.features import FeatureSpec
 
     rows = []
     feats = FeatureSpec.from_dict(getattr(model, "features", None))
@@ -245,9 +248,6 @@ def reference_models(logs: Sequence[FlightLog], horizon: int, train_data: str | 
     training data) with the checkpoints' ``features`` (None: the paper's ζ, u_{t−1}). Returns
     ``([(label, model)], {name: reason skipped})``; a skipped reference is reported, never silent.
     """
-    from ddbench.data.dataset import SequenceDataset
-    from ddbench.models.reference import IndiModel, NominalModel, RidgeModel
-    from ddbench.train import load_dataset
 
     m_bars = sorted({round(lg.m_bar, 9) for lg in logs})
     if len(m_bars) > 1:
@@ -264,7 +264,6 @@ def reference_models(logs: Sequence[FlightLog], horizon: int, train_data: str | 
     elif not Path(train_data).exists():
         skipped["ridge"] = f"training data {train_data} not found (give --train-data DIR)"
     else:
-        from ddbench.data.features import FeatureSpec
 
         m = RidgeModel(horizon=horizon)
         m.fit(load_dataset(train_data, horizon, features=FeatureSpec.from_dict(features) if features else None))
@@ -281,7 +280,6 @@ def evaluate(checkpoints: Sequence[str | Path], data: str | Path, *, references:
     every flight of ``data``. ``train_data`` for the ridge reference defaults to the training data
     recorded in the first checkpoint's provenance. Each model samples on ``device`` ("cpu" |
     "cuda" | "auto", None = auto, :func:`ddbench.device.resolve_device`)."""
-    from ddbench.device import resolve_device
 
     if not checkpoints:
         raise UserError("eval prediction: give at least one checkpoint directory (--models)")

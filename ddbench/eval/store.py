@@ -3,12 +3,13 @@ consolidated ``RUN/records.parquet``. A resumed run skips cells whose stored con
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
-from ddbench.io import write_bytes
+from ddbench.io import dir_lock, write_bytes
 
 
 class ResultStore:
@@ -23,7 +24,6 @@ class ResultStore:
         flock on ``RUN/.ddbench.lock``; busy -> one-line exit 2 naming the holder's PID, or with ``wait``
         (a ``--resume``) a logged line and a wait for the holder, whose finished cells are then reused;
         a killed holder's lock is released by the kernel and taken over)."""
-        from ddbench.io import dir_lock
 
         return dir_lock(run_dir, "--out", wait=wait, log=log)
 
@@ -66,8 +66,6 @@ class ResultStore:
 
 
 def _parquet_bytes(df: pd.DataFrame) -> bytes:
-    import io
-
     buf = io.BytesIO()
     df.to_parquet(buf, index=False)
     return buf.getvalue()

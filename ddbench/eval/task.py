@@ -49,11 +49,15 @@ from pydantic import Field, field_validator
 
 from ddbench import OUTER_RATE_HZ, registry
 from ddbench.config import StrictModel, read_toml, validate
+from ddbench.control.tuned import TRAIN_SEED_FIELD, method_gains
+from ddbench.data.collect import PRESETS, CollectSpec
 from ddbench.definitions import Definitions, check_definitions, read_definitions
 from ddbench.errors import ConfigError, UserError
 from ddbench.eval.validate import GAIN_PRESETS, check_task, optional_condition
+from ddbench.models.base import exposes_features, no_feature_layer
 from ddbench.models.estimate import EstimateSpec
 from ddbench.provenance import config_hash
+from ddbench.sim.vehicle import load_vehicle
 
 
 def builtin_tasks_dir() -> Path:
@@ -236,8 +240,6 @@ def load_task(task: str | Path) -> TaskConfig:
 
 
 def _resolve_paths(spec: TrainingSpec | PredictionSpec, base: Path) -> None:
-    from ddbench.data.collect import PRESETS
-
     if spec.dataset is not None and not Path(spec.dataset).is_absolute():
         spec.dataset = str(base / spec.dataset)
     if isinstance(spec.collect, str) and spec.collect not in PRESETS and not Path(spec.collect).is_absolute():
@@ -248,7 +250,6 @@ def inline_collect(cfg: TaskConfig, table: dict[str, Any], path: Path, key: str)
     """An inline collect table completed with the task's definitions (its own win on a shared name) and
     outer rate, validated as a CollectSpec (errors name ``key``); returned as the plain table that
     ``ensure_data`` reads (and hashes into the cache key)."""
-    from ddbench.data.collect import CollectSpec
 
     table = dict(table)
     own = read_definitions(table.pop("define", None), path.parent, f"{path}: {key}")
@@ -274,7 +275,6 @@ def _loadable(src: str, reg, key: str, name: str) -> None:
 
 def check_names(cfg: TaskConfig, src: str) -> None:
     """Cross-field checks: every method/model/trajectory/wind/scenario name exists."""
-    from ddbench import registry
 
     for mname, m in cfg.models.items():
         typ = m.type or mname
@@ -295,7 +295,6 @@ def check_names(cfg: TaskConfig, src: str) -> None:
 
 def _check_method(cfg: TaskConfig, src: str, meth: str, ms: MethodSpec) -> None:
     """One method's controller, model, latency, adaptation, estimate and gains (one-line ConfigErrors)."""
-    from ddbench import registry
 
     if ms.controller not in registry.controllers:
         _fail(src, f"methods.{meth}.controller", ms.controller, registry.controllers.names())
@@ -324,7 +323,6 @@ def _check_method(cfg: TaskConfig, src: str, meth: str, ms: MethodSpec) -> None:
                 raise ConfigError(f"{src}: methods.{meth}.estimate.{k}: model {typ} has no inference "
                                   f"setting {k}; it has {', '.join(keys) or 'none'}")
     if ms.gains.startswith("tuned:"):
-        from ddbench.control.tuned import method_gains
 
         # every training seed the method flies must find its gains (one file, or one per seed)
         for ts in method_fly_seeds(ms, cfg):
@@ -336,7 +334,6 @@ def _check_method(cfg: TaskConfig, src: str, meth: str, ms: MethodSpec) -> None:
 
 def _check_matrix_names(cfg: TaskConfig, src: str) -> None:
     """Every trajectory, wind, scenario, vehicle and method a matrix block names exists."""
-    from ddbench import registry
 
     trajs = set(registry.trajectories.names()) | set(cfg.define.trajectory)
     winds = set(registry.winds.names()) | set(cfg.define.wind)
@@ -352,7 +349,6 @@ def _check_matrix_names(cfg: TaskConfig, src: str) -> None:
             if sc not in scens and not Path(sc).is_file():
                 _fail(src, f"matrix[{i}].scenarios", sc, sorted(scens))
         if b.vehicle != "iris" and b.vehicle not in cfg.define.vehicle:
-            from ddbench.sim.vehicle import load_vehicle
 
             try:
                 load_vehicle(b.vehicle)
@@ -366,8 +362,6 @@ def _check_matrix_names(cfg: TaskConfig, src: str) -> None:
 def check_feature_layer(cfg: TaskConfig, mname: str, where: str) -> None:
     """A one-line ConfigError unless task model ``mname`` exposes a feature layer (its class overrides
     ``feature_layer``, or it has a linear head), as ``adapt_basis = "features"`` needs."""
-    from ddbench import registry
-    from ddbench.models.base import exposes_features, no_feature_layer
 
     m = cfg.models[mname]
     typ = m.type or mname
@@ -384,7 +378,6 @@ def training_spec(cfg: TaskConfig, mname: str) -> TrainingSpec:
 def learns_from_data(cfg: TaskConfig, mname: str) -> bool:
     """Whether model ``mname``'s fit depends on its training flights (False for the parameter-free
     references nominal, indi, oracle: class attribute ``learns_from_data``)."""
-    from ddbench import registry
 
     return bool(getattr(registry.models.get(cfg.models[mname].type or mname), "learns_from_data", True))
 
@@ -484,7 +477,6 @@ def method_fly_seeds(ms, cfg: TaskConfig) -> list[int]:
     """The training seeds a method is flown with, once each: every seed for a seed-dependent model or
     for gains tuned per seed (``tuned:…{train_seed}…``, one study per replicate: :mod:`ddbench.tune`),
     else only the first (its records then stand for every seed)."""
-    from ddbench.control.tuned import TRAIN_SEED_FIELD
 
     if TRAIN_SEED_FIELD in ms.gains:
         return list(cfg.train_seeds)

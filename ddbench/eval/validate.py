@@ -30,8 +30,16 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from ddbench import OUTER_RATE_HZ
+from ddbench import GRAVITY, OUTER_RATE_HZ
+from ddbench.control.build import build_controller
+from ddbench.control.gains import GEOMETRIC_PRESETS, L1_PRESETS, SLIDING_PRESETS
+from ddbench.control.pid import PRESETS as PID_PRESETS
+from ddbench.data.collect import expand_trajectories, resolve_spec
 from ddbench.errors import ConfigError, UserError
+from ddbench.eval.closed_loop import FlightSpec, flight_vehicle
+from ddbench.sim.scenario import load_scenario
+from ddbench.sim.wind import make_wind
+from ddbench.trajectories import get_trajectory
 
 #: the longest simulated flight (trajectory + hold), s: 600 s is 18 000 outer steps, a peak of about
 #: 90 MB per trial (the longest built-in flight is a 60 s hover plus its hold)
@@ -52,8 +60,6 @@ def task_labels(i: int) -> dict[str, str]:
 
 
 def _flight_spec_cls():
-    from ddbench.eval.closed_loop import FlightSpec
-
     return FlightSpec
 
 
@@ -111,7 +117,6 @@ def flight_spec(kw: dict[str, Any], labels: dict[str, str], src: str = "", err: 
 def wind_conflict(scenario: str, wind: str) -> str | None:
     """Why a flight cannot take both ``wind`` and ``scenario`` (a scenario that names its own wind): the
     flight's wind would replace the scenario's, so the pair is refused rather than one silently dropped."""
-    from ddbench.sim.scenario import load_scenario
 
     if wind in (None, "none"):
         return None
@@ -125,8 +130,6 @@ def wind_conflict(scenario: str, wind: str) -> str | None:
 
 def _scenario_problem(scenario: str) -> str | None:
     """None, or why the scenario (or a wind it names) cannot be flown."""
-    from ddbench.sim.scenario import load_scenario
-    from ddbench.sim.wind import make_wind
 
     try:
         sc = load_scenario(scenario)
@@ -142,8 +145,6 @@ def _scenario_problem(scenario: str) -> str | None:
 
 @lru_cache(maxsize=64)
 def _wind_problem(wind: str) -> str | None:
-    from ddbench.sim.wind import make_wind
-
     try:
         make_wind(wind)          # exactly what the simulator does with it (a file path is not a wind)
     except UserError as e:
@@ -154,15 +155,12 @@ def _wind_problem(wind: str) -> str | None:
 @lru_cache(maxsize=256)
 def _flight_s(trajectory: str, speed: float | None, duration: float | None, scale: float | None,
               a_max: float | None) -> float:
-    from ddbench.trajectories import get_trajectory
-
     return float(get_trajectory(trajectory, speed=speed, duration=duration, scale=scale, a_max=a_max).duration)
 
 
 def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError] = UserError,
                feasibility: bool = True) -> None:
     """Names, vehicle feasibility (``feasibility``) and flight time of one FlightSpec (see the module doc)."""
-    from ddbench import GRAVITY
 
     def lab(f: str) -> str:
         return labels.get(f, f)
@@ -174,7 +172,6 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
     if p is not None:
         raise _fail(src, lab("wind"), spec.wind, p, err)
     if spec.wind_spec is not None:
-        from ddbench.sim.wind import make_wind
 
         try:
             make_wind(spec.wind_spec, f"wind {spec.wind}")
@@ -185,8 +182,6 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
         if p is not None:
             raise _fail(src, lab("wind"), spec.wind, f"is not a wind: {p}", err)
     try:
-        from ddbench.eval.closed_loop import flight_vehicle
-
         vehicle = flight_vehicle(spec)
     except UserError as e:
         raise _fail(src, lab("vehicle"), spec.vehicle, f"is not a vehicle: {e}", err) from None
@@ -209,7 +204,6 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
                         f"(payload <= {lift:.2f} kg)", err)
     try:
         if spec.trajectory_spec is not None:
-            from ddbench.trajectories import get_trajectory
 
             total = get_trajectory(spec.trajectory, speed=spec.speed, spec=spec.trajectory_spec).duration + spec.hold
         else:
@@ -239,8 +233,6 @@ def _within(info, v: float) -> bool:
 def _gain_presets() -> tuple[str, ...]:
     """Every preset a built-in controller defines (their own tables, :mod:`ddbench.control.gains` and
     :mod:`ddbench.control.pid`), in order, each once."""
-    from ddbench.control.gains import GEOMETRIC_PRESETS, L1_PRESETS, SLIDING_PRESETS
-    from ddbench.control.pid import PRESETS as PID_PRESETS
 
     return tuple(dict.fromkeys([*SLIDING_PRESETS, *GEOMETRIC_PRESETS, *L1_PRESETS, *PID_PRESETS]))
 
@@ -254,7 +246,6 @@ def check_gains(controller: str, gains: str, label: str = "--gains", src: str = 
                 err: type[UserError] = UserError, params: dict[str, Any] | None = None,
                 has_model: bool = False) -> None:
     """``gains`` is a known preset and the controller is built with it and ``params`` (one line otherwise)."""
-    from ddbench.control.build import build_controller
 
     if gains not in GAIN_PRESETS:
         raise _fail(src, label, gains, f"is not a gain preset; expected one of {', '.join(GAIN_PRESETS)}"
@@ -319,7 +310,6 @@ def check_collect(collect: str, label: str = "", src: str = "", err: type[UserEr
     cell, before any is flown; the fields are named ``LABEL (spec or preset): payloads`` etc. Returns
     the CollectSpec. A spec with ``skip_infeasible`` leaves out the flights its vehicle cannot fly, so
     the lift check is not applied to it."""
-    from ddbench.data.collect import expand_trajectories, resolve_spec
 
     try:
         cs = resolve_spec(collect)

@@ -11,6 +11,7 @@ normaliser, provenance) and whatever weight files the model writes. :func:`load_
 
 from __future__ import annotations
 
+import inspect
 import json
 from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass, field
@@ -19,8 +20,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ddbench import registry
+from ddbench.data.dataset import Normaliser
+from ddbench.data.features import FeatureSpec
 from ddbench.errors import DataError, UserError
 from ddbench.io import write_json
+from ddbench.signature import construct as construct_accepting
 from ddbench.types import COND_DIM, H_DIM, Context
 
 PRESETS = ("paper", "cpu", "tiny")
@@ -45,7 +50,6 @@ def predicts_leading_steps(model) -> bool:
     """Whether ``model.predict`` takes ``steps=k``: the caller needs only the first k horizon steps, and
     the model may return (B, k', 3) with k ≤ k' ≤ horizon, equal to the first k' steps of its full
     prediction (the closed loop asks for ``reuse`` steps). Models without it are called as ``predict(ctx)``."""
-    import inspect
 
     try:
         return "steps" in inspect.signature(model.predict).parameters
@@ -198,8 +202,6 @@ class ResidualModel(ABC):
                 raise DataError(f"{self.name}: NaN or inf in training {k}")
 
     def save(self, path: str | Path, provenance: dict[str, Any] | None = None) -> Path:
-        from ddbench.data.dataset import Normaliser  # noqa: F401  (type only)
-
         directory = Path(path)
         directory.mkdir(parents=True, exist_ok=True)
         self._save_weights(directory)
@@ -218,7 +220,6 @@ class ResidualModel(ABC):
     @classmethod
     def load(cls, path: str | Path, backend: str | None = None) -> "ResidualModel":
         """The checkpoint's model; ``backend`` (``--backend``) replaces the saved one where the model has one."""
-        from ddbench.data.dataset import Normaliser
 
         directory = Path(path)
         meta = read_model_json(directory)
@@ -265,7 +266,6 @@ def construct(cls: type, name: str, *, horizon: int | None = None, preset: str |
     """The model ``cls`` with the keys its ``__init__`` accepts (:func:`ddbench.signature.construct`):
     ``horizon``/``preset``/``seed`` are offered, each ``config`` key must be accepted. A model whose
     constructor takes no ``horizon`` must already have the requested one."""
-    from ddbench.signature import construct as construct_accepting
 
     obj = construct_accepting(cls, "model", name, {"horizon": horizon, "preset": preset, "seed": seed},
                               dict(config or {}), where)
@@ -276,8 +276,6 @@ def construct(cls: type, name: str, *, horizon: int | None = None, preset: str |
 
 
 def _is_default(features: dict[str, Any]) -> bool:
-    from ddbench.data.features import FeatureSpec
-
     return FeatureSpec.from_dict(features).is_default
 
 
@@ -297,7 +295,6 @@ def read_model_json(directory: Path) -> dict[str, Any]:
 def load_registered(path: str | Path, backend: str | None = None) -> ResidualModel:
     """Load the checkpoint directory of a registered model class (``backend``: see
     :meth:`ResidualModel.load`); a linear-head checkpoint is :func:`ddbench.models.checkpoint.load_checkpoint`'s."""
-    from ddbench import registry
 
     meta = read_model_json(Path(path))
     cls = registry.models.get(meta["model"])

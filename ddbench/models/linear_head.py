@@ -22,7 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from ddbench.data.dataset import Normaliser
 from ddbench.io import write_json
+from ddbench.metrics.errors import first_step_rmse
 from ddbench.models.base import (
     FitReport,
     ResidualModel,
@@ -31,6 +33,7 @@ from ddbench.models.base import (
     predicts_leading_steps,
 )
 from ddbench.models.reference import RidgeModel
+from ddbench.models.torch_util import predict_in_chunks
 from ddbench.types import Context
 
 INNER, HEAD = "inner", "linear-head"
@@ -90,16 +93,12 @@ class LinearHead(ResidualModel):
                                    hist_H=c.hist_H.astype(np.float32))
 
     def fit(self, data, progress=None, **kw: Any) -> FitReport:
-        from ddbench.data.dataset import Normaliser
-
         head = self.head.fit(data)
         tr, va = self._residual_split(data.train), self._residual_split(data.val)
         res = dataclasses.replace(data, train=tr, val=va, norm=Normaliser.fit(tr.cond, tr.target))
         report = self.inner.fit(res, progress=progress, **kw)
         report.extra = {**report.extra, "linear_head": {"alpha": head.extra["alpha"], "val_rmse": head.val_rmse}}
         if len(data.val):       # the validation score of the whole model, in N (the inner one scored the residual)
-            from ddbench.metrics.errors import first_step_rmse
-            from ddbench.models.torch_util import predict_in_chunks
 
             # of the first step only: an autoregressive inner model computes just that (one pass, not horizon)
             pred = predict_in_chunks(lambda ctx: self.predict(ctx, steps=1), data.val, 1024)

@@ -46,6 +46,8 @@ import numpy as np
 
 from ddbench import GRAVITY
 from ddbench.errors import UserError
+from ddbench.models.base import exposes_features, no_feature_layer
+from ddbench.models.reference import measured_residual_slices
 from ddbench.types import Context
 
 ADAPT_KINDS = ("none", "rls", "kalman")
@@ -153,8 +155,6 @@ class OnlineAdaptedModel:
     one-line UserError (no fallback to ``output``)."""
 
     def __init__(self, model, kind: str, dt: float, mass: float, basis: str = "output", **gains: Any):
-        from ddbench.models.base import exposes_features, no_feature_layer
-
         self.model, self.kind, self.dt, self.mass, self.gains = model, kind, float(dt), float(mass), gains
         self.basis = check_adapt_basis(basis)
         name = getattr(model, "name", type(model).__name__)
@@ -170,8 +170,6 @@ class OnlineAdaptedModel:
         return getattr(self.model, name)
 
     def _measured(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
-        from ddbench.models.reference import measured_residual_slices
-
         a_sl, u_sl = measured_residual_slices(getattr(self.model, "features", None),
                                               getattr(self.model, "cond_dim", ctx.cond.shape[1]),
                                               f"adapt {self.kind} over {getattr(self.model, 'name', 'model')}")

@@ -43,7 +43,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ddbench import GRAVITY
+from ddbench.data.features import FEATURES, FeatureSpec
 from ddbench.errors import DataError, UserError
+from ddbench.io import atomic_path
 from ddbench.metrics.errors import first_step_rmse
 from ddbench.models.base import FitReport, ResidualModel
 from ddbench.types import Context
@@ -136,7 +138,6 @@ def measured_residual_slices(features: dict | None, cond_dim: int, who: str | No
     valid features when the list lacks them."""
     if features is None:
         return slice(6, 9), slice(9, 12)
-    from ddbench.data.features import FeatureSpec
 
     spec = FeatureSpec.from_dict(features)
     IndiModel.check_features(spec, who)
@@ -158,7 +159,6 @@ class IndiModel(_MassReference):
     def check_features(cls, spec, who: str | None = None) -> None:
         """UserError (one line, exit 2) unless ``spec`` (a FeatureSpec) holds a and u_prev (``who``: what
         reads them, default this model)."""
-        from ddbench.data.features import FEATURES
 
         missing = [n for n in cls.required_features if n not in spec.names]
         if missing:
@@ -168,8 +168,6 @@ class IndiModel(_MassReference):
                             f"{','.join(cls.required_features)} (valid features: {', '.join(FEATURES)})")
 
     def fit(self, data, progress=None) -> FitReport:
-        from ddbench.data.features import FeatureSpec
-
         feats = getattr(data, "features", None)
         if feats is not None:
             self.check_features(FeatureSpec.from_dict(feats))
@@ -299,7 +297,6 @@ class RidgeModel(ResidualModel):
     def design(self, cond: np.ndarray) -> np.ndarray:
         """The standardised condition, with u_{t−1} at its training mean (0) where it is exactly zero
         (the first step of a flight: no previous command)."""
-        from ddbench.data.features import FeatureSpec
 
         X = self.norm.cond(np.asarray(cond, dtype=float))
         u = FeatureSpec.from_dict(self.features).u_prev_slice()
@@ -350,8 +347,6 @@ class RidgeModel(ResidualModel):
         return phi, np.vstack([self.W[:, :3] * std, self.b[None, :3] * std + mean])
 
     def _save_weights(self, directory: Path) -> None:
-        from ddbench.io import atomic_path
-
         with atomic_path(directory / "ridge.npz") as tmp:
             with open(tmp, "wb") as fh:
                 np.savez(fh, W=self.W, b=self.b, alpha=self.alpha)

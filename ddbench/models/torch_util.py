@@ -20,9 +20,14 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+import torch
 
 from ddbench.config import StrictModel, validate
+from ddbench.data.dataset import Normaliser
 from ddbench.errors import DataError
+from ddbench.io import write_bytes
+from ddbench.models.base import FitReport
+from ddbench.models.training import Checkpoint, run_steps
 
 C = TypeVar("C", bound=StrictModel)
 
@@ -36,7 +41,6 @@ def resolve_config(cfg_cls: type[C], presets: dict[str, dict[str, Any]], preset:
 def checkpoint_norm(norm):
     """The normaliser exactly as a checkpoint will restore it (float64 via its dict form), so a
     loaded model predicts bit-for-bit what the fitted one did (data.norm may be float32)."""
-    from ddbench.data.dataset import Normaliser
 
     return Normaliser.from_dict(norm.to_dict())
 
@@ -48,8 +52,6 @@ def predict_in_chunks(fn: Callable[[Any], np.ndarray], split, chunk: int = 4096)
 
 
 def torch_generator(seed: int):
-    import torch
-
     g = torch.Generator()
     g.manual_seed(int(seed))
     return g
@@ -76,10 +78,7 @@ def train_loop(model: str, preset: str, *, params, step_fn: Callable[[np.ndarray
 
     Returns a FitReport with the curve, last train loss (EMA 0.95) and wall time.
     """
-    import torch
 
-    from ddbench.models.base import FitReport
-    from ddbench.models.training import run_steps
 
     opt_cls = torch.optim.AdamW if adamw else torch.optim.Adam
     opt = opt_cls(params, lr=lr, weight_decay=weight_decay)
@@ -136,9 +135,7 @@ def _loss_info(loss, rec) -> dict[str, Any]:
 def _train_state(path: Path, every: int, model: str, n_train: int, module, opt, sched, rng, batches):
     """train_loop's resumable state (:class:`ddbench.models.training.Checkpoint`): weights, optimiser,
     schedule, batch order and RNG states; refused for another number of training windows."""
-    import torch
 
-    from ddbench.models.training import Checkpoint
 
     def state() -> dict[str, Any]:
         return {"module": module.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
@@ -170,9 +167,7 @@ def val_subset(split, n: int = 512, seed: int = 0):
 # ---- weight files -------------------------------------------------------------------------------
 def save_torch(path: Path, fmt: str, version: int, state: dict[str, Any]) -> None:
     """Write ``{"format", "version", "state"}`` with torch.save, atomically."""
-    import torch
 
-    from ddbench.io import write_bytes
 
     buf = io.BytesIO()
     torch.save({"format": fmt, "version": version, "state": state}, buf)
@@ -182,7 +177,6 @@ def save_torch(path: Path, fmt: str, version: int, state: dict[str, Any]) -> Non
 def load_torch(path: Path, fmt: str, version: int) -> dict[str, Any]:
     """Read a file written by :func:`save_torch`; anything else (missing, truncated, another
     model's weights, another format version) raises a one-line DataError naming the file."""
-    import torch
 
     path = Path(path)
     if not path.is_file():

@@ -26,7 +26,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from ddbench.accel.gcpause import young_collections_only
 from ddbench.errors import DataError
+from ddbench.io import atomic_path
 
 #: the running training loss a curve records: "ema" (0.95, from the first finite loss; saved in the
 #: checkpoint) or "mean" (the mean since the previous record; not saved, a resumed run starts afresh)
@@ -82,18 +86,12 @@ class Checkpoint:
     before_progress: bool = True
 
     def write(self, loop_part: dict[str, Any]) -> None:
-        import torch
-
-        from ddbench.io import atomic_path
-
         full = {**self.state(), **loop_part}
         laid_out = {k: full[k] for k in self.keys} | {k: v for k, v in full.items() if k not in self.keys}
         with atomic_path(self.path) as tmp:
             torch.save(laid_out, tmp)
 
     def read(self) -> dict[str, Any]:
-        import torch
-
         try:
             st = torch.load(self.path, map_location="cpu", weights_only=True)
             for key in self.keys:
@@ -180,7 +178,6 @@ def _after_step(k, steps, rec, loss, curve, progress, info, checkpoint) -> None:
 
 def _gc_paused(pause: bool):
     if pause:
-        from ddbench.accel.gcpause import young_collections_only
 
         return young_collections_only()
     return contextlib.nullcontext(lambda: None)

@@ -50,10 +50,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from matplotlib.figure import Figure
 from scipy import stats
 
 from ddbench.errors import DataError
-from ddbench.io import save_figure
+from ddbench.io import save_figure, write_json, write_text
 from ddbench.metrics.stats import (
     PROFILE_COLUMNS,
     cell_rng,
@@ -64,7 +65,9 @@ from ddbench.metrics.stats import (
     performance_profile,
     seed_shared_mask,
 )
+from ddbench.report.blocks import slug, training_blocks
 from ddbench.report.tables import AXES as CELL_AXES
+from ddbench.report.tables import order_methods
 
 YARDSTICK = "PID"
 NORMALISATION = ("flight tracking RMSE / mean tracking RMSE of the PID flights in the same cell "
@@ -271,8 +274,6 @@ def to_dict(blocks: list[BlockAggregate], n_boot: int, seed: int) -> dict:
 
 
 def render_markdown(blocks: list[BlockAggregate], task_name: str, n_boot: int, seed: int) -> str:
-    from ddbench.report.tables import order_methods
-
     lines = []
     for b in blocks:
         head = f"**Aggregates over the cells of {task_name}{', ' + b.label + ' training' if b.label else ''}**"
@@ -308,8 +309,6 @@ def write_aggregates(run_dir: str | Path, records: pd.DataFrame, task: dict, *, 
                      seed: int = 0) -> dict[str, Path]:
     """``tables/aggregates.md``, ``tables/aggregates.json`` and one ``figures/profile-<block>.png``
     per training-set block of a run (atomic writes); returns the paths written."""
-    from ddbench.io import write_json, write_text
-    from ddbench.report.blocks import slug, training_blocks
     run_dir = Path(run_dir)
     name = task.get("name", run_dir.name)
     aggs = [aggregate_block(b.records, b.reference, label=b.label, n_boot=n_boot, seed=seed)
@@ -350,7 +349,6 @@ def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str
         raise DataError(f"performance profile table: missing column(s) {', '.join(missing)}")
     if df.empty:
         raise DataError("performance profile table: no rows to plot")
-    from matplotlib.figure import Figure
 
 
     fig = Figure(figsize=(6.0, 4.0), layout="constrained")

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ddbench.errors import DataError
+from ddbench.io import write_text
 from ddbench.provenance import cpu_description
 
 
@@ -80,8 +81,6 @@ def benchmarks_markdown(bench: dict[str, Any], source: str) -> str:
 
 
 def write_benchmarks(bench_json: str | Path, out: str | Path) -> Path:
-    from ddbench.io import write_text
-
     src = Path(bench_json)
     try:
         bench = json.loads(src.read_text())

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ddbench.io import write_json, write_text
 from ddbench.metrics.stats import cell_rng, column_keys, hierarchical_ci, markdown_key, seed_shared_mask
 
 COLUMNS = ("column", "method", "n_seeds", "n_flights", "mean", "width_seeds", "width_trials", "ratio")
@@ -70,7 +71,6 @@ def render_markdown(df: pd.DataFrame, name: str, metric: str, n_boot: int, seed:
 def write_ci_levels(run_dir: str | Path, records: pd.DataFrame, columns: Sequence[str], name: str, *,
                     metric: str = "rmse_m", n_boot: int = 2000, seed: int = 0) -> dict[str, Path] | None:
     """``tables/ci-levels.md`` / ``.json`` (atomic) when the run has a learned row with ≥ 2 seeds."""
-    from ddbench.io import write_json, write_text
 
     df = ci_levels(records, columns, metric=metric, n_boot=n_boot, seed=seed)
     if df.empty:

@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from ddbench.analysis.horizon import run_horizon_table
 from ddbench.errors import UserError
 from ddbench.report.aggregates import aggregates_section
 
@@ -233,7 +234,6 @@ def compare_horizon(results: Path, ref: dict[str, Any]) -> list[str]:
     out = ["### Fig. 12 — predictions used per diffusion sample (hover 60 s)", ""]
     if not p.is_file():
         return out + ["No horizon results found.", ""]
-    from ddbench.analysis.horizon import run_horizon_table
 
     t, method = run_horizon_table(p.parent)
     t = t.set_index("n_reuse")

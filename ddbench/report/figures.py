@@ -19,6 +19,7 @@ from matplotlib.figure import Figure
 
 from ddbench.data.flightlog import FlightLog
 from ddbench.errors import DataError
+from ddbench.eval.matrix import flight_replicate
 from ddbench.io import save_figure
 from ddbench.metrics.errors import rms
 from ddbench.report.tables import METRIC_NAMES, TableData, build_tables
@@ -117,7 +118,6 @@ def _replicate_order(f: Path) -> tuple:
     """Sort key of a saved flight: every method's and cell's first replicate (training seed 0, trial 0)
     before any second one, so that a capped set of flight plots covers the methods instead of one
     method's seeds."""
-    from ddbench.eval.matrix import flight_replicate
 
     return (*flight_replicate(f.stem), f.stem)
 

@@ -6,14 +6,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from ddbench.data.flightlog import FlightLog
 from ddbench.io import save_figure
 
 
 def flight_plot(log: FlightLog, path: str | Path) -> Path:
-    from matplotlib.figure import Figure
-
     path = Path(path)
     t = log.t
     p = log.vec("true_p") if log.has("true_p") else log.vec("p")

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ddbench.analysis.sim_to_real import JSON_NAME
 from ddbench.data.features import motor_columns
 from ddbench.data.flightlog import FlightLog
 from ddbench.errors import DataError, UserError
@@ -373,7 +374,6 @@ def sim_to_real_section(run_dir: Path) -> tuple[str, dict | None]:
     None) when the file is absent."""
     import plotly.graph_objects as go
 
-    from ddbench.analysis.sim_to_real import JSON_NAME
 
     path = run_dir / JSON_NAME
     if not path.is_file():

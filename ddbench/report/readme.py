@@ -41,6 +41,8 @@ import tomllib
 from collections import Counter
 from pathlib import Path
 
+import pandas as pd
+
 from ddbench.errors import DataError
 from ddbench.io import write_text
 
@@ -67,7 +69,6 @@ ORDER = ("paper-sim", "paper-adaptation", "wind-tunnel", "tuned-gains", "hover-h
 
 def _records_line(run: Path) -> str:
     """Training seeds, trials and record count of a run's records, and its wall time (from files)."""
-    import pandas as pd
 
     parts = []
     rec = run / "records.parquet"

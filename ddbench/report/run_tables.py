@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ddbench.errors import UserError
+from ddbench.eval.ladder import insensitive_controllers
 from ddbench.io import write_json, write_text
 from ddbench.report.aggregates import write_aggregates
 from ddbench.report.ci_levels import write_ci_levels
@@ -31,7 +32,6 @@ def make_tables(run_dir: str | Path, fmt: str | Sequence[str] = "md", n_boot: in
     ``seed``, when the caller has them already."""
 
     # imported here: eval.ladder (experiment layer) sits below report; see docs/architecture.md
-    from ddbench.eval.ladder import insensitive_controllers
 
     fmts = [fmt] if isinstance(fmt, str) else list(fmt)
     if not fmts:

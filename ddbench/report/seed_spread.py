@@ -30,6 +30,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import spearmanr
 
+from ddbench.io import write_json, write_text
 from ddbench.metrics.stats import infeasible_mask, seed_shared_mask
 
 COLUMNS = ("method", "n_seeds", "n_cells", "cell", "n_trials", "spread", "track_lo", "track_hi", "pred_lo",
@@ -102,7 +103,6 @@ def render_markdown(df: pd.DataFrame, name: str) -> str:
 def write_seed_spread(run_dir: str | Path, records: pd.DataFrame, columns: Sequence[str],
                       name: str) -> dict[str, Path] | None:
     """``tables/seed-spread.md`` / ``.json`` (atomic) when the run has a learned row with ≥ 2 seeds."""
-    from ddbench.io import write_json, write_text
 
     df = seed_spread(records, columns)
     if df.empty:

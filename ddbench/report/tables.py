@@ -33,7 +33,16 @@ import numpy as np
 import pandas as pd
 
 from ddbench.errors import DataError, UserError
-from ddbench.metrics.stats import wilson_interval
+from ddbench.metrics.stats import (
+    cell_rng,
+    hierarchical_ci,
+    holm,
+    infeasible_mask,
+    paired_hierarchical,
+    seed_shared_mask,
+    wilson_interval,
+)
+from ddbench.report.blocks import block_footnote, block_name, training_blocks
 
 #: the axes a cell of a task matrix varies on (one definition: the tables' columns, the tests' pairing
 #: and the aggregates' cells all read it)
@@ -222,7 +231,6 @@ def paired_test(x: pd.Series, y: pd.Series, seeded: bool, n_boot: int, rng, both
     first when ``seeded``): :func:`ddbench.metrics.stats.paired_hierarchical` on the inner join.
     ``both_shared``: neither row depends on the training seed (each was flown once and its records
     stand for every seed), so one seed's copy is tested, over trials only."""
-    from ddbench.metrics.stats import paired_hierarchical
 
     j = pd.concat([x.rename("x"), y.rename("y")], axis=1, join="inner")
     j = j[np.isfinite(j["x"].astype(float)) & np.isfinite(j["y"].astype(float))]
@@ -249,7 +257,6 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
     ``feasible == False`` (the drawn vehicle cannot hover), and — with ``exclude_crashed`` (tracking
     tables: the RMSE is over completed flights) — crashed trials.
     """
-    from ddbench.metrics.stats import holm
 
     df, row_names, seeded = _flag_rows(df, colkey, rows, reference)
     pair_on = [p for i, p in enumerate(pair_on) if p in df.columns and
@@ -290,7 +297,6 @@ def build_table(df: pd.DataFrame, colkey: pd.Series, columns: list[Column], *, n
 def _flag_rows(df: pd.DataFrame, colkey: pd.Series, rows: str, reference: str | None):
     """(records with their column key ``_col``, row ``_row`` and the ``_failed`` / ``_crashed`` /
     ``_infeasible`` flags, in a canonical order; the row names in table order; whether training seeds vary)."""
-    from ddbench.metrics.stats import infeasible_mask
 
     df = df.assign(_col=colkey.to_numpy())
     row_names = order_methods(df[rows].astype(str).unique(), reference)
@@ -317,7 +323,6 @@ def _flag_rows(df: pd.DataFrame, colkey: pd.Series, rows: str, reference: str | 
 def _shared_rows(df: pd.DataFrame, seeded: bool) -> set[str]:
     """Rows flown once whose records stand for every training seed (``train_seed_shared``): their copies
     are not independent seeds, so their intervals are over the trials of one copy."""
-    from ddbench.metrics.stats import seed_shared_mask
 
     if seeded and "train_seed_shared" in df.columns:
         return {r for r, g in seed_shared_mask(df).groupby(df["_row"]) if g.all()}
@@ -328,7 +333,6 @@ def _cell_statistics(groups, columns: list[Column], row_names: list[str], shared
                      pair_on: list[str], exclude_crashed: bool, n_boot: int, seed: int):
     """(cells, paired values): each (row, column)'s mean and two-level CI over its kept trials, and its
     per-pair means for the paired tests (every seed's copy, so a shared row pairs with seeded rows)."""
-    from ddbench.metrics.stats import cell_rng, hierarchical_ci
 
     cells: dict[tuple[str, str], Cell] = {}
     paired: dict[tuple[str, str], pd.Series] = {}
@@ -362,7 +366,6 @@ def _test_against(cells, paired, col: Column, row_names: list[str], reference: s
                   seeded: bool, n_boot: int, seed: int) -> list[Cell]:
     """Column ``col``'s paired tests of every row against ``reference``; sets each cell's p and pair count
     and returns the cells tested (Holm-corrected by the caller, over the whole table)."""
-    from ddbench.metrics.stats import cell_rng
 
     if (reference, col.key) not in paired:
         return []
@@ -828,7 +831,6 @@ def build_tables(run_dir: str | Path, n_boot: int = 2000, seed: int = 0) -> list
     axes = [a for a in varying_axes(records) if a != "method"]
     out: list[TableData] = []
     if kind == "II":
-        from ddbench.report.blocks import block_footnote, block_name, training_blocks
 
         blocks = training_blocks(records, task)     # one per training set (in-dist / shifted), see blocks.py
         for i, b in enumerate(blocks):

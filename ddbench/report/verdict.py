@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from ddbench.metrics.stats import cell_rng, holm
+from ddbench.report.tables import paired_test
 
 ALPHA = 0.05
 #: closed-loop tracking metrics: the ones a ladder-flagged controller cannot rank models by (prediction
@@ -124,7 +125,6 @@ def table_verdicts(table, insensitive: set[str] | frozenset[str] = frozenset()) 
 
 def _describe(v: ColumnVerdict, table, col, present, roles, mean, tests, index: int) -> None:
     """The informative parts: gap, widest CI, positions, best learned row and its paired tests."""
-    from ddbench.report.tables import paired_test
 
     cells = {r: table.cells[(r, col.key)] for r in present}
     v.headroom = mean[v.nominal] - mean[v.oracle]

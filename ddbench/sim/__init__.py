@@ -1,9 +1,6 @@
-"""MuJoCo PX4-Iris simulator: vehicle files, named physics stages, wind, scenarios, batched sim."""
+"""MuJoCo PX4-Iris simulator: vehicle files, named physics stages, wind, scenarios, batched sim (``sim.sim.QuadSim``).
 
-from ddbench.sim.scenario import Scenario, load_scenario
-from ddbench.sim.sim import QuadSim
-from ddbench.sim.vehicle import Vehicle, load_vehicle
-from ddbench.sim.wind import WindModel, make_wind
-
-__all__ = ["QuadSim", "Scenario", "Vehicle", "WindModel", "load_scenario", "load_vehicle", "make_wind",
-           ]
+The package imports nothing itself: its modules sit in different layers (``sim.rng`` with core, ``sim.vehicle`` /
+``sim.wind`` / ``sim.scenario`` with the catalog, the rest with the simulator), and importing one of them runs
+this file first (tests/unit/test_layers.py counts that edge too).
+"""

@@ -23,11 +23,14 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
+from scipy.interpolate import RegularGridInterpolator
 
-from ddbench import GRAVITY
+from ddbench import GRAVITY, registry
 from ddbench.errors import UserError
+from ddbench.sim.bem import BEMRotor
 from ddbench.sim.scenario import Scenario, draw_thrust_scales, load_scenario, trial_streams
 from ddbench.sim.vehicle import Vehicle, load_vehicle, resolve_vehicle
+from ddbench.trajectories import get_trajectory, peak_acceleration, sample
 
 #: a flight's spec, :class:`ddbench.eval.closed_loop.FlightSpec`: named, not imported, so that the simulator
 #: does not depend on the experiment layer that uses it
@@ -68,7 +71,6 @@ def trial_feasibility(spec: FlightSpec, seeds: Sequence[int],
     """One dict per seed — ``max_tw`` (see the module docstring), ``feasible`` (max_tw >= 1.05) and the
     drawn ``motor_efficiency`` and ``density_scale`` — for the trials ``fly(spec, ..., seeds)`` would fly
     (``payloads`` overrides ``spec.payload`` per trial, as in ``fly``)."""
-    from ddbench.trajectories import get_trajectory
 
     seeds = [int(s) for s in seeds]
     sc = load_scenario(spec.scenario)
@@ -98,10 +100,6 @@ _VP = np.linspace(0.0, 30.0, 31)
 
 @lru_cache(maxsize=8)
 def _bem_tables_cached(key: str):
-    from scipy.interpolate import RegularGridInterpolator
-
-    from ddbench.sim.bem import BEMRotor
-
     vehicle = Vehicle.model_validate_json(key)
     rot = BEMRotor(vehicle.bem, vehicle.rotor_radius)
     Vc, Vp = np.meshgrid(_VC, _VP, indexing="ij")
@@ -160,7 +158,6 @@ def path_feasibility(vehicle: Vehicle | str, traj, wind_mean=(0.0, 0.0, 0.0), pa
     ``peak_tilt_deg``, ``peak_thrust_n`` (N), ``thrust_fraction`` = max_t |F| / T_avail(t), and
     ``feasible``: thrust_fraction <= 0.85 and peak_tilt_deg <= 30. Transients of the feedback, the
     turbulence and the rotor inertia are not counted; the margins stand for them."""
-    from ddbench.trajectories import peak_acceleration, sample
 
     veh = load_vehicle(vehicle) if isinstance(vehicle, str) else vehicle
     m = veh.mass + float(payload_kg)
@@ -188,7 +185,6 @@ def wind_mean(wind: str | dict) -> np.ndarray:
     """The largest mean air velocity (m/s, (3,)) of a wind preset name or spec table: ``constant`` its
     velocity, ``dryden`` its mean, ``sum`` the sum of its parts, ``hmm`` / ``markov`` the largest of its
     regimes. Other kinds (gusts, sinusoids, fans) raise UserError: they have no single mean."""
-    from ddbench import registry
 
     spec = registry.winds.get(wind) if isinstance(wind, str) and wind in registry.winds else wind
     if not isinstance(spec, dict):
@@ -211,7 +207,6 @@ def spec_feasibility(spec: FlightSpec) -> dict[str, Any]:
     """:func:`path_feasibility` of the trajectory ``fly(spec, ...)`` flies (speed, scale / a_max) on the
     spec's vehicle with its payload in its wind's largest mean (:func:`wind_mean`), plus ``path_scale``
     (the enlargement s, 1 for an unscaled path)."""
-    from ddbench.trajectories import get_trajectory
 
     traj = get_trajectory(spec.trajectory, speed=spec.speed, duration=spec.duration, scale=spec.scale,
                           a_max=spec.a_max)

@@ -21,6 +21,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from ddbench.accel.build import NativeLibrary
@@ -97,8 +98,6 @@ def _setup(lib: ctypes.CDLL) -> None:
 
 
 def _mujoco_include() -> str:
-    import mujoco
-
     return str(Path(mujoco.__file__).parent / "include")
 
 
@@ -249,7 +248,6 @@ class NativeRotor:
         The caller (:class:`~ddbench.sim.sim.QuadSim`, on its plan) checked that nothing else acts
         between the steps: no other stage, impulse, payload event or crash, and no other control
         callback installed. Requires the model's userdata[0] to hold each trial's index."""
-        import mujoco
 
         self._bind_state(st, inputs=False)
         io, bound, bufs = self.io, self._bound, self._period_buffers

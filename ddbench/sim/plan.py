@@ -18,6 +18,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 
+from ddbench.sim import native_rotor as nr
 from ddbench.sim.aero import AeroStage
 from ddbench.sim.bem import BEMStage
 from ddbench.sim.disturbance import CommandDelayStage, ImpulseStage, ThrustScaleStage, WindStage
@@ -75,7 +76,6 @@ def build_plan(stages: list[Stage], st: StepState, *, native_rotor: bool, native
     (:data:`ddbench.accel.build.ISAS`); ``blocked_period``: a reason the model rules the C period out (a cable).
     ``previous``: the plan replaced, whose C pipeline is kept if it drives the same stage objects.
     ``warn``: a one-line warning when the C pipeline is lost to a replaced or inserted stage."""
-    from ddbench.sim import native_rotor as nr
 
     aero = next((s for s in stages if s.name == "aero"), None)
     aero_kind = {AeroStage: "linear", BEMStage: "bem"}.get(type(aero), type(aero).__name__ if aero else "none")

@@ -45,16 +45,19 @@ import mujoco.batch
 import numpy as np
 
 from ddbench import GRAVITY, OUTER_RATE_HZ
+from ddbench.accel.build import ISAS
 from ddbench.control.attitude import force_to_attitude
 from ddbench.errors import ConfigError, UserError
 from ddbench.sim import crash
 from ddbench.sim.aero import AeroStage
 from ddbench.sim.bem import BEMStage
 from ddbench.sim.disturbance import CommandDelayStage, ImpulseStage, ThrustScaleStage, WindStage
+from ddbench.sim.hidden import BatterySag, RotorLoss
 from ddbench.sim.inner_loop import InnerLoopStage
 from ddbench.sim.mjcf import build_model
 from ddbench.sim.motors import MotorStage
 from ddbench.sim.native_rotor import PeriodInputs
+from ddbench.sim.open_loop import OpenLoopStage
 from ddbench.sim.payload import PayloadSchedule
 from ddbench.sim.plan import StepPlan, build_plan
 from ddbench.sim.scenario import Scenario, draw_thrust_scales, load_scenario, trial_streams
@@ -77,7 +80,6 @@ def _check_arguments(vehicle, batch, dt: float, outer_hz: float, rotor_isa: str)
         raise UserError(f"QuadSim: dt must be in (0, 0.01] s, got {dt}")
     if not (0 < outer_hz <= 1.0 / dt):
         raise UserError(f"QuadSim: outer_hz must be in (0, 1/dt], got {outer_hz}")
-    from ddbench.accel.build import ISAS
 
     if rotor_isa not in ISAS:
         raise UserError(f"QuadSim: rotor_isa must be one of {', '.join(ISAS)}, got {rotor_isa!r}")
@@ -405,7 +407,6 @@ class QuadSim:
         takes the ``inner_loop`` slot at the first call and keeps it for the rest of the flight;
         the motor lag, aerodynamics and disturbances still act). Thrust T_i maps to the speed
         command sqrt(T_i / k_f)."""
-        from ddbench.sim.open_loop import OpenLoopStage
 
         stage = self.stage("inner_loop")
         if not isinstance(stage, OpenLoopStage):
@@ -483,7 +484,6 @@ class QuadSim:
     # ---- internals -------------------------------------------------------------------------------
     def _hidden_factors(self, sc: Scenario, n_rotors: int, rngs) -> list:
         """The hidden thrust-scale factors of the scenario (:mod:`.hidden`), drawn from ``rngs``."""
-        from ddbench.sim.hidden import BatterySag, RotorLoss
 
         out = []
         if sc.rotor_loss is not None:

@@ -22,6 +22,7 @@ import scipy.signal
 from pydantic import Field, PositiveFloat
 from pydantic import NonNegativeFloat as NonNegFloat
 
+from ddbench import registry
 from ddbench.config import StrictModel, validate
 from ddbench.errors import ConfigError, UserError
 from ddbench.sim.regimes import RegimeWind
@@ -419,7 +420,6 @@ def make_wind(spec: str | dict | WindModel | None, source: str = "wind") -> Wind
     if isinstance(spec, WindModel):
         return spec
     if isinstance(spec, str):
-        from ddbench import registry
 
         if spec not in registry.winds:
             raise UserError(f"unknown wind '{spec}'; known winds: {', '.join(registry.winds.names())}")

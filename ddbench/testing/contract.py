@@ -40,10 +40,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from ddbench import registry
 from ddbench.errors import DataError, UserError
 from ddbench.metrics.errors import first_step_rmse
-from ddbench.models.base import construct, exposes_features
+from ddbench.models.base import FitReport, construct, exposes_features
 from ddbench.models.checkpoint import load_checkpoint
 from ddbench.testing.synthetic import synthetic_dataset
 from ddbench.types import Context
@@ -151,7 +153,6 @@ def _check_fit(subj: _Subject) -> None:
     t0 = time.perf_counter()
     rep = m.fit(subj.data)
     subj.report.fit_s = round(time.perf_counter() - t0, 2)
-    from ddbench.models.base import FitReport
 
     assert isinstance(rep, FitReport), f"fit() returned {type(rep).__name__}, not a FitReport"
     assert m.norm is not None, "fit() did not set self.norm (set it to data.norm)"
@@ -317,7 +318,6 @@ def check_model(model: str | type, *, horizon: int = HORIZON, preset: str = "tin
     (default: the synthetic one, 8 flights × 8 s at 30 Hz); ``learns=False`` for reference
     predictors that are not meant to beat zero (default: False for :data:`REFERENCE`, else True). Raises
     AssertionError listing the failed checks unless ``raise_on_failure=False``; returns the report."""
-    from ddbench import registry
 
     if isinstance(model, str):
         name, cls = model, registry.models.get(model)
@@ -349,16 +349,9 @@ def _safe_get(registry, name: str):
 
 
 def _write_foreign(files: list[Path]) -> None:
-    """Replace each weight file with a well-formed file of some other model (a torch pickle of
-    another format when torch is there, else bytes of another kind)."""
-    try:
-        import torch
-
-        for f in files:
-            torch.save({"format": "another-model", "version": -1, "state": {"w": torch.zeros(3)}}, f)
-    except ImportError:
-        for f in files:
-            f.write_bytes(b"PK\x03\x04 not this model's weights")
+    """Replace each weight file with a well-formed torch pickle of some other model's format."""
+    for f in files:
+        torch.save({"format": "another-model", "version": -1, "state": {"w": torch.zeros(3)}}, f)
 
 
 def _expect_data_error(fn: Callable[[], Any], what: str, match: str | None = None) -> str:

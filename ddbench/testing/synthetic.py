@@ -13,6 +13,8 @@ step (1/30 s) earlier (zero at the first step). The residual H (N) is chosen by 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from ddbench import GRAVITY, OUTER_RATE_HZ
@@ -57,7 +59,6 @@ def synthetic_logs(n_flights: int = 8, steps: int = 240, seed: int = 0, **kw) ->
 
 def synthetic_logs_dir(directory, n_flights: int = 8, steps: int = 240, seed: int = 0, **kw):
     """:func:`synthetic_logs` saved as ``f{i}.parquet`` in ``directory`` (a flight-log folder); returns it."""
-    from pathlib import Path
 
     directory = Path(directory)
     for i, log in enumerate(synthetic_logs(n_flights, steps, seed, **kw)):

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from ddbench.io import save_figure
 from ddbench.trajectories.library import complex_names, get_trajectory, sample
@@ -55,7 +56,6 @@ def _save(fig, path: Path) -> None:
 
 def render(outdir: str | Path, speed: float = 0.4) -> list[Path]:
     """Write primitives.png, complex-a.png .. complex-d.png and double-infinity.png; return paths."""
-    from matplotlib.figure import Figure
 
     out = Path(outdir)
     paths = []

@@ -19,7 +19,7 @@ from ddbench import OUTER_RATE_HZ, registry
 from ddbench.config import load_config
 from ddbench.errors import UserError
 from ddbench.trajectories import primitives
-from ddbench.trajectories.parametric import WaypointFile
+from ddbench.trajectories.parametric import WaypointFile, from_spec
 from ddbench.trajectories.scaling import (  # noqa: F401
     DEFAULT_SPEED,
     END_STRETCH,
@@ -113,7 +113,6 @@ def get_trajectory(name: str, speed: float | None = None, duration: float | None
     if spec is not None:
         if scale is not None or a_max is not None:
             raise UserError(f"trajectory '{name}': an inline trajectory takes no scale or a_max")
-        from ddbench.trajectories.parametric import from_spec
 
         return from_spec(name, spec, None if speed is None else check_speed(speed), f"trajectories.{name}")
     if a_max is not None:

@@ -29,7 +29,7 @@ from pydantic import Field, PositiveFloat, field_validator, model_validator
 
 from ddbench.config import StrictModel, validate
 from ddbench.errors import ConfigError
-from ddbench.trajectories.trajectory import Trajectory
+from ddbench.trajectories.trajectory import PolynomialTrajectory, Trajectory
 from ddbench.types import RefSample
 
 #: Lowest allowed waypoint height, m (start: ``MIN_START_Z``).
@@ -183,6 +183,5 @@ def from_spec(name: str, spec: dict[str, Any], speed: float | None = None, sourc
     s = check_spec(spec, source)
     if isinstance(s, Figure8Spec):
         return Figure8Trajectory(name, s)
-    from ddbench.trajectories.trajectory import PolynomialTrajectory
 
     return PolynomialTrajectory.from_waypoints(name, np.asarray(s.waypoints, dtype=float), speed=speed, yaw=s.yaw)

@@ -6,10 +6,15 @@ import pytest
 
 from ddbench import GRAVITY
 from ddbench.errors import UserError
-from ddbench.sim.vehicle import load_vehicle
 from ddbench.eval.closed_loop import FlightSpec
 from ddbench.eval.task import conditions, load_task
-from ddbench.sim.feasibility import FEASIBLE_THRUST_FRACTION, FEASIBLE_TILT_DEG, path_feasibility, spec_feasibility
+from ddbench.sim.feasibility import (
+    FEASIBLE_THRUST_FRACTION,
+    FEASIBLE_TILT_DEG,
+    path_feasibility,
+    spec_feasibility,
+)
+from ddbench.sim.vehicle import load_vehicle
 from ddbench.trajectories import get_trajectory, path_scale, peak_acceleration, sample
 
 

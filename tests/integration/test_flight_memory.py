@@ -156,7 +156,6 @@ def longest_builtin_flight_s() -> float:
     """The longest simulated flight (trajectory + hold, s) of any cell of any built-in task."""
     from ddbench.eval.task import builtin_tasks, load_task
     from ddbench.eval.validate import _flight_s, block_specs
-
     from ddbench.trajectories import get_trajectory
 
     longest = 0.0

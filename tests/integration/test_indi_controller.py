@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from patching import patch_everywhere
 from scipy.signal import lti, step
 
 import ddbench.sim.sim as sim_module
@@ -71,7 +72,7 @@ def pushed(monkeypatch):
             super().__init__(*a, **kw)
             self.insert_stage("impulses", WorldPush((PUSH_N, 0.0, 0.0), T_ON))
 
-    monkeypatch.setattr(sim_module, "QuadSim", PushedSim)
+    patch_everywhere(monkeypatch, real, PushedSim)
 
 
 def test_hover_holds_within_2cm_rms_after_2s():
@@ -91,8 +92,8 @@ def test_position_step_reaches_90_percent_within_the_spec_time_without_overshoot
     measured delay τ (ddbench.control.lag, 0.165 s), so the bound is t₉₀ + τ. An ideal ζ = 1 loop does
     not overshoot; allowed: 20 %."""
     real = trajectories.get_trajectory
-    monkeypatch.setattr(trajectories, "get_trajectory",
-                        lambda name, *a, **kw: PositionStep() if name == "position-step" else real(name, *a, **kw))
+    patch_everywhere(monkeypatch, real,
+                     lambda name, *a, **kw: PositionStep() if name == "position-step" else real(name, *a, **kw))
     w, z = VEH.position_loop.bandwidth[0], VEH.position_loop.damping[0]
     tt, y = step(lti([w * w], [1.0, 2 * z * w, w * w]), T=np.linspace(0.0, 20.0 / w, 20001))
     t_bound = tt[np.argmax(y >= 0.9)] + measured_attitude_lag("iris")

@@ -155,12 +155,15 @@ def test_resume_into_a_held_out_waits_for_the_holder_then_reuses_its_cells(tmp_p
     t0 = time.monotonic()
     second = subprocess.Popen([sys.executable, "-m", "ddbench.cli", "eval", "matrix", str(task), "--out", str(out),
                                "--workers", "1", "--resume"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)
+    waiting = ""
+    while "PID" not in waiting and second.poll() is None:  # what it logs before it waits (after its imports)
+        waiting += second.stderr.readline()
+    assert f"PID {holder.pid}" in " ".join(waiting.split()), waiting   # it says whom it waits for
+    time.sleep(1.0)
     assert second.poll() is None                       # still waiting for the holder
     holder.send_signal(signal.SIGKILL)
     holder.wait()
     out_text, err = second.communicate(timeout=120)
     assert second.returncode == 0, err
-    assert time.monotonic() - t0 >= 3.0
-    assert f"PID {holder.pid}" in out_text + err, (out_text, err)   # it said whom it waited for
+    assert time.monotonic() - t0 >= 1.0
     assert "(0 cells run, 1 resumed)" in out_text + err  # the finished cell was reused, not flown again

@@ -7,8 +7,15 @@ import pandas as pd
 import pytest
 
 from ddbench.analysis.horizon import horizon_figure, horizon_table
-from ddbench.analysis.toy import (ToyConfig, d0, load_toy_config, run_toy, training_data, treatment,
-                                  write_toy_outputs)
+from ddbench.analysis.toy import (
+    ToyConfig,
+    d0,
+    load_toy_config,
+    run_toy,
+    training_data,
+    treatment,
+    write_toy_outputs,
+)
 from ddbench.errors import ConfigError, UserError
 from ddbench.eval.task import builtin_tasks
 

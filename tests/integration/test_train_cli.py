@@ -5,7 +5,6 @@ import subprocess
 import sys
 
 import numpy as np
-
 from synthetic import synthetic_logs
 
 

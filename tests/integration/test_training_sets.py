@@ -172,8 +172,6 @@ PINNED_CELLS = ("cb61d4511dc11c79", 182)
 
 def _dry_run(monkeypatch, task) -> dict[str, tuple[str, str]]:
     """cell_id -> (method, config hash) of every cell ``run_matrix`` would fly, without data, training or flights."""
-    from ddbench.eval import executors
-
     monkeypatch.setattr(matrix, "git_revision", lambda: "rev")
     monkeypatch.setattr(matrix, "code_hash", lambda: "rev")
     monkeypatch.setattr(matrix, "package_versions", lambda: {"ddbench": "0.1.0"})
@@ -184,7 +182,7 @@ def _dry_run(monkeypatch, task) -> dict[str, tuple[str, str]]:
     monkeypatch.setattr(matrix, "provenance", lambda *a, **k: {})
     seen = {}
 
-    def fake_executor(kind, workers, address, threads=1):
+    def fake_executor(kind, workers, address, threads=1, *, work):
         def run(jobs):
             seen.update({j["cell"]["cell_id"]: (j["cell"]["method"], j["config_hash"]) for j in jobs})
             return []
@@ -195,7 +193,7 @@ def _dry_run(monkeypatch, task) -> dict[str, tuple[str, str]]:
         def any_records(self): return False
         def consolidate(self, ids): return pd.DataFrame()
 
-    monkeypatch.setattr(executors, "executor", fake_executor)
+    monkeypatch.setattr(matrix, "make_executor", fake_executor)
     monkeypatch.setattr(matrix, "ResultStore", Store)
     matrix.run_matrix(task, "/nonexistent", cache="/nonexistent")
     return seen

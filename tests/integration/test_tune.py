@@ -8,6 +8,7 @@ import textwrap
 
 import pandas as pd
 import pytest
+from patching import patch_everywhere
 
 from ddbench import registry, trajectories
 from ddbench.cli import main
@@ -57,8 +58,8 @@ def test_tune_improves_bad_gains_on_training_flights_only_and_resumes_within_bud
         flown.extend([spec.trajectory] * len(a[2] if len(a) > 2 else kw["seeds"]))
         return real_fly(spec, *a, **kw)
 
-    monkeypatch.setattr(trajectories, "get_trajectory", lookup)
-    monkeypatch.setattr(closed_loop, "fly", fly)
+    patch_everywhere(monkeypatch, real_lookup, lookup)
+    patch_everywhere(monkeypatch, real_fly, fly)
     task, out = write_task(tmp_path), tmp_path / "study"
     res = tune(task, "PID", 8, out, seed=0)
     assert set(looked_up) == {"line-xy"}              # the test trajectory complex-a is never even looked up
@@ -138,7 +139,7 @@ def test_tune_flies_the_model_as_the_method_queries_it(tmp_path, monkeypatch):
 
     seen = []
     monkeypatch.setattr(T, "_checkpoint", lambda *a: tmp_path / "ckpt")
-    monkeypatch.setattr("ddbench.models.checkpoint.load_checkpoint", lambda path: Fake())
+    monkeypatch.setattr(T, "load_checkpoint", lambda path: Fake())
     monkeypatch.setattr(T, "evaluate", lambda fl, spec, ctrl, preset, gains, model: (
         seen.append(model) or {"value": 1.0, "flights": len(fl), "crashed": 0}))
     extra = """"AC-mean" = { controller = "ac", model = "gp", estimate = { draws = 4, statistic = "mean" } }
@@ -160,7 +161,7 @@ def test_each_training_seed_flies_the_gains_tuned_with_its_model(tmp_path, monke
 
     asked = []
     monkeypatch.setattr(T, "_checkpoint", lambda cfg, m, cache, log, ts: asked.append(ts) or tmp_path / "ckpt")
-    monkeypatch.setattr("ddbench.models.checkpoint.load_checkpoint", lambda path: object())
+    monkeypatch.setattr(T, "load_checkpoint", lambda path: object())
     monkeypatch.setattr(T, "evaluate", lambda fl, spec, ctrl, preset, gains, model: {
         "value": 1.0 / gains["Lambda"][0], "flights": len(fl), "crashed": 0})
     extra = '"AC" = { controller = "ac", model = "gp" }\n[models.gp]'

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from patching import patch_everywhere
 
 from ddbench.errors import ConfigError, RunFailedError, UserError
 
@@ -55,7 +56,7 @@ def test_task_refused_at_load_before_any_work(tmp_path, monkeypatch, kw, expect)
     from ddbench.data import collect
     from ddbench.eval.task import load_task
 
-    monkeypatch.setattr(collect, "collect", lambda *a, **k: pytest.fail("collected data for a bad task"))
+    patch_everywhere(monkeypatch, collect.collect, lambda *a, **k: pytest.fail("collected data for a bad task"))
     with pytest.raises(ConfigError) as ei:
         load_task(task_file(tmp_path, **kw))
     msg = str(ei.value)
@@ -153,7 +154,7 @@ def test_every_flight_failed_exits_3_in_one_line(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("simulator exploded")
 
-    monkeypatch.setattr(cl, "fly", boom)
+    patch_everywhere(monkeypatch, cl.fly, boom)
     out = tmp_path / "o"
     with pytest.raises(RunFailedError) as ei:
         run_matrix(task_file(tmp_path), out, workers=1, cache=tmp_path / "cache")

@@ -1,9 +1,9 @@
 """SequenceDataset: windows, split by flight, train-only normaliser saved with the dataset."""
 
 import numpy as np
+from synthetic import synthetic_logs
 
 from ddbench.data.dataset import SequenceDataset
-from synthetic import synthetic_logs
 
 
 def test_windows_split_by_flight_and_train_only_normaliser(tmp_path):

@@ -8,8 +8,14 @@ Every ``.py`` file under ``ddbench/`` and ``baselines/`` is parsed with :mod:`as
 Every internal import is an edge importer -> imported module, wherever it stands: at module level, in a
 class body, under ``if TYPE_CHECKING:`` or inside a function or method (an import inside a function is
 still a dependency; it only hides it). ``from x import y`` points to the submodule ``x.y`` when there is
-one, else to ``x``; relative imports are resolved. Parent packages that Python runs on the way
-(``ddbench/eval/__init__.py`` for ``ddbench.eval.task``) are not counted as edges, as import-linter does.
+one, else to ``x``; relative imports are resolved. A parent package that Python runs on the way
+(``ddbench/models/ddpm/__init__.py`` for ``ddbench.models.ddpm.unet``) is an edge too when its
+``__init__`` imports anything (an empty one is no dependency) and it is not a package of the importer
+itself (which Python has started already).
+
+**Function-level imports** are allowed only for the optional heavy dependencies in
+:data:`FUNCTION_LEVEL_ALLOWED`; any other import inside a function fails the test (it hides a dependency or
+defers a cost the module should state).
 
 Two kinds of violation are measured: an **upward edge** (the importer's layer is below the imported
 module's) and a **cycle** (a strongly connected component of more than one module over all edges).
@@ -32,6 +38,15 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 PACKAGES = ("ddbench", "baselines")
 DEBTS = Path(__file__).resolve().with_name("layer_debts.toml")
+
+#: third-party packages a function may import (optional extras or heavy, rarely used): nothing else
+FUNCTION_LEVEL_ALLOWED = ("ray", "optuna", "plotly")
+#: modules whose functions may import anything, and why. The CLI is the top layer (nothing imports it, so a
+#: function-level import there hides no cycle and no upward edge; the edges still count above): each
+#: command imports its implementation when it runs, so ``ddbench --help`` takes 0.3 s, not the 5 s of
+#: importing torch, MuJoCo and every command's code (measured session 17), and each spawned worker, which
+#: re-imports the entry module, starts as fast.
+FUNCTION_LEVEL_MODULES = {"ddbench.cli": "commands import their implementation when they run"}
 
 #: layers, lowest first; layers of equal rank may import each other
 RANK: dict[str, int] = {
@@ -116,6 +131,8 @@ class Graph:
     #: (importer, imported) -> {(lineno, kind)}, kind "top" or "function"
     edges: dict[tuple[str, str], set[tuple[int, str]]] = field(default_factory=lambda: defaultdict(set))
     function_imports: int = 0   # import statements inside a function or method naming an internal module
+    #: (module, line, imported name) of every import inside a function, third-party ones included
+    function_sites: list[tuple[str, int, str]] = field(default_factory=list)
 
     def kinds(self, edge: tuple[str, str]) -> set[str]:
         return {k for _, k in self.edges[edge]}
@@ -163,13 +180,29 @@ def build_graph(root: Path = REPO, packages: tuple[str, ...] = PACKAGES) -> Grap
             name = name.rpartition(".")[0]
         return name or None
 
+    trees = {mod: ast.parse(path.read_text(encoding="utf-8"), filename=str(path)) for mod, (path, _) in mods.items()}
+    importing_init = {m for m, (_, is_pkg) in mods.items() if is_pkg and any(
+        isinstance(n, (ast.Import, ast.ImportFrom)) for n in ast.walk(trees[m]))}
+
+    def parents(target: str, importer: str) -> list[str]:
+        """The packages Python runs on the way to ``target`` that import something and that the importer
+        does not sit in."""
+        out, name = [], target.rpartition(".")[0]
+        while name:
+            if name in importing_init and not (importer == name or importer.startswith(name + ".")):
+                out.append(name)
+            name = name.rpartition(".")[0]
+        return out
+
     for mod, (path, is_pkg) in mods.items():
-        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-        for node, names, in_function in import_sites(tree, mod if is_pkg else mod.rpartition(".")[0]):
+        for node, names, in_function in import_sites(trees[mod], mod if is_pkg else mod.rpartition(".")[0]):
             targets = {t for t in map(resolve, names) if t is not None and t != mod}
+            targets |= {p for t in targets for p in parents(t, mod)}
             for target in targets:
                 graph.edges[(mod, target)].add((node.lineno, "function" if in_function else "top"))
             graph.function_imports += bool(targets) and in_function
+            if in_function:
+                graph.function_sites += [(mod, node.lineno, n) for n in names]
     return graph
 
 
@@ -330,6 +363,16 @@ def test_layers_ratchet():
     assert not problems, "\n\n".join(problems)
 
 
+def test_functions_import_only_the_optional_heavy_dependencies():
+    """Issue 35 item 1: every import stands at module level, except ray, optuna and plotly (and the CLI's
+    commands: :data:`FUNCTION_LEVEL_MODULES`)."""
+    graph = build_graph()
+    hidden = sorted(f"{m}:{line}: {name}" for m, line, name in graph.function_sites
+                    if name.split(".")[0] not in FUNCTION_LEVEL_ALLOWED and m not in FUNCTION_LEVEL_MODULES)
+    assert not hidden, ("imports inside functions (move them to module level; only "
+                        f"{', '.join(FUNCTION_LEVEL_ALLOWED)} may be imported inside one):\n  " + "\n  ".join(hidden))
+
+
 def test_checker_finds_a_hidden_upward_import_and_a_cycle(tmp_path):
     pkg = tmp_path / "fake"
     pkg.mkdir()
@@ -369,3 +412,19 @@ if __name__ == "__main__":
         print("\ncycles:")
         for x in sorted(c, key=len, reverse=True):
             print(f"  {len(x)}: " + ", ".join(sorted(x)))
+
+
+def test_a_parent_package_that_imports_is_an_edge_and_an_empty_one_is_not(tmp_path):
+    """``import fake.full.a`` runs ``fake/full/__init__.py`` first: when that file imports something, the
+    importer depends on it too (the DDPM package's re-exports once made such a loop); an empty one does not."""
+    pkg = tmp_path / "fake"
+    for sub, init in (("full", "from fake.full.b import y\n"), ("empty", '"""docstring only"""\n')):
+        (pkg / sub).mkdir(parents=True)
+        (pkg / sub / "__init__.py").write_text(init)
+        (pkg / sub / "a.py").write_text("x = 1\n")
+        (pkg / sub / "b.py").write_text("y = 2\n")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "user.py").write_text("import fake.full.a\nimport fake.empty.a\n")
+    graph = build_graph(tmp_path, ("fake",))
+    assert {t for (m, t) in graph.edges if m == "fake.user"} == {"fake.full.a", "fake.full", "fake.empty.a"}
+    assert ("fake.full.a", "fake.full") not in graph.edges       # a module of the package: already started

@@ -40,8 +40,14 @@ import numpy as np
 
 from ddbench import GRAVITY, OUTER_RATE_HZ
 from ddbench.data.flightlog import FlightLog
+from ddbench.data.importers.derive import check_smoother
+from ddbench.data.importers.tabular import load_mapping, read_table
+from ddbench.data.importers.thrust_id import ThrustModel
+from ddbench.data.importers.ulog import read_ulog
 from ddbench.data.residual import next_step, previous, residual
 from ddbench.errors import DataError, UserError
+from ddbench.sim.vehicle import VEHICLE_DIR as vdir
+from ddbench.sim.vehicle import load_vehicle
 
 FORMATS = ("ulog", "csv", "parquet")
 #: what a ``target_column`` holds: "external" force f (H = m̄ g ẑ − f) or the "residual" H itself
@@ -72,7 +78,6 @@ def import_log(path: str | Path, fmt: str, *, vehicle: str | Path | None = None,
     ``data identify`` (or a :class:`~ddbench.data.importers.thrust_id.ThrustModel`) in place of the
     mapping's / ULog's thrust conversion.
     """
-    from ddbench.data.importers.thrust_id import ThrustModel
 
     path = Path(path)
     _check_import_options(path, fmt, rate_hz, smoother, target_column, target_kind, m_bar, mass, align)
@@ -93,12 +98,10 @@ def import_log(path: str | Path, fmt: str, *, vehicle: str | Path | None = None,
     if target_column is not None:
         base["target_kind"] = target_kind
     if fmt == "ulog":
-        from ddbench.data.importers.ulog import read_ulog
 
         flights = read_ulog(path, mass=mass, rate_hz=rate_hz, airborne_only=airborne_only, smoother=smoother,
                             thrust_model=thrust_model)
     else:
-        from ddbench.data.importers.tabular import read_table
 
         flights = read_table(path, fmt, mfile, rate_hz=rate_hz, mass=mass, hover=hover_thrust, smoother=smoother,
                              target_column=target_column, thrust_model=thrust_model)
@@ -108,7 +111,6 @@ def import_log(path: str | Path, fmt: str, *, vehicle: str | Path | None = None,
 def _check_import_options(path: Path, fmt: str, rate_hz, smoother, target_column, target_kind, m_bar, mass,
                           align) -> None:
     """The options of :func:`import_log` that need no file read: one-line errors naming the option."""
-    from ddbench.data.importers.derive import check_smoother
 
     if fmt not in FORMATS:
         raise UserError(f"unknown import format '{fmt}'; expected one of {', '.join(FORMATS)}")
@@ -142,7 +144,6 @@ def _import_mapping(path: Path, fmt: str, mapping, hover_thrust):
     if mapping is None:
         raise UserError(f"{path}: a --mapping TOML is required for {fmt} import "
                         f"(bundled: {', '.join(bundled_mappings())})")
-    from ddbench.data.importers.tabular import load_mapping
 
     mfile = mapping_path(mapping)
     return load_mapping(mfile), mfile
@@ -253,8 +254,6 @@ def vehicle_mass(vehicle: str | Path) -> tuple[str, Path, float]:
 
     Read and validated by :func:`ddbench.sim.vehicle.load_vehicle`, the simulator's own loader.
     """
-    from ddbench.sim.vehicle import VEHICLE_DIR as vdir
-    from ddbench.sim.vehicle import load_vehicle
 
     veh = load_vehicle(vehicle)
     s = str(vehicle)

@@ -40,8 +40,10 @@ imported flight is obtained. Whichever is used is recorded in the flight's metad
 from __future__ import annotations
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
+from scipy.signal import savgol_filter
 
-from ddbench.errors import DataError
+from ddbench.errors import DataError, UserError
 
 VELOCITY_STD = 0.05     # m/s
 JERK_PSD = 10.0         # (m/s^3)^2 / Hz
@@ -61,7 +63,6 @@ SMOOTHERS = {
 def check_smoother(name: str | None, where: str = "--smoother") -> str | None:
     """``name`` if it is one of :data:`SMOOTHERS` (None passes); a one-line UserError listing them otherwise."""
     if name is not None and name not in SMOOTHERS:
-        from ddbench.errors import UserError
 
         raise UserError(f"{where}: unknown smoother {name!r}; expected one of {', '.join(SMOOTHERS)}")
     return name
@@ -84,7 +85,6 @@ def derive_acceleration(smoother: str, t: np.ndarray, v: np.ndarray, *, velocity
     if smoother == "gradient":
         return np.gradient(v, t, axis=0), {}, "derived from velocity: central differences (numpy.gradient)"
     if smoother == "savgol":
-        from scipy.signal import savgol_filter
 
         dt = float(np.median(np.diff(t)))
         n = max(SAVGOL_ORDER + 2, int(round(SAVGOL_WINDOW_S / dt)))
@@ -106,7 +106,6 @@ def derive_acceleration(smoother: str, t: np.ndarray, v: np.ndarray, *, velocity
 def acceleration_from_velocity(t: np.ndarray, v: np.ndarray, *, velocity_std: float = VELOCITY_STD,
                                jerk_psd: float = JERK_PSD) -> np.ndarray:
     """Smoothed acceleration (N, 3) in m/s² from velocity samples ``v`` (N, 3) in m/s at times ``t`` (s)."""
-    from filterpy.kalman import KalmanFilter
 
     t = np.asarray(t, dtype=float)
     v = np.asarray(v, dtype=float)

@@ -41,9 +41,13 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+from scipy.linalg import lstsq
+from scipy.spatial.transform import Rotation
 
 from ddbench import GRAVITY
+from ddbench.data.features import motor_columns
 from ddbench.errors import DataError, UserError
+from ddbench.io import write_json
 
 FORMS = {"poly": "T = sum_i f(s_i), f a polynomial of degree --degree in the motor command s (N per motor)",
          "kf": "T = k_f * sum_i s_i^2 (s = rotor speed or normalised command)"}
@@ -89,8 +93,6 @@ class ThrustModel:
                 "coeffs_order": "highest power first, N per motor", "input": "motor commands as imported (motor_i)"}
 
     def save(self, path: str | Path) -> Path:
-        from ddbench.io import write_json
-
         return write_json(Path(path), self.to_dict())
 
     @classmethod
@@ -119,7 +121,6 @@ class ThrustModel:
 
 def measured_thrust(log, mass: float) -> np.ndarray:
     """T_meas = m · b₃ · (p̈ + g ẑ) (N) for every row of a FlightLog (module doc)."""
-    from scipy.spatial.transform import Rotation
 
     q = log.q
     b3 = Rotation.from_quat(np.concatenate([q[:, 1:], q[:, :1]], axis=1)).apply([0.0, 0.0, 1.0])
@@ -128,7 +129,6 @@ def measured_thrust(log, mass: float) -> np.ndarray:
 
 def used_thrust(log) -> np.ndarray:
     """The collective thrust the import used, T = b₃ · u (N)."""
-    from scipy.spatial.transform import Rotation
 
     q = log.q
     b3 = Rotation.from_quat(np.concatenate([q[:, 1:], q[:, :1]], axis=1)).apply([0.0, 0.0, 1.0])
@@ -150,9 +150,7 @@ def identify(logs: Sequence, form: str = "poly", degree: int = 2, mass: float | 
     ``mass`` (kg): the vehicle's; default each log's ``meta["mass"]`` (the import's vehicle mass), else
     its ``m_bar``. ``min_height`` (m): use only rows at least that high above each flight's lowest
     point; ``trim_s`` (s): drop that long at each end of each flight (both against ground contact)."""
-    from scipy.linalg import lstsq
 
-    from ddbench.data.features import motor_columns
 
     if form not in FORMS:
         raise UserError(f"--fit: expected one of {', '.join(FORMS)} (got {form!r})")

@@ -40,6 +40,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pyulog import ULog
+from pyulog.core import ULogException
 
 from ddbench import GRAVITY
 from ddbench.data.importers.derive import check_smoother, derive_acceleration
@@ -139,8 +141,6 @@ def read_ulog(path: Path, *, mass: float, rate_hz: float | None, airborne_only: 
 
 def _open_ulog(path: Path, smoother: str | None):
     """Check ``smoother`` and the file's framing, then parse it with pyulog (DataError if unreadable)."""
-    from pyulog import ULog
-    from pyulog.core import ULogException
 
     check_smoother(smoother)
     check_complete(path)

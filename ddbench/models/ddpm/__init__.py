@@ -1,13 +1,6 @@
-"""DroneDiffusion's DDPM residual model: temporal U-Net, cosine schedule, DDPM/DDIM/DPM-Solver++ samplers."""
+"""DroneDiffusion's DDPM residual model (``model.DDPMResidualModel``): temporal U-Net (``unet``), cosine
+schedule and training (``core.DiffusionCore``), DDPM/DDIM/DPM-Solver++ samplers (``samplers``).
 
-from ddbench.models.ddpm.core import DiffusionCore
-
-__all__ = ["DDPMResidualModel", "DiffusionCore"]
-
-
-def __getattr__(name):
-    if name == "DDPMResidualModel":
-        from ddbench.models.ddpm.model import DDPMResidualModel
-
-        return DDPMResidualModel
-    raise AttributeError(name)
+The package imports nothing itself: the compiled paths (``ddbench.accel``) import its U-Net, and the model
+imports them, so re-exports here would form a loop on import.
+"""

@@ -34,7 +34,10 @@ import numpy as np
 import torch
 
 from ddbench.accel import backend as accel_backend
+from ddbench.accel import native_unet, tape, train_kernels
+from ddbench.accel.build import check_isa
 from ddbench.accel.flat import FlatAdam, flatten_, is_flat
+from ddbench.accel.sampler import NativeSampler
 from ddbench.errors import DataError, UserError
 from ddbench.models.ddpm import samplers as S
 from ddbench.models.ddpm.schedule import Schedule
@@ -85,7 +88,6 @@ class DiffusionCore:
         #: a property of the machine, not of the model (not in the checkpoint)
         self.isa = str(isa)
         if self.requested_backend != "eager":
-            from ddbench.accel.build import check_isa
 
             check_isa(self.isa)
         if device != "cpu":
@@ -94,8 +96,6 @@ class DiffusionCore:
         self.backend = self._choose_backend()
 
     def _choose_backend(self) -> accel_backend.Backend:
-        from ddbench.accel import native_unet, tape, train_kernels
-
         def off_cpu() -> str | None:
             return None if self.on_cpu else f"the networks are on {self.device} (native runs on the CPU)"
 
@@ -164,7 +164,6 @@ class DiffusionCore:
         """net(xk, k, c), on the training tape for the training network when the backend's training
         part is native."""
         if net is self.net and torch.is_grad_enabled() and self.backend.native("training"):
-            from ddbench.accel import tape
 
             return tape.forward(net, xk, k, c, isa=self.isa)
         return net(xk, k, c)
@@ -206,7 +205,6 @@ class DiffusionCore:
             val_t = tuple(a.to(self.device) for a in val_t) if val_t is not None else None
         kernels = None
         if self.backend.native("training"):
-            from ddbench.accel import train_kernels
 
             kernels = train_kernels.load(self.isa)
         opt = FlatAdam(self.net.parameters(), lr=lr, kernels=kernels)   # Adam, clipping and EMA in one pass
@@ -315,7 +313,6 @@ class DiffusionCore:
     def native_sampler(self):
         """The native sampler of the current EMA weights (built on first use after a weight change)."""
         if self._native_sampler is None:
-            from ddbench.accel.sampler import NativeSampler
 
             self._native_sampler = NativeSampler(self)
         return self._native_sampler
