@@ -153,12 +153,15 @@ report_app = typer.Typer(help="Tables and figures from a results directory.", no
 mm_app = typer.Typer(help="Multimodality of the residual H (paper Appendix A).", no_args_is_help=True)
 reproduce_app = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
 check_app = typer.Typer(help="Contract checks for components (plugins included).", no_args_is_help=True)
+cache_app = typer.Typer(help="Move the artefact cache (trained models, collected data) to another machine.",
+                        no_args_is_help=True)
 app.add_typer(data_app, name="data")
 app.add_typer(eval_app, name="eval")
 app.add_typer(report_app, name="report")
 app.add_typer(mm_app, name="multimodality")
 app.add_typer(reproduce_app, name="reproduce")
 app.add_typer(check_app, name="check")
+app.add_typer(cache_app, name="cache")
 
 
 # ---- fly ---------------------------------------------------------------------------------------
@@ -1148,6 +1151,37 @@ def bench(ctx: typer.Context,
     res = benchmarks.suite.run(what, repeats=repeats, log=_log, model=str(model) if model else None,
                                data=str(data) if data else None, backend=_check_backend(backend), isa=isa)
     emit(res, as_json, "\n".join(f"{k}: {v}" for k, v in res.items()))
+
+
+def _cache_dir(cache: Optional[Path]) -> Path:
+    from ddbench.eval.matrix import default_cache
+
+    return cache if cache is not None else default_cache()
+
+
+@cache_app.command("export")
+def cache_export(file: Path = typer.Argument(..., help="the .tar.gz to write"),
+                 cache: Optional[Path] = typer.Option(None, help="cache folder (default: DDBENCH_CACHE or "
+                                                                 ".ddbench-cache)"),
+                 as_json: bool = typer.Option(False, "--json")) -> None:
+    """Write every trained model and collected data set of the cache, with the code hash they need, to FILE."""
+    from ddbench.cache_transfer import export_cache
+
+    man = export_cache(_cache_dir(cache), file)
+    emit({"file": str(file), **man}, as_json, f"{len(man['entries'])} cache entries -> {file} "
+                                             f"(code hash {man['code_hash']})")
+
+
+@cache_app.command("import")
+def cache_import(file: Path = typer.Argument(..., help="a file of ddbench cache export"),
+                 cache: Optional[Path] = typer.Option(None, help="cache folder (default: DDBENCH_CACHE or "
+                                                                 ".ddbench-cache)"),
+                 as_json: bool = typer.Option(False, "--json")) -> None:
+    """Add the entries of FILE the cache lacks (same code hash only; entries already there are kept)."""
+    from ddbench.cache_transfer import import_cache
+
+    res = import_cache(file, _cache_dir(cache))
+    emit(res, as_json, f"{len(res['added'])} entries added, {len(res['kept'])} already there -> {res['cache']}")
 
 
 @reproduce_app.command("paper")

@@ -77,7 +77,6 @@ def disk_full(path: str | os.PathLike, err: OSError | None = None, *, needed: in
     of space: the path, the bytes it needed (exact when the writer knew its size, else "more than" the
     bytes written before the failure) and the free bytes left on that file system."""
 
-
     path = Path(path)
     probe = next((q for q in [path.parent, *path.parent.parents] if q.exists()), Path("."))
     try:
@@ -139,7 +138,6 @@ def strict_json(o: Any) -> Any:
     """``o`` as strict-JSON values (no NaN): numpy values and arrays as Python ones, NaN / ±inf as None,
     dict keys as strings, anything else that is not str / int / float / bool / None as its ``str``."""
 
-
     if isinstance(o, dict):
         return {str(k): strict_json(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
@@ -184,7 +182,6 @@ def dir_lock(folder: str | os.PathLike, what: str = "--out", *, wait: bool = Fal
     Busy: ``wait=False`` raises a one-line :class:`~ddbench.errors.UserError` (exit 2) naming the
     holder's PID; ``wait=True`` logs that line (``log``) and blocks until the holder is done.
     """
-
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

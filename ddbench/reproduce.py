@@ -266,7 +266,6 @@ def _train_all(cfgs: dict[str, Any], workers: int, cache, log) -> list:
     longest first): a task with a single model (the horizon study) then leaves no core idle.
     Returns the TrainJobs (label "MODEL for TASK", checkpoint folder ``out``)."""
 
-
     cache = Path(cache) if cache is not None else default_cache()
     jobs = []
     for name, cfg in cfgs.items():

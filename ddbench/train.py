@@ -66,7 +66,6 @@ def train_model(name: str, data: str | Path, preset: str = "tiny", *, out: str |
     ``linear_head``: wrap the model in :class:`ddbench.models.linear_head.LinearHead` (it learns
     what a ridge map of its condition leaves)."""
 
-
     torch.set_num_threads(max(1, int(threads)))
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
@@ -88,7 +87,6 @@ def train_model(name: str, data: str | Path, preset: str = "tiny", *, out: str |
     if "resume" in params:
         fit_kw["resume"] = resume
     if linear_head:
-
         model = LinearHead(model)
     t0 = time.perf_counter()
     report = model.fit(ds, **fit_kw)

@@ -209,7 +209,6 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
     seed ``train_seed`` (default: the task's first); writes DIR/tuned_gains.json and returns its content."""
     import optuna
 
-
     st = _study_inputs(task, method, budget, flights, cache, log, train_seed, seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

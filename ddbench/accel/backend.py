@@ -59,7 +59,6 @@ class Backend:
         out = {"requested": self.requested, "backend": self.name, **{k: v for k, v in self.parts.items()},
                **({"fallback": dict(self.reasons)} if self.reasons else {})}
         if any(v == "native" for v in self.parts.values()):
-
             out.update(isa=self.isa, isa_flags=" ".join(ISAS.get(self.isa, [])), cpu=cpu_model())
         return out
 

@@ -254,7 +254,6 @@ def analyse(logs: list[FlightLog], segments: int = 100, axes=("x", "y", "z"), al
     ks: tuple[int, ...] = ()
     ahead: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     if conditional is not None:
-
         ks = cond.check_ks(conditional)
         cond.check_logs(logs)
         seg_of = [cond.segment_index(ph, segments) for ph in phases]

@@ -430,8 +430,6 @@ def force_comparison(sim: Side, real: Side, cells: set[tuple[str, str]] | None, 
 def _cell_of(side: Side, f: Path, unit: str) -> tuple[str, str]:
     """(row label, condition key) of the flight log ``f``, read from its metadata."""
 
-
-
     if f in side._logs:
         meta = side._logs[f].meta
     else:        # a results folder's flight: its labels without reading its rows

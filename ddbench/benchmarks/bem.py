@@ -55,7 +55,6 @@ def main(argv: list[str] | None = None) -> None:
     out["machine"] = cpu_description()
     out["command"] = "ddbench bench bem " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.out is not None:
-
         write_json(args.out, out)
     print(json.dumps(out, indent=2))
 

@@ -73,7 +73,6 @@ def _isa_info(lib) -> dict:
 
     info = build_info(lib)
     if lib is not None and hasattr(lib, "dd_isa"):
-
         lib.dd_isa.restype = ctypes.c_char_p
         info["kernel_isa"] = lib.dd_isa().decode()
     return info

@@ -121,7 +121,6 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     res = run(a.seconds, a.repeats, a.draws, a.target_seconds, a.isa)
     if a.out is not None:
-
         write_json(a.out, res)
     print(json.dumps(res, indent=2))
 

@@ -67,7 +67,6 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     res = run(repeats=a.repeats, isa=a.isa)
     if a.out:
-
         write_json(a.out, res)
     print(json.dumps(res, indent=2))
 

@@ -61,7 +61,6 @@ def pid_flight(seconds: float) -> dict:
 def calibration() -> dict:
     """This machine's speed for two primitives, to compare figures across machines."""
 
-
     b = mujoco.batch.Batch(build_model(load_vehicle()), 1, nthread=1, persistent=True)
     t0 = time.perf_counter()
     for _ in range(5000):

@@ -114,7 +114,6 @@ def flight_bench(duration: float = 60.0, with_ddpm: bool = True, repeats: int = 
              for _ in range(repeats)]
     out["pid_hover_realtime_factor"] = round(20.0 / float(np.median(walls)), 1)
     if with_ddpm:
-
         for key, preset in (("dmac_k20", "paper"), ("dmac_cpu_k20", "cpu")):
             model = untrained_paper_ddpm(preset=preset, backend=backend, isa=isa)
             runs = [fly(FlightSpec(trajectory="hover", duration=duration, hold=0.0),
@@ -204,10 +203,8 @@ def run(what: str = "all", repeats: int = 20, log: Callable[[str], None] = print
         if len(todo) > 1:
             log(f"bench {p} …")
         if p == "sampler":
-
             res.update(sampler_bench(repeats=repeats, backend=backend, isa=isa))
         elif p == "train":
-
             res.update(train_bench(backend=backend, isa=isa))
         elif p == "sim":
             res.update(sim_bench())

@@ -239,7 +239,6 @@ class Flights:
         self.pool = None
         if workers > 1:                 # spawned, one thread each, dying with this process (as the matrix's)
 
-
             self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                             initargs=(1, os.getpid()))
 
@@ -483,7 +482,6 @@ def verify(targets: ForceTargets, record: dict[str, Any], folder: Path, workers:
 
 def write_outputs(record: dict[str, Any], out: Path) -> dict[str, Path]:
     """calibration.json (with provenance) and calibration.png: simulated vs target per statistic."""
-
 
     out.mkdir(parents=True, exist_ok=True)
     files = {"json": write_json(out / "calibration.json", {**record, "provenance": provenance(record["targets"], 0)})}

@@ -282,7 +282,6 @@ def fly(spec: FlightSpec, controller: Controller, model=None, seeds: Sequence[in
     guard = _flight_guard(model, spec, vehicle, payload_arr, seeds, m_bar)
     lat = None
     if guard is not None and latency_ms is not None:
-
         lat = LatencyQueue(latency_ms, dt, B)
     total_t = traj.duration + spec.hold
     n_steps = int(math.ceil(total_t / dt - 1e-9))

@@ -65,7 +65,6 @@ def _init_worker(threads: int = 1, parent: int | None = None) -> None:
     """A pool worker's set-up (``parent``: the PID of the process that starts the pool, given only to
     spawned workers: they die with it); called with ``parent=None`` when work runs in this process."""
     if parent is not None:
-
         die_with_parent(parent)
         signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle (it stops us)
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))

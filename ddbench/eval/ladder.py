@@ -190,7 +190,6 @@ def ladder_markdown(summary: dict[str, dict[str, Any]], baselines: dict[str, dic
 def ladder_figure(summary: dict[str, dict[str, Any]], path: Path) -> None:
     """Tracking RMSE against prediction RMSE per rung, one line per controller (PNG, atomic)."""
 
-
     fig = Figure(figsize=(6.4, 4.2))
     ax = fig.subplots()
     for ctrl, s in summary.items():

@@ -150,7 +150,6 @@ def _train_cached(key: dict[str, Any], data_dir: str, out: str, threads: int = 1
     """Train one model into its cache folder; ``resume=True`` continues an interrupted training
     (the folder is keyed by the whole config, so its train-state belongs to this very model)."""
 
-
     t0 = time.perf_counter()
     # one trainer per cache entry: another run training the same model is waited for, then reused
     with dir_lock(out, "model cache entry", wait=True, log=lambda m: print(m, file=sys.stderr)):
@@ -247,12 +246,10 @@ def train_missing(jobs: list[TrainJob], log: Log, workers: int = 1) -> None:
         log(f"trained {j.label} ({j.key['preset']}) in {res['wall_s']:.1f} s: val RMSE {res['val_rmse_n']:.3f} N")
 
     if workers <= 1 or len(todo) == 1:
-
         threads = torch.get_num_threads()
         for j in todo:
             done(j, _train_cached(j.key, str(j.data_dir), str(j.out), threads=threads))
         return
-
 
     slow_first = sorted(todo, key=_est_minutes, reverse=True)
     with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=mp.get_context("spawn"),
@@ -280,7 +277,6 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
     try:
         model = load_checkpoint(job["checkpoint"]) if job.get("checkpoint") else None
         if method.get("estimate") is not None:
-
             est = EstimateSpec.model_validate(method["estimate"])
             model = apply_estimate(model, est)
             base["estimate"] = est.label()
@@ -292,7 +288,6 @@ def run_cell(job: dict[str, Any]) -> list[dict[str, Any]]:
                           vehicle=cell.get("vehicle", "iris"), a_max=cell.get("a_max"),
                           **{k: cell[k] for k in OPTIONAL_CONDITION_KEYS if k in cell})
         if method.get("adapt"):
-
             basis = method.get("adapt_basis", "output")
             model = OnlineAdaptedModel(model, method["adapt"], 1.0 / spec.rate_hz, flight_vehicle(spec).mass, basis)
             base["adapt"] = method["adapt"]

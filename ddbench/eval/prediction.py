@@ -264,7 +264,6 @@ def reference_models(logs: Sequence[FlightLog], horizon: int, train_data: str | 
     elif not Path(train_data).exists():
         skipped["ridge"] = f"training data {train_data} not found (give --train-data DIR)"
     else:
-
         m = RidgeModel(horizon=horizon)
         m.fit(load_dataset(train_data, horizon, features=FeatureSpec.from_dict(features) if features else None))
         out.append((f"reference:{m.name}", m))

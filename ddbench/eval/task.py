@@ -323,7 +323,6 @@ def _check_method(cfg: TaskConfig, src: str, meth: str, ms: MethodSpec) -> None:
                 raise ConfigError(f"{src}: methods.{meth}.estimate.{k}: model {typ} has no inference "
                                   f"setting {k}; it has {', '.join(keys) or 'none'}")
     if ms.gains.startswith("tuned:"):
-
         # every training seed the method flies must find its gains (one file, or one per seed)
         for ts in method_fly_seeds(ms, cfg):
             method_gains(ms.gains, ms.controller, ms.params, f"{src}: methods.{meth}.gains", train_seed=ts)
@@ -349,7 +348,6 @@ def _check_matrix_names(cfg: TaskConfig, src: str) -> None:
             if sc not in scens and not Path(sc).is_file():
                 _fail(src, f"matrix[{i}].scenarios", sc, sorted(scens))
         if b.vehicle != "iris" and b.vehicle not in cfg.define.vehicle:
-
             try:
                 load_vehicle(b.vehicle)
             except UserError as err:

@@ -172,7 +172,6 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
     if p is not None:
         raise _fail(src, lab("wind"), spec.wind, p, err)
     if spec.wind_spec is not None:
-
         try:
             make_wind(spec.wind_spec, f"wind {spec.wind}")
         except UserError as e:
@@ -204,7 +203,6 @@ def check_spec(spec, labels: dict[str, str], src: str = "", err: type[UserError]
                         f"(payload <= {lift:.2f} kg)", err)
     try:
         if spec.trajectory_spec is not None:
-
             total = get_trajectory(spec.trajectory, speed=spec.speed, spec=spec.trajectory_spec).duration + spec.hold
         else:
             total = _flight_s(spec.trajectory, spec.speed, spec.duration, spec.scale, spec.a_max) + spec.hold

@@ -79,7 +79,6 @@ def train_loop(model: str, preset: str, *, params, step_fn: Callable[[np.ndarray
     Returns a FitReport with the curve, last train loss (EMA 0.95) and wall time.
     """
 
-
     opt_cls = torch.optim.AdamW if adamw else torch.optim.Adam
     opt = opt_cls(params, lr=lr, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: min(1.0, (k + 1) / warmup) if warmup > 0 else 1.0)
@@ -136,7 +135,6 @@ def _train_state(path: Path, every: int, model: str, n_train: int, module, opt, 
     """train_loop's resumable state (:class:`ddbench.models.training.Checkpoint`): weights, optimiser,
     schedule, batch order and RNG states; refused for another number of training windows."""
 
-
     def state() -> dict[str, Any]:
         return {"module": module.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                 "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
@@ -167,7 +165,6 @@ def val_subset(split, n: int = 512, seed: int = 0):
 # ---- weight files -------------------------------------------------------------------------------
 def save_torch(path: Path, fmt: str, version: int, state: dict[str, Any]) -> None:
     """Write ``{"format", "version", "state"}`` with torch.save, atomically."""
-
 
     buf = io.BytesIO()
     torch.save({"format": fmt, "version": version, "state": state}, buf)

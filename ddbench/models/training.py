@@ -178,6 +178,5 @@ def _after_step(k, steps, rec, loss, curve, progress, info, checkpoint) -> None:
 
 def _gc_paused(pause: bool):
     if pause:
-
         return young_collections_only()
     return contextlib.nullcontext(lambda: None)

@@ -350,7 +350,6 @@ def performance_profile_figure(df: pd.DataFrame, path: str | Path, *, title: str
     if df.empty:
         raise DataError("performance profile table: no rows to plot")
 
-
     fig = Figure(figsize=(6.0, 4.0), layout="constrained")
     ax = fig.subplots()
     for m, g in df.groupby("method", sort=True):

@@ -374,7 +374,6 @@ def sim_to_real_section(run_dir: Path) -> tuple[str, dict | None]:
     None) when the file is absent."""
     import plotly.graph_objects as go
 
-
     path = run_dir / JSON_NAME
     if not path.is_file():
         return "", None

@@ -831,7 +831,6 @@ def build_tables(run_dir: str | Path, n_boot: int = 2000, seed: int = 0) -> list
     axes = [a for a in varying_axes(records) if a != "method"]
     out: list[TableData] = []
     if kind == "II":
-
         blocks = training_blocks(records, task)     # one per training set (in-dist / shifted), see blocks.py
         for i, b in enumerate(blocks):
             track = adaptation_table(b.records, reference=b.reference, n_boot=n_boot, seed=seed, source=rec_src)

@@ -420,7 +420,6 @@ def make_wind(spec: str | dict | WindModel | None, source: str = "wind") -> Wind
     if isinstance(spec, WindModel):
         return spec
     if isinstance(spec, str):
-
         if spec not in registry.winds:
             raise UserError(f"unknown wind '{spec}'; known winds: {', '.join(registry.winds.names())}")
         obj = registry.winds.get(spec)

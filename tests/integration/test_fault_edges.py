@@ -93,8 +93,8 @@ def test_disk_full_mid_matrix_exit_4_one_line_cells_kept(tmp_path, monkeypatch, 
 
 
 def test_ctrl_c_says_what_was_kept_and_how_to_resume_then_report_tables_points_there(tmp_path, capsys):
-    task = task_file(tmp_path, duration=6.0)
-    out = tmp_path / "o"
+    task = task_file(tmp_path, duration=60.0)    # a PID hover runs > 100x real time: 60 s flights leave the
+    out = tmp_path / "o"                          # signal ~0.5 s per cell to land before the run ends
     proc = subprocess.Popen([sys.executable, "-m", "ddbench.cli", "eval", "matrix", str(task), "--out", str(out),
                              "--workers", "1", "--cache", str(tmp_path / "cache")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -110,7 +110,8 @@ LAYER_OF: dict[str, str] = {
     "ddbench.eval": "experiment",
     "ddbench.train": "experiment",
     "ddbench.tune": "experiment",
-    "ddbench.resumable": "experiment",  # resumable pipeline stages of `reproduce` (not the simulator's sim/stage.py)
+    "ddbench.resumable": "experiment",
+    "ddbench.cache_transfer": "experiment",  # `cache export/import`: the artefact cache to another machine  # resumable pipeline stages of `reproduce` (not the simulator's sim/stage.py)
     "ddbench.reproduce": "cli",  # an entry point like the CLI (`make reproduce`): it drives experiment, report and analysis
     "ddbench.benchmarks": "experiment",  # `ddbench bench`: every speed measurement (suite, harness, scripts)
     "ddbench.data.collect": "experiment",  # flies the PID over a collect spec (eval.closed_loop)

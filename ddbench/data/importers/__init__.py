@@ -98,11 +98,9 @@ def import_log(path: str | Path, fmt: str, *, vehicle: str | Path | None = None,
     if target_column is not None:
         base["target_kind"] = target_kind
     if fmt == "ulog":
-
         flights = read_ulog(path, mass=mass, rate_hz=rate_hz, airborne_only=airborne_only, smoother=smoother,
                             thrust_model=thrust_model)
     else:
-
         flights = read_table(path, fmt, mfile, rate_hz=rate_hz, mass=mass, hover=hover_thrust, smoother=smoother,
                              target_column=target_column, thrust_model=thrust_model)
     return [build_log(fl, {**base, **fl.pop("meta", {})}) for fl in flights]

@@ -63,7 +63,6 @@ SMOOTHERS = {
 def check_smoother(name: str | None, where: str = "--smoother") -> str | None:
     """``name`` if it is one of :data:`SMOOTHERS` (None passes); a one-line UserError listing them otherwise."""
     if name is not None and name not in SMOOTHERS:
-
         raise UserError(f"{where}: unknown smoother {name!r}; expected one of {', '.join(SMOOTHERS)}")
     return name
 
@@ -85,7 +84,6 @@ def derive_acceleration(smoother: str, t: np.ndarray, v: np.ndarray, *, velocity
     if smoother == "gradient":
         return np.gradient(v, t, axis=0), {}, "derived from velocity: central differences (numpy.gradient)"
     if smoother == "savgol":
-
         dt = float(np.median(np.diff(t)))
         n = max(SAVGOL_ORDER + 2, int(round(SAVGOL_WINDOW_S / dt)))
         n += 1 - n % 2                                   # odd

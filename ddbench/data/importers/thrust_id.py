@@ -151,7 +151,6 @@ def identify(logs: Sequence, form: str = "poly", degree: int = 2, mass: float | 
     its ``m_bar``. ``min_height`` (m): use only rows at least that high above each flight's lowest
     point; ``trim_s`` (s): drop that long at each end of each flight (both against ground contact)."""
 
-
     if form not in FORMS:
         raise UserError(f"--fit: expected one of {', '.join(FORMS)} (got {form!r})")
     if form == "kf":

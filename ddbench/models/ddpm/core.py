@@ -88,7 +88,6 @@ class DiffusionCore:
         #: a property of the machine, not of the model (not in the checkpoint)
         self.isa = str(isa)
         if self.requested_backend != "eager":
-
             check_isa(self.isa)
         if device != "cpu":
             self._move(device)
@@ -164,7 +163,6 @@ class DiffusionCore:
         """net(xk, k, c), on the training tape for the training network when the backend's training
         part is native."""
         if net is self.net and torch.is_grad_enabled() and self.backend.native("training"):
-
             return tape.forward(net, xk, k, c, isa=self.isa)
         return net(xk, k, c)
 
@@ -205,7 +203,6 @@ class DiffusionCore:
             val_t = tuple(a.to(self.device) for a in val_t) if val_t is not None else None
         kernels = None
         if self.backend.native("training"):
-
             kernels = train_kernels.load(self.isa)
         opt = FlatAdam(self.net.parameters(), lr=lr, kernels=kernels)   # Adam, clipping and EMA in one pass
         g = torch.Generator().manual_seed(self.seed + 1)
@@ -313,7 +310,6 @@ class DiffusionCore:
     def native_sampler(self):
         """The native sampler of the current EMA weights (built on first use after a weight change)."""
         if self._native_sampler is None:
-
             self._native_sampler = NativeSampler(self)
         return self._native_sampler
 
