@@ -121,7 +121,7 @@ def python(work: Path) -> list[str]:
 #: platforms' weights can be compared
 WEIGHTS_PROBE = r"""
 import sys, numpy as np, torch
-sys.path.insert(0, "tests")
+sys.path[:0] = ["tests/unit", "tests"]
 torch.set_num_threads(1)
 from test_ddpm_backend import trained_on_both_backends
 out = {}
