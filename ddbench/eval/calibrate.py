@@ -238,7 +238,6 @@ class Flights:
         self.n = 0
         self.pool = None
         if workers > 1:                 # spawned, one thread each, dying with this process (as the matrix's)
-
             self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                                             initargs=(1, os.getpid()))
 

@@ -95,15 +95,18 @@ def test_disk_full_mid_matrix_exit_4_one_line_cells_kept(tmp_path, monkeypatch, 
 def test_ctrl_c_says_what_was_kept_and_how_to_resume_then_report_tables_points_there(tmp_path, capsys):
     task = task_file(tmp_path, duration=60.0)    # a PID hover runs > 100x real time: 60 s flights leave the
     out = tmp_path / "o"                          # signal ~0.5 s per cell to land before the run ends
+    # a user's Ctrl-C reaches a process whose SIGINT is at its default; a test runner's worker may have it
+    # ignored, which a child inherits (and Python then installs no KeyboardInterrupt): reset it in the child
     proc = subprocess.Popen([sys.executable, "-m", "ddbench.cli", "eval", "matrix", str(task), "--out", str(out),
                              "--workers", "1", "--cache", str(tmp_path / "cache")],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 90
     while time.time() < deadline and not list((out / "records").glob("*.parquet")):
         time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 130, (err, f"SIGINT in the test process: {signal.getsignal(signal.SIGINT)}")
     line = err.strip().splitlines()[-1]
     n = len(list((out / "records").glob("*.parquet")))
     assert 1 <= n < 4
