@@ -15,7 +15,7 @@ t0=$(date +%s)
 
 # 1. the wheel, from the tracked files only (a build in the checkout would leave build/ behind)
 mkdir -p "$TMP/src"
-(cd "$ROOT" && git ls-files -z ddbench baselines pyproject.toml README.md | xargs -0 cp --parents -t "$TMP/src")
+(cd "$ROOT" && git ls-files -z ddbench baselines tasks pyproject.toml README.md | xargs -0 cp --parents -t "$TMP/src")
 "$PY" -m pip wheel -q --no-deps --no-build-isolation -w "$TMP/dist" "$TMP/src"
 WHEEL="$(ls "$TMP"/dist/ddbench-*.whl)"
 

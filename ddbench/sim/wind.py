@@ -18,7 +18,6 @@ from typing import Any, Literal
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 from pydantic import Field, PositiveFloat
 from pydantic import NonNegativeFloat as NonNegFloat
 
@@ -111,6 +110,25 @@ def dryden_parameters(w20: float, altitude: float) -> dict[str, float]:
     return {"sigma_u": su, "sigma_v": su, "sigma_w": sw, "L_u": Lu, "L_v": Lu / 2, "L_w": altitude / 2}
 
 
+def tf2ss(num: np.ndarray, den: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C) of the controller canonical form of a proper single-output transfer function num(s)/den(s)
+    with a strictly lower-order numerator: den normalised to a monic polynomial, A = [−den[1:]; I],
+    B = e₁, C = num padded to len(den), its first entry removed (D = 0). The same operations, in the same
+    order, as ``scipy.signal.tf2ss`` (a test checks the bits), without importing scipy.signal (0.9 s at
+    every process start)."""
+    den = np.trim_zeros(np.atleast_1d(np.asarray(den, dtype=float)), "f")
+    num = np.atleast_1d(np.asarray(num, dtype=float)) / den[0]
+    den = den / den[0]
+    K, M = len(den), len(num)
+    if not 0 < M < K:
+        raise ValueError(f"tf2ss: need 0 < len(num) < len(den) (strictly proper), got {M} and {K}")
+    num = np.hstack((np.zeros(K - M), num))[None, :]
+    A = np.r_[-np.array([den[1:]]), np.eye(K - 2, K - 1)]
+    B = np.eye(K - 1, 1)
+    C = num[:, 1:] - np.outer(num[:, 0], den[1:])
+    return A, B, C
+
+
 class DrydenWind(WindModel):
     """Dryden turbulence about a mean wind, axes (u along the mean wind heading, v lateral, w up).
 
@@ -151,7 +169,7 @@ class DrydenWind(WindModel):
         super().reset(rngs, dt)
         blocks_A, blocks_B, blocks_C = [], [], []
         for num, den in self.transfer_functions():
-            A, B, C, _ = scipy.signal.tf2ss(num, den)
+            A, B, C = tf2ss(num, den)
             blocks_A.append(A), blocks_B.append(B), blocks_C.append(C)
         A = scipy.linalg.block_diag(*blocks_A)
         Bm = scipy.linalg.block_diag(*blocks_B)

@@ -91,3 +91,18 @@ def test_names_and_errors():
         make_wind({"type": "constant", "velocity": [1, 2]})
     with pytest.raises(ConfigError, match="unknown wind type"):
         make_wind({"type": "tornado"})
+
+
+def test_tf2ss_equals_scipy_to_the_bit():
+    """The Dryden filters' state-space form (sim.wind.tf2ss, written out to keep scipy.signal off every
+    import) is scipy.signal.tf2ss's, bit for bit, over random shaping filters of both orders."""
+    from ddbench.sim.wind import tf2ss
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        T, k = rng.uniform(0.01, 50.0), rng.uniform(0.01, 5.0)
+        for num, den in ((np.array([k]), np.array([T, 1.0])),
+                         (k * np.array([np.sqrt(3) * T, 1.0]), np.array([T * T, 2 * T, 1.0]))):
+            want = scipy.signal.tf2ss(num, den)[:3]
+            for got, ref in zip(tf2ss(num, den), want):
+                assert got.shape == ref.shape and np.array_equal(got, ref), (num, den)
