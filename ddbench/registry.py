@@ -106,8 +106,8 @@ class Registry:
         """Distribution, version and source hash of the component (see :mod:`ddbench.plugins`)."""
 
         obj = self.get(name)
-        return component_info(obj, self._entry_points().get(name) if name in self._entry_points()
-                              and not self.is_builtin(name) and name not in self._runtime else None)
+        ep = None if self.is_builtin(name) or name in self._runtime else self._entry_points().get(name)
+        return component_info(obj, ep)
 
     def __contains__(self, name: str) -> bool:
         return name in self.builtins() or name in self._runtime or name in self._entry_points()
