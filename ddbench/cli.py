@@ -8,15 +8,71 @@ file/field/value and what was expected, and exits with code 2; ``--debug`` shows
 from __future__ import annotations
 
 import json
+import math
+import os
+import shlex
 import sys
+import tempfile
+import tomllib
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
+import torch
 import typer
 from rich.console import Console
+from rich.markup import escape
+from rich.panel import Panel
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
 
+from ddbench import benchmarks, catalog, registry
+from ddbench.accel.backend import check_choice
+from ddbench.analysis import toy as toy_mod
+from ddbench.analysis.figures import density_figure, segment_model_samples, tsne_figure
+from ddbench.analysis.multimodality import analyse
+from ddbench.analysis.sim_to_real import check_options, compare, fly_from_logs, format_report, write_outputs
+from ddbench.benchmarks import SCRIPTS, description
+from ddbench.cache_transfer import export_cache, import_cache
+from ddbench.data.collect import collect, load_spec, plan
+from ddbench.data.features import FeatureSpec
+from ddbench.data.flightlog import FlightLog, load_logs
+from ddbench.data.importers import import_log, save_logs
+from ddbench.data.importers.thrust_id import identify
+from ddbench.data.summary import format_summary, show
+from ddbench.device import resolve_device
 from ddbench.errors import UserError
+from ddbench.eval import calibrate as cal
+from ddbench.eval.closed_loop import check_flyable, flight_vehicle
+from ddbench.eval.closed_loop import fly as run_fly
+from ddbench.eval.ladder import (
+    baseline_summary,
+    fly_ladder,
+    ladder_figure,
+    ladder_markdown,
+    ladder_rungs,
+    summarise,
+)
+from ddbench.eval.matrix import build_controller, default_cache, run_matrix
+from ddbench.eval.prediction import HORIZON_STEPS, evaluate, summary
+from ddbench.eval.task import builtin_tasks, builtin_tasks_dir, check_feature_layer, load_task
+from ddbench.eval.validate import check_collect, check_fly
+from ddbench.io import LOCK_NAME, disk_full, ensure_dir, is_disk_full, write_json, write_text
+from ddbench.models.checkpoint import load_checkpoint
+from ddbench.models.online import OnlineAdaptedModel, check_adapt, check_adapt_basis
+from ddbench.progress import LineBars, LineProgress
+from ddbench.provenance import backend_of, provenance
+from ddbench.report.benchmarks import write_benchmarks
+from ddbench.report.compare import compare_results
+from ddbench.report.figures import make_figures
+from ddbench.report.flight_plot import flight_plot
+from ddbench.report.html import write_html
+from ddbench.report.readme import INDEX_NAME, write_readme
+from ddbench.report.run_tables import make_tables
+from ddbench.reproduce import reproduce
+from ddbench.testing import check_model
+from ddbench.train import train_model
+from ddbench.tune import tune as run_tune
 
 app = typer.Typer(name="ddbench", help="Benchmark learned quadrotor residual models and adaptive controllers.",
                   no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
@@ -28,7 +84,6 @@ _STATE: dict[str, Any] = {"debug": False}
 def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks on errors."),
           threads: Optional[int] = typer.Option(None, "--threads", min=1,
                                                 help="torch/OpenMP threads (default: $OMP_NUM_THREADS or 1)")) -> None:
-    import os
 
     _STATE["debug"] = debug
     # One thread unless asked: on 2 shared cores oversubscribed threads were measured 13× slower.
@@ -46,7 +101,6 @@ def emit(obj: dict[str, Any], as_json: bool, human: Optional[str] = None) -> Non
 
 
 def _finite(o: Any) -> Any:
-    import math
 
     if isinstance(o, float):
         return o if math.isfinite(o) else None
@@ -74,7 +128,6 @@ def _default(o: Any) -> Any:
 def list_cmd(kind: str = typer.Argument("all", help="models | controllers | trajectories | winds | vehicles | scenarios | all"),
              as_json: bool = typer.Option(False, "--json")) -> None:
     """List registered components."""
-    from ddbench import catalog
 
     out = catalog.listing(kind)
     emit(out, as_json, catalog.format_listing(out))
@@ -89,10 +142,8 @@ PROGRESS_EVERY_S = 30.0
 def _progress():
     """A live bar on a terminal; periodic one-line records otherwise (a log file or pipe, where a
     bar would print nothing until it ends: :class:`ddbench.progress.LineBars`)."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     if not err_console.is_terminal:
-        from ddbench.progress import LineBars
 
         return LineBars(_line, PROGRESS_EVERY_S)
 
@@ -113,7 +164,6 @@ def _line(msg: str) -> None:
 def _out_dir(path: Optional[Path], *, file: bool = False) -> None:
     """Create an ``--out`` folder (or a ``--out`` file's folder) before any work: one-line exit 2
     when it cannot be created (:func:`ddbench.io.ensure_dir`)."""
-    from ddbench.io import ensure_dir
 
     if path is None:
         return
@@ -128,7 +178,6 @@ def _out_dir(path: Optional[Path], *, file: bool = False) -> None:
 def _remove_empty_outs() -> None:
     """Remove the ``--out`` folders this command created when it failed before writing into them (a
     folder holding only a released run lock counts as empty), deepest first."""
-    from ddbench.io import LOCK_NAME
 
     for q in sorted(set(_STATE.get("created") or []), key=lambda q: len(q.parts), reverse=True):
         try:
@@ -170,14 +219,12 @@ BACKEND_HELP = ("ddpm: native | eager | auto — the compiled sampler and traini
 
 
 def _check_backend(backend: str) -> str:
-    from ddbench.accel.backend import check_choice
 
     return check_choice(backend, "--backend")
 
 
 def _backend_override(model: str, backend: str) -> dict[str, Any]:
     """{"backend": ...} for a model that has one; ``native`` for one that has not is an error."""
-    from ddbench import registry
 
     _check_backend(backend)
     if getattr(registry.models.get(model), "has_backend", False):
@@ -212,9 +259,6 @@ def fly(controller: str = typer.Option("pid", help="ac | smc | rc | l1 | pid | a
         backend: Optional[str] = typer.Option(None, help=BACKEND_HELP),
         as_json: bool = typer.Option(False, "--json")) -> None:
     """Fly one condition and report RMS tracking error, max error, crash, model time and ETE."""
-    from ddbench.eval.closed_loop import fly as run_fly
-    from ddbench.eval.matrix import build_controller
-    from ddbench.eval.validate import check_fly
 
     events = _payload_events(payload_step)
     # the task loader's validation (ddbench.eval.validate): one line naming the option, before any work
@@ -253,11 +297,8 @@ def _fly_model(spec, model: str | None, checkpoint: Path | None, backend: str | 
                adapt: str, adapt_basis: str):
     """The model ``fly`` flies (None without ``--checkpoint``): loaded, checked, on its device, and wrapped for
     online adaptation when ``--adapt`` asks; every bad option is a one-line UserError."""
-    from ddbench.models.checkpoint import load_checkpoint
-    from ddbench.models.online import check_adapt, check_adapt_basis
 
     if model is not None and checkpoint is None:
-        from ddbench import registry
 
         registry.models.get(model)
         raise UserError(f"--model {model} needs --checkpoint DIR (train one with `ddbench train --model {model}`)")
@@ -272,18 +313,15 @@ def _fly_model(spec, model: str | None, checkpoint: Path | None, backend: str | 
         raise UserError("--adapt needs a model to adapt (--checkpoint DIR)")
     if adapt_basis != "output" and adapt == "none":
         raise UserError("--adapt-basis: nothing is adapted; give it with --adapt rls or --adapt kalman")
-    from ddbench.device import resolve_device
 
     if mdl is None:
         if device is not None:
             resolve_device(device, ("cpu", "cuda"))   # a bad --device is an error even without a model
         return None
-    from ddbench.eval.closed_loop import check_flyable, flight_vehicle
 
     check_flyable(mdl)
     mdl.to_device(resolve_device(device, tuple(mdl.devices)))
     if adapt != "none":
-        from ddbench.models.online import OnlineAdaptedModel
 
         mdl = OnlineAdaptedModel(mdl, adapt, 1.0 / spec.rate_hz, flight_vehicle(spec).mass, adapt_basis)
     return mdl
@@ -292,9 +330,6 @@ def _fly_model(spec, model: str | None, checkpoint: Path | None, backend: str | 
 def _save_flights(out: Path, res, setup: dict[str, Any], mdl, backend: str | None, stem: str, seed: int,
                   trials: int) -> list[str]:
     """``fly --out``: provenance.json, then each trial's log (Parquet) and plot (PNG); the files written."""
-    from ddbench.io import write_json
-    from ddbench.provenance import backend_of, provenance
-    from ddbench.report.flight_plot import flight_plot
 
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "provenance.json", provenance(
@@ -331,7 +366,6 @@ def _fly_summary(res, controller: str, mdl, trajectory: str, files: list[str], a
 
 def parse_gains(items: list[str]) -> dict[str, Any]:
     """``--gain NAME=VALUE`` options as controller keywords; VALUE is a TOML value (number, list, string)."""
-    import tomllib
 
     out: dict[str, Any] = {}
     for item in items:
@@ -358,10 +392,8 @@ def data_collect(spec: Optional[Path] = typer.Option(None, help="collect spec TO
                  out: Path = typer.Option(..., help="output folder (one Parquet per flight)"),
                  as_json: bool = typer.Option(False, "--json")) -> None:
     """Fly the PID controller over a spec and write one flight log per flight (resumable)."""
-    from ddbench.data.collect import collect, load_spec, plan
 
     cs = load_spec(spec, preset)
-    from ddbench.eval.validate import check_collect
 
     check_collect(str(spec) if spec is not None else preset, "--spec" if spec is not None else "--preset")
     _out_dir(out)
@@ -401,7 +433,6 @@ def data_import(file: Path = typer.Argument(..., help="ULog, CSV or Parquet flig
 
     The resample rate, the acceleration smoother, the thrust conversion and the target used are printed
     and recorded in each flight's metadata (rate_source, smoother, thrust_source, H_source)."""
-    from ddbench.data.importers import import_log, save_logs
 
     _file_arg(file, f"a {fmt} flight log file")
 
@@ -445,18 +476,15 @@ def data_identify(logs: list[Path] = typer.Argument(..., help="flight logs: raw 
                   as_json: bool = typer.Option(False, "--json")) -> None:
     """Identify the thrust model T(motor commands) by least squares, T_meas = m · b3·(a + g z), and
     report its fit error (RMSE N, R²) beside the thrust the import used."""
-    from ddbench.data.importers.thrust_id import identify
 
     flights = []
     if fmt is not None:
-        from ddbench.data.importers import import_log
 
         for f in logs:
             _file_arg(f, f"a {fmt} flight log file")
             flights += import_log(f, fmt, vehicle=vehicle, mapping=mapping, rate_hz=rate, mass=mass,
                                   smoother=smoother)
     else:
-        from ddbench.data.flightlog import FlightLog, load_logs
 
         if mapping is not None or vehicle is not None or rate is not None or smoother is not None:
             raise UserError("--mapping/--vehicle/--rate/--smoother apply to raw logs: give --format too")
@@ -484,7 +512,6 @@ def data_identify(logs: list[Path] = typer.Argument(..., help="flight logs: raw 
 def data_show(directory: Path = typer.Argument(...), plots: Optional[Path] = typer.Option(None, help="folder for PNGs"),
               as_json: bool = typer.Option(False, "--json")) -> None:
     """Summary table (flights, duration, rates, H statistics) and plots of a flight-log folder."""
-    from ddbench.data.summary import format_summary, show
 
     res = show(directory, plots)
     emit(res, as_json, format_summary(res))
@@ -514,20 +541,17 @@ def train(model: str = typer.Option(..., help="registered model name"),
                                                                       "(ddbench.models.linear_head)"),
           as_json: bool = typer.Option(False, "--json")) -> None:
     """Train a residual model; writes an atomic, resumable checkpoint with provenance and a curve PNG."""
-    from ddbench.train import train_model
 
     overrides = _overrides(set_)
     if backend is not None:
         overrides.update(_backend_override(model, backend))
     out = out or Path("runs") / "models" / f"{model}-{preset}"
-    from ddbench.data.features import FeatureSpec
 
     feats = FeatureSpec.parse(features, history) if (features is not None or history is not None) else None
     _out_dir(out)
     bar: dict[str, Any] = {}
     lines = None
     if not err_console.is_terminal:   # a log file or pipe: a bar would print nothing for minutes
-        from ddbench.progress import LineProgress
 
         lines = LineProgress(f"train {model}", _line, progress_every)
 
@@ -555,7 +579,6 @@ def train(model: str = typer.Option(..., help="registered model name"),
 
 def _overrides(set_: list[str]) -> dict[str, Any]:
     """``--set KEY=VALUE`` pairs, each VALUE read as a TOML value (else kept as a string)."""
-    import tomllib
 
     overrides = {}
     for kv in set_:
@@ -579,9 +602,7 @@ def check_model_cmd(name: str = typer.Argument(..., help="registered model name"
                                                                "(default: yes, except for zero and mean)"),
                     as_json: bool = typer.Option(False, "--json")) -> None:
     """Train only this model on a synthetic data set and run the model contract (exit 1 on a failed check)."""
-    import torch
 
-    from ddbench.testing import check_model
 
     torch.set_num_threads(1)
     report = check_model(name, preset=preset, horizon=horizon, config=_overrides(set_), learns=learns,
@@ -618,13 +639,6 @@ def check_sim_to_real_cmd(
     """Does the sim ranking of controllers carry over to real flights? Kendall τ per condition and pooled
     within conditions with bootstrap CIs, the prediction-model ranking, sim/real ratios of the unexplained
     force F = m̄ g ẑ − H per axis, and a verdict (definitions: ddbench/analysis/sim_to_real.py, docs/sim-to-real.md)."""
-    from ddbench.analysis.sim_to_real import (
-        check_options,
-        compare,
-        fly_from_logs,
-        format_report,
-        write_outputs,
-    )
 
     check_options(by, match, n_boot)
     _check_finished_run(sim_run)
@@ -657,13 +671,11 @@ def eval_prediction(models: list[Path] = typer.Option(..., "--models", help="che
     """Prediction RMSE (N; 3-D norm and per axis x/y/z), energy score, CRPS, 90% coverage and MMD of each
     model on held-out flights, beside the nominal / indi / ridge references, and RMSE per horizon step
     (1, 4, 8, 16, 64). The model column reads ckpt:<folder> for a checkpoint, the name for a reference."""
-    from ddbench.eval.prediction import HORIZON_STEPS, evaluate, summary
 
     _out_dir(out, file=True)
     df = evaluate(models, data, n_samples=samples, seed=seed, references=references, train_data=train_data,
                   log=_log, device=device)
     if out is not None:
-        from ddbench.io import write_text
 
         write_text(out, df.to_csv(index=False))
     summ = summary(df)
@@ -710,16 +722,6 @@ def eval_ladder(out: Path = typer.Option(..., help="folder for ladder.csv, ladde
                 as_json: bool = typer.Option(False, "--json")) -> None:
     """Model-sensitivity ladder: fly each controller with the same-step oracle degraded by known amounts
     and test whether tracking worsens monotonically with prediction error (Kendall τ, slope)."""
-    from ddbench.eval.ladder import (
-        baseline_summary,
-        fly_ladder,
-        ladder_figure,
-        ladder_markdown,
-        ladder_rungs,
-        summarise,
-    )
-    from ddbench.io import write_json, write_text
-    from ddbench.provenance import provenance
 
     rungs = ladder_rungs(_floats(noise, "--noise"), _floats(delays, "--delays"), _floats(shrink, "--shrink"))
     lead_s: Any = lead if lead == "measured" else (_floats(lead, "--lead") or [None])[0]
@@ -730,7 +732,6 @@ def eval_ladder(out: Path = typer.Option(..., help="folder for ladder.csv, ladde
     if not ctrls or not paths:
         raise UserError("--controllers and --trajectories must each name at least one")
     base = [b for b in baselines.split(",") if b.strip()]
-    from ddbench.eval.validate import check_fly
 
     for path in paths:                  # the shared validation of every flight, before anything is written
         for ctrl in ctrls + base:
@@ -771,8 +772,6 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
                                                           "output | features (the model's own last layer)"),
                 as_json: bool = typer.Option(False, "--json")) -> None:
     """Run a task matrix (cells × trials) and print its table."""
-    from ddbench.eval.matrix import run_matrix
-    from ddbench.eval.task import load_task
 
     cfg = load_task(task)
     if trials is not None:
@@ -780,7 +779,6 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
     if train_seeds is not None:
         cfg.train_seeds = list(range(train_seeds))
     if adapt is not None:
-        from ddbench.models.online import check_adapt
 
         check_adapt(adapt, "--adapt")
         for ms in cfg.methods.values():          # recorded with the task (task.json, provenance)
@@ -789,8 +787,6 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
                 if adapt == "none":
                     ms.adapt_basis = "output"
     if adapt_basis is not None:
-        from ddbench.eval.task import check_feature_layer
-        from ddbench.models.online import check_adapt_basis
 
         check_adapt_basis(adapt_basis, "--adapt-basis")
         for meth, ms in cfg.methods.items():
@@ -824,7 +820,6 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
         summ = run_matrix(cfg, out, executor=executor, workers=workers, resume=resume, address=address,
                           cache=cache, log=_log, progress_factory=factory, debug=_STATE["debug"], lockstep=lockstep,
                           threads=threads)
-    from ddbench.report.run_tables import make_tables
 
     tables = make_tables(out, "md")
     summ["tables"] = tables
@@ -847,7 +842,6 @@ def tune(task: str = typer.Argument(..., help="task TOML (or a built-in name)"),
                                                   "gains = \"tuned:DIR/seed-{train_seed}\""),
          as_json: bool = typer.Option(False, "--json")) -> None:
     """Tune a method's controller gains with Optuna on the task's training trajectories (never its test ones)."""
-    from ddbench.tune import tune as run_tune
 
     res = run_tune(task, method, budget, out, seed=seed, flights=flights, cache=cache, log=_log, train_seed=train_seed)
     human = (f"{res['method']} ({res['controller']}): mean training RMSE {res['best_value']:.4f} m "
@@ -864,7 +858,6 @@ def _check_finished_run(directory: Path) -> None:
         return
     n = len([p for p in (directory / "records").glob("*.parquet") if not p.name.startswith(".")])
     if n:
-        from ddbench.eval.task import builtin_tasks
 
         name = None
         try:
@@ -883,7 +876,6 @@ def report_tables(directory: Path = typer.Argument(...), fmt: str = typer.Option
                   as_json: bool = typer.Option(False, "--json")) -> None:
     """Paper-shaped tables: mean ± 95% two-level bootstrap CI, best in bold, paired test vs the reference
     (Holm-corrected), crashes."""
-    from ddbench.report.run_tables import make_tables
 
     if fmt not in ("md", "latex", "csv"):
         raise UserError(f"--format: expected md, latex or csv (got {fmt!r})")
@@ -898,7 +890,6 @@ def report_figures(directory: Path = typer.Argument(...), out: Optional[Path] = 
                                                    help="per-flight tracking plots at most (first replicates first)"),
                    as_json: bool = typer.Option(False, "--json")) -> None:
     """Tracking plots, error over time and per-cell bars (PNG)."""
-    from ddbench.report.figures import make_figures
 
     if max_flights < 0:
         raise UserError(f"--max-flights: expected a count >= 0 (got {max_flights})")
@@ -912,7 +903,6 @@ def report_html(directory: Path = typer.Argument(..., help="run folder (output o
                 out: Optional[Path] = typer.Option(None, "-o", "--out", help="HTML file (default DIRECTORY/report.html)"),
                 as_json: bool = typer.Option(False, "--json")) -> None:
     """One self-contained HTML page: sortable tables with verdicts, a drill-down per cell, provenance."""
-    from ddbench.report.html import write_html
 
     _out_dir(out, file=True)
     path = write_html(directory, out)
@@ -925,8 +915,6 @@ def report_compare(results: Path = typer.Argument(Path("results"), help="folder 
                    out: Optional[Path] = typer.Option(None, help="write the Markdown here as well"),
                    as_json: bool = typer.Option(False, "--json")) -> None:
     """Our Tables I–III and horizon study beside the paper's published figures, with the orderings."""
-    from ddbench.io import write_text
-    from ddbench.report.compare import compare_results
 
     if not results.is_dir():
         raise UserError(f"{results}: no such results folder (run `ddbench reproduce paper` first)")
@@ -942,7 +930,6 @@ def report_benchmarks(bench_json: Path = typer.Argument(..., help="output of `dd
                       out: Path = typer.Option(Path("docs/benchmarks.md"), help="Markdown page to write"),
                       as_json: bool = typer.Option(False, "--json")) -> None:
     """The speed page (docs/benchmarks.md), generated from `bench all --json` with the machine in its header."""
-    from ddbench.report.benchmarks import write_benchmarks
 
     _out_dir(out, file=True)
     p = write_benchmarks(bench_json, out)
@@ -956,7 +943,6 @@ def report_readme(results: Path = typer.Argument(Path("results"), help="results 
                   as_json: bool = typer.Option(False, "--json")) -> None:
     """The results index (RESULTS/README.md) and README's headline, generated from RESULTS between their
     markers (ddbench/report/readme.py)."""
-    from ddbench.report.readme import INDEX_NAME, write_readme
 
     _file_arg(readme, "the README file holding the headline markers")
     index = results / INDEX_NAME
@@ -987,8 +973,6 @@ def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repe
     """Hartigan dip test per path segment and axis of H, combined (Fisher, Stouffer, Tippett), plus
     detrended and aerodynamic-only tests, the test's power and a BIC second opinion; with
     --conditional the marginal and conditional tests of H k steps ahead side by side."""
-    from ddbench.analysis.multimodality import analyse
-    from ddbench.data.flightlog import load_logs
 
     if fmt not in ("md", "latex", "csv"):
         raise UserError(f"--format: expected md, latex or csv (got {fmt!r})")
@@ -1001,8 +985,6 @@ def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repe
     res = analyse(flights, segments=segments, alpha=alpha, seed=seed, conditional=k_list)
     files = []
     if out is not None:
-        from ddbench.analysis.figures import density_figure
-        from ddbench.io import write_text
 
         out.mkdir(parents=True, exist_ok=True)
         files.append(str(write_text(out / "multimodality.md", res.to_markdown())))
@@ -1013,8 +995,6 @@ def multimodality_analysis(logs: Path = typer.Argument(..., help="folder of repe
         for sgm in segs:
             files.append(str(density_figure(flights, sgm, segments, out / f"density-seg{sgm}.png")))
         if models:
-            from ddbench.analysis.figures import segment_model_samples, tsne_figure
-            from ddbench.models.checkpoint import load_checkpoint
 
             loaded = {}
             for ck in models:
@@ -1040,10 +1020,7 @@ def calibrate(targets: Path = typer.Argument(..., help="force-statistics TOML (e
               as_json: bool = typer.Option(False, "--json")) -> None:
     """Fit a task's vehicle drag, still-air offset and fan turbulence to real force statistics (never to a
     tracking result), verify on fresh seeds, and write calibration.json + a figure of simulated vs target."""
-    import tempfile
 
-    from ddbench.eval import calibrate as cal
-    from ddbench.eval.task import builtin_tasks_dir
 
     if not targets.is_file() and (builtin_tasks_dir() / "calibration" / f"{targets}.toml").is_file():
         targets = builtin_tasks_dir() / "calibration" / f"{targets}.toml"
@@ -1071,12 +1048,9 @@ def toy(config: Path = typer.Option(Path("toy"), help="toy experiment TOML, or a
         device: Optional[str] = typer.Option(None, help="cpu | cuda | auto (default auto: a GPU when torch sees one)"),
         as_json: bool = typer.Option(False, "--json")) -> None:
     """The paper's toy 1-D system (Fig. 2): x' = a x + u + d, Gaussian vs Cauchy d; GP, DNN, DDPM."""
-    from ddbench.analysis import toy as toy_mod
-    from ddbench.eval.task import builtin_tasks
 
     if not config.is_file() and str(config) in builtin_tasks(matrix_only=False):
         config = builtin_tasks(matrix_only=False)[str(config)]
-    from ddbench.device import resolve_device
 
     cfg = toy_mod.load_toy_config(config)
     dev = resolve_device(device)
@@ -1099,14 +1073,12 @@ class _BenchCommand(typer.core.TyperCommand):
     scripts, each with its docstring's first line."""
 
     def parse_args(self, ctx, args):
-        from ddbench.benchmarks import SCRIPTS
 
         if args and args[0] in SCRIPTS:
             ctx.meta[_SCRIPT_ARGV], args = list(args[1:]), args[:1]
         return super().parse_args(ctx, args)
 
     def format_help(self, ctx, formatter):
-        from ddbench.benchmarks import SCRIPTS, description
 
         rows = [(name, description(name).replace("``", "")) for name in SCRIPTS]
         title = "Scripts: ddbench bench NAME [ITS ARGS]... (NAME --help: its usage)"
@@ -1115,10 +1087,6 @@ class _BenchCommand(typer.core.TyperCommand):
             with formatter.section(title):
                 formatter.write_dl(rows)
             return
-        from rich.console import Console
-        from rich.markup import escape
-        from rich.panel import Panel
-        from rich.table import Table
 
         super().format_help(ctx, formatter)          # typer prints the usage, docstring, arguments and options
         table = Table(show_header=False, expand=True, box=None, pad_edge=False)
@@ -1141,7 +1109,6 @@ def bench(ctx: typer.Context,
                                   "native | x86-64-v4 | x86-64-v3 | x86-64-v2"),
           as_json: bool = typer.Option(False, "--json")) -> None:
     """Speed figures as ratios against a baseline measured in the same run."""
-    from ddbench import benchmarks
 
     if what in benchmarks.SCRIPTS:
         benchmarks.run_script(what, ctx.meta.get(_SCRIPT_ARGV, []))
@@ -1154,7 +1121,6 @@ def bench(ctx: typer.Context,
 
 
 def _cache_dir(cache: Optional[Path]) -> Path:
-    from ddbench.eval.matrix import default_cache
 
     return cache if cache is not None else default_cache()
 
@@ -1165,7 +1131,6 @@ def cache_export(file: Path = typer.Argument(..., help="the .tar.gz to write"),
                                                                  ".ddbench-cache)"),
                  as_json: bool = typer.Option(False, "--json")) -> None:
     """Write every trained model and collected data set of the cache, with the code hash they need, to FILE."""
-    from ddbench.cache_transfer import export_cache
 
     man = export_cache(_cache_dir(cache), file)
     emit({"file": str(file), **man}, as_json, f"{len(man['entries'])} cache entries -> {file} "
@@ -1178,7 +1143,6 @@ def cache_import(file: Path = typer.Argument(..., help="a file of ddbench cache 
                                                                  ".ddbench-cache)"),
                  as_json: bool = typer.Option(False, "--json")) -> None:
     """Add the entries of FILE the cache lacks (same code hash only; entries already there are kept)."""
-    from ddbench.cache_transfer import import_cache
 
     res = import_cache(file, _cache_dir(cache))
     emit(res, as_json, f"{len(res['added'])} entries added, {len(res['kept'])} already there -> {res['cache']}")
@@ -1190,7 +1154,6 @@ def reproduce_paper(out: Path = typer.Option(Path("results"), help="results fold
                     workers: int = typer.Option(2, min=1), resume: bool = typer.Option(True),
                     as_json: bool = typer.Option(False, "--json")) -> None:
     """Run every paper experiment (Tables I–III, toy, horizon study) and write results/ with provenance."""
-    from ddbench.reproduce import reproduce
 
     _out_dir(out)
     res = reproduce(out, tiny=tiny, workers=workers, resume=resume, log=_log)
@@ -1235,8 +1198,6 @@ def _main(argv: Optional[list[str]] = None) -> None:
     except Exception as err:  # click (vendored by typer) usage errors: one line, exit 2
         if debug:
             raise
-        from ddbench.io import disk_full, is_disk_full
-
         if is_disk_full(err):     # a write outside ddbench.io.atomic_path (which raises DiskFullError itself)
             e = disk_full(getattr(err, "filename", None) or ".", err)
             err_console.print(f"error: {e}", markup=False, highlight=False, soft_wrap=True)
@@ -1252,7 +1213,6 @@ def _main(argv: Optional[list[str]] = None) -> None:
 def _interrupted_note(argv: list[str]) -> str:
     """What an interrupted command kept and how to go on: one line (a command may leave its own in
     ``_STATE["interrupt_note"]``, a callable; eval matrix counts its stored cells)."""
-    import shlex
 
     note = _STATE.get("interrupt_note")
     if callable(note):
@@ -1270,7 +1230,6 @@ def _interrupted_note(argv: list[str]) -> str:
 
 
 def _resume_command(argv: list[str], out: Path) -> str:
-    import shlex
 
     args = [a for a in argv if a != "--debug"]
     if "--out" not in args and not any(a.startswith("--out=") for a in args):

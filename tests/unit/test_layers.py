@@ -41,12 +41,6 @@ DEBTS = Path(__file__).resolve().with_name("layer_debts.toml")
 
 #: third-party packages a function may import (optional extras or heavy, rarely used): nothing else
 FUNCTION_LEVEL_ALLOWED = ("ray", "optuna", "plotly")
-#: modules whose functions may import anything, and why. The CLI is the top layer (nothing imports it, so a
-#: function-level import there hides no cycle and no upward edge; the edges still count above): each
-#: command imports its implementation when it runs, so ``ddbench --help`` takes 0.3 s, not the 5 s of
-#: importing torch, MuJoCo and every command's code (measured session 17), and each spawned worker, which
-#: re-imports the entry module, starts as fast.
-FUNCTION_LEVEL_MODULES = {"ddbench.cli": "commands import their implementation when they run"}
 
 #: layers, lowest first; layers of equal rank may import each other
 RANK: dict[str, int] = {
@@ -365,11 +359,10 @@ def test_layers_ratchet():
 
 
 def test_functions_import_only_the_optional_heavy_dependencies():
-    """Issue 35 item 1: every import stands at module level, except ray, optuna and plotly (and the CLI's
-    commands: :data:`FUNCTION_LEVEL_MODULES`)."""
+    """Issue 35 item 1: every import stands at module level, except ray, optuna and plotly."""
     graph = build_graph()
     hidden = sorted(f"{m}:{line}: {name}" for m, line, name in graph.function_sites
-                    if name.split(".")[0] not in FUNCTION_LEVEL_ALLOWED and m not in FUNCTION_LEVEL_MODULES)
+                    if name.split(".")[0] not in FUNCTION_LEVEL_ALLOWED)
     assert not hidden, ("imports inside functions (move them to module level; only "
                         f"{', '.join(FUNCTION_LEVEL_ALLOWED)} may be imported inside one):\n  " + "\n  ".join(hidden))
 
