@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from patching import patch_everywhere
 
 from ddbench.errors import DiskFullError, UserError
 
@@ -130,7 +131,7 @@ def test_failed_commands_leave_no_empty_out_folder(tmp_path, monkeypatch, capsys
     def refuse(*a, **k):
         raise UserError("refused for the test")
 
-    monkeypatch.setattr(cl, "fly", refuse)
+    patch_everywhere(monkeypatch, cl.fly, refuse)          # the CLI binds it as run_fly
     out = tmp_path / "deep" / "fly-out"
     code, err = run_main(capsys, "fly", "--duration", "1", "--out", str(out))
     assert code == 2 and "refused for the test" in err

@@ -120,7 +120,7 @@ def _alive(pid: int) -> bool:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux-only")
 def test_kill9_of_the_parent_leaves_no_worker_behind(tmp_path):
     task = tmp_path / "task.toml"
-    task.write_text(textwrap.dedent(TASK.replace("duration = 1.0", "duration = 20.0\npayloads = [0.0, 0.1, 0.2, 0.3]")))
+    task.write_text(textwrap.dedent(TASK.replace("duration = 1.0", "duration = 60.0\npayloads = [0.0, 0.1, 0.2, 0.3]")))
     proc = subprocess.Popen([sys.executable, "-m", "ddbench.cli", "eval", "matrix", str(task), "--out",
                              str(tmp_path / "o"), "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60
@@ -131,8 +131,11 @@ def test_kill9_of_the_parent_leaves_no_worker_behind(tmp_path):
             break
         time.sleep(0.1)
     assert len(kids) >= 2, "the pool never started"
-    time.sleep(1.0)                          # workers through their initializer
+    # workers through their start: a spawned worker first re-imports the entry module (the CLI, whose
+    # module-level imports take ~4-5 s on 2 busy cores), then runs its initializer (die_with_parent)
+    time.sleep(8.0)
     kids = _children(proc.pid) | kids
+    assert proc.poll() is None, "the run ended before the kill: nothing was tested"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     t0 = time.time()
