@@ -36,7 +36,7 @@ bench: $(STAMP)
 	$(BIN)/ddbench bench all
 
 reproduce: $(STAMP)
-	$(BIN)/ddbench reproduce paper --out results
+	$(BIN)/ddbench reproduce --budget paper --out results
 
 clean:
 	rm -rf runs .pytest_cache

@@ -45,14 +45,8 @@ from ddbench.errors import UserError
 from ddbench.eval import calibrate as cal
 from ddbench.eval.closed_loop import check_flyable, flight_vehicle
 from ddbench.eval.closed_loop import fly as run_fly
-from ddbench.eval.ladder import (
-    baseline_summary,
-    fly_ladder,
-    ladder_figure,
-    ladder_markdown,
-    ladder_rungs,
-    summarise,
-)
+from ddbench.eval.executors import check_ray_address
+from ddbench.eval.ladder import ladder_rungs, run_ladder
 from ddbench.eval.matrix import build_controller, default_cache, run_matrix
 from ddbench.eval.prediction import HORIZON_STEPS, evaluate, summary
 from ddbench.eval.task import builtin_tasks, builtin_tasks_dir, check_feature_layer, load_task
@@ -69,7 +63,7 @@ from ddbench.report.flight_plot import flight_plot
 from ddbench.report.html import write_html
 from ddbench.report.readme import INDEX_NAME, write_readme
 from ddbench.report.run_tables import make_tables
-from ddbench.reproduce import reproduce
+from ddbench.reproduce import check_reproduce, reproduce
 from ddbench.testing import check_model
 from ddbench.train import train_model
 from ddbench.tune import tune as run_tune
@@ -200,7 +194,6 @@ data_app = typer.Typer(help="Collect, import and inspect flight logs.", no_args_
 eval_app = typer.Typer(help="Evaluate models (prediction) and run task matrices.", no_args_is_help=True)
 report_app = typer.Typer(help="Tables and figures from a results directory.", no_args_is_help=True)
 mm_app = typer.Typer(help="Multimodality of the residual H (paper Appendix A).", no_args_is_help=True)
-reproduce_app = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
 check_app = typer.Typer(help="Contract checks for components (plugins included).", no_args_is_help=True)
 cache_app = typer.Typer(help="Move the artefact cache (trained models, collected data) to another machine.",
                         no_args_is_help=True)
@@ -208,7 +201,6 @@ app.add_typer(data_app, name="data")
 app.add_typer(eval_app, name="eval")
 app.add_typer(report_app, name="report")
 app.add_typer(mm_app, name="multimodality")
-app.add_typer(reproduce_app, name="reproduce")
 app.add_typer(check_app, name="check")
 app.add_typer(cache_app, name="cache")
 
@@ -738,17 +730,8 @@ def eval_ladder(out: Path = typer.Option(..., help="folder for ladder.csv, ladde
             check_fly({"trajectory": path, "speed": speed, "scenario": scenario}, controller=ctrl,
                       has_model=ctrl in ctrls)
     _out_dir(out)
-    df = fly_ladder(ctrls, paths, rungs, speed=speed, trials=trials, seed=seed, oracle=oracle, lead_s=lead_s,
-                    scenario=scenario, baselines=base, progress=_line)
-    summ, refs = summarise(df, seed), baseline_summary(df)
-    config = {"controllers": ctrls, "trajectories": paths, "speed": speed, "trials": trials, "oracle": oracle,
-              "rungs": [{"label": r.label, **r.config} for r in rungs], "lead": lead_s, "scenario": scenario,
-              "baselines": base}
-    write_text(out / "ladder.csv", df.to_csv(index=False))
-    write_json(out / "ladder.json", {"controllers": summ, "baselines": refs, "provenance": provenance(config, seed)})
-    ladder_figure(summ, out / "ladder.png")
-    text = ladder_markdown(summ, refs)
-    write_text(out / "ladder.md", text)
+    summ, refs, text = run_ladder(out, ctrls, paths, rungs, speed=speed, trials=trials, seed=seed, oracle=oracle,
+                                  lead_s=lead_s, scenario=scenario, baselines=base, progress=_line)
     emit({"controllers": summ, "baselines": refs, "out": str(out)}, as_json, text.rstrip("\n"))
 
 
@@ -757,6 +740,8 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
                 out: Optional[Path] = typer.Option(None, help="results folder (default runs/TASK)"),
                 executor: str = typer.Option("local", help="local | ray"),
                 workers: int = typer.Option(2, min=1), address: Optional[str] = typer.Option(None, help="Ray address"),
+                ray_address: Optional[str] = typer.Option(None, "--ray", help="= --executor ray --address ADDRESS: "
+                                                          "trainings and cells on that Ray cluster (HOST:PORT)"),
                 resume: bool = typer.Option(False, help="skip cells already stored"),
                 cache: Optional[Path] = typer.Option(None, help="cache for training data and models"),
                 trials: Optional[int] = typer.Option(None, help="override the task's trials"),
@@ -773,6 +758,10 @@ def eval_matrix(task: str = typer.Argument(..., help="task TOML (or a built-in n
                 as_json: bool = typer.Option(False, "--json")) -> None:
     """Run a task matrix (cells × trials) and print its table."""
 
+    if ray_address is not None:
+        executor, address = "ray", ray_address
+    if executor == "ray" and address is not None:
+        check_ray_address(address, "--ray" if ray_address is not None else "--address")
     cfg = load_task(task)
     if trials is not None:
         cfg.trials = trials
@@ -1148,16 +1137,30 @@ def cache_import(file: Path = typer.Argument(..., help="a file of ddbench cache 
     emit(res, as_json, f"{len(res['added'])} entries added, {len(res['kept'])} already there -> {res['cache']}")
 
 
-@reproduce_app.command("paper")
-def reproduce_paper(out: Path = typer.Option(Path("results"), help="results folder"),
-                    tiny: bool = typer.Option(False, help="a minutes-long smoke version (CI)"),
-                    workers: int = typer.Option(2, min=1), resume: bool = typer.Option(True),
-                    as_json: bool = typer.Option(False, "--json")) -> None:
-    """Run every paper experiment (Tables I–III, toy, horizon study) and write results/ with provenance."""
+@app.command("reproduce")
+def reproduce_cmd(budget: str = typer.Option("paper", help="smoke (minutes, CI) | quick (every table's shape, small "
+                                             "models) | paper (the tasks as written, >= 5 training seeds)"),
+                  out: Path = typer.Option(Path("results"), help="results folder"),
+                  workers: int = typer.Option(2, min=1, help="local processes (ignored with --ray)"),
+                  resume: bool = typer.Option(True, help="skip stages whose outputs match their config"),
+                  ray_address: Optional[str] = typer.Option(None, "--ray", help="run the trainings and cells on the "
+                                                            "Ray cluster at this address (HOST:PORT; docs/usage.md)"),
+                  device: Optional[str] = typer.Option(None, help="where models train: cpu | cuda | auto (default "
+                                                       "auto: a GPU when torch sees one)"),
+                  cache: Optional[Path] = typer.Option(None, help="cache for training data and models"),
+                  plan: bool = typer.Option(False, "--plan", help="print the plan with its estimates and stop"),
+                  as_json: bool = typer.Option(False, "--json")) -> None:
+    """Every table, figure and analysis of the paper and of this benchmark into OUT, last the README's
+    generated sections (claims checked); prints its plan first and records reproduce.json."""
 
-    _out_dir(out)
-    res = reproduce(out, tiny=tiny, workers=workers, resume=resume, log=_log)
+    check_reproduce(budget, ray_address, device)        # before anything is written
+    if not plan:
+        _out_dir(out)
+    res = reproduce(out, budget=budget, workers=workers, resume=resume, log=_log, cache=cache, address=ray_address,
+                    device=device, plan_only=plan)
     emit(res, as_json, "\n".join(f"{k}: {v}" for k, v in res.items() if not isinstance(v, dict)))
+    if res.get("claims", {}).get("ok") is False:
+        raise typer.Exit(1)
 
 
 def main(argv: Optional[list[str]] = None) -> None:

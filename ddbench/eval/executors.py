@@ -11,10 +11,12 @@ the same records.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import multiprocessing as mp
 import os
 import signal
+import socket
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Callable, Iterable, Iterator
@@ -98,20 +100,79 @@ def run_local(jobs: list[dict[str, Any]], workers: int, threads: int = 1, *, wor
             raise
 
 
-def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None, threads: int = 1, *,
-            work: Work) -> Iterator[tuple[str, list[dict[str, Any]]]]:
+#: seconds to wait for a Ray head to accept a TCP connection before calling its address unreachable
+RAY_CONNECT_TIMEOUT_S = 5.0
+
+
+def _ray():
     try:
         import ray
     except ImportError:
         raise UserError("--executor ray needs the ray extra: pip install 'ddbench[ray]'") from None
+    return ray
+
+
+#: ray.init's options here: quiet, no dashboard
+_RAY_KW: dict[str, Any] = {"ignore_reinit_error": True, "logging_level": "ERROR", "log_to_driver": False,
+                           "include_dashboard": False}
+
+
+@contextlib.contextmanager
+def _stderr_to_nowhere():
+    """Point file descriptor 2 at /dev/null for the block (native code's logging included)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def check_ray_address(address: str, what: str = "--ray") -> str:
+    """``address`` if a Ray cluster can be joined there, else a one-line :class:`UserError` (exit 2), before
+    the caller writes anything.
+
+    ``HOST:PORT`` (the GCS address ``ray start --head`` prints), ``ray://HOST:PORT`` (Ray Client) or
+    ``auto``. A refused or timed-out TCP connection (:data:`RAY_CONNECT_TIMEOUT_S`) fails at once; otherwise
+    the cluster is joined and left again (``ray.init`` / ``ray.shutdown``), and its failure (something else
+    answers on that port) becomes the one-line error instead of Ray's traceback."""
+    if address != "auto":
+        hostport = address.split("://", 1)[1] if "://" in address else address
+        host, sep, port = hostport.rpartition(":")
+        if not sep or not host or not port.isdigit():
+            raise UserError(f"{what} {address!r}: expected HOST:PORT of a Ray head (or ray://HOST:PORT, or auto)")
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=RAY_CONNECT_TIMEOUT_S):
+                pass
+        except OSError as err:
+            raise UserError(f"{what} {address}: no Ray cluster answers there ({err.strerror or err}); start one "
+                            "with `ray start --head` or check the address") from None
+    ray = _ray()
+    if ray.is_initialized():
+        return address
+    try:
+        with _stderr_to_nowhere():        # Ray's C++ client logs each retry to fd 2 (a page of lines)
+            ray.init(address=address, **_RAY_KW)
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        raise UserError(f"{what} {address}: could not join a Ray cluster there "
+                        f"({str(err).strip().splitlines()[-1]})") from None
+    ray.shutdown()
+    return address
+
+
+def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None, threads: int = 1, *,
+            work: Work) -> Iterator[tuple[str, list[dict[str, Any]]]]:
+    ray = _ray()
     started = False
     if not ray.is_initialized():
-        kw: dict[str, Any] = {"ignore_reinit_error": True, "logging_level": "ERROR", "log_to_driver": False,
-                              "include_dashboard": False}
         if address:
-            ray.init(address=address, **kw)
+            check_ray_address(address, "--address")
+            ray.init(address=address, **_RAY_KW)
         else:
-            ray.init(num_cpus=max(1, workers), **kw)
+            ray.init(num_cpus=max(1, workers), **_RAY_KW)
         started = True
 
     @ray.remote(num_cpus=threads)

@@ -38,9 +38,10 @@ from ddbench.data.dataset import SequenceDataset
 from ddbench.errors import UserError
 from ddbench.eval.closed_loop import FlightSpec, fly
 from ddbench.eval.matrix import build_controller
-from ddbench.io import save_figure
+from ddbench.io import save_figure, write_json, write_text
 from ddbench.metrics.stats import kendall_tau, unit_bootstrap_ci
 from ddbench.models.reference import DelayedOracleModel, OracleModel
+from ddbench.provenance import provenance
 
 #: τ below this flags a controller model-insensitive
 TAU_MIN = 0.8
@@ -202,6 +203,27 @@ def ladder_figure(summary: dict[str, dict[str, Any]], path: Path) -> None:
     ax.legend(fontsize=7)
     fig.tight_layout()
     save_figure(fig, path, dpi=120)
+
+
+def run_ladder(out: Path, controllers: Sequence[str], trajectories: Sequence[str], rungs: Sequence[Rung], *,
+               speed: float = 0.4, trials: int = 5, seed: int = 0, oracle: str = "oracle",
+               lead_s: float | str = "measured", scenario: str = "nominal", baselines: Sequence[str] = (),
+               progress: Callable[[str], None] = lambda s: None) -> tuple[dict, dict, str]:
+    """:func:`fly_ladder`, then ``OUT/ladder.csv``, ``ladder.json`` (with provenance), ``ladder.png`` and
+    ``ladder.md``; returns (per-controller summaries, baselines, the Markdown)."""
+    out = Path(out)
+    df = fly_ladder(controllers, trajectories, rungs, speed=speed, trials=trials, seed=seed, oracle=oracle,
+                    lead_s=lead_s, scenario=scenario, baselines=baselines, progress=progress)
+    summ, refs = summarise(df, seed), baseline_summary(df)
+    config = {"controllers": list(controllers), "trajectories": list(trajectories), "speed": speed, "trials": trials,
+              "oracle": oracle, "rungs": [{"label": r.label, **r.config} for r in rungs], "lead": lead_s,
+              "scenario": scenario, "baselines": list(baselines)}
+    write_text(out / "ladder.csv", df.to_csv(index=False))
+    write_json(out / "ladder.json", {"controllers": summ, "baselines": refs, "provenance": provenance(config, seed)})
+    ladder_figure(summ, out / "ladder.png")
+    text = ladder_markdown(summ, refs)
+    write_text(out / "ladder.md", text)
+    return summ, refs, text
 
 
 def load_ladder(run_dir: Path) -> dict[str, dict[str, Any]] | None:

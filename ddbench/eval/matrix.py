@@ -46,6 +46,7 @@ from ddbench.data.collect import PRESETS, resolve_spec
 from ddbench.data.collect import collect as run_collect
 from ddbench.data.flightlog import load_logs
 from ddbench.errors import RunFailedError, UserError
+from ddbench.eval.budget import training_minutes
 from ddbench.eval.closed_loop import FlightSpec, flight_vehicle, fly
 from ddbench.eval.executors import _init_worker, stop_pool
 from ddbench.eval.executors import executor as make_executor
@@ -59,6 +60,7 @@ from ddbench.eval.task import (
     method_training_label,
     model_train_seeds,
     training_spec,
+    used_models,
 )
 from ddbench.eval.validate import OPTIONAL_CONDITION_KEYS
 from ddbench.io import atomic_path, data_digest, dir_lock, write_json
@@ -146,7 +148,8 @@ def model_dir(mname: str, cfg: TaskConfig, data_dir: Path, cache: Path, train_se
     return cache / "models" / f"{key['type']}-{key['preset']}-{config_hash(key)}"
 
 
-def _train_cached(key: dict[str, Any], data_dir: str, out: str, threads: int = 1) -> dict[str, Any]:
+def _train_cached(key: dict[str, Any], data_dir: str, out: str, threads: int = 1,
+                  device: str | None = None) -> dict[str, Any]:
     """Train one model into its cache folder; ``resume=True`` continues an interrupted training
     (the folder is keyed by the whole config, so its train-state belongs to this very model)."""
 
@@ -160,13 +163,8 @@ def _train_cached(key: dict[str, Any], data_dir: str, out: str, threads: int = 1
                     "checkpoint": str(out), "reused": True}
         res = train_model(key["type"], data_dir, key["preset"], out=out, seed=key["seed"], horizon=key["horizon"],
                           config=key["config"], resume=True, threads=threads,
-                          linear_head=key.get("linear_head", False))
+                          linear_head=key.get("linear_head", False), device=device)
     return {**res, "wall_s": time.perf_counter() - t0}
-
-
-def used_models(cfg: TaskConfig) -> list[str]:
-    """The task's models that some method flies (a listed but unused model is not trained)."""
-    return [m for m in cfg.models if any(ms.model == m for ms in cfg.methods.values())]
 
 
 def model_seed(mname: str, cfg: TaskConfig, train_seed: int) -> int:
@@ -221,16 +219,23 @@ class TrainJob:
 
 
 def _est_minutes(j: TrainJob) -> float:
-    """Rough cpu-preset training minutes on one core (measured: GPT 15, DDPM 11 at horizon 16 and
-    21 at horizon 64, GP and SN-DNN < 1) — only used to start the longest trainings first."""
-    h = int(j.key.get("horizon") or 16)
-    return {"gpt": 15.0, "ddpm": 11.0 * (h / 16) ** 0.5}.get(j.key["type"], 0.5)
+    """Rough one-core training minutes (:func:`ddbench.eval.budget.training_minutes`) — used to start the
+    longest trainings first."""
+    return training_minutes(j.key["type"], j.key["preset"], int(j.key.get("horizon") or 16))
 
 
-def train_missing(jobs: list[TrainJob], log: Log, workers: int = 1) -> None:
+def train_work(job: dict[str, Any]) -> tuple[str, list[dict[str, Any]]]:
+    """One training as an executor job (``{"id", "key", "data_dir", "out", "device"}``): for Ray."""
+    return job["id"], [_train_cached(job["key"], job["data_dir"], job["out"], device=job.get("device"))]
+
+
+def train_missing(jobs: list[TrainJob], log: Log, workers: int = 1, *, device: str | None = None,
+                  run: Callable | None = None) -> None:
     """Train every job whose checkpoint folder is missing — in parallel on up to ``workers``
     spawned processes (one torch thread each), the slowest presets first; one job, or one worker,
-    trains in this process. Jobs with the same folder are trained once."""
+    trains in this process. Jobs with the same folder are trained once. ``device``: cpu | cuda | auto
+    (None: auto, :func:`ddbench.device.resolve_device`). ``run``: an executor of :func:`train_work` jobs
+    (``ddbench.eval.executors.executor(..., work=train_work)``, e.g. a Ray cluster) instead of the pool."""
     todo, seen = [], set()
     for j in jobs:
         if j.out not in seen and not (j.out / "model.json").is_file():
@@ -245,16 +250,22 @@ def train_missing(jobs: list[TrainJob], log: Log, workers: int = 1) -> None:
             return
         log(f"trained {j.label} ({j.key['preset']}) in {res['wall_s']:.1f} s: val RMSE {res['val_rmse_n']:.3f} N")
 
+    slow_first = sorted(todo, key=_est_minutes, reverse=True)
+    if run is not None:
+        by_id = {str(j.out): j for j in slow_first}
+        for jid, (res,) in run([{"id": str(j.out), "key": j.key, "data_dir": str(j.data_dir), "out": str(j.out),
+                                 "device": device} for j in slow_first]):
+            done(by_id[jid], res)
+        return
     if workers <= 1 or len(todo) == 1:
         threads = torch.get_num_threads()
         for j in todo:
-            done(j, _train_cached(j.key, str(j.data_dir), str(j.out), threads=threads))
+            done(j, _train_cached(j.key, str(j.data_dir), str(j.out), threads=threads, device=device))
         return
 
-    slow_first = sorted(todo, key=_est_minutes, reverse=True)
     with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=mp.get_context("spawn"),
                              initializer=_init_worker, initargs=(1, os.getpid())) as pool:
-        futs = {pool.submit(_train_cached, j.key, str(j.data_dir), str(j.out)): j for j in slow_first}
+        futs = {pool.submit(_train_cached, j.key, str(j.data_dir), str(j.out), device=device): j for j in slow_first}
         try:
             for f in as_completed(futs):
                 done(futs[f], f.result())
@@ -357,16 +368,19 @@ def _record_invocation(out: Path, entry: dict[str, Any]) -> list[dict[str, Any]]
 
 
 def _record_training(out: Path, jobs_t: list[TrainJob]) -> None:
-    """``RUN/training.json``: each trained model's training wall time and validation RMSE, read from
-    its cache entry's ``fit.json`` (the time it took when it was trained, in whichever invocation)."""
+    """``RUN/training.json``: each trained model's training wall time, validation RMSE and device, read
+    from its cache entry's ``fit.json`` and ``model.json`` (the time it took when it was trained, in
+    whichever invocation; the device it trained on)."""
 
     rows = []
     for j in jobs_t:
-        fit = j.out / "fit.json"
+        fit, meta = j.out / "fit.json", j.out / "model.json"
         if fit.is_file():
             f = json.loads(fit.read_text())
+            device = json.loads(meta.read_text()).get("device") if meta.is_file() else None
             rows.append({"model": j.model, "train_seed": j.train_seed, "cache_entry": f"models/{j.out.name}",
-                         "training_wall_s": round(float(f.get("wall_s", 0.0)), 1), "val_rmse_n": f.get("val_rmse")})
+                         "training_wall_s": round(float(f.get("wall_s", 0.0)), 1), "val_rmse_n": f.get("val_rmse"),
+                         "device": device})
     total = round(sum(r["training_wall_s"] for r in rows), 1)
     write_json(out / "training.json", {"training_wall_s_total": total, "trainings": rows})
 
@@ -483,8 +497,10 @@ def _cell_jobs(cfg: TaskConfig, ckpts: dict, data_dir, data_dirs: dict, out: Pat
 def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str = "local", workers: int = 2,
                 resume: bool = False, address: str | None = None, cache: str | Path | None = None,
                 log: Log = lambda s: None, progress_factory=None, debug: bool = False,
-                lockstep: bool = True, threads: int = 1) -> dict[str, Any]:
-    """``threads``: torch threads of each worker (1: oversubscribed threads were measured 13x slower)."""
+                lockstep: bool = True, threads: int = 1, device: str | None = None) -> dict[str, Any]:
+    """``threads``: torch threads of each worker (1: oversubscribed threads were measured 13x slower).
+    ``executor`` "ray": the trainings, prediction scores and cells all run on the Ray cluster at ``address``
+    (a shared filesystem holds ``out`` and ``cache``); ``device``: where the models train (cpu | cuda | auto)."""
 
     cfg = task if isinstance(task, TaskConfig) else load_task(task)
     lockstep = lockstep and cfg.lockstep
@@ -507,7 +523,8 @@ def _run_matrix(task: str | Path | TaskConfig, out: str | Path, *, executor: str
     data_dir = ensure_data(cfg.training.collect, cfg.training.dataset, cache, log, cfg.rate_hz) if cfg.models else None
     data_dirs = training_data_dirs(cfg, cache, log) if data_dir is not None else {}
     jobs_t = train_jobs(cfg, data_dir, cache, data_dirs) if data_dir is not None else []
-    train_missing(jobs_t, log, workers=workers if executor == "local" else 1)
+    train_missing(jobs_t, log, workers=workers, device=device,
+                  run=make_executor(executor, workers, address, threads, work=train_work) if executor != "local" else None)
     if jobs_t:
         _record_training(out, jobs_t)
     ckpts = {(j.model, j.train_seed): j.out for j in jobs_t}

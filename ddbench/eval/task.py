@@ -464,6 +464,11 @@ def cells(cfg: TaskConfig) -> list[dict[str, Any]]:
     return out
 
 
+def used_models(cfg: TaskConfig) -> list[str]:
+    """The task's models that some method flies (a listed but unused model is not trained)."""
+    return [m for m in cfg.models if any(ms.model == m for ms in cfg.methods.values())]
+
+
 def model_train_seeds(mname: str, cfg: TaskConfig) -> list[int]:
     """The training seeds model ``mname`` is trained with: every ``cfg.train_seeds`` entry for a model
     whose fit depends on its seed, only the first for a deterministic one (the references)."""

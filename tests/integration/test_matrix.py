@@ -1,4 +1,4 @@
-"""Task matrix: validation errors, kill -9 + --resume equals an uninterrupted run, Ray == local."""
+"""Task matrix: validation errors, kill -9 + --resume equals an uninterrupted run, a 2-node Ray cluster == local."""
 
 from __future__ import annotations
 
@@ -117,15 +117,79 @@ def test_rerun_without_resume_refuses_and_keeps_results(tmp_path):
     assert (out / "records.parquet").read_bytes() == before
 
 
-def test_ray_equals_local(tmp_path):
+RAY_TASK = """
+name = "ray-cluster"
+table = "generic"
+reference_method = "GP-AC"
+trials = 1
+seed = 5
+train_seeds = 2
+save_flights = 0
+[training]
+collect = "quick-train"
+horizon = 16
+[models.gp]
+preset = "tiny"
+[models.ridge]
+[methods]
+"GP-AC" = { controller = "ac", model = "gp" }
+"Ridge-AC" = { controller = "ac", model = "ridge" }
+"PID" = { controller = "pid" }
+[prediction]
+collect = "quick-train"
+[[matrix]]
+trajectories = ["hover"]
+duration = 2.0
+winds = ["breeze"]
+"""
+
+
+def test_a_two_node_ray_cluster_trains_and_flies_what_a_local_run_does(tmp_path):
+    """`eval matrix --ray ADDRESS` on a local 2-node cluster (ray.cluster_utils.Cluster), from an empty
+    cache of its own, so the trainings, the prediction scores and the cells all run on the cluster: its
+    records and prediction table equal a local 2-worker run's."""
     pytest.importorskip("ray")
-    task = write_task(tmp_path, TINY_TASK.replace("trials = 2", "trials = 1"))
+    from ray.cluster_utils import Cluster
+
+    task = write_task(tmp_path, RAY_TASK)
     a, b = tmp_path / "local", tmp_path / "ray"
-    assert cli("eval", "matrix", str(task), "--out", str(a), "--workers", "2").returncode == 0
-    r = cli("eval", "matrix", str(task), "--out", str(b), "--executor", "ray", "--workers", "2")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    r = cli("eval", "matrix", str(task), "--out", str(a), "--workers", "2",
+            env={**env, "DDBENCH_CACHE": str(tmp_path / "cache-local")})
     assert r.returncode == 0, r.stderr
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    try:
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        r = cli("eval", "matrix", str(task), "--out", str(b), "--ray", cluster.address,
+                env={**env, "DDBENCH_CACHE": str(tmp_path / "cache-ray")})
+    finally:
+        cluster.shutdown()
+    assert r.returncode == 0, r.stderr
+    assert "trained" in r.stderr and list((tmp_path / "cache-ray" / "models").iterdir())
     pd.testing.assert_frame_equal(comparable(pd.read_parquet(a / "records.parquet")),
                                   comparable(pd.read_parquet(b / "records.parquet")))
+    pa, pb = (pd.read_parquet(d / "prediction.parquet").drop(columns=["checkpoint"], errors="ignore") for d in (a, b))
+    pd.testing.assert_frame_equal(pa, pb)
+    assert json.loads((b / "provenance.json").read_text())["config"]["name"] == "ray-cluster"
+
+
+def test_an_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path):
+    pytest.importorskip("ray")
+    import socket
+
+    with socket.socket() as s:                 # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    task = write_task(tmp_path, TINY_TASK)
+    for args in (["eval", "matrix", str(task), "--out", str(tmp_path / "o")],
+                 ["reproduce", "--budget", "smoke", "--out", str(tmp_path / "o")]):
+        r = cli(*args, "--ray", f"127.0.0.1:{port}")
+        assert r.returncode == 2, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "no Ray cluster answers there" in r.stderr
+        assert not (tmp_path / "o").exists()
+    r = cli("eval", "matrix", str(task), "--ray", "not-an-address")
+    assert r.returncode == 2 and "expected HOST:PORT" in r.stderr
 
 
 def test_task_lockstep_false_flies_one_by_one_with_the_same_results(tmp_path):

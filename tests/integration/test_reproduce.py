@@ -1,7 +1,7 @@
-"""`ddbench reproduce paper --tiny`: the whole reproduction pipeline runs end to end (CI smoke test).
+"""`ddbench reproduce --budget smoke`: the whole reproduction pipeline runs end to end (CI smoke test).
 
-The full run (`make reproduce`, hours) writes the committed `results/`; this checks that the
-command exists and that every kind of file it publishes is produced and well-formed.
+The paper budget (`make reproduce`, hours) writes the committed `results/`; this checks that the
+command exists, prints its plan, and that every kind of file it publishes is produced and well-formed.
 """
 
 from __future__ import annotations
@@ -19,15 +19,31 @@ import pytest
 def test_reproduce_tiny_writes_every_result_file(tmp_path):
     out = tmp_path / "results"
     env = {**os.environ, "DDBENCH_CACHE": str(tmp_path / "cache")}
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "reproduce", "paper", "--tiny", "--out", str(out),
+    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "reproduce", "--budget", "smoke", "--out", str(out),
                         "--json"], capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(r.stdout)
-    assert res["tiny"] is True and set(res["stages_s"]) == {
-        "training", "paper-sim", "paper-adaptation", "hover-horizon", "linear-head", "ablations", "gp-stability",
-        "hidden-state", "agile", "tune", "tuned-gains", "multimodality", "toy", "toy-ddpm-only"}
-    prov = json.loads((out / "provenance.json").read_text())
-    assert {"git_revision", "versions", "seed", "config"} <= set(prov)
+    stages = {"data", "training", "calibration", "ladder", "ladder-lead-measured", "ladder-lead-0", "paper-sim",
+              "paper-adaptation", "hover-horizon", "linear-head", "ablations", "gp-stability", "hidden-state", "agile",
+              "wind-tunnel", "tune", "tuned-gains", "multimodality", "toy", "toy-ddpm-only", "comparison"}
+    assert res["budget"] == "smoke" and set(res["stages"]) == stages
+    # the plan, with an estimate per stage, comes before the first stage runs
+    plan_at, first_at = r.stderr.index("plan: budget smoke"), r.stderr.index("[1/")
+    assert plan_at < first_at and all(f"  {s} " in r.stderr[plan_at:first_at] for s in stages - {"data"})
+    record = json.loads((out / "reproduce.json").read_text())
+    assert {"git_revision", "versions", "machine", "config"} <= set(record) and record["budget"] == "smoke"
+    assert all(v["wall_s"] >= 0 for v in record["stages"].values())
+    assert all(v["estimate_s"] > 0 for k, v in record["stages"].items() if k not in ("data", "training"))
+    assert record["claims"] == {"checked": False}        # not the repository's results/: README untouched
+    calib = json.loads((out / "wind-tunnel" / "calibration.json").read_text())
+    assert calib["checks"] and (out / "wind-tunnel" / "calibration.png").is_file()
+    for lad in ("paper-sim", "ladder/lead-measured", "ladder/lead-0"):   # the ladders, and the lead ablation
+        ladder = json.loads((out / lad / "ladder.json").read_text())
+        assert ladder["controllers"]["ac"]["verdict"] in ("model-sensitive", "model-insensitive")
+    # paper-sim's tables read its ladder: a model-insensitive AC ranks no model in a tracking column
+    flagged = "flagged model-insensitive by the ladder" in (out / "paper-sim" / "tables" / "verdict.md").read_text()
+    sens = json.loads((out / "paper-sim" / "ladder.json").read_text())["controllers"]["ac"]["verdict"]
+    assert flagged == (sens == "model-insensitive")
     for task, table in (("paper-sim", "table-I"), ("paper-adaptation", "table-II")):
         d = out / task
         for ext in ("md", "tex", "csv"):
@@ -77,7 +93,7 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     commands = (out / "COMMANDS.md").read_text()
-    assert "ddbench reproduce paper" in commands and "ddbench eval matrix paper-sim " in commands
+    assert "ddbench reproduce --budget smoke" in commands and "ddbench eval matrix paper-sim " in commands
 
     # resume: a rerun skips every stage whose outputs match its config; a stage whose output was lost
     # (here linear-head's tracking table) runs again, alone — its matrix resumes with every cell done —
@@ -86,11 +102,13 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     lost = out / "linear-head" / "tables" / "tracking.md"
     lost_text = lost.read_bytes()
     lost.unlink()
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "reproduce", "paper", "--tiny", "--out", str(out),
+    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "reproduce", "--budget", "smoke", "--out", str(out),
                         "--json"], capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     res2 = json.loads(r.stdout)
-    assert set(res2["skipped"]) == set(res["stages_s"]) - {"training", "linear-head"}
+    assert set(res2["skipped"]) == stages - {"data", "training", "linear-head", "comparison"}
+    assert "linear-head" in r.stderr[:r.stderr.index("[1/")] and "  paper-sim" in r.stderr     # the plan says which
+    assert [ln for ln in r.stderr.splitlines() if ln.strip().startswith("paper-sim ")][0].split()[-1] == "done"
     assert lost.read_bytes() == lost_text and (out / "paper-sim" / "tables" / "table-I.md").read_bytes() == table_i
     for k in ("paper-sim", "paper-adaptation", "multimodality"):
-        assert res2["stages_s"][k] == res["stages_s"][k]
+        assert res2["stages"][k]["wall_s"] == res["stages"][k]["wall_s"]
