@@ -68,7 +68,7 @@ from ddbench.eval.budget import (
     estimate_training_s,
     flight_wall_s,
 )
-from ddbench.eval.executors import check_ray_address
+from ddbench.eval.executors import check_ray_address, ray_session
 from ddbench.eval.executors import executor as make_executor
 from ddbench.eval.ladder import ladder_rungs, run_ladder
 from ddbench.eval.matrix import (
@@ -159,7 +159,12 @@ def reproduce(out: str | Path = "results", *, budget: str = "paper", workers: in
     the trainings and cells (:mod:`ddbench.eval.executors`); ``device``: where the models train;
     ``plan_only``: print the plan and return it without running anything."""
     device = check_reproduce(budget, address, device)
-    out = Path(out)
+    with ray_session("ray" if address else "local", workers, address):     # one connection for the whole run
+        return _reproduce(Path(out), budget, workers, resume, log, cache, address, device, plan_only)
+
+
+def _reproduce(out: Path, budget: str, workers: int, resume: bool, log, cache, address: str | None,
+               device: str | None, plan_only: bool) -> dict[str, Any]:
     cache = Path(cache) if cache is not None else default_cache()
     executor = "ray" if address else "local"
     cfgs = {name: budget_task(load_task(name), budget) for name in TASKS}
@@ -273,12 +278,15 @@ def _calibration_stage(out: Path, budget: str, workers: int, log) -> Stage:
     ones pasted into the vehicle file; tests/integration/test_calibration.py checks they agree)."""
     path = builtin_tasks_dir() / "calibration" / "wind-tunnel.toml"
     tg = cal.load_targets(path)
-    if budget == "smoke":
-        tg = tg.model_copy(update={"rounds": 1, "seeds": tg.seeds[:1], "verify_seeds": tg.verify_seeds[:1]})
+    if budget == "smoke":     # two streams, one round, one seed: the pipeline, not the fit
+        tg = tg.model_copy(update={"rounds": 1, "seeds": tg.seeds[:1], "verify_seeds": tg.verify_seeds[:1],
+                                   "steady": tg.steady[:2], "modulated": None})
     elif budget == "quick":
         tg = tg.model_copy(update={"rounds": 1})
     d = out / "wind-tunnel"
-    share = (tg.rounds * len(tg.seeds) + len(tg.verify_seeds)) / (2 * 2 + 3)
+    # flights scale with rounds x seeds (the fit) + verify seeds, times the streams (5 in the paper's file)
+    streams = len(tg.steady) + (tg.modulated is not None)
+    share = (tg.rounds * len(tg.seeds) + len(tg.verify_seeds)) / (2 * 2 + 3) * streams / 5
 
     def run():
         with tempfile.TemporaryDirectory(prefix="ddbench-calibrate-") as tmp:

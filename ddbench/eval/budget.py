@@ -129,6 +129,9 @@ def smoke_task(cfg: TaskConfig) -> TaskConfig:
             b.duration = 4.0
     if cfg.prediction is not None:
         cfg.prediction.collect = "quick-train"
+    for spec in cfg.define.trajectory.values():      # a task's own looping path flies one loop
+        if "loops" in spec:
+            spec["loops"] = 1
     for ts in cfg.training_sets.values():
         ts.horizon = min(ts.horizon, 16)
     if cfg.training.horizon > 16:

@@ -132,63 +132,76 @@ def _stderr_to_nowhere():
 
 
 def check_ray_address(address: str, what: str = "--ray") -> str:
-    """``address`` if a Ray cluster can be joined there, else a one-line :class:`UserError` (exit 2), before
-    the caller writes anything.
+    """``address`` if it names a Ray head that accepts a connection, else a one-line :class:`UserError`
+    (exit 2), before the caller writes anything.
 
     ``HOST:PORT`` (the GCS address ``ray start --head`` prints), ``ray://HOST:PORT`` (Ray Client) or
-    ``auto``. A refused or timed-out TCP connection (:data:`RAY_CONNECT_TIMEOUT_S`) fails at once; otherwise
-    the cluster is joined and left again (``ray.init`` / ``ray.shutdown``), and its failure (something else
-    answers on that port) becomes the one-line error instead of Ray's traceback."""
-    if address != "auto":
-        hostport = address.split("://", 1)[1] if "://" in address else address
-        host, sep, port = hostport.rpartition(":")
-        if not sep or not host or not port.isdigit():
-            raise UserError(f"{what} {address!r}: expected HOST:PORT of a Ray head (or ray://HOST:PORT, or auto)")
-        try:
-            with socket.create_connection((host.strip("[]"), int(port)), timeout=RAY_CONNECT_TIMEOUT_S):
-                pass
-        except OSError as err:
-            raise UserError(f"{what} {address}: no Ray cluster answers there ({err.strerror or err}); start one "
-                            "with `ray start --head` or check the address") from None
+    ``auto`` (left to :func:`ray_session`). A refused or timed-out TCP connection
+    (:data:`RAY_CONNECT_TIMEOUT_S`) fails here at once, because ``ray.init`` on a dead address retries for
+    about a minute and then fails with a traceback; joining the cluster is :func:`ray_session`'s."""
+    if address == "auto":
+        return address
+    hostport = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise UserError(f"{what} {address!r}: expected HOST:PORT of a Ray head (or ray://HOST:PORT, or auto)")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=RAY_CONNECT_TIMEOUT_S):
+            pass
+    except OSError as err:
+        raise UserError(f"{what} {address}: no Ray cluster answers there ({err.strerror or err}); start one "
+                        "with `ray start --head` or check the address") from None
+    return address
+
+
+@contextlib.contextmanager
+def ray_session(executor_name: str, workers: int, address: str | None = None, what: str = "--ray"):
+    """The block runs connected to Ray when ``executor_name`` is "ray": the cluster at ``address``, else a
+    local one of ``workers`` CPUs; one connection for the whole block, so every training, scoring and
+    cell job of a run shares the cluster's worker processes (each new connection would start them and
+    re-import the package again). Already connected, or another executor: nothing to do. A failure to
+    join (something else answers at the address) is a one-line :class:`UserError`, Ray's page of retry
+    logging silenced."""
+    if executor_name != "ray":
+        yield
+        return
     ray = _ray()
     if ray.is_initialized():
-        return address
+        yield
+        return
+    if address:
+        check_ray_address(address, what)
+        try:
+            with _stderr_to_nowhere():        # Ray's C++ client logs each retry to fd 2 (a page of lines)
+                ray.init(address=address, **_RAY_KW)
+        except (ConnectionError, RuntimeError, ValueError) as err:
+            raise UserError(f"{what} {address}: could not join a Ray cluster there "
+                            f"({str(err).strip().splitlines()[-1]})") from None
+    else:
+        ray.init(num_cpus=max(1, workers), **_RAY_KW)
     try:
-        with _stderr_to_nowhere():        # Ray's C++ client logs each retry to fd 2 (a page of lines)
-            ray.init(address=address, **_RAY_KW)
-    except (ConnectionError, RuntimeError, ValueError) as err:
-        raise UserError(f"{what} {address}: could not join a Ray cluster there "
-                        f"({str(err).strip().splitlines()[-1]})") from None
-    ray.shutdown()
-    return address
+        yield
+    finally:
+        ray.shutdown()
 
 
 def run_ray(jobs: list[dict[str, Any]], workers: int, address: str | None = None, threads: int = 1, *,
             work: Work) -> Iterator[tuple[str, list[dict[str, Any]]]]:
+    """``work`` on each job as a Ray task of ``threads`` CPUs, inside :func:`ray_session` (the caller's
+    session when it holds one)."""
     ray = _ray()
-    started = False
-    if not ray.is_initialized():
-        if address:
-            check_ray_address(address, "--address")
-            ray.init(address=address, **_RAY_KW)
-        else:
-            ray.init(num_cpus=max(1, workers), **_RAY_KW)
-        started = True
+    with ray_session("ray", workers, address, "--address"):
 
-    @ray.remote(num_cpus=threads)
-    def remote(job):
-        _init_worker(threads)
-        return work(job)
+        @ray.remote(num_cpus=threads)
+        def remote(job):
+            _init_worker(threads)
+            return work(job)
 
-    try:
         pending = [remote.remote(j) for j in jobs]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for d in done:
                 yield ray.get(d)
-    finally:
-        if started:
-            ray.shutdown()
 
 
 def executor(name: str, workers: int, address: str | None = None, threads: int = 1, *, work: Work

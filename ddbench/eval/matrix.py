@@ -48,7 +48,7 @@ from ddbench.data.flightlog import load_logs
 from ddbench.errors import RunFailedError, UserError
 from ddbench.eval.budget import training_minutes
 from ddbench.eval.closed_loop import FlightSpec, flight_vehicle, fly
-from ddbench.eval.executors import _init_worker, stop_pool
+from ddbench.eval.executors import _init_worker, ray_session, stop_pool
 from ddbench.eval.executors import executor as make_executor
 from ddbench.eval.prediction import evaluate_model
 from ddbench.eval.store import ResultStore
@@ -417,7 +417,9 @@ def run_matrix(task: str | Path | TaskConfig, out: str | Path, **kw: Any) -> dic
     locked = getattr(ResultStore, "locked", None)       # a stand-in store (a test's dry run) has no lock
     resume = bool(kw.get("resume", False))
     log = kw.get("log") or (lambda m: print(m, file=sys.stderr))
-    with locked(out, wait=resume, log=log) if locked is not None else contextlib.nullcontext():
+    # joined before the lock is taken: an address nothing Ray answers at fails before anything is written
+    with ray_session(kw.get("executor", "local"), kw.get("workers", 2), kw.get("address")), \
+            locked(out, wait=resume, log=log) if locked is not None else contextlib.nullcontext():
         return _run_matrix(task, out, **kw)
 
 
