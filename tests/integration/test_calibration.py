@@ -8,12 +8,11 @@ vehicle file and task hold exactly those values (one definition, pasted from the
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from clirun import run_in_process
 
 from ddbench.eval import calibrate as cal
 
@@ -83,7 +82,6 @@ def test_the_calibration_reproduces_itself(tmp_path):
 def test_a_bad_targets_file_is_one_line_exit_2(tmp_path):
     bad = tmp_path / "t.toml"
     bad.write_text(TARGETS.read_text().replace('wind = "tunnel-4.2"', 'wind = "tunnel-4"'))
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "calibrate", str(bad), "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True)
+    r = run_in_process("calibrate", str(bad), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "tunnel-4" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not (tmp_path / "o").exists()

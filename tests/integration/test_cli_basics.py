@@ -4,9 +4,11 @@ import json
 import subprocess
 import sys
 
+from clirun import run_in_process
+
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "ddbench.cli", *args], capture_output=True, text=True)
+    return run_in_process(*args)
 
 
 def test_list_json_is_one_object():

@@ -12,14 +12,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from clirun import run_in_process
 
 from ddbench import registry
 from ddbench.data.flightlog import FlightLog, list_logs
 from ddbench.models.simple import ZeroModel
 
 
-def cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "ddbench.cli", *args], capture_output=True, text=True, **kw)
+def cli(*args):
+    return run_in_process(*args)
 
 
 def test_fly_pid_hover_json_and_files(tmp_path):

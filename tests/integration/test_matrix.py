@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from clirun import run_in_process
 
 TIMING = ["model_ms", "ete", "versions", "git_revision"]
 
@@ -35,7 +36,10 @@ winds = ["none", "breeze"]
 
 
 def cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "ddbench.cli", *args], capture_output=True, text=True, **kw)
+    """``ddbench ARGS`` in this process; with ``env`` (read at start-up) in a subprocess of its own."""
+    if kw:
+        return subprocess.run([sys.executable, "-m", "ddbench.cli", *args], capture_output=True, text=True, **kw)
+    return run_in_process(*args)
 
 
 def write_task(tmp_path: Path, text: str, name="task.toml") -> Path:

@@ -8,12 +8,11 @@ the DDPM through its linear head).
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import textwrap
 
 import numpy as np
 import pytest
+from clirun import run_in_process
 
 from ddbench import registry
 from ddbench.control.pid import PIDController
@@ -117,8 +116,8 @@ def test_features_on_a_model_without_a_feature_layer_is_one_line(tmp_path):
     with pytest.raises(ConfigError, match=r"methods\.A\.adapt_basis: nothing is adapted"):
         load_task(task)
     task.write_text(textwrap.dedent(body.format(method='adapt = "rls", adapt_basis = "features"')))
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "eval", "matrix", str(task), "--out",
-                        str(tmp_path / "o")], capture_output=True, text=True)
+    r = run_in_process("eval", "matrix", str(task), "--out",
+                        str(tmp_path / "o"))
     assert r.returncode == 2 and "methods.A.adapt_basis" in r.stderr and "exposes no feature layer" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
 
@@ -135,9 +134,9 @@ def test_the_adapter_restarts_with_each_flight(still_air_ridge):
 def test_bad_adaptation_input_is_one_line(tmp_path):
     with pytest.raises(UserError, match="unknown gain"):
         LastLayerAdapter("rls", 1, np.zeros((4, 3)), 0.02, bogus=1.0)
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "fly", "--adapt", "lms"], capture_output=True, text=True)
+    r = run_in_process("fly", "--adapt", "lms")
     assert r.returncode == 2 and "--adapt" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "fly", "--adapt", "rls"], capture_output=True, text=True)
+    r = run_in_process("fly", "--adapt", "rls")
     assert r.returncode == 2 and "needs a model" in r.stderr
     task = tmp_path / "t.toml"
     task.write_text(textwrap.dedent("""
@@ -149,8 +148,7 @@ def test_bad_adaptation_input_is_one_line(tmp_path):
         [[matrix]]
         trajectories = ["hover"]
         """))
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "eval", "matrix", str(task), "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True)
+    r = run_in_process("eval", "matrix", str(task), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "methods.A.adapt" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
@@ -172,8 +170,8 @@ def test_eval_matrix_adapt_overrides_every_model_method(tmp_path):
         trajectories = ["hover"]
         duration = 3.0
         """))
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "eval", "matrix", str(task), "--adapt", "kalman",
-                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    r = run_in_process("eval", "matrix", str(task), "--adapt", "kalman",
+                        "--out", str(tmp_path / "o"))
     assert r.returncode == 0, r.stderr
     import json
 

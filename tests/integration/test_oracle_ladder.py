@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
+from clirun import run_in_process
 
 from ddbench import registry
 from ddbench.control.lag import direction_lag
@@ -128,8 +129,8 @@ def test_ladder_rungs_reject_bad_levels():
                                         (["--speed", "nan"], "--speed"),
                                         (["--controllers", "acx"], "acx")])
 def test_ladder_cli_bad_input_is_one_line(tmp_path, args, want):
-    res = subprocess.run([sys.executable, "-m", "ddbench.cli", "eval", "ladder", "--out", str(tmp_path / "l"),
-                          "--trials", "2", *args], capture_output=True, text=True)
+    res = run_in_process("eval", "ladder", "--out", str(tmp_path / "l"),
+                          "--trials", "2", *args)
     assert res.returncode == 2 and want in res.stderr and "Traceback" not in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "l").exists()                 # nothing written before the input is known good

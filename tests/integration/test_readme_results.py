@@ -6,11 +6,10 @@ whose supporting figure is not in its file is refused."""
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from clirun import run_in_process
 
 from ddbench.errors import DataError
 from ddbench.report.readme import (
@@ -99,8 +98,7 @@ def test_a_claim_whose_figure_is_not_in_its_file_is_refused(tmp_path):
     index.write_text(f"# x\n{BEGIN}\nold\n{END}\ntail\n")
     readme = tmp_path / "README.md"
     readme.write_text(f"# x\n{HEADLINE_BEGIN}\nold\n{HEADLINE_END}\n")
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "readme", str(res), "--readme", str(readme)],
-                       capture_output=True, text=True)
+    r = run_in_process("report", "readme", str(res), "--readme", str(readme))
     assert r.returncode == 2 and "Traceback" not in r.stderr and "claim[0]" in r.stderr
     assert index.read_text() == f"# x\n{BEGIN}\nold\n{END}\ntail\n"      # nothing half-written
 

@@ -4,12 +4,11 @@ discrimination verdict of the reports."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
 import pytest
+from clirun import run_in_process
 from sklearn.linear_model import Ridge
 from synthetic import synthetic_dataset
 from test_import import CF  # the shared Crazyflie log, found beside the checkout
@@ -111,9 +110,8 @@ def test_oracle_on_an_imported_log_is_a_one_line_error(tmp_path):
     r = CliRunner()
     res = r.invoke(app, ["train", "--model", "oracle", "--data", str(logs), "--out", str(tmp_path / "oracle")])
     assert res.exit_code == 0, res.output
-    res = subprocess.run([sys.executable, "-m", "ddbench.cli", "eval", "prediction", "--models",
-                          str(tmp_path / "oracle"), "--data", str(logs), "--no-references"],
-                         capture_output=True, text=True)
+    res = run_in_process("eval", "prediction", "--models",
+                          str(tmp_path / "oracle"), "--data", str(logs), "--no-references")
     assert res.returncode == 2
     msg = res.stderr.strip()
     assert "\n" not in msg and "H_oracle" in msg and "imported" in msg and "Traceback" not in msg

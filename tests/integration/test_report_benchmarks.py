@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
+
+from clirun import run_in_process
 
 from ddbench.provenance import cpu_description
 from ddbench.report.benchmarks import benchmarks_markdown
@@ -31,12 +31,10 @@ def test_bad_input_is_one_line_exit_2(tmp_path):
     bad = tmp_path / "b.json"
     bad.write_text("{not json")
     out = tmp_path / "page.md"
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "benchmarks", str(bad), "--out", str(out)],
-                       capture_output=True, text=True)
+    r = run_in_process("report", "benchmarks", str(bad), "--out", str(out))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "b.json" in r.stderr
     assert not out.exists()
     good = tmp_path / "g.json"
     good.write_text(json.dumps({"sim": {"x": 1}}))
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "benchmarks", str(good), "--out", str(out)],
-                       capture_output=True, text=True)
+    r = run_in_process("report", "benchmarks", str(good), "--out", str(out))
     assert r.returncode == 0 and "## sim" in out.read_text()

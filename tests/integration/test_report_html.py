@@ -9,12 +9,12 @@ import json
 import re
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pandas as pd
 import pytest
+from clirun import run_in_process
 
 from ddbench.errors import DataError, UserError
 from ddbench.eval.matrix import run_matrix
@@ -66,8 +66,7 @@ def run(tmp_path_factory) -> Path:
 
 
 def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ddbench.cli", "report", "html", *args],
-                          capture_output=True, text=True, check=False)
+    return run_in_process("report", "html", *args)
 
 
 def test_one_self_contained_file_from_the_markdown_tables(run, tmp_path):

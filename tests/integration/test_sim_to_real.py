@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from clirun import run_in_process
 
 from ddbench.analysis.sim_to_real import CSV_COLUMNS, CSV_NAME, JSON_NAME, pair_counts, tau_b
 
@@ -233,9 +232,8 @@ def test_bad_input_is_one_line_exit_2(runs, capsys, tmp_path, case, words):
 
 
 def test_bad_input_exits_2_from_the_console_script(runs, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "ddbench.cli", "check", "sim-to-real", str(runs / "run0"),
-                        str(runs / "run0"), "--out", str(tmp_path / "o"), "--by", "pilot"],
-                       capture_output=True, text=True)
+    r = run_in_process("check", "sim-to-real", str(runs / "run0"),
+                        str(runs / "run0"), "--out", str(tmp_path / "o"), "--by", "pilot")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--by" in r.stderr, r.stderr
 
 

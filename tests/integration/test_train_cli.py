@@ -1,15 +1,14 @@
 """`ddbench train` / `eval prediction` end to end, and their one-line errors (exit 2)."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
+from clirun import run_in_process
 from synthetic import synthetic_logs
 
 
 def cli(*args):
-    return subprocess.run([sys.executable, "-m", "ddbench.cli", *args], capture_output=True, text=True)
+    return run_in_process(*args)
 
 
 def one_line_exit2(r, *needles):

@@ -177,7 +177,7 @@ def _dry_run(monkeypatch, task) -> dict[str, tuple[str, str]]:
     monkeypatch.setattr(matrix, "package_versions", lambda: {"ddbench": "0.1.0"})
     monkeypatch.setattr(registry.models, "info", lambda name: {"module": name})
     monkeypatch.setattr(matrix, "ensure_data", lambda collect, dataset, cache, log, rate_hz=30.0: Path(f"/data/{collect}"))
-    monkeypatch.setattr(matrix, "train_missing", lambda jobs, log, workers=1: None)
+    monkeypatch.setattr(matrix, "train_missing", lambda jobs, log, workers=1, **kw: None)
     monkeypatch.setattr(matrix, "write_json", lambda *a, **k: None)
     monkeypatch.setattr(matrix, "provenance", lambda *a, **k: {})
     seen = {}

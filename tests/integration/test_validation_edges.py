@@ -4,13 +4,12 @@ a run whose every flight fails exits non-zero; a flight's duration is bounded.""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
+from clirun import run_in_process
 from patching import patch_everywhere
 
 from ddbench.errors import ConfigError, RunFailedError, UserError
@@ -40,7 +39,7 @@ def task_file(tmp_path: Path, traj="hover", duration=2.0, payload="0.0", speed="
 
 
 def cli(*args):
-    return subprocess.run([sys.executable, "-m", "ddbench.cli", *args], capture_output=True, text=True, timeout=120, check=False)
+    return run_in_process(*args)
 
 
 @pytest.mark.parametrize("kw, expect", [

@@ -4,12 +4,11 @@ whose body force has a linear term and a still-air offset (native C == numpy).""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import textwrap
 
 import numpy as np
 import pytest
+from clirun import run_in_process
 
 from ddbench.errors import ConfigError
 from ddbench.sim.wind import make_wind
@@ -105,7 +104,7 @@ vehicle = "windtunnel-quad"
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "ddbench.cli", *args], capture_output=True, text=True)
+    return run_in_process(*args)
 
 
 def test_inline_definitions_rate_and_warmup_travel_with_the_condition(tmp_path):
