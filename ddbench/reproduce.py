@@ -193,6 +193,15 @@ def _reproduce(out: Path, budget: str, workers: int, resume: bool, log, cache, a
     train_missing(jobs, log, workers, device=device,
                   run=make_executor("ray", workers, address, work=train_work) if address else None)
     stages.wall_s["training"] = round(time.perf_counter() - t0, 1)
+    if not missing and "training" in previous:     # every model was trained by the earlier run into OUT:
+        stages.wall_s.update({k: previous[k] for k in ("data", "training") if k in previous})  # its walls
+        stages.skipped += ["data", "training"]
+
+    def record(complete: bool, claims: dict[str, Any] | None = None) -> dict[str, Any]:
+        return _record(out, budget, workers, executor, address, device, stages, estimates, claims, plan,
+                       round(time.perf_counter() - t_all, 1), complete)
+
+    record(False)                                   # a run killed later leaves the walls measured so far
     left = sum(todo.values())
     for k, st in enumerate(plan, start=2):
         log(f"[{k}/{n}] {st.name}: estimate {todo[st.name]:.0f} s; about {left:.0f} s of stages left")
@@ -205,9 +214,8 @@ def _reproduce(out: Path, budget: str, workers: int, resume: bool, log, cache, a
         left -= todo[st.name]
         if ran:
             log(f"[{k}/{n}] {st.name}: {stages.wall_s[st.name]:.0f} s (estimate {todo[st.name]:.0f} s)")
-    claims = _readme(out, log)
-    return _record(out, budget, workers, executor, address, device, stages, estimates, claims, plan,
-                   round(time.perf_counter() - t_all, 1))
+        record(False)
+    return record(True, _readme(out, log))
 
 
 def _training_jobs(cfgs: dict[str, Any], cache: Path, log) -> list:
@@ -366,12 +374,14 @@ def _readme(out: Path, log) -> dict[str, Any]:
 
 
 def _record(out: Path, budget, workers, executor, address, device, stages, estimates, claims, plan,
-            this_run_s) -> dict[str, Any]:
+            this_run_s, complete: bool) -> dict[str, Any]:
+    """``OUT/reproduce.json`` (and ``provenance.json``, ``COMMANDS.md``): the wall time and estimate of every
+    stage so far, carried over for a skipped one; ``complete`` False while the run goes on."""
     total = round(sum(stages.wall_s.values()), 1)
-    res = {"out": str(out), "budget": budget, "wall_s": total, "this_run_s": this_run_s,
+    res = {"out": str(out), "budget": budget, "complete": complete, "wall_s": total, "this_run_s": this_run_s,
            "stages": {k: {"wall_s": v, "estimate_s": estimates.get(k), "skipped": k in stages.skipped}
                       for k, v in stages.wall_s.items()},
-           "skipped": list(stages.skipped), "claims": claims,
+           "skipped": list(dict.fromkeys(stages.skipped)), "claims": claims or {},
            "executor": executor, "address": address, "device": device or "auto"}
     prov = provenance({"budget": budget, "workers": workers, "executor": executor, "address": address,
                        "device": device}, 0, **res)

@@ -41,9 +41,11 @@ QUICK_PATHS, QUICK_SPEEDS = 2, 2
 SMALL_TRIALS, SMALL_SEEDS = 2, 2
 
 #: flight seconds simulated per wall second on one core at the 30 Hz outer rate (a flight at R Hz costs
-#: R / 30 times as much): a flight with a learned model (tiny or cpu preset; DM-AC K=20 measured 26.8x,
-#: issue 41) and one without (PID hover measured 112x)
-REAL_TIME_MODEL, REAL_TIME_PLAIN, RATE_OF_REAL_TIME = 25.0, 100.0, 30.0
+#: R / 30 times as much): a flight with a learned model, by its preset (cpu: DM-AC K=20 measured 26.8x,
+#: issue 41; tiny: the quick budget's matrices took about half the time the cpu figure gives; paper:
+#: not measured, taken as cpu), and one without (PID hover measured 112x)
+REAL_TIME_MODEL = {"tiny": 50.0, "cpu": 25.0, "paper": 25.0}
+REAL_TIME_PLAIN, RATE_OF_REAL_TIME = 100.0, 30.0
 #: set-up of one cell job (a worker loads its model, builds the simulator), seconds
 CELL_OVERHEAD_S = 1.5
 #: set-up of one task's matrix (the pool's workers start, tables, figures and the HTML report), seconds,
@@ -152,7 +154,8 @@ def flight_seconds(cfg: TaskConfig, trajectory: str, cell: dict[str, Any]) -> fl
 
 def matrix_work(cfg: TaskConfig) -> dict[str, float]:
     """Work counts of a task's cells: ``cell_jobs``, ``flights``, flight seconds with a model
-    (``model_s``) and without (``plain_s``), both scaled to the 30 Hz outer rate, and the trained models
+    (``model_s``, as one-core seconds of a ``cpu``-preset model: :data:`REAL_TIME_MODEL`) and without
+    (``plain_s``), both scaled to the 30 Hz outer rate, and the trained models
     scored on held-out flights (``prediction_jobs``)."""
     w = {"cell_jobs": 0, "flights": 0, "model_s": 0.0, "plain_s": 0.0}
     durations: dict[tuple, float] = {}
@@ -164,14 +167,20 @@ def matrix_work(cfg: TaskConfig) -> dict[str, float]:
             durations[k] = flight_seconds(cfg, c["trajectory"], c)
         w["cell_jobs"] += n_seeds
         w["flights"] += n_seeds * cfg.trials
-        w["model_s" if ms.model else "plain_s"] += n_seeds * cfg.trials * durations[k] * cfg.rate_hz / RATE_OF_REAL_TIME
+        secs = n_seeds * cfg.trials * durations[k] * cfg.rate_hz / RATE_OF_REAL_TIME
+        if ms.model:
+            preset = cfg.models[ms.model].preset
+            w["model_s"] += secs * REAL_TIME_MODEL["cpu"] / REAL_TIME_MODEL.get(preset, REAL_TIME_MODEL["cpu"])
+        else:
+            w["plain_s"] += secs
     w["prediction_jobs"] = 0 if cfg.prediction is None else sum(len(model_train_seeds(m, cfg)) for m in used_models(cfg))
     return w
 
 
 def flight_wall_s(model_s: float, plain_s: float, jobs: int, workers: int) -> float:
-    """Wall seconds of flying ``model_s`` + ``plain_s`` flight seconds in ``jobs`` jobs on ``workers``."""
-    core_s = model_s / REAL_TIME_MODEL + plain_s / REAL_TIME_PLAIN + jobs * CELL_OVERHEAD_S
+    """Wall seconds of flying ``model_s`` (``cpu``-preset model) + ``plain_s`` flight seconds in ``jobs``
+    jobs on ``workers``."""
+    core_s = model_s / REAL_TIME_MODEL["cpu"] + plain_s / REAL_TIME_PLAIN + jobs * CELL_OVERHEAD_S
     return core_s / max(1, workers)
 
 

@@ -26,7 +26,7 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
     stages = {"data", "training", "calibration", "ladder", "ladder-lead-measured", "ladder-lead-0", "paper-sim",
               "paper-adaptation", "hover-horizon", "linear-head", "ablations", "gp-stability", "hidden-state", "agile",
               "wind-tunnel", "tune", "tuned-gains", "multimodality", "toy", "toy-ddpm-only", "comparison"}
-    assert res["budget"] == "smoke" and set(res["stages"]) == stages
+    assert res["budget"] == "smoke" and res["complete"] is True and set(res["stages"]) == stages
     # the plan, with an estimate per stage, comes before the first stage runs
     plan_at, first_at = r.stderr.index("plan: budget smoke"), r.stderr.index("[1/")
     assert plan_at < first_at and all(f"  {s} " in r.stderr[plan_at:first_at] for s in stages - {"data"})
@@ -106,7 +106,9 @@ def test_reproduce_tiny_writes_every_result_file(tmp_path):
                         "--json"], capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     res2 = json.loads(r.stdout)
-    assert set(res2["skipped"]) == stages - {"data", "training", "linear-head", "comparison"}
+    # nothing was trained again: the data and training walls are the first run's, like every skipped stage's
+    assert set(res2["skipped"]) == stages - {"linear-head", "comparison"} and res2["complete"] is True
+    assert res2["stages"]["training"]["wall_s"] == res["stages"]["training"]["wall_s"] > 0
     assert "linear-head" in r.stderr[:r.stderr.index("[1/")] and "  paper-sim" in r.stderr     # the plan says which
     assert [ln for ln in r.stderr.splitlines() if ln.strip().startswith("paper-sim ")][0].split()[-1] == "done"
     assert lost.read_bytes() == lost_text and (out / "paper-sim" / "tables" / "table-I.md").read_bytes() == table_i
