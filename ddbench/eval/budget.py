@@ -170,7 +170,7 @@ def matrix_work(cfg: TaskConfig) -> dict[str, float]:
         secs = n_seeds * cfg.trials * durations[k] * cfg.rate_hz / RATE_OF_REAL_TIME
         if ms.model:
             preset = cfg.models[ms.model].preset
-            w["model_s"] += secs * REAL_TIME_MODEL["cpu"] / REAL_TIME_MODEL.get(preset, REAL_TIME_MODEL["cpu"])
+            w["model_s"] += secs * REAL_TIME_MODEL["cpu"] / REAL_TIME_MODEL[preset]
         else:
             w["plain_s"] += secs
     w["prediction_jobs"] = 0 if cfg.prediction is None else sum(len(model_train_seeds(m, cfg)) for m in used_models(cfg))
@@ -193,8 +193,7 @@ def estimate_matrix_s(cfg: TaskConfig, workers: int) -> float:
 
 def training_minutes(model_type: str, preset: str, horizon: int = 16) -> float:
     """Rough one-core minutes of one training (:data:`TRAIN_MINUTES`; DDPM scales with sqrt(horizon / 16))."""
-    per = TRAIN_MINUTES.get(preset, TRAIN_MINUTES["cpu"])
-    m = per.get(model_type, TRAIN_MINUTES_OTHER.get(preset, 0.5))
+    m = TRAIN_MINUTES[preset].get(model_type, TRAIN_MINUTES_OTHER[preset])   # presets: paper | cpu | tiny
     return m * (horizon / 16) ** 0.5 if model_type == "ddpm" else m
 
 
