@@ -66,7 +66,7 @@ from ddbench.eval.budget import (
     check_budget,
     estimate_matrix_s,
     estimate_training_s,
-    flight_wall_s,
+    estimate_tune_s,
 )
 from ddbench.eval.executors import check_ray_address, ray_session
 from ddbench.eval.executors import executor as make_executor
@@ -93,7 +93,7 @@ from ddbench.report.run_tables import make_tables
 from ddbench.report.tables import FORMATS, build_tables
 from ddbench.resumable import Stages
 from ddbench.trajectories.library import get_trajectory
-from ddbench.tune import tune
+from ddbench.tune import training_flights, tune_work
 
 #: the paper's tasks, then this benchmark's own; every one with its reference rows and training seeds
 TASKS = ("paper-sim", "paper-adaptation", "hover-horizon", "linear-head", "ablations", "gp-stability", "hidden-state",
@@ -409,13 +409,22 @@ def _tuning(paper_sim, out: Path, budget: str, workers: int, cache, log, executo
     studies = [(m, ts, tdir / _slug(m) / (f"seed-{ts}" if ts is not None else ""))
                for m in tuned for ts in (_tuned_seeds(paper_sim) or [None])]
 
-    def run_tune():
-        for m, ts, sub in studies:
-            log(f"== tune {m}{'' if ts is None else f' (training seed {ts})'}: {n_flights} flights")
-            tune(paper_sim, m, n_flights, sub, seed=ts or 0, flights=per_trial, cache=cache, log=log, train_seed=ts)
+    # the studies are independent (each seeded, each in its own folder): spread over the workers, learned
+    # methods first (the longest), each study's log in its folder's tune.log
+    studies.sort(key=lambda s: paper_sim.methods[s[0]].model is None)
+    task_json = paper_sim.model_dump(mode="json")
+    jobs = [{"id": str(sub), "task": task_json, "method": m, "budget": n_flights, "out": str(sub), "seed": ts or 0,
+             "flights": per_trial, "cache": str(cache), "train_seed": ts} for m, ts, sub in studies]
 
-    t_flight = 35.0            # a training primitive's flight, s (rough)
-    tune_s = flight_wall_s(len(studies) * n_flights * per_trial * t_flight, 0.0, 0, 1)
+    def run_tune():
+        run = make_executor("ray" if address else "local", workers, address, work=tune_work)
+        label = {str(sub): m + ("" if ts is None else f" (training seed {ts})") for m, ts, sub in studies}
+        for job_id, (r,) in run(jobs):
+            log(f"tuned {label[job_id]}: {r['best_value']:.4f} m after {r['flights_flown']} flights "
+                f"in {r['wall_s']:.0f} s ({Path(job_id) / 'tune.log'})")
+
+    tune_s = estimate_tune_s(paper_sim, [m for m, _, _ in studies], n_flights,
+                             training_flights(paper_sim, per_trial)[0], workers)
     cfg = _tuned_task(paper_sim, tdir, tuned)
     run_dir = out / "tuned-gains"
 

@@ -256,6 +256,22 @@ def tune(task, method: str, budget: int, out: str | Path, *, seed: int = 0, flig
     return result
 
 
+def tune_work(job: dict[str, Any]) -> tuple[str, list[dict[str, Any]]]:
+    """One study of :func:`tune` as an executor job (``{"id", "task"`` (a TaskConfig as JSON), ``"method",
+    "budget", "out", "seed", "flights", "cache", "train_seed"}``); its log lines are appended to
+    OUT/tune.log. Returns the job id and the study's result."""
+    out = Path(job["out"])
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "tune.log", "a", encoding="utf-8") as f:
+        def log(line: str) -> None:
+            f.write(line + "\n")
+            f.flush()
+
+        r = tune(TaskConfig.model_validate(job["task"]), job["method"], job["budget"], out, seed=job["seed"],
+                 flights=job["flights"], cache=job["cache"], log=log, train_seed=job["train_seed"])
+    return job["id"], [r]
+
+
 @dataclass
 class _StudyInputs:
     """What a tuning study flies and searches: the task and method, the training flights, the model, the

@@ -52,11 +52,16 @@ CELL_OVERHEAD_S = 1.5
 #: and the scoring of one trained model on the held-out flights (smoke run: 46 s for paper-sim's 15 s of
 #: flights and 12 models)
 MATRIX_OVERHEAD_S, PREDICTION_JOB_S = 6.0, 2.0
-#: minutes of one training on one core, by preset and model type (cpu: GPT 15, DDPM 11 at horizon 16,
-#: the rest < 1; tiny, in a smoke run on 2 cores: GPT 4 s, DDPM 6-7 s, GP and SN-DNN < 1 s; paper: rough)
-TRAIN_MINUTES = {"cpu": {"gpt": 15.0, "ddpm": 11.0}, "paper": {"gpt": 60.0, "ddpm": 120.0},
+#: minutes of one training on one core, by preset and model type. cpu: the results/*/training.json walls
+#: of the committed runs on 2 busy cores (DDPM 126-243 s at horizon 16; GP 3-45 s, SN-DNN 7-18 s) and the
+#: GPT's 1 500 steps at ~0.19 s a step (docs/speed-notes.md, "GPT training"); tiny, in a smoke run on 2
+#: cores: GPT 4 s, DDPM 6-7 s, GP and SN-DNN < 1 s; paper: rough
+TRAIN_MINUTES = {"cpu": {"gpt": 6.0, "ddpm": 3.3}, "paper": {"gpt": 60.0, "ddpm": 120.0},
                  "tiny": {"gpt": 0.08, "ddpm": 0.12}}
-TRAIN_MINUTES_OTHER = {"cpu": 0.5, "paper": 1.0, "tiny": 0.02}
+TRAIN_MINUTES_OTHER = {"cpu": 0.2, "paper": 1.0, "tiny": 0.02}
+#: a DDPM's training minutes grow as (horizon / 16) ** this (hover-horizon's 64-step DDPM: 538-604 s against
+#: 126-243 s at 16, results/*/training.json)
+DDPM_HORIZON_EXPONENT = 0.85
 
 
 def check_budget(budget: str) -> str:
@@ -177,6 +182,22 @@ def matrix_work(cfg: TaskConfig) -> dict[str, float]:
     return w
 
 
+def estimate_tune_s(cfg: TaskConfig, methods: list[str], n_flights: int, flights: list[dict[str, Any]],
+                    workers: int) -> float:
+    """Wall seconds of one tuning study per entry of ``methods`` (a method once per study), each flying
+    ``n_flights`` of the training ``flights`` (their mean duration), the studies spread over ``workers``."""
+    mean_s = sum(flight_seconds(cfg, f["trajectory"], f) for f in flights) / max(1, len(flights))
+    secs = n_flights * mean_s * cfg.rate_hz / RATE_OF_REAL_TIME
+    model_s = plain_s = 0.0
+    for m in methods:
+        model = cfg.methods[m].model
+        if model:
+            model_s += secs * REAL_TIME_MODEL["cpu"] / REAL_TIME_MODEL[cfg.models[model].preset]
+        else:
+            plain_s += secs
+    return flight_wall_s(model_s, plain_s, len(methods), workers)
+
+
 def flight_wall_s(model_s: float, plain_s: float, jobs: int, workers: int) -> float:
     """Wall seconds of flying ``model_s`` (``cpu``-preset model) + ``plain_s`` flight seconds in ``jobs``
     jobs on ``workers``."""
@@ -192,9 +213,10 @@ def estimate_matrix_s(cfg: TaskConfig, workers: int) -> float:
 
 
 def training_minutes(model_type: str, preset: str, horizon: int = 16) -> float:
-    """Rough one-core minutes of one training (:data:`TRAIN_MINUTES`; DDPM scales with sqrt(horizon / 16))."""
+    """Rough one-core minutes of one training (:data:`TRAIN_MINUTES`; a DDPM's scale with the horizon by
+    :data:`DDPM_HORIZON_EXPONENT`)."""
     m = TRAIN_MINUTES[preset].get(model_type, TRAIN_MINUTES_OTHER[preset])   # presets: paper | cpu | tiny
-    return m * (horizon / 16) ** 0.5 if model_type == "ddpm" else m
+    return m * (horizon / 16) ** DDPM_HORIZON_EXPONENT if model_type == "ddpm" else m
 
 
 def estimate_training_s(keys: list[dict[str, Any]], workers: int) -> float:

@@ -201,3 +201,23 @@ def test_per_seed_gains_replicate_a_method_without_a_seed_dependent_model():
     assert method_fly_seeds(pid.model_copy(update=per_seed), cfg) == [0, 1, 2, 3, 4]
     assert method_fly_seeds(ridge.model_copy(update=per_seed), cfg) == [0, 1, 2, 3, 4]
     assert model_seed("ridge", cfg, 3) == 0 and model_seed("ddpm", cfg, 3) == 3    # one ridge fit serves all
+
+
+def test_studies_spread_over_worker_processes_find_what_one_process_finds(tmp_path):
+    """reproduce's tune stage runs its studies as executor jobs (ddbench.tune.tune_work) in spawned workers:
+    each study is seeded and in its own folder, so it finds the gains a study in this process finds, and
+    its log lines are kept in its folder's tune.log."""
+    from ddbench.eval.executors import run_local
+    from ddbench.eval.task import load_task
+    from ddbench.tune import tune_work
+
+    task = load_task(write_task(tmp_path))
+    jobs = [{"id": f"s{s}", "task": task.model_dump(mode="json"), "method": "PID", "budget": 3,
+             "out": str(tmp_path / f"pool-{s}"), "seed": s, "flights": None, "cache": str(tmp_path / "cache"),
+             "train_seed": None} for s in (0, 1)]
+    pooled = {job_id: r for job_id, (r,) in run_local(jobs, workers=2, work=tune_work)}
+    for s in (0, 1):
+        here = tune(task, "PID", 3, tmp_path / f"here-{s}", seed=s, cache=tmp_path / "cache")
+        assert pooled[f"s{s}"]["gains"] == here["gains"] and pooled[f"s{s}"]["best_value"] == here["best_value"]
+        assert "trial 2: mean RMSE" in (tmp_path / f"pool-{s}" / "tune.log").read_text()
+    assert pooled["s0"]["gains"] != pooled["s1"]["gains"]        # two TPE seeds, two searches

@@ -8,14 +8,17 @@ from ddbench.errors import UserError
 from ddbench.eval.budget import (
     BUDGETS,
     PAPER_MIN_SEEDS,
+    TRAIN_MINUTES,
     budget_task,
     check_budget,
     estimate_matrix_s,
     estimate_training_s,
+    estimate_tune_s,
     matrix_work,
 )
 from ddbench.eval.task import cells, load_task
 from ddbench.reproduce import TASKS
+from ddbench.tune import training_flights
 
 
 def _shape(cfg):
@@ -50,7 +53,16 @@ def test_an_unknown_budget_is_a_one_line_error():
 def test_training_estimate_packs_the_longest_first():
     gpt, gp = {"type": "gpt", "preset": "cpu"}, {"type": "gp", "preset": "cpu"}
     assert estimate_training_s([], 2) == 0.0
-    assert estimate_training_s([gpt], 2) == 15 * 60          # one long job: its own time, the other core idle
-    assert estimate_training_s([gpt, gpt, gpt, gpt], 2) == 2 * 15 * 60
-    assert estimate_training_s([gpt, gp], 2) == 15 * 60
+    one = 60 * TRAIN_MINUTES["cpu"]["gpt"]
+    assert estimate_training_s([gpt], 2) == one             # one long job: its own time, the other core idle
+    assert estimate_training_s([gpt, gpt, gpt, gpt], 2) == 2 * one
+    assert estimate_training_s([gpt, gp], 2) == one
     assert estimate_training_s([{"type": "gpt", "preset": "tiny"}], 1) < estimate_training_s([gpt], 1)
+
+
+def test_tuning_estimate_prices_model_flights_higher_and_spreads_the_studies():
+    cfg = budget_task(load_task("paper-sim"), "paper")
+    flights = training_flights(cfg, 6)[0]
+    plain = estimate_tune_s(cfg, ["PID"], 120, flights, 1)
+    assert estimate_tune_s(cfg, ["DM-AC"], 120, flights, 1) > 2 * plain    # a learned model's query per step
+    assert estimate_tune_s(cfg, ["PID"] * 4, 120, flights, 2) == pytest.approx(2 * plain)   # 4 studies, 2 workers
