@@ -71,9 +71,11 @@ class GPTConfig(StrictModel):
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    # 3000 steps: 5000 took 18.6 min on one core with the training loss flat after ~2000 (0.055 at
-    # 2000, 0.051 at 5000); 3000 fits the 15-minute budget for a cpu preset.
-    "cpu": {"steps": 3000, "warmup": 300, "lr": 3e-4},
+    # 1500 steps, chosen on the validation RMSE of the training sets (never on a test flight): it stops
+    # falling after ~500-1500 steps while the training loss keeps falling (overfitting), so the earlier
+    # 3000 steps cost 2x the training for no better model; 1000 were worse on agile's set
+    # (docs/speed-notes.md, "GPT training").
+    "cpu": {"steps": 1500, "warmup": 300, "lr": 3e-4},
     "tiny": {"context": 10, "width": 32, "layers": 2, "heads": 1, "dropout": 0.0, "lr": 2e-3,
              "warmup": 50, "batch": 32, "steps": 400},
 }

@@ -26,6 +26,7 @@ SCRIPTS: dict[str, str] = {
     "flight-calls": "flight_calls",
     "flight-memory": "flight_memory",
     "gpt-query": "gpt_query",
+    "gpt-steps": "gpt_steps",
     "isa-builds": "isa_builds",
     "isa-disasm": "isa_disasm",
     "kernel-registers": "kernel_registers",

@@ -53,10 +53,10 @@ CELL_OVERHEAD_S = 1.5
 #: flights and 12 models)
 MATRIX_OVERHEAD_S, PREDICTION_JOB_S = 6.0, 2.0
 #: minutes of one training on one core, by preset and model type. cpu: the results/*/training.json walls
-#: of the committed runs on 2 busy cores (DDPM 126-243 s at horizon 16; GP 3-45 s, SN-DNN 7-18 s) and the
-#: GPT's 1 500 steps at ~0.19 s a step (docs/speed-notes.md, "GPT training"); tiny, in a smoke run on 2
-#: cores: GPT 4 s, DDPM 6-7 s, GP and SN-DNN < 1 s; paper: rough
-TRAIN_MINUTES = {"cpu": {"gpt": 6.0, "ddpm": 3.3}, "paper": {"gpt": 60.0, "ddpm": 120.0},
+#: of the committed runs on 2 busy cores (DDPM 126-243 s at horizon 16; GP 3-45 s, SN-DNN 7-18 s) and
+#: the GPT's 1 500 steps at ~0.16-0.19 s a step (233-362 s, two at once; docs/speed-notes.md, "GPT
+#: training"); tiny, in a smoke run on 2 cores: GPT 4 s, DDPM 6-7 s, GP and SN-DNN < 1 s; paper: rough
+TRAIN_MINUTES = {"cpu": {"gpt": 5.0, "ddpm": 3.3}, "paper": {"gpt": 60.0, "ddpm": 120.0},
                  "tiny": {"gpt": 0.08, "ddpm": 0.12}}
 TRAIN_MINUTES_OTHER = {"cpu": 0.2, "paper": 1.0, "tiny": 0.02}
 #: a DDPM's training minutes grow as (horizon / 16) ** this (hover-horizon's 64-step DDPM: 538-604 s against
