@@ -417,7 +417,7 @@ def _tuning(paper_sim, out: Path, budget: str, workers: int, cache, log, executo
              "flights": per_trial, "cache": str(cache), "train_seed": ts} for m, ts, sub in studies]
 
     def run_tune():
-        run = make_executor("ray" if address else "local", workers, address, work=tune_work)
+        run = make_executor(executor, workers, address, work=tune_work)
         label = {str(sub): m + ("" if ts is None else f" (training seed {ts})") for m, ts, sub in studies}
         for job_id, (r,) in run(jobs):
             log(f"tuned {label[job_id]}: {r['best_value']:.4f} m after {r['flights_flown']} flights "
@@ -433,7 +433,7 @@ def _tuning(paper_sim, out: Path, budget: str, workers: int, cache, log, executo
                    address=address)
         make_tables(run_dir, tuple(FORMATS))
 
-    return [Stage("tune", {"task": paper_sim.model_dump(mode="json"), "methods": list(tuned), "budget": n_flights,
+    return [Stage("tune", {"task": task_json, "methods": list(tuned), "budget": n_flights,
                            "flights": per_trial, "per_seed": True}, run_tune, _files(tdir), tune_s,
                   f"ddbench tune paper-sim --method M --budget {n_flights} --flights {per_trial} "
                   f"[--seed N --train-seed N] --out {tdir}/M[/seed-N] (each of {', '.join(tuned)})"),
